@@ -1,0 +1,14 @@
+"""Reading scans, labels and datasets.
+
+``load_scan`` reads one file of any supported format; ``open_dataset`` lists the frames of a
+SemanticKITTI / RELLIS-3D layout or a flat folder without loading them.
+"""
+
+from ._dataset import Dataset, Frame, open_dataset, read_poses
+from ._formats import FORMATS, SCAN_SUFFIXES, detect_format, find_label_file, load_scan
+from ._scan import Scan
+
+__all__ = [
+    "Dataset", "Frame", "FORMATS", "SCAN_SUFFIXES", "Scan",
+    "detect_format", "find_label_file", "load_scan", "open_dataset", "read_poses",
+]

@@ -1,0 +1,275 @@
+"""``load_scan``: one entry point over every scan format, chosen by extension and content."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from ..errors import AnnotatorError, file_error
+from ..labels import read_labels
+from ..sensors import SensorProfile, available_profiles, load_profile
+from . import _ouster
+from ._pointfiles import read_pcd_fields, read_ply_fields
+from ._scan import Scan
+
+FORMATS = ("kitti-bin", "rellis-ouster-bin", "vlp-bin", "ply", "pcd", "npy", "ouster")
+SCAN_SUFFIXES = (".bin", ".ply", ".pcd", ".npy", ".pcap", ".osf")
+
+# Folder names of label files beside a scan folder: SemanticKITTI, then RELLIS-3D.
+_LABEL_DIRS = {"velodyne": "labels", "os1_cloud_node_kitti_bin": "os1_cloud_node_semantickitti_label_id"}
+
+
+def detect_format(path: Path) -> str:
+    """Guess the format from the extension and, for ``.bin``, from the content."""
+    suffix = path.suffix.lower()
+    if suffix == ".bin":
+        return _detect_bin(path)
+    by_suffix = {".ply": "ply", ".pcd": "pcd", ".npy": "npy", ".pcap": "ouster", ".osf": "ouster"}
+    if suffix not in by_suffix:
+        raise file_error(path, f"unknown scan extension {suffix or '(none)'!r}: expected one of {', '.join(SCAN_SUFFIXES)} (or pass --format)")
+    return by_suffix[suffix]
+
+
+def _detect_bin(path: Path) -> str:
+    """KITTI-style float32 x,y,z,i records: organised OS1-64 (RELLIS), VLP (0-255) or HDL-64."""
+    if "vel_cloud_node" in path.parent.name:
+        return "vlp-bin"
+    if "os1_cloud_node" in path.parent.name:
+        return "rellis-ouster-bin"
+    size = path.stat().st_size
+    if size % 16 or size == 0:
+        return "kitti-bin"  # the loader reports the size problem
+    n = size // 16
+    data = np.fromfile(path, dtype="<f4").reshape(n, 4)
+    os1 = load_profile("os1-64")
+    if n == os1.points_per_scan and _looks_column_major(data[:, :3], os1.rows):
+        return "rellis-ouster-bin"
+    if np.nanmax(data[:, 3]) > 1.5:  # Velodyne 8-bit calibrated intensity; KITTI remission is 0-1
+        return "vlp-bin"
+    return "kitti-bin"
+
+
+def _looks_column_major(xyz: np.ndarray, rows: int) -> bool:
+    """True when index % rows behaves as a ring: elevation falls with the index in every column."""
+    r = np.linalg.norm(xyz, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        elev = np.where(r > 0.5, xyz[:, 2] / r, np.nan).reshape(-1, rows)
+    med = np.nanmedian(elev, axis=0) if np.isfinite(elev).any() else None
+    if med is None or np.isnan(med).mean() > 0.5:
+        return False
+    med = med[np.isfinite(med)]
+    return bool(np.mean(np.diff(med) < 0) > 0.9)
+
+
+def find_label_file(scan_path: Path) -> Optional[Path]:
+    """The ``.label`` file of a scan: beside it, or in the sibling labels folder of the layout."""
+    stem = scan_path.stem
+    beside = scan_path.with_suffix(".label")
+    if beside.exists():
+        return beside
+    sibling = _LABEL_DIRS.get(scan_path.parent.name)
+    if sibling:
+        cand = scan_path.parent.parent / sibling / f"{stem}.label"
+        if cand.exists():
+            return cand
+    return None
+
+
+def load_scan(
+    path: str | Path,
+    sensor: "str | SensorProfile | None" = None,
+    *,
+    format: Optional[str] = None,
+    labels: "str | Path | bool | None" = None,
+    frame: int = 0,
+) -> Scan:
+    """Read one scan in its original point order.
+
+    Args:
+        path: a scan file (``.bin``, ``.ply``, ``.pcd``, ``.npy``, ``.pcap``/``.osf``).
+        sensor: profile name or object; default: guessed from the format and content.
+        format: force a loader (one of ``FORMATS``); default: detected.
+        labels: a ``.label`` path, ``False`` to skip labels, or ``None`` to look for a matching file.
+        frame: frame index inside an Ouster recording.
+
+    Raises:
+        AnnotatorError: a missing, empty, truncated or corrupt file, or labels that do not match.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise file_error(path, "no such file")
+    if path.is_dir():
+        raise file_error(path, "is a folder, not a scan (use open_dataset for folders)")
+    if path.stat().st_size == 0:
+        raise file_error(path, "file is empty")
+    fmt = format or detect_format(path)
+    if fmt not in _LOADERS:
+        raise AnnotatorError(f"unknown format {fmt!r}: use one of {', '.join(FORMATS)}")
+    profile = load_profile(sensor) if sensor is not None else None
+    scan = _LOADERS[fmt](path, profile, frame)
+    scan.path = path
+    label_path = Path(labels) if isinstance(labels, (str, Path)) else (find_label_file(path) if labels is None else None)
+    if label_path is not None:
+        scan.labels = read_labels(label_path, num_points=len(scan))
+        scan.label_path = label_path
+    if scan.num_valid == 0:
+        raise file_error(path, "has no valid points (all no-returns or out of range)")
+    return scan
+
+
+def _valid_mask(points: np.ndarray, profile: SensorProfile) -> np.ndarray:
+    finite = np.isfinite(points).all(axis=1)
+    with np.errstate(invalid="ignore"):
+        r = np.linalg.norm(np.where(finite[:, None], points, 0.0), axis=1)
+    return finite & (r >= profile.min_range) & (r <= profile.max_range)
+
+
+def _read_records(path: Path, width: int) -> np.ndarray:
+    size = path.stat().st_size
+    record = 4 * width
+    if size % record:
+        raise file_error(path, f"size {size} B is not a multiple of {record} B (float32 x,y,z,intensity records): truncated file?")
+    data = np.fromfile(path, dtype="<f4").reshape(-1, width)
+    bad = ~np.isfinite(data[:, :3]).all(axis=1)
+    if bad.any():
+        raise file_error(path, f"{int(bad.sum())} points have NaN/inf coordinates: corrupt scan")
+    return data
+
+
+def _organised_index(n: int, profile: SensorProfile) -> tuple[np.ndarray, np.ndarray]:
+    idx = np.arange(n, dtype=np.int64)
+    if profile.organization == "column_major":
+        return (idx % profile.rows).astype(np.int32), (idx // profile.rows).astype(np.int32)
+    return (idx // profile.columns).astype(np.int32), (idx % profile.columns).astype(np.int32)
+
+
+def _scan_from_arrays(points, intensity, profile, fmt, *, organised, extra=None, valid=None) -> Scan:
+    points = np.ascontiguousarray(points, dtype=np.float32)
+    ring = column = None
+    if organised:
+        if len(points) != profile.points_per_scan:
+            raise AnnotatorError(
+                f"sensor {profile.name!r} is organised {profile.rows}x{profile.columns} "
+                f"but the scan has {len(points)} points"
+            )
+        ring, column = _organised_index(len(points), profile)
+    mask = _valid_mask(points, profile) if valid is None else (valid & _valid_mask(points, profile))
+    clean = np.where(mask[:, None], points, np.float32(0.0)).astype(np.float32)  # NaN-free for callers
+    inten = np.nan_to_num(np.asarray(intensity, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    return Scan(points=clean, intensity=inten, valid=mask, sensor=profile, format=fmt,
+                ring=ring, column=column, extra=extra or {})
+
+
+def _load_kitti_bin(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
+    data = _read_records(path, 4)
+    profile = profile or load_profile("hdl-64e")
+    return _scan_from_arrays(data[:, :3], data[:, 3], profile, "kitti-bin", organised=profile.organized)
+
+
+def _load_rellis_ouster_bin(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
+    data = _read_records(path, 4)
+    profile = profile or load_profile("os1-64")
+    return _scan_from_arrays(data[:, :3], data[:, 3], profile, "rellis-ouster-bin", organised=profile.organized)
+
+
+def _load_vlp_bin(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
+    data = _read_records(path, 4)
+    profile = profile or load_profile("vlp-32c")
+    return _scan_from_arrays(data[:, :3], data[:, 3], profile, "vlp-bin", organised=False)
+
+
+def _load_npy(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
+    try:
+        data = np.load(path, allow_pickle=False)
+    except ValueError as exc:
+        raise file_error(path, f"not a readable .npy array: {exc}") from None
+    if data.ndim != 2 or data.shape[1] not in (3, 4):
+        raise file_error(path, f"expected an (N,3) or (N,4) array, got shape {data.shape}")
+    if data.shape[0] == 0:
+        raise file_error(path, "array has no points")
+    if not np.isfinite(data[:, :3]).all():
+        raise file_error(path, f"{int((~np.isfinite(data[:, :3]).all(1)).sum())} points have NaN/inf coordinates: corrupt scan")
+    profile = profile or load_profile("hdl-64e")
+    intensity = data[:, 3] if data.shape[1] == 4 else np.zeros(len(data), np.float32)
+    scan = _scan_from_arrays(data[:, :3], intensity, profile, "npy", organised=False)
+    if data.shape[1] == 3:
+        scan.extra["no_intensity"] = np.ones(1, bool)  # marker: the file carried no intensity
+    return scan
+
+
+def _point_file_scan(path, fields, profile, fmt, organised_hint) -> Scan:
+    missing = [c for c in "xyz" if c not in fields]
+    if missing:
+        raise file_error(path, f"has no {'/'.join(missing)} field")
+    xyz = np.stack([fields["x"], fields["y"], fields["z"]], axis=1).astype(np.float32)
+    n = len(xyz)
+    intensity = next((fields[k] for k in ("intensity", "remission", "signal", "reflectance") if k in fields), None)
+    extra = {k: v for k, v in fields.items() if k not in ("x", "y", "z")}
+    if intensity is None:
+        intensity = np.zeros(n, np.float32)
+        extra["no_intensity"] = np.ones(1, bool)
+    ring = fields.get("ring")
+    if profile is None:
+        profile = _guess_organised_profile(n, int(ring.max()) + 1 if ring is not None else 0) or load_profile("hdl-64e")
+    organised = False
+    if n == profile.points_per_scan and profile.organized:
+        if ring is not None:
+            expect, _ = _organised_index(n, profile)
+            organised = bool(np.array_equal(ring.astype(np.int32), expect))
+        else:
+            organised = organised_hint
+    scan = _scan_from_arrays(xyz, intensity, profile, fmt, organised=organised, extra=extra)
+    if ring is not None and not organised:
+        scan.ring = ring.astype(np.int32)  # rings without a column grid still help projection
+    return scan
+
+
+def _guess_organised_profile(n: int, rings: int) -> Optional[SensorProfile]:
+    """The packaged organised profile with ``rings`` beams and ``n`` points per scan, if any."""
+    for name in available_profiles():
+        p = load_profile(name)
+        if p.organized and p.rows == rings and p.points_per_scan == n:
+            return p
+    return None
+
+
+def _load_ply(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
+    return _point_file_scan(path, read_ply_fields(path), profile, "ply", organised_hint=False)
+
+
+def _load_pcd(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
+    fields, (height, width) = read_pcd_fields(path)
+    return _point_file_scan(path, fields, profile, "pcd", organised_hint=height > 1)
+
+
+def _load_ouster(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
+    xyz, fields, info = _ouster.read_ouster_frame(path, frame)
+    guessed = str(info.prod_line).lower().replace("os-", "os")  # "OS-1-128" -> packaged "os1-128"
+    meta_profile = _ouster.profile_from_metadata(info, name=profile.name if profile else guessed)
+    if profile is None and guessed in available_profiles():
+        profile = load_profile(guessed)
+    if profile is not None:
+        meta_profile = profile.replace(rows=meta_profile.rows, columns=meta_profile.columns,
+                                       beam_altitudes_deg=meta_profile.beam_altitudes_deg,
+                                       fov_up_deg=meta_profile.fov_up_deg, fov_down_deg=meta_profile.fov_down_deg,
+                                       organization="row_major")
+    # SIGNAL is the raw return strength; low-bandwidth profiles only carry REFLECTIVITY.
+    key = "signal" if "signal" in fields else "reflectivity"
+    extra = {k: v for k, v in fields.items()}
+    extra["intensity_source"] = np.array([key])
+    rng = fields.get("range")
+    valid = rng > 0 if rng is not None else None
+    return _scan_from_arrays(xyz, fields[key].astype(np.float32), meta_profile, "ouster", organised=True, extra=extra, valid=valid)
+
+
+_LOADERS: dict[str, Callable[[Path, Optional[SensorProfile], int], Scan]] = {
+    "kitti-bin": _load_kitti_bin,
+    "rellis-ouster-bin": _load_rellis_ouster_bin,
+    "vlp-bin": _load_vlp_bin,
+    "ply": _load_ply,
+    "pcd": _load_pcd,
+    "npy": _load_npy,
+    "ouster": _load_ouster,
+}

@@ -1,0 +1,133 @@
+"""Spherical projection of a scan into a range image, keeping the pixel of every point.
+
+Organised scans (ring/column from the sensor) map losslessly: each valid point owns its own
+pixel. Unorganised clouds get rows from the elevation angle (per-ring beam altitudes when the
+profile has them, else a uniform field of view) and columns from the azimuth; where several
+points fall into one pixel, the nearest owns it and the others stay addressable through
+``pixel_row``/``pixel_col`` (they need labels too).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import numpy.typing as npt
+
+from .io import Scan
+from .sensors import SensorProfile
+
+
+@dataclass(frozen=True)
+class RangeProjection:
+    """A range image and the point <-> pixel maps of one scan.
+
+    Attributes:
+        range_image: (H, W) float32 metres of each pixel's owner, 0 where empty.
+        owner: (H, W) int64 index (file order) of the point that owns each pixel, -1 where empty.
+        pixel_row, pixel_col: (N,) int32 pixel of every point, hidden points included; -1 for
+            invalid points.
+    """
+
+    range_image: npt.NDArray[np.float32]
+    owner: npt.NDArray[np.int64]
+    pixel_row: npt.NDArray[np.int32]
+    pixel_col: npt.NDArray[np.int32]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.range_image.shape  # type: ignore[return-value]
+
+    @property
+    def filled(self) -> npt.NDArray[np.bool_]:
+        """(H, W) True where a point owns the pixel."""
+        return self.owner >= 0
+
+    @property
+    def projected(self) -> npt.NDArray[np.bool_]:
+        """(N,) True for points that have a pixel (valid points)."""
+        return self.pixel_row >= 0
+
+    @property
+    def is_owner(self) -> npt.NDArray[np.bool_]:
+        """(N,) True for points that own their pixel (visible in the image)."""
+        out = np.zeros(len(self.pixel_row), dtype=bool)
+        out[self.owner[self.filled]] = True
+        return out
+
+    def image_of(self, values: npt.ArrayLike, fill: float = 0) -> np.ndarray:
+        """Per-pixel image (H, W, ...) of per-point ``values`` (N, ...), taken from each pixel's owner."""
+        values = np.asarray(values)
+        out = np.full(self.shape + values.shape[1:], fill, dtype=values.dtype)
+        mask = self.filled
+        out[mask] = values[self.owner[mask]]
+        return out
+
+    def points_in(self, pixel_mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+        """(N,) True for every projected point whose pixel lies in the (H, W) ``pixel_mask``."""
+        out = np.zeros(len(self.pixel_row), dtype=bool)
+        ok = self.projected
+        out[ok] = pixel_mask[self.pixel_row[ok], self.pixel_col[ok]]
+        return out
+
+
+def spherical_pixels(
+    points: npt.NDArray[np.float32], profile: SensorProfile, *, rows: Optional[int] = None, columns: Optional[int] = None
+) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int32]]:
+    """Pixel (row, col) of each point (N, 3) from its elevation and azimuth, clamped to the image.
+
+    Columns follow the SemanticKITTI reference: ``col = floor(0.5 (1 - atan2(y, x) / pi) W)``.
+    Rows use the profile's per-ring altitudes (nearest beam) or a uniform field of view.
+    """
+    h = rows or profile.rows
+    w = columns or profile.columns
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    r = np.sqrt(x * x + y * y + z * z)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        elev = np.degrees(np.arcsin(np.clip(z / np.maximum(r, 1e-9), -1.0, 1.0)))
+    col = np.floor(0.5 * (1.0 - np.arctan2(y, x) / np.pi) * w).astype(np.int32)
+    np.clip(col, 0, w - 1, out=col)
+    if profile.beam_altitudes_deg is not None and h == profile.rows:
+        # Beams are listed top to bottom; search on ascending altitudes, then flip.
+        asc = np.asarray(profile.beam_altitudes_deg[::-1], dtype=np.float64)
+        edges = 0.5 * (asc[1:] + asc[:-1])
+        row = (h - 1 - np.searchsorted(edges, elev)).astype(np.int32)
+    else:
+        fov = profile.fov_up_deg - profile.fov_down_deg
+        row = np.floor((1.0 - (elev - profile.fov_down_deg) / fov) * h).astype(np.int32)
+    np.clip(row, 0, h - 1, out=row)
+    return row, col
+
+
+def project(scan: Scan, profile: Optional[SensorProfile] = None, *, rows: Optional[int] = None,
+            columns: Optional[int] = None) -> RangeProjection:
+    """Project ``scan`` into a range image; organised scans use their ring/column grid directly."""
+    profile = profile or scan.sensor
+    h = rows or profile.rows
+    w = columns or profile.columns
+    n = len(scan)
+    valid = scan.valid
+    rng = np.linalg.norm(scan.points, axis=1).astype(np.float32)
+    pixel_row = np.full(n, -1, dtype=np.int32)
+    pixel_col = np.full(n, -1, dtype=np.int32)
+    idx = np.flatnonzero(valid)
+
+    if scan.organized and (h, w) == (profile.rows, profile.columns) and scan.ring.max() < h and scan.column.max() < w:
+        pixel_row[idx] = scan.ring[idx]
+        pixel_col[idx] = scan.column[idx]
+        owner = np.full(h * w, -1, dtype=np.int64)
+        owner[pixel_row[idx].astype(np.int64) * w + pixel_col[idx]] = idx
+    else:
+        r, c = spherical_pixels(scan.points[idx], profile, rows=h, columns=w)
+        pixel_row[idx], pixel_col[idx] = r, c
+        lin = r.astype(np.int64) * w + c
+        # Far to near: with sequential fancy assignment the nearest point is written last and wins.
+        order = np.argsort(-rng[idx], kind="stable")
+        owner = np.full(h * w, -1, dtype=np.int64)
+        owner[lin[order]] = idx[order]
+    owner = owner.reshape(h, w)
+    range_image = np.zeros((h, w), dtype=np.float32)
+    filled = owner >= 0
+    range_image[filled] = rng[owner[filled]]
+    return RangeProjection(range_image=range_image, owner=owner, pixel_row=pixel_row, pixel_col=pixel_col)
