@@ -1,0 +1,105 @@
+"""``annotator info PATH [--json]``: what a scan or a dataset holds."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from ..io import FORMATS, Scan, load_scan, open_dataset
+from ..labels import semantic_of
+from ..ontology import load_ontology
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("info", help="describe a scan or a dataset",
+                              description="Print what a scan file or a dataset folder holds.")
+    p.add_argument("path", help="a scan file or a dataset folder")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.add_argument("--format", choices=FORMATS, help="force the scan format")
+    p.add_argument("--sensor", help="sensor profile name or .json (default: detected)")
+    p.add_argument("--frame", type=int, default=0, help="frame of an Ouster recording")
+    p.set_defaults(func=run)
+
+
+def scan_info(scan: Scan) -> dict:
+    """JSON-ready summary of one scan."""
+    r = scan.range[scan.valid]
+    info = {
+        "path": str(scan.path),
+        "format": scan.format,
+        "sensor": scan.sensor.name,
+        "points": len(scan),
+        "valid_points": scan.num_valid,
+        "organized": scan.organized,
+        "rows": scan.sensor.rows,
+        "columns": scan.sensor.columns,
+        "has_intensity": "no_intensity" not in scan.extra,
+        "intensity_range": [float(scan.intensity[scan.valid].min()), float(scan.intensity[scan.valid].max())],
+        "range_m": [float(r.min()), float(r.max())],
+        "extra_fields": sorted(k for k, v in scan.extra.items() if len(v) == len(scan)),
+        "has_labels": scan.labels is not None,
+        "label_counts": {},
+    }
+    if scan.labels is not None:
+        ids, counts = np.unique(semantic_of(scan.labels), return_counts=True)
+        info["label_counts"] = {str(int(i)): int(c) for i, c in zip(ids, counts)}
+        info["label_path"] = str(scan.label_path)
+        info["instances"] = int(len(np.unique(scan.labels[scan.labels >> 16 > 0])))
+    return info
+
+
+def _print_scan(info: dict) -> None:
+    org = f"organised {info['rows']}x{info['columns']}" if info["organized"] else "unorganised"
+    print(f"{info['path']}")
+    print(f"  format      {info['format']} (sensor {info['sensor']}, {org})")
+    print(f"  points      {info['points']:,} ({info['valid_points']:,} valid)")
+    print(f"  range       {info['range_m'][0]:.2f} - {info['range_m'][1]:.2f} m")
+    if info["has_intensity"]:
+        print(f"  intensity   {info['intensity_range'][0]:.4g} - {info['intensity_range'][1]:.4g} (as stored)")
+    else:
+        print("  intensity   none in the file")
+    if info["extra_fields"]:
+        print(f"  fields      {', '.join(info['extra_fields'])}")
+    if info["has_labels"]:
+        names = {}
+        for onto in ("rellis", "semantic-kitti"):
+            o = load_ontology(onto)
+            if all(int(k) in o.labels for k in info["label_counts"]):
+                names = o.labels
+                break
+        counts = ", ".join(f"{k} {names.get(int(k), '')}: {v:,}".replace("  ", " ") for k, v in info["label_counts"].items())
+        print(f"  labels      {info['label_path']} ({info['instances']} instances)")
+        print(f"              {counts}")
+    else:
+        print("  labels      none")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    path = Path(args.path)
+    if path.is_file() and path.suffix.lower() not in (".pcap", ".osf"):
+        info = scan_info(load_scan(path, args.sensor, format=args.format, frame=args.frame))
+        print(json.dumps(info, indent=1)) if args.json else _print_scan(info)
+        return 0
+    ds = open_dataset(path, args.sensor)
+    labelled = sum(1 for f in ds.frames if f.label_path.exists())
+    info = {
+        "path": str(path),
+        "layout": ds.layout,
+        "frames": len(ds),
+        "sequences": {s: sum(1 for f in ds.frames if f.sequence == s) for s in ds.sequences},
+        "labelled_frames": labelled,
+        "poses": sorted(ds.poses),
+        "first": scan_info(ds.load(0)),
+    }
+    if args.json:
+        print(json.dumps(info, indent=1))
+    else:
+        print(f"{path}: {ds.layout} dataset, {len(ds)} frames in {len(ds.sequences)} sequence(s), "
+              f"{labelled} labelled, poses for {len(ds.poses)} sequence(s)")
+        print("first frame:")
+        _print_scan(info["first"])
+    return 0
