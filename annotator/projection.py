@@ -73,19 +73,21 @@ class RangeProjection:
 
 
 def spherical_pixels(
-    points: npt.NDArray[np.float32], profile: SensorProfile, *, rows: Optional[int] = None, columns: Optional[int] = None
+    points: npt.NDArray[np.float32], profile: SensorProfile, *, rows: Optional[int] = None,
+    columns: Optional[int] = None, ranges: Optional[npt.NDArray[np.float32]] = None,
 ) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int32]]:
     """Pixel (row, col) of each point (N, 3) from its elevation and azimuth, clamped to the image.
 
     Columns follow the SemanticKITTI reference: ``col = floor(0.5 (1 - atan2(y, x) / pi) W)``.
     Rows use the profile's per-ring altitudes (nearest beam) or a uniform field of view.
+    ``ranges`` (N,) may pass precomputed norms of ``points``.
     """
     h = rows or profile.rows
     w = columns or profile.columns
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    r = np.sqrt(x * x + y * y + z * z)
+    r = np.sqrt(x * x + y * y + z * z) if ranges is None else ranges
     with np.errstate(invalid="ignore", divide="ignore"):
-        elev = np.degrees(np.arcsin(np.clip(z / np.maximum(r, 1e-9), -1.0, 1.0)))
+        elev = np.degrees(np.arcsin(np.clip(z / np.maximum(r, np.float32(1e-9)), -1.0, 1.0)))
     col = np.floor(0.5 * (1.0 - np.arctan2(y, x) / np.pi) * w).astype(np.int32)
     np.clip(col, 0, w - 1, out=col)
     if profile.beam_altitudes_deg is not None and h == profile.rows:
@@ -119,11 +121,11 @@ def project(scan: Scan, profile: Optional[SensorProfile] = None, *, rows: Option
         owner = np.full(h * w, -1, dtype=np.int64)
         owner[pixel_row[idx].astype(np.int64) * w + pixel_col[idx]] = idx
     else:
-        r, c = spherical_pixels(scan.points[idx], profile, rows=h, columns=w)
+        r, c = spherical_pixels(scan.points[idx], profile, rows=h, columns=w, ranges=rng[idx])
         pixel_row[idx], pixel_col[idx] = r, c
         lin = r.astype(np.int64) * w + c
         # Far to near: with sequential fancy assignment the nearest point is written last and wins.
-        order = np.argsort(-rng[idx], kind="stable")
+        order = np.argsort(-rng[idx])
         owner = np.full(h * w, -1, dtype=np.int64)
         owner[lin[order]] = idx[order]
     owner = owner.reshape(h, w)

@@ -5,10 +5,10 @@ SemanticKITTI / RELLIS-3D layout or a flat folder without loading them.
 """
 
 from ._dataset import Dataset, Frame, open_dataset, read_poses
-from ._formats import FORMATS, SCAN_SUFFIXES, detect_format, find_label_file, load_scan
+from ._formats import FORMATS, SCAN_SUFFIXES, default_label_path, detect_format, find_label_file, load_scan
 from ._scan import Scan
 
 __all__ = [
     "Dataset", "Frame", "FORMATS", "SCAN_SUFFIXES", "Scan",
-    "detect_format", "find_label_file", "load_scan", "open_dataset", "read_poses",
+    "default_label_path", "detect_format", "find_label_file", "load_scan", "open_dataset", "read_poses",
 ]

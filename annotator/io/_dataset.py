@@ -9,7 +9,7 @@ from typing import Iterator, Optional
 import numpy as np
 
 from ..errors import AnnotatorError, file_error
-from ._formats import SCAN_SUFFIXES, find_label_file, load_scan
+from ._formats import SCAN_SUFFIXES, default_label_path, load_scan
 from ._scan import Scan
 
 # (scan folder, label folder) of each known layout, per sequence folder.
@@ -146,8 +146,7 @@ def open_dataset(path: str | Path, sensor=None, *, labels_dir: "str | Path | Non
     if not root.exists():
         raise file_error(root, "no such file or folder")
     if root.is_file():
-        default = find_label_file(root) or root.with_suffix(".label")
-        label = (labels_root / f"{root.stem}.label") if labels_root else default
+        label = (labels_root / f"{root.stem}.label") if labels_root else default_label_path(root)
         frames = [Frame(0, "", root, label)]
         if root.suffix.lower() in (".pcap", ".osf"):
             from ._ouster import count_frames
@@ -177,7 +176,7 @@ def open_dataset(path: str | Path, sensor=None, *, labels_dir: "str | Path | Non
             poses[seq] = read_poses(seq_dir / "poses.txt", seq_dir / "calib.txt")
     if not seq_dirs:
         for k, p in enumerate(_scan_files(root)):
-            label = (labels_root / f"{p.stem}.label") if labels_root else (find_label_file(p) or p.with_suffix(".label"))
+            label = (labels_root / f"{p.stem}.label") if labels_root else default_label_path(p)
             frames.append(Frame(k, "", p, label))
     if not frames:
         raise file_error(root, f"no scans found (looked for {', '.join(SCAN_SUFFIXES)} files and SemanticKITTI/RELLIS-3D layouts)")

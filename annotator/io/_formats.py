@@ -77,6 +77,17 @@ def find_label_file(scan_path: Path) -> Optional[Path]:
     return None
 
 
+def default_label_path(scan_path: Path) -> Path:
+    """Where a scan's labels are, or go when new: its label file, the layout's label folder, or beside it."""
+    found = find_label_file(scan_path)
+    if found:
+        return found
+    sibling = _LABEL_DIRS.get(scan_path.parent.name)
+    if sibling:
+        return scan_path.parent.parent / sibling / f"{scan_path.stem}.label"
+    return scan_path.with_suffix(".label")
+
+
 def load_scan(
     path: str | Path,
     sensor: "str | SensorProfile | None" = None,
