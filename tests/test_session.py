@@ -1,0 +1,122 @@
+"""Session core without SAM: editing, undo/redo, saving; back-projection on constructed scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from annotator.backprojection import backproject, largest_components
+from annotator.errors import AnnotatorError
+from annotator.io import Scan
+from annotator.labels import instance_of, read_labels, semantic_of
+from annotator.projection import project
+from annotator.sensors import load_profile
+from annotator.session import Session
+
+
+def _scan_file(tmp_path, points):
+    data = np.zeros((len(points), 4), np.float32)
+    data[:, :3] = points
+    path = tmp_path / "scan.bin"
+    data.tofile(path)
+    return path
+
+
+@pytest.fixture
+def session(tmp_path):
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-20, 20, (500, 3)).astype(np.float32)
+    pts[:, 2] = rng.uniform(-2, 1, 500)
+    return Session.open(_scan_file(tmp_path, pts))
+
+
+def test_assign_undo_redo_save_round_trip(session, tmp_path):
+    a = np.zeros(500, bool)
+    a[:100] = True
+    e1 = session.assign(a, semantic=17)  # next free instance: 1
+    e2 = session.assign(np.arange(50, 150), semantic=4, instance=0)
+    assert e1.size == 100 and e2.size == 100
+    assert semantic_of(session.labels[:50]).tolist() == [17] * 50
+    assert set(instance_of(session.labels[:50])) == {1}
+    assert semantic_of(session.labels[50:150]).tolist() == [4] * 100
+    assert session.next_instance() == 2
+    session.undo()
+    assert semantic_of(session.labels[50:100]).tolist() == [17] * 50 and not session.labels[100:150].any()
+    session.redo()
+    after = session.labels.copy()
+    path = session.save()
+    assert path == tmp_path / "scan.label" and not session.dirty
+    np.testing.assert_array_equal(read_labels(path, 500), after)
+    reopened = Session.open(tmp_path / "scan.bin")
+    np.testing.assert_array_equal(reopened.labels, after)
+    # redo stack clears on a new edit; undo everything returns to zeros
+    session.undo()
+    session.erase(np.arange(10))
+    assert session.redo() is None
+    while session.undo():
+        pass
+    assert not session.labels.any()
+
+
+def test_protect_keeps_accepted_labels(session):
+    session.assign(np.arange(20), semantic=3, instance=0)
+    edit = session.assign(np.arange(40), semantic=19, protect=True)
+    assert edit.size == 20
+    assert semantic_of(session.labels[:20]).tolist() == [3] * 20
+
+
+def test_bad_edits(session):
+    with pytest.raises(AnnotatorError):
+        session.assign(np.zeros(3, bool), semantic=1)
+    with pytest.raises(AnnotatorError):
+        session.assign([10_000], semantic=1)
+    with pytest.raises(AnnotatorError, match="positive point or a box"):
+        session.prompt()
+
+
+def _organised_scene():
+    """A 64x2048 organised-like scan built by hand: a box 'object' at 5 m in front of a wall at 15 m."""
+    prof = load_profile("hdl-64e")
+    pts = []
+    obj = []
+    for elev in np.radians(np.linspace(-4, 2, 24)):
+        for az in np.radians(np.linspace(-10, 10, 115)):
+            d = np.array([np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)])
+            on_object = abs(np.degrees(az)) < 3 and np.degrees(elev) < 0
+            pts.append(d * (5.0 if on_object else 15.0))
+            obj.append(on_object)
+    pts = np.array(pts, np.float32)
+    return Scan(points=pts, intensity=np.ones(len(pts), np.float32), valid=np.ones(len(pts), bool),
+                sensor=prof, format="npy"), np.array(obj)
+
+
+def test_backprojection_keeps_background_behind_object_out():
+    scan, obj = _organised_scene()
+    # Background points hidden exactly behind object pixels (another return through the same pixel)
+    hidden_bg = scan.points[obj] * 3.0  # 15 m, same rays
+    hidden_obj = scan.points[obj] * 1.02  # object's own back surface, 10 cm behind
+    pts = np.concatenate([scan.points, hidden_bg, hidden_obj]).astype(np.float32)
+    full = Scan(points=pts, intensity=np.ones(len(pts), np.float32), valid=np.ones(len(pts), bool),
+                sensor=scan.sensor, format="npy")
+    proj = project(full)
+    n0, nh = len(scan.points), int(obj.sum())
+    # the 2D mask: every pixel owned by an object point
+    mask2d = np.zeros(proj.shape, bool)
+    owners = proj.owner[proj.filled]
+    mask2d[proj.filled] = (owners < n0) & obj[np.minimum(owners, n0 - 1)] | (owners >= n0 + nh)
+    got = backproject(mask2d, proj, full.range)
+    truth = np.concatenate([obj, np.zeros(nh, bool), np.ones(nh, bool)])
+    assert got[n0 + nh:].all(), "hidden points of the object itself must be labelled"
+    assert not got[n0:n0 + nh].any(), "background behind the object must stay out"
+    assert (got == truth).mean() > 0.99
+
+
+def test_components_drop_a_leak_onto_the_wall():
+    scan, obj = _organised_scene()
+    proj = project(scan)
+    leak = obj.copy()
+    wall = np.flatnonzero(~obj)
+    leak[wall[:200]] = True  # the 2D mask spilled onto part of the wall
+    seed = np.flatnonzero(obj)[:1]
+    kept = largest_components(leak, proj, seed)
+    assert kept[obj].mean() > 0.95 and kept[~obj].mean() < 0.01
