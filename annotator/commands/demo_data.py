@@ -1,0 +1,32 @@
+"""``annotator demo-data OUT``: write the synthetic off-road demo sequence with ground truth."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "demo-data",
+        help="write a synthetic off-road LiDAR sequence with ground truth",
+        description=(
+            "Ray cast a seeded off-road scene with an Ouster OS1-64-like sensor and write a "
+            "SemanticKITTI-layout sequence to OUT/sequences/00: velodyne/*.bin (organised, "
+            "intensity raw/65535), labels/*.label (RELLIS-3D ids), poses.txt, calib.txt, and the "
+            "ground truth reflectivity/*.npy, normals/*.npy and demo_truth.json. OUT must be new, "
+            "empty or a previous demo output."
+        ),
+    )
+    p.add_argument("out", metavar="OUT", type=Path, help="output folder")
+    p.add_argument("--frames", type=int, default=10, metavar="N", help="number of frames, 1 m apart (default 10)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="scene and noise seed (default 0)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..demo import DemoConfig, generate_demo  # open3d loads only when this command runs
+
+    summary = generate_demo(args.out, DemoConfig(frames=args.frames, seed=args.seed))
+    print(summary.line())
+    return 0
