@@ -1,0 +1,5 @@
+"""The browser annotation app (viser): ``AnnotationApp(path).start(port=0)``."""
+
+from ._server import AnnotationApp as AnnotationApp
+
+__all__ = ["AnnotationApp"]

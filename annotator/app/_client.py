@@ -1,0 +1,347 @@
+"""Per-browser-tab state and controls: prompts, mask preview, colour mode, camera, GUI.
+
+One ``ClientUI`` per connected tab. The scene objects (point cloud, range image, prompt
+markers) are per client, so each tab previews its own mask; accepted edits go to the shared
+``Session`` and the app pushes the new label colours to every tab on that scan.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import threading
+import time
+from typing import TYPE_CHECKING, Optional
+
+import numpy as np
+import numpy.typing as npt
+
+from ..labels import semantic_of
+from . import _colors as colors
+from ._picking import look_at_wxyz, nearest_to_ray, points_in_rect
+
+if TYPE_CHECKING:
+    import viser
+
+    from ._server import AnnotationApp
+
+IMAGE_WIDTH_M = 100.0  # the range image stands in the scene, ahead of and above the scan
+IMAGE_STRETCH = 4.0  # vertical exaggeration of the (very wide) range image
+IMAGE_CENTER = np.array([80.0, 0.0, 40.0])
+# image local x -> world -y, local y -> world +z, normal -> world -x (faces the origin)
+IMAGE_ROT = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+HOTKEYS = [("A", "accept mask as current class/instance"), ("escape", "discard mask and prompts"),
+           ("Q", "toggle negative clicks"), ("N", "new instance"), ("Z", "undo"), ("Y", "redo"),
+           ("C", "cycle colour mode"), ("R", "toggle 3D / range image view"),
+           ("arrowright", "next scan"), ("arrowleft", "previous scan")]
+
+
+class ClientUI:
+    """State and controls of one browser tab."""
+
+    def __init__(self, app: "AnnotationApp", client: "viser.ClientHandle", frame: int = 0) -> None:
+        from ._picking import matrix_quat
+
+        self.app, self.client = app, client
+        self.frame = frame
+        self.positive: list[int] = []
+        self.negative: list[int] = []
+        self.mask: Optional[npt.NDArray[np.bool_]] = None
+        self.mode = "labels"
+        self.instance: Optional[int] = None  # None: a new instance id on every accept
+        self.mask_seq = 0  # bumps whenever this tab's mask preview changes
+        self.last_prompt_ms = 0.0
+        self.message = ""
+        self.lock = threading.RLock()
+        self._image_wxyz = matrix_quat(IMAGE_ROT)
+        self._cloud = None
+        self._image = None
+        self._markers: list = []
+        self._build_gui()
+        self.load_frame(frame, camera=True)
+
+    # -- scene ---------------------------------------------------------------------------
+    @property
+    def session(self):
+        return self.app.store.get(self.frame)
+
+    def colors(self) -> npt.NDArray[np.uint8]:
+        s = self.session
+        if self.mode == "labels":
+            base = colors.label_colors(s.labels, self.app.ontology)
+        else:
+            base = self.app.scalar_colors(self.frame, self.mode)
+        return colors.overlay_mask(base, self.mask)
+
+    def load_frame(self, frame: int, *, camera: bool = False) -> None:
+        with self.lock:
+            self.frame = int(np.clip(frame, 0, len(self.app.store) - 1))
+            self.positive, self.negative, self.mask = [], [], None
+            s = self.session
+            scene = self.client.scene
+            pts = s.scan.points.astype(np.float32)
+            shown = np.where(s.scan.valid[:, None], pts, np.float32(np.nan))
+            shown = np.nan_to_num(shown, nan=0.0)  # invalid points sit at the origin, coloured black
+            self._cloud = scene.add_point_cloud("/scan", points=shown, colors=self.colors(), point_size=0.06,
+                                                point_shape="rounded", precision="float32")
+            self._image_rgb = self.app.range_image(self.frame)
+            self._draw_image()
+            self._draw_markers()
+            if camera:
+                self.view_3d()
+            self.app.store.prefetch(self.frame + 1)
+            self.app.store.prefetch(self.frame)
+            self._gui_frame.value = self.frame
+            self.refresh_panel()
+
+    def _draw_image(self) -> None:
+        img = colors.image_with_mask(self._image_rgb, self.session.projection, self.mask)
+        h, w = img.shape[:2]
+        if self._image is None:
+            self._image = self.client.scene.add_image(
+                "/range_image", img, IMAGE_WIDTH_M, IMAGE_WIDTH_M * h / w * IMAGE_STRETCH, format="png",
+                position=tuple(IMAGE_CENTER), wxyz=tuple(self._image_wxyz), cast_shadow=False, receive_shadow=False)
+            self._image.on_click(self._on_image_click)
+        else:
+            self._image.image = img
+
+    def _draw_markers(self) -> None:
+        for m in self._markers:
+            m.remove()
+        self._markers = []
+        pts = self.session.scan.points
+        for k, (idx, color) in enumerate([(i, (0, 200, 0)) for i in self.positive] + [(i, (230, 0, 0)) for i in self.negative]):
+            self._markers.append(self.client.scene.add_icosphere(
+                f"/prompts/{k}", radius=0.15, color=color, position=tuple(pts[idx].astype(float))))
+
+    def refresh_colors(self, *, image: bool = True) -> None:
+        with self.lock:
+            self._cloud.colors = self.colors()
+            if image:
+                self._draw_image()
+
+    def view_3d(self) -> None:
+        cam = self.client.camera
+        cam.up_direction = (0.0, 0.0, 1.0)
+        pos, target = np.array([-22.0, 0.0, 18.0]), np.array([8.0, 0.0, 0.0])
+        cam.position, cam.look_at = tuple(pos), tuple(target)
+        self.view = "3d"
+
+    def view_image(self) -> None:
+        cam = self.client.camera
+        cam.up_direction = (0.0, 0.0, 1.0)
+        dist = (IMAGE_WIDTH_M / 2) / np.tan(np.deg2rad(42))
+        cam.position, cam.look_at = tuple(IMAGE_CENTER - np.array([dist, 0, 0])), tuple(IMAGE_CENTER)
+        self.view = "image"
+
+    # -- prompting -----------------------------------------------------------------------
+    def on_click(self, origin, direction) -> None:
+        s = self.session
+        idx = nearest_to_ray(s.scan.points, s.projection.projected, origin, direction,
+                             tolerance_rad=self.app.click_tolerance_rad)
+        if idx is None:
+            self.set_message("no point under the click")
+            return
+        self.add_prompt(idx)
+
+    def _on_image_click(self, event) -> None:
+        o, d = np.asarray(event.ray_origin, float), np.asarray(event.ray_direction, float)
+        normal = IMAGE_ROT[:, 2]
+        denom = d @ normal
+        if abs(denom) < 1e-9:
+            return
+        hit = o + d * ((IMAGE_CENTER - o) @ normal / denom)
+        local = IMAGE_ROT.T @ (hit - IMAGE_CENTER)
+        h, w = self._image_rgb.shape[:2]
+        col = int((local[0] / IMAGE_WIDTH_M + 0.5) * w)
+        row = int((0.5 - local[1] / (IMAGE_WIDTH_M * h / w * IMAGE_STRETCH)) * h)
+        self.add_pixel_prompt(row, col)
+
+    def add_pixel_prompt(self, row: int, col: int) -> None:
+        """A prompt on pixel (row, col) of the range image: its owner point, or the nearest owner in the row."""
+        proj = self.session.projection
+        h, w = proj.shape
+        if not (0 <= row < h and 0 <= col < w):
+            return
+        owners = proj.owner[row]
+        if owners[col] < 0:
+            filled = np.flatnonzero(owners >= 0)
+            if not filled.size or np.abs(filled - col).min() > 3:
+                self.set_message("empty pixel")
+                return
+            col = int(filled[np.argmin(np.abs(filled - col))])
+        self.add_prompt(int(owners[col]))
+
+    def add_prompt(self, idx: int, *, negative: Optional[bool] = None) -> None:
+        negative = self._gui_negative.value if negative is None else negative
+        with self.lock:
+            (self.negative if negative else self.positive).append(int(idx))
+            self.run_prompt()
+
+    def run_prompt(self) -> None:
+        """Ask the session for the mask of the current prompts and show it."""
+        t0 = time.perf_counter()
+        if not self.positive:
+            self.mask = None
+        else:
+            try:
+                with self.app.store.prompt_lock(self.frame):
+                    self.mask = self.session.prompt(self.positive, self.negative)
+            except ImportError as exc:
+                self.positive, self.negative = [], []
+                self.set_message(f"SAM is not available ({exc}); use the box tools")
+                return
+            except Exception as exc:
+                self.positive.pop() if self.positive else None
+                self.set_message(f"prompt failed: {exc}")
+                return
+        self.last_prompt_ms = (time.perf_counter() - t0) * 1000
+        self.mask_seq += 1
+        self._cloud.colors = self.colors()  # colours first: what the user waits for
+        self._draw_markers()
+        self.set_message(f"mask: {int(self.mask.sum()) if self.mask is not None else 0} points")
+        self._draw_image()
+
+    # -- edits -----------------------------------------------------------------------------
+    def accept(self) -> None:
+        with self.lock:
+            if self.mask is None or not self.mask.any():
+                self.set_message("nothing to accept: click an object first")
+                return
+            semantic = self.current_class()
+            instance = 0 if semantic in self.app.stuff_classes else self.instance
+            edit = self.session.assign(self.mask, semantic, instance, protect=self._gui_protect.value,
+                                       description=f"accept {self.app.ontology.labels.get(semantic, semantic)}")
+            self.positive, self.negative, self.mask = [], [], None
+            self.mask_seq += 1
+            self._draw_markers()
+        self.app.after_edit(self.frame, f"labelled {edit.size} points as {self.app.ontology.labels.get(semantic, semantic)}")
+
+    def assign_box(self, mask: npt.NDArray[np.bool_]) -> None:
+        action = self._gui_box.value
+        if action == "add to mask":
+            with self.lock:
+                self.mask = mask if self.mask is None else (self.mask | mask)
+                self.mask_seq += 1
+                self.refresh_colors()
+                self.set_message(f"mask: {int(self.mask.sum())} points")
+            return
+        s = self.session
+        if action == "erase":
+            edit = s.erase(mask)
+        else:
+            semantic = self.current_class()
+            instance = 0 if semantic in self.app.stuff_classes else self.instance
+            edit = s.assign(mask, semantic, instance, protect=self._gui_protect.value, description="box assign")
+        self.app.after_edit(self.frame, f"{action}: {edit.size} points")
+
+    def discard(self) -> None:
+        with self.lock:
+            self.positive, self.negative, self.mask = [], [], None
+            self.mask_seq += 1
+            self._draw_markers()
+            self.refresh_colors()
+            self.set_message("discarded")
+
+    def current_class(self) -> int:
+        return int(self._gui_class.value.split(" ", 1)[0])
+
+    # -- GUI -------------------------------------------------------------------------------
+    def set_message(self, text: str) -> None:
+        self.message = text
+        self.refresh_panel()
+
+    def status(self) -> dict:
+        s = self.session
+        return {"frame": self.frame, "name": self.app.store.name(self.frame), "frames": len(self.app.store),
+                "revision": s.revision, "mask_seq": self.mask_seq,
+                "mask_points": int(self.mask.sum()) if self.mask is not None else 0,
+                "positive": len(self.positive), "negative": len(self.negative), "mode": self.mode,
+                "prompt_ms": round(self.last_prompt_ms, 1), "prepared": self.app.store.is_prepared(self.frame),
+                "message": self.message}
+
+    def refresh_panel(self) -> None:
+        st = self.status()
+        self._gui_status.content = (
+            f'<div id="ann-status" data-json="{html.escape(json.dumps(st))}" style="font-size:0.8em">'
+            f'{html.escape(st["name"])} ({st["frame"] + 1}/{st["frames"]}) &middot; rev {st["revision"]} &middot; '
+            f'mask {st["mask_points"]} pts &middot; {html.escape(self.message)}</div>')
+        self._gui_palette.content = self.app.palette_html(self.frame)
+
+    def _build_gui(self) -> None:
+        gui, app = self.client.gui, self.app
+        self._gui_status = gui.add_html("")
+        with gui.add_folder("Scan"):
+            self._gui_frame = gui.add_number("Index", 0, min=0, max=len(app.store) - 1, step=1)
+            prev_b, next_b = gui.add_button_group("Go", ("Previous", "Next")), None
+            self._gui_mode = gui.add_dropdown("Colour", colors.COLOR_MODES, initial_value="labels")
+            view = gui.add_button_group("View", ("3D", "Range image"))
+        with gui.add_folder("Label"):
+            names = [f"{k} {v}" for k, v in sorted(app.ontology.labels.items()) if k != 0]
+            self._gui_class = gui.add_dropdown("Class", names, initial_value=names[0])
+            self._gui_negative = gui.add_checkbox("Negative clicks (Q)", False)
+            self._gui_protect = gui.add_checkbox("Protect labelled points", True)
+            self._gui_box = gui.add_dropdown("Shift-drag box", ("assign", "erase", "add to mask"), initial_value="assign")
+            actions = gui.add_button_group("Mask", ("Accept (A)", "Discard", "New instance"))
+            history = gui.add_button_group("Edit", ("Undo (Z)", "Redo (Y)"))
+        with gui.add_folder("Data"):
+            export = gui.add_button("Export labels (.zip)")
+            prelabel = gui.add_button("Pre-label scan", disabled=app.prelabel_fn is None)
+        with gui.add_folder("Classes & progress"):
+            self._gui_palette = gui.add_html("")
+        with gui.add_folder("Help", expand_by_default=False):
+            gui.add_markdown(
+                "Click a point (3D) or a pixel (range image, **R**) to prompt SAM; **Q** toggles "
+                "negative clicks. **A** accepts the mask as the class and instance; shift-drag a "
+                "box to assign/erase. Protect keeps labelled points. Every edit saves at once.\n\n"
+                + "\n".join(f"- `{k}`: {d}" for k, d in HOTKEYS))
+        del next_b
+
+        self._gui_frame.on_update(lambda _: self._gui_frame.value != self.frame and self.load_frame(int(self._gui_frame.value)))
+        prev_b.on_click(lambda e: self.load_frame(self.frame + (1 if e.target.value == "Next" else -1)))
+        self._gui_mode.on_update(lambda _: self._set_mode(self._gui_mode.value))
+        view.on_click(lambda e: self.view_3d() if e.target.value == "3D" else self.view_image())
+        actions.on_click(lambda e: {"Accept (A)": self.accept, "Discard": self.discard,
+                                    "New instance": self.new_instance}[e.target.value]())
+        history.on_click(lambda e: app.undo(self) if e.target.value.startswith("Undo") else app.redo(self))
+        export.on_click(lambda _: self.client.send_file_download("labels.zip", app.store.export_zip()))
+        prelabel.on_click(lambda _: app.prelabel(self))
+        cmds = {
+            "A": self.accept, "escape": self.discard, "N": self.new_instance, "Z": lambda: app.undo(self),
+            "Y": lambda: app.redo(self), "Q": self._toggle_negative,
+            "C": lambda: self._set_mode(colors.COLOR_MODES[(colors.COLOR_MODES.index(self.mode) + 1) % len(colors.COLOR_MODES)]),
+            "R": lambda: self.view_image() if getattr(self, "view", "3d") == "3d" else self.view_3d(),
+            "arrowright": lambda: self.load_frame(self.frame + 1), "arrowleft": lambda: self.load_frame(self.frame - 1),
+        }
+        for key, desc in HOTKEYS:
+            cmd = gui.add_command(desc[0].upper() + desc[1:], hotkey=key)
+            cmd.on_trigger(lambda _e, f=cmds[key]: f())
+
+    def _toggle_negative(self) -> None:
+        self._gui_negative.value = not self._gui_negative.value
+
+    def _set_mode(self, mode: str) -> None:
+        self.mode = mode
+        if self._gui_mode.value != mode:
+            self._gui_mode.value = mode
+        self.refresh_colors(image=False)
+        self.refresh_panel()
+
+    def new_instance(self) -> None:
+        self.instance = self.session.next_instance()
+        self.set_message(f"new instance {self.instance}")
+
+    def on_rect(self, event) -> None:
+        cam = self.client.camera
+        s = self.session
+        mask = points_in_rect(s.scan.points, s.projection.projected, cam.position, cam.wxyz, cam.fov, cam.aspect,
+                              event.screen_min, event.screen_max)
+        if mask.any():
+            self.assign_box(mask)
+        else:
+            self.set_message("no points in the box")
+
+
+def class_counts(labels: npt.NDArray[np.uint32], valid: npt.NDArray[np.bool_]) -> dict[int, int]:
+    ids, counts = np.unique(semantic_of(labels[valid]), return_counts=True)
+    return {int(i): int(c) for i, c in zip(ids, counts)}

@@ -1,0 +1,137 @@
+"""Point colours for the 3D view and the pseudo-RGB range image. Pure numpy, no viser.
+
+Colour modes: ``labels`` (ontology colours), ``reflectivity`` (near-range calibrated when the
+calibration package provides ``calibrate``, else intensity), ``intensity``, ``range``, ``height``.
+Scalar modes are scaled with robust percentiles of the valid points and mapped through a
+turbo-like colour ramp. The current mask is blended over any mode.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from ..io import Scan
+from ..labels import semantic_of
+from ..ontology import Ontology
+from ..projection import RangeProjection
+
+ColorMode = Literal["labels", "reflectivity", "intensity", "range", "height"]
+COLOR_MODES: tuple[str, ...] = ("labels", "reflectivity", "intensity", "range", "height")
+MASK_RGB = np.array([255, 0, 200], dtype=np.float32)  # magenta: visible over every ontology colour
+UNLABELLED_RGB = np.array([170, 170, 170], dtype=np.uint8)
+_RAMP = np.array([  # turbo-like anchors, dark blue -> cyan -> green -> yellow -> red
+    [48, 18, 59], [70, 107, 227], [40, 187, 236], [49, 242, 153],
+    [162, 252, 60], [237, 208, 58], [251, 128, 34], [210, 49, 5], [122, 4, 3]], dtype=np.float32)
+
+
+def ramp(values: npt.NDArray[np.float32]) -> npt.NDArray[np.uint8]:
+    """(N,) values in [0, 1] -> (N, 3) uint8 RGB on the colour ramp."""
+    x = np.clip(np.nan_to_num(values, nan=0.0), 0.0, 1.0) * (len(_RAMP) - 1)
+    lo = np.floor(x).astype(np.int64)
+    hi = np.minimum(lo + 1, len(_RAMP) - 1)
+    t = (x - lo)[:, None]
+    return (_RAMP[lo] * (1 - t) + _RAMP[hi] * t).astype(np.uint8)
+
+
+def robust_unit(values: npt.ArrayLike, valid: npt.NDArray[np.bool_], *,
+                percentiles: tuple[float, float] = (2.0, 98.0)) -> npt.NDArray[np.float32]:
+    """Scale (N,) values to [0, 1] by the given percentiles of the valid, finite ones."""
+    v = np.asarray(values, dtype=np.float32)
+    ok = valid & np.isfinite(v)
+    if not ok.any():
+        return np.zeros_like(v)
+    lo, hi = np.percentile(v[ok], percentiles)
+    if hi - lo <= 1e-9:
+        return np.full_like(v, 0.5)
+    return np.clip((v - lo) / (hi - lo), 0.0, 1.0).astype(np.float32)
+
+
+def reflectivity_of(scan: Scan) -> tuple[npt.NDArray[np.float32], str]:
+    """(N,) near-range reflectivity from ``calibration.calibrate`` when present, else intensity.
+
+    Returns the values and where they came from ("calibrated" or "intensity").
+    """
+    try:
+        from calibration import calibrate  # colleague's module; optional
+    except ImportError:
+        calibrate = None
+    if calibrate is not None:
+        try:
+            result = calibrate(scan, scan.sensor)
+            values = np.asarray(result.near_range_reflectivity, dtype=np.float32)
+            ok = np.asarray(getattr(result, "valid", scan.valid), dtype=bool)
+            return np.where(ok, values, np.nan).astype(np.float32), "calibrated"
+        except Exception:  # a failing calibration must not stop annotation
+            pass
+    return scan.intensity.astype(np.float32), "intensity"
+
+
+def scalar_colors(scan: Scan, mode: str, *, reflectivity: npt.NDArray[np.float32] | None = None
+                  ) -> npt.NDArray[np.uint8]:
+    """(N, 3) uint8 colours of a scalar mode (reflectivity, intensity, range, height)."""
+    if mode == "reflectivity":
+        values = reflectivity if reflectivity is not None else reflectivity_of(scan)[0]
+    elif mode == "intensity":
+        values = scan.intensity
+    elif mode == "range":
+        values = np.log1p(scan.range)
+    elif mode == "height":
+        values = scan.points[:, 2]
+    else:
+        raise ValueError(f"unknown colour mode {mode!r}; choose from {', '.join(COLOR_MODES)}")
+    out = ramp(robust_unit(values, scan.valid))
+    out[~scan.valid] = 0
+    return out
+
+
+def label_colors(labels: npt.NDArray[np.uint32], ontology: Ontology) -> npt.NDArray[np.uint8]:
+    """(N, 3) uint8 ontology colours of (N,) packed labels; unlabelled points grey."""
+    sem = semantic_of(labels)
+    out = ontology.colors(sem).astype(np.uint8)
+    out[sem == 0] = UNLABELLED_RGB
+    return out
+
+
+def overlay_mask(colors: npt.NDArray[np.uint8], mask: npt.NDArray[np.bool_] | None, *,
+                 alpha: float = 0.75) -> npt.NDArray[np.uint8]:
+    """Blend the mask colour over (N, 3) colours where ``mask`` (N,) is True (copy)."""
+    if mask is None or not mask.any():
+        return colors
+    out = colors.copy()
+    out[mask] = (colors[mask].astype(np.float32) * (1 - alpha) + MASK_RGB * alpha).astype(np.uint8)
+    return out
+
+
+def range_image_rgb(scan: Scan, projection: RangeProjection, channels: str = "rir") -> npt.NDArray[np.uint8]:
+    """(H, W, 3) uint8 pseudo-RGB range image, the same one SAM sees (shared builder)."""
+    from sam_adapter import build_pseudo_rgb
+
+    valid = projection.filled
+    chans = {
+        "range": projection.range_image,
+        "intensity": projection.image_of(scan.intensity.astype(np.float32)),
+        "height": projection.image_of(scan.points[:, 2].astype(np.float32)),
+    }
+    if "n" in channels:
+        chans["reflectivity"] = projection.image_of(reflectivity_of(scan)[0])
+    try:
+        return build_pseudo_rgb(chans, valid, channels)
+    except Exception:
+        return build_pseudo_rgb(chans, valid, "rir")
+
+
+def image_with_mask(image: npt.NDArray[np.uint8], projection: RangeProjection,
+                    mask: npt.NDArray[np.bool_] | None, *, alpha: float = 0.6) -> npt.NDArray[np.uint8]:
+    """Overlay the (N,) point mask on the (H, W, 3) image through each pixel's owner (copy)."""
+    if mask is None or not mask.any():
+        return image
+    proj = projection
+    ok = mask & (proj.pixel_row >= 0)
+    pix = np.zeros(proj.shape, dtype=bool)
+    pix[proj.pixel_row[ok], proj.pixel_col[ok]] = True
+    out = image.copy()
+    out[pix] = (image[pix].astype(np.float32) * (1 - alpha) + MASK_RGB * alpha).astype(np.uint8)
+    return out

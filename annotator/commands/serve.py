@@ -1,0 +1,39 @@
+"""``annotator serve PATH``: label a scan, a folder or a dataset in the browser."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "serve", help="open a scan, folder or dataset in the browser annotation tool",
+        description="Serve the browser annotation tool: SAM click prompts, box tools, undo/redo, "
+                    "autosave of SemanticKITTI .label files after every edit.")
+    p.add_argument("path", metavar="PATH", help="scan file, folder of scans, or SemanticKITTI/RELLIS-3D dataset")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 picks a free one)")
+    p.add_argument("--labels-dir", metavar="DIR", default=None, help="read and write labels here instead of beside the scans")
+    p.add_argument("--ontology", default="rellis", help="rellis, semantic-kitti or an ontology file (default rellis)")
+    p.add_argument("--sensor", default=None, metavar="NAME", help="sensor profile (default: detected)")
+    p.add_argument("--channels", default="rir", help="pseudo-RGB preset for SAM and the range image (default rir)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..app import AnnotationApp
+
+    app = AnnotationApp(args.path, labels_dir=args.labels_dir, ontology=args.ontology, sensor=args.sensor,
+                        channels=args.channels)
+    port = app.start(host=args.host, port=args.port)
+    host = "localhost" if args.host in ("127.0.0.1", "0.0.0.0", "::") else args.host
+    print(f"annotator: serving {len(app.store)} scan(s) from {args.path} at http://{host}:{port}", flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.stop()
+    return 0
