@@ -39,6 +39,20 @@ def _find_prelabel() -> Optional[Callable]:
     return getattr(prelabel, "prelabel", None)
 
 
+def _usable_channels(channels: str) -> str:
+    """The pseudo-RGB preset, or intensity-only ``"rii"`` when it needs calibration that is not installed."""
+    try:
+        from ..segmenter import preset_letters
+    except ImportError:
+        return channels
+    if set(preset_letters(channels)) & set("nexyz"):
+        try:
+            from calibration import calibrate  # noqa: F401
+        except ImportError:
+            return "rii"
+    return channels
+
+
 class AnnotationApp:
     """The annotation server of one scan, folder or dataset.
 
@@ -53,6 +67,7 @@ class AnnotationApp:
     def __init__(self, path: str | Path, *, labels_dir: "str | Path | None" = None, ontology: str = "rellis",
                  sensor: Optional[str] = None, channels: str = "rir",
                  segmenter_factory: Optional[SegmenterFactory] = None, click_tolerance_deg: float = 0.6) -> None:
+        channels = _usable_channels(channels)
         self.store = SessionStore(path, sensor=sensor, labels_dir=labels_dir, channels=channels,
                                   segmenter_factory=segmenter_factory)
         self.ontology = load_ontology(ontology)
@@ -79,10 +94,7 @@ class AnnotationApp:
 
     def stop(self) -> None:
         """Save every dirty session and stop the server."""
-        for i in range(len(self.store)):
-            s = self.store._sessions.get(i)
-            if s is not None and s.dirty:
-                s.save()
+        self.store.close()
         if self.server is not None:
             self.server.stop()
             self.server = None

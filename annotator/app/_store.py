@@ -38,6 +38,8 @@ class SessionStore:
         self._lock = threading.RLock()
         self._opening: dict[int, threading.Lock] = {}
         self.prepare_errors: dict[int, str] = {}
+        self._threads: list[threading.Thread] = []
+        self._closing = threading.Event()
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -79,6 +81,14 @@ class SessionStore:
         try:
             with self._prompt_locks[i]:
                 session.prepare()
+                segmenter = session.segmenter
+            views = len(getattr(segmenter, "views", ()))
+            if hasattr(segmenter, "encode_view"):  # encode window by window: clicks get their turn
+                for k in range(views):
+                    if self._closing.is_set():
+                        return
+                    with self._prompt_locks[i]:
+                        segmenter.encode_view(k)
         except Exception as exc:  # no segmenter installed, no model: prompts will say so
             self.prepare_errors[i] = f"{type(exc).__name__}: {exc}"
         finally:
@@ -86,11 +96,24 @@ class SessionStore:
 
     def prefetch(self, i: int) -> Optional[threading.Thread]:
         """Prepare frame ``i`` in a background thread (no-op when out of range or prepared)."""
-        if not 0 <= i < len(self) or self._prepared.get(i, threading.Event()).is_set():
+        if self._closing.is_set() or not 0 <= i < len(self) or self._prepared.get(i, threading.Event()).is_set():
+            return None
+        if any(x.name == f"prefetch-{i}" and x.is_alive() for x in self._threads):
             return None
         t = threading.Thread(target=self.prepare, args=(i,), name=f"prefetch-{i}", daemon=True)
+        self._threads = [x for x in self._threads if x.is_alive()] + [t]
         t.start()
         return t
+
+    def close(self) -> None:
+        """Stop background preparation (waits for the view being encoded) and save dirty sessions."""
+        self._closing.set()
+        for t in self._threads:
+            t.join(timeout=30)
+        with self._lock:
+            for session in self._sessions.values():
+                if session.dirty:
+                    session.save()
 
     def is_prepared(self, i: int) -> bool:
         return self._prepared.get(i, threading.Event()).is_set()

@@ -1,0 +1,132 @@
+"""Drive the app in a real headless chromium (Playwright) for tests and benchmarks.
+
+Uses the system Debian ``chromium`` (never ``playwright install``). The helpers find where a
+scan point lands on the canvas from the camera the browser reports, click it and wait for the
+app's status element (``#ann-status``, JSON in ``data-json``) to show the result.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from contextlib import contextmanager
+from typing import Iterator, Optional
+
+import numpy as np
+
+from ._picking import nearest_to_ray, project_to_screen
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
+# In-page timing: pointerdown time and the time each new status (mask_seq / frame) arrives.
+TIMING_JS = """
+() => {
+  window.__ann = {down: [], status: []};
+  document.addEventListener('pointerdown', () => window.__ann.down.push(performance.now()), true);
+  const el0 = document.querySelector('#ann-status');
+  const seen = {v: el0 ? el0.getAttribute('data-json') : ''};
+  if (seen.v) window.__ann.status.push([performance.now(), JSON.parse(seen.v)]);
+  const obs = new MutationObserver(() => {
+    const el = document.querySelector('#ann-status');
+    if (!el) return;
+    const j = el.getAttribute('data-json');
+    if (j && j !== seen.v) { seen.v = j; window.__ann.status.push([performance.now(), JSON.parse(j)]); }
+  });
+  obs.observe(document.body, {subtree: true, childList: true, attributes: true, characterData: true});
+}
+"""
+
+
+@contextmanager
+def browser_page(url: str, *, width: int = 1280, height: int = 800, tabs: int = 1) -> Iterator:
+    """A Playwright page on ``url`` (a list of ``tabs`` pages when > 1) in a fresh headless chromium profile."""
+    from playwright.sync_api import sync_playwright
+
+    with tempfile.TemporaryDirectory(prefix="ann-chromium-") as profile, sync_playwright() as pw:
+        ctx = pw.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, args=CHROMIUM_ARGS,
+                                                    headless=True, viewport={"width": width, "height": height})
+        try:
+            pages = list(ctx.pages[:1]) or [ctx.new_page()]
+            pages += [ctx.new_page() for _ in range(tabs - 1)]
+            for page in pages:
+                page.goto(url)
+                page.wait_for_selector("#ann-status", timeout=60000)
+                page.evaluate(TIMING_JS)
+            yield pages[0] if tabs == 1 else pages
+        finally:
+            ctx.close()
+
+
+def status(page) -> dict:
+    return json.loads(page.locator("#ann-status").first.get_attribute("data-json"))
+
+
+def wait_status(page, pred, timeout: float = 30.0) -> dict:
+    """Poll the status element until ``pred(status)`` holds; returns it."""
+    t0 = time.time()
+    while True:
+        st = status(page)
+        if pred(st):
+            return st
+        if time.time() - t0 > timeout:
+            raise TimeoutError(f"status never matched; last: {st}")
+        time.sleep(0.02)
+
+
+def wait_camera(ui, position, timeout: float = 10.0) -> None:
+    """Wait until the browser reports the camera at ``position`` (after the app set it)."""
+    t0 = time.time()
+    while np.linalg.norm(np.asarray(ui.client.camera.position) - np.asarray(position)) > 1e-2:
+        if time.time() - t0 > timeout:
+            raise TimeoutError("browser camera never reached the requested pose")
+        time.sleep(0.05)
+    time.sleep(0.3)
+
+
+def canvas_box(page) -> dict:
+    boxes = [c.bounding_box() for c in page.locator("canvas").all()]
+    boxes = [b for b in boxes if b]
+    return max(boxes, key=lambda b: b["width"] * b["height"])
+
+
+def screen_of(page, ui, point) -> tuple[float, float]:
+    """Page pixel (x, y) where the 3D ``point`` appears with the browser's current camera."""
+    cam = ui.client.camera
+    uv, front = project_to_screen(np.asarray(point, np.float32)[None], cam.position, cam.wxyz, cam.fov, cam.aspect)
+    assert front[0], "point is behind the camera"
+    box = canvas_box(page)
+    return box["x"] + uv[0, 0] * box["width"], box["y"] + uv[0, 1] * box["height"]
+
+
+def clickable_point(ui, candidates: np.ndarray, wanted: np.ndarray) -> Optional[int]:
+    """First candidate point index whose camera ray hits a point with ``wanted[hit]`` True (not hidden)."""
+    s = ui.session
+    cam = np.asarray(ui.client.camera.position)
+    for idx in candidates:
+        hit = nearest_to_ray(s.scan.points, s.projection.projected, cam, s.scan.points[idx] - cam,
+                             tolerance_rad=ui.app.click_tolerance_rad)
+        if hit is not None and wanted[hit]:
+            return int(idx)
+    return None
+
+
+def click_point(page, ui, idx: int, *, timeout: float = 30.0) -> dict:
+    """Click scan point ``idx`` on the canvas; wait for the new mask; returns the status."""
+    seq = status(page)["mask_seq"]
+    x, y = screen_of(page, ui, ui.session.scan.points[idx])
+    page.mouse.click(x, y)
+    return wait_status(page, lambda st: st["mask_seq"] > seq or (st["message"] and "no point" in st["message"]),
+                       timeout=timeout)
+
+
+def last_latency_ms(page) -> Optional[float]:
+    """Browser-side ms from the last pointerdown to the first status with a newer mask after it."""
+    return page.evaluate("""() => {
+      const a = window.__ann; if (!a.down.length) return null;
+      const t0 = a.down[a.down.length - 1];
+      let seq0 = null;
+      for (const [t, s] of a.status) { if (t < t0) seq0 = s.mask_seq; }
+      for (const [t, s] of a.status) { if (t >= t0 && s.mask_seq !== seq0) return t - t0; }
+      return null; }""")

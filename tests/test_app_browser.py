@@ -1,0 +1,197 @@
+"""The annotation app in a real headless chromium (Playwright): prompts, accept, undo/redo,
+reload, labels on disk, and the <= 3 clicks per object promise on the synthetic demo.
+
+Needs the Debian ``chromium`` package, Playwright (test extras) and the fetched SAM model;
+skips with the reason otherwise. Screenshots go to ``artifacts/``.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
+PERSON, VEHICLE = 17, 8
+
+
+def _requirements() -> str | None:
+    if not Path("/usr/bin/chromium").exists():
+        return "chromium not installed (apt-get install -y chromium)"
+    try:
+        import playwright  # noqa: F401
+    except ImportError:
+        return "playwright not installed (pip install playwright)"
+    try:
+        from sam_adapter import locate_model
+
+        locate_model(None, verify=False)
+    except Exception as exc:
+        return f"SAM model unavailable: {exc}"
+    return None
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    reason = _requirements()
+    if reason:
+        pytest.skip(reason)
+    from annotator.demo import DemoConfig, generate_demo
+
+    root = tmp_path_factory.mktemp("demo")
+    generate_demo(root / "data", DemoConfig(frames=2, seed=0))
+    return root
+
+
+@pytest.fixture(scope="module")
+def app(demo):
+    from annotator.app import AnnotationApp
+
+    labels_dir = demo / "labels"
+    shutil.rmtree(labels_dir, ignore_errors=True)
+    app = AnnotationApp(demo / "data", labels_dir=labels_dir)
+    app.port = app.start(port=0)
+    t0 = time.time()
+    while not app.store.is_prepared(0) and time.time() - t0 < 120:
+        time.sleep(0.2)
+    yield app
+    app.stop()
+
+
+def _truth(demo):
+    from annotator.labels import read_labels
+
+    return read_labels(demo / "data" / "sequences" / "00" / "labels" / "000000.label")
+
+
+def _instance_candidates(ui, member: np.ndarray) -> np.ndarray:
+    s = ui.session
+    idx = np.flatnonzero(member & s.projection.is_owner)
+    centre = np.median(s.scan.points[idx], axis=0)
+    return idx[np.argsort(np.linalg.norm(s.scan.points[idx] - centre, axis=1))][:80]
+
+
+def _iou(a, b) -> float:
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def _label_object(page, ui, member: np.ndarray, *, max_clicks: int = 3) -> tuple[int, float]:
+    """Click like a person would: centre first, then fix the worst error; returns (clicks, IoU)."""
+    from annotator.app import _browser as B
+
+    s = ui.session
+    clicks, iou = 0, 0.0
+    ui._gui_negative.value = False
+    for _ in range(max_clicks):
+        if clicks == 0:
+            target = B.clickable_point(ui, _instance_candidates(ui, member), member)
+        else:
+            mask = ui.mask if ui.mask is not None else np.zeros(len(member), bool)
+            fp, fn = mask & ~member, member & ~mask
+            negative = fp.sum() > fn.sum()
+            wrong = fp if negative else fn
+            pool = np.flatnonzero(wrong & s.projection.is_owner)
+            centre = np.median(s.scan.points[pool], axis=0) if pool.size else None
+            pool = pool[np.argsort(np.linalg.norm(s.scan.points[pool] - centre, axis=1))][:80] if pool.size else pool
+            target = B.clickable_point(ui, pool, wrong)
+            ui._gui_negative.value = bool(negative)
+            time.sleep(0.2)
+        assert target is not None, "no visible point of the object to click"
+        B.click_point(page, ui, target)
+        clicks += 1
+        iou = _iou(ui.mask, member)
+        if iou >= 0.8:
+            break
+    ui._gui_negative.value = False
+    return clicks, iou
+
+
+def test_click_accept_undo_redo_reload(app, demo):
+    from annotator.app import _browser as B
+    from annotator.labels import read_labels
+
+    ARTIFACTS.mkdir(exist_ok=True)
+    gt = _truth(demo)
+    sem, inst = gt & 0xFFFF, gt >> 16
+    label_file = demo / "labels" / "00" / "000000.label"
+    url = f"http://127.0.0.1:{app.port}"
+    with B.browser_page(url) as page:
+        ui = list(app.clients.values())[-1]
+        B.wait_camera(ui, (-22.0, 0.0, 18.0))
+        # the person nearest the sensor: click it, the mask covers it
+        persons = [k for k in np.unique(inst[sem == PERSON])]
+        k = max(persons, key=lambda k: int((inst == k).sum()))
+        member = inst == k
+        clicks, iou = _label_object(page, ui, member)
+        assert iou >= 0.8 and clicks <= 3, (clicks, iou)
+        page.screenshot(path=str(ARTIFACTS / "app_mask.png"))
+        ui._gui_class.value = f"{PERSON} person"
+        time.sleep(0.3)
+        rev = B.status(page)["revision"]
+        page.mouse.move(5, 400)
+        page.keyboard.press("a")  # accept hotkey
+        B.wait_status(page, lambda st: st["revision"] > rev)
+        on_disk = read_labels(label_file)
+        assert _iou((on_disk & 0xFFFF) == PERSON, member) >= 0.8
+        page.keyboard.press("z")  # undo
+        B.wait_status(page, lambda st: st["revision"] > rev + 1)
+        assert not ((read_labels(label_file) & 0xFFFF) == PERSON).any()
+        page.keyboard.press("y")  # redo
+        B.wait_status(page, lambda st: st["revision"] > rev + 2)
+        assert np.array_equal(read_labels(label_file), on_disk)
+
+        # the vehicle: <= 3 clicks to IoU >= 0.8, accepted as vehicle
+        vmember = inst == int(np.unique(inst[sem == VEHICLE])[0])
+        clicks, iou = _label_object(page, ui, vmember)
+        assert iou >= 0.8 and clicks <= 3, (clicks, iou)
+        ui._gui_class.value = f"{VEHICLE} vehicle"
+        time.sleep(0.3)
+        rev = B.status(page)["revision"]
+        page.keyboard.press("a")
+        B.wait_status(page, lambda st: st["revision"] > rev)
+        saved = read_labels(label_file)
+
+        # reload: a new tab state, same labels in the view and on disk
+        page.reload()
+        page.wait_for_selector("#ann-status", timeout=60000)
+        ui2 = list(app.clients.values())[-1]
+        B.wait_status(page, lambda st: st["revision"] == rev + 1)
+        colors = ui2._cloud.colors
+        person_rgb = app.ontology.colors([PERSON])[0]
+        on_person = (saved & 0xFFFF) == PERSON
+        assert (colors[on_person] == person_rgb).all()
+        assert np.array_equal(read_labels(label_file), saved)
+        B.wait_camera(ui2, (-22.0, 0.0, 18.0))
+        page.screenshot(path=str(ARTIFACTS / "app_labels.png"))
+        ui2._set_mode("reflectivity")
+        time.sleep(1.5)
+        page.screenshot(path=str(ARTIFACTS / "app_reflectivity.png"))
+        ui2.view_image()
+        time.sleep(1.5)
+        page.screenshot(path=str(ARTIFACTS / "app_range_image.png"))
+
+
+def test_two_tabs_see_each_others_edits(app, demo):
+    from annotator.app import _browser as B
+
+    url = f"http://127.0.0.1:{app.port}"
+    with B.browser_page(url, tabs=2) as (page_a, page_b):
+        ui_a, ui_b = list(app.clients.values())[-2:]
+        s = ui_a.session
+        rev = s.revision
+        pick = np.flatnonzero(s.scan.valid & ((s.labels & 0xFFFF) == 0))[:500]
+        s_mask = np.zeros(len(s.labels), bool)
+        s_mask[pick] = True
+        ui_a._gui_box.value = "assign"
+        ui_a._gui_class.value = "3 grass"
+        ui_a.assign_box(s_mask)  # as a shift-drag box would
+        st = B.wait_status(page_b, lambda st: st["revision"] > rev)
+        assert st["revision"] == s.revision
+        assert (ui_b._cloud.colors[pick] == app.ontology.colors([3])[0]).all()
+        page_b.keyboard.press("z")  # undo from the other tab
+        B.wait_status(page_a, lambda st: st["revision"] > rev + 1)
+        assert ((s.labels[pick] & 0xFFFF) == 0).all()
