@@ -130,8 +130,9 @@ class ClientUI:
     def view_image(self) -> None:
         cam = self.client.camera
         cam.up_direction = (0.0, 0.0, 1.0)
-        dist = (IMAGE_WIDTH_M / 2) / np.tan(np.deg2rad(42))
-        cam.position, cam.look_at = tuple(IMAGE_CENTER - np.array([dist, 0, 0])), tuple(IMAGE_CENTER)
+        dist = 0.8 * IMAGE_WIDTH_M / (np.tan(cam.fov / 2) * cam.aspect)  # image fills ~60% of the width
+        side = np.array([0.0, -0.16 * IMAGE_WIDTH_M * 1.6, 0.0])  # keep it left of the control panel
+        cam.position, cam.look_at = tuple(IMAGE_CENTER + side - np.array([dist, 0, 0])), tuple(IMAGE_CENTER + side)
         self.view = "image"
 
     # -- prompting -----------------------------------------------------------------------
