@@ -173,6 +173,21 @@ def test_click_accept_undo_redo_reload(app, demo):
         ui2.view_image()
         time.sleep(1.5)
         page.screenshot(path=str(ARTIFACTS / "app_range_image.png"))
+        # a click on the scene image (range image) at a vehicle pixel prompts SAM through that pixel
+        from types import SimpleNamespace
+
+        from annotator.app import _client as C
+
+        proj = ui2.session.projection
+        vpix = np.flatnonzero(vmember & proj.is_owner)
+        r, c = int(proj.pixel_row[vpix[len(vpix) // 2]]), int(proj.pixel_col[vpix[len(vpix) // 2]])
+        h, w = proj.shape
+        local = np.array([(c + 0.5) / w - 0.5, 0.5 - (r + 0.5) / h, 0.0]) * [C.IMAGE_WIDTH_M, C.IMAGE_WIDTH_M * h / w * C.IMAGE_STRETCH, 0]
+        world = C.IMAGE_CENTER + C.IMAGE_ROT @ local
+        cam = np.asarray(ui2.client.camera.position)
+        ui2._on_image_click(SimpleNamespace(ray_origin=tuple(cam), ray_direction=tuple(world - cam)))
+        assert _iou(ui2.mask, vmember) >= 0.8
+        ui2.discard()
 
 
 def test_two_tabs_see_each_others_edits(app, demo):
