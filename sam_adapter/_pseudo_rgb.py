@@ -277,14 +277,19 @@ class SamView:
         """(4,) source x0, y0, x1, y1 -> view box (corners mapped with :meth:`to_view`)."""
         return self.to_view(np.asarray(box, np.float32).reshape(2, 2)).reshape(4)
 
+    def _view_x(self, x: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        x = np.asarray(x, np.float32)
+        return self.to_view(np.stack([x, np.zeros_like(x)], -1))[..., 0]
+
     def margin(self, x: npt.ArrayLike) -> npt.NDArray[np.float32]:
         """Distance in columns from source ``x`` to the nearer view edge; < 0 outside."""
-        u = self.to_view(np.stack([np.asarray(x, np.float32), np.zeros_like(x, np.float32)], -1))
-        return np.minimum(u[..., 0] + 0.5, self.width - 0.5 - u[..., 0])
+        u = self._view_x(x)
+        return np.minimum(u + 0.5, self.width - 0.5 - u)
 
     def contains(self, x: npt.ArrayLike) -> npt.NDArray[np.bool_]:
-        """Whether source column(s) ``x`` fall inside the window."""
-        return self.margin(x) > 0
+        """Whether source column(s) ``x`` fall inside the window: view x in [-0.5, width - 0.5)."""
+        u = self._view_x(x)
+        return (u >= -0.5) & (u < self.width - 0.5)
 
     def to_source(self, array: np.ndarray, *, fill: float | bool = 0) -> np.ndarray:
         """A view-sized (H', width) mask or logit map -> full (H, W), ``fill`` outside."""
@@ -326,9 +331,9 @@ def plan_views(
 
 
 def pick_view(views: Sequence[SamView], x: float) -> int:
-    """Index of the view in which source column ``x`` is furthest from an edge."""
-    margins = [float(v.margin(np.float32(x))) for v in views]
+    """Index of the view containing source column ``x`` in which it is furthest from an edge."""
+    margins = [float(v.margin(x)) if v.contains(x) else -np.inf for v in views]
     best = int(np.argmax(margins))
-    if margins[best] <= 0:
+    if margins[best] == -np.inf:
         raise ValueError(f"column {x} is outside every view")
     return best

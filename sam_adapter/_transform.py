@@ -33,7 +33,8 @@ class ResizeLongestSide:
         if h <= 0 or w <= 0:
             raise ValueError(f"image size must be positive, got (H, W) = ({h}, {w})")
         scale = self.target_length / max(h, w)
-        return int(h * scale + 0.5), int(w * scale + 0.5)
+        # at least one pixel: a 1 x 2049 strip would otherwise round to height 0
+        return max(1, int(h * scale + 0.5)), max(1, int(w * scale + 0.5))
 
     def apply_image(self, image: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
         """Resize an (H, W, 3) image; area filter when shrinking (anti-aliased), linear when growing.

@@ -509,3 +509,42 @@ def test_tiled_range_image_segmentation(backend):
         embedding = predictor.encode(view.crop(image), key=make_key("scene", k))
         prediction = predictor.predict(view.to_view(click), [1], embedding=embedding)
         assert iou(view.to_source(prediction.best), truth) >= 0.8, name
+
+
+# ---------------------------------------------------------------------- properties (geometry)
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=200, deadline=None)
+@given(h=st.integers(1, 3000), w=st.integers(1, 3000),
+       fx=st.floats(0, 1), fy=st.floats(0, 1))
+def test_transform_coords_round_trip_property(h, w, fx, fy):
+    t = ResizeLongestSide(1024)
+    new_h, new_w = t.get_preprocess_shape((h, w))
+    assert max(new_h, new_w) == 1024 and min(new_h, new_w) >= 1
+    pt = np.array([[fx * w, fy * h]])
+    frame = t.apply_coords(pt, (h, w))
+    assert np.all(frame >= 0) and np.all(frame <= 1024 + 1e-3)
+    assert np.allclose(t.unapply_coords(frame, (h, w)), pt, rtol=1e-5, atol=1e-3)
+
+
+@settings(max_examples=200, deadline=None)
+@given(h=st.integers(8, 128), w=st.integers(600, 4096), window=st.integers(64, 600),
+       overlap_frac=st.floats(0, 0.9), factor=st.floats(1, 16), wrap=st.booleans(),
+       fx=st.floats(0, 1), fy=st.floats(0, 1))
+def test_views_property(h, w, window, overlap_frac, factor, wrap, fx, fy):
+    overlap = int(overlap_frac * window)
+    views = plan_views((h, w), window_width=window, overlap=overlap, row_factor=factor, wrap=wrap)
+    covered = np.zeros(w, int)
+    for v in views:
+        covered[v.columns()] += 1
+    assert covered.min() >= 1  # every column is in some view
+    x, y = min(fx * w, w - 1), fy * (h - 1)
+    k = pick_view(views, x)
+    view = views[k]
+    uv = view.to_view([[x, y]])
+    assert view.contains(x) and -0.5 <= uv[0, 0] < view.width - 0.5
+    assert -0.5 <= uv[0, 1] <= view.shape[0] - 0.5
+    assert np.allclose(view.from_view(uv), [[x, y]], atol=1e-2)
+    assert view.margin(x) >= max(v.margin(x) for v in views if v.contains(x)) - 1e-6
