@@ -218,6 +218,7 @@ class SamOnnxBackend:
         features = np.ascontiguousarray(features, dtype=np.float32)
         if features.ndim == 3:
             features = features[None]
+        features.flags.writeable = False  # shared through caches: never modified in place
         original = (int(image.shape[0]), int(image.shape[1]))
         return Embedding(features, original, self.transform.get_preprocess_shape(original),
                          self.model_id)

@@ -197,8 +197,10 @@ class EmbeddingCache:
             with np.load(path, allow_pickle=False) as data:
                 if int(data["format"]) != _FORMAT or str(data["key"]) != key:
                     return None
+                features = np.array(data["features"], dtype=np.float32)
+                features.flags.writeable = False
                 return Embedding(
-                    features=np.array(data["features"], dtype=np.float32),
+                    features=features,
                     original_size=tuple(int(v) for v in data["original_size"]),
                     input_size=tuple(int(v) for v in data["input_size"]),
                     model_id=str(data["model_id"]),

@@ -92,6 +92,18 @@ def sha256_file(path: str | Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
+_DIGESTS: dict[tuple[str, int, int, int], str] = {}
+
+
+def _sha256_memo(path: Path) -> str:
+    """sha256 of ``path``, remembered per (path, inode, size, mtime) so repeated checks are free."""
+    st = path.stat()
+    stamp = (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns)
+    if stamp not in _DIGESTS:
+        _DIGESTS[stamp] = sha256_file(path)
+    return _DIGESTS[stamp]
+
+
 def verify_known_file(path: Path, known: KnownFile, *, check_hash: bool = True) -> None:
     """Raise a one-line :class:`AnnotatorError` naming ``path`` unless it matches ``known``."""
     if not path.is_file():
@@ -102,7 +114,7 @@ def verify_known_file(path: Path, known: KnownFile, *, check_hash: bool = True) 
     if size != known.size:
         raise file_error(path, f"wrong size ({size:,} bytes, expected {known.size:,}); {_FETCH_HINT}")
     if check_hash:
-        digest = sha256_file(path)
+        digest = _sha256_memo(path)
         if digest != known.sha256:
             raise file_error(
                 path,
