@@ -140,7 +140,12 @@ class SamSegmenter:
     # -- prompts ----------------------------------------------------------------------
     def predict(self, positive: npt.NDArray[np.int64], negative: npt.NDArray[np.int64], *,
                 box: Optional[tuple[int, int, int, int]] = None) -> npt.NDArray[np.bool_]:
-        """(H, W) mask from (row, col) pixel prompts; refines the previous mask on added clicks."""
+        """(H, W) mask from (row, col) pixel prompts; refines the previous mask on added clicks.
+
+        The first positive click (or the box centre) picks the window; clicks outside it are
+        dropped. Growing the mask into neighbouring windows was tried and measured worse on
+        the click benchmark (ground patches leaked), so a mask stays within one window.
+        """
         assert self.image is not None, "call set_scan(...) before predict"
         pos = np.asarray(positive, np.float32).reshape(-1, 2)
         neg = np.asarray(negative, np.float32).reshape(-1, 2)
