@@ -249,11 +249,13 @@ class SamView:
         cols = self.x0 + np.arange(self.width)
         return cols % self.source_shape[1] if self.wrap else cols
 
-    def crop(self, image: np.ndarray, **kwargs: object) -> np.ndarray:
+    def crop(
+        self, image: np.ndarray, *, interpolation: Literal["linear", "nearest"] = "linear"
+    ) -> np.ndarray:
         """The view image of an (H, W[, C]) source image (crop columns, then stretch rows)."""
         if image.shape[:2] != tuple(self.source_shape):
             raise ValueError(f"image is {image.shape[:2]}, view expects {self.source_shape}")
-        return stretch_rows(image[:, self.columns()], self.row_factor, **kwargs)
+        return stretch_rows(image[:, self.columns()], self.row_factor, interpolation=interpolation)
 
     def to_view(self, xy: npt.ArrayLike) -> npt.NDArray[np.float32]:
         """(..., 2) source x, y -> view x, y."""
