@@ -125,15 +125,19 @@ class Session:
         return np.stack([rows, cols], axis=1).astype(np.int64)
 
     def prompt(self, positive: Sequence[int] = (), negative: Sequence[int] = (), *,
-               box: Optional[tuple[int, int, int, int]] = None, clean: bool = True) -> npt.NDArray[np.bool_]:
-        """3D mask (N,) from point prompts (indices in file order) and/or a pixel box (r0, c0, r1, c1)."""
+               box: Optional[tuple[int, int, int, int]] = None, clean: bool = False) -> npt.NDArray[np.bool_]:
+        """3D mask (N,) from point prompts (indices in file order) and/or a pixel box (r0, c0, r1, c1).
+
+        ``clean`` keeps only the depth-connected parts of the mask that hold a clicked point
+        (off by default: on foliage it cut trees apart, see bench/clicks.py).
+        """
         if not len(positive) and box is None:
             raise AnnotatorError("a prompt needs at least one positive point or a box")
         pos, neg = self.pixels_of(positive), self.pixels_of(negative)
         return self.prompt_pixels(pos, neg, box=box, clean=clean, seeds=positive)
 
     def prompt_pixels(self, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
-                      box: Optional[tuple[int, int, int, int]] = None, clean: bool = True,
+                      box: Optional[tuple[int, int, int, int]] = None, clean: bool = False,
                       seeds: Sequence[int] = ()) -> npt.NDArray[np.bool_]:
         """3D mask (N,) from pixel prompts: (K, 2) (row, col) arrays on the range image."""
         from .backprojection import backproject, largest_components

@@ -83,7 +83,7 @@ def _largest_region(mask: np.ndarray) -> tuple[int, np.ndarray]:
     return int(sizes[k]), comp == k
 
 
-def run_object(session: Session, obj: np.ndarray, labelled: np.ndarray) -> tuple[list[float], list[float]]:
+def run_object(session: Session, obj: np.ndarray, labelled: np.ndarray, clean: bool = False) -> tuple[list[float], list[float]]:
     """Simulate up to 10 clicks on one object; returns point IoU and latency (ms) per click."""
     proj = session.projection
     obj_pix = np.zeros(proj.shape, bool)
@@ -93,7 +93,7 @@ def run_object(session: Session, obj: np.ndarray, labelled: np.ndarray) -> tuple
     ious, lat = [], []
     for _ in range(MAX_CLICKS):
         t = time.perf_counter()
-        mask = session.prompt_pixels(pos, neg if neg else np.zeros((0, 2), int))
+        mask = session.prompt_pixels(pos, neg if neg else np.zeros((0, 2), int), clean=clean)
         lat.append((time.perf_counter() - t) * 1000)
         inter = (mask & obj & labelled).sum()
         union = ((mask | obj) & labelled).sum()
@@ -118,9 +118,10 @@ def noc(ious: list[float], thr: float) -> int:
     return next((k + 1 for k, v in enumerate(ious) if v >= thr), MAX_CLICKS)
 
 
-def bench_scan(name: str, scan: Scan, gt: np.ndarray, preset: str, max_objects: int, ignore=(0,)):
-    session = Session(scan, label_path=Path(tempfile.gettempdir()) / "clicks.label", channels=preset)
-    session._segmenter = SamSegmenter(preset, config=SegmenterConfig())
+def bench_scan(name: str, scan: Scan, gt: np.ndarray, preset: str, max_objects: int, ignore=(0,),
+               config: SegmenterConfig = SegmenterConfig(), clean: bool = False):
+    session = Session(scan, label_path=Path(tempfile.gettempdir()) / "clicks.label",
+                      segmenter=SamSegmenter(preset, config=config), channels=preset)
     t = time.perf_counter()
     session.prepare()
     session.segmenter.encode_all()
@@ -130,7 +131,7 @@ def bench_scan(name: str, scan: Scan, gt: np.ndarray, preset: str, max_objects: 
     labelled = ~np.isin(gt, ignore) & scan.valid
     results = []
     for cls, obj in objs[:max_objects]:
-        ious, lat = run_object(session, obj, labelled)
+        ious, lat = run_object(session, obj, labelled, clean)
         results.append(ObjectResult(name, cls, int(obj.sum()), ious, lat))
     return results, encode_s, len(session.segmenter.views)
 
@@ -177,7 +178,16 @@ def main() -> None:
     ap.add_argument("--demo-frames", type=int, default=2)
     ap.add_argument("--only", help="substring of the scan names to run")
     ap.add_argument("--json", help="write all results here")
+    ap.add_argument("--window", type=int, default=SegmenterConfig.window_width, help="view width in columns")
+    ap.add_argument("--overlap", type=int, default=SegmenterConfig.overlap, help="columns shared by neighbouring views")
+    ap.add_argument("--view-height", type=int, default=SegmenterConfig.view_height, help="rows of a view after stretching")
+    ap.add_argument("--no-refine", action="store_true", help="do not feed the previous mask back to SAM")
+    ap.add_argument("--clean", action="store_true", help="3D clean-up: keep depth-connected parts holding a click")
     args = ap.parse_args()
+    config = SegmenterConfig(window_width=args.window, overlap=args.overlap, view_height=args.view_height,
+                             refine=not args.no_refine)
+    print(f"view geometry: {args.window} columns, {args.overlap} overlap, {args.view_height} rows; "
+          f"refine {config.refine}, clean {args.clean}", file=sys.stderr)
     presets = args.presets.split(",")
     table, raw = [], {}
     for name, scan, gt, allowed, ignore in datasets(args.demo_frames):
@@ -186,7 +196,7 @@ def main() -> None:
         for preset in presets:
             if allowed and preset not in allowed:
                 continue
-            results, enc, views = bench_scan(name, scan, gt, preset, args.max_objects, ignore)
+            results, enc, views = bench_scan(name, scan, gt, preset, args.max_objects, ignore, config, args.clean)
             if not results:
                 continue
             group = name.split("/")[0]
