@@ -150,8 +150,8 @@ def summarise(results: list[ObjectResult]) -> dict:
 def datasets(demo_frames: int):
     """(name, scan, ground-truth semantic ids, presets allowed, ignored ids) of each benchmark scan."""
     out = []
-    demo_root = Path(tempfile.gettempdir()) / "clicks_demo"
-    if not (demo_root / "sequences" / "00" / "poses.txt").exists():
+    demo_root = Path(tempfile.gettempdir()) / f"clicks_demo_{demo_frames}"
+    if not (demo_root / "sequences" / "00" / "velodyne" / f"{demo_frames - 1:06d}.bin").exists():
         from annotator.cli import main
 
         main(["demo-data", str(demo_root), "--frames", str(demo_frames)])
