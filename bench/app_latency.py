@@ -4,7 +4,10 @@ Prints the median time from a click on the canvas to the mask's colours arriving
 element is sent right after the colours on the same websocket, so its arrival bounds them),
 and the time of a scan switch whose embedding was prefetched. Usage::
 
-    python bench/app_latency.py [--clicks 12] [--data DEMO_DIR]
+    python bench/app_latency.py [--clicks 12] [--data DEMO_DIR] [--sam-threads 1]
+
+``--sam-threads 1`` (default) leaves the second core of a 2-core machine to chromium, whose
+software WebGL renders on the CPU; 0 lets onnxruntime use every core.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clicks", type=int, default=12)
     ap.add_argument("--data", type=Path, default=None, help="demo folder (default: generate 2 frames)")
+    ap.add_argument("--sam-threads", type=int, default=1, help="onnxruntime threads (0: every core)")
     args = ap.parse_args()
 
     from annotator.app import AnnotationApp
@@ -37,7 +41,7 @@ def main() -> int:
         data = tmp / "demo"
         generate_demo(data, DemoConfig(frames=2))
     gt = read_labels(data / "sequences" / "00" / "labels" / "000000.label")
-    app = AnnotationApp(data, labels_dir=tmp / "labels")
+    app = AnnotationApp(data, labels_dir=tmp / "labels", sam_threads=args.sam_threads or None)
     port = app.start(port=0)
     try:
         while not (app.store.is_prepared(0)):
@@ -49,7 +53,7 @@ def main() -> int:
                 time.sleep(0.2)
             inst = gt >> 16
             objects = [k for k in np.unique(inst) if k and (inst == k).sum() > 60]
-            lat, server = [], []
+            lat, server, missed = [], [], 0
             for k in (objects * 3)[: args.clicks]:
                 member = inst == k
                 s = ui.session
@@ -57,7 +61,11 @@ def main() -> int:
                 target = B.clickable_point(ui, idx[:: max(1, len(idx) // 40)], member)
                 if target is None:
                     continue
-                B.click_point(page, ui, target)
+                try:
+                    B.click_point(page, ui, target, timeout=10)
+                except TimeoutError:  # the click never reached the server (seen under heavy load)
+                    missed += 1
+                    continue
                 ms = B.last_latency_ms(page)
                 if ms is not None:
                     lat.append(ms)
@@ -73,7 +81,8 @@ def main() -> int:
                  if (t >= t0 && s.frame === 1) return t - t0; return null; }""", t0)
             print(f"click -> mask colours (browser): median {statistics.median(lat):.0f} ms, "
                   f"p90 {np.percentile(lat, 90):.0f} ms over {len(lat)} clicks "
-                  f"(server prompt median {statistics.median(server):.0f} ms)")
+                  f"(server prompt median {statistics.median(server):.0f} ms; {missed} clicks lost; "
+                  f"sam threads {args.sam_threads or 'all'})")
             print(f"scan switch with prefetched embedding (browser): {t_switch:.0f} ms")
     finally:
         app.stop()

@@ -160,7 +160,7 @@ def test_click_accept_undo_redo_reload(app, demo):
         page.wait_for_selector("#ann-status", timeout=60000)
         ui2 = list(app.clients.values())[-1]
         B.wait_status(page, lambda st: st["revision"] == rev + 1)
-        colors = ui2._cloud.colors
+        colors = ui2.point_colors()
         person_rgb = app.ontology.colors([PERSON])[0]
         on_person = (saved & 0xFFFF) == PERSON
         assert (colors[on_person] == person_rgb).all()
@@ -206,7 +206,7 @@ def test_two_tabs_see_each_others_edits(app, demo):
         ui_a.assign_box(s_mask)  # as a shift-drag box would
         st = B.wait_status(page_b, lambda st: st["revision"] > rev)
         assert st["revision"] == s.revision
-        assert (ui_b._cloud.colors[pick] == app.ontology.colors([3])[0]).all()
+        assert (ui_b.point_colors()[pick] == app.ontology.colors([3])[0]).all()
         page_b.keyboard.press("z")  # undo from the other tab
         B.wait_status(page_a, lambda st: st["revision"] > rev + 1)
         assert ((s.labels[pick] & 0xFFFF) == 0).all()

@@ -25,6 +25,7 @@ if TYPE_CHECKING:
 
     from ._server import AnnotationApp
 
+POINT_SIZE = 0.06  # metres; "square" points: the cheapest shape for software WebGL
 IMAGE_WIDTH_M = 100.0  # the range image stands in the scene, ahead of and above the scan
 IMAGE_STRETCH = 4.0  # vertical exaggeration of the (very wide) range image
 IMAGE_CENTER = np.array([80.0, 0.0, 40.0])
@@ -55,8 +56,10 @@ class ClientUI:
         self.lock = threading.RLock()
         self._image_wxyz = matrix_quat(IMAGE_ROT)
         self._cloud = None
+        self._mask_cloud = None
+        self._mask_idx = np.zeros(0, np.int64)
         self._image = None
-        self._markers: list = []
+        self._markers = None
         self._build_gui()
         self.load_frame(frame, camera=True)
 
@@ -65,32 +68,39 @@ class ClientUI:
     def session(self):
         return self.app.store.get(self.frame)
 
-    def colors(self) -> npt.NDArray[np.uint8]:
-        s = self.session
+    def base_colors(self, idx: npt.NDArray[np.int64]) -> npt.NDArray[np.uint8]:
+        """(K, 3) uint8 colours of the current mode (no mask) of points ``idx`` (file order)."""
         if self.mode == "labels":
-            base = colors.label_colors(s.labels, self.app.ontology)
-        else:
-            base = self.app.scalar_colors(self.frame, self.mode)
-        return colors.overlay_mask(base, self.mask)
+            return colors.label_colors(self.session.labels[idx], self.app.ontology)
+        return self.app.scalar_colors(self.frame, self.mode)[idx]
+
+    def point_colors(self) -> npt.NDArray[np.uint8]:
+        """(N, 3) colours the browser was sent, in file order (no-returns, not shown: 0)."""
+        out = np.zeros((len(self.session.scan), 3), np.uint8)
+        out[self._shown] = self._cloud.colors
+        if self._mask_idx.size:
+            out[self._mask_idx] = self._mask_cloud.colors[: self._mask_idx.size]
+        return out
 
     def load_frame(self, frame: int, *, camera: bool = False) -> None:
         with self.lock:
             self.frame = int(np.clip(frame, 0, len(self.app.store) - 1))
             self.positive, self.negative, self.mask = [], [], None
             s = self.session
-            scene = self.client.scene
-            pts = s.scan.points.astype(np.float32)
-            shown = np.where(s.scan.valid[:, None], pts, np.float32(np.nan))
-            shown = np.nan_to_num(shown, nan=0.0)  # invalid points sit at the origin, coloured black
-            self._cloud = scene.add_point_cloud("/scan", points=shown, colors=self.colors(), point_size=0.06,
-                                                point_shape="rounded", precision="float32")
+            # Only returns are drawn (no-returns are ~40% of an OS1 scan); _shown maps the
+            # drawn points back to file order for colours, clicks and boxes.
+            self._shown = np.flatnonzero(s.scan.valid)
+            self._cloud = self.client.scene.add_point_cloud(
+                "/scan", points=s.scan.points[self._shown].astype(np.float32), colors=self.base_colors(self._shown),
+                point_size=POINT_SIZE, point_shape="square", point_shading="flat", precision="float32")
+            self._draw_mask()  # after /scan: drawn later, so the mask wins the depth ties
+            self._draw_markers()
             self._image_rgb = self.app.range_image(self.frame)
             self._draw_image()
-            self._draw_markers()
             if camera:
                 self.view_3d()
-            self.app.store.prefetch(self.frame + 1)
-            self.app.store.prefetch(self.frame)
+            self.app.prefetch(self.frame + 1)
+            self.app.prefetch(self.frame)
             self._gui_frame.value = self.frame
             self.refresh_panel()
 
@@ -105,18 +115,45 @@ class ClientUI:
         else:
             self._image.image = img
 
+    def _small_cloud(self, name: str, idx_or_points, rgb, size: float, shape: str):
+        """A small point cloud (mask, prompt markers), or None when there is nothing to draw.
+
+        It uses the same shader as the scan (per-point colours, so at least 2 points: one
+        colour would switch viser to a uniform-colour shader), which keeps the compiled WebGL
+        program alive: software WebGL takes a long time to compile one.
+        """
+        pts = np.asarray(idx_or_points, np.float32).reshape(-1, 3)
+        rgb = np.asarray(rgb, np.uint8).reshape(-1, 3)
+        if len(pts) == 1:
+            pts, rgb = np.repeat(pts, 2, axis=0), np.repeat(rgb, 2, axis=0)
+        return self.client.scene.add_point_cloud(name, points=pts, colors=rgb, point_size=size, point_shape=shape,
+                                                 point_shading="flat", precision="float32")
+
+    def _draw_mask(self) -> None:
+        """The mask preview: its points only, blended with the mode's colours, over the scan."""
+        s = self.session
+        idx = np.flatnonzero(self.mask & s.scan.valid) if self.mask is not None else np.zeros(0, np.int64)
+        self._mask_idx = idx
+        if self._mask_cloud is not None:
+            self._mask_cloud.remove()
+            self._mask_cloud = None
+        if idx.size:
+            rgb = colors.overlay_mask(self.base_colors(idx), np.ones(idx.size, bool))
+            self._mask_cloud = self._small_cloud("/mask", s.scan.points[idx], rgb, POINT_SIZE * 1.25, "square")
+
     def _draw_markers(self) -> None:
-        for m in self._markers:
-            m.remove()
-        self._markers = []
-        pts = self.session.scan.points
-        for k, (idx, color) in enumerate([(i, (0, 200, 0)) for i in self.positive] + [(i, (230, 0, 0)) for i in self.negative]):
-            self._markers.append(self.client.scene.add_icosphere(
-                f"/prompts/{k}", radius=0.15, color=color, position=tuple(pts[idx].astype(float))))
+        if self._markers is not None:
+            self._markers.remove()
+            self._markers = None
+        prompts = self.positive + self.negative
+        if prompts:
+            rgb = [(0, 200, 0)] * len(self.positive) + [(230, 0, 0)] * len(self.negative)
+            self._markers = self._small_cloud("/prompts", self.session.scan.points[prompts], rgb, 0.35, "circle")
 
     def refresh_colors(self, *, image: bool = True) -> None:
         with self.lock:
-            self._cloud.colors = self.colors()
+            self._cloud.colors = self.base_colors(self._shown)
+            self._draw_mask()
             if image:
                 self._draw_image()
 
@@ -198,10 +235,10 @@ class ClientUI:
                 return
         self.last_prompt_ms = (time.perf_counter() - t0) * 1000
         self.mask_seq += 1
-        self._cloud.colors = self.colors()  # colours first: what the user waits for
+        self._draw_mask()  # the mask's points first: what the user waits for
         self._draw_markers()
-        self.set_message(f"mask: {int(self.mask.sum()) if self.mask is not None else 0} points")
-        self._draw_image()
+        self.set_message(f"mask: {int(self.mask.sum()) if self.mask is not None else 0} points", palette=False)
+        self._draw_image()  # the range image (PNG) after the status
 
     # -- edits -----------------------------------------------------------------------------
     def accept(self) -> None:
@@ -224,8 +261,9 @@ class ClientUI:
             with self.lock:
                 self.mask = mask if self.mask is None else (self.mask | mask)
                 self.mask_seq += 1
-                self.refresh_colors()
-                self.set_message(f"mask: {int(self.mask.sum())} points")
+                self._draw_mask()
+                self.set_message(f"mask: {int(self.mask.sum())} points", palette=False)
+                self._draw_image()
             return
         s = self.session
         if action == "erase":
@@ -241,16 +279,17 @@ class ClientUI:
             self.positive, self.negative, self.mask = [], [], None
             self.mask_seq += 1
             self._draw_markers()
-            self.refresh_colors()
-            self.set_message("discarded")
+            self._draw_mask()
+            self._draw_image()
+            self.set_message("discarded", palette=False)
 
     def current_class(self) -> int:
         return int(self._gui_class.value.split(" ", 1)[0])
 
     # -- GUI -------------------------------------------------------------------------------
-    def set_message(self, text: str) -> None:
+    def set_message(self, text: str, *, palette: bool = True) -> None:
         self.message = text
-        self.refresh_panel()
+        self.refresh_panel(palette=palette)
 
     def status(self) -> dict:
         s = self.session
@@ -261,13 +300,14 @@ class ClientUI:
                 "prompt_ms": round(self.last_prompt_ms, 1), "prepared": self.app.store.is_prepared(self.frame),
                 "message": self.message}
 
-    def refresh_panel(self) -> None:
+    def refresh_panel(self, *, palette: bool = True) -> None:
         st = self.status()
         self._gui_status.content = (
             f'<div id="ann-status" data-json="{html.escape(json.dumps(st))}" style="font-size:0.8em">'
             f'{html.escape(st["name"])} ({st["frame"] + 1}/{st["frames"]}) &middot; rev {st["revision"]} &middot; '
             f'mask {st["mask_points"]} pts &middot; {html.escape(self.message)}</div>')
-        self._gui_palette.content = self.app.palette_html(self.frame)
+        if palette:  # class counts change with labels only, not with the mask
+            self._gui_palette.content = self.app.palette_html(self.frame)
 
     def _build_gui(self) -> None:
         gui, app = self.client.gui, self.app

@@ -1,7 +1,7 @@
 """Point colours for the 3D view and the pseudo-RGB range image. Pure numpy, no viser.
 
-Colour modes: ``labels`` (ontology colours), ``reflectivity`` (near-range calibrated when the
-calibration package provides ``calibrate``, else intensity), ``intensity``, ``range``, ``height``.
+Colour modes: ``labels`` (ontology colours), ``reflectivity`` (near-range calibrated by
+``calibration.calibrate``), ``intensity``, ``range``, ``height``.
 Scalar modes are scaled with robust percentiles of the valid points and mapped through a
 turbo-like colour ramp. The current mask is blended over any mode.
 """
@@ -49,31 +49,24 @@ def robust_unit(values: npt.ArrayLike, valid: npt.NDArray[np.bool_], *,
     return np.clip((v - lo) / (hi - lo), 0.0, 1.0).astype(np.float32)
 
 
-def reflectivity_of(scan: Scan) -> tuple[npt.NDArray[np.float32], str]:
-    """(N,) near-range reflectivity from ``calibration.calibrate`` when present, else intensity.
+def reflectivity_of(scan: Scan) -> npt.NDArray[np.float32]:
+    """(N,) near-range reflectivity, ``calibrate(scan, scan.sensor).near_range_reflectivity``.
 
-    Returns the values and where they came from ("calibrated" or "intensity").
+    Points the calibration marks invalid are NaN (drawn black).
     """
-    try:
-        from calibration import calibrate  # colleague's module; optional
-    except ImportError:
-        calibrate = None
-    if calibrate is not None:
-        try:
-            result = calibrate(scan, scan.sensor)
-            values = np.asarray(result.near_range_reflectivity, dtype=np.float32)
-            ok = np.asarray(getattr(result, "valid", scan.valid), dtype=bool)
-            return np.where(ok, values, np.nan).astype(np.float32), "calibrated"
-        except Exception:  # a failing calibration must not stop annotation
-            pass
-    return scan.intensity.astype(np.float32), "intensity"
+    from calibration import calibrate
+
+    result = calibrate(scan, scan.sensor)
+    values = np.asarray(result.near_range_reflectivity, dtype=np.float32)
+    ok = np.asarray(getattr(result, "valid", scan.valid), dtype=bool)
+    return np.where(ok, values, np.nan).astype(np.float32)
 
 
 def scalar_colors(scan: Scan, mode: str, *, reflectivity: npt.NDArray[np.float32] | None = None
                   ) -> npt.NDArray[np.uint8]:
     """(N, 3) uint8 colours of a scalar mode (reflectivity, intensity, range, height)."""
     if mode == "reflectivity":
-        values = reflectivity if reflectivity is not None else reflectivity_of(scan)[0]
+        values = reflectivity if reflectivity is not None else reflectivity_of(scan)
     elif mode == "intensity":
         values = scan.intensity
     elif mode == "range":
@@ -106,21 +99,13 @@ def overlay_mask(colors: npt.NDArray[np.uint8], mask: npt.NDArray[np.bool_] | No
 
 
 def range_image_rgb(scan: Scan, projection: RangeProjection, channels: str = "rir") -> npt.NDArray[np.uint8]:
-    """(H, W, 3) uint8 pseudo-RGB range image, the same one SAM sees (shared builder)."""
+    """(H, W, 3) uint8 pseudo-RGB range image of a preset, the same one SAM sees (shared builder)."""
     from sam_adapter import build_pseudo_rgb
 
-    valid = projection.filled
-    chans = {
-        "range": projection.range_image,
-        "intensity": projection.image_of(scan.intensity.astype(np.float32)),
-        "height": projection.image_of(scan.points[:, 2].astype(np.float32)),
-    }
-    if "n" in channels:
-        chans["reflectivity"] = projection.image_of(reflectivity_of(scan)[0])
-    try:
-        return build_pseudo_rgb(chans, valid, channels)
-    except Exception:
-        return build_pseudo_rgb(chans, valid, "rir")
+    from ..segmenter import preset_letters, scan_channels
+
+    letters = preset_letters(channels)
+    return build_pseudo_rgb(scan_channels(scan, projection, letters), projection.filled, letters)
 
 
 def image_with_mask(image: npt.NDArray[np.uint8], projection: RangeProjection,

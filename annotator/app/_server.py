@@ -24,7 +24,7 @@ from ..errors import AnnotatorError
 from ..ontology import load_ontology
 from . import _colors as colors
 from ._client import ClientUI, class_counts
-from ._store import SegmenterFactory, SessionStore
+from ._store import SegmenterFactory, SessionStore, limit_sam_threads
 
 STUFF_NAMES = {"dirt", "grass", "sky", "water", "asphalt", "concrete", "puddle", "mud", "road", "sidewalk",
                "parking", "other-ground", "terrain", "vegetation", "unlabeled", "void"}
@@ -39,20 +39,6 @@ def _find_prelabel() -> Optional[Callable]:
     return getattr(prelabel, "prelabel", None)
 
 
-def _usable_channels(channels: str) -> str:
-    """The pseudo-RGB preset, or intensity-only ``"rii"`` when it needs calibration that is not installed."""
-    try:
-        from ..segmenter import preset_letters
-    except ImportError:
-        return channels
-    if set(preset_letters(channels)) & set("nexyz"):
-        try:
-            from calibration import calibrate  # noqa: F401
-        except ImportError:
-            return "rii"
-    return channels
-
-
 class AnnotationApp:
     """The annotation server of one scan, folder or dataset.
 
@@ -62,14 +48,20 @@ class AnnotationApp:
         ontology: ``"rellis"``, ``"semantic-kitti"`` or an ontology file.
         sensor: sensor profile name (default: detected).
         segmenter_factory: builds the segmenter of a session (default: ``Session``'s SAM).
+        channels: pseudo-RGB preset of SAM and the range image (default ``"rir"``: range,
+            intensity, near-range reflectivity from ``calibration.calibrate``).
+        sam_threads: onnxruntime threads of SAM (default: every core); 1 leaves a core to the
+            browser when both run on one small machine.
     """
 
     def __init__(self, path: str | Path, *, labels_dir: "str | Path | None" = None, ontology: str = "rellis",
                  sensor: Optional[str] = None, channels: str = "rir",
-                 segmenter_factory: Optional[SegmenterFactory] = None, click_tolerance_deg: float = 0.6) -> None:
-        channels = _usable_channels(channels)
+                 segmenter_factory: Optional[SegmenterFactory] = None, click_tolerance_deg: float = 0.6,
+                 sam_threads: Optional[int] = None) -> None:
+        if sam_threads:
+            limit_sam_threads(sam_threads)
         self.store = SessionStore(path, sensor=sensor, labels_dir=labels_dir, channels=channels,
-                                  segmenter_factory=segmenter_factory)
+                                  segmenter_factory=segmenter_factory, warm=self._warm)
         self.ontology = load_ontology(ontology)
         self.stuff_classes = {k for k, v in self.ontology.labels.items() if v.lower() in STUFF_NAMES}
         self.click_tolerance_rad = float(np.deg2rad(click_tolerance_deg))
@@ -100,13 +92,25 @@ class AnnotationApp:
             self.server = None
 
     def _connect(self, client) -> None:
+        hide_software_gl_warning(client)
         frame = next(iter(self.clients.values())).frame if self.clients else 0
         ui = ClientUI(self, client, frame)
         self.clients[client.client_id] = ui
         client.scene.on_click()(lambda e: ui.on_click(e.ray_origin, e.ray_direction))
         client.scene.on_rect_select(modifier="shift")(ui.on_rect)
 
-    # -- shared data -----------------------------------------------------------------------
+    # -- shared data (per frame, cached; computed ahead for the next scan) ---------------------
+    def prefetch(self, frame: int) -> None:
+        """Open and encode ``frame`` in the background, then compute what showing it needs."""
+        self.store.prefetch(frame)
+
+    def _warm(self, frame: int) -> None:
+        with self._lock:
+            keep = {frame, *(ui.frame for ui in self.clients.values())}
+            for key in [k for k in self._cache if abs(k[1] - frame) > 2 and k[1] not in keep]:
+                del self._cache[key]
+        self.range_image(frame)
+
     def scalar_colors(self, frame: int, mode: str) -> npt.NDArray[np.uint8]:
         key = ("colors", frame, mode)
         if key not in self._cache:
@@ -116,9 +120,10 @@ class AnnotationApp:
         return self._cache[key]
 
     def reflectivity(self, frame: int) -> npt.NDArray[np.float32]:
+        """(N,) near-range reflectivity of the scan (``calibration.calibrate``)."""
         key = ("refl", frame)
         if key not in self._cache:
-            self._cache[key] = colors.reflectivity_of(self.store.get(frame).scan)[0]
+            self._cache[key] = colors.reflectivity_of(self.store.get(frame).scan)
         return self._cache[key]
 
     def range_image(self, frame: int) -> npt.NDArray[np.uint8]:
@@ -179,3 +184,18 @@ class AnnotationApp:
         del keep
         s.set_labels(merged, "pre-label")
         self.after_edit(ui.frame, "pre-labelled")
+
+
+def hide_software_gl_warning(client) -> None:
+    """Close viser's "Software WebGL rendering detected" notice in this tab.
+
+    viser shows it on every software renderer (headless chromium, VMs) with no option to turn
+    it off; it is a client notification with a fixed id, so a remove message for that id
+    closes it. Uses viser's message type (no public API for another component's notice).
+    """
+    try:
+        from viser._messages import RemoveNotificationMessage
+
+        client._websock_connection.queue_message(RemoveNotificationMessage("webgl-software-rendering"))
+    except Exception:  # a viser without this message or attribute: the notice stays
+        pass

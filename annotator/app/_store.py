@@ -26,12 +26,13 @@ class SessionStore:
 
     def __init__(self, path: str | Path, *, sensor=None, labels_dir: "str | Path | None" = None,
                  channels: str = "rir", segmenter_factory: Optional[SegmenterFactory] = None,
-                 keep: int = 4) -> None:
+                 keep: int = 4, warm: Optional[Callable[[int], None]] = None) -> None:
         self.dataset = open_dataset(path, sensor, labels_dir=labels_dir)
         self.sensor = sensor
         self.channels = channels
         self.segmenter_factory = segmenter_factory
         self.keep = keep
+        self.warm = warm  # called with the frame index in the background, once it is open
         self._sessions: "OrderedDict[int, Session]" = OrderedDict()
         self._prompt_locks: dict[int, threading.Lock] = {}
         self._prepared: dict[int, threading.Event] = {}
@@ -79,6 +80,8 @@ class SessionStore:
         session = self.get(i)
         event = self._prepared.setdefault(i, threading.Event())
         try:
+            if self.warm is not None:
+                self.warm(i)
             with self._prompt_locks[i]:
                 session.prepare()
                 segmenter = session.segmenter
@@ -119,7 +122,10 @@ class SessionStore:
         return self._prepared.get(i, threading.Event()).is_set()
 
     def export_zip(self) -> bytes:
-        """SemanticKITTI-layout labels of every labelled frame as a zip (in-memory sessions first)."""
+        """SemanticKITTI-layout labels of every labelled frame as a zip (in-memory sessions first).
+
+        A frame is in the zip when its label file exists or its session has unsaved edits.
+        """
         from ..labels import read_labels
 
         buf = io.BytesIO()
@@ -127,7 +133,7 @@ class SessionStore:
             for i, frame in enumerate(self.dataset.frames):
                 with self._lock:
                     session = self._sessions.get(i)
-                if session is not None:
+                if session is not None and (session.dirty or Path(frame.label_path).exists()):
                     data = session.labels.tobytes()
                 elif Path(frame.label_path).exists():
                     data = read_labels(frame.label_path).tobytes()
@@ -144,3 +150,17 @@ class SessionStore:
                 session.save()
             del self._sessions[old]
             self._prepared.pop(old, None)
+
+
+def limit_sam_threads(threads: int, model: Optional[str] = None) -> None:
+    """Make SAM's shared onnxruntime backend (one per process) use ``threads`` intra-op threads.
+
+    Call before any session builds its segmenter; a backend already built is replaced.
+    """
+    from sam_adapter import SamOnnxBackend, locate_model
+
+    from .. import segmenter
+
+    files = locate_model(model)
+    with segmenter._BACKEND_LOCK:
+        segmenter._BACKENDS[files.model_id] = SamOnnxBackend.from_files(files, threads=int(threads))

@@ -17,7 +17,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--labels-dir", metavar="DIR", default=None, help="read and write labels here instead of beside the scans")
     p.add_argument("--ontology", default="rellis", help="rellis, semantic-kitti or an ontology file (default rellis)")
     p.add_argument("--sensor", default=None, metavar="NAME", help="sensor profile (default: detected)")
-    p.add_argument("--channels", default="rir", help="pseudo-RGB preset for SAM and the range image (default rir)")
+    p.add_argument("--channels", default="rir",
+                   help="pseudo-RGB preset for SAM and the range image (default rir: range, intensity, near-range reflectivity)")
+    p.add_argument("--sam-threads", type=int, default=None, metavar="N",
+                   help="onnxruntime threads for SAM (default: every core; 1 leaves a core to a browser on the same machine)")
     p.set_defaults(func=run)
 
 
@@ -25,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     from ..app import AnnotationApp
 
     app = AnnotationApp(args.path, labels_dir=args.labels_dir, ontology=args.ontology, sensor=args.sensor,
-                        channels=args.channels)
+                        channels=args.channels, sam_threads=args.sam_threads)
     port = app.start(host=args.host, port=args.port)
     host = "localhost" if args.host in ("127.0.0.1", "0.0.0.0", "::") else args.host
     print(f"annotator: serving {len(app.store)} scan(s) from {args.path} at http://{host}:{port}", flush=True)
