@@ -54,6 +54,9 @@ def main() -> int:
             inst = gt >> 16
             objects = [k for k in np.unique(inst) if k and (inst == k).sum() > 60]
             lat, server, missed = [], [], 0
+            seen = []  # server-side click events, to tell a lost click from a slow one
+            on_click = ui.on_click
+            ui.on_click = lambda o, d: (seen.append(time.time()), on_click(o, d))
             for k in (objects * 3)[: args.clicks]:
                 member = inst == k
                 s = ui.session
@@ -65,6 +68,7 @@ def main() -> int:
                     B.click_point(page, ui, target, timeout=10)
                 except TimeoutError:  # the click never reached the server (seen under heavy load)
                     missed += 1
+                    print(f"lost click: server saw {len(seen)} clicks of {len(lat) + missed} sent")
                     continue
                 ms = B.last_latency_ms(page)
                 if ms is not None:

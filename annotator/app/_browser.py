@@ -100,14 +100,24 @@ def screen_of(page, ui, point) -> tuple[float, float]:
     return box["x"] + uv[0, 0] * box["width"], box["y"] + uv[0, 1] * box["height"]
 
 
-def clickable_point(ui, candidates: np.ndarray, wanted: np.ndarray) -> Optional[int]:
-    """First candidate point index whose camera ray hits a point with ``wanted[hit]`` True (not hidden)."""
+def clickable_point(ui, candidates: np.ndarray, wanted: np.ndarray, *, jitter: float = 0.5) -> Optional[int]:
+    """First candidate point index whose camera ray hits a point with ``wanted[hit]`` True (not hidden).
+
+    The rays a little beside it (``jitter`` times the click tolerance, four directions) must hit
+    wanted points too, so a click rounded to the pixel still lands on the object.
+    """
     s = ui.session
-    cam = np.asarray(ui.client.camera.position)
+    cam = np.asarray(ui.client.camera.position, float)
+    tol = ui.app.click_tolerance_rad
     for idx in candidates:
-        hit = nearest_to_ray(s.scan.points, s.projection.projected, cam, s.scan.points[idx] - cam,
-                             tolerance_rad=ui.app.click_tolerance_rad)
-        if hit is not None and wanted[hit]:
+        d = s.scan.points[idx] - cam
+        d = d / np.linalg.norm(d)
+        a = np.cross(d, [0.0, 0.0, 1.0])
+        a = a / (np.linalg.norm(a) or 1.0)
+        b = np.cross(d, a)
+        rays = [d] + [d + jitter * np.tan(tol) * e for e in (a, -a, b, -b)]
+        hits = [nearest_to_ray(s.scan.points, s.projection.projected, cam, r, tolerance_rad=tol) for r in rays]
+        if all(h is not None and wanted[h] for h in hits):
             return int(idx)
     return None
 
@@ -130,3 +140,36 @@ def last_latency_ms(page) -> Optional[float]:
       for (const [t, s] of a.status) { if (t < t0) seq0 = s.mask_seq; }
       for (const [t, s] of a.status) { if (t >= t0 && s.mask_seq !== seq0) return t - t0; }
       return null; }""")
+
+
+def choose(page, label: str, option: str, ui_handle=None, *, timeout: float = 10.0) -> None:
+    """Pick ``option`` in the GUI dropdown labelled ``label`` by clicking it, as a person would.
+
+    With ``ui_handle`` (the viser dropdown handle), waits until the server has the new value.
+    """
+    page.get_by_label(label, exact=True).click()
+    page.get_by_role("option", name=option, exact=True).click()
+    page.evaluate("() => document.activeElement && document.activeElement.blur()")  # hotkeys go to the page again
+    t0 = time.time()
+    while ui_handle is not None and ui_handle.value != option:
+        if time.time() - t0 > timeout:
+            raise TimeoutError(f"dropdown {label!r} never reached {option!r} on the server")
+        time.sleep(0.05)
+
+
+def shift_drag(page, start: tuple[float, float], end: tuple[float, float], *, steps: int = 8) -> None:
+    """Shift-drag a rectangle on the page from ``start`` to ``end`` (page pixels)."""
+    page.keyboard.down("Shift")
+    try:
+        page.mouse.move(*start)
+        page.mouse.down()
+        page.mouse.move(*end, steps=steps)
+        page.mouse.up()
+    finally:
+        page.keyboard.up("Shift")
+
+
+def canvas_fraction(page, xy: tuple[float, float]) -> tuple[float, float]:
+    """Page pixel -> (u, v) in [0, 1] of the 3D canvas (viser's screen coordinates)."""
+    box = canvas_box(page)
+    return (xy[0] - box["x"]) / box["width"], (xy[1] - box["y"]) / box["height"]

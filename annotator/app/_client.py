@@ -148,7 +148,7 @@ class ClientUI:
         prompts = self.positive + self.negative
         if prompts:
             rgb = [(0, 200, 0)] * len(self.positive) + [(230, 0, 0)] * len(self.negative)
-            self._markers = self._small_cloud("/prompts", self.session.scan.points[prompts], rgb, 0.35, "circle")
+            self._markers = self._small_cloud("/prompts", self.session.scan.points[prompts], rgb, 0.2, "circle")
 
     def refresh_colors(self, *, image: bool = True) -> None:
         with self.lock:
@@ -345,7 +345,7 @@ class ClientUI:
         actions.on_click(lambda e: {"Accept (A)": self.accept, "Discard": self.discard,
                                     "New instance": self.new_instance}[e.target.value]())
         history.on_click(lambda e: app.undo(self) if e.target.value.startswith("Undo") else app.redo(self))
-        export.on_click(lambda _: self.client.send_file_download("labels.zip", app.store.export_zip()))
+        export.on_click(lambda _: self.client.send_file_download("labels.zip", app.store.export_zip(), save_immediately=True))
         prelabel.on_click(lambda _: app.prelabel(self))
         cmds = {
             "A": self.accept, "escape": self.discard, "N": self.new_instance, "Z": lambda: app.undo(self),
