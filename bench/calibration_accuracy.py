@@ -1,0 +1,189 @@
+"""Calibration accuracy: synthetic truth, real RELLIS-3D classes, cross-sensor agreement.
+
+1. Synthetic demo sequence (``annotator demo-data``, ground truth known): ``annotator calibrate
+   fit`` on its labels, then the recovered near-range reflectivity against the true one up to
+   one global scale, median |rho_hat / (s rho) - 1| for R >= 2 m and R < 2 m.
+2. Normals on the same frames: median angle to the true normals.
+3. RELLIS-3D 000104: per class (grass, tree, bush, concrete, mud) the coefficient of variation
+   and the Spearman correlation with range of raw intensity, reflectivity (no near-range),
+   near-range reflectivity (profile fitted on this frame's labels) and the Ouster firmware's
+   reflectivity field (PLY of the same scan).
+4. Cross-sensor: ``annotator calibrate fit-cross`` Velodyne -> Ouster on frame 104, rank
+   correlation on held-out co-located points before and after the mapping.
+
+Run:
+    .venv/bin/python bench/calibration_accuracy.py [--frames 10] [--seed 0] [--demo DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+# bench/calibration.py shares the package's name: import the package with this folder off sys.path.
+_HERE = str(Path(__file__).resolve().parent)
+sys.path[:] = [p for p in sys.path if p not in ("", _HERE)]
+import calibration as cal  # noqa: E402
+
+sys.path.append(_HERE)
+import numpy as np  # noqa: E402
+
+from _common import SHARED, require  # noqa: E402
+from annotator.cli import main as cli  # noqa: E402
+from annotator.io import load_scan, open_dataset  # noqa: E402
+from annotator.sensors import NearRangeModel, load_profile  # noqa: E402
+
+BANDS = [(0, 2), (2, 4), (4, 8), (8, 12), (12, 20), (20, 40), (40, 120)]
+RELLIS_CLASSES = {3: "grass", 4: "tree", 19: "bush", 23: "concrete", 33: "mud"}
+
+
+def _run(argv: list[str]) -> None:
+    print("$ annotator " + " ".join(argv))
+    rc = cli(argv)
+    if rc:
+        sys.exit(f"command failed with exit code {rc}")
+
+
+def synthetic(demo: Path | None, frames: int, seed: int, work: Path) -> None:
+    print("=" * 100)
+    print("1-2. synthetic demo sequence (ground truth reflectivity and normals)")
+    if demo is None:
+        demo = work / "demo"
+        _run(["demo-data", str(demo), "--frames", str(frames), "--seed", str(seed)])
+    seq = demo / "sequences" / "00"
+    truth = json.loads((seq / "demo_truth.json").read_text())
+    prof_path = work / "demo_profile.json"
+    _run(["calibrate", "fit", str(demo), "--out", str(prof_path)])
+    fitted = load_profile(prof_path)
+    true_eta = NearRangeModel(**truth["near_range"])
+    m = fitted.near_range
+    r = np.linspace(2, 12, 101)
+    print(f"fitted eta: k={m.k:.5f} d={m.d:+.4f}  (truth k={true_eta.k} d={true_eta.d}); "
+          f"max |eta_fit - eta_true| over 2-12 m: {np.max(np.abs(m.eta(r) - true_eta.eta(r))):.4f}")
+    ds = open_dataset(demo)
+    q, qt, rr, ang, ang_r = [], [], [], [], []
+    for i in range(len(ds)):
+        scan = ds[i]
+        rho = np.load(seq / "reflectivity" / f"{i:06d}.npy")
+        n_true = np.load(seq / "normals" / f"{i:06d}.npy")
+        c = cal.calibrate(scan, fitted)
+        v = c.valid & (rho > 0)
+        q.append(c.near_range_reflectivity[v] / rho[v])
+        # the same with the true normals: what the geometry (not the fit) leaves
+        cos_t = np.clip(np.abs(np.sum(n_true[v] * scan.points[v], 1)) / c.range[v], 0.1, 1)
+        qt.append(c.intensity[v] * c.range[v] ** 2 / cos_t / m.eta(c.range[v]) * c.scale / rho[v])
+        rr.append(c.range[v])
+        ok = scan.valid
+        ang.append(np.degrees(np.arccos(np.clip(np.abs(np.sum(c.normals[ok] * n_true[ok], 1)), 0, 1))))
+        ang_r.append(c.range[ok])
+    q, qt, rr, ang, ang_r = map(np.concatenate, (q, qt, rr, ang, ang_r))
+    for name, x in (("ours", q), ("ours, true normals (diagnostic)", qt)):
+        s = np.median(x[rr >= 2])
+        e = np.abs(x / s - 1)
+        near = rr < 2
+        near_txt = f"{100 * np.median(e[near]):.2f} % ({int(near.sum())} points)" if near.any() else "no points below 2 m"
+        print(f"{name:32s} median |rho_hat/(s rho) - 1|: R >= 2 m {100 * np.median(e[rr >= 2]):.2f} %  "
+              f"(n={int((rr >= 2).sum())});  R < 2 m {near_txt}")
+        print("   by band: " + "  ".join(f"{a}-{b} m {100 * np.median(e[(rr >= a) & (rr < b)]):.2f} %"
+                                       for a, b in BANDS if ((rr >= a) & (rr < b)).any()))
+    print(f"normals: median angle error {np.median(ang):.2f} deg over {ang.size} returns "
+          f"(p75 {np.percentile(ang, 75):.2f}, p90 {np.percentile(ang, 90):.2f})")
+    print("   by band: " + "  ".join(f"{a}-{b} m {np.median(ang[(ang_r >= a) & (ang_r < b)]):.2f}"
+                                   for a, b in BANDS if ((ang_r >= a) & (ang_r < b)).any()))
+
+
+def rellis(work: Path) -> None:
+    print("=" * 100)
+    print("3. RELLIS-3D 000104: per-class spread and range dependence")
+    bin_path = require(SHARED / "rellis" / "000104.bin")
+    ply_path = require(SHARED / "rellis" / "frame000104-1581624663_170.ply")
+    prof_path = work / "rellis_os1.json"
+    _run(["calibrate", "fit", str(bin_path), "--out", str(prof_path)])
+    scan = load_scan(bin_path)
+    ply = load_scan(ply_path)
+    assert np.array_equal(ply.points, scan.points), "PLY and bin must hold the same scan in the same order"
+    firmware = ply.extra["reflectivity"].astype(np.float32)
+    fitted = load_profile(prof_path)
+    c = cal.calibrate(scan, fitted)
+    c_default = cal.calibrate(scan, load_profile("os1-64"))
+    lab = scan.labels & 0xFFFF
+    values = {"raw intensity": c.intensity, "reflectivity (no eta)": c.reflectivity,
+              "near-range reflectivity": c.near_range_reflectivity, "firmware reflectivity": firmware,
+              "near-range, default eta": c_default.near_range_reflectivity,
+              "I R^2/eta (no angle)": c.near_range_reflectivity * c.cos_incidence}
+    stats = cal.class_statistics(values, c.range, lab, RELLIS_CLASSES, mask=c.valid)
+    names = list(values)
+    print(cal.format_table(stats, names[:4]))
+    print("diagnostics (not the method): the packaged default eta, and the range-only value without the angle term")
+    print(cal.format_table(stats, names[4:]))
+    by = {(s.name, s.value): s for s in stats}
+    print("criterion: near-range reflectivity has a lower CV than raw intensity, and |rho(R)| closer to 0")
+    for name in RELLIS_CLASSES.values():
+        raw, nr, fw = by[(name, "raw intensity")], by[(name, "near-range reflectivity")], by[(name, "firmware reflectivity")]
+        print(f"  {name:9s} CV {nr.cv:.3f} vs {raw.cv:.3f}: {'pass' if nr.cv < raw.cv else 'FAIL'}   "
+              f"robust CV {nr.robust_cv:.3f} vs {raw.robust_cv:.3f}: {'pass' if nr.robust_cv < raw.robust_cv else 'FAIL'}   "
+              f"|rho| {abs(nr.spearman_range):.3f} vs {abs(raw.spearman_range):.3f}: "
+              f"{'pass' if abs(nr.spearman_range) < abs(raw.spearman_range) else 'FAIL'}   "
+              f"(firmware: CV {fw.cv:.3f}, rho {fw.spearman_range:+.3f})")
+
+
+def cross_sensor(work: Path) -> None:
+    print("=" * 100)
+    print("5. cross-sensor: Velodyne VLP-32C -> Ouster OS1-64, RELLIS-3D frame 104")
+    d = SHARED / "rellis"
+    vel, os1, yml = (require(d / f) for f in ("vel000104.bin", "000104.bin", "vel2os1.yaml"))
+    prof_path = work / "rellis_os1.json"
+    out = work / "vel2os1_map.json"
+    _run(["calibrate", "fit-cross", "--source", str(vel), "--target", str(os1), "--extrinsics", str(yml),
+          "--target-profile", str(prof_path), "--out", str(out)])
+    cmap = cal.CrossSensorMap.load(out)
+    # Direction check in detail: NN distance distribution of all Velodyne points, both ways.
+    vs, os_ = load_scan(vel), load_scan(os1)
+    ext, _ = cal.read_extrinsics(yml)
+    src = vs.points[vs.valid & (np.linalg.norm(vs.points, axis=1) >= 1.0)]
+    tgt = os_.points[os_.valid]
+    for name, m in (("as given (Velodyne -> Ouster)", ext), ("inverse", np.linalg.inv(ext))):
+        _, dist = cal._cross_sensor.nearest(tgt, cal.transform_points(src, m))
+        print(f"  NN distance, {name:30s}: p10 {np.percentile(dist, 10):.3f}  p50 {np.median(dist):.3f}  "
+              f"p90 {np.percentile(dist, 90):.3f} m; within 5 cm {np.mean(dist < 0.05):.1%}, 10 cm {np.mean(dist < 0.1):.1%}")
+    ev = cmap.stats["evaluation"]
+    print(f"  held-out pairs: {ev['held_out_pairs']}; Spearman with Ouster raw intensity "
+          f"{ev['raw_form']['before']:.3f} -> {ev['raw_form']['after']:.3f}; with Ouster near-range reflectivity "
+          f"{ev['near_range_reflectivity']['before']:.3f} -> {ev['near_range_reflectivity']['after']:.3f}")
+    # Against the Ouster firmware's own reflectivity field, on the same held-out pairs.
+    ply = load_scan(require(d / "frame000104-1581624663_170.ply"))
+    pairs = cal.pair_points(vs, os_, ext, max_distance=cmap.stats["gate_m"])
+    p = vs.points[pairs.source_index]
+    test = (np.floor((np.degrees(np.arctan2(p[:, 1], p[:, 0])) + 180.0) / 30.0).astype(int) % 2) == 1
+    mapped = cmap.apply(vs)
+    cv = cal.calibrate(mapped)
+    si, ti = pairs.source_index[test], pairs.target_index[test]
+    keep = cv.valid[si]
+    si, ti = si[keep], ti[keep]
+    fw = ply.extra["reflectivity"].astype(np.float32)
+    print(f"  with the Ouster firmware reflectivity: Velodyne intensity {cal.spearman(vs.raw_intensity[si], fw[ti]):.3f}, "
+          f"mapped + calibrated {cal.spearman(cv.near_range_reflectivity[si], fw[ti]):.3f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=10, help="demo frames to generate (default 10)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--demo", type=Path, help="an existing demo-data output instead of a fresh one")
+    ap.add_argument("--only", choices=("synthetic", "rellis", "cross"), help="run one part")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        if args.only in (None, "synthetic"):
+            synthetic(args.demo, args.frames, args.seed, work)
+        if args.only in (None, "rellis", "cross"):
+            rellis(work)
+        if args.only in (None, "cross"):
+            cross_sensor(work)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,578 @@
+"""Surface normals of a scan: from its range image (fast, discontinuity-aware) or by KNN.
+
+Organised scans (ring/column from the sensor) use their own grid, destaggered so that one
+column is one azimuth in every row (Ouster data such as RELLIS-3D's is stored staggered: each
+ring fires some columns off its neighbours). Unorganised scans are projected spherically first.
+Where a projection is poor (many points hidden behind others in one pixel, as for a cloud
+projected with the wrong beam table), open3d's KNN normals are the fallback.
+
+Normals are unit vectors in the sensor frame, oriented towards the sensor (n . p <= 0).
+
+Speed: the image code works on (3, H, W) planes, multiplies masks in instead of calling
+``np.where``, and writes into scratch arrays kept in a per-thread ``Workspace``: on small VMs
+the page faults of fresh full-scan temporaries otherwise cost more than the arithmetic.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+import numpy as np
+import numpy.typing as npt
+
+from annotator.errors import AnnotatorError
+from annotator.io import Scan
+from annotator.sensors import SensorProfile
+
+NormalMethod = Literal["auto", "range_image", "knn"]
+
+# Share of valid points that must own their pixel for a spherical projection to be used.
+MIN_OWNED_SHARE = 0.85
+# Range-step gates of the neighbour differences (metres, share of range), see ``_gates``.
+GATE_ABS, GATE_REL, MAX_REL = 0.05, 0.02, 0.25
+
+
+class Workspace:
+    """Scratch arrays reused across calls, by name; a name's array is replaced when its shape changes.
+
+    Values never survive a call: whatever a function returns to its caller is a fresh array.
+    """
+
+    def __init__(self) -> None:
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def __call__(self, name: str, shape: tuple[int, ...], dtype: npt.DTypeLike = np.float32) -> np.ndarray:
+        a = self._arrays.get(name)
+        if a is None or a.shape != shape or a.dtype != dtype:
+            a = self._arrays[name] = np.empty(shape, dtype)
+        return a
+
+
+_local = threading.local()
+
+
+def workspace() -> Workspace:
+    """This thread's workspace."""
+    ws = getattr(_local, "ws", None)
+    if ws is None:
+        ws = _local.ws = Workspace()
+    return ws
+
+
+@dataclass(frozen=True)
+class NormalEstimate:
+    """Per-point normals of one scan, in its original point order.
+
+    Attributes:
+        normals: (N, 3) float32 unit vectors, sensor frame, facing the sensor. Points without
+            a usable neighbourhood get the ray back to the sensor, ``-p / |p|`` (so their
+            cos_incidence is 1); invalid points get 0.
+        ok: (N,) bool, True where the normal came from neighbouring points.
+        method: ``"range_image"`` or ``"knn"``.
+    """
+
+    normals: npt.NDArray[np.float32]
+    ok: npt.NDArray[np.bool_]
+    method: str
+
+
+@dataclass(frozen=True)
+class ImageGrid:
+    """Where every point of a scan sits in a (rows, columns) image with one azimuth per column.
+
+    Attributes:
+        shape: (H, W).
+        lin: (N,) int64 pixel (row * W + col) of every point; for unorganised scans -1 for
+            invalid points. Shared (cached) arrays: do not modify.
+        owner: (H * W,) int64 point shown in each pixel, -1 where no point maps there (an
+            organised scan's invalid points still own theirs; their coordinates are 0).
+        owned_share: share of the valid points that own their pixel (1 when organised).
+    """
+
+    shape: tuple[int, int]
+    lin: npt.NDArray[np.int64]
+    owner: npt.NDArray[np.int64]
+    owned_share: float
+
+
+def row_shifts(points: npt.NDArray[np.float32], ring: np.ndarray, column: np.ndarray, valid: np.ndarray,
+               rows: int, columns: int) -> npt.NDArray[np.int64]:
+    """Column offset per ring that destaggers an organised scan (zeros for unstaggered data).
+
+    The offset of ring ``r`` is the circular mean, over a subsample of its valid points, of
+    (column implied by the azimuth - stored column), with the SemanticKITTI azimuth convention
+    ``col = 0.5 (1 - atan2(y, x) / pi) W``; offsets are relative to ring 0's.
+
+    Args:
+        points: (N, 3) float32, sensor frame. ring, column: (N,) stored ring and column.
+        valid: (N,) bool. rows, columns: image size.
+
+    Returns:
+        (rows,) int64: destaggered column = (column + shift[ring]) mod W.
+    """
+    step = next((s for s in (7, 11, 13, 17, 19, 23) if math.gcd(s, rows) == 1 and math.gcd(s, columns) == 1), 1)
+    sel = np.flatnonzero(valid[::step]) * step
+    if sel.size == 0:
+        return np.zeros(rows, np.int64)
+    p = points[sel]
+    implied = 0.5 * (1.0 - np.arctan2(p[:, 1], p[:, 0]) / np.pi) * columns - 0.5
+    phase = (implied - column[sel]) * (2 * np.pi / columns)
+    r = ring[sel]
+    c = np.bincount(r, np.cos(phase), minlength=rows)[:rows]
+    s = np.bincount(r, np.sin(phase), minlength=rows)[:rows]
+    off = np.arctan2(s, c) * (columns / (2 * np.pi))
+    seen = (c != 0) | (s != 0)
+    off = np.where(seen, off, off[seen][0] if seen.any() else 0.0)  # rings without returns: no shift
+    rel = np.rint(off - off[0]).astype(np.int64)
+    return (rel + columns // 2) % columns - columns // 2
+
+
+def _layout_index(n: int, profile: SensorProfile) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """(ring, column) of every file slot for the profile's organised layout, or None."""
+    idx = np.arange(n, dtype=np.int64)
+    if profile.organization == "column_major":
+        return idx % profile.rows, idx // profile.rows
+    if profile.organization == "row_major":
+        return idx // profile.columns, idx % profile.columns
+    return None
+
+
+def _is_standard_layout(scan: Scan, profile: SensorProfile) -> bool:
+    """True when the scan's ring/column follow the profile's organisation (checked on a sample)."""
+    n = len(scan)
+    if n != profile.points_per_scan or profile.organization is None:
+        return False
+    probe = np.unique(np.linspace(0, n - 1, 257).astype(np.int64))
+    h, w = profile.rows, profile.columns
+    if profile.organization == "column_major":
+        ring, col = probe % h, probe // h
+    else:
+        ring, col = probe // w, probe % w
+    return bool(np.array_equal(scan.ring[probe], ring) and np.array_equal(scan.column[probe], col))
+
+
+_GRID_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+_GRID_LOCK = threading.Lock()
+
+
+def _organised_grid(ring: np.ndarray, column: np.ndarray, shifts: np.ndarray, h: int, w: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """lin (N,) and owner (H*W,) of an organised scan whose slots cover every pixel once."""
+    col = np.take(shifts, ring)
+    col += column
+    col -= w * (col >= w)
+    col += w * (col < 0)
+    lin = ring.astype(np.int64) * w + col
+    owner = np.full(h * w, -1, dtype=np.int64)
+    owner[lin] = np.arange(len(lin))
+    return lin, owner
+
+
+def image_grid(scan: Scan, profile: Optional[SensorProfile] = None) -> ImageGrid:
+    """The destaggered organised grid, or a spherical projection of an unorganised scan.
+
+    For organised scans every file slot has its own pixel, so ``lin`` and ``owner`` depend only
+    on the layout and the destagger shifts: they are cached per (layout, shifts). Invalid
+    points keep their pixel (their coordinates are treated as an empty pixel). Where several
+    points of an unorganised scan fall into one pixel the nearest owns it; the others keep
+    that pixel in ``lin`` (they share its normal), and invalid points get -1.
+    """
+    profile = profile or scan.sensor
+    h, w = profile.rows, profile.columns
+    n = len(scan)
+    valid = scan.valid
+    if scan.organized and int(scan.ring.max()) < h and int(scan.column.max()) < w:
+        shifts = row_shifts(scan.points, scan.ring, scan.column, valid, h, w)
+        if _is_standard_layout(scan, profile):
+            key = (profile.organization, h, w, n, shifts.tobytes())
+            with _GRID_LOCK:
+                hit = _GRID_CACHE.get(key)
+            if hit is None:
+                ring, col = _layout_index(n, profile)  # type: ignore[misc]
+                hit = _organised_grid(ring, col, shifts, h, w)
+                with _GRID_LOCK:
+                    if len(_GRID_CACHE) >= 8:
+                        _GRID_CACHE.pop(next(iter(_GRID_CACHE)))
+                    _GRID_CACHE[key] = hit
+            lin, owner = hit
+        elif len(np.unique(scan.ring.astype(np.int64) * w + scan.column)) == n:
+            lin, owner = _organised_grid(scan.ring, scan.column, shifts, h, w)
+        else:
+            return _projected_grid(scan, profile)
+        return ImageGrid((h, w), lin, owner, 1.0)
+    return _projected_grid(scan, profile)
+
+
+def _projected_grid(scan: Scan, profile: SensorProfile) -> ImageGrid:
+    from annotator.projection import spherical_pixels
+
+    h, w = profile.rows, profile.columns
+    idx = np.flatnonzero(scan.valid)
+    lin = np.full(len(scan), -1, dtype=np.int64)
+    r, c = spherical_pixels(scan.points[idx], profile, rows=h, columns=w)
+    lin[idx] = r.astype(np.int64) * w + c
+    rng = np.linalg.norm(scan.points[idx], axis=1)
+    order = np.argsort(-rng, kind="stable")  # far to near: the nearest is written last and wins
+    owner = np.full(h * w, -1, dtype=np.int64)
+    owner[lin[idx][order]] = idx[order]
+    share = float((owner >= 0).sum()) / max(idx.size, 1)
+    return ImageGrid((h, w), lin, owner, share)
+
+
+def _roll_into(out: np.ndarray, a: np.ndarray, k: int, axis: int, wrap: bool) -> np.ndarray:
+    """``out[.., i, ..] = a[.., i + k, ..]`` along ``axis`` (|k| < size); beyond the border: wrapped, or 0."""
+    n = a.shape[axis]
+
+    def sl(start, stop):
+        idx = [slice(None)] * a.ndim
+        idx[axis] = slice(start, stop)
+        return tuple(idx)
+
+    if k < 0:
+        k = n + k if wrap else k
+    if k >= 0:
+        out[sl(0, n - k)] = a[sl(k, n)]
+        out[sl(n - k, n)] = a[sl(0, k)] if wrap else 0
+    else:  # only without wrap
+        out[sl(-k, n)] = a[sl(0, n + k)]
+        out[sl(0, -k)] = 0
+    return out
+
+
+def _gates(ws: Workspace, rng: np.ndarray, axis: int, step: int, wrap: bool,
+           gate_abs: float, gate_rel: float, max_rel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Which neighbours along one image axis continue a pixel's surface: (use_f, use_b), (H, W) bool.
+
+    Both where their range steps agree within ``gate_abs + gate_rel * R`` (no depth edge between
+    them: a central difference); at a depth edge only the neighbour closer in range; neither
+    where that range step exceeds ``gate_abs + max_rel * R`` (an isolated return). An empty
+    neighbour (R = 0) has a range step of R, so it never passes.
+    """
+    hw = rng.shape
+    f32, b8 = np.float32, np.bool_
+    d_f = _roll_into(ws("d_f", hw), rng, step, axis, wrap)
+    d_b = _roll_into(ws("d_b", hw), rng, -step, axis, wrap)
+    d_f -= rng  # range step forwards and backwards: same sign and size on a smooth surface
+    np.subtract(rng, d_b, out=d_b)
+    a_f = np.abs(d_f, out=ws("a_f", hw))
+    a_b = np.abs(d_b, out=ws("a_b", hw))
+    curv = np.subtract(d_f, d_b, out=d_f)
+    np.abs(curv, out=curv)
+    thr = np.minimum(a_f, a_b, out=d_b)
+    thr *= f32(0.5)
+    limit = np.multiply(rng, f32(gate_rel), out=ws("limit", hw))
+    limit += f32(gate_abs)
+    thr += limit
+    central = np.less_equal(curv, thr, out=ws("central", hw, b8))
+    np.multiply(rng, f32(max_rel), out=limit)
+    limit += f32(gate_abs)
+    closer_f = np.less_equal(a_f, a_b, out=ws("closer", hw, b8))
+    either = np.logical_or(central, closer_f, out=ws("either", hw, b8))
+    use_f = np.less_equal(a_f, limit, out=ws(f"use_f{axis}", hw, b8))
+    use_f &= either
+    np.logical_not(closer_f, out=closer_f)
+    np.logical_or(central, closer_f, out=either)
+    use_b = np.less_equal(a_b, limit, out=ws(f"use_b{axis}", hw, b8))
+    use_b &= either
+    return use_f, use_b
+
+
+def _differences(ws: Workspace, key: str, xyz: np.ndarray, use_f: np.ndarray, use_b: np.ndarray, axis: int,
+                 step: int, wrap: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Forward and backward differences (3, H, W) along ``axis``, 0 where the gate refused them."""
+    hw = xyz.shape[1:]
+    fwd = _roll_into(ws(key + "fwd", (3,) + hw), xyz, step, axis + 1, wrap)
+    bwd = _roll_into(ws(key + "bwd", (3,) + hw), xyz, -step, axis + 1, wrap)
+    fwd -= xyz
+    np.subtract(xyz, bwd, out=bwd)
+    fwd *= use_f
+    bwd *= use_b
+    return fwd, bwd
+
+
+def _cross(ws: Workspace, key: str, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for (3, H, W) planes, into the workspace."""
+    out = ws(key, a.shape)
+    tmp = ws("cross_tmp", a.shape[1:])
+    (ax, ay, az), (bx, by, bz) = a, b
+    for o, (p, q, u, v) in zip(out, ((ay, bz, az, by), (az, bx, ax, bz), (ax, by, ay, bx))):
+        np.multiply(p, q, out=o)
+        o -= np.multiply(u, v, out=tmp)
+    return out
+
+
+def _dot(ws: Workspace, key: str, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Plane-wise a . b, (H, W), into the workspace."""
+    out = np.multiply(a[0], b[0], out=ws(key, a.shape[1:]))
+    tmp = ws("dot_tmp", a.shape[1:])
+    out += np.multiply(a[1], b[1], out=tmp)
+    out += np.multiply(a[2], b[2], out=tmp)
+    return out
+
+
+def _box_sum(ws: Workspace, planes: np.ndarray, window: tuple[int, int], wrap: bool) -> None:
+    """Sum each (H, W) plane over a (rows, cols) window, in place (columns wrap if ``wrap``, rows end).
+
+    Separable, by shifted in-place slice additions (no temporaries beyond one buffer).
+    """
+    kh, kw = window
+    h, w = planes.shape[1:]
+    src = ws("box_src", planes.shape)
+    for radius, axis in ((kw // 2, 2), (kh // 2, 1)):
+        if radius == 0:
+            continue
+        src[...] = planes
+        n = planes.shape[axis]
+        for k in range(1, radius + 1):
+            def sl(a, b):
+                idx = [slice(None)] * 3
+                idx[axis] = slice(a, b)
+                return tuple(idx)
+
+            planes[sl(k, n)] += src[sl(0, n - k)]  # neighbour at -k
+            planes[sl(0, n - k)] += src[sl(k, n)]  # neighbour at +k
+            if wrap and axis == 2:
+                planes[sl(0, k)] += src[sl(n - k, n)]
+                planes[sl(n - k, n)] += src[sl(0, k)]
+
+
+def _shift2_into(out: np.ndarray, a: np.ndarray, dr: int, dc: int) -> np.ndarray:
+    """``out[.., i, j] = a[.., i + dr, (j + dc) mod W]``: rows end at the border (0 beyond), columns wrap."""
+    h, w = a.shape[-2:]
+    if dr >= 0:
+        dst, src, zero = slice(0, h - dr), slice(dr, h), slice(h - dr, h)
+    else:
+        dst, src, zero = slice(-dr, h), slice(0, h + dr), slice(0, -dr)
+    out[..., zero, :] = 0
+    k = dc % w
+    out[..., dst, : w - k] = a[..., src, k:]
+    if k:
+        out[..., dst, w - k:] = a[..., src, :k]
+    return out
+
+
+def _planar_quadrants(ws: Workspace, xyz: np.ndarray, filled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Normal of the flattest of the four pixel quadrants, and its squared coplanarity residual.
+
+    Quadrant (sr, sc) spans the pixel p, its column neighbour p_c, row neighbour p_r and the
+    diagonal p_d. Its normal is n = (p_c - p) x (p_r - p); the residual is
+    (n . (p_d - p))^2 / (|n|^2 (|p_c - p|^2 + |p_r - p|^2)), about the squared sine of the
+    angle between the plane and the diagonal. A residual near 0 means the four returns lie on
+    one plane (a planar facet): that quadrant's normal is then exact, sharper than any
+    smoothed estimate. Quadrants with an empty neighbour get 1e30.
+
+    Returns:
+        normal (3, H, W) (not unit, not oriented) and residual (H, W) float32, workspace memory.
+    """
+    hw = filled.shape
+    f32 = np.float32
+
+    def neighbour(name: str, dr: int, dc: int) -> tuple[np.ndarray, np.ndarray]:
+        """Offset vector (3, H, W) to a neighbour, and whether the neighbour pixel is filled."""
+        vec = _shift2_into(ws(name, (3,) + hw), xyz, dr, dc)
+        vec -= xyz
+        return vec, _shift2_into(ws(name + "_ok", hw, np.bool_), filled, dr, dc)
+
+    cols = {sc: neighbour(f"q_c{sc}", 0, sc) for sc in (1, -1)}
+    rows = {sr: neighbour(f"q_r{sr}", sr, 0) for sr in (1, -1)}
+    sq = {k: _dot(ws, f"q_sq{k}", v[0], v[0]) for k, v in (("c1", cols[1]), ("c-1", cols[-1]),
+                                                           ("r1", rows[1]), ("r-1", rows[-1]))}
+    best_n = ws("q_best_n", (3,) + hw)
+    best_e = ws("q_best_e", hw)
+    best_n[...] = 0
+    best_e[...] = f32(1e30)
+    e2 = ws("q_e2", hw)
+    den = ws("q_den", hw)
+    better = ws("q_better", hw, np.bool_)
+    for sr in (1, -1):
+        for sc in (1, -1):
+            (a, ok_a), (b, ok_b) = cols[sc], rows[sr]
+            d, ok_d = neighbour("q_d", sr, sc)
+            n = _cross(ws, "q_n", a, b)
+            t = _dot(ws, "q_t", n, d)
+            np.multiply(t, t, out=e2)
+            np.add(sq[f"c{sc}"], sq[f"r{sr}"], out=den)
+            den *= _dot(ws, "q_nn", n, n)
+            den += f32(1e-30)
+            e2 /= den
+            ok_d &= ok_a
+            ok_d &= ok_b
+            np.logical_not(ok_d, out=ok_d)
+            e2 += np.multiply(ok_d, f32(1e30), out=den)
+            np.less(e2, best_e, out=better)
+            np.minimum(e2, best_e, out=best_e)
+            n -= best_n
+            n *= better
+            best_n += n
+    return best_n, best_e
+
+
+def _image_normals(ws: Workspace, xyz: np.ndarray, *, col_step: int, wrap: bool, smooth: tuple[int, int],
+                   gate_abs: float, gate_rel: float, max_rel: float, flat_tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """``range_image_normals`` into workspace arrays (valid until the next call)."""
+    hw = xyz.shape[1:]
+    f32 = np.float32
+    rng = np.sqrt(_dot(ws, "rng", xyz, xyz), out=ws("rng", hw))
+    # 1. The general estimate: gated central differences along the row (step col_step) and
+    #    across rows, crossed; one-sided at depth edges.
+    hf, hb = _gates(ws, rng, 1, col_step, wrap, gate_abs, gate_rel, max_rel)
+    th, t_tmp = _differences(ws, "h", xyz, hf, hb, 1, col_step, wrap)
+    th += t_tmp
+    vf, vb = _gates(ws, rng, 0, 1, False, gate_abs, gate_rel, max_rel)
+    tv, t_tmp = _differences(ws, "v", xyz, vf, vb, 0, 1, False)
+    tv += t_tmp
+    n = _cross(ws, "n", th, tv)
+    # 2. Where a quadrant of direct neighbours is planar, its normal replaces the estimate
+    #    (exact on planar facets; noisy real returns rarely pass and keep the smoothed one).
+    filled = np.greater(rng, 0, out=ws("filled0", hw, np.bool_))
+    q_n, q_e2 = _planar_quadrants(ws, xyz, filled)
+    flat = np.less(q_e2, f32(flat_tol * flat_tol), out=ws("flat", hw, np.bool_))
+    flat &= filled
+    # Unit length and facing the sensor (flip where n . p > 0); 0 where no normal exists.
+    ok = ws("ok", hw, np.bool_)
+    for vec, ok_out in ((n, ok), (q_n, None)):
+        norm2 = _dot(ws, "norm2", vec, vec)
+        if ok_out is not None:
+            np.greater(norm2, f32(1e-24), out=ok_out)
+        dot = _dot(ws, "facing", vec, xyz)
+        sign = np.greater(dot, 0, out=ws("sign", hw, np.bool_))
+        np.multiply(sign, f32(-2), out=dot)
+        dot += f32(1)
+        norm2 += f32(1e-30)
+        np.sqrt(norm2, out=norm2)
+        np.divide(dot, norm2, out=dot)
+        dot *= ok if ok_out is not None else flat
+        vec *= dot
+    ok &= np.greater(rng, 0, out=ws("ok_tmp", hw, np.bool_))
+    if smooth != (1, 1):
+        # Sum neighbouring unit normals: averages range noise and fills pixels without one.
+        _box_sum(ws, n, smooth, wrap)
+        norm2 = _dot(ws, "norm2", n, n)
+        np.greater(norm2, f32(1e-12), out=ok)
+        ok &= np.greater(rng, 0, out=ws("ok_tmp", hw, np.bool_))
+        norm2 += f32(1e-30)
+        np.sqrt(norm2, out=norm2)
+        np.divide(ok, norm2, out=norm2)
+        n *= norm2
+    keep = np.logical_not(flat, out=ws("keep", hw, np.bool_))
+    n *= keep
+    n += q_n
+    ok |= flat
+    return n, ok
+
+
+def range_image_normals(
+    xyz: npt.NDArray[np.float32], *, col_step: int = 1, wrap: bool = True, smooth: tuple[int, int] = (3, 3),
+    gate_abs: float = 0.05, gate_rel: float = 0.02, max_rel: float = 0.25, flat_tol: float = 0.01,
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+    """Unit normals of a range image from neighbour differences (cross of two tangents).
+
+    Args:
+        xyz: (3, H, W) float32 planes x, y, z of each pixel, sensor frame, metres; 0 where empty.
+        col_step: column distance of the horizontal neighbours; about row spacing / column
+            spacing makes both baselines alike.
+        wrap: the columns cover 360 degrees (column 0 neighbours column W-1).
+        smooth: (rows, cols) window over which neighbouring unit normals are summed against
+            range noise; (1, 1) turns it off. It also fills pixels whose own tangents failed.
+        gate_abs, gate_rel: metres and share of range: range steps that still count as one surface.
+        max_rel: largest range step, as a share of range, that a one-sided difference may span.
+        flat_tol: where the four returns of one pixel quadrant (pixel, column neighbour, row
+            neighbour, diagonal) are coplanar to within this sine of an angle, that quadrant's
+            normal is used as is (exact on planar facets) instead of the smoothed estimate.
+
+    Returns:
+        normals: (3, H, W) float32 planes, unit, facing the sensor, 0 where ``ok`` is False.
+        ok: (H, W) bool.
+    """
+    assert xyz.ndim == 3 and xyz.shape[0] == 3, "xyz must be (3, H, W) planes"
+    xyz = np.ascontiguousarray(xyz, dtype=np.float32)
+    n, ok = _image_normals(Workspace(), xyz, col_step=col_step, wrap=wrap, smooth=smooth,
+                           gate_abs=gate_abs, gate_rel=gate_rel, max_rel=max_rel, flat_tol=flat_tol)
+    return n, ok
+
+
+def knn_normals(points: npt.NDArray[np.float32], *, radius: float = 0.5, max_nn: int = 30) -> npt.NDArray[np.float32]:
+    """open3d hybrid KNN normals (within ``radius`` m, at most ``max_nn`` neighbours), facing the sensor.
+
+    Args:
+        points: (M, 3) float32, sensor frame, metres (valid points only).
+
+    Returns:
+        (M, 3) float32 unit normals with n . p <= 0.
+    """
+    try:
+        import open3d as o3d
+    except ImportError as exc:  # pragma: no cover - open3d is a dependency
+        raise AnnotatorError(f"KNN normals need open3d ({exc}); install it with: pip install open3d") from None
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
+    n = np.asarray(pc.normals, dtype=np.float32)
+    n *= (np.float32(1) - np.float32(2) * (np.einsum("nc,nc->n", n, points) > 0))[:, None]
+    return n
+
+
+def normal_planes(scan: Scan, profile: Optional[SensorProfile] = None, *, method: NormalMethod = "auto",
+                  smooth: tuple[int, int] = (3, 3), flat_tol: float = 0.01, knn_radius: float = 0.5,
+                  knn_max_nn: int = 30, ws: Optional[Workspace] = None) -> tuple[np.ndarray, np.ndarray, str]:
+    """Per-point normals as (3, N) planes, ok (N,) and the method used; see ``estimate_normals``.
+
+    The planes live in the workspace (valid until this thread's next call): callers that work
+    on planes skip one (N, 3) copy.
+    """
+    if method not in ("auto", "range_image", "knn"):
+        raise AnnotatorError(f"unknown normal method {method!r}: use auto, range_image or knn")
+    profile = profile or scan.sensor
+    ws = ws or workspace()
+    n_pts = len(scan)
+    valid = scan.valid
+    grid = image_grid(scan, profile) if method != "knn" else None
+    if grid is None or (method == "auto" and grid.owned_share < MIN_OWNED_SHARE):
+        planes = np.zeros((3, n_pts), np.float32)
+        idx = np.flatnonzero(valid)
+        planes[:, idx] = knn_normals(scan.points[idx], radius=knn_radius, max_nn=knn_max_nn).T
+        return planes, valid.copy(), "knn"
+    h, w = grid.shape
+    pts = ws("pts", (3, n_pts + 1))  # a last zero column: what empty pixels show
+    pts[:, :n_pts] = scan.points.T
+    pts[:, :n_pts] *= valid  # invalid points are empty pixels
+    pts[:, n_pts] = 0
+    xyz = np.take(pts, grid.owner, axis=1, out=ws("xyz", (3, h * w))).reshape(3, h, w)
+    # Horizontal neighbours about as far apart in angle as vertical ones (OS1-64 x 2048: 3).
+    vert = (profile.fov_up_deg - profile.fov_down_deg) / max(h - 1, 1)
+    col_step = max(1, int(round(vert / (360.0 / w))))
+    img_n, img_ok = _image_normals(ws, xyz, col_step=col_step, wrap=True, smooth=smooth, gate_abs=GATE_ABS,
+                                   gate_rel=GATE_REL, max_rel=MAX_REL, flat_tol=flat_tol)
+    flat = ws("flat_n", (3, h * w + 1))
+    flat[:, : h * w] = img_n.reshape(3, -1)
+    flat[:, h * w] = 0
+    planes = np.take(flat, grid.lin, axis=1, out=ws("normal_planes", (3, n_pts)))  # lin -1: the zero column
+    planes *= valid
+    ok = np.take(np.append(img_ok.reshape(-1), False), grid.lin)
+    ok &= valid
+    # Points without a neighbourhood: the surface is assumed to face the sensor (cos 1).
+    miss = np.flatnonzero(valid & ~ok)
+    if miss.size:
+        p = scan.points[miss]
+        planes[:, miss] = (-p / np.maximum(np.linalg.norm(p, axis=1, keepdims=True), 1e-9)).T
+    return planes, ok, "range_image"
+
+
+def estimate_normals(scan: Scan, profile: Optional[SensorProfile] = None, *, method: NormalMethod = "auto",
+                     smooth: tuple[int, int] = (3, 3), flat_tol: float = 0.01, knn_radius: float = 0.5,
+                     knn_max_nn: int = 30) -> NormalEstimate:
+    """Normals of every point of ``scan``, in its original order.
+
+    Args:
+        scan: any scan; organised scans use their grid, others a spherical projection with the
+            rows and columns of ``profile`` (default: the scan's sensor).
+        method: ``"range_image"``, ``"knn"`` (open3d), or ``"auto"``: the range image unless
+            the projection hides more than 15 % of the points behind others.
+        smooth, flat_tol: range-image options, see ``range_image_normals``.
+        knn_radius, knn_max_nn: open3d search parameters (metres, count).
+    """
+    planes, ok, used = normal_planes(scan, profile, method=method, smooth=smooth, flat_tol=flat_tol,
+                                     knn_radius=knn_radius, knn_max_nn=knn_max_nn)
+    return NormalEstimate(np.ascontiguousarray(planes.T), ok, used)

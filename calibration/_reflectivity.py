@@ -1,0 +1,216 @@
+"""Calibrated reflectivity of one scan: rho ~ I * R^2 / (cos(alpha) * eta(R)).
+
+``calibrate`` gives, per point and in the scan's original order, the three values of the
+paper's input configurations: raw intensity, reflectivity without the near-range model
+(I R^2 / cos alpha) and near-range reflectivity (also divided by eta(R)), plus the geometry
+they came from. Values are scaled by the sensor profile's robust percentile (never by a
+per-scan maximum), so they land in a stable range from scan to scan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from annotator.errors import AnnotatorError, file_error
+from annotator.io import Scan
+from annotator.sensors import NearRangeModel, SensorProfile
+
+from ._normals import NormalMethod, normal_planes, workspace
+
+# Columns of ``Calibration.to_records`` (and of the ``.npy`` that ``calibrate apply`` writes).
+RECORD_FIELDS = ("range", "nx", "ny", "nz", "cos_incidence", "intensity", "reflectivity",
+                 "near_range_reflectivity", "valid", "normal_ok")
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Per-point calibration of one scan, (N,) float32 in the scan's original order.
+
+    Invalid points (no-returns, closer than ``min_range``) hold 0 everywhere.
+
+    Attributes:
+        range: metres from the sensor origin.
+        normals: (N, 3) unit surface normals, sensor frame, facing the sensor.
+        cos_incidence: |n . r_hat|, clamped to [min_cos, 1] for valid points.
+        intensity: raw intensity in sensor units (file value * ``profile.intensity_scale``).
+        reflectivity: I * R^2 / cos(alpha) * ``scale`` (configuration rxyzirn's "r").
+        near_range_reflectivity: reflectivity / eta(R) (the paper's "n").
+        valid: (N,) bool.
+        normal_ok: (N,) bool, True where the normal came from neighbouring points (elsewhere
+            the surface was taken to face the sensor).
+        scale: factor applied to both reflectivities, 1 / ``profile.reflectivity_scale[1]``,
+            or 1.0 when the profile has no scale yet (values then in raw units * m^2).
+        normal_method: ``"range_image"`` or ``"knn"``.
+        profile: the sensor profile used (near-range model and scale).
+    """
+
+    range: npt.NDArray[np.float32]
+    normals: npt.NDArray[np.float32]
+    cos_incidence: npt.NDArray[np.float32]
+    intensity: npt.NDArray[np.float32]
+    reflectivity: npt.NDArray[np.float32]
+    near_range_reflectivity: npt.NDArray[np.float32]
+    valid: npt.NDArray[np.bool_]
+    normal_ok: npt.NDArray[np.bool_]
+    scale: float
+    normal_method: str
+    profile: SensorProfile
+
+    def __len__(self) -> int:
+        return len(self.range)
+
+    @property
+    def scaled(self) -> bool:
+        """True when the profile's reflectivity scale was applied."""
+        return self.profile.reflectivity_scale is not None
+
+    def eta(self) -> npt.NDArray[np.float32]:
+        """(N,) eta(R) of the profile's near-range model (1 without one; 0 for invalid points)."""
+        return near_range_eta(self.range, self.profile.near_range) * self.valid
+
+    def to_records(self) -> np.ndarray:
+        """(N,) structured array with the fields of ``RECORD_FIELDS`` (float32; bools as uint8)."""
+        rec = np.zeros(len(self), dtype=[(f, np.uint8 if f in ("valid", "normal_ok") else np.float32)
+                                         for f in RECORD_FIELDS])
+        rec["nx"], rec["ny"], rec["nz"] = self.normals.T
+        for f in RECORD_FIELDS:
+            if f not in ("nx", "ny", "nz"):
+                rec[f] = getattr(self, f)
+        return rec
+
+    def xyzirn(self, points: npt.NDArray[np.float32], intensity: Optional[npt.NDArray[np.float32]] = None) -> np.ndarray:
+        """(N, 6) float32 x, y, z, intensity, reflectivity, near-range reflectivity (the authors' layout).
+
+        ``intensity`` defaults to the raw intensity; pass the file's stored value to keep it.
+        """
+        i = self.intensity if intensity is None else intensity
+        return np.column_stack([points, i, self.reflectivity, self.near_range_reflectivity]).astype(np.float32)
+
+
+def near_range_eta(range_m: npt.ArrayLike, model: Optional[NearRangeModel], *, floor: float = 1e-3,
+                   out: Optional[np.ndarray] = None) -> npt.NDArray[np.float32]:
+    """eta(R) = 1 - exp(-k max(R + d, 0)^2) below ``model.r_n``, 1 beyond, at least ``floor``.
+
+    Same values as ``NearRangeModel.eta``, computed in place (no ``np.where``). ``None``: all 1.
+    """
+    r = np.asarray(range_m, dtype=np.float32)
+    out = np.empty_like(r) if out is None else out
+    if model is None:
+        out[...] = 1
+        return out
+    np.add(r, np.float32(model.d), out=out)
+    np.maximum(out, 0, out=out)
+    np.square(out, out=out)
+    out *= np.float32(-model.k)
+    np.exp(out, out=out)
+    np.subtract(np.float32(1), out, out=out)
+    far = r >= np.float32(model.r_n)
+    out += far * (np.float32(1) - out)
+    np.maximum(out, np.float32(floor), out=out)
+    return out
+
+
+def check_scan(scan: Scan) -> None:
+    """Raise a user error for scans calibration cannot use (no intensity, no valid points)."""
+    where = scan.path or "scan"
+    if "no_intensity" in scan.extra:
+        raise file_error(where, "has no intensity field: calibration needs per-point intensity "
+                                "(x,y,z,intensity records or a PLY/PCD intensity field)")
+    if scan.num_valid == 0:
+        raise file_error(where, "has no valid points (all no-returns or out of range): nothing to calibrate")
+
+
+def calibrate(scan: Scan, profile: Optional[SensorProfile] = None, *, normals: NormalMethod = "auto",
+              smooth: tuple[int, int] = (3, 3), flat_tol: float = 0.01, min_cos: float = 0.1,
+              min_range: float = 0.5, intensity: Optional[npt.NDArray[np.float32]] = None) -> Calibration:
+    """Calibrate one scan into range- and angle-independent reflectivity.
+
+    Args:
+        scan: a loaded scan with intensity.
+        profile: sensor profile with the near-range model and reflectivity scale; default the
+            scan's own. Its ``intensity_scale`` converts stored intensity to raw units, and its
+            rows/columns define the range image.
+        normals: ``"auto"`` (range image; open3d KNN for clouds that do not project well),
+            ``"range_image"`` or ``"knn"``.
+        smooth: (rows, cols) window of the range-image normal smoothing; (1, 1) for none.
+        flat_tol: coplanarity tolerance under which a pixel keeps its exact planar-quadrant
+            normal (see ``range_image_normals``).
+        min_cos: lowest cos(alpha) used (grazing incidence is clamped there, 0.1 ~ 84 deg).
+        min_range: metres; closer points are invalid (near-field returns are unreliable).
+        intensity: (N,) raw intensity to use instead of the scan's (e.g. a cross-sensor mapping).
+
+    Raises:
+        AnnotatorError: the scan has no intensity or no valid point.
+    """
+    profile = profile or scan.sensor
+    if intensity is None:
+        check_scan(scan)
+    elif scan.num_valid == 0:
+        raise file_error(scan.path or "scan", "has no valid points: nothing to calibrate")
+    if not 0 < min_cos <= 1:
+        raise AnnotatorError(f"min_cos must lie in (0, 1], not {min_cos}")
+    ws = workspace()
+    n = len(scan)
+    n_planes, normal_ok, method = normal_planes(scan, profile, method=normals, smooth=smooth, flat_tol=flat_tol, ws=ws)
+    if method == "range_image":
+        pts = ws("pts", (3, n + 1))[:, :n]  # normal_planes left the (valid-masked) coordinates there
+    else:
+        pts = ws("cal_pts", (3, n))
+        pts[...] = scan.points.T
+    x, y, z = pts
+    rng = np.multiply(x, x)
+    tmp = ws("cal_tmp", (n,))
+    rng += np.multiply(y, y, out=tmp)
+    rng += np.multiply(z, z, out=tmp)
+    np.sqrt(rng, out=rng)
+    valid = scan.valid & (rng >= np.float32(min_range))
+    if not valid.any():
+        raise file_error(scan.path or "scan", f"has no valid point beyond {min_range} m: nothing to calibrate")
+    rng *= valid
+    # cos(alpha) = |n . p| / R, clamped; invalid points end up at 0 through the valid mask.
+    cos = np.multiply(n_planes[0], x)
+    cos += np.multiply(n_planes[1], y, out=tmp)
+    cos += np.multiply(n_planes[2], z, out=tmp)
+    np.abs(cos, out=cos)
+    np.divide(cos, np.maximum(rng, np.float32(1e-6), out=tmp), out=cos)
+    np.clip(cos, np.float32(min_cos), np.float32(1), out=cos)
+    cos *= valid
+    raw = scan.intensity if intensity is None else np.asarray(intensity, dtype=np.float32)
+    if raw.shape != (n,):
+        raise AnnotatorError(f"intensity must be ({n},), got {raw.shape}")
+    inten = np.multiply(raw, np.float32(profile.intensity_scale if intensity is None else 1.0), dtype=np.float32)
+    np.maximum(inten, 0, out=inten)
+    inten *= valid
+    scale = 1.0 / profile.reflectivity_scale[1] if profile.reflectivity_scale else 1.0
+    refl = np.square(rng)
+    refl *= inten
+    np.divide(refl, np.maximum(cos, np.float32(min_cos), out=tmp), out=refl)
+    refl *= np.float32(scale)
+    eta = near_range_eta(rng, profile.near_range, out=tmp)
+    nrefl = np.divide(refl, eta)
+    normals_out = np.ascontiguousarray(n_planes.T)
+    return Calibration(range=rng, normals=normals_out, cos_incidence=cos, intensity=inten, reflectivity=refl,
+                       near_range_reflectivity=nrefl, valid=valid, normal_ok=normal_ok & valid, scale=float(scale),
+                       normal_method=method, profile=profile)
+
+
+def fit_reflectivity_scale(values: npt.ArrayLike, *, percentiles: Sequence[float] = (1.0, 99.0)) -> tuple[float, float]:
+    """Robust (low, high) percentiles of unscaled near-range reflectivity, for ``SensorProfile.reflectivity_scale``.
+
+    Args:
+        values: reflectivity samples (raw units * m^2) pooled over many scans of one sensor.
+        percentiles: which percentiles; the high one becomes 1.0 after scaling.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v) & (v > 0)]
+    if v.size < 100:
+        raise AnnotatorError(f"too few reflectivity samples ({v.size}) to fit a reflectivity scale; need 100")
+    lo, hi = np.percentile(v, list(percentiles))
+    if not hi > 0:
+        raise AnnotatorError("reflectivity scale: the high percentile is 0 (all-dark data?)")
+    return float(lo), float(hi)
+
