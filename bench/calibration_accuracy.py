@@ -85,14 +85,59 @@ def synthetic(demo: Path | None, frames: int, seed: int, work: Path) -> None:
         e = np.abs(x / s - 1)
         near = rr < 2
         near_txt = f"{100 * np.median(e[near]):.2f} % ({int(near.sum())} points)" if near.any() else "no points below 2 m"
-        print(f"{name:32s} median |rho_hat/(s rho) - 1|: R >= 2 m {100 * np.median(e[rr >= 2]):.2f} %  "
+        print(f"{name:32s} median |rho_hat/(s rho) - 1|: R >= 2 m {100 * np.median(e[rr >= 2]):.3f} %  "
               f"(n={int((rr >= 2).sum())});  R < 2 m {near_txt}")
         print("   by band: " + "  ".join(f"{a}-{b} m {100 * np.median(e[(rr >= a) & (rr < b)]):.2f} %"
                                        for a, b in BANDS if ((rr >= a) & (rr < b)).any()))
+    near_range_check(fitted, truth, float(np.median(q[rr >= 2])), work)
     print(f"normals: median angle error {np.median(ang):.2f} deg over {ang.size} returns "
           f"(p75 {np.percentile(ang, 75):.2f}, p90 {np.percentile(ang, 90):.2f})")
     print("   by band: " + "  ".join(f"{a}-{b} m {np.median(ang[(ang_r >= a) & (ang_r < b)]):.2f}"
                                    for a, b in BANDS if ((ang_r >= a) & (ang_r < b)).any()))
+
+
+def near_range_check(fitted, truth: dict, scale: float, work: Path) -> None:
+    """The demo has no return nearer than ~2.5 m, so R < 2 m is checked on a scene made for it.
+
+    The demo's sensor (same rays, same LiDAR equation, noise and rounding as demo-data) faces
+    walls 1.1-2.0 m away (one per 90-degree sector, rho 0.3-0.6, tilted 0-45 degrees); the
+    profile fitted on the demo calibrates it, and the demo's global scale is reused.
+    """
+    from annotator.demo import ray_directions
+
+    prof = load_profile(truth["sensor"])
+    d = ray_directions(prof)
+    az = np.arctan2(d[:, 1], d[:, 0])
+    sector = np.floor((az + np.pi) / (np.pi / 2)).astype(int) % 4
+    dist = np.array([1.1, 1.4, 1.7, 2.0])[sector]
+    tilt = np.radians(np.array([0.0, 15.0, 30.0, 45.0]))[sector]
+    rho = np.array([0.3, 0.4, 0.5, 0.6])[sector]
+    centre = -np.pi + (sector + 0.5) * (np.pi / 2)
+    # wall normal: the sector's centre direction, yawed by ``tilt``
+    n = np.stack([np.cos(centre + tilt), np.sin(centre + tilt), np.zeros_like(az)], 1)
+    denom = np.sum(d * n, 1)
+    t = np.where(denom > 0.2, dist * np.cos(tilt) / np.maximum(denom, 1e-9), 0.0)
+    t = np.where((t > 0) & (np.abs(d[:, 2] * t) < 1.0), t, 0.0)
+    cos = np.abs(denom)
+    eta = NearRangeModel(**truth["near_range"]).eta(t, floor=0.0)
+    noise = np.random.default_rng(7).standard_normal(len(t))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        raw = truth["intensity_constant"] * eta * rho * cos / t ** 2 * (1 + truth["noise_rel"] * noise)
+    raw = np.where(t > 0, np.clip(np.rint(np.nan_to_num(raw)), 0, 65535), 0.0)
+    pts = np.concatenate([d * t[:, None], (raw / 65535.0)[:, None]], 1).astype("<f4")
+    path = work / "near_walls.bin"
+    pts.tofile(path)
+    scan = load_scan(path, truth["sensor"])
+    c = cal.calibrate(scan, fitted)
+    v = c.valid & (c.range < 2.05)
+    e = np.abs(c.near_range_reflectivity[v] / (scale * rho[v]) - 1)
+    lit = v & (raw > 0)
+    print(f"near-range scene (walls 1.1-2.0 m, {int(v.sum())} returns, {int((v & (raw == 0)).sum())} of them with raw "
+          f"intensity 0 where eta(R) ~ 0): median |rho_hat/(s rho) - 1| for R < 2 m {100 * np.median(e):.2f} %, "
+          f"over returns with intensity > 0 {100 * np.median(np.abs(c.near_range_reflectivity[lit] / (scale * rho[lit]) - 1)):.2f} %")
+    print("   by range: " + "  ".join(
+        f"{a:.1f}-{b:.1f} m {100 * np.median(e[(c.range[v] >= a) & (c.range[v] < b)]):.2f} %"
+        for a, b in ((1.0, 1.3), (1.3, 1.6), (1.6, 1.9), (1.9, 2.05)) if ((c.range[v] >= a) & (c.range[v] < b)).any()))
 
 
 def rellis(work: Path) -> None:
