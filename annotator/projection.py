@@ -9,6 +9,7 @@ points fall into one pixel, the nearest owns it and the others stay addressable 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -102,9 +103,47 @@ def spherical_pixels(
     return row, col
 
 
+def row_shifts(points: npt.NDArray[np.float32], ring: np.ndarray, column: np.ndarray, valid: np.ndarray,
+               rows: int, columns: int) -> npt.NDArray[np.int64]:
+    """Column offset per ring that destaggers an organised scan (zeros for unstaggered data).
+
+    RELLIS-3D's OS1-64 files store the rings in four groups about 12 columns apart, so one
+    stored column is not one azimuth. The offset of ring ``r`` is the circular mean, over a
+    subsample of its valid points, of (column implied by the azimuth - stored column), with
+    the SemanticKITTI azimuth convention ``col = 0.5 (1 - atan2(y, x) / pi) W``; offsets are
+    relative to ring 0's.
+
+    Args:
+        points: (N, 3) float32, sensor frame. ring, column: (N,) stored ring and column.
+        valid: (N,) bool. rows, columns: image size.
+
+    Returns:
+        (rows,) int64: destaggered column = (column + shift[ring]) mod W.
+    """
+    step = next((s for s in (7, 11, 13, 17, 19, 23) if math.gcd(s, rows) == 1 and math.gcd(s, columns) == 1), 1)
+    sel = np.flatnonzero(valid[::step]) * step
+    if sel.size == 0:
+        return np.zeros(rows, np.int64)
+    p = points[sel]
+    implied = 0.5 * (1.0 - np.arctan2(p[:, 1], p[:, 0]) / np.pi) * columns - 0.5
+    phase = (implied - column[sel]) * (2 * np.pi / columns)
+    r = ring[sel]
+    c = np.bincount(r, np.cos(phase), minlength=rows)[:rows]
+    s = np.bincount(r, np.sin(phase), minlength=rows)[:rows]
+    off = np.arctan2(s, c) * (columns / (2 * np.pi))
+    seen = (c != 0) | (s != 0)
+    off = np.where(seen, off, off[seen][0] if seen.any() else 0.0)  # rings without returns: no shift
+    rel = np.rint(off - off[0]).astype(np.int64)
+    return (rel + columns // 2) % columns - columns // 2
+
+
 def project(scan: Scan, profile: Optional[SensorProfile] = None, *, rows: Optional[int] = None,
             columns: Optional[int] = None) -> RangeProjection:
-    """Project ``scan`` into a range image; organised scans use their ring/column grid directly."""
+    """Project ``scan`` into a range image; organised scans use their ring/column grid directly.
+
+    Organised grids are destaggered (``row_shifts``) so that every column is one azimuth: the
+    mapping stays one point per pixel, only rotated per ring.
+    """
     profile = profile or scan.sensor
     h = rows or profile.rows
     w = columns or profile.columns
@@ -116,8 +155,9 @@ def project(scan: Scan, profile: Optional[SensorProfile] = None, *, rows: Option
     idx = np.flatnonzero(valid)
 
     if scan.organized and (h, w) == (profile.rows, profile.columns) and scan.ring.max() < h and scan.column.max() < w:
+        shifts = row_shifts(scan.points, scan.ring, scan.column, valid, h, w)
         pixel_row[idx] = scan.ring[idx]
-        pixel_col[idx] = scan.column[idx]
+        pixel_col[idx] = (scan.column[idx] + shifts[scan.ring[idx]]) % w
         owner = np.full(h * w, -1, dtype=np.int64)
         owner[pixel_row[idx].astype(np.int64) * w + pixel_col[idx]] = idx
     else:

@@ -23,18 +23,13 @@ import sys
 import tempfile
 from pathlib import Path
 
-# bench/calibration.py shares the package's name: import the package with this folder off sys.path.
-_HERE = str(Path(__file__).resolve().parent)
-sys.path[:] = [p for p in sys.path if p not in ("", _HERE)]
-import calibration as cal  # noqa: E402
+import numpy as np
 
-sys.path.append(_HERE)
-import numpy as np  # noqa: E402
-
-from _common import SHARED, require  # noqa: E402
-from annotator.cli import main as cli  # noqa: E402
-from annotator.io import load_scan, open_dataset  # noqa: E402
-from annotator.sensors import NearRangeModel, load_profile  # noqa: E402
+import calibration as cal
+from _common import SHARED, require
+from annotator.cli import main as cli
+from annotator.io import load_scan, open_dataset
+from annotator.sensors import NearRangeModel, load_profile
 
 BANDS = [(0, 2), (2, 4), (4, 8), (8, 12), (12, 20), (20, 40), (40, 120)]
 RELLIS_CLASSES = {3: "grass", 4: "tree", 19: "bush", 23: "concrete", 33: "mud"}

@@ -15,7 +15,6 @@ the page faults of fresh full-scan temporaries otherwise cost more than the arit
 
 from __future__ import annotations
 
-import math
 import threading
 from dataclasses import dataclass
 from typing import Literal, Optional
@@ -25,6 +24,7 @@ import numpy.typing as npt
 
 from annotator.errors import AnnotatorError
 from annotator.io import Scan
+from annotator.projection import row_shifts  # noqa: F401  (re-exported: destaggering lives in projection)
 from annotator.sensors import SensorProfile
 
 NormalMethod = Literal["auto", "range_image", "knn"]
@@ -96,38 +96,6 @@ class ImageGrid:
     lin: npt.NDArray[np.int64]
     owner: npt.NDArray[np.int64]
     owned_share: float
-
-
-def row_shifts(points: npt.NDArray[np.float32], ring: np.ndarray, column: np.ndarray, valid: np.ndarray,
-               rows: int, columns: int) -> npt.NDArray[np.int64]:
-    """Column offset per ring that destaggers an organised scan (zeros for unstaggered data).
-
-    The offset of ring ``r`` is the circular mean, over a subsample of its valid points, of
-    (column implied by the azimuth - stored column), with the SemanticKITTI azimuth convention
-    ``col = 0.5 (1 - atan2(y, x) / pi) W``; offsets are relative to ring 0's.
-
-    Args:
-        points: (N, 3) float32, sensor frame. ring, column: (N,) stored ring and column.
-        valid: (N,) bool. rows, columns: image size.
-
-    Returns:
-        (rows,) int64: destaggered column = (column + shift[ring]) mod W.
-    """
-    step = next((s for s in (7, 11, 13, 17, 19, 23) if math.gcd(s, rows) == 1 and math.gcd(s, columns) == 1), 1)
-    sel = np.flatnonzero(valid[::step]) * step
-    if sel.size == 0:
-        return np.zeros(rows, np.int64)
-    p = points[sel]
-    implied = 0.5 * (1.0 - np.arctan2(p[:, 1], p[:, 0]) / np.pi) * columns - 0.5
-    phase = (implied - column[sel]) * (2 * np.pi / columns)
-    r = ring[sel]
-    c = np.bincount(r, np.cos(phase), minlength=rows)[:rows]
-    s = np.bincount(r, np.sin(phase), minlength=rows)[:rows]
-    off = np.arctan2(s, c) * (columns / (2 * np.pi))
-    seen = (c != 0) | (s != 0)
-    off = np.where(seen, off, off[seen][0] if seen.any() else 0.0)  # rings without returns: no shift
-    rel = np.rint(off - off[0]).astype(np.int64)
-    return (rel + columns // 2) % columns - columns // 2
 
 
 def _layout_index(n: int, profile: SensorProfile) -> Optional[tuple[np.ndarray, np.ndarray]]:

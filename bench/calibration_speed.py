@@ -8,28 +8,20 @@ Both calibrate RELLIS-3D frame 000104 (Ouster OS1-64, 131,072 slots, 77,708 retu
   reflectivity with and without the near-range model, scaling), every output array included.
 
 Run:
-    .venv/bin/python bench/calibration.py [--repeat 15]
+    .venv/bin/python bench/calibration_speed.py [--repeat 15]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
-from pathlib import Path
 
-# This file is named like the package it measures: import the package with this folder off
-# sys.path (the editable install's finder comes after path entries), then put it back for _common.
-_HERE = str(Path(__file__).resolve().parent)
-sys.path[:] = [p for p in sys.path if p not in ("", _HERE)]
-from calibration import calibrate  # noqa: E402
+import numpy as np
 
-sys.path.append(_HERE)
-import numpy as np  # noqa: E402
-
-from _common import SHARED, require  # noqa: E402
-from annotator.io import load_scan  # noqa: E402
+from _common import SHARED, require
+from annotator.io import load_scan
+from calibration import calibrate
 
 
 def authors_pipeline(points: np.ndarray, raw_intensity: np.ndarray, valid: np.ndarray) -> np.ndarray:
