@@ -61,7 +61,7 @@ def main() -> int:
                 member = inst == k
                 s = ui.session
                 idx = np.flatnonzero(member & s.projection.is_owner)
-                target = B.clickable_point(ui, idx[:: max(1, len(idx) // 40)], member)
+                target = B.clickable_point(ui, idx[:: max(1, len(idx) // 40)], member, page=page)
                 if target is None:
                     continue
                 try:

@@ -93,7 +93,7 @@ def _label_object(page, ui, member: np.ndarray, *, max_clicks: int = 3) -> tuple
     ui._gui_negative.value = False
     for _ in range(max_clicks):
         if clicks == 0:
-            target = B.clickable_point(ui, _instance_candidates(ui, member), member)
+            target = B.clickable_point(ui, _instance_candidates(ui, member), member, page=page)
         else:
             mask = ui.mask if ui.mask is not None else np.zeros(len(member), bool)
             fp, fn = mask & ~member, member & ~mask
@@ -102,10 +102,12 @@ def _label_object(page, ui, member: np.ndarray, *, max_clicks: int = 3) -> tuple
             pool = np.flatnonzero(wrong & s.projection.is_owner)
             centre = np.median(s.scan.points[pool], axis=0) if pool.size else None
             pool = pool[np.argsort(np.linalg.norm(s.scan.points[pool] - centre, axis=1))][:80] if pool.size else pool
-            target = B.clickable_point(ui, pool, wrong)
+            target = B.clickable_point(ui, pool, wrong, page=page)
             ui._gui_negative.value = bool(negative)
             time.sleep(0.2)
-        assert target is not None, "no visible point of the object to click"
+        assert target is not None or clicks, "no visible point of the object to click"
+        if target is None:  # nothing visible left to correct: a person would stop here too
+            break
         B.click_point(page, ui, target)
         clicks += 1
         iou = _iou(ui.mask, member)

@@ -100,11 +100,13 @@ def screen_of(page, ui, point) -> tuple[float, float]:
     return box["x"] + uv[0, 0] * box["width"], box["y"] + uv[0, 1] * box["height"]
 
 
-def clickable_point(ui, candidates: np.ndarray, wanted: np.ndarray, *, jitter: float = 0.5) -> Optional[int]:
+def clickable_point(ui, candidates: np.ndarray, wanted: np.ndarray, *, jitter: float = 0.5,
+                    page=None) -> Optional[int]:
     """First candidate point index whose camera ray hits a point with ``wanted[hit]`` True (not hidden).
 
     The rays a little beside it (``jitter`` times the click tolerance, four directions) must hit
-    wanted points too, so a click rounded to the pixel still lands on the object.
+    wanted points too, so a click rounded to the pixel still lands on the object. With ``page``,
+    the point must also be on screen and not under the control panel (the click would miss).
     """
     s = ui.session
     cam = np.asarray(ui.client.camera.position, float)
@@ -117,9 +119,19 @@ def clickable_point(ui, candidates: np.ndarray, wanted: np.ndarray, *, jitter: f
         b = np.cross(d, a)
         rays = [d] + [d + jitter * np.tan(tol) * e for e in (a, -a, b, -b)]
         hits = [nearest_to_ray(s.scan.points, s.projection.projected, cam, r, tolerance_rad=tol) for r in rays]
-        if all(h is not None and wanted[h] for h in hits):
+        if all(h is not None and wanted[h] for h in hits) and (page is None or on_canvas(page, ui, idx)):
             return int(idx)
     return None
+
+
+def on_canvas(page, ui, idx: int) -> bool:
+    """Whether scan point ``idx`` appears on the 3D canvas itself (not off screen, not under the panel)."""
+    try:
+        x, y = screen_of(page, ui, ui.session.scan.points[idx])
+    except AssertionError:  # behind the camera
+        return False
+    return bool(page.evaluate("([x, y]) => { const e = document.elementFromPoint(x, y); return !!e && e.tagName === 'CANVAS'; }",
+                              [x, y]))
 
 
 def click_point(page, ui, idx: int, *, timeout: float = 30.0) -> dict:
