@@ -224,6 +224,8 @@ def _point_file_scan(path, fields, profile, fmt, organised_hint) -> Scan:
     ring = fields.get("ring")
     if profile is None:
         profile = _guess_organised_profile(n, int(ring.max()) + 1 if ring is not None else 0) or load_profile("hdl-64e")
+        # Point files carry the sensor's raw intensity; only RELLIS-3D's .bin stores raw / 65535.
+        profile = profile.replace(intensity_scale=1.0)
     organised = False
     if n == profile.points_per_scan and profile.organized:
         if ring is not None:
