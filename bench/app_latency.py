@@ -27,6 +27,7 @@ def main() -> int:
     ap.add_argument("--clicks", type=int, default=12)
     ap.add_argument("--data", type=Path, default=None, help="demo folder (default: generate 2 frames)")
     ap.add_argument("--sam-threads", type=int, default=1, help="onnxruntime threads (0: every core)")
+    ap.add_argument("--point-size", type=float, default=None, help="drawn point size, metres (default: the app's)")
     args = ap.parse_args()
 
     from annotator.app import AnnotationApp
@@ -41,7 +42,8 @@ def main() -> int:
         data = tmp / "demo"
         generate_demo(data, DemoConfig(frames=2))
     gt = read_labels(data / "sequences" / "00" / "labels" / "000000.label")
-    app = AnnotationApp(data, labels_dir=tmp / "labels", sam_threads=args.sam_threads or None)
+    extra = {} if args.point_size is None else {"point_size": args.point_size}
+    app = AnnotationApp(data, labels_dir=tmp / "labels", sam_threads=args.sam_threads or None, **extra)
     port = app.start(port=0)
     try:
         while not (app.store.is_prepared(0)):
@@ -53,7 +55,7 @@ def main() -> int:
                 time.sleep(0.2)
             inst = gt >> 16
             objects = [k for k in np.unique(inst) if k and (inst == k).sum() > 60]
-            lat, server, missed = [], [], 0
+            lat, server, total, missed = [], [], [], 0
             seen = []  # server-side click events, to tell a lost click from a slow one
             on_click = ui.on_click
             ui.on_click = lambda o, d: (seen.append(time.time()), on_click(o, d))
@@ -73,7 +75,9 @@ def main() -> int:
                 ms = B.last_latency_ms(page)
                 if ms is not None:
                     lat.append(ms)
-                    server.append(B.status(page)["prompt_ms"])
+                    st = B.status(page)
+                    server.append(st["prompt_ms"])
+                    total.append(st["server_ms"])
                 ui.discard()
                 time.sleep(0.3)
             # scan switch with a prefetched embedding: hotkey -> the new scan's status in the DOM
@@ -85,8 +89,9 @@ def main() -> int:
                  if (t >= t0 && s.frame === 1) return t - t0; return null; }""", t0)
             print(f"click -> mask colours (browser): median {statistics.median(lat):.0f} ms, "
                   f"p90 {np.percentile(lat, 90):.0f} ms over {len(lat)} clicks "
-                  f"(server prompt median {statistics.median(server):.0f} ms; {missed} clicks lost; "
-                  f"sam threads {args.sam_threads or 'all'})")
+                  f"(server: Session.prompt median {statistics.median(server):.0f} ms, click event to mask sent "
+                  f"{statistics.median(total):.0f} ms; {missed} clicks lost; "
+                  f"sam threads {args.sam_threads or 'all'}, point size {app.point_size} m)")
             print(f"scan switch with prefetched embedding (browser): {t_switch:.0f} ms")
     finally:
         app.stop()

@@ -25,7 +25,7 @@ if TYPE_CHECKING:
 
     from ._server import AnnotationApp
 
-POINT_SIZE = 0.06  # metres; "square" points: the cheapest shape for software WebGL
+POINT_SIZE = 0.05  # metres (default of AnnotationApp.point_size); "square": the cheapest shape to draw
 IMAGE_WIDTH_M = 100.0  # the range image stands in the scene, ahead of and above the scan
 IMAGE_STRETCH = 4.0  # vertical exaggeration of the (very wide) range image
 IMAGE_CENTER = np.array([80.0, 0.0, 40.0])
@@ -51,7 +51,9 @@ class ClientUI:
         self.mode = "labels"
         self.instance: Optional[int] = None  # None: a new instance id on every accept
         self.mask_seq = 0  # bumps whenever this tab's mask preview changes
-        self.last_prompt_ms = 0.0
+        self.last_prompt_ms = 0.0  # Session.prompt (with its lock wait) of the last prompt
+        self.last_server_ms = 0.0  # click event to the mask's points queued for sending
+        self._t_event: Optional[float] = None
         self.message = ""
         self.lock = threading.RLock()
         self._image_wxyz = matrix_quat(IMAGE_ROT)
@@ -59,6 +61,7 @@ class ClientUI:
         self._mask_cloud = None
         self._mask_idx = np.zeros(0, np.int64)
         self._image = None
+        self._image_timer: Optional[threading.Timer] = None
         self._markers = None
         self._build_gui()
         self.load_frame(frame, camera=True)
@@ -92,17 +95,21 @@ class ClientUI:
             self._shown = np.flatnonzero(s.scan.valid)
             self._cloud = self.client.scene.add_point_cloud(
                 "/scan", points=s.scan.points[self._shown].astype(np.float32), colors=self.base_colors(self._shown),
-                point_size=POINT_SIZE, point_shape="square", point_shading="flat", precision="float32")
+                point_size=self.app.point_size, point_shape="square", point_shading="flat", precision="float32")
             self._draw_mask()  # after /scan: drawn later, so the mask wins the depth ties
             self._draw_markers()
             self._image_rgb = self.app.range_image(self.frame)
             self._draw_image()
             if camera:
                 self.view_3d()
-            self.app.prefetch(self.frame + 1)
-            self.app.prefetch(self.frame)
             self._gui_frame.value = self.frame
             self.refresh_panel()
+            self.client.flush()
+            # this scan first (when not prepared yet), then the next one, once this one is drawn
+            self.app.prefetch(self.frame)
+            timer = threading.Timer(0.5, self.app.prefetch, args=(self.frame + 1,))
+            timer.daemon = True
+            timer.start()
 
     def _draw_image(self) -> None:
         img = colors.image_with_mask(self._image_rgb, self.session.projection, self.mask)
@@ -114,6 +121,19 @@ class ClientUI:
             self._image.on_click(self._on_image_click)
         else:
             self._image.image = img
+
+    def _draw_image_soon(self, delay_s: float = 0.08) -> None:
+        """Redraw the range image after ``delay_s`` (off the click's path; the latest mask wins)."""
+        if self._image_timer is not None:
+            self._image_timer.cancel()
+
+        def draw() -> None:
+            with self.lock:
+                self._draw_image()
+
+        self._image_timer = threading.Timer(delay_s, draw)
+        self._image_timer.daemon = True
+        self._image_timer.start()
 
     def _small_cloud(self, name: str, idx_or_points, rgb, size: float, shape: str):
         """A small point cloud (mask, prompt markers), or None when there is nothing to draw.
@@ -139,7 +159,7 @@ class ClientUI:
             self._mask_cloud = None
         if idx.size:
             rgb = colors.overlay_mask(self.base_colors(idx), np.ones(idx.size, bool))
-            self._mask_cloud = self._small_cloud("/mask", s.scan.points[idx], rgb, POINT_SIZE * 1.25, "square")
+            self._mask_cloud = self._small_cloud("/mask", s.scan.points[idx], rgb, self.app.point_size * 1.25, "square")
 
     def _draw_markers(self) -> None:
         if self._markers is not None:
@@ -174,6 +194,7 @@ class ClientUI:
 
     # -- prompting -----------------------------------------------------------------------
     def on_click(self, origin, direction) -> None:
+        self._t_event = time.perf_counter()
         s = self.session
         idx = nearest_to_ray(s.scan.points, s.projection.projected, origin, direction,
                              tolerance_rad=self.app.click_tolerance_rad)
@@ -219,6 +240,7 @@ class ClientUI:
     def run_prompt(self) -> None:
         """Ask the session for the mask of the current prompts and show it."""
         t0 = time.perf_counter()
+        t_event, self._t_event = (self._t_event or t0), None
         if not self.positive:
             self.mask = None
         else:
@@ -237,8 +259,10 @@ class ClientUI:
         self.mask_seq += 1
         self._draw_mask()  # the mask's points first: what the user waits for
         self._draw_markers()
+        self.last_server_ms = (time.perf_counter() - t_event) * 1000  # click event -> mask queued
         self.set_message(f"mask: {int(self.mask.sum()) if self.mask is not None else 0} points", palette=False)
-        self._draw_image()  # the range image (PNG) after the status
+        self.client.flush()  # send the mask now, in its own message window
+        self._draw_image_soon()  # the range image (PNG) a moment later, in a later window
 
     # -- edits -----------------------------------------------------------------------------
     def accept(self) -> None:
@@ -297,7 +321,7 @@ class ClientUI:
                 "revision": s.revision, "mask_seq": self.mask_seq,
                 "mask_points": int(self.mask.sum()) if self.mask is not None else 0,
                 "positive": len(self.positive), "negative": len(self.negative), "mode": self.mode,
-                "prompt_ms": round(self.last_prompt_ms, 1), "prepared": self.app.store.is_prepared(self.frame),
+                "prompt_ms": round(self.last_prompt_ms, 1), "server_ms": round(self.last_server_ms, 1), "prepared": self.app.store.is_prepared(self.frame),
                 "message": self.message}
 
     def refresh_panel(self, *, palette: bool = True) -> None:

@@ -23,7 +23,7 @@ import numpy.typing as npt
 from ..errors import AnnotatorError
 from ..ontology import load_ontology
 from . import _colors as colors
-from ._client import ClientUI, class_counts
+from ._client import POINT_SIZE, ClientUI, class_counts
 from ._store import SegmenterFactory, SessionStore, limit_sam_threads
 
 STUFF_NAMES = {"dirt", "grass", "sky", "water", "asphalt", "concrete", "puddle", "mud", "road", "sidewalk",
@@ -52,12 +52,13 @@ class AnnotationApp:
             intensity, near-range reflectivity from ``calibration.calibrate``).
         sam_threads: onnxruntime threads of SAM (default: every core); 1 leaves a core to the
             browser when both run on one small machine.
+        point_size: drawn point size in metres; every frame's cost grows with it on software WebGL.
     """
 
     def __init__(self, path: str | Path, *, labels_dir: "str | Path | None" = None, ontology: str = "rellis",
                  sensor: Optional[str] = None, channels: str = "rir",
                  segmenter_factory: Optional[SegmenterFactory] = None, click_tolerance_deg: float = 0.6,
-                 sam_threads: Optional[int] = None) -> None:
+                 sam_threads: Optional[int] = None, point_size: float = POINT_SIZE) -> None:
         if sam_threads:
             limit_sam_threads(sam_threads)
         self.store = SessionStore(path, sensor=sensor, labels_dir=labels_dir, channels=channels,
@@ -65,6 +66,7 @@ class AnnotationApp:
         self.ontology = load_ontology(ontology)
         self.stuff_classes = {k for k, v in self.ontology.labels.items() if v.lower() in STUFF_NAMES}
         self.click_tolerance_rad = float(np.deg2rad(click_tolerance_deg))
+        self.point_size = float(point_size)
         self.prelabel_fn = _find_prelabel()
         self.server = None
         self.clients: dict[int, ClientUI] = {}

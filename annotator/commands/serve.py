@@ -21,6 +21,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="pseudo-RGB preset for SAM and the range image (default rir: range, intensity, near-range reflectivity)")
     p.add_argument("--sam-threads", type=int, default=None, metavar="N",
                    help="onnxruntime threads for SAM (default: every core; 1 leaves a core to a browser on the same machine)")
+    p.add_argument("--point-size", type=float, default=0.05, metavar="M",
+                   help="drawn point size in metres (default 0.05; smaller draws faster without a GPU)")
     p.set_defaults(func=run)
 
 
@@ -28,7 +30,8 @@ def run(args: argparse.Namespace) -> int:
     from ..app import AnnotationApp
 
     app = AnnotationApp(args.path, labels_dir=args.labels_dir, ontology=args.ontology, sensor=args.sensor,
-                        channels=args.channels, sam_threads=args.sam_threads)
+                        channels=args.channels, sam_threads=args.sam_threads,
+                        point_size=args.point_size)
     port = app.start(host=args.host, port=args.port)
     host = "localhost" if args.host in ("127.0.0.1", "0.0.0.0", "::") else args.host
     print(f"annotator: serving {len(app.store)} scan(s) from {args.path} at http://{host}:{port}", flush=True)
