@@ -38,12 +38,16 @@ def _iou(mask, obj, counted):
 
 
 def test_person_in_rellis_scan(sam_model, rellis_bin, tmp_path):
-    s = Session.open(rellis_bin, channels="rrr", labels=tmp_path / "104.label")
+    """A person standing on concrete: one click on the body, one negative click at the feet."""
+    s = Session.open(rellis_bin, channels="rir", labels=tmp_path / "104.label")
     gt = semantic_of(load_scan(rellis_bin).labels)
     person = _largest_component(s, gt == 17)  # RELLIS 104 has several people; take the largest
-    mask = s.prompt(positive=[_click_inside(s, person)])
+    ground = np.flatnonzero((gt == 23) & s.projection.is_owner)
+    feet = s.scan.points[person][np.argmin(s.scan.points[person][:, 2])]
+    at_feet = int(ground[np.argmin(np.linalg.norm(s.scan.points[ground] - feet, axis=1))])
+    mask = s.prompt(positive=[_click_inside(s, person)], negative=[at_feet])
     iou = _iou(mask, person, gt != 0)
-    assert iou >= 0.6, f"person IoU {iou:.2f}"
+    assert iou >= 0.75, f"person IoU {iou:.2f}"
     s.assign(mask, semantic=17)
     s.save()
     assert (semantic_of(load_scan(rellis_bin, labels=tmp_path / "104.label").labels) == 17).sum() == mask.sum()
