@@ -8,6 +8,12 @@ and the time of a scan switch whose embedding was prefetched. Usage::
 
 ``--sam-threads 1`` (default) leaves the second core of a 2-core machine to chromium, whose
 software WebGL renders on the CPU; 0 lets onnxruntime use every core.
+
+Also printed: ``Session.prompt`` time and the server's click-event-to-mask-sent time. The rest
+is the browser: the click itself makes viser draw a frame (camera controls), and on software
+WebGL one frame of the scan costs ~20-200 ms of CPU (its point count and size), which the
+status update and the mask wait behind. Clicks are aimed at points on the canvas itself, not
+under the control panel (a click there never reaches the scene).
 """
 
 from __future__ import annotations
