@@ -18,7 +18,7 @@ import numpy.typing as npt
 
 from ..labels import semantic_of
 from . import _colors as colors
-from ._picking import look_at_wxyz, nearest_to_ray, points_in_rect
+from ._picking import nearest_to_ray, points_in_rect
 
 if TYPE_CHECKING:
     import viser
