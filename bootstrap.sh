@@ -11,6 +11,7 @@ shift || true
 PY="${PYTHON:-$(command -v python3.11 || command -v python3)}"
 VENV="${VENV:-.venv}"
 DEMO_DIR="${DEMO_DIR:-demo_data}"
+DEMO_LABELS="${DEMO_LABELS:-demo_labels}"   # your labels; the demo's ground truth stays beside the scans
 
 as_root() { if [ "$(id -u)" = 0 ]; then "$@"; else sudo "$@"; fi; }
 
@@ -48,7 +49,7 @@ case "$mode" in
     demo)
         [ -f "$DEMO_DIR/sequences/00/poses.txt" ] || "$ANNOTATOR" demo-data "$DEMO_DIR" --frames 10
         "$ANNOTATOR" info "$DEMO_DIR"
-        exec "$ANNOTATOR" serve "$DEMO_DIR" --ontology rellis "$@"
+        exec "$ANNOTATOR" serve "$DEMO_DIR" --ontology rellis --labels-dir "$DEMO_LABELS" "$@"
         ;;
     test)
         exec "$VENV/bin/python" -m pytest -q "$@"
