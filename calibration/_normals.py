@@ -175,18 +175,14 @@ def image_grid(scan: Scan, profile: Optional[SensorProfile] = None) -> ImageGrid
 
 
 def _projected_grid(scan: Scan, profile: SensorProfile) -> ImageGrid:
-    from annotator.projection import spherical_pixels
+    """The spherical projection's grid (``annotator.projection.project``) as an ``ImageGrid``."""
+    from annotator.projection import project
 
-    h, w = profile.rows, profile.columns
-    idx = np.flatnonzero(scan.valid)
-    lin = np.full(len(scan), -1, dtype=np.int64)
-    r, c = spherical_pixels(scan.points[idx], profile, rows=h, columns=w)
-    lin[idx] = r.astype(np.int64) * w + c
-    rng = np.linalg.norm(scan.points[idx], axis=1)
-    order = np.argsort(-rng, kind="stable")  # far to near: the nearest is written last and wins
-    owner = np.full(h * w, -1, dtype=np.int64)
-    owner[lin[idx][order]] = idx[order]
-    share = float((owner >= 0).sum()) / max(idx.size, 1)
+    proj = project(scan, profile)
+    h, w = proj.shape
+    lin = np.where(proj.projected, proj.pixel_row.astype(np.int64) * w + proj.pixel_col, -1)
+    owner = proj.owner.reshape(-1)
+    share = float(proj.filled.sum()) / max(int(proj.projected.sum()), 1)
     return ImageGrid((h, w), lin, owner, share)
 
 
