@@ -15,7 +15,9 @@ the page faults of fresh full-scan temporaries otherwise cost more than the arit
 
 from __future__ import annotations
 
+import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal, Optional
 
@@ -52,6 +54,43 @@ class Workspace:
 
 
 _local = threading.local()
+
+# Threads for one scan's work (row bands of the image, halves of the point list); numpy releases
+# the GIL inside its loops. ``ANNOTATOR_CALIB_THREADS=1`` turns it off.
+THREADS = max(1, min(int(os.environ.get("ANNOTATOR_CALIB_THREADS", "0") or 0) or (os.cpu_count() or 1), 4))
+# Rows a band's pixels depend on beyond it: differences/quadrants (1) of normals summed over +-1 row.
+BAND_HALO = 2
+_POOL: Optional[ThreadPoolExecutor] = None
+_POOL_LOCK = threading.Lock()
+
+
+def parallel(tasks: list) -> list:
+    """Run the callables, the first in this thread and the rest in the pool; their results in order.
+
+    Pool threads never call ``parallel`` themselves (no nested waits), and a call from a pool
+    thread (or with one task) runs everything here.
+    """
+    global _POOL
+    if len(tasks) == 1 or getattr(_local, "in_pool", False):
+        return [t() for t in tasks]
+    if _POOL is None:
+        with _POOL_LOCK:
+            if _POOL is None:
+                _POOL = ThreadPoolExecutor(max_workers=THREADS - 1, thread_name_prefix="calibration",
+                                           initializer=lambda: setattr(_local, "in_pool", True))
+    futures = [_POOL.submit(t) for t in tasks[1:]]
+    try:
+        first = tasks[0]()
+    finally:
+        rest = [f.result() for f in futures]
+    return [first] + rest
+
+
+def chunks(n: int, parts: int = 0, align: int = 1) -> list[tuple[int, int]]:
+    """``parts`` (default ``THREADS``) contiguous (start, stop) ranges covering range(n)."""
+    parts = max(1, min(parts or THREADS, n // max(align, 1) or 1))
+    cuts = [(n * k // parts) // align * align for k in range(parts)] + [n]
+    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
 
 
 def workspace() -> Workspace:
@@ -329,7 +368,9 @@ def _planar_quadrants(ws: Workspace, xyz: np.ndarray, filled: np.ndarray) -> tup
     smoothed estimate. Quadrants with an empty neighbour get 1e30.
 
     Returns:
-        normal (3, H, W) (not unit, not oriented) and residual (H, W) float32, workspace memory.
+        normal (3, H, W) (not unit, not oriented), residual (H, W) float32, and the row
+        offsets {1: p_below - p, -1: p_above - p} (3, H, W) (0 - p beyond the border), all
+        workspace memory.
     """
     hw = filled.shape
     f32 = np.float32
@@ -342,8 +383,13 @@ def _planar_quadrants(ws: Workspace, xyz: np.ndarray, filled: np.ndarray) -> tup
 
     cols = {sc: neighbour(f"q_c{sc}", 0, sc) for sc in (1, -1)}
     rows = {sr: neighbour(f"q_r{sr}", sr, 0) for sr in (1, -1)}
-    sq = {k: _dot(ws, f"q_sq{k}", v[0], v[0]) for k, v in (("c1", cols[1]), ("c-1", cols[-1]),
-                                                           ("r1", rows[1]), ("r-1", rows[-1]))}
+    # |p_c - p|^2 towards -1 is the +1 one of the neighbour (same differences, negated).
+    sq_c1, sq_r1 = _dot(ws, "q_sqc1", cols[1][0], cols[1][0]), _dot(ws, "q_sqr1", rows[1][0], rows[1][0])
+    sq = {"c1": sq_c1, "r1": sq_r1,
+          "c-1": _shift2_into(ws("q_sqc-1", hw), sq_c1, 0, -1),
+          "r-1": _shift2_into(ws("q_sqr-1", hw), sq_r1, -1, 0)}
+    r0 = rows[-1][0][:, 0]  # row 0 has no row above: 0 - p
+    sq["r-1"][0] = r0[0] * r0[0] + r0[1] * r0[1] + r0[2] * r0[2]
     best_n = ws("q_best_n", (3,) + hw)
     best_e = ws("q_best_e", hw)
     best_n[...] = 0
@@ -368,10 +414,10 @@ def _planar_quadrants(ws: Workspace, xyz: np.ndarray, filled: np.ndarray) -> tup
             e2 += np.multiply(ok_d, f32(1e30), out=den)
             np.less(e2, best_e, out=better)
             np.minimum(e2, best_e, out=best_e)
-            n -= best_n
+            n -= best_n  # a blend: masked copies (np.copyto where=) are several times slower
             n *= better
             best_n += n
-    return best_n, best_e
+    return best_n, best_e, {1: rows[1][0], -1: rows[-1][0]}
 
 
 def _image_normals(ws: Workspace, xyz: np.ndarray, *, col_step: int, wrap: bool, smooth: tuple[int, int],
@@ -385,14 +431,15 @@ def _image_normals(ws: Workspace, xyz: np.ndarray, *, col_step: int, wrap: bool,
     hf, hb = _gates(ws, rng, 1, col_step, wrap, gate_abs, gate_rel, max_rel)
     th, t_tmp = _differences(ws, "h", xyz, hf, hb, 1, col_step, wrap)
     th += t_tmp
-    vf, vb = _gates(ws, rng, 0, 1, False, gate_abs, gate_rel, max_rel)
-    tv, t_tmp = _differences(ws, "v", xyz, vf, vb, 0, 1, False)
-    tv += t_tmp
-    n = _cross(ws, "n", th, tv)
     # 2. Where a quadrant of direct neighbours is planar, its normal replaces the estimate
     #    (exact on planar facets; noisy real returns rarely pass and keep the smoothed one).
     filled = np.greater(rng, 0, out=ws("filled0", hw, np.bool_))
-    q_n, q_e2 = _planar_quadrants(ws, xyz, filled)
+    q_n, q_e2, row_off = _planar_quadrants(ws, xyz, filled)
+    # The vertical tangent from the quadrants' row offsets: below - p forwards, p - above backwards.
+    vf, vb = _gates(ws, rng, 0, 1, False, gate_abs, gate_rel, max_rel)
+    tv = np.multiply(row_off[1], vf, out=ws("vfwd", xyz.shape))
+    tv -= np.multiply(row_off[-1], vb, out=ws("vbwd", xyz.shape))
+    n = _cross(ws, "n", th, tv)
     flat = np.less(q_e2, f32(flat_tol * flat_tol), out=ws("flat", hw, np.bool_))
     flat &= filled
     # Unit length and facing the sensor (flip where n . p > 0); 0 where no normal exists.
@@ -500,22 +547,51 @@ def normal_planes(scan: Scan, profile: Optional[SensorProfile] = None, *, method
         return planes, valid.copy(), "knn"
     h, w = grid.shape
     pts = ws("pts", (3, n_pts + 1))  # a last zero column: what empty pixels show
-    pts[:, :n_pts] = scan.points.T
-    pts[:, :n_pts] *= valid  # invalid points are empty pixels
-    pts[:, n_pts] = 0
-    xyz = np.take(pts, grid.owner, axis=1, out=ws("xyz", (3, h * w))).reshape(3, h, w)
+    points = scan.points
     # Horizontal neighbours about as far apart in angle as vertical ones (OS1-64 x 2048: 3).
     vert = (profile.fov_up_deg - profile.fov_down_deg) / max(h - 1, 1)
     col_step = max(1, int(round(vert / (360.0 / w))))
-    img_n, img_ok = _image_normals(ws, xyz, col_step=col_step, wrap=True, smooth=smooth, gate_abs=GATE_ABS,
-                                   gate_rel=GATE_REL, max_rel=MAX_REL, flat_tol=flat_tol)
     flat = ws("flat_n", (3, h * w + 1))
-    flat[:, : h * w] = img_n.reshape(3, -1)
+    flat_ok = ws("flat_ok", (h * w + 1,), np.bool_)
+    planes = ws("normal_planes", (3, n_pts))
+    ok = ws("normal_ok", (n_pts,), np.bool_)
+    point_parts = chunks(n_pts, align=1024)
+
+    def fill(a: int, b: int) -> None:
+        for c in range(3):
+            pts[c, a:b] = points[a:b, c]
+            pts[c, a:b] *= valid[a:b]  # invalid points are empty pixels
+
+    parallel([lambda a=a, b=b: fill(a, b) for a, b in point_parts])
+    pts[:, n_pts] = 0
+
+    # Row bands, each with its halo rows: every band pixel sees the same neighbours as in one pass.
+    bands = chunks(h) if h >= 4 * BAND_HALO * THREADS else [(0, h)]
+
+    def band(r0: int, r1: int, bws: Optional[Workspace]) -> None:
+        bws = bws or workspace()
+        e0, e1 = max(0, r0 - BAND_HALO), min(h, r1 + BAND_HALO)
+        xyz = np.take(pts, grid.owner[e0 * w: e1 * w], axis=1, mode="wrap",  # -1: the zero column
+                      out=bws("xyz", (3, (e1 - e0) * w))).reshape(3, e1 - e0, w)
+        img_n, img_ok = _image_normals(bws, xyz, col_step=col_step, wrap=True, smooth=smooth, gate_abs=GATE_ABS,
+                                       gate_rel=GATE_REL, max_rel=MAX_REL, flat_tol=flat_tol)
+        flat[:, r0 * w: r1 * w] = img_n[:, r0 - e0: r1 - e0].reshape(3, -1)
+        flat_ok[r0 * w: r1 * w] = img_ok[r0 - e0: r1 - e0].reshape(-1)
+
+    parallel([lambda r0=r0, r1=r1, k=k: band(r0, r1, ws if k == 0 else None) for k, (r0, r1) in enumerate(bands)])
     flat[:, h * w] = 0
-    planes = np.take(flat, grid.lin, axis=1, out=ws("normal_planes", (3, n_pts)))  # lin -1: the zero column
-    planes *= valid
-    ok = np.take(np.append(img_ok.reshape(-1), False), grid.lin)
-    ok &= valid
+    flat_ok[h * w] = False
+
+    def gather(a: int, b: int) -> None:
+        lin = grid.lin[a:b]  # -1 (unprojected points): the zero column
+        for c in range(3):
+            np.take(flat[c], lin, out=planes[c, a:b], mode="wrap")
+            planes[c, a:b] *= valid[a:b]
+        np.take(flat_ok, lin, out=ok[a:b], mode="wrap")
+        ok[a:b] &= valid[a:b]
+
+    parallel([lambda a=a, b=b: gather(a, b) for a, b in point_parts])
+    ok = ok.copy()
     # Points without a neighbourhood: the surface is assumed to face the sensor (cos 1).
     miss = np.flatnonzero(valid & ~ok)
     if miss.size:
