@@ -137,6 +137,18 @@ def row_shifts(points: npt.NDArray[np.float32], ring: np.ndarray, column: np.nda
     return (rel + columns // 2) % columns - columns // 2
 
 
+def image_columns(scan: Scan, profile: Optional[SensorProfile] = None, *, min_fill: float = 0.85) -> int:
+    """Range-image width for a scan: the profile's, halved while a sparse unorganised cloud
+    (e.g. a subsampled one) would fill less than ``min_fill`` of the pixels."""
+    profile = profile or scan.sensor
+    w = profile.columns
+    if scan.organized:
+        return w
+    while w > 256 and scan.num_valid < min_fill * profile.rows * w:
+        w //= 2
+    return w
+
+
 def project(scan: Scan, profile: Optional[SensorProfile] = None, *, rows: Optional[int] = None,
             columns: Optional[int] = None) -> RangeProjection:
     """Project ``scan`` into a range image; organised scans use their ring/column grid directly.

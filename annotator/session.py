@@ -21,7 +21,7 @@ import numpy.typing as npt
 from .errors import AnnotatorError
 from .io import Scan, default_label_path, load_scan
 from .labels import instance_of, pack_labels, semantic_of, write_labels
-from .projection import RangeProjection, project
+from .projection import RangeProjection, image_columns, project
 
 
 class Segmenter(Protocol):
@@ -70,7 +70,7 @@ class Session:
                  channels: str = "rir") -> None:
         self.scan = scan
         self.channels = channels
-        self.projection = project(scan)
+        self.projection = project(scan, columns=image_columns(scan))
         self.ranges = scan.range
         if label_path is None and scan.path is None:
             raise AnnotatorError("scan has no path: pass label_path to save its labels")

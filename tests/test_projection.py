@@ -75,3 +75,12 @@ def test_projection_invariants(pts):
         owner = proj.owner.reshape(-1)[pix]
         assert owner in members and rng[owner] <= rng[members].min() + 1e-6
     assert proj.filled.sum() == len(np.unique(lin))
+
+
+def test_sparse_unorganised_clouds_get_a_narrower_image(kitti_bin):
+    from annotator.projection import image_columns
+
+    full = load_scan(kitti_bin)
+    assert image_columns(full) == 2048  # a whole HDL-64E sweep fills the reference 64x2048 image
+    sparse = _cloud(full.points[::3])
+    assert image_columns(sparse) == 512
