@@ -55,11 +55,9 @@ class Workspace:
 
 _local = threading.local()
 
-# Threads for one scan's work (row bands of the image, halves of the point list); numpy releases
+# Threads for one scan's work (the image's two normal passes, parts of the point list); numpy releases
 # the GIL inside its loops. ``ANNOTATOR_CALIB_THREADS=1`` turns it off.
 THREADS = max(1, min(int(os.environ.get("ANNOTATOR_CALIB_THREADS", "0") or 0) or (os.cpu_count() or 1), 4))
-# Rows a band's pixels depend on beyond it: differences/quadrants (1) of normals summed over +-1 row.
-BAND_HALO = 2
 _POOL: Optional[ThreadPoolExecutor] = None
 _POOL_LOCK = threading.Lock()
 
@@ -357,7 +355,8 @@ def _shift2_into(out: np.ndarray, a: np.ndarray, dr: int, dc: int) -> np.ndarray
     return out
 
 
-def _planar_quadrants(ws: Workspace, xyz: np.ndarray, filled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _planar_quadrants(ws: Workspace, xyz: np.ndarray, filled: np.ndarray, best_n: Optional[np.ndarray] = None,
+                      best_e: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Normal of the flattest of the four pixel quadrants, and its squared coplanarity residual.
 
     Quadrant (sr, sc) spans the pixel p, its column neighbour p_c, row neighbour p_r and the
@@ -368,106 +367,158 @@ def _planar_quadrants(ws: Workspace, xyz: np.ndarray, filled: np.ndarray) -> tup
     smoothed estimate. Quadrants with an empty neighbour get 1e30.
 
     Returns:
-        normal (3, H, W) (not unit, not oriented), residual (H, W) float32, and the row
-        offsets {1: p_below - p, -1: p_above - p} (3, H, W) (0 - p beyond the border), all
-        workspace memory.
+        normal (3, H, W) (not unit, not oriented), residual (H, W) float32 (workspace memory,
+        or ``best_n`` and ``best_e`` where given), and the row offsets {1: p_below - p,
+        -1: p - p_above} (3, H, W) (0 for a missing row) in workspace memory.
     """
     hw = filled.shape
     f32 = np.float32
 
-    def neighbour(name: str, dr: int, dc: int) -> tuple[np.ndarray, np.ndarray]:
-        """Offset vector (3, H, W) to a neighbour, and whether the neighbour pixel is filled."""
+    def offset(name: str, dr: int, dc: int) -> np.ndarray:
+        """Offset vector (3, H, W) to a neighbour."""
         vec = _shift2_into(ws(name, (3,) + hw), xyz, dr, dc)
         vec -= xyz
-        return vec, _shift2_into(ws(name + "_ok", hw, np.bool_), filled, dr, dc)
+        return vec
 
-    cols = {sc: neighbour(f"q_c{sc}", 0, sc) for sc in (1, -1)}
-    rows = {sr: neighbour(f"q_r{sr}", sr, 0) for sr in (1, -1)}
-    # |p_c - p|^2 towards -1 is the +1 one of the neighbour (same differences, negated).
-    sq_c1, sq_r1 = _dot(ws, "q_sqc1", cols[1][0], cols[1][0]), _dot(ws, "q_sqr1", rows[1][0], rows[1][0])
+    def ok_at(name: str, dr: int, dc: int) -> np.ndarray:
+        """Whether the neighbour pixel is filled, (H, W)."""
+        return _shift2_into(ws(name + "_ok", hw, np.bool_), filled, dr, dc)
+
+    # Offsets towards -1 are the +1 offsets of the neighbour there, negated (exactly): they are
+    # kept unnegated, p - p_left and p - p_above, and the sign is carried along instead (s).
+    c1, r1 = offset("q_c1", 0, 1), offset("q_r1", 1, 0)
+    c_m = _shift2_into(ws("q_c-1", (3,) + hw), c1, 0, -1)
+    r_m = _shift2_into(ws("q_r-1", (3,) + hw), r1, -1, 0)
+    r_m[:, 0] = xyz[:, 0]  # no row above row 0: p - 0
+    cols = {1: (c1, ok_at("q_c1", 0, 1)), -1: (c_m, ok_at("q_c-1", 0, -1))}
+    rows = {1: (r1, ok_at("q_r1", 1, 0)), -1: (r_m, ok_at("q_r-1", -1, 0))}
+    # |p_c - p|^2 towards -1 is the +1 one of the neighbour there.
+    sq_c1, sq_r1 = _dot(ws, "q_sqc1", c1, c1), _dot(ws, "q_sqr1", r1, r1)
     sq = {"c1": sq_c1, "r1": sq_r1,
           "c-1": _shift2_into(ws("q_sqc-1", hw), sq_c1, 0, -1),
           "r-1": _shift2_into(ws("q_sqr-1", hw), sq_r1, -1, 0)}
-    r0 = rows[-1][0][:, 0]  # row 0 has no row above: 0 - p
-    sq["r-1"][0] = r0[0] * r0[0] + r0[1] * r0[1] + r0[2] * r0[2]
-    best_n = ws("q_best_n", (3,) + hw)
-    best_e = ws("q_best_e", hw)
+    sq["r-1"][0] = _dot(ws, "q_sq0", r_m[:, :1], r_m[:, :1])[0]
+    best_n = ws("q_best_n", (3,) + hw) if best_n is None else best_n
+    best_e = ws("q_best_e", hw) if best_e is None else best_e
     best_n[...] = 0
     best_e[...] = f32(1e30)
     e2 = ws("q_e2", hw)
     den = ws("q_den", hw)
     better = ws("q_better", hw, np.bool_)
-    for sr in (1, -1):
-        for sc in (1, -1):
-            (a, ok_a), (b, ok_b) = cols[sc], rows[sr]
-            d, ok_d = neighbour("q_d", sr, sc)
-            n = _cross(ws, "q_n", a, b)
-            t = _dot(ws, "q_t", n, d)
-            np.multiply(t, t, out=e2)
-            np.add(sq[f"c{sc}"], sq[f"r{sr}"], out=den)
-            den *= _dot(ws, "q_nn", n, n)
-            den += f32(1e-30)
-            e2 /= den
-            ok_d &= ok_a
-            ok_d &= ok_b
-            np.logical_not(ok_d, out=ok_d)
-            e2 += np.multiply(ok_d, f32(1e30), out=den)
-            np.less(e2, best_e, out=better)
-            np.minimum(e2, best_e, out=best_e)
-            n -= best_n  # a blend: masked copies (np.copyto where=) are several times slower
+    for sr, sc in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        (a, ok_a), (b, ok_b) = cols[sc], rows[sr]
+        if sr == 1:  # diagonal offsets p_d - p; the row above's are the negated, shifted ones of the row below's
+            d = offset(f"q_d{sc}", 1, sc)
+        else:
+            d = _shift2_into(ws("q_dm", (3,) + hw), ws(f"q_d{-sc}", (3,) + hw), -1, sc)
+        ok_d = ok_at("q_d", sr, sc)
+        n = _cross(ws, "q_n", a, b)  # s * (p_c - p) x (p_r - p), s = sr * sc; t and e2 alike up to sign
+        t = _dot(ws, "q_t", n, d)
+        np.multiply(t, t, out=e2)
+        np.add(sq[f"c{sc}"], sq[f"r{sr}"], out=den)
+        den *= _dot(ws, "q_nn", n, n)
+        den += f32(1e-30)
+        e2 /= den
+        ok_d &= ok_a
+        ok_d &= ok_b
+        np.logical_not(ok_d, out=ok_d)
+        e2 += np.multiply(ok_d, f32(1e30), out=den)
+        np.less(e2, best_e, out=better)
+        np.minimum(e2, best_e, out=best_e)
+        # A blend (masked copies, np.copyto where=, are several times slower): best + (s n - best) m,
+        # for s = -1 as best - (n + best) m (the same bits).
+        if sr * sc > 0:
+            n -= best_n
             n *= better
             best_n += n
-    return best_n, best_e, {1: rows[1][0], -1: rows[-1][0]}
+        else:
+            n += best_n
+            n *= better
+            best_n -= n
+    return best_n, best_e, {1: r1, -1: r_m}
+
+
+def _unit_facing(ws: Workspace, vec: np.ndarray, xyz: np.ndarray, ok_out: Optional[np.ndarray] = None,
+                 mask: Optional[np.ndarray] = None) -> None:
+    """Scale ``vec`` (3, H, W) in place to unit length, facing the sensor (flipped where n . p > 0).
+
+    Zeroed outside ``mask``, or, with ``ok_out``, where |n| is about 0 (``ok_out`` gets where not).
+    """
+    f32 = np.float32
+    hw = vec.shape[1:]
+    norm2 = _dot(ws, "norm2", vec, vec)
+    if ok_out is not None:
+        mask = np.greater(norm2, f32(1e-24), out=ok_out)
+    dot = _dot(ws, "facing", vec, xyz)
+    sign = np.greater(dot, 0, out=ws("sign", hw, np.bool_))
+    np.multiply(sign, f32(-2), out=dot)
+    dot += f32(1)
+    norm2 += f32(1e-30)
+    np.sqrt(norm2, out=norm2)
+    np.divide(dot, norm2, out=dot)
+    dot *= mask
+    vec *= dot
 
 
 def _image_normals(ws: Workspace, xyz: np.ndarray, *, col_step: int, wrap: bool, smooth: tuple[int, int],
-                   gate_abs: float, gate_rel: float, max_rel: float, flat_tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """``range_image_normals`` into workspace arrays (valid until the next call)."""
+                   gate_abs: float, gate_rel: float, max_rel: float, flat_tol: float,
+                   threads: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """``range_image_normals`` into workspace arrays (valid until the next call).
+
+    ``threads``: the planar-quadrant pass runs in the pool (its own workspace for scratch) while
+    this thread computes the smoothed estimate; the same values as one thread.
+    """
     hw = xyz.shape[1:]
     f32 = np.float32
     rng = np.sqrt(_dot(ws, "rng", xyz, xyz), out=ws("rng", hw))
-    # 1. The general estimate: gated central differences along the row (step col_step) and
-    #    across rows, crossed; one-sided at depth edges.
-    hf, hb = _gates(ws, rng, 1, col_step, wrap, gate_abs, gate_rel, max_rel)
-    th, t_tmp = _differences(ws, "h", xyz, hf, hb, 1, col_step, wrap)
-    th += t_tmp
-    # 2. Where a quadrant of direct neighbours is planar, its normal replaces the estimate
-    #    (exact on planar facets; noisy real returns rarely pass and keep the smoothed one).
     filled = np.greater(rng, 0, out=ws("filled0", hw, np.bool_))
-    q_n, q_e2, row_off = _planar_quadrants(ws, xyz, filled)
-    # The vertical tangent from the quadrants' row offsets: below - p forwards, p - above backwards.
-    vf, vb = _gates(ws, rng, 0, 1, False, gate_abs, gate_rel, max_rel)
-    tv = np.multiply(row_off[1], vf, out=ws("vfwd", xyz.shape))
-    tv -= np.multiply(row_off[-1], vb, out=ws("vbwd", xyz.shape))
-    n = _cross(ws, "n", th, tv)
-    flat = np.less(q_e2, f32(flat_tol * flat_tol), out=ws("flat", hw, np.bool_))
-    flat &= filled
-    # Unit length and facing the sensor (flip where n . p > 0); 0 where no normal exists.
-    ok = ws("ok", hw, np.bool_)
-    for vec, ok_out in ((n, ok), (q_n, None)):
-        norm2 = _dot(ws, "norm2", vec, vec)
-        if ok_out is not None:
-            np.greater(norm2, f32(1e-24), out=ok_out)
-        dot = _dot(ws, "facing", vec, xyz)
-        sign = np.greater(dot, 0, out=ws("sign", hw, np.bool_))
-        np.multiply(sign, f32(-2), out=dot)
-        dot += f32(1)
-        norm2 += f32(1e-30)
-        np.sqrt(norm2, out=norm2)
-        np.divide(dot, norm2, out=dot)
-        dot *= ok if ok_out is not None else flat
-        vec *= dot
-    ok &= np.greater(rng, 0, out=ws("ok_tmp", hw, np.bool_))
-    if smooth != (1, 1):
-        # Sum neighbouring unit normals: averages range noise and fills pixels without one.
-        _box_sum(ws, n, smooth, wrap)
-        norm2 = _dot(ws, "norm2", n, n)
-        np.greater(norm2, f32(1e-12), out=ok)
-        ok &= np.greater(rng, 0, out=ws("ok_tmp", hw, np.bool_))
-        norm2 += f32(1e-30)
-        np.sqrt(norm2, out=norm2)
-        np.divide(ok, norm2, out=norm2)
-        n *= norm2
+    q_n, q_e2 = ws("q_best_n", (3,) + hw), ws("q_best_e", hw)
+    flat = ws("flat", hw, np.bool_)
+
+    def planar(pws: Optional[Workspace]) -> dict:
+        # 2. Where a quadrant of direct neighbours is planar, its normal replaces the estimate
+        #    (exact on planar facets; noisy real returns rarely pass and keep the smoothed one).
+        pws = pws or workspace()
+        row_off = _planar_quadrants(pws, xyz, filled, q_n, q_e2)[2]
+        np.less(q_e2, f32(flat_tol * flat_tol), out=flat)
+        np.logical_and(flat, filled, out=flat)
+        _unit_facing(pws, q_n, xyz, mask=flat)
+        return row_off
+
+    def smoothed(row_off: Optional[dict]) -> tuple[np.ndarray, np.ndarray]:
+        # 1. The general estimate: gated central differences along the row (step col_step) and
+        #    across rows, crossed; one-sided at depth edges.
+        hf, hb = _gates(ws, rng, 1, col_step, wrap, gate_abs, gate_rel, max_rel)
+        th, t_tmp = _differences(ws, "h", xyz, hf, hb, 1, col_step, wrap)
+        th += t_tmp
+        vf, vb = _gates(ws, rng, 0, 1, False, gate_abs, gate_rel, max_rel)
+        if row_off is None:
+            tv, t_tmp = _differences(ws, "v", xyz, vf, vb, 0, 1, False)
+            tv += t_tmp
+        else:  # the quadrants' row offsets: below - p forwards, p - above backwards (the same values)
+            tv = np.multiply(row_off[1], vf, out=ws("vfwd", xyz.shape))
+            tv += np.multiply(row_off[-1], vb, out=ws("vbwd", xyz.shape))
+        n = _cross(ws, "n", th, tv)
+        # Unit length and facing the sensor (flip where n . p > 0); 0 where no normal exists.
+        ok = ws("ok", hw, np.bool_)
+        _unit_facing(ws, n, xyz, ok_out=ok)
+        ok &= filled
+        if smooth != (1, 1):
+            # Sum neighbouring unit normals: averages range noise and fills pixels without one.
+            _box_sum(ws, n, smooth, wrap)
+            norm2 = _dot(ws, "norm2", n, n)
+            np.greater(norm2, f32(1e-12), out=ok)
+            ok &= filled
+            norm2 += f32(1e-30)
+            np.sqrt(norm2, out=norm2)
+            np.divide(ok, norm2, out=norm2)
+            n *= norm2
+        return n, ok
+
+    if threads and THREADS > 1:
+        n, ok = parallel([lambda: smoothed(None), lambda: planar(None)])[0]
+    else:
+        n, ok = smoothed(planar(ws))
     keep = np.logical_not(flat, out=ws("keep", hw, np.bool_))
     n *= keep
     n += q_n
@@ -565,20 +616,17 @@ def normal_planes(scan: Scan, profile: Optional[SensorProfile] = None, *, method
     parallel([lambda a=a, b=b: fill(a, b) for a, b in point_parts])
     pts[:, n_pts] = 0
 
-    # Row bands, each with its halo rows: every band pixel sees the same neighbours as in one pass.
-    bands = chunks(h) if h >= 4 * BAND_HALO * THREADS else [(0, h)]
+    xyz = ws("xyz", (3, h * w))
 
-    def band(r0: int, r1: int, bws: Optional[Workspace]) -> None:
-        bws = bws or workspace()
-        e0, e1 = max(0, r0 - BAND_HALO), min(h, r1 + BAND_HALO)
-        xyz = np.take(pts, grid.owner[e0 * w: e1 * w], axis=1, mode="wrap",  # -1: the zero column
-                      out=bws("xyz", (3, (e1 - e0) * w))).reshape(3, e1 - e0, w)
-        img_n, img_ok = _image_normals(bws, xyz, col_step=col_step, wrap=True, smooth=smooth, gate_abs=GATE_ABS,
-                                       gate_rel=GATE_REL, max_rel=MAX_REL, flat_tol=flat_tol)
-        flat[:, r0 * w: r1 * w] = img_n[:, r0 - e0: r1 - e0].reshape(3, -1)
-        flat_ok[r0 * w: r1 * w] = img_ok[r0 - e0: r1 - e0].reshape(-1)
+    def image_part(a: int, b: int) -> None:
+        np.take(pts, grid.owner[a:b], axis=1, mode="wrap", out=xyz[:, a:b])  # -1: the zero column
 
-    parallel([lambda r0=r0, r1=r1, k=k: band(r0, r1, ws if k == 0 else None) for k, (r0, r1) in enumerate(bands)])
+    parallel([lambda a=a, b=b: image_part(a, b) for a, b in chunks(h * w, align=w)])
+    img_n, img_ok = _image_normals(ws, xyz.reshape(3, h, w), col_step=col_step, wrap=True, smooth=smooth,
+                                   gate_abs=GATE_ABS, gate_rel=GATE_REL, max_rel=MAX_REL, flat_tol=flat_tol,
+                                   threads=True)
+    flat[:, : h * w] = img_n.reshape(3, -1)
+    flat_ok[: h * w] = img_ok.reshape(-1)
     flat[:, h * w] = 0
     flat_ok[h * w] = False
 

@@ -19,7 +19,7 @@ from annotator.errors import AnnotatorError, file_error
 from annotator.io import Scan
 from annotator.sensors import NearRangeModel, SensorProfile
 
-from ._normals import NormalMethod, normal_planes, workspace
+from ._normals import NormalMethod, chunks, normal_planes, parallel, workspace
 
 # Columns of ``Calibration.to_records`` (and of the ``.npy`` that ``calibrate apply`` writes).
 RECORD_FIELDS = ("range", "nx", "ny", "nz", "cos_incidence", "intensity", "reflectivity",
@@ -161,38 +161,52 @@ def calibrate(scan: Scan, profile: Optional[SensorProfile] = None, *, normals: N
     else:
         pts = ws("cal_pts", (3, n))
         pts[...] = scan.points.T
-    x, y, z = pts
-    rng = np.multiply(x, x)
-    tmp = ws("cal_tmp", (n,))
-    rng += np.multiply(y, y, out=tmp)
-    rng += np.multiply(z, z, out=tmp)
-    np.sqrt(rng, out=rng)
-    valid = scan.valid & (rng >= np.float32(min_range))
-    if not valid.any():
-        raise file_error(scan.path or "scan", f"has no valid point beyond {min_range} m: nothing to calibrate")
-    rng *= valid
-    # cos(alpha) = |n . p| / R, clamped; invalid points end up at 0 through the valid mask.
-    cos = np.multiply(n_planes[0], x)
-    cos += np.multiply(n_planes[1], y, out=tmp)
-    cos += np.multiply(n_planes[2], z, out=tmp)
-    np.abs(cos, out=cos)
-    np.divide(cos, np.maximum(rng, np.float32(1e-6), out=tmp), out=cos)
-    np.clip(cos, np.float32(min_cos), np.float32(1), out=cos)
-    cos *= valid
     raw = scan.intensity if intensity is None else np.asarray(intensity, dtype=np.float32)
     if raw.shape != (n,):
         raise AnnotatorError(f"intensity must be ({n},), got {raw.shape}")
-    inten = np.multiply(raw, np.float32(profile.intensity_scale if intensity is None else 1.0), dtype=np.float32)
-    np.maximum(inten, 0, out=inten)
-    inten *= valid
+    i_scale = np.float32(profile.intensity_scale if intensity is None else 1.0)
     scale = 1.0 / profile.reflectivity_scale[1] if profile.reflectivity_scale else 1.0
-    refl = np.square(rng)
-    refl *= inten
-    np.divide(refl, np.maximum(cos, np.float32(min_cos), out=tmp), out=refl)
-    refl *= np.float32(scale)
-    eta = near_range_eta(rng, profile.near_range, out=tmp)
-    nrefl = np.divide(refl, eta)
-    normals_out = np.ascontiguousarray(n_planes.T)
+    f32 = np.float32
+    rng, cos, inten, refl, nrefl = (np.empty(n, np.float32) for _ in range(5))
+    valid = np.empty(n, np.bool_)
+    normals_out = np.empty((n, 3), np.float32)
+    tmp_all = ws("cal_tmp", (n,))
+    scan_valid = scan.valid
+
+    def part(a: int, b: int) -> None:
+        """Every per-point value of points a..b (elementwise: the same values as one pass)."""
+        x, y, z = pts[:, a:b]
+        r, tmp, v, c = rng[a:b], tmp_all[a:b], valid[a:b], cos[a:b]
+        np.multiply(x, x, out=r)
+        r += np.multiply(y, y, out=tmp)
+        r += np.multiply(z, z, out=tmp)
+        np.sqrt(r, out=r)
+        np.greater_equal(r, f32(min_range), out=v)
+        v &= scan_valid[a:b]
+        r *= v
+        # cos(alpha) = |n . p| / R, clamped; invalid points end up at 0 through the valid mask.
+        np.multiply(n_planes[0, a:b], x, out=c)
+        c += np.multiply(n_planes[1, a:b], y, out=tmp)
+        c += np.multiply(n_planes[2, a:b], z, out=tmp)
+        np.abs(c, out=c)
+        np.divide(c, np.maximum(r, f32(1e-6), out=tmp), out=c)
+        np.clip(c, f32(min_cos), f32(1), out=c)
+        c *= v
+        i = np.multiply(raw[a:b], i_scale, out=inten[a:b], dtype=np.float32)
+        np.maximum(i, 0, out=i)
+        i *= v
+        rf = np.square(r, out=refl[a:b])
+        rf *= i
+        np.divide(rf, np.maximum(c, f32(min_cos), out=tmp), out=rf)
+        rf *= f32(scale)
+        eta = near_range_eta(r, profile.near_range, out=tmp)
+        np.divide(rf, eta, out=nrefl[a:b])
+        for k in range(3):  # (N, 3) by columns: several times faster than a transposing copy
+            normals_out[a:b, k] = n_planes[k, a:b]
+
+    parallel([lambda a=a, b=b: part(a, b) for a, b in chunks(n, align=1024)])
+    if not valid.any():
+        raise file_error(scan.path or "scan", f"has no valid point beyond {min_range} m: nothing to calibrate")
     return Calibration(range=rng, normals=normals_out, cos_incidence=cos, intensity=inten, reflectivity=refl,
                        near_range_reflectivity=nrefl, valid=valid, normal_ok=normal_ok & valid, scale=float(scale),
                        normal_method=method, profile=profile)
