@@ -65,11 +65,11 @@ _POOL_LOCK = threading.Lock()
 def parallel(tasks: list) -> list:
     """Run the callables, the first in this thread and the rest in the pool; their results in order.
 
-    Pool threads never call ``parallel`` themselves (no nested waits), and a call from a pool
-    thread (or with one task) runs everything here.
+    Pool threads never call ``parallel`` themselves (no nested waits): a call from a pool
+    thread, with one task, or with ``THREADS`` 1 runs everything here, in order.
     """
     global _POOL
-    if len(tasks) == 1 or getattr(_local, "in_pool", False):
+    if len(tasks) == 1 or THREADS < 2 or getattr(_local, "in_pool", False):
         return [t() for t in tasks]
     if _POOL is None:
         with _POOL_LOCK:
@@ -462,8 +462,9 @@ def _unit_facing(ws: Workspace, vec: np.ndarray, xyz: np.ndarray, ok_out: Option
 
 def _image_normals(ws: Workspace, xyz: np.ndarray, *, col_step: int, wrap: bool, smooth: tuple[int, int],
                    gate_abs: float, gate_rel: float, max_rel: float, flat_tol: float,
-                   threads: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """``range_image_normals`` into workspace arrays (valid until the next call).
+                   threads: bool = False, out: Optional[tuple[np.ndarray, np.ndarray]] = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """``range_image_normals`` into workspace arrays (valid until the next call), or into ``out``.
 
     ``threads``: the planar-quadrant pass runs in the pool (its own workspace for scratch) while
     this thread computes the smoothed estimate; the same values as one thread.
@@ -520,10 +521,11 @@ def _image_normals(ws: Workspace, xyz: np.ndarray, *, col_step: int, wrap: bool,
     else:
         n, ok = smoothed(planar(ws))
     keep = np.logical_not(flat, out=ws("keep", hw, np.bool_))
-    n *= keep
-    n += q_n
-    ok |= flat
-    return n, ok
+    n_out, ok_out = out if out is not None else (n, ok)
+    np.multiply(n, keep, out=n_out)
+    n_out += q_n
+    np.logical_or(ok, flat, out=ok_out)
+    return n_out, ok_out
 
 
 def range_image_normals(
@@ -590,15 +592,23 @@ def normal_planes(scan: Scan, profile: Optional[SensorProfile] = None, *, method
     ws = ws or workspace()
     n_pts = len(scan)
     valid = scan.valid
-    grid = image_grid(scan, profile) if method != "knn" else None
+    points = scan.points
+    pts = ws("pts", (3, n_pts + 1))  # a last zero column: what empty pixels show
+
+    def fill() -> None:
+        for c in range(3):
+            pts[c, :n_pts] = points[:, c]
+            pts[c, :n_pts] *= valid  # invalid points are empty pixels
+        pts[:, n_pts] = 0
+
+    # The grid (destagger shifts) and the coordinate planes side by side.
+    grid = parallel([lambda: image_grid(scan, profile), fill])[0] if method != "knn" else None
     if grid is None or (method == "auto" and grid.owned_share < MIN_OWNED_SHARE):
         planes = np.zeros((3, n_pts), np.float32)
         idx = np.flatnonzero(valid)
         planes[:, idx] = knn_normals(scan.points[idx], radius=knn_radius, max_nn=knn_max_nn).T
         return planes, valid.copy(), "knn"
     h, w = grid.shape
-    pts = ws("pts", (3, n_pts + 1))  # a last zero column: what empty pixels show
-    points = scan.points
     # Horizontal neighbours about as far apart in angle as vertical ones (OS1-64 x 2048: 3).
     vert = (profile.fov_up_deg - profile.fov_down_deg) / max(h - 1, 1)
     col_step = max(1, int(round(vert / (360.0 / w))))
@@ -608,25 +618,15 @@ def normal_planes(scan: Scan, profile: Optional[SensorProfile] = None, *, method
     ok = ws("normal_ok", (n_pts,), np.bool_)
     point_parts = chunks(n_pts, align=1024)
 
-    def fill(a: int, b: int) -> None:
-        for c in range(3):
-            pts[c, a:b] = points[a:b, c]
-            pts[c, a:b] *= valid[a:b]  # invalid points are empty pixels
-
-    parallel([lambda a=a, b=b: fill(a, b) for a, b in point_parts])
-    pts[:, n_pts] = 0
-
     xyz = ws("xyz", (3, h * w))
 
     def image_part(a: int, b: int) -> None:
         np.take(pts, grid.owner[a:b], axis=1, mode="wrap", out=xyz[:, a:b])  # -1: the zero column
 
     parallel([lambda a=a, b=b: image_part(a, b) for a, b in chunks(h * w, align=w)])
-    img_n, img_ok = _image_normals(ws, xyz.reshape(3, h, w), col_step=col_step, wrap=True, smooth=smooth,
-                                   gate_abs=GATE_ABS, gate_rel=GATE_REL, max_rel=MAX_REL, flat_tol=flat_tol,
-                                   threads=True)
-    flat[:, : h * w] = img_n.reshape(3, -1)
-    flat_ok[: h * w] = img_ok.reshape(-1)
+    _image_normals(ws, xyz.reshape(3, h, w), col_step=col_step, wrap=True, smooth=smooth, gate_abs=GATE_ABS,
+                   gate_rel=GATE_REL, max_rel=MAX_REL, flat_tol=flat_tol, threads=True,
+                   out=(flat[:, : h * w].reshape(3, h, w), flat_ok[: h * w].reshape(h, w)))
     flat[:, h * w] = 0
     flat_ok[h * w] = False
 
