@@ -38,18 +38,21 @@ GATE_ABS, GATE_REL, MAX_REL = 0.05, 0.02, 0.25
 
 
 class Workspace:
-    """Scratch arrays reused across calls, by name; a name's array is replaced when its shape changes.
+    """Scratch arrays reused across calls, by name and shape (a name may be used at several shapes).
 
     Values never survive a call: whatever a function returns to its caller is a fresh array.
     """
 
     def __init__(self) -> None:
-        self._arrays: dict[str, np.ndarray] = {}
+        self._arrays: dict[tuple, np.ndarray] = {}
 
     def __call__(self, name: str, shape: tuple[int, ...], dtype: npt.DTypeLike = np.float32) -> np.ndarray:
-        a = self._arrays.get(name)
-        if a is None or a.shape != shape or a.dtype != dtype:
-            a = self._arrays[name] = np.empty(shape, dtype)
+        key = (name, shape, dtype)
+        a = self._arrays.get(key)
+        if a is None:
+            if len(self._arrays) >= 512:  # many sizes over time: start afresh
+                self._arrays.clear()
+            a = self._arrays[key] = np.empty(shape, dtype)
         return a
 
 
@@ -355,8 +358,69 @@ def _shift2_into(out: np.ndarray, a: np.ndarray, dr: int, dc: int) -> np.ndarray
     return out
 
 
+def _row_offsets(ws: Workspace, xyz: np.ndarray) -> dict:
+    """{1: p_below - p, -1: p - p_above} (3, H, W), workspace memory; beyond the border the missing row is 0."""
+    r1 = _shift2_into(ws("q_r1", xyz.shape), xyz, 1, 0)
+    r1 -= xyz
+    # p - p_above is the row above's p_below - p, shifted (the same values as subtracting).
+    r_m = _shift2_into(ws("q_r-1", xyz.shape), r1, -1, 0)
+    r_m[:, 0] = xyz[:, 0]  # no row above row 0: p - 0
+    return {1: r1, -1: r_m}
+
+
+def _residual(ws: Workspace, e2: np.ndarray, den: np.ndarray, n: np.ndarray, d: np.ndarray, sq_c: np.ndarray,
+              sq_r: np.ndarray, ok_d: np.ndarray, ok_a: np.ndarray, ok_b: np.ndarray) -> np.ndarray:
+    """A quadrant's squared coplanarity residual into ``e2``, + 1e30 where a neighbour is empty (``ok_d`` is spoilt)."""
+    f32 = np.float32
+    t = _dot(ws, "q_t", n, d)
+    np.multiply(t, t, out=e2)
+    np.add(sq_c, sq_r, out=den)
+    den *= _dot(ws, "q_nn", n, n)
+    den += f32(1e-30)
+    e2 /= den
+    ok_d &= ok_a
+    ok_d &= ok_b
+    np.logical_not(ok_d, out=ok_d)
+    e2 += np.multiply(ok_d, f32(1e30), out=den)
+    return e2
+
+
+def _keep_best(best_n: np.ndarray, best_e: np.ndarray, better: np.ndarray, n: np.ndarray, e2: np.ndarray,
+               sign: int) -> None:
+    """Where ``e2`` beats ``best_e``, take it and the normal ``sign * n`` (``n`` is spoilt)."""
+    np.less(e2, best_e, out=better)
+    np.minimum(e2, best_e, out=best_e)
+    # A blend (masked copies, np.copyto where=, are several times slower): best + (s n - best) m,
+    # for s = -1 as best - (n + best) m (the same bits).
+    if sign > 0:
+        n -= best_n
+        n *= better
+        best_n += n
+    else:
+        n += best_n
+        n *= better
+        best_n -= n
+
+
+def _last_quadrant(ws: Workspace, xyz: np.ndarray, filled: np.ndarray, row_off: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Quadrant (-1, -1) on its own: -n and its residual, as ``_planar_quadrants`` has them (workspace memory)."""
+    hw = filled.shape
+    b8 = np.bool_
+    a = _shift2_into(ws("l_c", (3,) + hw), xyz, 0, -1)
+    a -= xyz  # p_left - p
+    b = row_off[-1]  # p - p_above
+    d = _shift2_into(ws("l_d", (3,) + hw), xyz, -1, -1)
+    d -= xyz
+    n = _cross(ws, "l_n", a, b)  # -(p_left - p) x (p_above - p); t and e2 alike up to sign
+    e2 = _residual(ws, ws("l_e2", hw), ws("l_den", hw), n, d, _dot(ws, "l_sqc", a, a), _dot(ws, "l_sqr", b, b),
+                   _shift2_into(ws("l_okd", hw, b8), filled, -1, -1), _shift2_into(ws("l_oka", hw, b8), filled, 0, -1),
+                   _shift2_into(ws("l_okb", hw, b8), filled, -1, 0))
+    return n, e2
+
+
 def _planar_quadrants(ws: Workspace, xyz: np.ndarray, filled: np.ndarray, best_n: Optional[np.ndarray] = None,
-                      best_e: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, dict]:
+                      best_e: Optional[np.ndarray] = None, row_off=None,
+                      quadrants: tuple = ((1, 1), (1, -1), (-1, 1), (-1, -1))) -> tuple[np.ndarray, np.ndarray, dict]:
     """Normal of the flattest of the four pixel quadrants, and its squared coplanarity residual.
 
     Quadrant (sr, sc) spans the pixel p, its column neighbour p_c, row neighbour p_r and the
@@ -366,10 +430,14 @@ def _planar_quadrants(ws: Workspace, xyz: np.ndarray, filled: np.ndarray, best_n
     one plane (a planar facet): that quadrant's normal is then exact, sharper than any
     smoothed estimate. Quadrants with an empty neighbour get 1e30.
 
+    ``quadrants``: (sr, sc) in the order they compete (ties: the earlier), a prefix of the
+    default; the others can be added with ``_last_quadrant`` and ``_keep_best``.
+
     Returns:
         normal (3, H, W) (not unit, not oriented), residual (H, W) float32 (workspace memory,
         or ``best_n`` and ``best_e`` where given), and the row offsets {1: p_below - p,
-        -1: p - p_above} (3, H, W) (0 for a missing row) in workspace memory.
+        -1: p - p_above} (3, H, W) (0 for a missing row) in workspace memory (``row_off``,
+        from ``_row_offsets``, where given; a callable is asked for them when they are needed).
     """
     hw = filled.shape
     f32 = np.float32
@@ -386,10 +454,10 @@ def _planar_quadrants(ws: Workspace, xyz: np.ndarray, filled: np.ndarray, best_n
 
     # Offsets towards -1 are the +1 offsets of the neighbour there, negated (exactly): they are
     # kept unnegated, p - p_left and p - p_above, and the sign is carried along instead (s).
-    c1, r1 = offset("q_c1", 0, 1), offset("q_r1", 1, 0)
+    c1 = offset("q_c1", 0, 1)
     c_m = _shift2_into(ws("q_c-1", (3,) + hw), c1, 0, -1)
-    r_m = _shift2_into(ws("q_r-1", (3,) + hw), r1, -1, 0)
-    r_m[:, 0] = xyz[:, 0]  # no row above row 0: p - 0
+    row_off = row_off() if callable(row_off) else (row_off or _row_offsets(ws, xyz))
+    r1, r_m = row_off[1], row_off[-1]
     cols = {1: (c1, ok_at("q_c1", 0, 1)), -1: (c_m, ok_at("q_c-1", 0, -1))}
     rows = {1: (r1, ok_at("q_r1", 1, 0)), -1: (r_m, ok_at("q_r-1", -1, 0))}
     # |p_c - p|^2 towards -1 is the +1 one of the neighbour there.
@@ -405,37 +473,16 @@ def _planar_quadrants(ws: Workspace, xyz: np.ndarray, filled: np.ndarray, best_n
     e2 = ws("q_e2", hw)
     den = ws("q_den", hw)
     better = ws("q_better", hw, np.bool_)
-    for sr, sc in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+    for sr, sc in quadrants:
         (a, ok_a), (b, ok_b) = cols[sc], rows[sr]
         if sr == 1:  # diagonal offsets p_d - p; the row above's are the negated, shifted ones of the row below's
             d = offset(f"q_d{sc}", 1, sc)
         else:
             d = _shift2_into(ws("q_dm", (3,) + hw), ws(f"q_d{-sc}", (3,) + hw), -1, sc)
-        ok_d = ok_at("q_d", sr, sc)
         n = _cross(ws, "q_n", a, b)  # s * (p_c - p) x (p_r - p), s = sr * sc; t and e2 alike up to sign
-        t = _dot(ws, "q_t", n, d)
-        np.multiply(t, t, out=e2)
-        np.add(sq[f"c{sc}"], sq[f"r{sr}"], out=den)
-        den *= _dot(ws, "q_nn", n, n)
-        den += f32(1e-30)
-        e2 /= den
-        ok_d &= ok_a
-        ok_d &= ok_b
-        np.logical_not(ok_d, out=ok_d)
-        e2 += np.multiply(ok_d, f32(1e30), out=den)
-        np.less(e2, best_e, out=better)
-        np.minimum(e2, best_e, out=best_e)
-        # A blend (masked copies, np.copyto where=, are several times slower): best + (s n - best) m,
-        # for s = -1 as best - (n + best) m (the same bits).
-        if sr * sc > 0:
-            n -= best_n
-            n *= better
-            best_n += n
-        else:
-            n += best_n
-            n *= better
-            best_n -= n
-    return best_n, best_e, {1: r1, -1: r_m}
+        _residual(ws, e2, den, n, d, sq[f"c{sc}"], sq[f"r{sr}"], ok_at("q_d", sr, sc), ok_a, ok_b)
+        _keep_best(best_n, best_e, better, n, e2, sr * sc)
+    return best_n, best_e, row_off
 
 
 def _unit_facing(ws: Workspace, vec: np.ndarray, xyz: np.ndarray, ok_out: Optional[np.ndarray] = None,
@@ -476,29 +523,31 @@ def _image_normals(ws: Workspace, xyz: np.ndarray, *, col_step: int, wrap: bool,
     q_n, q_e2 = ws("q_best_n", (3,) + hw), ws("q_best_e", hw)
     flat = ws("flat", hw, np.bool_)
 
-    def planar(pws: Optional[Workspace]) -> dict:
+    offsets: list = [None]  # the row offsets, shared by both passes
+    offsets_ready = threading.Event()
+
+    def row_offsets() -> dict:
+        offsets_ready.wait()
+        if offsets[0] is None:
+            raise AnnotatorError("range-image normals: the row offsets were not computed")
+        return offsets[0]
+
+    def planar(pws: Optional[Workspace], quadrants: tuple) -> None:
         # 2. Where a quadrant of direct neighbours is planar, its normal replaces the estimate
         #    (exact on planar facets; noisy real returns rarely pass and keep the smoothed one).
-        pws = pws or workspace()
-        row_off = _planar_quadrants(pws, xyz, filled, q_n, q_e2)[2]
-        np.less(q_e2, f32(flat_tol * flat_tol), out=flat)
-        np.logical_and(flat, filled, out=flat)
-        _unit_facing(pws, q_n, xyz, mask=flat)
-        return row_off
+        _planar_quadrants(pws or workspace(), xyz, filled, q_n, q_e2, row_offsets, quadrants)
 
-    def smoothed(row_off: Optional[dict]) -> tuple[np.ndarray, np.ndarray]:
+    def smoothed() -> tuple[np.ndarray, np.ndarray]:
         # 1. The general estimate: gated central differences along the row (step col_step) and
         #    across rows, crossed; one-sided at depth edges.
         hf, hb = _gates(ws, rng, 1, col_step, wrap, gate_abs, gate_rel, max_rel)
         th, t_tmp = _differences(ws, "h", xyz, hf, hb, 1, col_step, wrap)
         th += t_tmp
         vf, vb = _gates(ws, rng, 0, 1, False, gate_abs, gate_rel, max_rel)
-        if row_off is None:
-            tv, t_tmp = _differences(ws, "v", xyz, vf, vb, 0, 1, False)
-            tv += t_tmp
-        else:  # the quadrants' row offsets: below - p forwards, p - above backwards (the same values)
-            tv = np.multiply(row_off[1], vf, out=ws("vfwd", xyz.shape))
-            tv += np.multiply(row_off[-1], vb, out=ws("vbwd", xyz.shape))
+        row_off = row_offsets()
+        # Row offsets: below - p forwards, p - above backwards (``_differences``' values).
+        tv = np.multiply(row_off[1], vf, out=ws("vfwd", xyz.shape))
+        tv += np.multiply(row_off[-1], vb, out=ws("vbwd", xyz.shape))
         n = _cross(ws, "n", th, tv)
         # Unit length and facing the sensor (flip where n . p > 0); 0 where no normal exists.
         ok = ws("ok", hw, np.bool_)
@@ -517,14 +566,41 @@ def _image_normals(ws: Workspace, xyz: np.ndarray, *, col_step: int, wrap: bool,
         return n, ok
 
     if threads and THREADS > 1:
-        n, ok = parallel([lambda: smoothed(None), lambda: planar(None)])[0]
+        # Balanced: the pool has three quadrants, this thread the row offsets, the smoothed pass
+        # and the fourth quadrant.
+        def here() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            try:
+                offsets[0] = _row_offsets(ws, xyz)
+            finally:
+                offsets_ready.set()
+            return smoothed() + _last_quadrant(ws, xyz, filled, offsets[0])
+
+        n, ok, n4, e4 = parallel([here, lambda: planar(None, ((1, 1), (1, -1), (-1, 1)))])[0]
     else:
-        n, ok = smoothed(planar(ws))
-    keep = np.logical_not(flat, out=ws("keep", hw, np.bool_))
+        offsets[0] = _row_offsets(ws, xyz)
+        offsets_ready.set()
+        planar(ws, ((1, 1), (1, -1), (-1, 1), (-1, -1)))
+        n, ok = smoothed()
+        n4 = e4 = None
     n_out, ok_out = out if out is not None else (n, ok)
-    np.multiply(n, keep, out=n_out)
-    n_out += q_n
-    np.logical_or(ok, flat, out=ok_out)
+
+    def finish(r0: int, r1: int, fws: Optional[Workspace]) -> None:
+        """Pixelwise, rows r0..r1: the best planar normal, unit and facing, where flat; else the smoothed one."""
+        fws = fws or workspace()
+        rows = slice(r0, r1)
+        qn, qe, fl = q_n[:, rows], q_e2[rows], flat[rows]
+        if n4 is not None:
+            _keep_best(qn, qe, fws("q_better", qe.shape, np.bool_), n4[:, rows], e4[rows], -1)
+        np.less(qe, f32(flat_tol * flat_tol), out=fl)
+        fl &= filled[rows]
+        _unit_facing(fws, qn, xyz[:, rows], mask=fl)
+        keep = np.logical_not(fl, out=fws("keep", fl.shape, np.bool_))
+        no = np.multiply(n[:, rows], keep, out=n_out[:, rows])
+        no += qn
+        np.logical_or(ok[rows], fl, out=ok_out[rows])
+
+    parts = chunks(hw[0]) if threads else [(0, hw[0])]
+    parallel([lambda r0=r0, r1=r1, k=k: finish(r0, r1, ws if k == 0 else None) for k, (r0, r1) in enumerate(parts)])
     return n_out, ok_out
 
 
