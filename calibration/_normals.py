@@ -359,13 +359,18 @@ def _shift2_into(out: np.ndarray, a: np.ndarray, dr: int, dc: int) -> np.ndarray
 
 
 def _row_offsets(ws: Workspace, xyz: np.ndarray) -> dict:
-    """{1: p_below - p, -1: p - p_above} (3, H, W), workspace memory; beyond the border the missing row is 0."""
+    """{1: p_below - p, -1: p - p_above} (3, H, W), beyond the border the missing row is 0, and their
+    squared lengths {"sq1": .., "sq-1": ..} (H, W); workspace memory."""
+    hw = xyz.shape[1:]
     r1 = _shift2_into(ws("q_r1", xyz.shape), xyz, 1, 0)
     r1 -= xyz
     # p - p_above is the row above's p_below - p, shifted (the same values as subtracting).
     r_m = _shift2_into(ws("q_r-1", xyz.shape), r1, -1, 0)
     r_m[:, 0] = xyz[:, 0]  # no row above row 0: p - 0
-    return {1: r1, -1: r_m}
+    sq1 = _dot(ws, "q_sqr1", r1, r1)
+    sq_m = _shift2_into(ws("q_sqr-1", hw), sq1, -1, 0)
+    sq_m[0] = _dot(ws, "q_sq0", r_m[:, :1], r_m[:, :1])[0]
+    return {1: r1, -1: r_m, "sq1": sq1, "sq-1": sq_m}
 
 
 def _residual(ws: Workspace, e2: np.ndarray, den: np.ndarray, n: np.ndarray, d: np.ndarray, sq_c: np.ndarray,
@@ -412,7 +417,7 @@ def _last_quadrant(ws: Workspace, xyz: np.ndarray, filled: np.ndarray, row_off: 
     d = _shift2_into(ws("l_d", (3,) + hw), xyz, -1, -1)
     d -= xyz
     n = _cross(ws, "l_n", a, b)  # -(p_left - p) x (p_above - p); t and e2 alike up to sign
-    e2 = _residual(ws, ws("l_e2", hw), ws("l_den", hw), n, d, _dot(ws, "l_sqc", a, a), _dot(ws, "l_sqr", b, b),
+    e2 = _residual(ws, ws("l_e2", hw), ws("l_den", hw), n, d, _dot(ws, "l_sqc", a, a), row_off["sq-1"],
                    _shift2_into(ws("l_okd", hw, b8), filled, -1, -1), _shift2_into(ws("l_oka", hw, b8), filled, 0, -1),
                    _shift2_into(ws("l_okb", hw, b8), filled, -1, 0))
     return n, e2
@@ -461,11 +466,9 @@ def _planar_quadrants(ws: Workspace, xyz: np.ndarray, filled: np.ndarray, best_n
     cols = {1: (c1, ok_at("q_c1", 0, 1)), -1: (c_m, ok_at("q_c-1", 0, -1))}
     rows = {1: (r1, ok_at("q_r1", 1, 0)), -1: (r_m, ok_at("q_r-1", -1, 0))}
     # |p_c - p|^2 towards -1 is the +1 one of the neighbour there.
-    sq_c1, sq_r1 = _dot(ws, "q_sqc1", c1, c1), _dot(ws, "q_sqr1", r1, r1)
-    sq = {"c1": sq_c1, "r1": sq_r1,
-          "c-1": _shift2_into(ws("q_sqc-1", hw), sq_c1, 0, -1),
-          "r-1": _shift2_into(ws("q_sqr-1", hw), sq_r1, -1, 0)}
-    sq["r-1"][0] = _dot(ws, "q_sq0", r_m[:, :1], r_m[:, :1])[0]
+    sq_c1 = _dot(ws, "q_sqc1", c1, c1)
+    sq = {"c1": sq_c1, "r1": row_off["sq1"], "c-1": _shift2_into(ws("q_sqc-1", hw), sq_c1, 0, -1),
+          "r-1": row_off["sq-1"]}
     best_n = ws("q_best_n", (3,) + hw) if best_n is None else best_n
     best_e = ws("q_best_e", hw) if best_e is None else best_e
     best_n[...] = 0
@@ -672,9 +675,8 @@ def normal_planes(scan: Scan, profile: Optional[SensorProfile] = None, *, method
     pts = ws("pts", (3, n_pts + 1))  # a last zero column: what empty pixels show
 
     def fill() -> None:
-        for c in range(3):
-            pts[c, :n_pts] = points[:, c]
-            pts[c, :n_pts] *= valid  # invalid points are empty pixels
+        pts[:, :n_pts] = points.T
+        pts[:, :n_pts] *= valid  # invalid points are empty pixels
         pts[:, n_pts] = 0
 
     # The grid (destagger shifts) and the coordinate planes side by side.
