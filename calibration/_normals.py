@@ -408,16 +408,20 @@ def _keep_best(best_n: np.ndarray, best_e: np.ndarray, better: np.ndarray, n: np
 
 
 def _last_quadrant(ws: Workspace, xyz: np.ndarray, filled: np.ndarray, row_off: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Quadrant (-1, -1) on its own: -n and its residual, as ``_planar_quadrants`` has them (workspace memory)."""
+    """Quadrant (-1, -1) on its own: -n and its residual, as ``_planar_quadrants`` has them (workspace memory).
+
+    Its scratch reuses the smoothed pass's and the gates' arrays (call it after them): a smaller
+    working set is a faster one.
+    """
     hw = filled.shape
     b8 = np.bool_
-    a = _shift2_into(ws("l_c", (3,) + hw), xyz, 0, -1)
+    a = _shift2_into(ws("hfwd", (3,) + hw), xyz, 0, -1)
     a -= xyz  # p_left - p
     b = row_off[-1]  # p - p_above
-    d = _shift2_into(ws("l_d", (3,) + hw), xyz, -1, -1)
+    d = _shift2_into(ws("hbwd", (3,) + hw), xyz, -1, -1)
     d -= xyz
-    n = _cross(ws, "l_n", a, b)  # -(p_left - p) x (p_above - p); t and e2 alike up to sign
-    e2 = _residual(ws, ws("l_e2", hw), ws("l_den", hw), n, d, _dot(ws, "l_sqc", a, a), row_off["sq-1"],
+    n = _cross(ws, "vbwd", a, b)  # -(p_left - p) x (p_above - p); t and e2 alike up to sign
+    e2 = _residual(ws, ws("d_f", hw), ws("d_b", hw), n, d, _dot(ws, "a_f", a, a), row_off["sq-1"],
                    _shift2_into(ws("l_okd", hw, b8), filled, -1, -1), _shift2_into(ws("l_oka", hw, b8), filled, 0, -1),
                    _shift2_into(ws("l_okb", hw, b8), filled, -1, 0))
     return n, e2
