@@ -24,10 +24,17 @@ from ..errors import AnnotatorError
 from ..ontology import load_ontology
 from . import _colors as colors
 from ._client import POINT_SIZE, ClientUI, class_counts
-from ._store import SegmenterFactory, SessionStore, limit_sam_threads
+from ._store import SegmenterFactory, SessionStore
 
 STUFF_NAMES = {"dirt", "grass", "sky", "water", "asphalt", "concrete", "puddle", "mud", "road", "sidewalk",
                "parking", "other-ground", "terrain", "vegetation", "unlabeled", "void"}
+
+
+def _sam_with_threads(threads: int) -> SegmenterFactory:
+    """Sessions' SAM segmenter with ``threads`` onnxruntime threads (1 leaves a core to the browser)."""
+    from ..segmenter import SamSegmenter, SegmenterConfig
+
+    return lambda session: SamSegmenter(session.channels, config=SegmenterConfig(threads=threads))
 
 
 def _find_prelabel() -> Optional[Callable]:
@@ -59,8 +66,8 @@ class AnnotationApp:
                  sensor: Optional[str] = None, channels: str = "rir",
                  segmenter_factory: Optional[SegmenterFactory] = None, click_tolerance_deg: float = 0.6,
                  sam_threads: Optional[int] = None, point_size: float = POINT_SIZE) -> None:
-        if sam_threads:
-            limit_sam_threads(sam_threads)
+        if sam_threads and segmenter_factory is None:
+            segmenter_factory = _sam_with_threads(int(sam_threads))
         self.store = SessionStore(path, sensor=sensor, labels_dir=labels_dir, channels=channels,
                                   segmenter_factory=segmenter_factory, warm=self._warm)
         self.ontology = load_ontology(ontology)

@@ -151,16 +151,3 @@ class SessionStore:
             del self._sessions[old]
             self._prepared.pop(old, None)
 
-
-def limit_sam_threads(threads: int, model: Optional[str] = None) -> None:
-    """Make SAM's shared onnxruntime backend (one per process) use ``threads`` intra-op threads.
-
-    Call before any session builds its segmenter; a backend already built is replaced.
-    """
-    from sam_adapter import SamOnnxBackend, locate_model
-
-    from .. import segmenter
-
-    files = locate_model(model)
-    with segmenter._BACKEND_LOCK:
-        segmenter._BACKENDS[files.model_id] = SamOnnxBackend.from_files(files, threads=int(threads))
