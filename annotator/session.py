@@ -110,6 +110,11 @@ class Session:
             self._segmenter_ready = True
         return self._segmenter
 
+    def use_segmenter(self, segmenter: Segmenter) -> None:
+        """Prompt through ``segmenter`` from now on (it is given the scan on first use)."""
+        self._segmenter = segmenter
+        self._segmenter_ready = False
+
     def prepare(self) -> None:
         """Encode the scan's image now (the app calls this off the UI thread)."""
         _ = self.segmenter

@@ -87,7 +87,7 @@ def test_embeddings_are_cached(sam_model, demo_scan):
     assert seg.backend.encode_calls - before <= 1
     # a second session on the same scan content reuses the embeddings (memory, then disk)
     s2 = Session.open(demo_scan, channels="iii")
-    s2._segmenter = type(seg)("iii", cache=seg.cache)
+    s2.use_segmenter(type(seg)("iii", cache=seg.cache))
     s2.prepare()
     calls = seg.backend.encode_calls
     s2.segmenter.encode_view(0)

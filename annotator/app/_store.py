@@ -63,7 +63,7 @@ class SessionStore:
             session = Session.open(frame.scan_path, channels=self.channels, sensor=self.sensor,
                                    labels=frame.label_path, frame=frame.frame)
             if self.segmenter_factory is not None:
-                session._segmenter = self.segmenter_factory(session)
+                session.use_segmenter(self.segmenter_factory(session))
             with self._lock:
                 self._sessions[i] = session
                 self._prompt_locks[i] = threading.Lock()
