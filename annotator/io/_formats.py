@@ -32,19 +32,25 @@ def detect_format(path: Path) -> str:
     return by_suffix[suffix]
 
 
-def _detect_bin(path: Path) -> str:
-    """KITTI-style float32 x,y,z,i records: organised OS1-64 (RELLIS), VLP (0-255) or HDL-64."""
+_BIN_SENSORS = {"kitti-bin": "hdl-64e", "rellis-ouster-bin": "os1-64", "vlp-bin": "vlp-32c"}
+
+
+def _detect_bin(path: Path, data: Optional[np.ndarray] = None) -> str:
+    """KITTI-style float32 x,y,z,i records: organised OS1-64 (RELLIS), VLP (0-255) or HDL-64.
+
+    ``data`` is the file's (N, 4) records when the caller has read them already.
+    """
     if "vel_cloud_node" in path.parent.name:
         return "vlp-bin"
     if "os1_cloud_node" in path.parent.name:
         return "rellis-ouster-bin"
-    size = path.stat().st_size
-    if size % 16 or size == 0:
-        return "kitti-bin"  # the loader reports the size problem
-    n = size // 16
-    data = np.fromfile(path, dtype="<f4").reshape(n, 4)
+    if data is None:
+        size = path.stat().st_size
+        if size % 16 or size == 0:
+            return "kitti-bin"  # the loader reports the size problem
+        data = np.fromfile(path, dtype="<f4").reshape(-1, 4)
     os1 = load_profile("os1-64")
-    if n == os1.points_per_scan and _looks_column_major(data[:, :3], os1.rows):
+    if len(data) == os1.points_per_scan and _looks_column_major(data[:, :3], os1.rows):
         return "rellis-ouster-bin"
     if np.nanmax(data[:, 3]) > 1.5:  # Velodyne 8-bit calibrated intensity; KITTI remission is 0-1
         return "vlp-bin"
@@ -115,11 +121,14 @@ def load_scan(
         raise file_error(path, "is a folder, not a scan (use open_dataset for folders)")
     if path.stat().st_size == 0:
         raise file_error(path, "file is empty")
-    fmt = format or detect_format(path)
-    if fmt not in _LOADERS:
-        raise AnnotatorError(f"unknown format {fmt!r}: use one of {', '.join(FORMATS)}")
+    if format is not None and format not in FORMATS:
+        raise AnnotatorError(f"unknown format {format!r}: use one of {', '.join(FORMATS)}")
     profile = load_profile(sensor) if sensor is not None else None
-    scan = _LOADERS[fmt](path, profile, frame)
+    if format in _BIN_SENSORS or (format is None and path.suffix.lower() == ".bin"):
+        data = _read_records(path, 4)  # read once: detection looks at the same records
+        scan = _scan_from_bin(data, format or _detect_bin(path, data), profile)
+    else:
+        scan = _LOADERS[format or detect_format(path)](path, profile, frame)
     scan.path = path
     label_path = Path(labels) if isinstance(labels, (str, Path)) else (find_label_file(path) if labels is None else None)
     if label_path is not None:
@@ -173,22 +182,11 @@ def _scan_from_arrays(points, intensity, profile, fmt, *, organised, extra=None,
                 ring=ring, column=column, extra=extra or {})
 
 
-def _load_kitti_bin(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
-    data = _read_records(path, 4)
-    profile = profile or load_profile("hdl-64e")
-    return _scan_from_arrays(data[:, :3], data[:, 3], profile, "kitti-bin", organised=profile.organized)
-
-
-def _load_rellis_ouster_bin(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
-    data = _read_records(path, 4)
-    profile = profile or load_profile("os1-64")
-    return _scan_from_arrays(data[:, :3], data[:, 3], profile, "rellis-ouster-bin", organised=profile.organized)
-
-
-def _load_vlp_bin(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
-    data = _read_records(path, 4)
-    profile = profile or load_profile("vlp-32c")
-    return _scan_from_arrays(data[:, :3], data[:, 3], profile, "vlp-bin", organised=False)
+def _scan_from_bin(data: np.ndarray, fmt: str, profile: Optional[SensorProfile]) -> Scan:
+    """A scan from (N, 4) x,y,z,i records; Velodyne files are never organised (firing order)."""
+    profile = profile or load_profile(_BIN_SENSORS[fmt])
+    organised = profile.organized and fmt != "vlp-bin"
+    return _scan_from_arrays(data[:, :3], data[:, 3], profile, fmt, organised=organised)
 
 
 def _load_npy(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
@@ -278,9 +276,6 @@ def _load_ouster(path: Path, profile: Optional[SensorProfile], frame: int) -> Sc
 
 
 _LOADERS: dict[str, Callable[[Path, Optional[SensorProfile], int], Scan]] = {
-    "kitti-bin": _load_kitti_bin,
-    "rellis-ouster-bin": _load_rellis_ouster_bin,
-    "vlp-bin": _load_vlp_bin,
     "ply": _load_ply,
     "pcd": _load_pcd,
     "npy": _load_npy,
