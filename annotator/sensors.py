@@ -59,6 +59,9 @@ class SensorProfile:
         near_range: eta(R) model; ``None`` for sensors without near-range defocus.
         reflectivity_scale: robust (low, high) percentiles of calibrated reflectivity, fitted
             once per sensor so scaling never depends on a single scan's maximum.
+        incidence_exponent: gamma of the incidence model I ~ rho cos(alpha)^gamma / R^2; 1 is
+            Lambertian (the paper's model), lower values suit surfaces that scatter more evenly
+            (``annotator calibrate fit`` measures it from labelled scans).
     """
 
     name: str
@@ -76,6 +79,7 @@ class SensorProfile:
     description: str = ""
     near_range: Optional[NearRangeModel] = None
     reflectivity_scale: Optional[tuple[float, float]] = None
+    incidence_exponent: float = 1.0
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -88,6 +92,9 @@ class SensorProfile:
             )
         if self.fov_up_deg <= self.fov_down_deg:
             raise AnnotatorError(f"sensor profile {self.name!r}: fov_up_deg must exceed fov_down_deg")
+        if not 0.0 <= self.incidence_exponent <= 2.0:
+            raise AnnotatorError(f"sensor profile {self.name!r}: incidence_exponent must lie in [0, 2], "
+                                 f"not {self.incidence_exponent}")
 
     @property
     def organized(self) -> bool:
@@ -130,7 +137,8 @@ class SensorProfile:
         try:
             d["rows"] = int(d["rows"])
             d["columns"] = int(d["columns"])
-            for key in ("fov_up_deg", "fov_down_deg", "intensity_scale", "intensity_max", "min_range", "max_range"):
+            for key in ("fov_up_deg", "fov_down_deg", "intensity_scale", "intensity_max", "min_range", "max_range",
+                        "incidence_exponent"):
                 if key in d:
                     d[key] = float(d[key])
             if d.get("beam_altitudes_deg") is not None:

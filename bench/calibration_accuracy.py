@@ -141,7 +141,9 @@ def rellis(work: Path) -> None:
     bin_path = require(SHARED / "rellis" / "000104.bin")
     ply_path = require(SHARED / "rellis" / "frame000104-1581624663_170.ply")
     prof_path = work / "rellis_os1.json"
+    lambert_path = work / "rellis_os1_lambert.json"
     _run(["calibrate", "fit", str(bin_path), "--out", str(prof_path)])
+    _run(["calibrate", "fit", str(bin_path), "--out", str(lambert_path), "--incidence-exponent", "1"])
     scan = load_scan(bin_path)
     ply = load_scan(ply_path)
     assert np.array_equal(ply.points, scan.points), "PLY and bin must hold the same scan in the same order"
@@ -149,15 +151,17 @@ def rellis(work: Path) -> None:
     fitted = load_profile(prof_path)
     c = cal.calibrate(scan, fitted)
     c_default = cal.calibrate(scan, load_profile("os1-64"))
+    c_lambert = cal.calibrate(scan, load_profile(lambert_path))
     lab = scan.labels & 0xFFFF
+    print(f"fitted profile: gamma {fitted.incidence_exponent:.2f}, k {fitted.near_range.k:.5f}, d {fitted.near_range.d:+.3f}")
     values = {"raw intensity": c.intensity, "reflectivity (no eta)": c.reflectivity,
               "near-range reflectivity": c.near_range_reflectivity, "firmware reflectivity": firmware,
-              "near-range, default eta": c_default.near_range_reflectivity,
-              "I R^2/eta (no angle)": c.near_range_reflectivity * c.cos_incidence}
+              "packaged os1-64 (gamma 1)": c_default.near_range_reflectivity,
+              "fitted, gamma fixed 1": c_lambert.near_range_reflectivity}
     stats = cal.class_statistics(values, c.range, lab, RELLIS_CLASSES, mask=c.valid)
     names = list(values)
     print(cal.format_table(stats, names[:4]))
-    print("diagnostics (not the method): the packaged default eta, and the range-only value without the angle term")
+    print("the paper's Lambertian model (gamma = 1): packaged eta, and eta fitted on this frame")
     print(cal.format_table(stats, names[4:]))
     by = {(s.name, s.value): s for s in stats}
     print("criterion: near-range reflectivity has a lower CV than raw intensity, and |rho(R)| closer to 0")
@@ -168,6 +172,22 @@ def rellis(work: Path) -> None:
               f"|rho| {abs(nr.spearman_range):.3f} vs {abs(raw.spearman_range):.3f}: "
               f"{'pass' if abs(nr.spearman_range) < abs(raw.spearman_range) else 'FAIL'}   "
               f"(firmware: CV {fw.cv:.3f}, rho {fw.spearman_range:+.3f})")
+    # The plain CV of a range-compensated value is at the mercy of a few far mislabelled returns
+    # (R^2 multiplies them); the same CV with 0.1 % trimmed from each tail shows how many.
+    print("CV with 0.1 % trimmed from each tail (raw intensity trimmed alike): " + "  ".join(
+        f"{n} {trimmed_cv(c.near_range_reflectivity[c.valid & (lab == k)]):.3f} vs "
+        f"{trimmed_cv(c.intensity[c.valid & (lab == k)]):.3f}" for k, n in RELLIS_CLASSES.items()))
+    b = c.valid & (lab == 19)
+    top = np.argsort(-c.near_range_reflectivity[b])[:4]
+    med = np.median(c.near_range_reflectivity[b])
+    print("bush's four largest values: " + ", ".join(
+        f"{c.near_range_reflectivity[b][i] / med:.0f}x the median at {c.range[b][i]:.1f} m" for i in top))
+
+
+def trimmed_cv(x: np.ndarray, fraction: float = 0.001) -> float:
+    """CV of ``x`` without its ``fraction`` smallest and largest values."""
+    lo, hi = np.quantile(x, [fraction, 1 - fraction])
+    return cal.coefficient_of_variation(x[(x >= lo) & (x <= hi)])
 
 
 def cross_sensor(work: Path) -> None:

@@ -4,9 +4,11 @@ Pure numpy (open3d only for KNN normals and nearest-neighbour pairing; matplotli
 plots). The pipeline:
 
 - ``calibrate(scan, profile)``: normals from the range image, incidence angle, and per point
-  intensity, reflectivity (I R^2 / cos alpha) and near-range reflectivity (also / eta(R)).
-- ``collect_samples`` + ``fit_near_range``: the paper's data-driven eta(R) from labelled scans;
-  ``NearRangeFit.apply_to(profile)`` writes it into a sensor profile.
+  intensity, reflectivity (I R^2 / cos(alpha)^gamma, gamma = 1 unless fitted) and near-range
+  reflectivity (also / eta(R)).
+- ``collect_samples`` + ``fit_near_range``: the paper's data-driven eta(R) from labelled scans,
+  after ``fit_incidence_exponent`` measured gamma; ``NearRangeFit.apply_to(profile)`` writes
+  both into a sensor profile.
 - ``pair_points`` + ``fit_cross_sensor``: one range-dependent mapping from one sensor's
   intensity to another's raw form, from co-located points of two sensors.
 - ``class_statistics`` / ``plot_report``: per-class spread and range dependence, and plots.
@@ -14,7 +16,8 @@ plots). The pipeline:
 
 from ._cross_sensor import (CrossSensorMap, Pairs, fit_cross_sensor, pair_points, quaternion_matrix,
                             read_extrinsics, transform_points)
-from ._fit import ClassFit, NearRangeFit, Samples, collect_samples, fit_eta_curve, fit_near_range
+from ._fit import (ClassFit, IncidenceFit, NearRangeFit, Samples, collect_samples, fit_eta_curve,
+                   fit_incidence_exponent, fit_near_range)
 from ._normals import (ImageGrid, NormalEstimate, estimate_normals, image_grid, knn_normals, range_image_normals,
                        row_shifts)
 from ._reflectivity import RECORD_FIELDS, Calibration, calibrate, check_scan, fit_reflectivity_scale, near_range_eta
@@ -22,10 +25,11 @@ from ._report import (ClassStat, class_statistics, coefficient_of_variation, for
                       robust_cv, spearman)
 
 __all__ = [
-    "RECORD_FIELDS", "Calibration", "ClassFit", "ClassStat", "CrossSensorMap", "ImageGrid", "NearRangeFit",
+    "RECORD_FIELDS", "Calibration", "ClassFit", "ClassStat", "CrossSensorMap", "ImageGrid", "IncidenceFit",
+    "NearRangeFit",
     "NormalEstimate", "Pairs", "Samples",
     "calibrate", "check_scan", "class_statistics", "coefficient_of_variation", "collect_samples",
-    "estimate_normals", "fit_cross_sensor", "fit_eta_curve", "fit_near_range", "fit_reflectivity_scale",
+    "estimate_normals", "fit_cross_sensor", "fit_eta_curve", "fit_incidence_exponent", "fit_near_range", "fit_reflectivity_scale",
     "format_table", "image_grid", "knn_normals", "near_range_eta", "pair_points", "plot_report",
     "quaternion_matrix", "range_image_normals", "rankdata", "read_extrinsics", "robust_cv", "row_shifts",
     "spearman", "transform_points",

@@ -6,6 +6,11 @@ gives one sample eta(R) = I R^2 / (centroid * cos(alpha)). Samples of all classe
 (the sensor's eta is the same for every class), binned by range, and the model is fitted to the
 bin medians with an outlier-resistant loss (Tukey biweight, iteratively reweighted, on a
 zooming grid over (k, d): no derivatives, no local minima traps, no scipy).
+
+Before that, the same premise measures the sensor's incidence model I ~ rho cos(alpha)^gamma:
+beyond R_n, the gamma that makes each class's I R^2 / cos^gamma most uniform (smallest robust
+spread of its logarithm, averaged over classes). Lambertian surfaces give gamma = 1 (the paper's
+model); real vegetation and rough ground scatter more evenly and come out lower.
 """
 
 from __future__ import annotations
@@ -33,8 +38,8 @@ class Samples:
         intensity: (M,) float32 raw intensity.
         value: (M,) float32 I * R^2 / cos(alpha), unscaled (raw units * m^2), no near-range model.
         cos_incidence: (M,) float32.
-        all_value, all_range: the same value and range for a subsample of every valid point,
-            labelled or not (for the reflectivity scale).
+        all_value, all_range, all_cos: the same value, range and cos for a subsample of every
+            valid point, labelled or not (for the reflectivity scale).
         scans, scans_without_labels: counts.
     """
 
@@ -45,8 +50,21 @@ class Samples:
     cos_incidence: np.ndarray
     all_value: np.ndarray
     all_range: np.ndarray
+    all_cos: Optional[np.ndarray] = None
     scans: int = 0
     scans_without_labels: int = 0
+
+    def value_at(self, gamma: float) -> np.ndarray:
+        """(M,) float64 I R^2 / cos(alpha)^gamma of the labelled samples."""
+        return self.value.astype(np.float64) * np.power(self.cos_incidence.astype(np.float64), 1.0 - gamma)
+
+    def all_value_at(self, gamma: float) -> np.ndarray:
+        """(K,) float64 I R^2 / cos(alpha)^gamma of the every-point subsample."""
+        if self.all_cos is None:
+            if gamma != 1.0:
+                raise AnnotatorError("these samples carry no all_cos: only gamma = 1 is possible")
+            return self.all_value.astype(np.float64)
+        return self.all_value.astype(np.float64) * np.power(self.all_cos.astype(np.float64), 1.0 - gamma)
 
 
 def collect_samples(scans: Iterable[Scan], profile: SensorProfile, *, ignore: Sequence[int] = (0,),
@@ -62,9 +80,9 @@ def collect_samples(scans: Iterable[Scan], profile: SensorProfile, *, ignore: Se
         AnnotatorError: a scan without intensity; with ``require_labels``, no scan with labels or
         no labelled point outside ``ignore``.
     """
-    raw_profile = profile.replace(near_range=None, reflectivity_scale=None)
+    raw_profile = profile.replace(near_range=None, reflectivity_scale=None, incidence_exponent=1.0)
     rng_gen = np.random.default_rng(seed)
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("label", "range", "intensity", "value", "cos", "all_value", "all_range")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("label", "range", "intensity", "value", "cos", "all_value", "all_range", "all_cos")}
     n_scans = no_labels = 0
     ignore_arr = np.asarray(sorted(set(int(i) for i in ignore)), dtype=np.int64)
     first_path = None
@@ -78,6 +96,7 @@ def collect_samples(scans: Iterable[Scan], profile: SensorProfile, *, ignore: Se
             idx = np.sort(rng_gen.choice(idx, max_points_per_scan, replace=False))
         parts["all_value"].append(cal.reflectivity[idx])
         parts["all_range"].append(cal.range[idx])
+        parts["all_cos"].append(cal.cos_incidence[idx])
         if scan.labels is None:
             no_labels += 1
             continue
@@ -101,7 +120,7 @@ def collect_samples(scans: Iterable[Scan], profile: SensorProfile, *, ignore: Se
         raise AnnotatorError(f"the labelled scans hold no labelled point outside the ignored ids {list(ignore_arr)}")
     return Samples(label=cat["label"].astype(np.int32), range=cat["range"], intensity=cat["intensity"],
                    value=cat["value"], cos_incidence=cat["cos"], all_value=cat["all_value"],
-                   all_range=cat["all_range"], scans=n_scans, scans_without_labels=no_labels)
+                   all_range=cat["all_range"], all_cos=cat["all_cos"], scans=n_scans, scans_without_labels=no_labels)
 
 
 @dataclass(frozen=True)
@@ -110,7 +129,7 @@ class ClassFit:
 
     Attributes:
         label, name: raw id and class name.
-        centroid: median I R^2 / cos(alpha) beyond R_n (raw units * m^2).
+        centroid: median I R^2 / cos(alpha)^gamma beyond R_n (raw units * m^2).
         n_far, n_near: points beyond / below R_n.
         median_residual: median over this class's range bins of (bin eta - fitted eta).
         median_abs_residual: the same, absolute.
@@ -138,6 +157,7 @@ class NearRangeFit:
         bin_weight: (B,) final robust weight of each bin in the fit (0 = outlier).
         residual_rms, residual_mad: of bin_eta - eta(bin_centers) over bins with weight > 0.
         classes: per-class centroids and residuals.
+        incidence: the incidence exponent gamma and how it was chosen.
         reflectivity_scale: robust (1st, 99th) percentiles of the calibrated near-range
             reflectivity over all valid points, raw units * m^2.
         range_covered: (min, max) metres of the near samples.
@@ -154,6 +174,7 @@ class NearRangeFit:
     residual_rms: float
     residual_mad: float
     classes: tuple[ClassFit, ...]
+    incidence: "IncidenceFit"
     reflectivity_scale: tuple[float, float]
     range_covered: tuple[float, float]
     scans: int
@@ -169,7 +190,9 @@ class NearRangeFit:
             "range_covered_m": list(self.range_covered), "scans": self.scans, "points": self.points,
             "source": source,
         }
-        return profile.replace(near_range=self.model, reflectivity_scale=self.reflectivity_scale, extra=extra)
+        extra["calibration_fit"]["incidence_exponent"] = self.incidence.gamma
+        return profile.replace(near_range=self.model, reflectivity_scale=self.reflectivity_scale,
+                               incidence_exponent=self.incidence.gamma, extra=extra)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (the fit report)."""
@@ -180,6 +203,7 @@ class NearRangeFit:
             "reflectivity_scale": list(self.reflectivity_scale),
             "range_covered_m": list(self.range_covered), "scans": self.scans, "points": self.points,
             "notes": list(self.notes),
+            "incidence": self.incidence.to_dict(),
             "classes": [asdict(c) for c in self.classes],
             "bins": {"center_m": _floats(self.bin_centers), "eta": _floats(self.bin_eta),
                      "count": [int(c) for c in self.bin_count], "spread": _floats(self.bin_spread),
@@ -189,6 +213,96 @@ class NearRangeFit:
 
 def _floats(a: np.ndarray) -> list[float]:
     return [round(float(v), 6) for v in a]
+
+
+@dataclass(frozen=True)
+class IncidenceFit:
+    """The incidence exponent gamma of I ~ rho cos(alpha)^gamma / R^2, as ``fit_incidence_exponent`` chose it.
+
+    Attributes:
+        gamma: the exponent used.
+        fitted: False when gamma was given (or the data could not measure it) rather than fitted.
+        grid, spread: (G,) exponents tried and the class-averaged robust variance of
+            log(I R^2 / cos^gamma) beyond R_n at each (empty when not fitted).
+        classes: labels that entered the fit.
+        reason: one line on how gamma was chosen.
+    """
+
+    gamma: float
+    fitted: bool
+    grid: np.ndarray
+    spread: np.ndarray
+    classes: tuple[int, ...]
+    reason: str
+
+    def spread_at(self, gamma: float) -> float:
+        """The objective at the grid point nearest ``gamma`` (nan when not fitted)."""
+        if self.grid.size == 0:
+            return float("nan")
+        return float(self.spread[np.argmin(np.abs(self.grid - gamma))])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"gamma": self.gamma, "fitted": self.fitted, "reason": self.reason, "classes": list(self.classes),
+                "spread_at_gamma": self.spread_at(self.gamma), "spread_at_1": self.spread_at(1.0),
+                "grid": _floats(self.grid), "spread": _floats(self.spread)}
+
+
+def _robust_log_variance(log_values: np.ndarray) -> np.ndarray:
+    """(IQR / 1.349)^2 along the last axis: the variance of a normal sample, blind to a few wild values."""
+    q1, q3 = np.percentile(log_values, [25, 75], axis=-1)
+    return ((q3 - q1) / 1.349) ** 2
+
+
+def fit_incidence_exponent(samples: Samples, *, r_n: float = 12.0, min_far: int = 30, max_per_class: int = 20_000,
+                           gamma_range: tuple[float, float] = (0.0, 2.0), min_log_cos_spread: float = 0.05,
+                           min_gain: float = 0.10, seed: int = 0) -> IncidenceFit:
+    """The gamma that makes each class's I R^2 / cos(alpha)^gamma most uniform beyond R_n.
+
+    log(I R^2 / cos^gamma) = log rho + (1 - gamma) log cos_true - gamma e for a class of constant
+    rho and normal-estimate noise e; its within-class spread is smallest at the gamma that best
+    undoes the sensor's angle response given the normals we can measure. The objective is the
+    class-averaged robust variance (IQR based, so mislabelled points do not steer it), on a
+    grid of step 0.01 over ``gamma_range``. Where the incidence angles beyond R_n hardly vary
+    within classes, the data cannot tell and gamma stays 1.
+
+    Noise in the estimated normals alone pulls the minimum below 1 (the noisy log cos adds
+    spread in proportion to gamma^2): on the Lambertian demo sequence the minimum sits at 0.93
+    and is only 3 % lower than at 1, while recovering the true reflectivity needs 1. So gamma
+    leaves 1 only when that cuts the spread by at least ``min_gain`` (RELLIS-3D's OS1-64: 66 %).
+    """
+    far = samples.range >= r_n
+    rng = np.random.default_rng(seed)
+    log_v, log_c, used = [], [], []
+    for c in np.unique(samples.label[far]):
+        idx = np.flatnonzero(far & (samples.label == c) & (samples.value > 0))
+        if idx.size < min_far:
+            continue
+        if idx.size > max_per_class:
+            idx = rng.choice(idx, max_per_class, replace=False)
+        log_v.append(np.log(samples.value[idx].astype(np.float64)))  # log(I R^2 / cos)
+        log_c.append(np.log(samples.cos_incidence[idx].astype(np.float64)))
+        used.append(int(c))
+    empty = np.zeros(0)
+    if not used:
+        return IncidenceFit(1.0, False, empty, empty, (), f"no class has {min_far} points beyond {r_n} m: gamma kept at 1")
+    spread_cos = float(np.mean([np.sqrt(_robust_log_variance(lc)) for lc in log_c]))
+    if spread_cos < min_log_cos_spread:
+        return IncidenceFit(1.0, False, empty, empty, tuple(used),
+                            f"incidence angles beyond {r_n} m vary too little within classes (log-cos spread "
+                            f"{spread_cos:.3f}) to measure gamma: kept at 1")
+    grid = np.round(np.arange(gamma_range[0], gamma_range[1] + 1e-9, 0.01), 2)
+    # log(I R^2 / cos^g) = log(I R^2 / cos) + (1 - g) log cos, for every g at once.
+    spread = np.mean([_robust_log_variance(lv[None, :] + (1.0 - grid)[:, None] * lc[None, :])
+                      for lv, lc in zip(log_v, log_c)], axis=0)
+    best = float(grid[np.argmin(spread)])
+    at_one = float(spread[np.argmin(np.abs(grid - 1.0))])
+    gain = 1.0 - float(spread.min()) / at_one if at_one > 0 else 0.0
+    summary = (f"{len(used)} classes beyond {r_n} m: class spread {spread.min():.4f} at gamma {best:.2f}, "
+               f"{at_one:.4f} at gamma 1")
+    if gain < min_gain:
+        return IncidenceFit(1.0, False, grid, spread, tuple(used),
+                            f"{summary}: a {gain:.0%} gain is within normal-estimate noise, gamma kept at 1")
+    return IncidenceFit(best, True, grid, spread, tuple(used), f"fitted on {summary} ({gain:.0%} lower)")
 
 
 def _eta(r: np.ndarray, k: np.ndarray, d: np.ndarray, r_n: float) -> np.ndarray:
@@ -270,11 +384,14 @@ def _binned_median(x: np.ndarray, v: np.ndarray, edges: np.ndarray, min_count: i
 
 def fit_near_range(samples: Samples, *, r_n: float = 12.0, bin_width: float = 0.25, min_far: int = 30,
                    min_bin: int = 10, min_range: float = 0.5, names: Optional[dict[int, str]] = None,
-                   scale_percentiles: Sequence[float] = (1.0, 99.0), free_amplitude: bool = True) -> NearRangeFit:
-    """Fit eta(R) from labelled samples (see ``collect_samples``), the paper's way.
+                   scale_percentiles: Sequence[float] = (1.0, 99.0), free_amplitude: bool = True,
+                   incidence_exponent: Optional[float] = None) -> NearRangeFit:
+    """Fit the incidence exponent and eta(R) from labelled samples (see ``collect_samples``), the paper's way.
 
     Args:
         samples: pooled labelled points of one sensor.
+        incidence_exponent: gamma to use; ``None`` fits it (``fit_incidence_exponent``), 1.0
+            is the paper's Lambertian model.
         r_n: metres; beyond it eta = 1 and class centroids are taken.
         bin_width: metres per range bin. min_far: far points a class needs for a centroid.
         min_bin: samples a bin needs to enter the fit.
@@ -284,7 +401,14 @@ def fit_near_range(samples: Samples, *, r_n: float = 12.0, bin_width: float = 0.
         AnnotatorError: no class with enough far points, or too few near-range bins.
     """
     names = names or {}
-    lab, rng, val = samples.label, samples.range, samples.value
+    if incidence_exponent is None:
+        incidence = fit_incidence_exponent(samples, r_n=r_n, min_far=min_far)
+    else:
+        if not 0.0 <= incidence_exponent <= 2.0:
+            raise AnnotatorError(f"the incidence exponent must lie in [0, 2], not {incidence_exponent}")
+        incidence = IncidenceFit(float(incidence_exponent), False, np.zeros(0), np.zeros(0), (), "given")
+    gamma = incidence.gamma
+    lab, rng, val = samples.label, samples.range, samples.value_at(gamma)
     far = rng >= r_n
     near = (rng < r_n) & (rng >= min_range)
     centroids: dict[int, float] = {}
@@ -325,10 +449,11 @@ def fit_near_range(samples: Samples, *, r_n: float = 12.0, bin_width: float = 0.
                                 median_abs_residual=float(np.median(np.abs(cres))) if cres.size else float("nan"),
                                 bins=int(cc.size)))
     # Robust scale of the calibrated near-range reflectivity over every valid point.
-    all_nr = samples.all_value / near_range_eta(samples.all_range, model).astype(np.float64)
+    all_nr = samples.all_value_at(gamma) / near_range_eta(samples.all_range, model).astype(np.float64)
     lo, hi = fit_reflectivity_scale(all_nr[samples.all_range >= min_range], percentiles=scale_percentiles)
     return NearRangeFit(model=model, bin_centers=centers, bin_eta=med, bin_count=count, bin_spread=spread,
                         amplitude=amp, bin_weight=robust, residual_rms=float(np.sqrt(np.mean(res[inl] ** 2))),
                         residual_mad=float(1.4826 * np.median(np.abs(res[inl]))), classes=tuple(classes),
+                        incidence=incidence,
                         reflectivity_scale=(lo, hi), range_covered=(float(r_s.min()), float(r_s.max())),
                         scans=samples.scans, points=int(lab.size), notes=tuple(notes))

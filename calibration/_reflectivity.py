@@ -1,9 +1,10 @@
-"""Calibrated reflectivity of one scan: rho ~ I * R^2 / (cos(alpha) * eta(R)).
+"""Calibrated reflectivity of one scan: rho ~ I * R^2 / (cos(alpha)^gamma * eta(R)).
 
 ``calibrate`` gives, per point and in the scan's original order, the three values of the
 paper's input configurations: raw intensity, reflectivity without the near-range model
 (I R^2 / cos alpha) and near-range reflectivity (also divided by eta(R)), plus the geometry
-they came from. Values are scaled by the sensor profile's robust percentile (never by a
+they came from. gamma is the profile's ``incidence_exponent``: 1 (Lambertian, the paper's
+model) unless ``calibrate fit`` measured the sensor's surfaces to scatter more evenly. Values are scaled by the sensor profile's robust percentile (never by a
 per-scan maximum), so they land in a stable range from scan to scan.
 """
 
@@ -37,7 +38,8 @@ class Calibration:
         normals: (N, 3) unit surface normals, sensor frame, facing the sensor.
         cos_incidence: |n . r_hat|, clamped to [min_cos, 1] for valid points.
         intensity: raw intensity in sensor units (file value * ``profile.intensity_scale``).
-        reflectivity: I * R^2 / cos(alpha) * ``scale`` (configuration rxyzirn's "r").
+        reflectivity: I * R^2 / cos(alpha)^gamma * ``scale`` (configuration rxyzirn's "r";
+            gamma = ``profile.incidence_exponent``, 1 by default).
         near_range_reflectivity: reflectivity / eta(R) (the paper's "n").
         valid: (N,) bool.
         normal_ok: (N,) bool, True where the normal came from neighbouring points (elsewhere
@@ -166,6 +168,7 @@ def calibrate(scan: Scan, profile: Optional[SensorProfile] = None, *, normals: N
         raise AnnotatorError(f"intensity must be ({n},), got {raw.shape}")
     i_scale = np.float32(profile.intensity_scale if intensity is None else 1.0)
     scale = 1.0 / profile.reflectivity_scale[1] if profile.reflectivity_scale else 1.0
+    gamma = float(profile.incidence_exponent)
     f32 = np.float32
     rng, cos, inten, refl, nrefl = (np.empty(n, np.float32) for _ in range(5))
     valid = np.empty(n, np.bool_)
@@ -197,7 +200,11 @@ def calibrate(scan: Scan, profile: Optional[SensorProfile] = None, *, normals: N
         i *= v
         rf = np.square(r, out=refl[a:b])
         rf *= i
-        np.divide(rf, np.maximum(c, f32(min_cos), out=tmp), out=rf)
+        if gamma != 0:  # I R^2 / cos^gamma; cos^0 = 1 costs nothing
+            cos_term = np.maximum(c, f32(min_cos), out=tmp)
+            if gamma != 1:
+                np.power(cos_term, f32(gamma), out=cos_term)
+            np.divide(rf, cos_term, out=rf)
         rf *= f32(scale)
         eta = near_range_eta(r, profile.near_range, out=tmp)
         np.divide(rf, eta, out=nrefl[a:b])

@@ -17,7 +17,7 @@ from annotator.errors import AnnotatorError
 from annotator.io import Scan, load_scan
 from annotator.sensors import NearRangeModel, SensorProfile, load_profile
 from calibration import (Calibration, Samples, calibrate, class_statistics, collect_samples, estimate_normals,
-                         fit_cross_sensor, fit_near_range, near_range_eta, pair_points, quaternion_matrix,
+                         fit_cross_sensor, fit_incidence_exponent, fit_near_range, near_range_eta, pair_points, quaternion_matrix,
                          rankdata, read_extrinsics, row_shifts, spearman)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -233,6 +233,71 @@ def test_fit_eta_curve_recovers_the_model_from_samples():
     assert SensorProfile.from_dict(json.loads(json.dumps(profile.to_dict()))).near_range == fit.model
 
 
+def _angle_samples(gamma: float, n: int = 40_000, log_cos_noise: float = 0.0, seed: int = 1) -> Samples:
+    """Labelled samples of I ~ rho cos^gamma / R^2 (eta = 1 beyond 12 m); value is I R^2 / cos as collected."""
+    rng = np.random.default_rng(seed)
+    label = rng.integers(1, 5, n).astype(np.int32)
+    r = rng.uniform(12.5, 60.0, n).astype(np.float32)
+    cos = rng.uniform(0.15, 1.0, n)
+    rho = np.array([0, 0.2, 0.4, 0.6, 0.8])[label]
+    i_r2 = C * rho * cos ** gamma * (1 + 0.03 * rng.standard_normal(n))
+    measured_cos = np.clip(cos * np.exp(log_cos_noise * rng.standard_normal(n)), 0.1, 1.0)
+    value = (i_r2 / measured_cos).astype(np.float32)
+    return Samples(label=label, range=r, intensity=(i_r2 / r ** 2).astype(np.float32), value=value,
+                   cos_incidence=measured_cos.astype(np.float32), all_value=value, all_range=r,
+                   all_cos=measured_cos.astype(np.float32), scans=1)
+
+
+@pytest.mark.parametrize("gamma", [0.0, 0.5, 1.0, 1.4])
+def test_incidence_exponent_is_recovered(gamma):
+    fit = fit_incidence_exponent(_angle_samples(gamma), r_n=12.0)
+    assert fit.gamma == pytest.approx(gamma, abs=0.03)
+    assert fit.classes == (1, 2, 3, 4) and fit.spread_at(fit.gamma) <= fit.spread_at(1.0)
+
+
+def test_incidence_exponent_stays_lambertian_without_evidence():
+    # noisy normals pull the raw minimum below 1, but the gain is small: gamma stays 1
+    fit = fit_incidence_exponent(_angle_samples(1.0, log_cos_noise=0.08), r_n=12.0)
+    assert fit.gamma == 1.0 and not fit.fitted and "kept at 1" in fit.reason
+    assert fit.grid[np.argmin(fit.spread)] < 1.0
+    # no spread of incidence angles: nothing to measure
+    s = _angle_samples(0.5)
+    s.cos_incidence[:] = 0.5
+    assert fit_incidence_exponent(s, r_n=12.0).gamma == 1.0
+
+
+def test_incidence_exponent_enters_the_calibration_and_the_profile(scene):
+    prof, scan, _, _ = scene
+    flat = calibrate(scan, prof.replace(incidence_exponent=0.0))
+    lambert = calibrate(scan, prof)
+    v = flat.valid
+    assert np.allclose(flat.reflectivity[v], flat.intensity[v] * flat.range[v] ** 2, rtol=1e-5)
+    assert np.allclose(lambert.reflectivity[v] * lambert.cos_incidence[v], flat.reflectivity[v], rtol=1e-5)
+    half = fit_near_range(_with_near(_angle_samples(0.5)), r_n=12.0)
+    r = np.linspace(3, 11, 30)
+    assert np.max(np.abs(half.model.eta(r) - TRUE_ETA.eta(r))) < 0.05
+    profile = half.apply_to(prof)
+    assert profile.incidence_exponent == pytest.approx(0.5, abs=0.03)
+    assert SensorProfile.from_dict(json.loads(json.dumps(profile.to_dict()))).incidence_exponent == profile.incidence_exponent
+    given = fit_near_range(_with_near(_angle_samples(0.5)), r_n=12.0, incidence_exponent=1.0)
+    assert given.incidence.gamma == 1.0 and not given.incidence.fitted
+    with pytest.raises(AnnotatorError, match="incidence_exponent"):
+        SensorProfile.from_dict({**prof.to_dict(), "incidence_exponent": 3.0})
+
+
+def _with_near(far: Samples) -> Samples:
+    """``far`` plus near-range samples of the same classes (eta = TRUE_ETA), so eta can be fitted."""
+    near = _angle_samples(0.5, seed=2)
+    r = np.random.default_rng(3).uniform(1.5, 12.0, len(near.range)).astype(np.float32)
+    eta = TRUE_ETA.eta(r, floor=0.0)
+    cat = lambda a, b: np.concatenate([a, b])  # noqa: E731
+    value = cat(far.value, near.value * eta)
+    cos = cat(far.cos_incidence, near.cos_incidence)
+    rng_m = cat(far.range, r)
+    return Samples(label=cat(far.label, near.label), range=rng_m, intensity=value * cos / rng_m ** 2, value=value,
+                   cos_incidence=cos, all_value=value, all_range=rng_m, all_cos=cos, scans=1)
+
+
 def test_fit_from_a_synthetic_scan(scene):
     prof, _, nrm, rho = scene
     pts, nrm, rho, lab = _scene(prof)
@@ -327,6 +392,12 @@ def test_cli_bad_input_writes_nothing(tmp_path, capsys, scene):
     assert "missing" in capsys.readouterr().err
     bad.write_text(json.dumps({**prof.to_dict(), "near_range": {"k": "fast"}}))
     assert main(["calibrate", "apply", str(scan_path), "--profile", str(bad), "--out", str(out / "a.npy")]) == 2
+    bad.write_text(json.dumps({**prof.to_dict(), "incidence_exponent": -1}))
+    assert main(["calibrate", "apply", str(scan_path), "--profile", str(bad), "--out", str(out / "a.npy")]) == 2
+    assert "incidence_exponent" in capsys.readouterr().err
+    assert main(["calibrate", "fit", str(scan_path), "--profile", str(prof_path), "--out", str(out / "f.json"),
+                 "--incidence-exponent", "steep"]) == 2
+    assert "--incidence-exponent" in capsys.readouterr().err
     # a scan without intensity, and an all-invalid scan
     xyz = tmp_path / "xyz.npy"
     np.save(xyz, scan.points[scan.valid][:1000])

@@ -25,12 +25,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "calibrate", help="reflectivity calibration: fit, apply, report, cross-sensor",
         description="Turn raw intensity into range- and angle-independent reflectivity "
-                    "(rho ~ I R^2 / (cos(alpha) eta(R))).")
+                    "(rho ~ I R^2 / (cos(alpha)^gamma eta(R))).")
     sub = p.add_subparsers(dest="calibrate_command", metavar="ACTION")
     sub.required = True
 
     f = sub.add_parser("fit", help="fit the near-range model eta(R) from labelled scans",
-                       description="Fit eta(R) = 1 - exp(-k (R + d)^2) from labelled scans (one "
+                       description="Fit the incidence exponent gamma and eta(R) = 1 - exp(-k (R + d)^2) "
+                                   "from labelled scans (one "
                                    "reflectivity centroid per class beyond R_n, near points give eta "
                                    "samples, pooled, binned by range, fitted robustly) and write it, "
                                    "with a robust reflectivity scale, into a sensor profile.")
@@ -41,6 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     f.add_argument("--bin-width", type=float, default=0.25, metavar="M", help="range bin width (default 0.25 m)")
     f.add_argument("--fixed-amplitude", action="store_true",
                    help="fit the plain eta(R) (amplitude fixed at 1) instead of A * eta(R)")
+    f.add_argument("--incidence-exponent", default="fit", metavar="GAMMA|fit",
+                   help="gamma of I ~ rho cos(alpha)^gamma: 'fit' measures it from the labels (default), "
+                        "1 is Lambertian (the paper's model)")
     f.set_defaults(func=run_fit)
 
     a = sub.add_parser("apply", help="write calibrated per-point values of one scan",
@@ -124,6 +128,19 @@ def _first_profile(inputs: Sequence[Path], sensor: Optional[str]):
     return next(iter(_scans(inputs[:1], None, 1))).sensor
 
 
+def _incidence_exponent(text: str) -> Optional[float]:
+    """``--incidence-exponent``: None to fit, else a number in [0, 2]."""
+    if str(text).strip().lower() == "fit":
+        return None
+    try:
+        gamma = float(text)
+    except ValueError:
+        gamma = float("nan")
+    if not 0.0 <= gamma <= 2.0:
+        raise AnnotatorError(f"--incidence-exponent takes 'fit' or a number in [0, 2], not {text!r}")
+    return gamma
+
+
 def run_fit(args: argparse.Namespace) -> int:
     from calibration import collect_samples, fit_near_range
 
@@ -136,11 +153,12 @@ def run_fit(args: argparse.Namespace) -> int:
         raise AnnotatorError(f"--ignore takes comma-separated label ids, not {args.ignore!r}") from None
     if args.near_range <= 1:
         raise AnnotatorError(f"--near-range must exceed 1 m, not {args.near_range}")
+    gamma = _incidence_exponent(args.incidence_exponent)
     base = _first_profile(args.inputs, args.profile)
     samples = collect_samples(_scans(args.inputs, args.profile, args.max_frames), base, ignore=ignore,
                               normals=args.normals)
     fit = fit_near_range(samples, r_n=args.near_range, bin_width=args.bin_width, names=onto.labels,
-                         free_amplitude=not args.fixed_amplitude)
+                         free_amplitude=not args.fixed_amplitude, incidence_exponent=gamma)
     profile = fit.apply_to(base, source=", ".join(str(p) for p in args.inputs))
     report = {"inputs": [str(p) for p in args.inputs], "base_profile": base.name, "ignore": ignore,
               "scans": samples.scans, "scans_without_labels": samples.scans_without_labels,
@@ -152,6 +170,7 @@ def run_fit(args: argparse.Namespace) -> int:
     print(f"eta(R) = 1 - exp(-{m.k:.5f} (R {m.d:+.3f})^2) below {m.r_n:g} m  (amplitude {fit.amplitude:.3f}, "
           f"bin residual rms {fit.residual_rms:.4f}, {len(fit.bin_centers)} bins over "
           f"{fit.range_covered[0]:.1f}-{fit.range_covered[1]:.1f} m, {samples.scans} scans)")
+    print(f"incidence exponent gamma = {fit.incidence.gamma:.2f} ({fit.incidence.reason})")
     print(f"reflectivity scale (p1, p99): {fit.reflectivity_scale[0]:.4g}, {fit.reflectivity_scale[1]:.4g}")
     for c in fit.classes:
         print(f"  {c.name:12s} centroid {c.centroid:11.4g}  far {c.n_far:7d}  near {c.n_near:7d}  "
@@ -232,7 +251,8 @@ def run_report(args: argparse.Namespace) -> int:
     fit = None
     if labelled:
         r_n = args.near_range or (base.near_range.r_n if base.near_range else 12.0)
-        fit = fit_near_range(collect_samples(labelled, base, normals=args.normals), r_n=r_n, names=onto.labels)
+        fit = fit_near_range(collect_samples(labelled, base, normals=args.normals), r_n=r_n, names=onto.labels,
+                             incidence_exponent=base.incidence_exponent)
     eta_curve = None
     if base.near_range is not None:
         r = np.linspace(0, 14, 300)
