@@ -74,14 +74,6 @@ def scan_channels(scan: Scan, projection: RangeProjection, letters: str) -> dict
     return channels
 
 
-def scan_digest(scan: Scan) -> str:
-    """Content hash of a scan (points and intensity), for cache keys."""
-    h = hashlib.sha1()
-    h.update(np.ascontiguousarray(scan.points).tobytes())
-    h.update(np.ascontiguousarray(scan.intensity).tobytes())
-    return h.hexdigest()
-
-
 _BACKENDS: dict[tuple[str, Optional[int]], SamOnnxBackend] = {}
 _BACKEND_LOCK = threading.Lock()
 
@@ -128,12 +120,14 @@ class SamSegmenter:
         # Range images of spinning sensors are 360-degree panoramas: windows wrap round the seam.
         self.views = plan_views((h, w), window_width=min(self.config.window_width, w), overlap=self.config.overlap,
                                 row_factor=self.config.view_height / h, wrap=w > self.config.window_width)
-        self._digest = scan_digest(scan)
+        # Keyed by the image itself: it depends on the scan, the preset and the sensor profile's
+        # calibration (a refitted profile must not reuse embeddings of the old reflectivity).
+        self._digest = hashlib.sha1(np.ascontiguousarray(self.image).tobytes()).hexdigest()
         self._last = {}
 
     def _key(self, k: int) -> str:
         v = self.views[k]
-        return make_key(self._digest, self.channels, v.x0, v.width, v.shape, self.backend.model_id)
+        return make_key(self._digest, v.x0, v.width, v.shape, self.backend.model_id)
 
     def encode_view(self, k: int):
         """Embedding of view ``k`` (from the cache when known)."""

@@ -94,6 +94,22 @@ def test_embeddings_are_cached(sam_model, demo_scan):
     assert seg.backend.encode_calls == calls
 
 
+def test_a_refitted_profile_does_not_reuse_old_embeddings(sam_model, demo_scan):
+    s = Session.open(demo_scan, channels="nnn")
+    s.use_segmenter(type(s.segmenter)("nnn"))
+    s.prepare()
+    seg = s.segmenter
+    seg.encode_view(0)
+    refitted = s.scan.sensor.replace(incidence_exponent=0.5)
+    s2 = Session.open(demo_scan, channels="nnn", sensor=refitted)
+    s2.use_segmenter(type(seg)("nnn", cache=seg.cache))
+    s2.prepare()
+    assert s2.segmenter._key(0) != seg._key(0)  # the reflectivity channel changed with the profile
+    calls = seg.backend.encode_calls
+    s2.segmenter.encode_view(0)
+    assert seg.backend.encode_calls == calls + 1
+
+
 def test_no_return_prompt_is_refused(sam_model, rellis_bin, tmp_path):
     from annotator.errors import AnnotatorError
 
