@@ -147,7 +147,7 @@ def summarise(results: list[ObjectResult]) -> dict:
     }
 
 
-def datasets(demo_frames: int):
+def datasets(demo_frames: int, rellis_sensor: str | None = None):
     """(name, scan, ground-truth semantic ids, presets allowed, ignored ids) of each benchmark scan."""
     out = []
     demo_root = Path(tempfile.gettempdir()) / f"clicks_demo_{demo_frames}"
@@ -160,7 +160,7 @@ def datasets(demo_frames: int):
         out.append((f"demo/{k:06d}", scan, semantic_of(scan.labels), None, (0,)))
     rellis = SHARED / "rellis" / "000104.bin"
     if rellis.exists():
-        scan = load_scan(rellis)
+        scan = load_scan(rellis, rellis_sensor)
         out.append(("rellis/000104", scan, semantic_of(scan.labels), None, (0,)))
     kitti = SHARED / "semantickitti-o3dml" / "000750_points.npy"
     if kitti.exists():
@@ -183,6 +183,8 @@ def main() -> None:
     ap.add_argument("--view-height", type=int, default=SegmenterConfig.view_height, help="rows of a view after stretching")
     ap.add_argument("--no-refine", action="store_true", help="do not feed the previous mask back to SAM")
     ap.add_argument("--clean", action="store_true", help="3D clean-up: keep depth-connected parts holding a click")
+    ap.add_argument("--rellis-sensor", help="sensor profile (name or .json) for the RELLIS scan, e.g. one from "
+                                            "'annotator calibrate fit' (default: the packaged os1-64)")
     args = ap.parse_args()
     config = SegmenterConfig(window_width=args.window, overlap=args.overlap, view_height=args.view_height,
                              refine=not args.no_refine)
@@ -190,7 +192,7 @@ def main() -> None:
           f"refine {config.refine}, clean {args.clean}", file=sys.stderr)
     presets = args.presets.split(",")
     table, raw = [], {}
-    for name, scan, gt, allowed, ignore in datasets(args.demo_frames):
+    for name, scan, gt, allowed, ignore in datasets(args.demo_frames, args.rellis_sensor):
         if args.only and args.only not in name:
             continue
         for preset in presets:

@@ -16,7 +16,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 picks a free one)")
     p.add_argument("--labels-dir", metavar="DIR", default=None, help="read and write labels here instead of beside the scans")
     p.add_argument("--ontology", default="rellis", help="rellis, semantic-kitti or an ontology file (default rellis)")
-    p.add_argument("--sensor", default=None, metavar="NAME", help="sensor profile (default: detected)")
+    p.add_argument("--sensor", default=None, metavar="NAME|JSON",
+                   help="sensor profile name or .json, e.g. one from 'annotator calibrate fit' (default: detected)")
     p.add_argument("--channels", default="rir",
                    help="pseudo-RGB preset for SAM and the range image (default rir: range, intensity, near-range reflectivity)")
     p.add_argument("--sam-threads", type=int, default=None, metavar="N",
