@@ -164,8 +164,7 @@ class SamSegmenter:
             inside = view.contains(xy[:, 0]) if len(xy) else np.zeros(0, bool)
             k_xy, k_lab = xy[inside], labels[inside]
             prev = self._last.get(k)
-            refine = (self.config.refine and prev is not None and len(k_xy) > len(prev[0]) and np.array_equal(prev[0], k_xy[: len(prev[0])])
-                      and np.array_equal(prev[1], k_lab[: len(prev[1])]))
+            refine = self.config.refine and prev is not None and _one_click_added(prev[0], prev[1], k_xy, k_lab)
             pred = self.predictor.predict(
                 view.to_view(k_xy) if len(k_xy) else None, k_lab if len(k_xy) else None,
                 box=view.box_to_view([box[1], box[0], box[3], box[2]]) if box is not None else None,
@@ -177,6 +176,19 @@ class SamSegmenter:
             mask |= view.to_source(pred.masks[best], fill=False)
         self._last = state
         return mask
+
+
+def _one_click_added(old_xy: np.ndarray, old_labels: np.ndarray, xy: np.ndarray, labels: np.ndarray) -> bool:
+    """True when the prompt is the previous one plus exactly one click, whatever the list order.
+
+    Positives come before negatives in the lists, so a new positive lands in the middle once
+    there are negatives: compare as sets, or such clicks would lose the previous mask.
+    """
+    if len(xy) != len(old_xy) + 1:
+        return False
+    old = {(float(x), float(y), float(c)) for (x, y), c in zip(old_xy, old_labels)}
+    new = {(float(x), float(y), float(c)) for (x, y), c in zip(xy, labels)}
+    return len(new) == len(xy) and old <= new
 
 
 def _pick_mask(pred, view: SamView, xy, labels) -> int:

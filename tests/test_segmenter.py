@@ -77,6 +77,21 @@ def test_vehicle_in_demo_scan_and_refinement(sam_model, demo_scan):
     assert not mask2[near]
 
 
+def test_refinement_follows_clicks_whatever_their_order():
+    from annotator.segmenter import _one_click_added
+
+    xy = np.array([[10.0, 5.0], [40.0, 7.0]], np.float32)
+    lab = np.array([1.0, 0.0], np.float32)
+    # a new positive sits before the negatives in the list: still one click added
+    assert _one_click_added(xy, lab, np.array([[10, 5], [20, 6], [40, 7]], np.float32), np.array([1, 1, 0], np.float32))
+    assert _one_click_added(xy, lab, np.array([[10, 5], [40, 7], [50, 8]], np.float32), np.array([1, 0, 0], np.float32))
+    # a click taken back, two added, a label flipped, or the same click twice: decode afresh
+    assert not _one_click_added(xy, lab, xy[:1], lab[:1])
+    assert not _one_click_added(xy[:1], lab[:1], np.array([[10, 5], [20, 6], [40, 7]], np.float32), np.ones(3, np.float32))
+    assert not _one_click_added(xy, lab, np.array([[10, 5], [40, 7], [50, 8]], np.float32), np.array([1, 1, 0], np.float32))
+    assert not _one_click_added(xy, lab, np.array([[10, 5], [10, 5], [40, 7]], np.float32), np.array([1, 1, 0], np.float32))
+
+
 def test_embeddings_are_cached(sam_model, demo_scan):
     s = Session.open(demo_scan, channels="iii")
     s.prepare()
