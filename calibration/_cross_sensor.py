@@ -192,8 +192,8 @@ class CrossSensorMap:
         """A copy of ``scan`` with mapped intensity and a sensor profile that calibrates it like the target.
 
         The copy's profile keeps the source geometry (rows, beams, organisation) and takes the
-        target's near-range model, reflectivity scale and intensity limits; its intensity is
-        stored in raw units (``intensity_scale`` 1).
+        target's near-range model, incidence exponent, reflectivity scale and intensity limits;
+        its intensity is stored in raw units (``intensity_scale`` 1).
         """
         check_scan(scan)
         from dataclasses import replace
@@ -204,6 +204,7 @@ class CrossSensorMap:
         profile = scan.sensor.replace(
             name=f"{scan.sensor.name}->{target.name}", intensity_scale=1.0, intensity_max=target.intensity_max,
             near_range=target.near_range, reflectivity_scale=target.reflectivity_scale,
+            incidence_exponent=target.incidence_exponent,
             extra={**scan.sensor.extra, "cross_sensor_map": {"from": self.source_sensor, "to": self.target_sensor}})
         return replace(scan, intensity=mapped.astype(np.float32), sensor=profile, extra=dict(scan.extra))
 

@@ -362,6 +362,9 @@ def test_cross_sensor_mapping_recovers_the_range_dependence():
     after = spearman(mapped.intensity[si], target.intensity[ti])
     assert after > 0.95 and after > before + 0.2
     assert mapped.sensor.near_range == TRUE_ETA and mapped.sensor.intensity_scale == 1.0
+    # the mapped scan is calibrated like the target, incidence exponent included
+    fitted_target = target_p.replace(incidence_exponent=0.3)
+    assert fit_cross_sensor(source, target, pairs, fitted_target).apply(source).sensor.incidence_exponent == 0.3
 
 
 # ------------------------------------------------------------------ CLI and bad input
