@@ -16,9 +16,9 @@ from annotator.cli import main
 from annotator.errors import AnnotatorError
 from annotator.io import Scan, load_scan
 from annotator.sensors import NearRangeModel, SensorProfile, load_profile
-from calibration import (Calibration, Samples, calibrate, class_statistics, collect_samples, estimate_normals,
-                         fit_cross_sensor, fit_incidence_exponent, fit_near_range, near_range_eta, pair_points, quaternion_matrix,
-                         rankdata, read_extrinsics, row_shifts, spearman)
+from calibration import (Calibration, Samples, calibrate, class_statistics, coefficient_of_variation, collect_samples,
+                         estimate_normals, fit_cross_sensor, fit_incidence_exponent, fit_near_range, near_range_eta,
+                         pair_points, quaternion_matrix, rankdata, read_extrinsics, row_shifts, spearman)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 TRUE_ETA = NearRangeModel(k=0.05, d=-1.2, r_n=12.0)
@@ -455,10 +455,14 @@ def test_rellis_fit_makes_reflectivity_less_range_dependent(rellis):
     assert 0.005 < fit.model.k < 0.2 and fit.residual_rms < 0.1
     cal = calibrate(rellis, fit.apply_to(rellis.sensor))
     lab = rellis.labels & 0xFFFF
+    # this OS1-64 hardly follows Lambert's cosine: the fit finds a small incidence exponent
+    assert fit.incidence.fitted and fit.incidence.gamma < 0.3
     for cls in (3, 4, 19, 23, 33):  # grass, tree, bush, concrete, mud
         m = cal.valid & (lab == cls)
         raw = spearman(cal.intensity[m], cal.range[m])
         assert abs(spearman(cal.near_range_reflectivity[m], cal.range[m])) < abs(raw)
+        if cls != 19:  # bush: two returns at 107.7 m (45x and 180x its median) dominate the plain CV
+            assert coefficient_of_variation(cal.near_range_reflectivity[m]) < coefficient_of_variation(cal.intensity[m])
 
 
 def test_rellis_cross_sensor_direction():
