@@ -18,7 +18,7 @@ import numpy.typing as npt
 from annotator._atomic import atomic_write_bytes
 from annotator.errors import AnnotatorError
 
-from ._fit import NearRangeFit, _binned_median
+from ._fit import IncidenceFit, NearRangeFit, _binned_median
 
 
 def rankdata(x: npt.ArrayLike) -> np.ndarray:
@@ -131,9 +131,11 @@ def _pyplot():
 
 def plot_report(out: str | Path, *, range_m: np.ndarray, labels: np.ndarray, intensity: np.ndarray,
                 reflectivity: np.ndarray, classes: Mapping[int, str], fit: Optional[NearRangeFit] = None,
-                eta_curve: Optional[tuple[np.ndarray, np.ndarray]] = None, title: str = "") -> Path:
+                eta_curve: Optional[tuple[np.ndarray, np.ndarray]] = None, title: str = "",
+                incidence: Optional[IncidenceFit] = None, profile_gamma: float = 1.0) -> Path:
     """Write a PNG: intensity and near-range reflectivity vs range per class (before/after),
-    the eta(R) model over the binned samples, and per-class reflectivity histograms.
+    the eta(R) model over the binned samples, per-class reflectivity histograms and, given
+    ``incidence``, the class spread against the incidence exponent.
 
     Args:
         range_m, labels, intensity, reflectivity: (N,) per-point arrays of valid points (raw
@@ -141,10 +143,13 @@ def plot_report(out: str | Path, *, range_m: np.ndarray, labels: np.ndarray, int
         classes: id -> name of the classes to draw.
         fit: a ``NearRangeFit`` (binned samples, per-class residuals), or
         eta_curve: (R, eta) arrays of the profile's model when there is no fit.
+        incidence: a fitted ``IncidenceFit`` (its objective over gamma) and ``profile_gamma``,
+            the exponent the reflectivity was computed with.
     """
     plt = _pyplot()
     lab = np.asarray(labels) & 0xFFFF
-    fig, axes = plt.subplots(2, 2, figsize=(13, 9.5))
+    with_gamma = incidence is not None and incidence.grid.size > 0
+    fig, axes = plt.subplots(2, 3 if with_gamma else 2, figsize=(19 if with_gamma else 13, 9.5))
     colors = plt.get_cmap("tab10")
     edges = np.unique(np.concatenate([np.arange(0, 12, 0.5), np.arange(12, 40, 2.0), np.arange(40, 121, 10.0)]))
     for ax, values, ylabel in ((axes[0, 0], intensity, "raw intensity (sensor units)"),
@@ -194,6 +199,20 @@ def plot_report(out: str | Path, *, range_m: np.ndarray, labels: np.ndarray, int
     ax.set_ylabel("density")
     ax.set_title("per-class reflectivity histograms")
     ax.legend(fontsize=8)
+    if with_gamma:
+        ax = axes[0, 2]
+        ax.plot(incidence.grid, incidence.spread, "k-")
+        best = float(incidence.grid[np.argmin(incidence.spread)])
+        ax.axvline(best, color="tab:blue", ls="--", label=f"smallest spread: gamma {best:.2f}")
+        ax.axvline(profile_gamma, color="tab:red", ls=":", label=f"used: gamma {profile_gamma:.2f}")
+        ax.set_xlabel("incidence exponent gamma  (I ~ rho cos^gamma / R^2)")
+        ax.set_ylabel("class-averaged robust variance of log(I R^2 / cos^gamma)")
+        ax.set_title(f"incidence model beyond R_n ({len(incidence.classes)} classes)")
+        ax.legend(fontsize=8)
+        axes[1, 2].axis("off")
+        import textwrap
+
+        axes[1, 2].text(0.0, 0.9, textwrap.fill(incidence.reason, 60), fontsize=9, va="top")
     if title:
         fig.suptitle(title)
     fig.tight_layout()

@@ -431,7 +431,8 @@ def test_cli_fit_apply_report_on_rellis(tmp_path, capsys):
     assert main(["calibrate", "report", str(scan_path), "--profile", str(prof), "--out", str(tmp_path / "r.png"),
                  "--classes", "grass,tree,concrete"]) == 0
     assert (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
-    assert "concrete" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "concrete" in out and "incidence exponent on these scans" in out
 
 
 # ------------------------------------------------------------------ real data

@@ -227,7 +227,8 @@ def _class_ids(spec: Optional[str], onto, labels: np.ndarray) -> dict[int, str]:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from calibration import calibrate, class_statistics, collect_samples, fit_near_range, format_table, plot_report
+    from calibration import (calibrate, class_statistics, collect_samples, fit_incidence_exponent, fit_near_range,
+                             format_table, plot_report)
 
     from ..ontology import load_ontology
 
@@ -248,18 +249,20 @@ def run_report(args: argparse.Namespace) -> int:
             labelled.append(scan)
     data = {k: np.concatenate(v) for k, v in parts.items()}
     classes = _class_ids(args.classes, onto, data["labels"])
-    fit = None
+    fit = incidence = None
     if labelled:
         r_n = args.near_range or (base.near_range.r_n if base.near_range else 12.0)
-        fit = fit_near_range(collect_samples(labelled, base, normals=args.normals), r_n=r_n, names=onto.labels,
-                             incidence_exponent=base.incidence_exponent)
+        samples = collect_samples(labelled, base, normals=args.normals)
+        fit = fit_near_range(samples, r_n=r_n, names=onto.labels, incidence_exponent=base.incidence_exponent)
+        incidence = fit_incidence_exponent(samples, r_n=r_n)
     eta_curve = None
     if base.near_range is not None:
         r = np.linspace(0, 14, 300)
         eta_curve = (r, base.near_range.eta(r, floor=0.0))
     plot_report(args.out, range_m=data["range"], labels=data["labels"], intensity=data["intensity"],
                 reflectivity=data["near"], classes=classes, fit=fit, eta_curve=eta_curve,
-                title=f"{base.name}: {', '.join(p.name for p in args.inputs)}")
+                title=f"{base.name}: {', '.join(p.name for p in args.inputs)}", incidence=incidence,
+                profile_gamma=base.incidence_exponent)
     if classes and (data["labels"] > 0).any():
         stats = class_statistics({"intensity": data["intensity"], "reflectivity": data["reflectivity"],
                                   "near_range_reflectivity": data["near"]}, data["range"], data["labels"], classes)
@@ -267,6 +270,8 @@ def run_report(args: argparse.Namespace) -> int:
     if fit is not None:
         print(f"eta fitted on these scans: k={fit.model.k:.5f} d={fit.model.d:+.3f} (profile: "
               f"{'k=%.5f d=%+.3f' % (base.near_range.k, base.near_range.d) if base.near_range else 'none'})")
+    if incidence is not None:
+        print(f"incidence exponent on these scans: {incidence.reason} (profile: gamma {base.incidence_exponent:.2f})")
     print(f"wrote {args.out}")
     return 0
 
