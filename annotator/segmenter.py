@@ -22,6 +22,7 @@ import numpy.typing as npt
 from sam_adapter import (EmbeddingCache, SamOnnxBackend, SamPredictor, SamView, build_pseudo_rgb,
                          locate_model, make_key, pick_view, plan_views)
 
+from .errors import AnnotatorError
 from .io import Scan
 from .projection import RangeProjection
 
@@ -52,7 +53,8 @@ class SegmenterConfig:
     refine: bool = True  # feed the previous low-res mask back on added clicks (SAM's refinement)
     threads: Optional[int] = None  # onnxruntime intra-op threads (None: every core)
     cache_items: int = 48
-    disk_cache: Optional[Path] = None
+    disk_cache: Optional[Path] = None  # None: ANNOTATOR_EMBEDDING_CACHE, else ~/.cache/lidar-annotator/embeddings
+    disk_cache_mb: Optional[int] = None  # size cap; None: ANNOTATOR_EMBEDDING_CACHE_MB, else 2048
 
 
 def scan_channels(scan: Scan, projection: RangeProjection, letters: str) -> dict[str, np.ndarray]:
@@ -102,8 +104,11 @@ class SamSegmenter:
         self.channels = channels
         self.config = config
         self.backend = shared_backend(config.model, config.threads)
-        disk = config.disk_cache or _default_disk_cache()
-        self.cache = cache or EmbeddingCache(config.cache_items, disk_dir=disk)
+        if cache is None:
+            mb = config.disk_cache_mb if config.disk_cache_mb is not None else _env_int("ANNOTATOR_EMBEDDING_CACHE_MB", 2048)
+            cache = EmbeddingCache(config.cache_items, disk_dir=config.disk_cache or _default_disk_cache(),
+                                   disk_max_bytes=max(1, mb) << 20)
+        self.cache = cache
         self.predictor = SamPredictor(self.backend, cache=self.cache)
         self.image: Optional[npt.NDArray[np.uint8]] = None
         self.views: list[SamView] = []
@@ -204,6 +209,17 @@ def _pick_mask(pred, view: SamView, xy, labels) -> int:
         if inside[labels == 1].all() and not inside[labels == 0].any():
             return m
     return 0
+
+
+def _env_int(name: str, default: int) -> int:
+    """An integer environment variable, with a clear error for anything else."""
+    text = os.environ.get(name, "").strip()
+    if not text:
+        return default
+    try:
+        return int(text)
+    except ValueError:
+        raise AnnotatorError(f"{name} must be a whole number of megabytes, not {text!r}") from None
 
 
 def _default_disk_cache() -> Optional[Path]:

@@ -1,13 +1,14 @@
-"""Embedding cache: a bounded in-memory LRU plus an optional on-disk store.
+"""Embedding cache: a bounded in-memory LRU plus an optional, size-capped on-disk store.
 
 Keys are strings the caller builds with :func:`make_key` from whatever decides the embedding:
-scan content hash, channel preset, view geometry, model id. The cache never guesses.
+image content hash, view geometry, model id. The cache never guesses.
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+import os
 import threading
 import zipfile
 from collections import OrderedDict
@@ -21,6 +22,7 @@ from annotator._atomic import atomic_write_bytes
 from ._backend import Embedding
 
 _FORMAT = 1
+DEFAULT_DISK_MAX_BYTES = 2 << 30  # 2 GiB: ~500 SAM embeddings (~125 scans of four views)
 
 
 def make_key(*parts: object) -> str:
@@ -64,16 +66,23 @@ class EmbeddingCache:
         disk_dir: folder for the persistent store; one ``<sha256(key)>.npz`` per entry (numpy
             ``.npy`` members: features and geometry), written atomically (temp + rename), so
             a crash never leaves a half entry. ``None`` keeps everything in memory only.
+        disk_max_bytes: size cap of the folder's entries; beyond it the least recently used
+            files go (down to 90 % of the cap). Reading an entry counts as a use.
 
     ``get_or_compute`` runs ``compute`` at most once per key even when several threads ask for
     the same key at the same time (the others wait for the result).
     """
 
-    def __init__(self, memory_items: int = 8, *, disk_dir: str | Path | None = None) -> None:
+    def __init__(self, memory_items: int = 8, *, disk_dir: str | Path | None = None,
+                 disk_max_bytes: int = DEFAULT_DISK_MAX_BYTES) -> None:
         if memory_items < 0:
             raise ValueError(f"memory_items must be >= 0, got {memory_items}")
+        if disk_max_bytes <= 0:
+            raise ValueError(f"disk_max_bytes must be > 0, got {disk_max_bytes}")
         self.memory_items = memory_items
         self.disk_dir = Path(disk_dir).expanduser() if disk_dir is not None else None
+        self.disk_max_bytes = int(disk_max_bytes)
+        self._disk_bytes: int | None = None  # running total, counted from the folder on first write
         self._items: OrderedDict[str, Embedding] = OrderedDict()
         self._lock = threading.Lock()
         self._key_locks: dict[str, tuple[threading.Lock, int]] = {}
@@ -187,7 +196,45 @@ class EmbeddingCache:
             input_size=np.array(embedding.input_size, np.int64),
             model_id=np.array(embedding.model_id),
         )
-        atomic_write_bytes(path, buffer.getvalue())
+        data = buffer.getvalue()
+        atomic_write_bytes(path, data)
+        with self._lock:
+            if self._disk_bytes is None:
+                self._disk_bytes = self._count_disk()
+            else:
+                self._disk_bytes += len(data)
+            over = self._disk_bytes > self.disk_max_bytes
+        if over:
+            self._evict_disk(keep=path)
+
+    def _entries(self) -> list[tuple[float, int, Path]]:
+        """(last use, size, path) of the folder's entries, oldest first."""
+        out = []
+        for path in self.disk_dir.glob("*.npz"):  # type: ignore[union-attr]
+            try:
+                st = path.stat()
+            except OSError:
+                continue  # removed meanwhile (another process)
+            out.append((st.st_mtime, st.st_size, path))
+        return sorted(out)
+
+    def _count_disk(self) -> int:
+        return sum(size for _, size, _ in self._entries())
+
+    def _evict_disk(self, *, keep: Path) -> None:
+        """Delete least recently used entries until the folder is at 90 % of its cap."""
+        entries = self._entries()  # listed afresh: other processes may share the folder
+        total = sum(size for _, size, _ in entries)
+        target = int(0.9 * self.disk_max_bytes)
+        for _, size, path in entries:
+            if total <= target:
+                break
+            if path == keep:
+                continue
+            path.unlink(missing_ok=True)
+            total -= size
+        with self._lock:
+            self._disk_bytes = total
 
     def _load(self, key: str) -> Embedding | None:
         path = self._disk_path(key)
@@ -199,6 +246,7 @@ class EmbeddingCache:
                     return None
                 features = np.array(data["features"], dtype=np.float32)
                 features.flags.writeable = False
+                _touch(path)
                 return Embedding(
                     features=features,
                     original_size=tuple(int(v) for v in data["original_size"]),
@@ -208,3 +256,11 @@ class EmbeddingCache:
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             path.unlink(missing_ok=True)  # unreadable entry: drop it, it will be recomputed
             return None
+
+
+def _touch(path: Path) -> None:
+    """Mark an entry as just used (its mtime orders the disk eviction)."""
+    try:
+        os.utime(path)
+    except OSError:
+        pass

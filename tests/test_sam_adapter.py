@@ -352,6 +352,25 @@ def test_cache_lru_threads_and_bad_entries(tmp_path):
     assert not list(tmp_path.glob("*.tmp"))
 
 
+def test_disk_cache_keeps_to_its_size_cap(tmp_path):
+    def emb(i: int) -> Embedding:
+        return Embedding(np.full((1, 256, 64, 64), i, np.float32), (8, 8), (1024, 1024), "m")
+
+    one = 256 * 64 * 64 * 4  # bytes of one entry's features (the .npz adds a little)
+    cache = EmbeddingCache(0, disk_dir=tmp_path, disk_max_bytes=int(3.5 * one))
+    for i in range(3):
+        cache.put(f"k{i}", emb(i))
+        time.sleep(0.02)  # distinct modification times
+    assert cache.get("k0") is not None  # a read counts as a use: k1 is now the oldest
+    time.sleep(0.02)
+    cache.put("k3", emb(3))
+    files = list(tmp_path.glob("*.npz"))
+    assert sum(f.stat().st_size for f in files) <= 3.5 * one and len(files) == 3
+    assert cache.get("k1") is None and all(cache.get(k) is not None for k in ("k0", "k2", "k3"))
+    with pytest.raises(ValueError, match="disk_max_bytes"):
+        EmbeddingCache(2, disk_dir=tmp_path, disk_max_bytes=0)
+
+
 def test_make_key_parts_do_not_run_together():
     assert make_key("ab", "c") != make_key("a", "bc")
     assert make_key(b"x") != make_key("x")
