@@ -42,8 +42,9 @@ class SegmenterConfig:
     """View geometry and model choice.
 
     768-column windows stretched to 768 rows (three quarters of SAM's 1024 input, so wide and
-    narrow objects both keep detail) gave the best mean IoU after 5 clicks on the click
-    benchmark among 512/768/1024 windows; ``bench/clicks.py --window W --view-height H`` re-measures.
+    narrow objects both keep detail). Mean IoU after 5 clicks, rir, demo / RELLIS-3D 000104:
+    512 columns 0.884 / 0.664, 640 0.880 / 0.682, 768 0.872 / 0.712, 1024 0.862 / 0.700
+    (overlap a third of the width); ``bench/clicks.py --window W --view-height H`` re-measures.
     """
 
     window_width: int = 768
