@@ -221,9 +221,10 @@ class IncidenceFit:
 
     Attributes:
         gamma: the exponent used.
-        fitted: False when gamma was given (or the data could not measure it) rather than fitted.
+        fitted: True when gamma is the measured optimum; False when it was given, or stayed at
+            1 because the data could not measure it or the gain was too small.
         grid, spread: (G,) exponents tried and the class-averaged robust variance of
-            log(I R^2 / cos^gamma) beyond R_n at each (empty when not fitted).
+            log(I R^2 / cos^gamma) beyond R_n at each (empty when nothing was measured).
         classes: labels that entered the fit.
         reason: one line on how gamma was chosen.
     """
@@ -236,7 +237,7 @@ class IncidenceFit:
     reason: str
 
     def spread_at(self, gamma: float) -> float:
-        """The objective at the grid point nearest ``gamma`` (nan when not fitted)."""
+        """The objective at the grid point nearest ``gamma`` (nan when nothing was measured)."""
         if self.grid.size == 0:
             return float("nan")
         return float(self.spread[np.argmin(np.abs(self.grid - gamma))])

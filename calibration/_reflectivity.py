@@ -4,8 +4,9 @@
 paper's input configurations: raw intensity, reflectivity without the near-range model
 (I R^2 / cos alpha) and near-range reflectivity (also divided by eta(R)), plus the geometry
 they came from. gamma is the profile's ``incidence_exponent``: 1 (Lambertian, the paper's
-model) unless ``calibrate fit`` measured the sensor's surfaces to scatter more evenly. Values are scaled by the sensor profile's robust percentile (never by a
-per-scan maximum), so they land in a stable range from scan to scan.
+model) unless ``calibrate fit`` measured the sensor's surfaces to scatter more evenly. Values
+are scaled by the sensor profile's robust percentile (never by a per-scan maximum), so they
+land in a stable range from scan to scan.
 """
 
 from __future__ import annotations

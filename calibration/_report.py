@@ -8,6 +8,7 @@ range-independent value has a low spread within a class and a correlation near 0
 
 from __future__ import annotations
 
+import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Optional, Sequence
@@ -143,8 +144,8 @@ def plot_report(out: str | Path, *, range_m: np.ndarray, labels: np.ndarray, int
         classes: id -> name of the classes to draw.
         fit: a ``NearRangeFit`` (binned samples, per-class residuals), or
         eta_curve: (R, eta) arrays of the profile's model when there is no fit.
-        incidence: a fitted ``IncidenceFit`` (its objective over gamma) and ``profile_gamma``,
-            the exponent the reflectivity was computed with.
+        incidence: an ``IncidenceFit`` measured on these scans (its objective over gamma), and
+            ``profile_gamma``, the exponent the reflectivity was computed with.
     """
     plt = _pyplot()
     lab = np.asarray(labels) & 0xFFFF
@@ -210,8 +211,6 @@ def plot_report(out: str | Path, *, range_m: np.ndarray, labels: np.ndarray, int
         ax.set_title(f"incidence model beyond R_n ({len(incidence.classes)} classes)")
         ax.legend(fontsize=8)
         axes[1, 2].axis("off")
-        import textwrap
-
         axes[1, 2].text(0.0, 0.9, textwrap.fill(incidence.reason, 60), fontsize=9, va="top")
     if title:
         fig.suptitle(title)

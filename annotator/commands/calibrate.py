@@ -29,7 +29,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub = p.add_subparsers(dest="calibrate_command", metavar="ACTION")
     sub.required = True
 
-    f = sub.add_parser("fit", help="fit the near-range model eta(R) from labelled scans",
+    f = sub.add_parser("fit", help="fit the incidence exponent and near-range model eta(R) from labelled scans",
                        description="Fit the incidence exponent gamma and eta(R) = 1 - exp(-k (R + d)^2) "
                                    "from labelled scans (one "
                                    "reflectivity centroid per class beyond R_n, near points give eta "
