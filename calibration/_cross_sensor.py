@@ -8,8 +8,9 @@ intensity to the target's raw intensity:
     log(I_target) = c0 + c1 log(1 + i_source) + sum_j w_j max(R - knot_j, 0)
 
 (R the source range, a piecewise-linear range term with knots), fitted by Huber IRLS. A
-mapped source scan then goes through the *target's* profile (its near-range model and
-reflectivity scale), so a model trained on one sensor sees the other in familiar units.
+mapped source scan then goes through the *target's* profile (its near-range model, incidence
+exponent and reflectivity scale), so a model trained on one sensor sees the other in familiar
+units.
 """
 
 from __future__ import annotations
