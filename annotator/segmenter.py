@@ -106,7 +106,7 @@ class SamSegmenter:
         self.config = config
         self.backend = shared_backend(config.model, config.threads)
         if cache is None:
-            mb = config.disk_cache_mb if config.disk_cache_mb is not None else _env_int("ANNOTATOR_EMBEDDING_CACHE_MB", 2048)
+            mb = config.disk_cache_mb if config.disk_cache_mb is not None else disk_cache_mb_from_env()
             cache = EmbeddingCache(config.cache_items, disk_dir=config.disk_cache or _default_disk_cache(),
                                    disk_max_bytes=max(1, mb) << 20)
         self.cache = cache
@@ -212,15 +212,15 @@ def _pick_mask(pred, view: SamView, xy, labels) -> int:
     return 0
 
 
-def _env_int(name: str, default: int) -> int:
-    """An integer environment variable, with a clear error for anything else."""
-    text = os.environ.get(name, "").strip()
+def disk_cache_mb_from_env() -> int:
+    """The disk embedding cache's cap in MiB: ``ANNOTATOR_EMBEDDING_CACHE_MB``, else 2048."""
+    text = os.environ.get("ANNOTATOR_EMBEDDING_CACHE_MB", "").strip()
     if not text:
-        return default
+        return 2048
     try:
         return int(text)
     except ValueError:
-        raise AnnotatorError(f"{name} must be a whole number of megabytes, not {text!r}") from None
+        raise AnnotatorError(f"ANNOTATOR_EMBEDDING_CACHE_MB must be a whole number of megabytes, not {text!r}") from None
 
 
 def _default_disk_cache() -> Optional[Path]:

@@ -100,3 +100,10 @@ def test_console_script_has_no_traceback(tmp_path):
 def test_help(cmd):
     proc = _run_cli(*cmd)
     assert proc.returncode == 0 and "usage" in proc.stdout
+
+
+def test_serve_refuses_a_bad_cache_cap_at_start(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("ANNOTATOR_EMBEDDING_CACHE_MB", "lots")
+    code = main(["serve", str(_scan(tmp_path)), "--port", "0"])
+    out = capsys.readouterr()
+    assert code == 2 and "ANNOTATOR_EMBEDDING_CACHE_MB" in out.err and "Traceback" not in out.err

@@ -30,11 +30,13 @@ STUFF_NAMES = {"dirt", "grass", "sky", "water", "asphalt", "concrete", "puddle",
                "parking", "other-ground", "terrain", "vegetation", "unlabeled", "void"}
 
 
-def _sam_with_threads(threads: int) -> SegmenterFactory:
-    """Sessions' SAM segmenter with ``threads`` onnxruntime threads (1 leaves a core to the browser)."""
-    from ..segmenter import SamSegmenter, SegmenterConfig
+def _sam_with_threads(threads: Optional[int]) -> SegmenterFactory:
+    """Sessions' SAM segmenter with ``threads`` onnxruntime threads (1 leaves a core to the browser; None: all)."""
+    from ..segmenter import SamSegmenter, SegmenterConfig, disk_cache_mb_from_env
 
-    return lambda session: SamSegmenter(session.channels, config=SegmenterConfig(threads=threads))
+    # Read now, so a bad ANNOTATOR_EMBEDDING_CACHE_MB stops `serve` at start, not a later click.
+    config = SegmenterConfig(threads=threads, disk_cache_mb=disk_cache_mb_from_env())
+    return lambda session: SamSegmenter(session.channels, config=config)
 
 
 def _find_prelabel() -> Optional[Callable]:
@@ -66,8 +68,8 @@ class AnnotationApp:
                  sensor: Optional[str] = None, channels: str = "rir",
                  segmenter_factory: Optional[SegmenterFactory] = None, click_tolerance_deg: float = 0.6,
                  sam_threads: Optional[int] = None, point_size: float = POINT_SIZE) -> None:
-        if sam_threads and segmenter_factory is None:
-            segmenter_factory = _sam_with_threads(int(sam_threads))
+        if segmenter_factory is None:
+            segmenter_factory = _sam_with_threads(int(sam_threads) if sam_threads else None)
         self.store = SessionStore(path, sensor=sensor, labels_dir=labels_dir, channels=channels,
                                   segmenter_factory=segmenter_factory, warm=self._warm)
         self.ontology = load_ontology(ontology)
