@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from .projection import RangeProjection
+from .core.projection import RangeProjection
 
 
 @dataclass(frozen=True)

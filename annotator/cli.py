@@ -14,7 +14,7 @@ import sys
 from typing import Sequence
 
 from . import commands
-from .errors import AnnotatorError
+from .core.errors import AnnotatorError
 
 
 def build_parser() -> argparse.ArgumentParser:

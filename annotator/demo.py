@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_write_bytes, atomic_write_text
-from .errors import AnnotatorError
-from .labels import pack_labels, write_labels
-from .sensors import NearRangeModel, SensorProfile, load_profile
+from .core.atomic import atomic_write_bytes, atomic_write_text
+from .core.errors import AnnotatorError
+from .core.labels import pack_labels, write_labels
+from .core.sensors import NearRangeModel, SensorProfile, load_profile
 
 GRASS, TREE, POLE, VEHICLE, LOG, PERSON, FENCE, BUSH = 3, 4, 5, 8, 15, 17, 18, 19
 CONCRETE, BARRIER, PUDDLE, MUD, RUBBLE = 23, 27, 31, 33, 34

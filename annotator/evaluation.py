@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from .ontology import Ontology
+from .core.ontology import Ontology
 
 
 @dataclass

@@ -1,10 +1,15 @@
-"""SAM on range images: pseudo-RGB channels of a scan, view windows, cached embeddings, prompts.
+"""SAM on range images: windows of a prepared scan's pseudo-RGB image, cached embeddings, prompts.
 
 The range image of a spinning LiDAR is very wide (64 x 2048): fed whole, SAM would see it as
 32 x 1024 and use 2 of its 64 embedding rows. So the image is cut into overlapping column
 windows, each stretched vertically to a square (``sam_adapter.plan_views``); a click is routed
-to the window where it sits furthest from an edge. Embeddings are cached per scan content,
-channels, window and model, in memory and on disk.
+to the window where it sits furthest from an edge. Embeddings are cached per image content,
+window and model, in memory and on disk.
+
+The segmenter keeps no state between prompts: the image and windows of a scan live on its
+``PreparedScan``, and a prompt's refinement state (the clicks and SAM's low-res logits of the
+last decode) is passed in and returned, so every prompt handle (browser tab, batch worker)
+refines its own mask.
 """
 
 from __future__ import annotations
@@ -12,29 +17,18 @@ from __future__ import annotations
 import hashlib
 import os
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import numpy as np
 import numpy.typing as npt
 
-from sam_adapter import (EmbeddingCache, SamOnnxBackend, SamPredictor, SamView, build_pseudo_rgb,
-                         locate_model, make_key, pick_view, plan_views)
+from sam_adapter import (EmbeddingCache, SamOnnxBackend, SamPredictor, SamView, locate_model, make_key, pick_view,
+                         plan_views)
 
-from .errors import AnnotatorError
-from .io import Scan
-from .projection import RangeProjection
-
-_CALIBRATED_LETTERS = set("nexyz")
-# Product preset names whose letters differ from sam_adapter's one-letter-per-channel scheme:
-# "rir" is the paper's SAM input (range, intensity, near-range reflectivity).
-PRESET_ALIASES = {"rir": "rin"}
-
-
-def preset_letters(channels: str) -> str:
-    """sam_adapter channel letters of a preset name (``"rir"`` -> ``"rin"``)."""
-    return PRESET_ALIASES.get(channels.lower(), channels.lower())
+from .core.errors import AnnotatorError
+from .prepared import PreparedScan, check_preset
 
 
 @dataclass(frozen=True)
@@ -42,7 +36,7 @@ class SegmenterConfig:
     """View geometry and model choice.
 
     768-column windows stretched to 768 rows (three quarters of SAM's 1024 input, so wide and
-    narrow objects both keep detail). Mean IoU after 5 clicks, rir, demo / RELLIS-3D 000104:
+    narrow objects both keep detail). Mean IoU after 5 clicks, rin, demo / RELLIS-3D 000104:
     512 columns 0.884 / 0.664, 640 0.880 / 0.682, 768 0.872 / 0.712, 1024 0.862 / 0.700
     (overlap a third of the width); ``bench/clicks.py --window W --view-height H`` re-measures.
     """
@@ -58,23 +52,27 @@ class SegmenterConfig:
     disk_cache_mb: Optional[int] = None  # size cap; None: ANNOTATOR_EMBEDDING_CACHE_MB, else 2048
 
 
-def scan_channels(scan: Scan, projection: RangeProjection, letters: str) -> dict[str, np.ndarray]:
-    """(H, W) float32 channel images of a scan for the pseudo-RGB letters requested."""
-    channels = {"range": projection.range_image}
-    if "i" in letters:
-        channels["intensity"] = projection.image_of(scan.raw_intensity)
-    if "h" in letters:
-        channels["height"] = projection.image_of(scan.points[:, 2])
-    if _CALIBRATED_LETTERS & set(letters):
-        from calibration import calibrate
+@dataclass(frozen=True)
+class ScanWindows:
+    """The pseudo-RGB image of one scan and preset, cut into SAM views.
 
-        cal = calibrate(scan, scan.sensor)
-        channels["reflectivity"] = projection.image_of(cal.near_range_reflectivity)
-        channels["reflectivity_no_near"] = projection.image_of(cal.reflectivity)
-        normals = projection.image_of(cal.normals)
-        for k, axis in enumerate("xyz"):
-            channels[f"normal_{axis}"] = normals[..., k]
-    return channels
+    Attributes:
+        image: (H, W, 3) uint8, ``PreparedScan.pseudo_rgb(preset)``.
+        views: the overlapping column windows, each stretched to a square.
+        digest: sha1 of the image: the embedding cache key depends on the pixels, so a
+            refitted sensor profile never reuses embeddings of the old reflectivity.
+    """
+
+    image: npt.NDArray[np.uint8]
+    views: list[SamView]
+    digest: str
+
+
+@dataclass
+class RefineState:
+    """What a prompt handle keeps between decodes: per window, its clicks and SAM's low-res logits."""
+
+    windows: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
 
 
 _BACKENDS: dict[tuple[str, Optional[int]], SamOnnxBackend] = {}
@@ -92,17 +90,17 @@ def shared_backend(model: Optional[str] = None, threads: Optional[int] = None) -
 
 
 class SamSegmenter:
-    """The ``Session`` segmenter: pseudo-RGB views of the scan, SAM embeddings, 2D masks.
+    """2D masks on the range image of a prepared scan from pixel prompts, through SAM.
+
+    One segmenter serves every scan and every prompt handle of a process: it holds the model
+    and the embedding cache only.
 
     Args:
-        channels: pseudo-RGB preset (``"rir"``, ``"iii"``, ``"nnn"``, ``"rrr"``, ...).
         config: view geometry and model.
-        cache: embedding cache to share between scans/sessions (one is made when None).
+        cache: embedding cache to share (one is made when None).
     """
 
-    def __init__(self, channels: str = "rir", *, config: SegmenterConfig = SegmenterConfig(),
-                 cache: Optional[EmbeddingCache] = None) -> None:
-        self.channels = channels
+    def __init__(self, config: SegmenterConfig = SegmenterConfig(), *, cache: Optional[EmbeddingCache] = None) -> None:
         self.config = config
         self.backend = shared_backend(config.model, config.threads)
         if cache is None:
@@ -111,77 +109,75 @@ class SamSegmenter:
                                    disk_max_bytes=max(1, mb) << 20)
         self.cache = cache
         self.predictor = SamPredictor(self.backend, cache=self.cache)
-        self.image: Optional[npt.NDArray[np.uint8]] = None
-        self.views: list[SamView] = []
-        self._digest = ""
-        self._last: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # window -> clicks, low-res mask
 
     # -- image ------------------------------------------------------------------------
-    def set_scan(self, scan: Scan, projection: RangeProjection) -> None:
-        """Build the pseudo-RGB image and its views; encoding happens per view on demand."""
-        letters = preset_letters(self.channels)
-        channels = scan_channels(scan, projection, letters)
-        self.image = build_pseudo_rgb(channels, projection.filled, letters)
-        h, w = self.image.shape[:2]
-        # Range images of spinning sensors are 360-degree panoramas: windows wrap round the seam.
-        self.views = plan_views((h, w), window_width=min(self.config.window_width, w), overlap=self.config.overlap,
-                                row_factor=self.config.view_height / h, wrap=w > self.config.window_width)
-        # Keyed by the image itself: it depends on the scan, the preset and the sensor profile's
-        # calibration (a refitted profile must not reuse embeddings of the old reflectivity).
-        self._digest = hashlib.sha1(np.ascontiguousarray(self.image).tobytes()).hexdigest()
-        self._last = {}
+    def windows(self, prepared: PreparedScan, preset: str) -> ScanWindows:
+        """The image and views of a scan for ``preset`` (planned once per scan)."""
+        preset = check_preset(preset)
+        c = self.config
 
-    def _key(self, k: int) -> str:
-        v = self.views[k]
-        return make_key(self._digest, v.x0, v.width, v.shape, self.backend.model_id)
+        def plan() -> ScanWindows:
+            image = prepared.pseudo_rgb(preset)
+            h, w = image.shape[:2]
+            # Range images of spinning sensors are 360-degree panoramas: windows wrap round the seam.
+            views = plan_views((h, w), window_width=min(c.window_width, w), overlap=c.overlap,
+                               row_factor=c.view_height / h, wrap=w > c.window_width)
+            return ScanWindows(image, views, hashlib.sha1(np.ascontiguousarray(image).tobytes()).hexdigest())
 
-    def encode_view(self, k: int):
+        return prepared.memo(f"sam_windows:{preset}:{c.window_width}:{c.overlap}:{c.view_height}", plan)
+
+    def encode_view(self, prepared: PreparedScan, preset: str, k: int):
         """Embedding of view ``k`` (from the cache when known)."""
-        assert self.image is not None, "call set_scan(...) before encoding"
-        return self.predictor.encode(self.views[k].crop(self.image), key=self._key(k))
+        win = self.windows(prepared, preset)
+        v = win.views[k]
+        key = make_key(win.digest, v.x0, v.width, v.shape, self.backend.model_id)
+        return self.predictor.encode(v.crop(win.image), key=key)
 
-    def encode_all(self) -> None:
-        """Encode every view (background prefetch)."""
-        for k in range(len(self.views)):
-            self.encode_view(k)
+    def encode_order(self, prepared: PreparedScan, preset: str, *, near_column: Optional[float] = None
+                     ) -> Iterator[int]:
+        """View indices, the one that would take a click at ``near_column`` first (then the rest in order)."""
+        views = self.windows(prepared, preset).views
+        first = pick_view(views, near_column) if near_column is not None else 0
+        return iter([first] + [k for k in range(len(views)) if k != first])
 
     # -- prompts ----------------------------------------------------------------------
-    def predict(self, positive: npt.NDArray[np.int64], negative: npt.NDArray[np.int64], *,
-                box: Optional[tuple[int, int, int, int]] = None) -> npt.NDArray[np.bool_]:
-        """(H, W) mask from (row, col) pixel prompts.
+    def predict(self, prepared: PreparedScan, preset: str, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
+                box: Optional[tuple[int, int, int, int]] = None, state: Optional[RefineState] = None
+                ) -> tuple[npt.NDArray[np.bool_], RefineState]:
+        """(H, W) mask from (row, col) pixel prompts, and the refinement state to pass next time.
 
         Every window that holds a positive click (the window where the click sits furthest
         from an edge) or the box centre is decoded with all the clicks inside it, and the
         masks are joined, so a wide object is covered by clicking along it. Within a window,
-        added clicks refine the previous mask (SAM's low-res logits fed back).
+        added clicks refine the previous mask (``state``: SAM's low-res logits fed back).
         """
-        assert self.image is not None, "call set_scan(...) before predict"
+        win = self.windows(prepared, preset)
         pos = np.asarray(positive, np.float32).reshape(-1, 2)
         neg = np.asarray(negative, np.float32).reshape(-1, 2)
         xy = np.concatenate([pos, neg])[:, ::-1].astype(np.float32)  # (row, col) -> (x, y)
         labels = np.concatenate([np.ones(len(pos)), np.zeros(len(neg))]).astype(np.float32)
-        windows = {pick_view(self.views, float(c)) for c in pos[:, 1]}
+        windows = {pick_view(win.views, float(c)) for c in pos[:, 1]}
         if box is not None:
-            windows.add(pick_view(self.views, 0.5 * (box[1] + box[3])))
-        mask = np.zeros(self.image.shape[:2], dtype=bool)
-        state: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+            windows.add(pick_view(win.views, 0.5 * (box[1] + box[3])))
+        previous = state.windows if state is not None else {}
+        mask = np.zeros(win.image.shape[:2], dtype=bool)
+        new_state = RefineState()
         for k in sorted(windows):
-            view = self.views[k]
+            view = win.views[k]
             inside = view.contains(xy[:, 0]) if len(xy) else np.zeros(0, bool)
             k_xy, k_lab = xy[inside], labels[inside]
-            prev = self._last.get(k)
+            prev = previous.get(k)
             refine = self.config.refine and prev is not None and _one_click_added(prev[0], prev[1], k_xy, k_lab)
             pred = self.predictor.predict(
                 view.to_view(k_xy) if len(k_xy) else None, k_lab if len(k_xy) else None,
                 box=view.box_to_view([box[1], box[0], box[3], box[2]]) if box is not None else None,
                 mask_input=prev[2] if refine else None,
                 multimask=not refine and len(k_xy) == 1 and box is None,
-                embedding=self.encode_view(k))
+                embedding=self.encode_view(prepared, preset, k))
             best = _pick_mask(pred, view, k_xy, k_lab)
-            state[k] = (k_xy, k_lab, pred.low_res[best])
+            new_state.windows[k] = (k_xy, k_lab, pred.low_res[best])
             mask |= view.to_source(pred.masks[best], fill=False)
-        self._last = state
-        return mask
+        return mask, new_state
 
 
 def _one_click_added(old_xy: np.ndarray, old_labels: np.ndarray, xy: np.ndarray, labels: np.ndarray) -> bool:

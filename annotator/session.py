@@ -1,38 +1,45 @@
-"""``Session``: the UI-free annotation core that the web app, the CLI and the batch runner drive.
+"""``Session``: the labels and edit history of one scan, and prompt handles on it.
 
-One session holds one scan, its projection, its labels and the edit history::
+The UI-free core that the web app, the CLI and batch jobs drive::
 
-    s = Session.open("scan.bin", channels="rir")
-    mask = s.prompt(positive=[12345], negative=[678])   # point indices -> (N,) bool
-    s.assign(mask, semantic=17)                          # instance None: next free id
-    s.undo(); s.redo(); s.save()
+    s = Session.open("scan.bin", preset="rin")   # labels loaded if present
+    p = s.prompt()                                # one person's (or worker's) clicks
+    p.click(12345)                                # point index -> p.mask, (N,) bool, via SAM
+    p.click(678, positive=False)                  # refines p's own mask
+    s.assign(p.mask, semantic=17)                 # instance None: next free id; saved at once
+    s.undo(); s.redo()
+
+Every public method of ``Session`` takes its lock, so several tabs and threads can edit one
+scan. Each prompt handle owns its clicks and SAM's refinement state: two tabs refining masks
+on the same scan never see each other's clicks.
 """
 
 from __future__ import annotations
 
+import functools
 import threading
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Protocol, Sequence
+from typing import Callable, Optional, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
-from .errors import AnnotatorError
-from .io import Scan, default_label_path, load_scan
-from .labels import instance_of, pack_labels, semantic_of, write_labels
-from .projection import RangeProjection, image_columns, project
+from .backprojection import backproject
+from .core.errors import AnnotatorError
+from .core.labels import instance_of, pack_labels, semantic_of, write_labels
+from .core.scan import Scan
+from .io import default_label_path, load_scan
+from .prepared import PreparedScan, check_preset
 
 
 class Segmenter(Protocol):
-    """What ``Session.prompt`` needs from an interactive 2D segmenter (SAM behind ONNX)."""
+    """What a prompt needs from an interactive 2D segmenter (``annotator.segmenter.SamSegmenter``)."""
 
-    def set_scan(self, scan: Scan, projection: RangeProjection) -> None:
-        """Prepare (encode, or fetch from cache) the image of a scan."""
-
-    def predict(self, positive: npt.NDArray[np.int64], negative: npt.NDArray[np.int64], *,
-                box: Optional[tuple[int, int, int, int]] = None) -> npt.NDArray[np.bool_]:
-        """(H, W) mask from pixel prompts: (K, 2) arrays of (row, col), box (r0, c0, r1, c1)."""
+    def predict(self, prepared: PreparedScan, preset: str, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
+                box: Optional[tuple[int, int, int, int]] = None, state=None) -> tuple[npt.NDArray[np.bool_], object]:
+        """(H, W) mask from (K, 2) (row, col) pixel prompts, and the state to pass with the next prompt."""
 
 
 @dataclass(frozen=True)
@@ -63,136 +70,173 @@ class History:
         del self.done[: max(0, len(self.done) - self.limit)]
 
 
-class Session:
-    """Annotation state of one scan: labels, history, prompts; thread-safe for several clients."""
+def _edit(method):
+    """Run an editing method under the session's lock, then tell the listeners (outside it) if anything changed."""
 
-    def __init__(self, scan: Scan, *, label_path: Optional[Path] = None, segmenter: Optional[Segmenter] = None,
-                 channels: str = "rir") -> None:
-        self.scan = scan
-        self.channels = channels
-        self.projection = project(scan, columns=image_columns(scan))
-        self.ranges = scan.range
+    @functools.wraps(method)
+    def wrapper(self: "Session", *args, **kwargs):
+        error: Optional[BaseException] = None
+        with self._lock:
+            before = self.revision
+            try:
+                result = method(self, *args, **kwargs)
+            except BaseException as exc:  # e.g. the autosave failed: the labels in memory did change
+                error = exc
+            revision = self.revision
+            listeners = list(self._listeners) if revision != before else []
+        for listener in listeners:
+            listener(revision)
+        if error is not None:
+            raise error
+        return result
+
+    return wrapper
+
+
+class Session:
+    """Labels, history and prompts of one scan; thread-safe.
+
+    Args:
+        prepared: the scan with its derived arrays (projection, calibration, images).
+        label_path: where labels are saved (default: the scan's label file or beside it).
+        segmenter: the 2D segmenter of prompts; or ``segmenter_factory`` makes it on the first
+            click (default: a new SAM segmenter).
+        preset: pseudo-RGB channels SAM sees (``"rin"``: range, intensity, near-range reflectivity).
+        history: an earlier history of this scan to continue (the workspace keeps it on eviction).
+        autosave: write the labels (atomically) after every edit, so none is ever lost.
+    """
+
+    def __init__(self, prepared: PreparedScan, *, label_path: Optional[Path] = None,
+                 segmenter: Optional[Segmenter] = None, segmenter_factory: Optional[Callable[[], Segmenter]] = None,
+                 preset: str = "rin", history: Optional[History] = None, autosave: bool = False) -> None:
+        scan = prepared.scan
+        self.prepared = prepared
+        self.preset = check_preset(preset)
         if label_path is None and scan.path is None:
             raise AnnotatorError("scan has no path: pass label_path to save its labels")
         self.label_path = Path(label_path) if label_path else (scan.label_path or default_label_path(scan.path))
         self.labels: npt.NDArray[np.uint32] = (
             scan.labels.copy() if scan.labels is not None else np.zeros(len(scan), dtype=np.uint32)
         )
-        self.history = History()
+        self.history = history or History()
         self.revision = 0  # bumped on every change; clients compare it to know they are stale
         self.saved_revision = 0
+        self.autosave = autosave
         self._lock = threading.RLock()
         self._segmenter = segmenter
-        self._segmenter_ready = False
+        self._segmenter_factory = segmenter_factory
+        self._listeners: list[Callable[[int], None]] = []
+        self._prompts: "weakref.WeakSet[Prompt]" = weakref.WeakSet()
 
-    # -- construction -------------------------------------------------------------------
     @classmethod
-    def open(cls, path: str | Path, *, channels: str = "rir", sensor=None, labels: "str | Path | None" = None,
-             segmenter: Optional[Segmenter] = None, frame: int = 0) -> "Session":
+    def open(cls, path: str | Path, *, preset: str = "rin", sensor=None, labels: "str | Path | None" = None,
+             segmenter: Optional[Segmenter] = None, recording_frame: int = 0, **kwargs) -> "Session":
         """Load a scan (sensor auto-detected) with its labels when a label file exists.
 
         ``labels`` is where labels are read from (when it exists) and saved to; default: the
-        scan's matching ``.label`` file.
+        scan's matching ``.label`` file. ``recording_frame`` picks a frame of a pcap/osf file.
         """
         label_path = Path(labels) if labels else default_label_path(Path(path))
-        scan = load_scan(path, sensor, labels=label_path if label_path.exists() else False, frame=frame)
-        return cls(scan, label_path=label_path, segmenter=segmenter, channels=channels)
+        scan = load_scan(path, sensor, labels=label_path if label_path.exists() else False, frame=recording_frame)
+        return cls(PreparedScan(scan), label_path=label_path, segmenter=segmenter, preset=preset, **kwargs)
+
+    @property
+    def scan(self) -> Scan:
+        return self.prepared.scan
+
+    @property
+    def projection(self):
+        """The scan's range-image grid (``PreparedScan.projection``)."""
+        return self.prepared.projection
 
     # -- prompting ----------------------------------------------------------------------
     @property
     def segmenter(self) -> Segmenter:
-        if self._segmenter is None:
-            from .segmenter import SamSegmenter
+        with self._lock:
+            if self._segmenter is None:
+                if self._segmenter_factory is not None:
+                    self._segmenter = self._segmenter_factory()
+                else:
+                    from .segmenter import SamSegmenter
 
-            self._segmenter = SamSegmenter(channels=self.channels)
-        if not self._segmenter_ready:
-            self._segmenter.set_scan(self.scan, self.projection)
-            self._segmenter_ready = True
-        return self._segmenter
+                    self._segmenter = SamSegmenter()
+            return self._segmenter
 
-    def use_segmenter(self, segmenter: Segmenter) -> None:
-        """Prompt through ``segmenter`` from now on (it is given the scan on first use)."""
-        self._segmenter = segmenter
-        self._segmenter_ready = False
+    def subscribe(self, listener: Callable[[int], None]) -> None:
+        """Call ``listener(revision)`` after every change of the labels (outside the lock)."""
+        with self._lock:
+            self._listeners.append(listener)
 
-    def prepare(self) -> None:
-        """Encode the scan's image now (the app calls this off the UI thread)."""
-        _ = self.segmenter
+    def prompt(self) -> "Prompt":
+        """A new prompt handle: its own clicks, mask and refinement state on this scan."""
+        handle = Prompt(self)
+        with self._lock:
+            self._prompts.add(handle)
+        return handle
 
-    def pixels_of(self, indices: Sequence[int]) -> npt.NDArray[np.int64]:
+    @property
+    def open_prompts(self) -> int:
+        """Prompt handles not yet closed (a workspace never evicts a scan that has some)."""
+        with self._lock:
+            return sum(1 for p in self._prompts if not p.closed)
+
+    def pixels_of(self, indices: npt.ArrayLike) -> npt.NDArray[np.int64]:
         """(K, 2) (row, col) pixels of point indices; invalid points raise an error."""
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
         if idx.size and (idx.min() < 0 or idx.max() >= len(self.scan)):
             raise AnnotatorError(f"point index out of range 0..{len(self.scan) - 1}")
-        rows, cols = self.projection.pixel_row[idx], self.projection.pixel_col[idx]
+        proj = self.projection
+        rows, cols = proj.pixel_row[idx], proj.pixel_col[idx]
         if (rows < 0).any():
             raise AnnotatorError(f"point(s) {idx[rows < 0].tolist()} are no-returns and cannot be prompted")
         return np.stack([rows, cols], axis=1).astype(np.int64)
 
-    def prompt(self, positive: Sequence[int] = (), negative: Sequence[int] = (), *,
-               box: Optional[tuple[int, int, int, int]] = None, clean: bool = False) -> npt.NDArray[np.bool_]:
-        """3D mask (N,) from point prompts (indices in file order) and/or a pixel box (r0, c0, r1, c1).
-
-        ``clean`` keeps only the depth-connected parts of the mask that hold a clicked point
-        (off by default: on foliage it cut trees apart, see bench/clicks.py).
-        """
-        if not len(positive) and box is None:
-            raise AnnotatorError("a prompt needs at least one positive point or a box")
-        pos, neg = self.pixels_of(positive), self.pixels_of(negative)
-        return self.prompt_pixels(pos, neg, box=box, clean=clean, seeds=positive)
-
-    def prompt_pixels(self, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
-                      box: Optional[tuple[int, int, int, int]] = None, clean: bool = False,
-                      seeds: Sequence[int] = ()) -> npt.NDArray[np.bool_]:
-        """3D mask (N,) from pixel prompts: (K, 2) (row, col) arrays on the range image."""
-        from .backprojection import backproject, largest_components
-
-        pos = np.asarray(positive, dtype=np.int64).reshape(-1, 2)
-        neg = np.asarray(negative, dtype=np.int64).reshape(-1, 2)
-        mask2d = self.segmenter.predict(pos, neg, box=box)
-        mask = backproject(mask2d, self.projection, self.ranges)
-        if clean and mask.any():
-            if not len(seeds) and len(pos):
-                seeds = self.projection.owner[pos[:, 0], pos[:, 1]]
-                seeds = seeds[seeds >= 0]
-            mask = largest_components(mask, self.projection, seeds)
-        return mask
+    def segment(self, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
+                box: Optional[tuple[int, int, int, int]] = None, state=None) -> tuple[npt.NDArray[np.bool_], object]:
+        """(N,) point mask from (K, 2) (row, col) pixel prompts, and the segmenter's refinement state."""
+        mask2d, state = self.segmenter.predict(self.prepared, self.preset, positive, negative, box=box, state=state)
+        return backproject(mask2d, self.projection, self.prepared.ranges), state
 
     # -- editing ------------------------------------------------------------------------
     def next_instance(self) -> int:
         """The smallest instance id above every id in use."""
-        return int(instance_of(self.labels).max()) + 1
+        with self._lock:
+            return int(instance_of(self.labels).max()) + 1
 
+    @_edit
     def assign(self, mask: npt.ArrayLike, semantic: int, instance: Optional[int] = None, *,
                protect: bool = False, description: str = "") -> Edit:
         """Label the masked points (bool (N,) or indices); ``protect`` leaves labelled points alone.
 
         ``instance=None`` takes the next free instance id; pass 0 for stuff classes.
         """
+        if not 0 <= semantic <= 0xFFFF:
+            raise AnnotatorError(f"semantic id {semantic} outside 0..65535")
         with self._lock:
             idx = self._indices(mask)
             if protect:
                 idx = idx[semantic_of(self.labels[idx]) == 0]
-            if not 0 <= semantic <= 0xFFFF:
-                raise AnnotatorError(f"semantic id {semantic} outside 0..65535")
             inst = self.next_instance() if instance is None else int(instance)
             new = pack_labels(np.full(len(idx), semantic), np.full(len(idx), inst))
             return self._apply(idx, new, description or f"assign {semantic}/{inst}")
 
+    @_edit
     def erase(self, mask: npt.ArrayLike) -> Edit:
         """Set the masked points back to unlabelled (0)."""
         with self._lock:
             idx = self._indices(mask)
             return self._apply(idx, np.zeros(len(idx), dtype=np.uint32), "erase")
 
+    @_edit
     def set_labels(self, labels: npt.ArrayLike, description: str = "replace labels") -> Edit:
         """Replace every label (e.g. with pre-labels) as one undoable edit."""
+        labels = np.asarray(labels, dtype=np.uint32)
         with self._lock:
-            labels = np.asarray(labels, dtype=np.uint32)
             if labels.shape != self.labels.shape:
                 raise AnnotatorError(f"labels have {labels.shape[0]} entries, the scan {len(self.labels)} points")
             return self._apply(np.arange(len(labels)), labels, description)
 
+    @_edit
     def undo(self) -> Optional[Edit]:
         """Revert the last edit; returns it, or None when there is nothing to undo."""
         with self._lock:
@@ -201,9 +245,10 @@ class Session:
             edit = self.history.done.pop()
             self.labels[edit.indices] = edit.before
             self.history.undone.append(edit)
-            self.revision += 1
+            self._changed()
             return edit
 
+    @_edit
     def redo(self) -> Optional[Edit]:
         """Re-apply the last undone edit; returns it, or None."""
         with self._lock:
@@ -212,23 +257,32 @@ class Session:
             edit = self.history.undone.pop()
             self.labels[edit.indices] = edit.after
             self.history.done.append(edit)
-            self.revision += 1
+            self._changed()
             return edit
 
     @property
     def dirty(self) -> bool:
-        return self.revision != self.saved_revision
+        with self._lock:
+            return self.revision != self.saved_revision
 
     def save(self, path: str | Path | None = None) -> Path:
         """Write the labels atomically as a SemanticKITTI ``.label`` file; returns its path."""
         with self._lock:
             out = write_labels(Path(path) if path else self.label_path, self.labels)
-            self.saved_revision = self.revision
+            if path is None or Path(path) == self.label_path:
+                self.saved_revision = self.revision
             return out
+
+    def labels_copy(self) -> npt.NDArray[np.uint32]:
+        """(N,) a consistent copy of the labels (taken under the lock)."""
+        with self._lock:
+            return self.labels.copy()
 
     def progress(self) -> dict[int, int]:
         """Labelled valid points per semantic id (0 = unlabelled)."""
-        ids, counts = np.unique(semantic_of(self.labels[self.scan.valid]), return_counts=True)
+        with self._lock:
+            sem = semantic_of(self.labels[self.scan.valid])
+        ids, counts = np.unique(sem, return_counts=True)
         return {int(i): int(c) for i, c in zip(ids, counts)}
 
     # -- internals ----------------------------------------------------------------------
@@ -250,6 +304,84 @@ class Session:
         if edit.size:
             self.labels[edit.indices] = edit.after
             self.history.push(edit)
-            self.revision += 1
+            self._changed()
         return edit
 
+    def _changed(self) -> None:
+        self.revision += 1
+        if self.autosave:
+            self.save()
+
+
+class Prompt:
+    """One person's clicks on a scan and the mask they give; made by ``Session.prompt()``.
+
+    Attributes:
+        clicks: (point index, positive) in the order they were made.
+        mask: (N,) bool of the current clicks, or None before the first positive one.
+    """
+
+    def __init__(self, session: Session) -> None:
+        self.session = session
+        self.clicks: list[tuple[int, bool]] = []
+        self.mask: Optional[npt.NDArray[np.bool_]] = None
+        self.closed = False
+        self._state = None  # the segmenter's refinement state of the last decode
+        self._lock = threading.Lock()
+
+    @property
+    def positive(self) -> list[int]:
+        return [i for i, pos in self.clicks if pos]
+
+    @property
+    def negative(self) -> list[int]:
+        return [i for i, pos in self.clicks if not pos]
+
+    def click(self, point: int, *, positive: bool = True) -> npt.NDArray[np.bool_]:
+        """Add a click on point ``point`` (file order) and return the new (N,) mask.
+
+        When segmenting fails, this click is taken back (whichever kind it was) and the
+        error is raised: the handle stays as it was before the click.
+        """
+        with self._lock:
+            self.session.pixels_of([point])  # a no-return or bad index fails before anything changes
+            self.clicks.append((int(point), bool(positive)))
+            try:
+                return self._run()
+            except BaseException:
+                self.clicks.pop()
+                raise
+
+    def undo_click(self) -> Optional[npt.NDArray[np.bool_]]:
+        """Take the last click back (decoded afresh); returns the mask, None when no positive is left."""
+        with self._lock:
+            if self.clicks:
+                self.clicks.pop()
+            self._state = None
+            if not self.positive:
+                self.mask = None
+                return None
+            return self._run()
+
+    def clear(self) -> None:
+        """Forget every click and the mask."""
+        with self._lock:
+            self.clicks, self.mask, self._state = [], None, None
+
+    def close(self) -> None:
+        """Release the handle (its scan may then be evicted from a workspace)."""
+        self.clear()
+        self.closed = True
+
+    def _run(self) -> npt.NDArray[np.bool_]:
+        if self.closed:
+            raise AnnotatorError("this prompt was closed; ask the session for a new one")
+        if not self.positive:
+            if self.clicks:  # negatives alone select nothing
+                self.mask = np.zeros(len(self.session.scan), bool)
+                return self.mask
+            raise AnnotatorError("a prompt needs at least one positive click")
+        s = self.session
+        mask, self._state = s.segment(s.pixels_of(self.positive), s.pixels_of(self.negative), state=self._state)
+        self.mask = mask
+        return mask

@@ -38,7 +38,7 @@ def main() -> int:
 
     from annotator.app import AnnotationApp
     from annotator.app import _browser as B
-    from annotator.labels import read_labels
+    from annotator.core.labels import read_labels
 
     tmp = Path(tempfile.mkdtemp(prefix="app-bench-"))
     data = args.data
@@ -52,12 +52,12 @@ def main() -> int:
     app = AnnotationApp(data, labels_dir=tmp / "labels", sam_threads=args.sam_threads or None, **extra)
     port = app.start(port=0)
     try:
-        while not (app.store.is_prepared(0)):
+        while not (app.workspace.preparation(0).stage in ("ready", "failed")):
             time.sleep(0.2)
         with B.browser_page(f"http://127.0.0.1:{port}") as page:
-            ui = list(app.clients.values())[-1]
+            ui = app.clients[-1]
             B.wait_camera(ui, (-22.0, 0.0, 18.0))
-            while not app.store.is_prepared(1):  # the next scan's embedding, prefetched in the background
+            while not app.workspace.preparation(1).stage in ("ready", "failed"):  # the next scan's embedding, prefetched in the background
                 time.sleep(0.2)
             inst = gt >> 16
             objects = [k for k in np.unique(inst) if k and (inst == k).sum() > 60]

@@ -29,7 +29,7 @@ import calibration as cal
 from _common import SHARED, require
 from annotator.cli import main as cli
 from annotator.io import load_scan, open_dataset
-from annotator.sensors import NearRangeModel, load_profile
+from annotator.core.sensors import NearRangeModel, load_profile
 
 BANDS = [(0, 2), (2, 4), (4, 8), (8, 12), (12, 20), (20, 40), (40, 120)]
 RELLIS_CLASSES = {3: "grass", 4: "tree", 19: "bush", 23: "concrete", 33: "mud"}

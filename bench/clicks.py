@@ -28,9 +28,10 @@ from _common import SHARED
 
 os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", "")  # measure the encoder, not the disk cache
 
-from annotator.io import Scan, load_scan  # noqa: E402
-from annotator.labels import semantic_of  # noqa: E402
-from annotator.ontology import load_ontology  # noqa: E402
+from annotator.core import Scan
+from annotator.io import load_scan  # noqa: E402
+from annotator.core.labels import semantic_of  # noqa: E402
+from annotator.core.ontology import load_ontology  # noqa: E402
 from annotator.segmenter import SamSegmenter, SegmenterConfig  # noqa: E402
 from annotator.session import Session  # noqa: E402
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from _common import SHARED, require, time_ms
 from annotator.io import load_scan
-from annotator.projection import project
+from annotator.core.projection import project
 
 
 def reference_projection(points: np.ndarray, h: int, w: int, fov_up: float, fov_down: float):

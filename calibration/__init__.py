@@ -1,9 +1,10 @@
 """Reflectivity calibration: raw LiDAR intensity to range- and angle-independent reflectivity.
 
-Pure numpy (open3d only for KNN normals and nearest-neighbour pairing; matplotlib only for
-plots). The pipeline:
+Pure functions on a scan's arrays, its grid and a sensor profile; it imports only
+``annotator.core``. numpy, with a small thread pool for the range-image normals; open3d for KNN
+normals and nearest-neighbour pairing, matplotlib for plots. The pipeline:
 
-- ``calibrate(scan, profile)``: normals from the range image, incidence angle, and per point
+- ``calibrate(scan, profile, projection=...)``: normals from the range image, incidence angle, and per point
   intensity, reflectivity (I R^2 / cos(alpha)^gamma, gamma = 1 unless fitted) and near-range
   reflectivity (also / eta(R)).
 - ``collect_samples`` + ``fit_near_range``: the paper's data-driven eta(R) from labelled scans,
@@ -18,19 +19,18 @@ from ._cross_sensor import (CrossSensorMap, Pairs, fit_cross_sensor, pair_points
                             read_extrinsics, transform_points)
 from ._fit import (ClassFit, IncidenceFit, NearRangeFit, Samples, collect_samples, fit_eta_curve,
                    fit_incidence_exponent, fit_near_range)
-from ._normals import (ImageGrid, NormalEstimate, estimate_normals, image_grid, knn_normals, range_image_normals,
-                       row_shifts)
+from ._normals import NormalEstimate, estimate_normals, knn_normals, range_image_normals
 from ._reflectivity import RECORD_FIELDS, Calibration, calibrate, check_scan, fit_reflectivity_scale, near_range_eta
 from ._report import (ClassStat, class_statistics, coefficient_of_variation, format_table, plot_report, rankdata,
                       robust_cv, spearman)
 
 __all__ = [
-    "RECORD_FIELDS", "Calibration", "ClassFit", "ClassStat", "CrossSensorMap", "ImageGrid", "IncidenceFit",
+    "RECORD_FIELDS", "Calibration", "ClassFit", "ClassStat", "CrossSensorMap", "IncidenceFit",
     "NearRangeFit",
     "NormalEstimate", "Pairs", "Samples",
     "calibrate", "check_scan", "class_statistics", "coefficient_of_variation", "collect_samples",
     "estimate_normals", "fit_cross_sensor", "fit_eta_curve", "fit_incidence_exponent", "fit_near_range", "fit_reflectivity_scale",
-    "format_table", "image_grid", "knn_normals", "near_range_eta", "pair_points", "plot_report",
-    "quaternion_matrix", "range_image_normals", "rankdata", "read_extrinsics", "robust_cv", "row_shifts",
+    "format_table", "knn_normals", "near_range_eta", "pair_points", "plot_report",
+    "quaternion_matrix", "range_image_normals", "rankdata", "read_extrinsics", "robust_cv",
     "spearman", "transform_points",
 ]

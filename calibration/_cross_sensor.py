@@ -23,10 +23,10 @@ from typing import Any, Literal, Optional, Sequence
 import numpy as np
 import numpy.typing as npt
 
-from annotator._atomic import atomic_write_text
-from annotator.errors import AnnotatorError, file_error
-from annotator.io import Scan
-from annotator.sensors import SensorProfile
+from annotator.core.atomic import atomic_write_text
+from annotator.core.errors import AnnotatorError, file_error
+from annotator.core import Scan
+from annotator.core.sensors import SensorProfile
 
 from ._reflectivity import check_scan
 

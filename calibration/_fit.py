@@ -21,9 +21,9 @@ from typing import Any, Iterable, Optional, Sequence
 import numpy as np
 import numpy.typing as npt
 
-from annotator.errors import AnnotatorError, file_error
-from annotator.io import Scan
-from annotator.sensors import NearRangeModel, SensorProfile
+from annotator.core.errors import AnnotatorError, file_error
+from annotator.core import Scan
+from annotator.core.sensors import NearRangeModel, SensorProfile
 
 from ._reflectivity import calibrate, check_scan, fit_reflectivity_scale, near_range_eta
 

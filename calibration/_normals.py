@@ -24,10 +24,10 @@ from typing import Literal, Optional
 import numpy as np
 import numpy.typing as npt
 
-from annotator.errors import AnnotatorError
-from annotator.io import Scan
-from annotator.projection import row_shifts  # noqa: F401  (re-exported: destaggering lives in projection)
-from annotator.sensors import SensorProfile
+from annotator.core.errors import AnnotatorError
+from annotator.core import Scan
+from annotator.core.projection import RangeProjection, project
+from annotator.core.sensors import SensorProfile
 
 NormalMethod = Literal["auto", "range_image", "knn"]
 
@@ -127,113 +127,6 @@ class NormalEstimate:
     normals: npt.NDArray[np.float32]
     ok: npt.NDArray[np.bool_]
     method: str
-
-
-@dataclass(frozen=True)
-class ImageGrid:
-    """Where every point of a scan sits in a (rows, columns) image with one azimuth per column.
-
-    Attributes:
-        shape: (H, W).
-        lin: (N,) int64 pixel (row * W + col) of every point; for unorganised scans -1 for
-            invalid points. Shared (cached) arrays: do not modify.
-        owner: (H * W,) int64 point shown in each pixel, -1 where no point maps there (an
-            organised scan's invalid points still own theirs; their coordinates are 0).
-        owned_share: share of the valid points that own their pixel (1 when organised).
-    """
-
-    shape: tuple[int, int]
-    lin: npt.NDArray[np.int64]
-    owner: npt.NDArray[np.int64]
-    owned_share: float
-
-
-def _layout_index(n: int, profile: SensorProfile) -> Optional[tuple[np.ndarray, np.ndarray]]:
-    """(ring, column) of every file slot for the profile's organised layout, or None."""
-    idx = np.arange(n, dtype=np.int64)
-    if profile.organization == "column_major":
-        return idx % profile.rows, idx // profile.rows
-    if profile.organization == "row_major":
-        return idx // profile.columns, idx % profile.columns
-    return None
-
-
-def _is_standard_layout(scan: Scan, profile: SensorProfile) -> bool:
-    """True when the scan's ring/column follow the profile's organisation (checked on a sample)."""
-    n = len(scan)
-    if n != profile.points_per_scan or profile.organization is None:
-        return False
-    probe = np.unique(np.linspace(0, n - 1, 257).astype(np.int64))
-    h, w = profile.rows, profile.columns
-    if profile.organization == "column_major":
-        ring, col = probe % h, probe // h
-    else:
-        ring, col = probe // w, probe % w
-    return bool(np.array_equal(scan.ring[probe], ring) and np.array_equal(scan.column[probe], col))
-
-
-_GRID_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
-_GRID_LOCK = threading.Lock()
-
-
-def _organised_grid(ring: np.ndarray, column: np.ndarray, shifts: np.ndarray, h: int, w: int
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """lin (N,) and owner (H*W,) of an organised scan whose slots cover every pixel once."""
-    col = np.take(shifts, ring)
-    col += column
-    col -= w * (col >= w)
-    col += w * (col < 0)
-    lin = ring.astype(np.int64) * w + col
-    owner = np.full(h * w, -1, dtype=np.int64)
-    owner[lin] = np.arange(len(lin))
-    return lin, owner
-
-
-def image_grid(scan: Scan, profile: Optional[SensorProfile] = None) -> ImageGrid:
-    """The destaggered organised grid, or a spherical projection of an unorganised scan.
-
-    For organised scans every file slot has its own pixel, so ``lin`` and ``owner`` depend only
-    on the layout and the destagger shifts: they are cached per (layout, shifts). Invalid
-    points keep their pixel (their coordinates are treated as an empty pixel). Where several
-    points of an unorganised scan fall into one pixel the nearest owns it; the others keep
-    that pixel in ``lin`` (they share its normal), and invalid points get -1.
-    """
-    profile = profile or scan.sensor
-    h, w = profile.rows, profile.columns
-    n = len(scan)
-    valid = scan.valid
-    if scan.organized and int(scan.ring.max()) < h and int(scan.column.max()) < w:
-        shifts = row_shifts(scan.points, scan.ring, scan.column, valid, h, w)
-        if _is_standard_layout(scan, profile):
-            key = (profile.organization, h, w, n, shifts.tobytes())
-            with _GRID_LOCK:
-                hit = _GRID_CACHE.get(key)
-            if hit is None:
-                ring, col = _layout_index(n, profile)  # type: ignore[misc]
-                hit = _organised_grid(ring, col, shifts, h, w)
-                with _GRID_LOCK:
-                    if len(_GRID_CACHE) >= 8:
-                        _GRID_CACHE.pop(next(iter(_GRID_CACHE)))
-                    _GRID_CACHE[key] = hit
-            lin, owner = hit
-        elif len(np.unique(scan.ring.astype(np.int64) * w + scan.column)) == n:
-            lin, owner = _organised_grid(scan.ring, scan.column, shifts, h, w)
-        else:
-            return _projected_grid(scan, profile)
-        return ImageGrid((h, w), lin, owner, 1.0)
-    return _projected_grid(scan, profile)
-
-
-def _projected_grid(scan: Scan, profile: SensorProfile) -> ImageGrid:
-    """The spherical projection's grid (``annotator.projection.project``) as an ``ImageGrid``."""
-    from annotator.projection import project
-
-    proj = project(scan, profile)
-    h, w = proj.shape
-    lin = np.where(proj.projected, proj.pixel_row.astype(np.int64) * w + proj.pixel_col, -1)
-    owner = proj.owner.reshape(-1)
-    share = float(proj.filled.sum()) / max(int(proj.projected.sum()), 1)
-    return ImageGrid((h, w), lin, owner, share)
 
 
 def _roll_into(out: np.ndarray, a: np.ndarray, k: int, axis: int, wrap: bool) -> np.ndarray:
@@ -671,9 +564,10 @@ def knn_normals(points: npt.NDArray[np.float32], *, radius: float = 0.5, max_nn:
     return n
 
 
-def normal_planes(scan: Scan, profile: Optional[SensorProfile] = None, *, method: NormalMethod = "auto",
-                  smooth: tuple[int, int] = (3, 3), flat_tol: float = 0.01, knn_radius: float = 0.5,
-                  knn_max_nn: int = 30, ws: Optional[Workspace] = None) -> tuple[np.ndarray, np.ndarray, str]:
+def normal_planes(scan: Scan, profile: Optional[SensorProfile] = None, *, projection: Optional[RangeProjection] = None,
+                  method: NormalMethod = "auto", smooth: tuple[int, int] = (3, 3), flat_tol: float = 0.01,
+                  knn_radius: float = 0.5, knn_max_nn: int = 30, ws: Optional[Workspace] = None
+                  ) -> tuple[np.ndarray, np.ndarray, str]:
     """Per-point normals as (3, N) planes, ok (N,) and the method used; see ``estimate_normals``.
 
     The planes live in the workspace (valid until this thread's next call): callers that work
@@ -694,7 +588,13 @@ def normal_planes(scan: Scan, profile: Optional[SensorProfile] = None, *, method
         pts[:, n_pts] = 0
 
     # The grid (destagger shifts) and the coordinate planes side by side.
-    grid = parallel([lambda: image_grid(scan, profile), fill])[0] if method != "knn" else None
+    if method == "knn":
+        grid = None
+    elif projection is None:
+        grid = parallel([lambda: project(scan, profile), fill])[0]
+    else:
+        grid = projection
+        fill()
     if grid is None or (method == "auto" and grid.owned_share < MIN_OWNED_SHARE):
         planes = np.zeros((3, n_pts), np.float32)
         idx = np.flatnonzero(valid)
@@ -712,8 +612,10 @@ def normal_planes(scan: Scan, profile: Optional[SensorProfile] = None, *, method
 
     xyz = ws("xyz", (3, h * w))
 
+    owner = grid.owner.reshape(-1)
+
     def image_part(a: int, b: int) -> None:
-        np.take(pts, grid.owner[a:b], axis=1, mode="wrap", out=xyz[:, a:b])  # -1: the zero column
+        np.take(pts, owner[a:b], axis=1, mode="wrap", out=xyz[:, a:b])  # -1: the zero column
 
     parallel([lambda a=a, b=b: image_part(a, b) for a, b in chunks(h * w, align=w)])
     _image_normals(ws, xyz.reshape(3, h, w), col_step=col_step, wrap=True, smooth=smooth, gate_abs=GATE_ABS,
@@ -740,7 +642,8 @@ def normal_planes(scan: Scan, profile: Optional[SensorProfile] = None, *, method
     return planes, ok, "range_image"
 
 
-def estimate_normals(scan: Scan, profile: Optional[SensorProfile] = None, *, method: NormalMethod = "auto",
+def estimate_normals(scan: Scan, profile: Optional[SensorProfile] = None, *,
+                     projection: Optional[RangeProjection] = None, method: NormalMethod = "auto",
                      smooth: tuple[int, int] = (3, 3), flat_tol: float = 0.01, knn_radius: float = 0.5,
                      knn_max_nn: int = 30) -> NormalEstimate:
     """Normals of every point of ``scan``, in its original order.
@@ -748,11 +651,12 @@ def estimate_normals(scan: Scan, profile: Optional[SensorProfile] = None, *, met
     Args:
         scan: any scan; organised scans use their grid, others a spherical projection with the
             rows and columns of ``profile`` (default: the scan's sensor).
+        projection: the scan's grid (``annotator.core.projection.project``); computed when None.
         method: ``"range_image"``, ``"knn"`` (open3d), or ``"auto"``: the range image unless
             the projection hides more than 15 % of the points behind others.
         smooth, flat_tol: range-image options, see ``range_image_normals``.
         knn_radius, knn_max_nn: open3d search parameters (metres, count).
     """
-    planes, ok, used = normal_planes(scan, profile, method=method, smooth=smooth, flat_tol=flat_tol,
+    planes, ok, used = normal_planes(scan, profile, projection=projection, method=method, smooth=smooth, flat_tol=flat_tol,
                                      knn_radius=knn_radius, knn_max_nn=knn_max_nn)
     return NormalEstimate(np.ascontiguousarray(planes.T), ok, used)

@@ -17,9 +17,10 @@ from typing import Optional, Sequence
 import numpy as np
 import numpy.typing as npt
 
-from annotator.errors import AnnotatorError, file_error
-from annotator.io import Scan
-from annotator.sensors import NearRangeModel, SensorProfile
+from annotator.core.errors import AnnotatorError, file_error
+from annotator.core import Scan
+from annotator.core.projection import RangeProjection
+from annotator.core.sensors import NearRangeModel, SensorProfile
 
 from ._normals import NormalMethod, chunks, normal_planes, parallel, workspace
 
@@ -127,16 +128,19 @@ def check_scan(scan: Scan) -> None:
         raise file_error(where, "has no valid points (all no-returns or out of range): nothing to calibrate")
 
 
-def calibrate(scan: Scan, profile: Optional[SensorProfile] = None, *, normals: NormalMethod = "auto",
+def calibrate(scan: Scan, profile: Optional[SensorProfile] = None, *, projection: Optional[RangeProjection] = None,
+              normals: NormalMethod = "auto",
               smooth: tuple[int, int] = (3, 3), flat_tol: float = 0.01, min_cos: float = 0.1,
               min_range: float = 0.5, intensity: Optional[npt.NDArray[np.float32]] = None) -> Calibration:
     """Calibrate one scan into range- and angle-independent reflectivity.
 
     Args:
-        scan: a loaded scan with intensity.
+        scan: the points, intensity and validity of one sweep (``annotator.core.Scan``).
         profile: sensor profile with the near-range model and reflectivity scale; default the
-            scan's own. Its ``intensity_scale`` converts stored intensity to raw units, and its
-            rows/columns define the range image.
+            scan's own. Its ``intensity_scale`` converts stored intensity to raw units.
+        projection: the scan's grid (``annotator.core.projection.project``), whose range image
+            the normals come from; computed here when None. Pass the one you already have so
+            that calibration, SAM's image and the app share one grid.
         normals: ``"auto"`` (range image; open3d KNN for clouds that do not project well),
             ``"range_image"`` or ``"knn"``.
         smooth: (rows, cols) window of the range-image normal smoothing; (1, 1) for none.
@@ -158,7 +162,7 @@ def calibrate(scan: Scan, profile: Optional[SensorProfile] = None, *, normals: N
         raise AnnotatorError(f"min_cos must lie in (0, 1], not {min_cos}")
     ws = workspace()
     n = len(scan)
-    n_planes, normal_ok, method = normal_planes(scan, profile, method=normals, smooth=smooth, flat_tol=flat_tol, ws=ws)
+    n_planes, normal_ok, method = normal_planes(scan, profile, projection=projection, method=normals, smooth=smooth, flat_tol=flat_tol, ws=ws)
     if method == "range_image":
         pts = ws("pts", (3, n + 1))[:, :n]  # normal_planes left the (valid-masked) coordinates there
     else:

@@ -16,8 +16,8 @@ from typing import Mapping, Optional, Sequence
 import numpy as np
 import numpy.typing as npt
 
-from annotator._atomic import atomic_write_bytes
-from annotator.errors import AnnotatorError
+from annotator.core.atomic import atomic_write_bytes
+from annotator.core.errors import AnnotatorError
 
 from ._fit import IncidenceFit, NearRangeFit, _binned_median
 

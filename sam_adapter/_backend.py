@@ -18,7 +18,7 @@ from typing import Any, Literal, Sequence
 import numpy as np
 import numpy.typing as npt
 
-from annotator.errors import file_error
+from annotator.core.errors import file_error
 
 from ._transform import ResizeLongestSide
 

@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from annotator._atomic import atomic_write_bytes
+from annotator.core.atomic import atomic_write_bytes
 
 from ._backend import Embedding
 

@@ -8,13 +8,13 @@ letter channel name              scaling (default)
 ====== ======================== =====================================================
 r      ``range``                log(1 + range), 1st-99th percentile of valid pixels
 i      ``intensity``            1st-99th percentile
-n      ``reflectivity``         1st-99th percentile (near-range calibrated reflectivity)
-e      ``reflectivity_no_near`` 1st-99th percentile (reflectivity without near-range term)
+n      ``near_range_reflectivity`` 1st-99th percentile (near-range calibrated reflectivity)
+e      ``reflectivity``         1st-99th percentile (reflectivity without the near-range term)
 h      ``height``               1st-99th percentile (z coordinate)
 x/y/z  ``normal_x/y/z``         fixed (-1, 1) (unit normal components)
 ====== ======================== =====================================================
 
-Common presets: ``rir``, ``iii``, ``rrr``, ``nnn``, ``hhh``, ``xyz`` (normals as colours).
+Common presets: ``rin`` (the paper's SAM input), ``iii``, ``rrr``, ``nnn``, ``hhh``, ``xyz`` (normals as colours).
 """
 
 from __future__ import annotations
@@ -27,19 +27,19 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from annotator.errors import AnnotatorError
+from annotator.core.errors import AnnotatorError
 
 CHANNEL_FOR_LETTER: dict[str, str] = {
     "r": "range",
     "i": "intensity",
-    "n": "reflectivity",
-    "e": "reflectivity_no_near",
+    "n": "near_range_reflectivity",
+    "e": "reflectivity",
     "h": "height",
     "x": "normal_x",
     "y": "normal_y",
     "z": "normal_z",
 }
-PRESETS: tuple[str, ...] = ("rir", "iii", "rrr", "nnn", "hhh", "xyz", "rin", "rie", "nnh")
+PRESETS: tuple[str, ...] = ("rin", "iii", "rrr", "nnn", "hhh", "xyz", "rie", "nnh")
 _FIXED_DEFAULT = {"x": (-1.0, 1.0), "y": (-1.0, 1.0), "z": (-1.0, 1.0)}
 
 
@@ -143,7 +143,7 @@ def build_pseudo_rgb(
         channels: channel name (see ``CHANNEL_FOR_LETTER``) -> (H, W) float array.
         valid: (H, W) bool, True where the projection has a point; invalid pixels (and
             non-finite values) come out black (0, 0, 0).
-        preset: three letters, e.g. ``"rir"`` = range, intensity, range as R, G, B.
+        preset: three letters, e.g. ``"rin"`` = range, intensity, near-range reflectivity as R, G, B.
         scales: optional fixed (lo, hi) per channel, keyed by name or letter, in channel units
             (metres for range), e.g. stored in the sensor profile; others use percentiles.
         fill_holes: close holes of up to ``max_hole`` pixels along rows/columns first

@@ -61,14 +61,14 @@ def app(demo):
     app = AnnotationApp(demo / "data", labels_dir=labels_dir)
     app.port = app.start(port=0)
     t0 = time.time()
-    while not app.store.is_prepared(0) and time.time() - t0 < 120:
+    while not app.workspace.preparation(0).stage in ("ready", "failed") and time.time() - t0 < 120:
         time.sleep(0.2)
     yield app
     app.stop()
 
 
 def _truth(demo):
-    from annotator.labels import read_labels
+    from annotator.core.labels import read_labels
 
     return read_labels(demo / "data" / "sequences" / "00" / "labels" / "000000.label")
 
@@ -119,7 +119,7 @@ def _label_object(page, ui, member: np.ndarray, *, max_clicks: int = 3) -> tuple
 
 def test_click_accept_undo_redo_reload(app, demo):
     from annotator.app import _browser as B
-    from annotator.labels import read_labels
+    from annotator.core.labels import read_labels
 
     ARTIFACTS.mkdir(exist_ok=True)
     gt = _truth(demo)
@@ -127,7 +127,7 @@ def test_click_accept_undo_redo_reload(app, demo):
     label_file = demo / "labels" / "00" / "000000.label"
     url = f"http://127.0.0.1:{app.port}"
     with B.browser_page(url) as page:
-        ui = list(app.clients.values())[-1]
+        ui = app.clients[-1]
         B.wait_camera(ui, (-22.0, 0.0, 18.0))
         # the person nearest the sensor: click it, the mask covers it
         persons = [k for k in np.unique(inst[sem == PERSON])]
@@ -163,7 +163,7 @@ def test_click_accept_undo_redo_reload(app, demo):
         # reload: a new tab state, same labels in the view and on disk
         page.reload()
         page.wait_for_selector("#ann-status", timeout=60000)
-        ui2 = list(app.clients.values())[-1]
+        ui2 = app.clients[-1]
         B.wait_status(page, lambda st: st["revision"] == rev + 1)
         colors = ui2.point_colors()
         person_rgb = app.ontology.colors([PERSON])[0]
@@ -200,7 +200,7 @@ def test_two_tabs_see_each_others_edits(app, demo):
 
     url = f"http://127.0.0.1:{app.port}"
     with B.browser_page(url, tabs=2) as (page_a, page_b):
-        ui_a, ui_b = list(app.clients.values())[-2:]
+        ui_a, ui_b = app.clients[-2:]
         s = ui_a.session
         rev = s.revision
         pick = np.flatnonzero(s.scan.valid & ((s.labels & 0xFFFF) == 0))[:500]
@@ -220,12 +220,12 @@ def test_two_tabs_see_each_others_edits(app, demo):
 def test_shift_drag_box_assigns_and_export_matches_disk(app, demo):
     from annotator.app import _browser as B
     from annotator.app._picking import points_in_rect
-    from annotator.labels import read_labels
+    from annotator.core.labels import read_labels
 
     ARTIFACTS.mkdir(exist_ok=True)
     label_file = demo / "labels" / "00" / "000000.label"
     with B.browser_page(f"http://127.0.0.1:{app.port}") as page:
-        ui = list(app.clients.values())[-1]
+        ui = app.clients[-1]
         B.wait_camera(ui, (-22.0, 0.0, 18.0))
         B.choose(page, "Class", f"{GRASS} grass", ui._gui_class)
         B.choose(page, "Shift-drag box", "assign", ui._gui_box)
@@ -271,7 +271,7 @@ def test_rellis_person_click_accept(tmp_path):
         pytest.skip(f"RELLIS-3D scan not found at {RELLIS_SCAN} (shared data absent)")
     from annotator.app import AnnotationApp
     from annotator.app import _browser as B
-    from annotator.labels import read_labels
+    from annotator.core.labels import read_labels
 
     ARTIFACTS.mkdir(exist_ok=True)
     truth = read_labels(RELLIS_SCAN.with_suffix(".label"))
@@ -281,11 +281,11 @@ def test_rellis_person_click_accept(tmp_path):
     port = app.start(port=0)
     try:
         t0 = time.time()
-        while not app.store.is_prepared(0) and time.time() - t0 < 180:
+        while not app.workspace.preparation(0).stage in ("ready", "failed") and time.time() - t0 < 180:
             time.sleep(0.2)
-        assert not app.store.prepare_errors, app.store.prepare_errors
+        assert app.workspace.preparation(0).stage == "ready", app.workspace.preparation(0)
         with B.browser_page(f"http://127.0.0.1:{port}") as page:
-            ui = list(app.clients.values())[-1]
+            ui = app.clients[-1]
             B.wait_camera(ui, (-22.0, 0.0, 18.0))
             # look at the person (2 m from the sensor) from behind the sensor, a little above
             pts = ui.session.scan.points

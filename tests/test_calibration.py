@@ -13,12 +13,14 @@ import numpy as np
 import pytest
 
 from annotator.cli import main
-from annotator.errors import AnnotatorError
-from annotator.io import Scan, load_scan
-from annotator.sensors import NearRangeModel, SensorProfile, load_profile
+from annotator.core.errors import AnnotatorError
+from annotator.core import Scan
+from annotator.core.projection import row_shifts
+from annotator.io import load_scan
+from annotator.core.sensors import NearRangeModel, SensorProfile, load_profile
 from calibration import (Calibration, Samples, calibrate, class_statistics, coefficient_of_variation, collect_samples,
                          estimate_normals, fit_cross_sensor, fit_incidence_exponent, fit_near_range, near_range_eta,
-                         pair_points, quaternion_matrix, rankdata, read_extrinsics, row_shifts, spearman)
+                         pair_points, quaternion_matrix, rankdata, read_extrinsics, spearman)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 TRUE_ETA = NearRangeModel(k=0.05, d=-1.2, r_n=12.0)

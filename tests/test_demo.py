@@ -10,8 +10,8 @@ import pytest
 
 from annotator.cli import main
 from annotator.demo import CLASS_NAMES, GROUND_CLASSES, DemoConfig, generate_demo
-from annotator.labels import instance_of, read_labels, semantic_of
-from annotator.sensors import NearRangeModel, load_profile
+from annotator.core.labels import instance_of, read_labels, semantic_of
+from annotator.core.sensors import NearRangeModel, load_profile
 
 N = 64 * 2048
 FRAMES = 2

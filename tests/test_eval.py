@@ -7,8 +7,8 @@ import pytest
 
 from annotator.cli import main
 from annotator.evaluation import Confusion
-from annotator.labels import pack_labels, write_labels
-from annotator.ontology import load_ontology
+from annotator.core.labels import pack_labels, write_labels
+from annotator.core.ontology import load_ontology
 
 
 def test_iou_protocol():

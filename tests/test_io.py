@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from annotator.io import load_scan, open_dataset
-from annotator.labels import semantic_of
+from annotator.core.labels import semantic_of
 
 from conftest import shared_file
 

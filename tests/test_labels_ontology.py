@@ -6,9 +6,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from annotator.errors import AnnotatorError
-from annotator.labels import instance_of, pack_labels, read_labels, semantic_of, write_labels
-from annotator.ontology import available_ontologies, load_ontology
+from annotator.core.errors import AnnotatorError
+from annotator.core.labels import instance_of, pack_labels, read_labels, semantic_of, write_labels
+from annotator.core.ontology import available_ontologies, load_ontology
 
 
 @settings(max_examples=30, deadline=None)

@@ -4,9 +4,10 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from annotator.io import Scan, load_scan
-from annotator.projection import project, spherical_pixels
-from annotator.sensors import load_profile
+from annotator.core import Scan
+from annotator.io import load_scan
+from annotator.core.projection import project, spherical_pixels
+from annotator.core.sensors import load_profile
 
 
 def _cloud(points, profile="hdl-64e"):
@@ -65,11 +66,13 @@ def test_projection_invariants(pts):
     if len(pts) == 0:
         return
     proj = project(_cloud(pts))
-    assert (proj.pixel_row >= 0).all() and (proj.pixel_row < 64).all()
-    assert (proj.pixel_col >= 0).all() and (proj.pixel_col < 2048).all()
+    h, w = proj.shape
+    assert (proj.pixel_row >= 0).all() and (proj.pixel_row < h).all()
+    assert (proj.pixel_col >= 0).all() and (proj.pixel_col < w).all()
     # each owner is the nearest point among those sharing its pixel
     rng = np.linalg.norm(pts, axis=1)
-    lin = proj.pixel_row.astype(int) * 2048 + proj.pixel_col
+    lin = proj.pixel_row.astype(int) * w + proj.pixel_col
+    assert (lin == proj.lin).all()
     for pix in np.unique(lin):
         members = np.flatnonzero(lin == pix)
         owner = proj.owner.reshape(-1)[pix]
@@ -78,7 +81,7 @@ def test_projection_invariants(pts):
 
 
 def test_sparse_unorganised_clouds_get_a_narrower_image(kitti_bin):
-    from annotator.projection import image_columns
+    from annotator.core.projection import image_columns
 
     full = load_scan(kitti_bin)
     assert image_columns(full) == 2048  # a whole HDL-64E sweep fills the reference 64x2048 image

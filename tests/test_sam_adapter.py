@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import pytest
 
-from annotator.errors import AnnotatorError
+from annotator.core.errors import AnnotatorError
 from sam_adapter import (
     CHANNEL_FOR_LETTER,
     DEFAULT_MODEL,
@@ -405,10 +405,10 @@ def test_pseudo_rgb_channel_mapping_and_invalid_black():
     valid = np.ones((20, 30), bool)
     valid[:, :5] = False  # an open strip: must stay black, never be filled
     img = build_pseudo_rgb(ch, valid, "ihn", scales={"i": (0, 50), "height": (0, 50),
-                                                     "reflectivity": (0, 50)})
+                                                     "near_range_reflectivity": (0, 50)})
     assert img.shape == (20, 30, 3) and img.dtype == np.uint8
     assert np.all(img[:, :5] == 0)
-    for k, name in enumerate(["intensity", "height", "reflectivity"]):
+    for k, name in enumerate(["intensity", "height", "near_range_reflectivity"]):
         want = np.rint(ch[name] / 50 * 255)[:, 5:]
         assert np.abs(img[:, 5:, k].astype(int) - want).max() <= 1
     rrr = build_pseudo_rgb(ch, valid, "rrr", scales={"range": (1.0, 50.0)})

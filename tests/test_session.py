@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from annotator.backprojection import backproject, largest_components
-from annotator.errors import AnnotatorError
-from annotator.io import Scan
-from annotator.labels import instance_of, read_labels, semantic_of
-from annotator.projection import project
-from annotator.sensors import load_profile
+from annotator.core.errors import AnnotatorError
+from annotator.core import Scan
+from annotator.core.labels import instance_of, read_labels, semantic_of
+from annotator.core.projection import project
+from annotator.core.sensors import load_profile
 from annotator.session import Session
 
 
@@ -70,8 +70,8 @@ def test_bad_edits(session):
         session.assign(np.zeros(3, bool), semantic=1)
     with pytest.raises(AnnotatorError):
         session.assign([10_000], semantic=1)
-    with pytest.raises(AnnotatorError, match="positive point or a box"):
-        session.prompt()
+    with pytest.raises(AnnotatorError, match="outside 0..65535"):
+        session.assign([1], semantic=70_000)
 
 
 def _organised_scene():
@@ -98,7 +98,7 @@ def test_backprojection_keeps_background_behind_object_out():
     pts = np.concatenate([scan.points, hidden_bg, hidden_obj]).astype(np.float32)
     full = Scan(points=pts, intensity=np.ones(len(pts), np.float32), valid=np.ones(len(pts), bool),
                 sensor=scan.sensor, format="npy")
-    proj = project(full)
+    proj = project(full, columns=2048)
     n0, nh = len(scan.points), int(obj.sum())
     # the 2D mask: every pixel owned by an object point
     mask2d = np.zeros(proj.shape, bool)
@@ -113,7 +113,7 @@ def test_backprojection_keeps_background_behind_object_out():
 
 def test_components_drop_a_leak_onto_the_wall():
     scan, obj = _organised_scene()
-    proj = project(scan)
+    proj = project(scan, columns=2048)
     leak = obj.copy()
     wall = np.flatnonzero(~obj)
     leak[wall[:200]] = True  # the 2D mask spilled onto part of the wall

@@ -1,22 +1,29 @@
 """Per-browser-tab state and controls: prompts, mask preview, colour mode, camera, GUI.
 
 One ``ClientUI`` per connected tab. The scene objects (point cloud, range image, prompt
-markers) are per client, so each tab previews its own mask; accepted edits go to the shared
-``Session`` and the app pushes the new label colours to every tab on that scan.
+markers) are per client, and each tab holds its own prompt handle (``Session.prompt``), so each
+previews and refines its own mask; accepted edits go to the shared ``Session``, which saves
+them, and the workspace tells every tab on that scan to redraw.
+
+Every event handler reports failures in the tab's status line (``_reported``) instead of
+letting viser's thread swallow them.
 """
 
 from __future__ import annotations
 
+import functools
 import html
 import json
 import threading
 import time
-from typing import TYPE_CHECKING, Optional
+import traceback
+from typing import TYPE_CHECKING, Callable, Optional
 
 import numpy as np
 import numpy.typing as npt
 
-from ..labels import semantic_of
+from ..core.errors import AnnotatorError
+from ..core.labels import semantic_of
 from . import _colors as colors
 from ._picking import nearest_to_ray, points_in_rect
 
@@ -37,6 +44,23 @@ HOTKEYS = [("A", "accept mask as current class/instance"), ("escape", "discard m
            ("arrowright", "next scan"), ("arrowleft", "previous scan")]
 
 
+def _reported(method: Callable) -> Callable:
+    """Run an event handler; a failure becomes the tab's status message (user errors in one line)."""
+
+    @functools.wraps(method)
+    def wrapper(self: "ClientUI", *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except AnnotatorError as exc:
+            self.set_message(f"error: {exc}")
+        except Exception as exc:  # a bug: say so in the tab, keep the traceback in the server log
+            traceback.print_exc()
+            self.set_message(f"internal error ({type(exc).__name__}: {exc}); see the server log")
+        return None
+
+    return wrapper
+
+
 class ClientUI:
     """State and controls of one browser tab."""
 
@@ -45,9 +69,8 @@ class ClientUI:
 
         self.app, self.client = app, client
         self.frame = frame
-        self.positive: list[int] = []
-        self.negative: list[int] = []
-        self.mask: Optional[npt.NDArray[np.bool_]] = None
+        self.prompt = None  # this tab's prompt handle on the current frame's session
+        self.mask: Optional[npt.NDArray[np.bool_]] = None  # the preview: the prompt's mask, plus box additions
         self.mode = "labels"
         self.instance: Optional[int] = None  # None: a new instance id on every accept
         self.mask_seq = 0  # bumps whenever this tab's mask preview changes
@@ -69,13 +92,21 @@ class ClientUI:
     # -- scene ---------------------------------------------------------------------------
     @property
     def session(self):
-        return self.app.store.get(self.frame)
+        return self.app.workspace.session(self.frame)
+
+    @property
+    def positive(self) -> list[int]:
+        return self.prompt.positive if self.prompt is not None else []
+
+    @property
+    def negative(self) -> list[int]:
+        return self.prompt.negative if self.prompt is not None else []
 
     def base_colors(self, idx: npt.NDArray[np.int64]) -> npt.NDArray[np.uint8]:
         """(K, 3) uint8 colours of the current mode (no mask) of points ``idx`` (file order)."""
         if self.mode == "labels":
             return colors.label_colors(self.session.labels[idx], self.app.ontology)
-        return self.app.scalar_colors(self.frame, self.mode)[idx]
+        return colors.scalar_colors(self.session.prepared, self.mode)[idx]
 
     def point_colors(self) -> npt.NDArray[np.uint8]:
         """(N, 3) colours the browser was sent, in file order (no-returns, not shown: 0)."""
@@ -85,11 +116,16 @@ class ClientUI:
             out[self._mask_idx] = self._mask_cloud.colors[: self._mask_idx.size]
         return out
 
+    @_reported
     def load_frame(self, frame: int, *, camera: bool = False) -> None:
         with self.lock:
-            self.frame = int(np.clip(frame, 0, len(self.app.store) - 1))
-            self.positive, self.negative, self.mask = [], [], None
+            if self.prompt is not None:
+                self.prompt.close()  # the old frame may be evicted now
+            self.frame = int(np.clip(frame, 0, len(self.app.workspace) - 1))
+            self.mask = None
+            self.message = ""
             s = self.session
+            self.prompt = s.prompt()
             # Only returns are drawn (no-returns are ~40% of an OS1 scan); _shown maps the
             # drawn points back to file order for colours, clicks and boxes.
             self._shown = np.flatnonzero(s.scan.valid)
@@ -98,7 +134,7 @@ class ClientUI:
                 point_size=self.app.point_size, point_shape="square", point_shading="flat", precision="float32")
             self._draw_mask()  # after /scan: drawn later, so the mask wins the depth ties
             self._draw_markers()
-            self._image_rgb = self.app.range_image(self.frame)
+            self._image_rgb = s.prepared.pseudo_rgb(s.preset)
             self._draw_image()
             if camera:
                 self.view_3d()
@@ -106,8 +142,8 @@ class ClientUI:
             self.refresh_panel()
             self.client.flush()
             # this scan first (when not prepared yet), then the next one, once this one is drawn
-            self.app.prefetch(self.frame)
-            timer = threading.Timer(0.5, self.app.prefetch, args=(self.frame + 1,))
+            self.app.workspace.prefetch(self.frame)
+            timer = threading.Timer(0.5, self.app.workspace.prefetch, args=(self.frame + 1,))
             timer.daemon = True
             timer.start()
 
@@ -170,6 +206,16 @@ class ClientUI:
             rgb = [(0, 200, 0)] * len(self.positive) + [(230, 0, 0)] * len(self.negative)
             self._markers = self._small_cloud("/prompts", self.session.scan.points[prompts], rgb, 0.2, "circle")
 
+    def labels_changed(self) -> None:
+        """The frame's labels changed (this tab's edit or another's): redraw colours and counts."""
+        self.refresh_colors()
+        self.refresh_panel()
+
+    def close(self) -> None:
+        """The tab went away: release its prompt handle."""
+        if self.prompt is not None:
+            self.prompt.close()
+
     def refresh_colors(self, *, image: bool = True) -> None:
         with self.lock:
             self._cloud.colors = self.base_colors(self._shown)
@@ -193,6 +239,7 @@ class ClientUI:
         self.view = "image"
 
     # -- prompting -----------------------------------------------------------------------
+    @_reported
     def on_click(self, origin, direction) -> None:
         self._t_event = time.perf_counter()
         s = self.session
@@ -203,6 +250,7 @@ class ClientUI:
             return
         self.add_prompt(idx)
 
+    @_reported
     def _on_image_click(self, event) -> None:
         o, d = np.asarray(event.ray_origin, float), np.asarray(event.ray_direction, float)
         normal = IMAGE_ROT[:, 2]
@@ -216,6 +264,7 @@ class ClientUI:
         row = int((0.5 - local[1] / (IMAGE_WIDTH_M * h / w * IMAGE_STRETCH)) * h)
         self.add_pixel_prompt(row, col)
 
+    @_reported
     def add_pixel_prompt(self, row: int, col: int) -> None:
         """A prompt on pixel (row, col) of the range image: its owner point, or the nearest owner in the row."""
         proj = self.session.projection
@@ -231,53 +280,53 @@ class ClientUI:
             col = int(filled[np.argmin(np.abs(filled - col))])
         self.add_prompt(int(owners[col]))
 
+    @_reported
     def add_prompt(self, idx: int, *, negative: Optional[bool] = None) -> None:
+        """A click on point ``idx``: the tab's prompt handle segments, the preview shows the mask."""
         negative = self._gui_negative.value if negative is None else negative
-        with self.lock:
-            (self.negative if negative else self.positive).append(int(idx))
-            self.run_prompt()
-
-    def run_prompt(self) -> None:
-        """Ask the session for the mask of the current prompts and show it."""
         t0 = time.perf_counter()
         t_event, self._t_event = (self._t_event or t0), None
-        if not self.positive:
-            self.mask = None
-        else:
+        with self.lock:
             try:
-                with self.app.store.prompt_lock(self.frame):
-                    self.mask = self.session.prompt(self.positive, self.negative)
+                self.mask = self.prompt.click(int(idx), positive=not negative)
             except ImportError as exc:
-                self.positive, self.negative = [], []
-                self.set_message(f"SAM is not available ({exc}); use the box tools")
-                return
-            except Exception as exc:
-                self.positive.pop() if self.positive else None
-                self.set_message(f"prompt failed: {exc}")
-                return
-        self.last_prompt_ms = (time.perf_counter() - t0) * 1000
-        self.mask_seq += 1
-        self._draw_mask()  # the mask's points first: what the user waits for
-        self._draw_markers()
-        self.last_server_ms = (time.perf_counter() - t_event) * 1000  # click event -> mask queued
-        self.set_message(f"mask: {int(self.mask.sum()) if self.mask is not None else 0} points", palette=False)
-        self.client.flush()  # send the mask now, in its own message window
-        self._draw_image_soon()  # the range image (PNG) a moment later, in a later window
+                raise AnnotatorError(f"SAM is not available ({exc}); use the box tools") from None
+            self.last_prompt_ms = (time.perf_counter() - t0) * 1000
+            self.mask_seq += 1
+            self._draw_mask()  # the mask's points first: what the user waits for
+            self._draw_markers()
+            self.last_server_ms = (time.perf_counter() - t_event) * 1000  # click event -> mask queued
+            self.set_message(f"mask: {int(self.mask.sum())} points", palette=False)
+            self.client.flush()  # send the mask now, in its own message window
+            self._draw_image_soon()  # the range image (PNG) a moment later, in a later window
 
     # -- edits -----------------------------------------------------------------------------
+    @_reported
     def accept(self) -> None:
         with self.lock:
             if self.mask is None or not self.mask.any():
                 self.set_message("nothing to accept: click an object first")
                 return
             semantic = self.current_class()
-            instance = 0 if semantic in self.app.stuff_classes else self.instance
-            edit = self.session.assign(self.mask, semantic, instance, protect=self._gui_protect.value,
-                                       description=f"accept {self.app.ontology.labels.get(semantic, semantic)}")
-            self.positive, self.negative, self.mask = [], [], None
+            instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
+            name = self.app.ontology.labels.get(semantic, semantic)
+            mask = self.mask
+            self.prompt.clear()
+            self.mask = None
             self.mask_seq += 1
             self._draw_markers()
-        self.app.after_edit(self.frame, f"labelled {edit.size} points as {self.app.ontology.labels.get(semantic, semantic)}")
+            self.message = f"labelled {int(mask.sum())} points as {name}"
+        self.session.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"accept {name}")
+
+    @_reported
+    def undo(self) -> None:
+        edit = self.session.undo()
+        self.set_message("nothing to undo" if edit is None else f"undid {edit.description}")
+
+    @_reported
+    def redo(self) -> None:
+        edit = self.session.redo()
+        self.set_message("nothing to redo" if edit is None else f"redid {edit.description}")
 
     def assign_box(self, mask: npt.NDArray[np.bool_]) -> None:
         action = self._gui_box.value
@@ -290,17 +339,19 @@ class ClientUI:
                 self._draw_image()
             return
         s = self.session
+        self.message = f"{action}: {int(mask.sum())} points in the box"
         if action == "erase":
-            edit = s.erase(mask)
+            s.erase(mask)
         else:
             semantic = self.current_class()
-            instance = 0 if semantic in self.app.stuff_classes else self.instance
-            edit = s.assign(mask, semantic, instance, protect=self._gui_protect.value, description="box assign")
-        self.app.after_edit(self.frame, f"{action}: {edit.size} points")
+            instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
+            s.assign(mask, semantic, instance, protect=self._gui_protect.value, description="box assign")
 
+    @_reported
     def discard(self) -> None:
         with self.lock:
-            self.positive, self.negative, self.mask = [], [], None
+            self.prompt.clear()
+            self.mask = None
             self.mask_seq += 1
             self._draw_markers()
             self._draw_mask()
@@ -317,11 +368,15 @@ class ClientUI:
 
     def status(self) -> dict:
         s = self.session
-        return {"frame": self.frame, "name": self.app.store.name(self.frame), "frames": len(self.app.store),
+        ws = self.app.workspace
+        prep = ws.preparation(self.frame)
+        return {"frame": self.frame, "name": ws.name(self.frame), "frames": len(ws),
                 "revision": s.revision, "mask_seq": self.mask_seq,
                 "mask_points": int(self.mask.sum()) if self.mask is not None else 0,
                 "positive": len(self.positive), "negative": len(self.negative), "mode": self.mode,
-                "prompt_ms": round(self.last_prompt_ms, 1), "server_ms": round(self.last_server_ms, 1), "prepared": self.app.store.is_prepared(self.frame),
+                "prompt_ms": round(self.last_prompt_ms, 1), "server_ms": round(self.last_server_ms, 1),
+                "prepared": prep.stage == "ready", "stage": prep.stage, "encoded": prep.encoded,
+                "windows": prep.windows, "preparation_error": prep.error,
                 "message": self.message}
 
     def refresh_panel(self, *, palette: bool = True) -> None:
@@ -337,7 +392,7 @@ class ClientUI:
         gui, app = self.client.gui, self.app
         self._gui_status = gui.add_html("")
         with gui.add_folder("Scan"):
-            self._gui_frame = gui.add_number("Index", 0, min=0, max=len(app.store) - 1, step=1)
+            self._gui_frame = gui.add_number("Index", 0, min=0, max=len(app.workspace) - 1, step=1)
             prev_b, next_b = gui.add_button_group("Go", ("Previous", "Next")), None
             self._gui_mode = gui.add_dropdown("Colour", colors.COLOR_MODES, initial_value="labels")
             view = gui.add_button_group("View", ("3D", "Range image"))
@@ -351,7 +406,6 @@ class ClientUI:
             history = gui.add_button_group("Edit", ("Undo (Z)", "Redo (Y)"))
         with gui.add_folder("Data"):
             export = gui.add_button("Export labels (.zip)")
-            prelabel = gui.add_button("Pre-label scan", disabled=app.prelabel_fn is None)
         with gui.add_folder("Classes & progress"):
             self._gui_palette = gui.add_html("")
         with gui.add_folder("Help", expand_by_default=False):
@@ -368,12 +422,11 @@ class ClientUI:
         view.on_click(lambda e: self.view_3d() if e.target.value == "3D" else self.view_image())
         actions.on_click(lambda e: {"Accept (A)": self.accept, "Discard": self.discard,
                                     "New instance": self.new_instance}[e.target.value]())
-        history.on_click(lambda e: app.undo(self) if e.target.value.startswith("Undo") else app.redo(self))
-        export.on_click(lambda _: self.client.send_file_download("labels.zip", app.store.export_zip(), save_immediately=True))
-        prelabel.on_click(lambda _: app.prelabel(self))
+        history.on_click(lambda e: self.undo() if e.target.value.startswith("Undo") else self.redo())
+        export.on_click(lambda _: self.export())
         cmds = {
-            "A": self.accept, "escape": self.discard, "N": self.new_instance, "Z": lambda: app.undo(self),
-            "Y": lambda: app.redo(self), "Q": self._toggle_negative,
+            "A": self.accept, "escape": self.discard, "N": self.new_instance, "Z": self.undo,
+            "Y": self.redo, "Q": self._toggle_negative,
             "C": lambda: self._set_mode(colors.COLOR_MODES[(colors.COLOR_MODES.index(self.mode) + 1) % len(colors.COLOR_MODES)]),
             "R": lambda: self.view_image() if getattr(self, "view", "3d") == "3d" else self.view_3d(),
             "arrowright": lambda: self.load_frame(self.frame + 1), "arrowleft": lambda: self.load_frame(self.frame - 1),
@@ -382,9 +435,14 @@ class ClientUI:
             cmd = gui.add_command(desc[0].upper() + desc[1:], hotkey=key)
             cmd.on_trigger(lambda _e, f=cmds[key]: f())
 
+    @_reported
+    def export(self) -> None:
+        self.client.send_file_download("labels.zip", self.app.workspace.export_zip(), save_immediately=True)
+
     def _toggle_negative(self) -> None:
         self._gui_negative.value = not self._gui_negative.value
 
+    @_reported
     def _set_mode(self, mode: str) -> None:
         self.mode = mode
         if self._gui_mode.value != mode:
@@ -392,10 +450,12 @@ class ClientUI:
         self.refresh_colors(image=False)
         self.refresh_panel()
 
+    @_reported
     def new_instance(self) -> None:
         self.instance = self.session.next_instance()
         self.set_message(f"new instance {self.instance}")
 
+    @_reported
     def on_rect(self, event) -> None:
         cam = self.client.camera
         s = self.session

@@ -1,7 +1,7 @@
 """Point colours for the 3D view and the pseudo-RGB range image. Pure numpy, no viser.
 
-Colour modes: ``labels`` (ontology colours), ``reflectivity`` (near-range calibrated by
-``calibration.calibrate``), ``intensity``, ``range``, ``height``.
+Colour modes: ``labels`` (ontology colours), ``reflectivity`` (near-range calibrated, from the
+scan's ``PreparedScan``), ``intensity``, ``range``, ``height``.
 Scalar modes are scaled with robust percentiles of the valid points and mapped through a
 turbo-like colour ramp. The current mask is blended over any mode.
 """
@@ -13,10 +13,10 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from ..io import Scan
-from ..labels import semantic_of
-from ..ontology import Ontology
-from ..projection import RangeProjection
+from ..core.labels import semantic_of
+from ..core.ontology import Ontology
+from ..core.projection import RangeProjection
+from ..prepared import PreparedScan
 
 ColorMode = Literal["labels", "reflectivity", "intensity", "range", "height"]
 COLOR_MODES: tuple[str, ...] = ("labels", "reflectivity", "intensity", "range", "height")
@@ -49,35 +49,30 @@ def robust_unit(values: npt.ArrayLike, valid: npt.NDArray[np.bool_], *,
     return np.clip((v - lo) / (hi - lo), 0.0, 1.0).astype(np.float32)
 
 
-def reflectivity_of(scan: Scan) -> npt.NDArray[np.float32]:
-    """(N,) near-range reflectivity, ``calibrate(scan, scan.sensor).near_range_reflectivity``.
+# Colour mode -> the PreparedScan channel it shows.
+MODE_CHANNELS = {"reflectivity": "near_range_reflectivity", "intensity": "intensity", "range": "range",
+                 "height": "height"}
 
-    Points the calibration marks invalid are NaN (drawn black).
+
+def scalar_colors(prepared: PreparedScan, mode: str) -> npt.NDArray[np.uint8]:
+    """(N, 3) uint8 colours of a scalar mode (reflectivity, intensity, range, height), once per scan.
+
+    Points without a value (no-returns, points calibration drops) are black.
     """
-    from calibration import calibrate
-
-    result = calibrate(scan, scan.sensor)
-    values = np.asarray(result.near_range_reflectivity, dtype=np.float32)
-    ok = np.asarray(getattr(result, "valid", scan.valid), dtype=bool)
-    return np.where(ok, values, np.nan).astype(np.float32)
-
-
-def scalar_colors(scan: Scan, mode: str, *, reflectivity: npt.NDArray[np.float32] | None = None
-                  ) -> npt.NDArray[np.uint8]:
-    """(N, 3) uint8 colours of a scalar mode (reflectivity, intensity, range, height)."""
-    if mode == "reflectivity":
-        values = reflectivity if reflectivity is not None else reflectivity_of(scan)
-    elif mode == "intensity":
-        values = scan.intensity
-    elif mode == "range":
-        values = np.log1p(scan.range)
-    elif mode == "height":
-        values = scan.points[:, 2]
-    else:
+    if mode not in MODE_CHANNELS:
         raise ValueError(f"unknown colour mode {mode!r}; choose from {', '.join(COLOR_MODES)}")
-    out = ramp(robust_unit(values, scan.valid))
-    out[~scan.valid] = 0
-    return out
+
+    def compute() -> npt.NDArray[np.uint8]:
+        values = prepared.values(MODE_CHANNELS[mode])
+        if mode == "range":
+            values = np.log1p(values)
+        ok = prepared.scan.valid & np.isfinite(values)
+        out = ramp(robust_unit(values, ok))
+        out[~ok] = 0
+        out.flags.writeable = False
+        return out
+
+    return prepared.memo(f"colors:{mode}", compute)
 
 
 def label_colors(labels: npt.NDArray[np.uint32], ontology: Ontology) -> npt.NDArray[np.uint8]:
@@ -96,16 +91,6 @@ def overlay_mask(colors: npt.NDArray[np.uint8], mask: npt.NDArray[np.bool_] | No
     out = colors.copy()
     out[mask] = (colors[mask].astype(np.float32) * (1 - alpha) + MASK_RGB * alpha).astype(np.uint8)
     return out
-
-
-def range_image_rgb(scan: Scan, projection: RangeProjection, channels: str = "rir") -> npt.NDArray[np.uint8]:
-    """(H, W, 3) uint8 pseudo-RGB range image of a preset, the same one SAM sees (shared builder)."""
-    from sam_adapter import build_pseudo_rgb
-
-    from ..segmenter import preset_letters, scan_channels
-
-    letters = preset_letters(channels)
-    return build_pseudo_rgb(scan_channels(scan, projection, letters), projection.filled, letters)
 
 
 def image_with_mask(image: npt.NDArray[np.uint8], projection: RangeProjection,

@@ -17,8 +17,8 @@ from typing import Iterator, Optional, Sequence
 
 import numpy as np
 
-from .._atomic import atomic_write, atomic_write_text
-from ..errors import AnnotatorError, file_error
+from ..core.atomic import atomic_write, atomic_write_text
+from ..core.errors import AnnotatorError, file_error
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -121,7 +121,7 @@ def _scans(inputs: Sequence[Path], sensor: Optional[str], max_frames: Optional[i
 
 
 def _first_profile(inputs: Sequence[Path], sensor: Optional[str]):
-    from ..sensors import load_profile
+    from ..core.sensors import load_profile
 
     if sensor:
         return load_profile(sensor)
@@ -144,7 +144,7 @@ def _incidence_exponent(text: str) -> Optional[float]:
 def run_fit(args: argparse.Namespace) -> int:
     from calibration import collect_samples, fit_near_range
 
-    from ..ontology import load_ontology
+    from ..core.ontology import load_ontology
 
     onto = load_ontology(args.ontology)
     try:
@@ -185,7 +185,7 @@ def run_apply(args: argparse.Namespace) -> int:
     from calibration import calibrate
 
     from ..io import load_scan
-    from ..sensors import load_profile
+    from ..core.sensors import load_profile
 
     if args.out.suffix != ".npy":
         raise AnnotatorError(f"--out must end in .npy, not {args.out.name!r}")
@@ -230,7 +230,7 @@ def run_report(args: argparse.Namespace) -> int:
     from calibration import (calibrate, class_statistics, collect_samples, fit_incidence_exponent, fit_near_range,
                              format_table, plot_report)
 
-    from ..ontology import load_ontology
+    from ..core.ontology import load_ontology
 
     onto = load_ontology(args.ontology)
     base = _first_profile(args.inputs, args.profile)
@@ -280,7 +280,7 @@ def run_fit_cross(args: argparse.Namespace) -> int:
     from calibration import calibrate, fit_cross_sensor, pair_points, read_extrinsics, spearman
 
     from ..io import load_scan
-    from ..sensors import load_profile
+    from ..core.sensors import load_profile
 
     source = load_scan(args.source, args.source_sensor)
     target = load_scan(args.target, args.target_sensor)

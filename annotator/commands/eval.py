@@ -6,10 +6,10 @@ import argparse
 import json
 from pathlib import Path
 
-from ..errors import AnnotatorError, file_error
+from ..core.errors import AnnotatorError, file_error
 from ..evaluation import Confusion
-from ..labels import read_labels
-from ..ontology import load_ontology
+from ..core.labels import read_labels
+from ..core.ontology import load_ontology
 
 
 def register(subparsers) -> None:

@@ -7,9 +7,10 @@ import json
 
 import numpy as np
 
-from ..io import FORMATS, Scan, load_scan, open_dataset
-from ..labels import semantic_of
-from ..ontology import load_ontology
+from ..core.scan import Scan
+from ..io import FORMATS, load_scan, open_dataset
+from ..core.labels import semantic_of
+from ..core.ontology import load_ontology
 
 
 def register(subparsers) -> None:

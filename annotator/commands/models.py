@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from annotator.errors import AnnotatorError
+from annotator.core.errors import AnnotatorError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -18,8 +18,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--ontology", default="rellis", help="rellis, semantic-kitti or an ontology file (default rellis)")
     p.add_argument("--sensor", default=None, metavar="NAME|JSON",
                    help="sensor profile name or .json, e.g. one from 'annotator calibrate fit' (default: detected)")
-    p.add_argument("--channels", default="rir",
-                   help="pseudo-RGB preset for SAM and the range image (default rir: range, intensity, near-range reflectivity)")
+    p.add_argument("--preset", default="rin",
+                   help="three channel letters of the pseudo-RGB image SAM and the range image show "
+                        "(default rin: range, intensity, near-range reflectivity; also rrr, iii, nnn, hhh, xyz, ...)")
     p.add_argument("--sam-threads", type=int, default=None, metavar="N",
                    help="onnxruntime threads for SAM (default: every core; 1 leaves a core to a browser on the same machine)")
     p.add_argument("--point-size", type=float, default=0.05, metavar="M",
@@ -31,11 +32,11 @@ def run(args: argparse.Namespace) -> int:
     from ..app import AnnotationApp
 
     app = AnnotationApp(args.path, labels_dir=args.labels_dir, ontology=args.ontology, sensor=args.sensor,
-                        channels=args.channels, sam_threads=args.sam_threads,
+                        preset=args.preset, sam_threads=args.sam_threads,
                         point_size=args.point_size)
     port = app.start(host=args.host, port=args.port)
     host = "localhost" if args.host in ("127.0.0.1", "0.0.0.0", "::") else args.host
-    print(f"annotator: serving {len(app.store)} scan(s) from {args.path} at http://{host}:{port}", flush=True)
+    print(f"annotator: serving {len(app.workspace)} scan(s) from {args.path} at http://{host}:{port}", flush=True)
     try:
         while True:
             time.sleep(3600)

@@ -1,4 +1,4 @@
-"""Reading scans, labels and datasets.
+"""Reading scans, labels and datasets (loaders return ``annotator.core.Scan``).
 
 ``load_scan`` reads one file of any supported format; ``open_dataset`` lists the frames of a
 SemanticKITTI / RELLIS-3D layout or a flat folder without loading them.
@@ -6,9 +6,8 @@ SemanticKITTI / RELLIS-3D layout or a flat folder without loading them.
 
 from ._dataset import Dataset, Frame, open_dataset, read_poses
 from ._formats import FORMATS, SCAN_SUFFIXES, default_label_path, detect_format, find_label_file, load_scan
-from ._scan import Scan
 
 __all__ = [
-    "Dataset", "Frame", "FORMATS", "SCAN_SUFFIXES", "Scan",
+    "Dataset", "Frame", "FORMATS", "SCAN_SUFFIXES",
     "default_label_path", "detect_format", "find_label_file", "load_scan", "open_dataset", "read_poses",
 ]

@@ -8,16 +8,9 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-from ..errors import AnnotatorError, file_error
-from ._formats import SCAN_SUFFIXES, default_label_path, load_scan
-from ._scan import Scan
-
-# (scan folder, label folder) of each known layout, per sequence folder.
-_LAYOUT_DIRS = {
-    "semantic-kitti": ("velodyne", "labels"),
-    "rellis": ("os1_cloud_node_kitti_bin", "os1_cloud_node_semantickitti_label_id"),
-    "rellis-velodyne": ("vel_cloud_node_kitti_bin", "vel_cloud_node_semantickitti_label_id"),
-}
+from ..core.errors import AnnotatorError, file_error
+from ..core.scan import Scan
+from ._formats import LAYOUT_DIRS, SCAN_SUFFIXES, default_label_path, load_scan
 
 
 @dataclass(frozen=True)
@@ -29,7 +22,7 @@ class Frame:
         sequence: sequence name (``"00"``), or ``""`` for a flat folder.
         scan_path: the scan file.
         label_path: where its labels live (they may not exist yet).
-        frame: frame number inside a multi-frame recording (Ouster pcap/osf), else 0.
+        recording_frame: frame number inside a multi-frame recording (Ouster pcap/osf), else None.
         seq_index: position inside its sequence (the row of ``poses.txt``).
     """
 
@@ -37,12 +30,18 @@ class Frame:
     sequence: str
     scan_path: Path
     label_path: Path
-    frame: int = 0
+    recording_frame: Optional[int] = None
     seq_index: int = 0
 
     @property
     def name(self) -> str:
-        return self.scan_path.stem if not self.frame else f"{self.scan_path.stem}_{self.frame:06d}"
+        """The frame's name: the stem of its label file (``000104``, ``street_000002`` for a pcap frame)."""
+        return self.label_path.stem
+
+    @property
+    def export_path(self) -> str:
+        """Where the frame's labels go in a SemanticKITTI-layout export: ``sequences/XX/labels/NAME.label``."""
+        return f"sequences/{self.sequence or '00'}/labels/{self.name}.label"
 
 
 class Dataset:
@@ -82,7 +81,7 @@ class Dataset:
         """Load frame ``i`` with its labels (when they exist) and pose."""
         f = self.frames[i]
         label = f.label_path if labels and f.label_path.exists() else False
-        scan = load_scan(f.scan_path, self.sensor, labels=label, frame=f.frame)
+        scan = load_scan(f.scan_path, self.sensor, labels=label, frame=f.recording_frame or 0)
         scan.pose = self.pose(i)
         return scan
 
@@ -118,7 +117,7 @@ def _scan_files(folder: Path) -> list[Path]:
 
 
 def _sequence_frames(seq_dir: Path, seq: str, layout: str, labels_root: Optional[Path], start: int) -> list[Frame]:
-    scan_dir, label_dir = _LAYOUT_DIRS[layout]
+    scan_dir, label_dir = LAYOUT_DIRS[layout]
     out = []
     for k, p in enumerate(_scan_files(seq_dir / scan_dir)):
         lbl_dir = (labels_root / seq if labels_root else seq_dir / label_dir)
@@ -127,7 +126,7 @@ def _sequence_frames(seq_dir: Path, seq: str, layout: str, labels_root: Optional
 
 
 def _detect_sequence_layout(seq_dir: Path) -> Optional[str]:
-    for layout, (scan_dir, _) in _LAYOUT_DIRS.items():
+    for layout, (scan_dir, _) in LAYOUT_DIRS.items():
         if (seq_dir / scan_dir).is_dir():
             return layout
     return None
@@ -152,7 +151,8 @@ def open_dataset(path: str | Path, sensor=None, *, labels_dir: "str | Path | Non
             from ._ouster import count_frames
 
             n = count_frames(root)
-            frames = [Frame(k, "", root, (labels_root or root.parent) / f"{root.stem}_{k:06d}.label", frame=k) for k in range(n)]
+            frames = [Frame(k, "", root, (labels_root or root.parent) / f"{root.stem}_{k:06d}.label", recording_frame=k)
+                      for k in range(n)]
         return Dataset(root, "single", frames, {}, sensor=sensor)
 
     seq_dirs: list[tuple[str, Path]] = []

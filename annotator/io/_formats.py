@@ -7,18 +7,24 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ..errors import AnnotatorError, file_error
-from ..labels import read_labels
-from ..sensors import SensorProfile, available_profiles, load_profile
+from ..core.errors import AnnotatorError, file_error
+from ..core.labels import read_labels
+from ..core.sensors import SensorProfile, available_profiles, load_profile
 from . import _ouster
 from ._pointfiles import read_pcd_fields, read_ply_fields
-from ._scan import Scan
+from ..core.scan import Scan
 
 FORMATS = ("kitti-bin", "rellis-ouster-bin", "vlp-bin", "ply", "pcd", "npy", "ouster")
 SCAN_SUFFIXES = (".bin", ".ply", ".pcd", ".npy", ".pcap", ".osf")
 
-# Folder names of label files beside a scan folder: SemanticKITTI, then RELLIS-3D.
-_LABEL_DIRS = {"velodyne": "labels", "os1_cloud_node_kitti_bin": "os1_cloud_node_semantickitti_label_id"}
+# (scan folder, label folder) of each known layout, inside one sequence folder.
+LAYOUT_DIRS = {
+    "semantic-kitti": ("velodyne", "labels"),
+    "rellis": ("os1_cloud_node_kitti_bin", "os1_cloud_node_semantickitti_label_id"),
+    "rellis-velodyne": ("vel_cloud_node_kitti_bin", "vel_cloud_node_semantickitti_label_id"),
+}
+# The label folder beside each scan folder name.
+_LABEL_DIRS = dict(LAYOUT_DIRS.values())
 
 
 def detect_format(path: Path) -> str:

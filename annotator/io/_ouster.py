@@ -7,8 +7,8 @@ from typing import Optional
 
 import numpy as np
 
-from ..errors import AnnotatorError, file_error
-from ..sensors import SensorProfile
+from ..core.errors import AnnotatorError, file_error
+from ..core.sensors import SensorProfile
 
 
 def _sdk():

@@ -10,13 +10,14 @@ points fall into one pixel, the nearest owns it and the others stay addressable 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
 import numpy.typing as npt
 
-from .io import Scan
+from .scan import Scan
 from .sensors import SensorProfile
 
 
@@ -29,12 +30,14 @@ class RangeProjection:
         owner: (H, W) int64 index (file order) of the point that owns each pixel, -1 where empty.
         pixel_row, pixel_col: (N,) int32 pixel of every point, hidden points included; -1 for
             invalid points.
+        lin: (N,) int64 flat pixel ``row * W + col`` of every point, -1 for invalid points.
     """
 
     range_image: npt.NDArray[np.float32]
     owner: npt.NDArray[np.int64]
     pixel_row: npt.NDArray[np.int32]
     pixel_col: npt.NDArray[np.int32]
+    lin: npt.NDArray[np.int64]
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -49,6 +52,11 @@ class RangeProjection:
     def projected(self) -> npt.NDArray[np.bool_]:
         """(N,) True for points that have a pixel (valid points)."""
         return self.pixel_row >= 0
+
+    @property
+    def owned_share(self) -> float:
+        """Share of the projected points that own their pixel (1 for organised scans)."""
+        return float(np.count_nonzero(self.owner >= 0)) / max(int(np.count_nonzero(self.lin >= 0)), 1)
 
     @property
     def is_owner(self) -> npt.NDArray[np.bool_]:
@@ -149,39 +157,100 @@ def image_columns(scan: Scan, profile: Optional[SensorProfile] = None, *, min_fi
     return w
 
 
+# Organised scans in a profile's standard layout share one pixel map per destagger shift set:
+# (layout, H, W, N, shifts) -> (pixel of every file slot, slot shown in every pixel).
+_LAYOUT_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+_LAYOUT_LOCK = threading.Lock()
+
+
+def _layout_slots(n: int, profile: SensorProfile) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """(ring, column) of every file slot in the profile's organised layout, or None."""
+    idx = np.arange(n, dtype=np.int64)
+    if profile.organization == "column_major":
+        return idx % profile.rows, idx // profile.rows
+    if profile.organization == "row_major":
+        return idx // profile.columns, idx % profile.columns
+    return None
+
+
+def _is_standard_layout(scan: Scan, profile: SensorProfile) -> bool:
+    """True when the scan's ring/column follow the profile's organisation (checked on a sample)."""
+    n = len(scan)
+    if n != profile.points_per_scan or profile.organization is None:
+        return False
+    probe = np.unique(np.linspace(0, n - 1, 257).astype(np.int64))
+    ring, col = _layout_slots(n, profile)  # type: ignore[misc]
+    return bool(np.array_equal(scan.ring[probe], ring[probe]) and np.array_equal(scan.column[probe], col[probe]))
+
+
+def _slot_grid(ring: np.ndarray, column: np.ndarray, shifts: np.ndarray, h: int, w: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel (row * W + col) of every slot and the slot of every pixel (-1: none), destaggered."""
+    col = np.take(shifts, ring)
+    col += column
+    col %= w
+    lin = ring.astype(np.int64) * w + col
+    slot = np.full(h * w, -1, dtype=np.int64)
+    slot[lin] = np.arange(len(lin))
+    return lin, slot
+
+
+def _organized_grid(scan: Scan, profile: SensorProfile, h: int, w: int) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """(lin, slot) of an organised scan whose (ring, column) give every point its own pixel, else None."""
+    shifts = row_shifts(scan.points, scan.ring, scan.column, scan.valid, h, w)
+    if _is_standard_layout(scan, profile):
+        key = (profile.organization, h, w, len(scan), shifts.tobytes())
+        with _LAYOUT_LOCK:
+            hit = _LAYOUT_CACHE.get(key)
+        if hit is None:
+            hit = _slot_grid(*_layout_slots(len(scan), profile), shifts, h, w)  # type: ignore[misc]
+            for a in hit:
+                a.flags.writeable = False  # shared between scans
+            with _LAYOUT_LOCK:
+                if len(_LAYOUT_CACHE) >= 8:
+                    _LAYOUT_CACHE.pop(next(iter(_LAYOUT_CACHE)))
+                _LAYOUT_CACHE[key] = hit
+        return hit
+    if len(np.unique(scan.ring.astype(np.int64) * w + scan.column)) == len(scan):
+        return _slot_grid(scan.ring, scan.column, shifts, h, w)
+    return None  # two points share a (ring, column): treat the cloud as unorganised
+
+
 def project(scan: Scan, profile: Optional[SensorProfile] = None, *, rows: Optional[int] = None,
             columns: Optional[int] = None) -> RangeProjection:
-    """Project ``scan`` into a range image; organised scans use their ring/column grid directly.
+    """Project ``scan`` into a range image: the one grid that calibration, SAM and the app share.
 
-    Organised grids are destaggered (``row_shifts``) so that every column is one azimuth: the
-    mapping stays one point per pixel, only rotated per ring.
+    Organised scans use their ring/column grid, destaggered (``row_shifts``) so that every
+    column is one azimuth: one point per pixel, only rotated per ring. Unorganised clouds are
+    projected spherically, ``image_columns`` wide unless ``columns`` says otherwise.
     """
     profile = profile or scan.sensor
     h = rows or profile.rows
-    w = columns or profile.columns
+    w = columns or image_columns(scan, profile)
     n = len(scan)
     valid = scan.valid
-    rng = np.linalg.norm(scan.points, axis=1).astype(np.float32)
-    pixel_row = np.full(n, -1, dtype=np.int32)
-    pixel_col = np.full(n, -1, dtype=np.int32)
-    idx = np.flatnonzero(valid)
-
-    if scan.organized and (h, w) == (profile.rows, profile.columns) and scan.ring.max() < h and scan.column.max() < w:
-        shifts = row_shifts(scan.points, scan.ring, scan.column, valid, h, w)
-        pixel_row[idx] = scan.ring[idx]
-        pixel_col[idx] = (scan.column[idx] + shifts[scan.ring[idx]]) % w
-        owner = np.full(h * w, -1, dtype=np.int64)
-        owner[pixel_row[idx].astype(np.int64) * w + pixel_col[idx]] = idx
+    rng = np.sqrt(np.einsum("ij,ij->i", scan.points, scan.points)).astype(np.float32)
+    grid = None
+    if (scan.organized and (h, w) == (profile.rows, profile.columns)
+            and int(scan.ring.max()) < h and int(scan.column.max()) < w):
+        grid = _organized_grid(scan, profile, h, w)
+    if grid is not None:
+        lin_all, slot = grid
+        owner = np.where(valid[np.maximum(slot, 0)] & (slot >= 0), slot, -1)
+        lin = np.where(valid, lin_all, -1)
     else:
+        idx = np.flatnonzero(valid)
         r, c = spherical_pixels(scan.points[idx], profile, rows=h, columns=w, ranges=rng[idx])
-        pixel_row[idx], pixel_col[idx] = r, c
-        lin = r.astype(np.int64) * w + c
+        lin = np.full(n, -1, dtype=np.int64)
+        lin[idx] = r.astype(np.int64) * w + c
         # Far to near: with sequential fancy assignment the nearest point is written last and wins.
         order = np.argsort(-rng[idx])
         owner = np.full(h * w, -1, dtype=np.int64)
-        owner[lin[order]] = idx[order]
+        owner[lin[idx][order]] = idx[order]
+    pixel_row = np.where(lin >= 0, lin // w, -1).astype(np.int32)
+    pixel_col = np.where(lin >= 0, lin % w, -1).astype(np.int32)
     owner = owner.reshape(h, w)
     range_image = np.zeros((h, w), dtype=np.float32)
     filled = owner >= 0
     range_image[filled] = rng[owner[filled]]
-    return RangeProjection(range_image=range_image, owner=owner, pixel_row=pixel_row, pixel_col=pixel_col)
+    return RangeProjection(range_image=range_image, owner=owner, pixel_row=pixel_row, pixel_col=pixel_col, lin=lin)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from ._atomic import atomic_write
+from .atomic import atomic_write
 from .errors import file_error
 
 SEMANTIC_MASK = np.uint32(0xFFFF)

@@ -9,7 +9,7 @@ from typing import Optional
 import numpy as np
 import numpy.typing as npt
 
-from ..sensors import SensorProfile
+from .sensors import SensorProfile
 
 
 @dataclass

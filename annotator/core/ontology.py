@@ -26,6 +26,8 @@ class Ontology:
         learning_map: raw id -> training id.
         learning_map_inv: training id -> raw id.
         ignore_training_ids: training ids left out of training and of mIoU (0).
+        stuff_ids: raw ids of amorphous classes (road, grass, ...): labelled with instance 0.
+        ground_ids: raw ids of the ground surface (road, grass, ...), for ground candidates.
     """
 
     name: str
@@ -34,6 +36,12 @@ class Ontology:
     learning_map: dict[int, int]
     learning_map_inv: dict[int, int]
     ignore_training_ids: tuple[int, ...] = (0,)
+    stuff_ids: frozenset[int] = frozenset()
+    ground_ids: frozenset[int] = frozenset()
+
+    def is_stuff(self, raw_id: int) -> bool:
+        """True for classes labelled without instances (void and the file's ``stuff`` list)."""
+        return raw_id == 0 or raw_id in self.stuff_ids
 
     @property
     def num_training_classes(self) -> int:
@@ -92,6 +100,8 @@ class Ontology:
                     colors = {k: v[::-1] for k, v in colors.items()}
             lmap = {int(k): int(v) for k, v in data["learning_map"].items()}
             linv = {int(k): int(v) for k, v in data["learning_map_inv"].items()}
+            stuff = frozenset(int(k) for k in data.get("stuff", ()))
+            ground = frozenset(int(k) for k in data.get("ground", ()))
         except (KeyError, AttributeError, TypeError, ValueError) as exc:
             raise file_error(source, f"not a valid ontology (needs labels, colours, learning_map, learning_map_inv): {exc}") from None
         return cls(
@@ -101,6 +111,8 @@ class Ontology:
             learning_map=lmap,
             learning_map_inv=linv,
             ignore_training_ids=tuple(int(i) for i in data.get("ignore_training_ids", (0,))),
+            stuff_ids=stuff,
+            ground_ids=ground,
         )
 
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from web_assets import asset_path, list_assets
 
-from ._atomic import atomic_write_text
+from .atomic import atomic_write_text
 from .errors import AnnotatorError, file_error
 
 Organization = Optional[Literal["column_major", "row_major"]]

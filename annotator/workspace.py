@@ -1,0 +1,259 @@
+"""``Workspace``: the sessions of every frame of a dataset (or of one scan), for the app, CLI and batch jobs.
+
+Opening a scan and encoding its SAM windows are slow, so the workspace opens sessions lazily,
+keeps a few in memory, prepares frames in background threads and tells listeners when a
+frame's labels change::
+
+    ws = Workspace("/data/sequences/00", labels_dir="/tmp/labels")
+    s = ws.session(0)                 # opened on first use; edits are saved at once
+    ws.prefetch(1)                    # open and encode frame 1 in the background
+    ws.on_change(lambda frame, revision: ...)
+    data = ws.export_zip()            # SemanticKITTI layout, names as on disk
+
+Eviction never drops work: a session with unsaved edits or an open prompt handle stays, and
+the undo history of an evicted session is kept and handed back when the frame is reopened.
+"""
+
+from __future__ import annotations
+
+import io
+import threading
+import zipfile
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Literal, Optional
+
+from .core.errors import AnnotatorError
+from .core.labels import read_labels
+from .io import Frame, open_dataset
+from .prepared import PreparedScan, check_preset
+from .session import History, Segmenter, Session
+
+ChangeListener = Callable[[int, int], None]
+Stage = Literal["closed", "opening", "encoding", "ready", "failed"]
+
+
+@dataclass(frozen=True)
+class Preparation:
+    """How far a frame is from its first click.
+
+    Attributes:
+        stage: ``closed`` (not opened), ``opening`` (loading, projecting, building the image),
+            ``encoding`` (SAM windows), ``ready`` or ``failed``.
+        encoded, windows: SAM windows encoded so far, of how many (0 of 0 before they are planned).
+        error: the one-line reason when ``failed``.
+    """
+
+    stage: Stage
+    encoded: int = 0
+    windows: int = 0
+    error: str = ""
+
+
+class Workspace:
+    """Lazily opened, cached sessions of every frame of a dataset.
+
+    Args:
+        path: a scan file, a folder of scans, or a SemanticKITTI / RELLIS-3D layout.
+        profile: sensor profile name or object (``--sensor``); default detected per scan.
+        labels_dir: where labels are read and written (default: beside the scans).
+        preset: pseudo-RGB channels SAM sees.
+        segmenter: the 2D segmenter every session shares; default SAM with ``segmenter_config``,
+            made on first use (loading the model takes about a second).
+        keep: sessions kept open beyond those that cannot be evicted.
+        autosave: sessions write their labels after every edit.
+    """
+
+    def __init__(self, path: str | Path, *, profile=None, labels_dir: "str | Path | None" = None,
+                 preset: str = "rin", segmenter: Optional[Segmenter] = None, segmenter_config=None,
+                 keep: int = 4, autosave: bool = True) -> None:
+        self.dataset = open_dataset(path, profile, labels_dir=labels_dir)
+        self.profile = profile
+        self.preset = check_preset(preset)
+        self.keep = keep
+        self.autosave = autosave
+        self._segmenter = segmenter
+        self._segmenter_config = segmenter_config
+        self._sessions: "OrderedDict[int, Session]" = OrderedDict()
+        self._histories: dict[int, History] = {}  # undo history of evicted sessions
+        self._preparation: dict[int, Preparation] = {}
+        self._opening: dict[int, threading.Lock] = {}
+        self._listeners: list[ChangeListener] = []
+        self._threads: dict[int, threading.Thread] = {}
+        self._closing = threading.Event()
+        self._lock = threading.RLock()
+
+    # -- frames -----------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    @property
+    def frames(self) -> list[Frame]:
+        return self.dataset.frames
+
+    def name(self, i: int) -> str:
+        return self.dataset.frames[i].name
+
+    @property
+    def segmenter(self) -> Segmenter:
+        """The segmenter every session prompts through (SAM unless one was given)."""
+        with self._lock:
+            if self._segmenter is None:
+                from .segmenter import SamSegmenter, SegmenterConfig
+
+                self._segmenter = SamSegmenter(self._segmenter_config or SegmenterConfig())
+            return self._segmenter
+
+    # -- sessions ---------------------------------------------------------------------
+    def session(self, i: int) -> Session:
+        """The session of frame ``i``, opened on first use (labels from disk when present)."""
+        if not 0 <= i < len(self):
+            raise AnnotatorError(f"frame {i} out of range 0..{len(self) - 1}")
+        with self._lock:
+            if i in self._sessions:
+                self._sessions.move_to_end(i)
+                return self._sessions[i]
+            opening = self._opening.setdefault(i, threading.Lock())
+        with opening:  # two tabs asking for the same new frame open it once
+            with self._lock:
+                if i in self._sessions:
+                    return self._sessions[i]
+                self._set_stage(i, "opening")
+            try:
+                session = self._open(i)
+            except Exception as exc:
+                self._fail(i, exc)
+                raise
+            with self._lock:
+                self._sessions[i] = session
+                self._evict()
+            return session
+
+    def open_sessions(self) -> list[int]:
+        """Frames whose sessions are in memory, least recently used first."""
+        with self._lock:
+            return list(self._sessions)
+
+    def _open(self, i: int) -> Session:
+        frame = self.dataset.frames[i]
+        scan = self.dataset.load(i)
+        with self._lock:
+            history = self._histories.pop(i, None)
+        session = Session(PreparedScan(scan), label_path=frame.label_path, segmenter_factory=lambda: self.segmenter,
+                          preset=self.preset, history=history, autosave=self.autosave)
+        session.subscribe(lambda revision, i=i: self._notify(i, revision))
+        return session
+
+    def _evict(self) -> None:
+        """Close the least recently used sessions beyond ``keep``; never one with unsaved edits or open prompts."""
+        for old in list(self._sessions):
+            if len(self._sessions) <= self.keep:
+                return
+            session = self._sessions[old]
+            if session.dirty or session.open_prompts:
+                continue
+            del self._sessions[old]
+            self._histories[old] = session.history
+            self._preparation.pop(old, None)
+
+    # -- preparation ------------------------------------------------------------------
+    def preparation(self, i: int) -> Preparation:
+        """Where frame ``i`` stands on the way to its first click."""
+        with self._lock:
+            return self._preparation.get(i, Preparation("closed"))
+
+    def prepare(self, i: int) -> Preparation:
+        """Open frame ``i``, build its image and encode its SAM windows (blocking).
+
+        A failure is kept as the frame's ``Preparation`` (stage ``failed``, one-line error)
+        and returned, not raised: the app shows it in the tab.
+        """
+        try:
+            session = self.session(i)
+            segmenter = session.segmenter
+            encode = getattr(segmenter, "encode_view", None)
+            if encode is None:  # a segmenter without windows: nothing to prepare
+                self._set_stage(i, "ready")
+                return self.preparation(i)
+            views = segmenter.windows(session.prepared, session.preset).views
+            self._set_stage(i, "encoding", 0, len(views))
+            for n, k in enumerate(segmenter.encode_order(session.prepared, session.preset), start=1):
+                if self._closing.is_set():
+                    break
+                encode(session.prepared, session.preset, k)
+                self._set_stage(i, "encoding" if n < len(views) else "ready", n, len(views))
+        except Exception as exc:  # shown to the user, never swallowed
+            self._fail(i, exc)
+        return self.preparation(i)
+
+    def prefetch(self, i: int) -> Optional[threading.Thread]:
+        """Prepare frame ``i`` in a background thread (no-op when out of range, prepared or under way)."""
+        if self._closing.is_set() or not 0 <= i < len(self):
+            return None
+        with self._lock:
+            if self.preparation(i).stage in ("ready", "failed"):
+                return None
+            running = self._threads.get(i)
+            if running is not None and running.is_alive():
+                return None
+            t = threading.Thread(target=self.prepare, args=(i,), name=f"prepare-{i}", daemon=True)
+            self._threads[i] = t
+        t.start()
+        return t
+
+    def _set_stage(self, i: int, stage: Stage, encoded: int = 0, windows: int = 0) -> None:
+        with self._lock:
+            self._preparation[i] = Preparation(stage, encoded, windows)
+
+    def _fail(self, i: int, exc: Exception) -> None:
+        text = str(exc) if isinstance(exc, AnnotatorError) else f"{type(exc).__name__}: {exc}"
+        with self._lock:
+            self._preparation[i] = Preparation("failed", error=text)
+
+    # -- changes ----------------------------------------------------------------------
+    def on_change(self, listener: ChangeListener) -> None:
+        """Call ``listener(frame_index, revision)`` after every change of a frame's labels."""
+        with self._lock:
+            self._listeners.append(listener)
+
+    def _notify(self, i: int, revision: int) -> None:
+        with self._lock:
+            listeners = list(self._listeners)
+        for listener in listeners:
+            listener(i, revision)
+
+    # -- export and shutdown ----------------------------------------------------------
+    def export_zip(self) -> bytes:
+        """SemanticKITTI-layout labels of every labelled frame as a zip, named as on disk.
+
+        A frame is in the zip when its label file exists or its open session has edits; open
+        sessions give their labels from memory.
+        """
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+            for i, frame in enumerate(self.dataset.frames):
+                with self._lock:
+                    session = self._sessions.get(i)
+                on_disk = Path(frame.label_path).exists()
+                if session is not None and (session.revision or on_disk):
+                    data = session.labels_copy().tobytes()
+                elif on_disk:
+                    data = read_labels(frame.label_path).tobytes()
+                else:
+                    continue
+                zf.writestr(frame.export_path, data)
+        return buf.getvalue()
+
+    def close(self) -> None:
+        """Stop background preparation (after the window being encoded) and save every dirty session."""
+        self._closing.set()
+        with self._lock:
+            threads = list(self._threads.values())
+        for t in threads:
+            t.join(timeout=30)
+        with self._lock:
+            sessions = list(self._sessions.values())
+        for session in sessions:
+            if session.dirty:
+                session.save()

@@ -1,0 +1,135 @@
+"""The app's event-to-core mapping, fast: fake viser tabs (no browser), the real SAM model.
+
+What a tab's clicks, hotkeys and buttons do to the workspace's sessions, what the tab is told,
+and that serving computes each scan's calibration and pseudo-RGB image once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from _fake_viser import connect
+from annotator.core.labels import instance_of, read_labels, semantic_of
+
+PERSON, VEHICLE, GRASS = 17, 8, 3
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    from annotator.demo import DemoConfig, generate_demo
+
+    root = tmp_path_factory.mktemp("demo")
+    generate_demo(root / "data", DemoConfig(frames=2, seed=0))
+    return root
+
+
+@pytest.fixture
+def app(demo, sam_model, tmp_path):
+    from annotator.app import AnnotationApp
+
+    app = AnnotationApp(demo / "data", labels_dir=tmp_path / "labels")
+    yield app
+    app.workspace.close()
+
+
+def _truth(demo):
+    return read_labels(demo / "data" / "sequences" / "00" / "labels" / "000000.label")
+
+
+def _inside(ui, member):
+    """A point of the object near its middle that owns its pixel."""
+    s = ui.session
+    idx = np.flatnonzero(member & s.projection.is_owner)
+    centre = np.median(s.scan.points[idx], axis=0)
+    return int(idx[np.argmin(np.linalg.norm(s.scan.points[idx] - centre, axis=1))])
+
+
+def _status(ui) -> dict:
+    return ui.status()
+
+
+def test_serving_computes_calibration_and_image_once_per_scan(app, demo):
+    client, ui = connect(app)
+    gt = _truth(demo)
+    vehicle = (gt & 0xFFFF) == VEHICLE
+    ui.add_prompt(_inside(ui, vehicle))
+    for _ in range(5):
+        client.press("C")  # every colour mode, reflectivity included, then labels again
+    client.press("arrowright")
+    ui.add_prompt(int(np.flatnonzero(ui.session.projection.is_owner)[500]))
+    client.press("arrowleft")
+    client.press("A")
+    for k in range(2):
+        app.workspace.prepare(k)  # the background work of both scans, done
+        prepared = app.workspace.session(k).prepared
+        assert prepared.computed["calibration"] == 1, prepared.computed
+        assert prepared.computed["pseudo_rgb:rin"] == 1, prepared.computed
+        assert prepared.computed["projection"] == 1, prepared.computed
+    # the range image shown is the very array SAM encodes
+    s = app.workspace.session(0)
+    assert ui._image_rgb is s.prepared.pseudo_rgb("rin")
+    assert ui._image_rgb is app.workspace.segmenter.windows(s.prepared, "rin").image
+
+
+def test_hotkeys_drive_the_session_and_the_disk(app, demo, tmp_path):
+    client, ui = connect(app)
+    gt = _truth(demo)
+    inst = instance_of(gt)
+    sem = semantic_of(gt)
+    person = inst == max(np.unique(inst[sem == PERSON]), key=lambda k: int((inst == k).sum()))
+    ui.add_prompt(_inside(ui, person))
+    assert ui.mask is not None and ui.mask[_inside(ui, person)]
+    shown = ui.mask.copy()
+    ui._gui_class.value = f"{PERSON} person"
+    client.press("A")
+    label_file = tmp_path / "labels" / "00" / "000000.label"
+    on_disk = read_labels(label_file)
+    assert np.array_equal(semantic_of(on_disk) == PERSON, shown), "what was shown is what was saved"
+    assert set(np.unique(instance_of(on_disk)[shown])) == {1}, "a thing gets an instance"
+    assert ui.mask is None and ui.prompt.clicks == []
+    client.press("Z")
+    assert not read_labels(label_file).any() and "undid" in ui.message
+    client.press("Y")
+    assert np.array_equal(read_labels(label_file), on_disk)
+    # a stuff class (from the ontology file) is accepted with instance 0
+    grass = sem == GRASS
+    ui.add_prompt(_inside(ui, grass))
+    ui._gui_class.value = f"{GRASS} grass"
+    client.press("A")
+    saved = read_labels(label_file)
+    assert (semantic_of(saved) == GRASS).any()
+    assert not instance_of(saved)[semantic_of(saved) == GRASS].any()
+
+
+def test_errors_reach_the_status_line(app):
+    client, ui = connect(app)
+    client.press("A")
+    assert "nothing to accept" in ui.message
+    no_return = np.flatnonzero(~ui.session.scan.valid)
+    if no_return.size:
+        ui.add_prompt(int(no_return[0]))
+        assert ui.message.startswith("error:") and "no-returns" in ui.message
+        assert ui.prompt.clicks == []
+
+
+def test_two_tabs_refine_on_one_scan_without_cross_talk(app, demo):
+    gt = _truth(demo)
+    sem, inst = semantic_of(gt), instance_of(gt)
+    vehicle = inst == int(np.unique(inst[sem == VEHICLE])[0])
+    person = inst == max(np.unique(inst[sem == PERSON]), key=lambda k: int((inst == k).sum()))
+    _, a = connect(app)
+    _, b = connect(app)
+    v, p = _inside(a, vehicle), _inside(a, person)
+    ground = np.flatnonzero((sem == GRASS) & a.session.projection.is_owner)
+    near = int(ground[np.argmin(np.linalg.norm(a.session.scan.points[ground] - a.session.scan.points[v], axis=1))])
+    a.add_prompt(v)
+    b.add_prompt(p)  # another person's click on the same scan, between a's two clicks
+    a.add_prompt(near, negative=True)
+    # a solo handle with a's clicks gives a's mask: b's click did not leak into a's refinement
+    solo = app.workspace.session(0).prompt()
+    solo.click(v)
+    expected = solo.click(near, positive=False)
+    assert np.array_equal(a.mask, expected)
+    assert a.prompt.clicks == [(v, True), (near, False)] and b.prompt.clicks == [(p, True)]
+    assert b.mask[p] and not b.mask[v]

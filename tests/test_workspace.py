@@ -1,0 +1,216 @@
+"""Workspace and Session as a core without the app: eviction, history, threads, export names."""
+
+from __future__ import annotations
+
+import threading
+import zipfile
+import io as _io
+
+import numpy as np
+import pytest
+
+from annotator.core.labels import read_labels, semantic_of
+from annotator.prepared import PreparedScan
+from annotator.session import Session
+from annotator.workspace import Workspace
+
+
+class DiskSegmenter:
+    """A deterministic 2D segmenter for threading tests: pixels within 3 of a positive click,
+    minus those within 1 of a negative one. It reads the scan's pseudo-RGB image as SAM would."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+        self.lock = threading.Lock()
+
+    def predict(self, prepared, preset, positive, negative=(), *, box=None, state=None):
+        image = prepared.pseudo_rgb(preset)
+        h, w = image.shape[:2]
+        rr, cc = np.indices((h, w))
+        mask = np.zeros((h, w), bool)
+        for r, c in np.asarray(positive).reshape(-1, 2):
+            mask |= (abs(rr - r) <= 3) & (abs(cc - c) <= 3)
+        for r, c in np.asarray(negative).reshape(-1, 2):
+            mask &= ~((abs(rr - r) <= 1) & (abs(cc - c) <= 1))
+        with self.lock:
+            self.calls += 1
+        return mask & prepared.projection.filled, (state or 0) + 1
+
+
+def _scans(folder, n=6, points=3000):
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(1)
+    for k in range(n):
+        pts = np.zeros((points, 4), np.float32)
+        pts[:, :3] = rng.uniform(-30, 30, (points, 3))
+        pts[:, 2] = rng.uniform(-2, 2, points)
+        pts[:, 3] = rng.uniform(0, 1, points)
+        pts.tofile(folder / f"{k:06d}.bin")
+    return folder
+
+
+def test_eviction_keeps_unsaved_edits_and_open_prompts(tmp_path):
+    ws = Workspace(_scans(tmp_path / "scans"), labels_dir=tmp_path / "labels", keep=2, autosave=False,
+                   segmenter=DiskSegmenter())
+    s0 = ws.session(0)
+    s0.assign(np.arange(100), semantic=3, instance=0)
+    handle = ws.session(1).prompt()
+    for k in range(2, 6):
+        ws.session(k)
+    open_now = ws.open_sessions()
+    assert 0 in open_now, "a session with unsaved edits must never be evicted"
+    assert 1 in open_now, "a session with an open prompt must never be evicted"
+    assert ws.session(0) is s0 and s0.dirty
+    handle.close()
+    s0.save()
+    ws.session(2), ws.session(3)
+    assert 0 not in ws.open_sessions() and 1 not in ws.open_sessions()
+
+
+def test_evicted_history_comes_back(tmp_path):
+    ws = Workspace(_scans(tmp_path / "scans"), labels_dir=tmp_path / "labels", keep=1, segmenter=DiskSegmenter())
+    s0 = ws.session(0)
+    s0.assign(np.arange(50), semantic=3, instance=0)
+    s0.assign(np.arange(50, 80), semantic=17)
+    assert not s0.dirty, "autosave writes each edit"
+    ws.session(1)
+    assert 0 not in ws.open_sessions()
+    again = ws.session(0)
+    assert again is not s0
+    np.testing.assert_array_equal(again.labels, s0.labels)  # from disk
+    assert again.undo().description.startswith("assign 17")  # the history came back with it
+    assert not semantic_of(again.labels[50:80]).any()
+    np.testing.assert_array_equal(read_labels(tmp_path / "labels" / "000000.label"), again.labels)
+
+
+def test_two_threads_prompt_and_assign_on_one_session(tmp_path):
+    seg = DiskSegmenter()
+    ws = Workspace(_scans(tmp_path / "scans", n=1, points=20000), labels_dir=tmp_path / "labels",
+                   segmenter=seg)
+    s = ws.session(0)
+    valid = np.flatnonzero(s.scan.valid & s.projection.is_owner)
+    errors, edits = [], []
+    barrier = threading.Barrier(2)
+
+    def work(t: int) -> None:
+        try:
+            p = s.prompt()
+            barrier.wait()
+            for k in range(40):
+                p.clear()
+                p.click(int(valid[(t * 997 + k * 131) % len(valid)]))
+                edits.append(s.assign(p.mask, semantic=10 + t, instance=0))
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert s.revision == sum(1 for e in edits if e.size)
+    np.testing.assert_array_equal(read_labels(s.label_path), s.labels)  # disk equals memory
+    while s.undo():
+        pass
+    assert not s.labels.any(), "undoing every edit of both threads restores the start"
+
+
+def test_prompt_failure_takes_back_that_click_only(tmp_path):
+    class FailOnNegative(DiskSegmenter):
+        def predict(self, prepared, preset, positive, negative=(), **kw):
+            if len(np.asarray(negative).reshape(-1, 2)):
+                raise RuntimeError("decoder failed")
+            return super().predict(prepared, preset, positive, negative, **kw)
+
+    ws = Workspace(_scans(tmp_path / "scans", n=1), labels_dir=tmp_path / "labels", segmenter=FailOnNegative())
+    s = ws.session(0)
+    valid = np.flatnonzero(s.scan.valid)
+    p = s.prompt()
+    p.click(int(valid[0]))
+    p.click(int(valid[1]))
+    with pytest.raises(RuntimeError):
+        p.click(int(valid[2]), positive=False)
+    assert p.clicks == [(int(valid[0]), True), (int(valid[1]), True)], "the failing negative goes, the positives stay"
+
+
+def test_preparation_reports_errors(tmp_path):
+    folder = _scans(tmp_path / "scans", n=2)
+    (folder / "000001.bin").write_bytes(b"\x00" * 10)  # corrupt
+    ws = Workspace(folder, labels_dir=tmp_path / "labels", segmenter=DiskSegmenter())
+    assert ws.prepare(0).stage == "ready"
+    failed = ws.prepare(1)
+    assert failed.stage == "failed" and "000001.bin" in failed.error
+
+
+def test_prepared_scan_computes_each_item_once(kitti_bin):
+    from annotator.io import load_scan
+
+    prepared = PreparedScan(load_scan(kitti_bin))
+    barrier = threading.Barrier(3)
+
+    def use() -> None:
+        barrier.wait()
+        prepared.pseudo_rgb("rin")
+        prepared.values("near_range_reflectivity")
+        prepared.pseudo_rgb("rrr")
+
+    threads = [threading.Thread(target=use) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert prepared.computed["calibration"] == 1 and prepared.computed["projection"] == 1
+    assert prepared.computed["pseudo_rgb:rin"] == 1 and prepared.computed["pseudo_rgb:rrr"] == 1
+    # what the app colours by is what SAM's image holds: the same arrays
+    assert prepared.image("near_range_reflectivity") is prepared.image("near_range_reflectivity")
+
+
+def test_retired_preset_names_are_refused(tmp_path):
+    from annotator.core.errors import AnnotatorError
+
+    path = _scans(tmp_path / "scans", n=1) / "000000.bin"
+    with pytest.raises(AnnotatorError, match="now called 'rin'"):
+        Session.open(path, preset="rir")
+    with pytest.raises(AnnotatorError, match="three letters"):
+        Session.open(path, preset="rq")
+
+
+def _export_names(ws: Workspace) -> list[str]:
+    with zipfile.ZipFile(_io.BytesIO(ws.export_zip())) as zf:
+        return sorted(zf.namelist())
+
+
+def test_export_names_match_label_files_for_a_rellis_sequence(tmp_path, rellis_bin):
+    seq = tmp_path / "Rellis-3D" / "00000"
+    scans = seq / "os1_cloud_node_kitti_bin"
+    scans.mkdir(parents=True)
+    (scans / "000104.bin").symlink_to(rellis_bin)
+    ws = Workspace(tmp_path / "Rellis-3D", labels_dir=tmp_path / "labels", segmenter=DiskSegmenter())
+    frame = ws.frames[0]
+    assert frame.label_path == tmp_path / "labels" / "00000" / "000104.label"
+    ws.session(0).assign(np.arange(10), semantic=3, instance=0)
+    assert _export_names(ws) == ["sequences/00000/labels/000104.label"]
+    # the Velodyne layout's labels live in its own label folder, in the listing and beside a scan
+    from annotator.io import default_label_path
+
+    vel = seq / "vel_cloud_node_kitti_bin"
+    vel.mkdir()
+    (vel / "000104.bin").symlink_to(rellis_bin.with_name("vel000104.bin"))
+    assert default_label_path(vel / "000104.bin") == seq / "vel_cloud_node_semantickitti_label_id" / "000104.label"
+
+
+def test_export_names_match_label_files_for_a_pcap_recording(tmp_path):
+    from conftest import shared_file
+
+    pcap = shared_file("ouster", "OS-1-128_v2.3.0_1024x10_lb_n3.pcap")
+    pytest.importorskip("ouster.sdk")
+    ws = Workspace(pcap, labels_dir=tmp_path / "labels", segmenter=DiskSegmenter())
+    assert len(ws) == 3
+    stem = pcap.stem
+    assert [f.name for f in ws.frames] == [f"{stem}_{k:06d}" for k in range(3)]
+    for k in (0, 2):  # frame 0 used to be exported as <stem>.label, its file is <stem>_000000.label
+        ws.session(k).assign(np.flatnonzero(ws.session(k).scan.valid)[:5], semantic=3, instance=0)
+    on_disk = sorted(p.name for p in (tmp_path / "labels").iterdir())
+    assert on_disk == [f"{stem}_000000.label", f"{stem}_000002.label"]
+    assert _export_names(ws) == [f"sequences/00/labels/{name}" for name in on_disk]
