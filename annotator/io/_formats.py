@@ -34,7 +34,7 @@ def detect_format(path: Path) -> str:
         return _detect_bin(path)
     by_suffix = {".ply": "ply", ".pcd": "pcd", ".npy": "npy", ".pcap": "ouster", ".osf": "ouster"}
     if suffix not in by_suffix:
-        raise file_error(path, f"unknown scan extension {suffix or '(none)'!r}: expected one of {', '.join(SCAN_SUFFIXES)} (or pass --format)")
+        raise file_error(path, f"unknown scan extension {suffix or '(none)'!r}: expected one of {', '.join(SCAN_SUFFIXES)} (annotator info --format forces a loader)")
     return by_suffix[suffix]
 
 

@@ -64,7 +64,7 @@ def _iter_frames(path: Path, meta: Optional[Path]):
     meta = meta or find_metadata(path)
     kwargs = {"meta": [str(meta)]} if meta and path.suffix.lower() == ".pcap" else {}
     if path.suffix.lower() == ".pcap" and not meta:
-        raise file_error(path, "no sensor metadata .json found beside the pcap (pass --meta)")
+        raise file_error(path, "no sensor metadata .json found beside the pcap: put the sensor's metadata file next to it, named like the pcap with .json")
     try:
         source = open_source(str(path), **kwargs)
     except Exception as exc:  # the sdk raises plain RuntimeErrors for unreadable files
