@@ -26,6 +26,7 @@ from typing import Callable, Optional, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from ._journal import EDIT, REDO, UNDO, Journal
 from .backprojection import backproject
 from .core.errors import AnnotatorError
 from .core.labels import instance_of, pack_labels, semantic_of, write_labels
@@ -104,11 +105,14 @@ class Session:
         preset: pseudo-RGB channels SAM sees (``"rin"``: range, intensity, near-range reflectivity).
         history: an earlier history of this scan to continue (the workspace keeps it on eviction).
         autosave: write the labels (atomically) after every edit, so none is ever lost.
+        journal: keep the undo history in a journal beside the labels (``annotator._journal``),
+            so undo works across restarts; read back here when no ``history`` is given.
     """
 
     def __init__(self, prepared: PreparedScan, *, label_path: Optional[Path] = None,
                  segmenter: Optional[Segmenter] = None, segmenter_factory: Optional[Callable[[], Segmenter]] = None,
-                 preset: str = "rin", history: Optional[History] = None, autosave: bool = False) -> None:
+                 preset: str = "rin", history: Optional[History] = None, autosave: bool = False,
+                 journal: bool = False) -> None:
         scan = prepared.scan
         self.prepared = prepared
         self.preset = check_preset(preset)
@@ -119,6 +123,9 @@ class Session:
             scan.labels.copy() if scan.labels is not None else np.zeros(len(scan), dtype=np.uint32)
         )
         self.history = history or History()
+        self.journal = Journal(self.label_path) if journal else None
+        if self.journal is not None and history is None:
+            self.journal.load(self.labels, self.history)
         self.revision = 0  # bumped on every change; clients compare it to know they are stale
         self.saved_revision = 0
         self.autosave = autosave
@@ -245,7 +252,7 @@ class Session:
             edit = self.history.done.pop()
             self.labels[edit.indices] = edit.before
             self.history.undone.append(edit)
-            self._changed()
+            self._changed(UNDO, edit)
             return edit
 
     @_edit
@@ -257,7 +264,7 @@ class Session:
             edit = self.history.undone.pop()
             self.labels[edit.indices] = edit.after
             self.history.done.append(edit)
-            self._changed()
+            self._changed(REDO, edit)
             return edit
 
     @property
@@ -304,11 +311,13 @@ class Session:
         if edit.size:
             self.labels[edit.indices] = edit.after
             self.history.push(edit)
-            self._changed()
+            self._changed(EDIT, edit)
         return edit
 
-    def _changed(self) -> None:
+    def _changed(self, kind: int, edit: Edit) -> None:
         self.revision += 1
+        if self.journal is not None:  # before the labels: a crash in between cuts the history, never corrupts it
+            self.journal.append(kind, edit, self.labels)
         if self.autosave:
             self.save()
 

@@ -12,6 +12,7 @@ frame's labels change::
 
 Eviction never drops work: a session with unsaved edits or an open prompt handle stays, and
 the undo history of an evicted session is kept and handed back when the frame is reopened.
+Sessions keep a journal beside their labels, so undo also works after a restart.
 """
 
 from __future__ import annotations
@@ -141,7 +142,7 @@ class Workspace:
         with self._lock:
             history = self._histories.pop(i, None)
         session = Session(PreparedScan(scan), label_path=frame.label_path, segmenter_factory=lambda: self.segmenter,
-                          preset=self.preset, history=history, autosave=self.autosave)
+                          preset=self.preset, history=history, autosave=self.autosave, journal=True)
         session.subscribe(lambda revision, i=i: self._notify(i, revision))
         return session
 
