@@ -17,6 +17,8 @@ from ._models import ModelFiles as ModelFiles
 from ._models import ModelReport as ModelReport
 from ._models import check_model as check_model
 from ._models import default_models_dir as default_models_dir
+from ._models import derive_multimask_decoder as derive_multimask_decoder
+from ._models import ensure_multimask_decoder as ensure_multimask_decoder
 from ._models import fetch_default_model as fetch_default_model
 from ._models import find_models as find_models
 from ._models import locate_model as locate_model
@@ -53,6 +55,8 @@ __all__ = [
     "check_model",
     "default_models_dir",
     "default_providers",
+    "derive_multimask_decoder",
+    "ensure_multimask_decoder",
     "fetch_default_model",
     "find_models",
     "hole_fill_index",

@@ -132,8 +132,10 @@ class SamOnnxBackend:
 
     @classmethod
     def from_files(cls, files: Any, **kwargs: Any) -> "SamOnnxBackend":
-        """Build from a :class:`ModelFiles` (``encoder``, ``decoder``, ``model_id``)."""
-        return cls(files.encoder, files.decoder, model_id=files.model_id, **kwargs)
+        """Build from a :class:`ModelFiles`: its ``multimask_decoder`` when it has one, else its
+        ``decoder``; ``model_id`` from it (embeddings do not depend on the decoder)."""
+        decoder = getattr(files, "multimask_decoder", None) or files.decoder
+        return cls(files.encoder, decoder, model_id=files.model_id, **kwargs)
 
     # ------------------------------------------------------------------ interface checks
     def _check_encoder(self) -> tuple[Literal["nchw", "hwc"], int]:
@@ -294,4 +296,5 @@ class SamOnnxBackend:
             "encoder": io(self._encoder), "decoder": io(self._decoder),
             "encoder_layout": self.encoder_layout, "target_length": self.target_length,
             "providers": self._encoder.get_providers(),
+            "decoder_path": str(self.decoder_path),
         }

@@ -35,18 +35,21 @@ def test_fetch_when_present_reports_files_and_hashes(env_models, capsys):
     assert f"{DEFAULT_MODEL}: already present in {env_models / DEFAULT_MODEL}" in out
     assert "encoder.onnx  28,085,517 B  sha256 18348d144bd35728... ok" in out
     assert "decoder.onnx  16,501,766 B  sha256 800b1500d3e4422f... ok" in out
+    assert "multimask /" in out and "decoder_multimask.onnx  16,502,169 B  sha256 63ba112e64329aa5... ok" in out
 
 
 def test_list_and_check(env_models, capsys):
     assert main(["models", "list"]) == 0
     out = capsys.readouterr().out
     assert f"models folder: {env_models}" in out and f"{DEFAULT_MODEL}  (default)" in out
+    assert "encoder.onnx + decoder.onnx (+ decoder_multimask.onnx)" in out
     assert main(["models", "check"]) == 0
     out = capsys.readouterr().out
     for text in ("input  input ['batch_size', 3, 1024, 1024] tensor(float)",
                  "output output [1, 256, 64, 64]", "input  point_coords [1, 'num_points', 2]",
                  "input  orig_im_size [2]", "output low_res_masks", "encoder layout nchw",
-                 "sha256 18348d144bd35728... ok"):
+                 "sha256 18348d144bd35728... ok", "sha256 63ba112e64329aa5... ok",
+                 "output all_low_res_masks [1, 4, 256, 256]", "output all_iou_predictions [1, 4]"):
         assert text in out, text
 
 
