@@ -6,9 +6,11 @@ Layers, as in segment-anything: :class:`SamOnnxBackend` (the model), :class:`Sam
 :func:`build_pseudo_rgb` and :class:`SamView` for turning range images into SAM inputs.
 """
 
+from ._backend import Decoded as Decoded
 from ._backend import Embedding as Embedding
 from ._backend import SamOnnxBackend as SamOnnxBackend
 from ._backend import default_providers as default_providers
+from ._backend import sam_pick as sam_pick
 from ._cache import EmbeddingCache as EmbeddingCache
 from ._cache import make_key as make_key
 from ._models import DEFAULT_MODEL as DEFAULT_MODEL
@@ -42,6 +44,7 @@ __all__ = [
     "DEFAULT_MODEL",
     "KNOWN_MODELS",
     "PRESETS",
+    "Decoded",
     "Embedding",
     "EmbeddingCache",
     "ModelFiles",
@@ -65,6 +68,7 @@ __all__ = [
     "onnx_structure_problem",
     "pick_view",
     "plan_views",
+    "sam_pick",
     "scale_channel",
     "stretch_rows",
     "unstretch_rows",
