@@ -6,9 +6,11 @@ Layers, as in segment-anything: :class:`SamOnnxBackend` (the model), :class:`Sam
 :func:`build_pseudo_rgb` and :class:`SamView` for turning range images into SAM inputs.
 """
 
+from ._backend import Decoded as Decoded
 from ._backend import Embedding as Embedding
 from ._backend import SamOnnxBackend as SamOnnxBackend
 from ._backend import default_providers as default_providers
+from ._backend import sam_pick as sam_pick
 from ._cache import EmbeddingCache as EmbeddingCache
 from ._cache import make_key as make_key
 from ._models import DEFAULT_MODEL as DEFAULT_MODEL
@@ -17,6 +19,8 @@ from ._models import ModelFiles as ModelFiles
 from ._models import ModelReport as ModelReport
 from ._models import check_model as check_model
 from ._models import default_models_dir as default_models_dir
+from ._models import derive_multimask_decoder as derive_multimask_decoder
+from ._models import ensure_multimask_decoder as ensure_multimask_decoder
 from ._models import fetch_default_model as fetch_default_model
 from ._models import find_models as find_models
 from ._models import locate_model as locate_model
@@ -40,6 +44,7 @@ __all__ = [
     "DEFAULT_MODEL",
     "KNOWN_MODELS",
     "PRESETS",
+    "Decoded",
     "Embedding",
     "EmbeddingCache",
     "ModelFiles",
@@ -53,6 +58,8 @@ __all__ = [
     "check_model",
     "default_models_dir",
     "default_providers",
+    "derive_multimask_decoder",
+    "ensure_multimask_decoder",
     "fetch_default_model",
     "find_models",
     "hole_fill_index",
@@ -61,6 +68,7 @@ __all__ = [
     "onnx_structure_problem",
     "pick_view",
     "plan_views",
+    "sam_pick",
     "scale_channel",
     "stretch_rows",
     "unstretch_rows",
