@@ -20,7 +20,8 @@ LAYERS = [
     ("core", ("annotator.core",)),
     ("pure", ("calibration", "sam_adapter", "annotator.io", "annotator.backprojection")),
     ("prepared", ("annotator.prepared",)),
-    ("segmenter+session", ("annotator.segmenter", "annotator.session", "annotator.evaluation", "annotator.demo")),
+    ("segmenter+session", ("annotator.segmenter", "annotator.session", "annotator._journal", "annotator.evaluation",
+                           "annotator.demo")),
     ("workspace", ("annotator.workspace",)),
     ("top", ("annotator.app", "annotator.commands", "annotator.cli", "annotator.__main__")),
 ]

@@ -214,3 +214,37 @@ def test_export_names_match_label_files_for_a_pcap_recording(tmp_path):
     on_disk = sorted(p.name for p in (tmp_path / "labels").iterdir())
     assert on_disk == [f"{stem}_000000.label", f"{stem}_000002.label"]
     assert _export_names(ws) == [f"sequences/00/labels/{name}" for name in on_disk]
+
+
+def test_undo_survives_a_restart_and_a_torn_journal(tmp_path):
+    from annotator._journal import journal_path
+
+    scans, labels = _scans(tmp_path / "scans", n=1), tmp_path / "labels"
+    ws = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter())
+    s = ws.session(0)
+    s.assign(np.arange(40), semantic=3, instance=0)
+    s.assign(np.arange(20, 60), semantic=17)
+    s.undo()  # one edit on the redo stack
+    s.assign(np.arange(100, 110), semantic=4, instance=0)  # clears it
+    expected = s.labels.copy()
+    ws.close()
+    # a new server: the labels from disk and their history from the journal
+    again = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+    np.testing.assert_array_equal(again.labels, expected)
+    assert again.undo().description.startswith("assign 4")
+    assert again.undo().description.startswith("assign 3")
+    assert again.undo() is None and not again.labels.any()
+    again.redo()
+    # a crash left a half-written record, and the labels changed after the journal's last
+    # record: the history is cut at the last record that fits the labels on disk
+    path = journal_path(again.label_path)
+    with open(path, "ab") as f:
+        f.write(b"\x10\x00\x00\x00garbage")
+    third = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+    assert [e.description for e in third.history.done] == ["assign 3/0"]
+    assert third.history.undone and third.redo().description.startswith("assign 4")
+    from annotator.core.labels import write_labels
+
+    write_labels(third.label_path, np.full(len(third.labels), 9, np.uint32))  # another tool wrote them
+    fourth = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+    assert fourth.undo() is None, "a history that does not fit the labels is dropped, never applied"
