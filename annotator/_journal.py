@@ -66,6 +66,13 @@ class Journal:
             f.flush()
             os.fsync(f.fileno())
 
+    def discard(self) -> None:
+        """Remove the journal file (after a failed write: a partial journal must not be replayed)."""
+        try:
+            self.path.unlink()
+        except OSError:
+            pass
+
     def load(self, labels: npt.NDArray[np.uint32], history: "History") -> int:
         """Fill ``history`` from the journal, cut at the last record matching ``labels``; returns edits kept.
 
@@ -77,7 +84,8 @@ class Journal:
             data = self.path.read_bytes()
         except FileNotFoundError:
             return 0
-        if not data.startswith(MAGIC):
+        if not data.startswith(MAGIC):  # not ours, or emptied: start a fresh journal
+            self._rewrite(history, labels)
             return 0
         want = labels_crc(labels)
         done: list[Edit] = []

@@ -10,8 +10,9 @@ arrays from here, so what SAM sees is what the user sees by construction::
     prepared.pseudo_rgb("rin")                  # (H, W, 3) uint8, once per preset
 
 Each item is computed on first use, under its own lock (a second thread asking for it waits
-for the first instead of computing it again; different items compute side by side). A failed
-computation is remembered and raised again, not retried on every call.
+for the first instead of computing it again; different items compute side by side). A user
+error (``AnnotatorError``: no intensity to calibrate, ...) is remembered and raised again, not
+retried on every call; other exceptions are not remembered.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ The UI-free core that the web app, the CLI and batch jobs drive::
     p = s.prompt()                                # one person's (or worker's) clicks
     p.click(12345)                                # point index -> p.mask, (N,) bool, via SAM
     p.click(678, positive=False)                  # refines p's own mask
-    s.assign(p.mask, semantic=17)                 # instance None: next free id; saved at once
+    s.assign(p.mask, semantic=17)                 # instance None: next free id (autosave=True: saved at once)
     s.undo(); s.redo()
 
 Every public method of ``Session`` takes its lock, so several tabs and threads can edit one
@@ -18,10 +18,12 @@ from __future__ import annotations
 
 import functools
 import threading
+import traceback
 import weakref
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional, Protocol
+from typing import TYPE_CHECKING, Callable, Optional, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -34,13 +36,16 @@ from .core.scan import Scan
 from .io import default_label_path, load_scan
 from .prepared import PreparedScan, check_preset
 
+if TYPE_CHECKING:
+    from .segmenter import Segmentation
+
 
 class Segmenter(Protocol):
     """What a prompt needs from an interactive 2D segmenter (``annotator.segmenter.SamSegmenter``)."""
 
     def predict(self, prepared: PreparedScan, preset: str, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
-                box: Optional[tuple[int, int, int, int]] = None, state=None) -> tuple[npt.NDArray[np.bool_], object]:
-        """(H, W) mask from (K, 2) (row, col) pixel prompts, and the state to pass with the next prompt."""
+                box: Optional[tuple[int, int, int, int]] = None, state=None) -> "Segmentation":
+        """Ranked (H, W) candidate masks from (K, 2) (row, col) pixel prompts (``Segmentation``)."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +83,9 @@ def _edit(method):
     def wrapper(self: "Session", *args, **kwargs):
         error: Optional[BaseException] = None
         with self._lock:
+            if self._retired:
+                raise AnnotatorError(f"{self.label_path.name}: this session was closed to free memory; "
+                                     "open the frame again to edit it")
             before = self.revision
             try:
                 result = method(self, *args, **kwargs)
@@ -86,7 +94,10 @@ def _edit(method):
             revision = self.revision
             listeners = list(self._listeners) if revision != before else []
         for listener in listeners:
-            listener(revision)
+            try:
+                listener(revision)
+            except Exception:  # one broken listener must not hide the edit, nor the others
+                traceback.print_exc()
         if error is not None:
             raise error
         return result
@@ -124,6 +135,7 @@ class Session:
         )
         self.history = history or History()
         self.journal = Journal(self.label_path) if journal else None
+        self.journal_path_hint = self.label_path.name
         if self.journal is not None and history is None:
             self.journal.load(self.labels, self.history)
         self.revision = 0  # bumped on every change; clients compare it to know they are stale
@@ -134,6 +146,7 @@ class Session:
         self._segmenter_factory = segmenter_factory
         self._listeners: list[Callable[[int], None]] = []
         self._prompts: "weakref.WeakSet[Prompt]" = weakref.WeakSet()
+        self._retired = False
 
     @classmethod
     def open(cls, path: str | Path, *, preset: str = "rin", sensor=None, labels: "str | Path | None" = None,
@@ -143,7 +156,13 @@ class Session:
         ``labels`` is where labels are read from (when it exists) and saved to; default: the
         scan's matching ``.label`` file. ``recording_frame`` picks a frame of a pcap/osf file.
         """
-        label_path = Path(labels) if labels else default_label_path(Path(path))
+        path = Path(path)
+        if labels:
+            label_path = Path(labels)
+        elif path.suffix.lower() in (".pcap", ".osf"):  # one label file per frame, named as a dataset lists them
+            label_path = path.with_name(f"{path.stem}_{recording_frame:06d}.label")
+        else:
+            label_path = default_label_path(path)
         scan = load_scan(path, sensor, labels=label_path if label_path.exists() else False, frame=recording_frame)
         return cls(PreparedScan(scan), label_path=label_path, segmenter=segmenter, preset=preset, **kwargs)
 
@@ -159,15 +178,17 @@ class Session:
     # -- prompting ----------------------------------------------------------------------
     @property
     def segmenter(self) -> Segmenter:
-        with self._lock:
-            if self._segmenter is None:
-                if self._segmenter_factory is not None:
-                    self._segmenter = self._segmenter_factory()
-                else:
-                    from .segmenter import SamSegmenter
+        if self._segmenter is None:  # made outside the lock: the factory may take a workspace's lock
+            if self._segmenter_factory is not None:
+                made = self._segmenter_factory()
+            else:
+                from .segmenter import SamSegmenter
 
-                    self._segmenter = SamSegmenter()
-            return self._segmenter
+                made = SamSegmenter()
+            with self._lock:
+                if self._segmenter is None:
+                    self._segmenter = made
+        return self._segmenter
 
     def subscribe(self, listener: Callable[[int], None]) -> None:
         """Call ``listener(revision)`` after every change of the labels (outside the lock)."""
@@ -180,6 +201,23 @@ class Session:
         with self._lock:
             self._prompts.add(handle)
         return handle
+
+    def retire(self) -> bool:
+        """Close the session for good if nothing would be lost: no unsaved edits, no open prompt.
+
+        Returns False (and changes nothing) otherwise. Later edits raise; the caller keeps
+        ``history`` (see ``Workspace``).
+        """
+        with self._lock:
+            if self.revision != self.saved_revision or any(not p.closed for p in self._prompts):
+                return False
+            self._retired = True
+            return True
+
+    def labels_checksum(self) -> int:
+        """crc32 of the labels (to tell whether a kept history still fits a label file)."""
+        with self._lock:
+            return zlib.crc32(self.labels.tobytes())
 
     @property
     def open_prompts(self) -> int:
@@ -199,10 +237,13 @@ class Session:
         return np.stack([rows, cols], axis=1).astype(np.int64)
 
     def segment(self, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
-                box: Optional[tuple[int, int, int, int]] = None, state=None) -> tuple[npt.NDArray[np.bool_], object]:
-        """(N,) point mask from (K, 2) (row, col) pixel prompts, and the segmenter's refinement state."""
-        mask2d, state = self.segmenter.predict(self.prepared, self.preset, positive, negative, box=box, state=state)
-        return backproject(mask2d, self.projection, self.prepared.ranges), state
+                box: Optional[tuple[int, int, int, int]] = None, state=None) -> "Segmentation":
+        """Ranked candidates of (K, 2) (row, col) pixel prompts; ``to_points`` makes one a 3D mask."""
+        return self.segmenter.predict(self.prepared, self.preset, positive, negative, box=box, state=state)
+
+    def to_points(self, mask2d: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+        """(N,) points of an (H, W) range-image mask, occlusion-aware (``backproject``)."""
+        return backproject(mask2d, self.projection, self.prepared.ranges)
 
     # -- editing ------------------------------------------------------------------------
     def next_instance(self) -> int:
@@ -316,10 +357,19 @@ class Session:
 
     def _changed(self, kind: int, edit: Edit) -> None:
         self.revision += 1
+        journal_error = None
         if self.journal is not None:  # before the labels: a crash in between cuts the history, never corrupts it
-            self.journal.append(kind, edit, self.labels)
+            try:
+                self.journal.append(kind, edit, self.labels)
+            except OSError as exc:  # the labels matter more: go on without the journal
+                journal_error = exc
+                self.journal.discard()
+                self.journal = None
         if self.autosave:
             self.save()
+        if journal_error is not None:
+            raise AnnotatorError(f"{self.journal_path_hint}: the undo journal could not be written ({journal_error}); "
+                                 "the labels are saved, but undo will not survive a restart")
 
 
 class Prompt:
@@ -327,15 +377,20 @@ class Prompt:
 
     Attributes:
         clicks: (point index, positive) in the order they were made.
-        mask: (N,) bool of the current clicks, or None before the first positive one.
+        mask: (N,) bool of the candidate shown; None before any click, all False after
+            negative clicks only.
+        candidates: the ranked candidates of the last decode (``annotator.candidates.Candidate``).
+        shown: index of the candidate ``mask`` shows (0: the best; ``cycle()`` moves on).
     """
 
     def __init__(self, session: Session) -> None:
         self.session = session
         self.clicks: list[tuple[int, bool]] = []
         self.mask: Optional[npt.NDArray[np.bool_]] = None
+        self.candidates: list = []
+        self.shown = 0
         self.closed = False
-        self._state = None  # the segmenter's refinement state of the last decode
+        self._segmentation = None
         self._lock = threading.Lock()
 
     @property
@@ -361,21 +416,34 @@ class Prompt:
                 self.clicks.pop()
                 raise
 
+    def cycle(self) -> Optional[npt.NDArray[np.bool_]]:
+        """Show the next candidate of the last click (wrapping round); returns its (N,) mask."""
+        with self._lock:
+            if not self.candidates:
+                return None
+            self._show((self.shown + 1) % len(self.candidates))
+            return self.mask
+
     def undo_click(self) -> Optional[npt.NDArray[np.bool_]]:
         """Take the last click back (decoded afresh); returns the mask, None when no positive is left."""
         with self._lock:
+            before = (list(self.clicks), self.mask, self.candidates, self.shown, self._segmentation)
             if self.clicks:
                 self.clicks.pop()
-            self._state = None
+            self._segmentation = None
             if not self.positive:
-                self.mask = None
+                self.mask, self.candidates = None, []
                 return None
-            return self._run()
+            try:
+                return self._run()
+            except BaseException:  # the handle stays as it was
+                self.clicks, self.mask, self.candidates, self.shown, self._segmentation = before
+                raise
 
     def clear(self) -> None:
         """Forget every click and the mask."""
         with self._lock:
-            self.clicks, self.mask, self._state = [], None, None
+            self.clicks, self.mask, self.candidates, self._segmentation = [], None, [], None
 
     def close(self) -> None:
         """Release the handle (its scan may then be evicted from a workspace)."""
@@ -387,10 +455,16 @@ class Prompt:
             raise AnnotatorError("this prompt was closed; ask the session for a new one")
         if not self.positive:
             if self.clicks:  # negatives alone select nothing
-                self.mask = np.zeros(len(self.session.scan), bool)
+                self.mask, self.candidates = np.zeros(len(self.session.scan), bool), []
                 return self.mask
             raise AnnotatorError("a prompt needs at least one positive click")
         s = self.session
-        mask, self._state = s.segment(s.pixels_of(self.positive), s.pixels_of(self.negative), state=self._state)
-        self.mask = mask
-        return mask
+        previous = self._segmentation.state(self.shown) if self._segmentation is not None else None
+        self._segmentation = s.segment(s.pixels_of(self.positive), s.pixels_of(self.negative), state=previous)
+        self.candidates = self._segmentation.candidates
+        self._show(0)
+        return self.mask
+
+    def _show(self, k: int) -> None:
+        self.shown = k
+        self.mask = self.session.to_points(self.candidates[k].mask)

@@ -10,8 +10,9 @@ frame's labels change::
     ws.on_change(lambda frame, revision: ...)
     data = ws.export_zip()            # SemanticKITTI layout, names as on disk
 
-Eviction never drops work: a session with unsaved edits or an open prompt handle stays, and
-the undo history of an evicted session is kept and handed back when the frame is reopened.
+Eviction never drops work: a session with unsaved edits or an open prompt handle stays, an
+evicted session refuses further edits, and its undo history is kept and handed back when the
+frame is reopened (if its label file is still the one the history ends with).
 Sessions keep a journal beside their labels, so undo also works after a restart.
 """
 
@@ -19,11 +20,15 @@ from __future__ import annotations
 
 import io
 import threading
+import traceback
 import zipfile
+import zlib
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Literal, Optional
+
+import numpy as np
 
 from .core.errors import AnnotatorError
 from .core.labels import read_labels
@@ -77,7 +82,7 @@ class Workspace:
         self._segmenter = segmenter
         self._segmenter_config = segmenter_config
         self._sessions: "OrderedDict[int, Session]" = OrderedDict()
-        self._histories: dict[int, History] = {}  # undo history of evicted sessions
+        self._histories: dict[int, tuple[History, int]] = {}  # evicted sessions' history and label checksum
         self._preparation: dict[int, Preparation] = {}
         self._opening: dict[int, threading.Lock] = {}
         self._listeners: list[ChangeListener] = []
@@ -128,7 +133,7 @@ class Workspace:
                 raise
             with self._lock:
                 self._sessions[i] = session
-                self._evict()
+                self._evict(keep_frame=i)
             return session
 
     def open_sessions(self) -> list[int]:
@@ -140,22 +145,27 @@ class Workspace:
         frame = self.dataset.frames[i]
         scan = self.dataset.load(i)
         with self._lock:
-            history = self._histories.pop(i, None)
+            kept = self._histories.pop(i, None)
+        history = None
+        if kept is not None and kept[1] == zlib.crc32(np.ascontiguousarray(scan.labels if scan.labels is not None
+                                                                            else np.zeros(len(scan), np.uint32)).tobytes()):
+            history = kept[0]  # the labels on disk are still the ones this history ends with
         session = Session(PreparedScan(scan), label_path=frame.label_path, segmenter_factory=lambda: self.segmenter,
                           preset=self.preset, history=history, autosave=self.autosave, journal=True)
         session.subscribe(lambda revision, i=i: self._notify(i, revision))
         return session
 
-    def _evict(self) -> None:
-        """Close the least recently used sessions beyond ``keep``; never one with unsaved edits or open prompts."""
+    def _evict(self, keep_frame: int) -> None:
+        """Close the least recently used sessions beyond ``keep``; never ``keep_frame``, nor one
+        with unsaved edits or open prompts (``Session.retire`` checks and closes in one step)."""
         for old in list(self._sessions):
             if len(self._sessions) <= self.keep:
                 return
             session = self._sessions[old]
-            if session.dirty or session.open_prompts:
+            if old == keep_frame or not session.retire():
                 continue
             del self._sessions[old]
-            self._histories[old] = session.history
+            self._histories[old] = (session.history, session.labels_checksum())
             self._preparation.pop(old, None)
 
     # -- preparation ------------------------------------------------------------------
@@ -222,7 +232,10 @@ class Workspace:
         with self._lock:
             listeners = list(self._listeners)
         for listener in listeners:
-            listener(i, revision)
+            try:
+                listener(i, revision)
+            except Exception:  # one broken listener must not stop the others
+                traceback.print_exc()
 
     # -- export and shutdown ----------------------------------------------------------
     def export_zip(self) -> bytes:
@@ -255,6 +268,12 @@ class Workspace:
             t.join(timeout=30)
         with self._lock:
             sessions = list(self._sessions.values())
-        for session in sessions:
+        errors = []
+        for session in sessions:  # every one, even when one cannot be saved
             if session.dirty:
-                session.save()
+                try:
+                    session.save()
+                except Exception as exc:
+                    errors.append(f"{session.label_path}: {exc}")
+        if errors:
+            raise AnnotatorError("could not save: " + "; ".join(errors))

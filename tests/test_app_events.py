@@ -133,3 +133,18 @@ def test_two_tabs_refine_on_one_scan_without_cross_talk(app, demo):
     assert np.array_equal(a.mask, expected)
     assert a.prompt.clicks == [(v, True), (near, False)] and b.prompt.clicks == [(p, True)]
     assert b.mask[p] and not b.mask[v]
+
+
+def test_m_cycles_the_candidates_of_the_last_click(app, demo):
+    client, ui = connect(app)
+    vehicle = (_truth(demo) & 0xFFFF) == VEHICLE
+    ui.add_prompt(_inside(ui, vehicle))
+    labels = [c.label for c in ui.prompt.candidates]
+    assert len(labels) > 1 and "candidate 1/" in ui.message
+    first = ui.mask.copy()
+    client.press("M")
+    assert ui.prompt.shown == 1 and f"candidate 2/{len(labels)}: {labels[1]}" in ui.message
+    assert np.array_equal(ui.mask, ui.session.to_points(ui.prompt.candidates[1].mask))
+    for _ in range(len(labels) - 1):
+        client.press("M")
+    assert ui.prompt.shown == 0 and np.array_equal(ui.mask, first)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from annotator.io import load_scan
-from annotator.core.labels import instance_of, semantic_of
+from annotator.core.labels import semantic_of
 from annotator.session import Session
 
 
@@ -46,7 +46,8 @@ def test_person_in_rellis_scan(sam_model, rellis_bin, tmp_path):
     feet = s.scan.points[person][np.argmin(s.scan.points[person][:, 2])]
     at_feet = int(ground[np.argmin(np.linalg.norm(s.scan.points[ground] - feet, axis=1))])
     p = s.prompt()
-    p.click(_click_inside(s, person))
+    first = p.click(_click_inside(s, person))
+    assert _iou(first, person, gt != 0) >= 0.5, f"first-click IoU {_iou(first, person, gt != 0):.2f}"
     mask = p.click(at_feet, positive=False)
     assert mask[_click_inside(s, person)] and not mask[at_feet]
     iou = _iou(mask, person, gt != 0)
@@ -135,3 +136,34 @@ def test_no_return_prompt_is_refused(sam_model, rellis_bin, tmp_path):
     with pytest.raises(AnnotatorError, match="no-returns"):
         p.click(int(np.flatnonzero(~s.scan.valid)[0]))
     assert p.clicks == [] and p.mask is None
+
+
+def test_clicks_are_always_on_the_right_side_of_the_mask(sam_model, rellis_bin, tmp_path):
+    """Ten protocol clicks on several RELLIS objects: every positive point in, every negative out."""
+    s = Session.open(rellis_bin, labels=tmp_path / "x.label")
+    gt = semantic_of(load_scan(rellis_bin).labels)
+    proj = s.projection
+    for cls in (17, 4, 23, 19):
+        obj = _largest_component(s, gt == cls)
+        p = s.prompt()
+        p.click(_click_inside(s, obj))
+        for _ in range(4):
+            fn = obj & ~p.mask & proj.is_owner
+            fp = p.mask & ~obj & (gt != 0) & proj.is_owner
+            wrong = fn if fn.sum() >= fp.sum() else fp
+            if not wrong.any():
+                break
+            p.click(_click_inside(s, wrong), positive=wrong is fn)
+            assert p.mask[p.positive].all(), f"class {cls}: a positive click outside its mask"
+            assert not p.mask[p.negative].any(), f"class {cls}: a negative click inside its mask"
+
+
+def test_candidates_are_ranked_and_cycle(sam_model, demo_scan):
+    s = Session.open(demo_scan, preset="rin")
+    vehicle = semantic_of(s.labels) == 8
+    p = s.prompt()
+    p.click(_click_inside(s, vehicle))
+    scores = [c.score for c in p.candidates]
+    assert scores == sorted(scores, reverse=True) and len(scores) >= 3
+    assert {c.source for c in p.candidates} >= {"sam+snap", "segment"}
+    assert np.array_equal(p.cycle(), s.to_points(p.candidates[1].mask)) and p.shown == 1

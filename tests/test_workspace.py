@@ -34,7 +34,11 @@ class DiskSegmenter:
             mask &= ~((abs(rr - r) <= 1) & (abs(cc - c) <= 1))
         with self.lock:
             self.calls += 1
-        return mask & prepared.projection.filled, (state or 0) + 1
+        from annotator.candidates import Candidate
+        from annotator.segmenter import Segmentation
+
+        return Segmentation([Candidate(mask & prepared.projection.filled, 1.0, "segment")], {}, 0,
+                            np.zeros((0, 2)), np.zeros(0))
 
 
 def _scans(folder, n=6, points=3000):
@@ -211,7 +215,7 @@ def test_export_names_match_label_files_for_a_pcap_recording(tmp_path):
     assert [f.name for f in ws.frames] == [f"{stem}_{k:06d}" for k in range(3)]
     for k in (0, 2):  # frame 0 used to be exported as <stem>.label, its file is <stem>_000000.label
         ws.session(k).assign(np.flatnonzero(ws.session(k).scan.valid)[:5], semantic=3, instance=0)
-    on_disk = sorted(p.name for p in (tmp_path / "labels").iterdir())
+    on_disk = sorted(p.name for p in (tmp_path / "labels").glob("*.label"))
     assert on_disk == [f"{stem}_000000.label", f"{stem}_000002.label"]
     assert _export_names(ws) == [f"sequences/00/labels/{name}" for name in on_disk]
 
@@ -248,3 +252,31 @@ def test_undo_survives_a_restart_and_a_torn_journal(tmp_path):
     write_labels(third.label_path, np.full(len(third.labels), 9, np.uint32))  # another tool wrote them
     fourth = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
     assert fourth.undo() is None, "a history that does not fit the labels is dropped, never applied"
+
+
+def test_eviction_keeps_the_frame_being_opened_and_retires_what_it_closes(tmp_path):
+    from annotator.core.errors import AnnotatorError
+
+    ws = Workspace(_scans(tmp_path / "scans", n=3), labels_dir=tmp_path / "labels", keep=1, segmenter=DiskSegmenter())
+    pinned = ws.session(0).prompt()  # frame 0 cannot go
+    s1 = ws.session(1)
+    assert ws.session(1) is s1, "the frame just opened is never the one evicted"
+    s2 = ws.session(2)  # now frame 1 can go
+    assert 1 not in ws.open_sessions() and {0, 2} <= set(ws.open_sessions())
+    with pytest.raises(AnnotatorError, match="closed to free memory"):
+        s1.assign(np.arange(3), semantic=3, instance=0)
+    pinned.close()
+    assert s2.assign(np.arange(3), semantic=3, instance=0).size == 3
+
+
+def test_a_journal_without_its_header_is_started_afresh(tmp_path):
+    from annotator._journal import MAGIC, journal_path
+
+    scans, labels = _scans(tmp_path / "scans", n=1), tmp_path / "labels"
+    labels.mkdir()
+    journal_path(labels / "000000.label").write_bytes(b"")  # emptied by some tool
+    s = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+    s.assign(np.arange(5), semantic=3, instance=0)
+    assert journal_path(s.label_path).read_bytes().startswith(MAGIC)
+    again = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+    assert again.undo() is not None

@@ -39,7 +39,8 @@ IMAGE_CENTER = np.array([80.0, 0.0, 40.0])
 # image local x -> world -y, local y -> world +z, normal -> world -x (faces the origin)
 IMAGE_ROT = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 HOTKEYS = [("A", "accept mask as current class/instance"), ("escape", "discard mask and prompts"),
-           ("Q", "toggle negative clicks"), ("N", "new instance"), ("Z", "undo"), ("Y", "redo"),
+           ("Q", "toggle negative clicks"), ("M", "show the next candidate mask of the last click"),
+           ("N", "new instance"), ("Z", "undo"), ("Y", "redo"),
            ("C", "cycle colour mode"), ("R", "toggle 3D / range image view"),
            ("arrowright", "next scan"), ("arrowleft", "previous scan")]
 
@@ -242,13 +243,14 @@ class ClientUI:
     @_reported
     def on_click(self, origin, direction) -> None:
         self._t_event = time.perf_counter()
-        s = self.session
+        with self.lock:
+            s, prompt = self.session, self.prompt
         idx = nearest_to_ray(s.scan.points, s.projection.projected, origin, direction,
                              tolerance_rad=self.app.click_tolerance_rad)
         if idx is None:
             self.set_message("no point under the click")
             return
-        self.add_prompt(idx)
+        self.add_prompt(idx, prompt=prompt)
 
     @_reported
     def _on_image_click(self, event) -> None:
@@ -281,12 +283,18 @@ class ClientUI:
         self.add_prompt(int(owners[col]))
 
     @_reported
-    def add_prompt(self, idx: int, *, negative: Optional[bool] = None) -> None:
-        """A click on point ``idx``: the tab's prompt handle segments, the preview shows the mask."""
+    def add_prompt(self, idx: int, *, negative: Optional[bool] = None, prompt=None) -> None:
+        """A click on point ``idx``: the tab's prompt handle segments, the preview shows the mask.
+
+        ``prompt``: the handle the click was aimed at; when the tab has moved to another scan
+        since, the click is dropped (its point index belongs to the other scan).
+        """
         negative = self._gui_negative.value if negative is None else negative
         t0 = time.perf_counter()
         t_event, self._t_event = (self._t_event or t0), None
         with self.lock:
+            if prompt is not None and prompt is not self.prompt:
+                return
             try:
                 self.mask = self.prompt.click(int(idx), positive=not negative)
             except ImportError as exc:
@@ -296,9 +304,29 @@ class ClientUI:
             self._draw_mask()  # the mask's points first: what the user waits for
             self._draw_markers()
             self.last_server_ms = (time.perf_counter() - t_event) * 1000  # click event -> mask queued
-            self.set_message(f"mask: {int(self.mask.sum())} points", palette=False)
+            self.set_message(self._mask_message(), palette=False)
             self.client.flush()  # send the mask now, in its own message window
             self._draw_image_soon()  # the range image (PNG) a moment later, in a later window
+
+    def _mask_message(self) -> str:
+        p = self.prompt
+        which = (f" · candidate {p.shown + 1}/{len(p.candidates)}: {p.candidates[p.shown].label} (M: next)"
+                 if p is not None and len(p.candidates) > 1 else "")
+        return f"mask: {int(self.mask.sum())} points{which}"
+
+    @_reported
+    def next_candidate(self) -> None:
+        """Show the last click's next candidate mask (SAM's others, the depth segment, ...)."""
+        with self.lock:
+            mask = self.prompt.cycle() if self.prompt is not None else None
+            if mask is None:
+                self.set_message("no candidates: click an object first")
+                return
+            self.mask = mask
+            self.mask_seq += 1
+            self._draw_mask()
+            self.set_message(self._mask_message(), palette=False)
+            self._draw_image_soon()
 
     # -- edits -----------------------------------------------------------------------------
     @_reported
@@ -310,13 +338,14 @@ class ClientUI:
             semantic = self.current_class()
             instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
             name = self.app.ontology.labels.get(semantic, semantic)
-            mask = self.mask
+            mask, s = self.mask, self.session  # the frame the mask belongs to, even if the tab moves on
             self.prompt.clear()
             self.mask = None
             self.mask_seq += 1
             self._draw_markers()
             self.message = f"labelled {int(mask.sum())} points as {name}"
-        self.session.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"accept {name}")
+        # outside the tab's lock: the session tells every tab, and each redraw takes its tab's lock
+        s.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"accept {name}")
 
     @_reported
     def undo(self) -> None:
@@ -328,17 +357,20 @@ class ClientUI:
         edit = self.session.redo()
         self.set_message("nothing to redo" if edit is None else f"redid {edit.description}")
 
-    def assign_box(self, mask: npt.NDArray[np.bool_]) -> None:
+    def assign_box(self, mask: npt.NDArray[np.bool_], session=None) -> None:
+        """Apply the box action to ``mask`` (N,) of ``session`` (default: the tab's current scan)."""
         action = self._gui_box.value
         if action == "add to mask":
             with self.lock:
+                if session is not None and session is not self.session:
+                    return  # the tab moved to another scan meanwhile
                 self.mask = mask if self.mask is None else (self.mask | mask)
                 self.mask_seq += 1
                 self._draw_mask()
                 self.set_message(f"mask: {int(self.mask.sum())} points", palette=False)
                 self._draw_image()
             return
-        s = self.session
+        s = session or self.session
         self.message = f"{action}: {int(mask.sum())} points in the box"
         if action == "erase":
             s.erase(mask)
@@ -374,6 +406,8 @@ class ClientUI:
                 "revision": s.revision, "mask_seq": self.mask_seq,
                 "mask_points": int(self.mask.sum()) if self.mask is not None else 0,
                 "positive": len(self.positive), "negative": len(self.negative), "mode": self.mode,
+                "candidate": self.prompt.shown if self.prompt is not None and self.prompt.candidates else None,
+                "candidates": [c.label for c in self.prompt.candidates] if self.prompt is not None else [],
                 "prompt_ms": round(self.last_prompt_ms, 1), "server_ms": round(self.last_server_ms, 1),
                 "prepared": prep.stage == "ready", "stage": prep.stage, "encoded": prep.encoded,
                 "windows": prep.windows, "preparation_error": prep.error,
@@ -426,7 +460,7 @@ class ClientUI:
         export.on_click(lambda _: self.export())
         cmds = {
             "A": self.accept, "escape": self.discard, "N": self.new_instance, "Z": self.undo,
-            "Y": self.redo, "Q": self._toggle_negative,
+            "Y": self.redo, "Q": self._toggle_negative, "M": self.next_candidate,
             "C": lambda: self._set_mode(colors.COLOR_MODES[(colors.COLOR_MODES.index(self.mode) + 1) % len(colors.COLOR_MODES)]),
             "R": lambda: self.view_image() if getattr(self, "view", "3d") == "3d" else self.view_3d(),
             "arrowright": lambda: self.load_frame(self.frame + 1), "arrowleft": lambda: self.load_frame(self.frame - 1),
@@ -458,11 +492,12 @@ class ClientUI:
     @_reported
     def on_rect(self, event) -> None:
         cam = self.client.camera
-        s = self.session
+        with self.lock:
+            s = self.session
         mask = points_in_rect(s.scan.points, s.projection.projected, cam.position, cam.wxyz, cam.fov, cam.aspect,
                               event.screen_min, event.screen_max)
         if mask.any():
-            self.assign_box(mask)
+            self.assign_box(mask, s)
         else:
             self.set_message("no points in the box")
 

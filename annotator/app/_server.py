@@ -16,11 +16,10 @@ from __future__ import annotations
 import html
 import threading
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Optional
 
 import numpy as np
 
-from ..core.errors import AnnotatorError
 from ..core.ontology import load_ontology
 from ..workspace import Workspace
 from ._client import POINT_SIZE, ClientUI, class_counts

@@ -1,10 +1,12 @@
 """Spherical projection of a scan into a range image, keeping the pixel of every point.
 
 Organised scans (ring/column from the sensor) map losslessly: each valid point owns its own
-pixel. Unorganised clouds get rows from the elevation angle (per-ring beam altitudes when the
-profile has them, else a uniform field of view) and columns from the azimuth; where several
-points fall into one pixel, the nearest owns it and the others stay addressable through
-``pixel_row``/``pixel_col`` (they need labels too).
+pixel. Unorganised clouds get columns from the azimuth and rows from their laser ring when it
+is known (a per-point ``ring`` field, or the file order of a ring-by-ring sweep such as a KITTI
+``.bin``: :func:`rings_from_order`), else from the elevation angle (per-ring beam altitudes
+when the profile has them, else a uniform field of view); where several points fall into one
+pixel, the nearest owns it and the others stay addressable through ``pixel_row``/``pixel_col``
+(they need labels too).
 """
 
 from __future__ import annotations
@@ -88,7 +90,8 @@ def spherical_pixels(
     """Pixel (row, col) of each point (N, 3) from its elevation and azimuth, clamped to the image.
 
     Columns follow the SemanticKITTI reference: ``col = floor(0.5 (1 - atan2(y, x) / pi) W)``.
-    Rows use the profile's per-ring altitudes (nearest beam) or a uniform field of view.
+    Rows use the profile's per-ring altitudes (nearest beam, seen from each beam's origin when
+    the profile has ``beam_heights_m``) or a uniform field of view.
     ``ranges`` (N,) may pass precomputed norms of ``points``.
     """
     h = rows or profile.rows
@@ -100,15 +103,33 @@ def spherical_pixels(
     col = np.floor(0.5 * (1.0 - np.arctan2(y, x) / np.pi) * w).astype(np.int32)
     np.clip(col, 0, w - 1, out=col)
     if profile.beam_altitudes_deg is not None and h == profile.rows:
-        # Beams are listed top to bottom; search on ascending altitudes, then flip.
-        asc = np.asarray(profile.beam_altitudes_deg[::-1], dtype=np.float64)
-        edges = 0.5 * (asc[1:] + asc[:-1])
-        row = (h - 1 - np.searchsorted(edges, elev)).astype(np.int32)
+        row = _nearest_beam(x, y, z, profile.beam_altitudes_deg, profile.beam_heights_m, elev)
     else:
         fov = profile.fov_up_deg - profile.fov_down_deg
         row = np.floor((1.0 - (elev - profile.fov_down_deg) / fov) * h).astype(np.int32)
     np.clip(row, 0, h - 1, out=row)
     return row, col
+
+
+def _nearest_beam(x, y, z, altitudes_deg, heights_m, elev_deg) -> npt.NDArray[np.int32]:
+    """Ring (0 = top) of the beam each point lies nearest to, in elevation seen from the beam's
+    origin: beams sharing an origin height are searched together (a sorted search per height)."""
+    alt = np.asarray(altitudes_deg, dtype=np.float64)
+    heights = np.zeros(len(alt)) if heights_m is None else np.round(np.asarray(heights_m, dtype=np.float64), 3)
+    d = np.sqrt(x * x + y * y)
+    best = np.full(len(x), np.inf)
+    row = np.zeros(len(x), np.int32)
+    for hgt in np.unique(heights):
+        rings = np.flatnonzero(heights == hgt)
+        rings = rings[np.argsort(alt[rings])]  # ascending altitude
+        e = elev_deg if hgt == 0 else np.degrees(np.arctan2(z - hgt, d))
+        asc = alt[rings]
+        k = np.clip(np.searchsorted(0.5 * (asc[1:] + asc[:-1]), e), 0, len(rings) - 1)
+        err = np.abs(e - asc[k])
+        better = err < best
+        best = np.where(better, err, best)
+        row = np.where(better, rings[k], row).astype(np.int32)
+    return row
 
 
 def row_shifts(points: npt.NDArray[np.float32], ring: np.ndarray, column: np.ndarray, valid: np.ndarray,
@@ -143,6 +164,57 @@ def row_shifts(points: npt.NDArray[np.float32], ring: np.ndarray, column: np.nda
     off = np.where(seen, off, off[seen][0] if seen.any() else 0.0)  # rings without returns: no shift
     rel = np.rint(off - off[0]).astype(np.int64)
     return (rel + columns // 2) % columns - columns // 2
+
+
+def rings_from_order(points: npt.NDArray[np.float32], valid: npt.NDArray[np.bool_], rows: int) -> Optional[npt.NDArray[np.int32]]:
+    """Laser ring of every point of a file stored ring by ring (KITTI ``.bin``), or None.
+
+    Such a file holds each laser's full turn in turn: the azimuth, measured from the first
+    point's, rises along the file and drops back by more than half a turn exactly ``rows - 1``
+    times, once per new ring (a ring that starts a little before the first point's azimuth
+    drops a few points in: those few take the previous row). Anything else (firing-order
+    Velodyne files, shuffled or merged clouds) gives None.
+
+    Args:
+        points: (N, 3) float32. valid: (N,) bool. rows: expected number of rings.
+    Returns:
+        (N,) int32 ring per point in file order of the rings (-1 for invalid points), or None.
+    """
+    idx = np.flatnonzero(valid)
+    if len(idx) < 4 * rows:
+        return None
+    az = np.arctan2(points[idx, 1], points[idx, 0])
+    az = np.mod(az - az[0], 2 * np.pi)
+    step = np.diff(az)
+    drop = step < -np.pi
+    if int(drop.sum()) != rows - 1:
+        return None
+    # Within a ring the azimuth must advance steadily (a random order rises only half the time).
+    if np.mean(step[~drop] > -0.05) < 0.95:
+        return None
+    ring = np.full(len(points), -1, np.int32)
+    ring[idx] = np.concatenate([[0], np.cumsum(drop)]).astype(np.int32)
+    return ring
+
+
+def rows_of_rings(points: npt.NDArray[np.float32], ring: np.ndarray, valid: npt.NDArray[np.bool_], rows: int) -> Optional[npt.NDArray[np.int32]]:
+    """Image row of every valid point from its ring: rings ranked by mean elevation, highest at
+    row 0 (whatever the numbering: Velodyne drivers count from the bottom or interleave).
+    None unless there are exactly ``rows`` rings. Invalid points get -1."""
+    idx = np.flatnonzero(valid & (ring >= 0))
+    if len(idx) == 0:
+        return None
+    ids, inverse = np.unique(ring[idx], return_inverse=True)
+    if len(ids) != rows:
+        return None
+    p = points[idx]
+    elev = np.arcsin(np.clip(p[:, 2] / np.maximum(np.linalg.norm(p, axis=1), 1e-9), -1.0, 1.0))
+    mean = np.bincount(inverse, elev, minlength=rows) / np.bincount(inverse, minlength=rows)
+    rank = np.empty(rows, np.int32)
+    rank[np.argsort(-mean, kind="stable")] = np.arange(rows, dtype=np.int32)
+    out = np.full(len(points), -1, np.int32)
+    out[idx] = rank[inverse]
+    return out
 
 
 def image_columns(scan: Scan, profile: Optional[SensorProfile] = None, *, min_fill: float = 0.85) -> int:
@@ -222,7 +294,8 @@ def project(scan: Scan, profile: Optional[SensorProfile] = None, *, rows: Option
 
     Organised scans use their ring/column grid, destaggered (``row_shifts``) so that every
     column is one azimuth: one point per pixel, only rotated per ring. Unorganised clouds are
-    projected spherically, ``image_columns`` wide unless ``columns`` says otherwise.
+    projected spherically, ``image_columns`` wide unless ``columns`` says otherwise; when their
+    rings are known (``scan.ring``, or :func:`rings_from_order`) the rows come from the rings.
     """
     profile = profile or scan.sensor
     h = rows or profile.rows
@@ -241,6 +314,11 @@ def project(scan: Scan, profile: Optional[SensorProfile] = None, *, rows: Option
     else:
         idx = np.flatnonzero(valid)
         r, c = spherical_pixels(scan.points[idx], profile, rows=h, columns=w, ranges=rng[idx])
+        if h == profile.rows:
+            ring = scan.ring if scan.ring is not None else rings_from_order(scan.points, valid, h)
+            ring_rows = rows_of_rings(scan.points, ring, valid, h) if ring is not None else None
+            if ring_rows is not None:
+                r = ring_rows[idx]
         lin = np.full(n, -1, dtype=np.int64)
         lin[idx] = r.astype(np.int64) * w + c
         # Far to near: with sequential fancy assignment the nearest point is written last and wins.

@@ -49,6 +49,11 @@ class SensorProfile:
         rows, columns: size of the range image (beams x azimuth steps).
         beam_altitudes_deg: per-ring elevation in degrees, ring 0 first (top); ``None`` means the
             rows are spread uniformly between ``fov_up_deg`` and ``fov_down_deg``.
+        beam_heights_m: per-ring height of the beam's origin above the sensor frame's origin
+            (metres, ring 0 first), or ``None`` for beams from the origin. With it, a point's
+            ring is the beam whose line ``z = h + d tan(altitude)`` it fits best, which stays
+            right at short range where offsets of a few centimetres shift the apparent
+            elevation by whole rings (HDL-64E: two laser blocks 8 cm apart).
         organization: how an organised file orders its points: ``"column_major"``
             (index = column * rows + ring, RELLIS-3D Ouster), ``"row_major"``
             (index = ring * columns + column) or ``None`` for unorganised clouds.
@@ -70,6 +75,7 @@ class SensorProfile:
     fov_up_deg: float
     fov_down_deg: float
     beam_altitudes_deg: Optional[tuple[float, ...]] = None
+    beam_heights_m: Optional[tuple[float, ...]] = None
     organization: Organization = None
     intensity_scale: float = 1.0
     intensity_max: float = 1.0
@@ -90,6 +96,9 @@ class SensorProfile:
                 f"sensor profile {self.name!r}: {len(self.beam_altitudes_deg)} beam altitudes "
                 f"for {self.rows} rows"
             )
+        if self.beam_heights_m is not None and (self.beam_altitudes_deg is None or len(self.beam_heights_m) != self.rows):
+            raise AnnotatorError(f"sensor profile {self.name!r}: beam_heights_m needs beam_altitudes_deg and "
+                                 f"one height per row ({self.rows})")
         if self.fov_up_deg <= self.fov_down_deg:
             raise AnnotatorError(f"sensor profile {self.name!r}: fov_up_deg must exceed fov_down_deg")
         if not 0.0 <= self.incidence_exponent <= 2.0:
@@ -111,8 +120,9 @@ class SensorProfile:
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
-        if self.beam_altitudes_deg is not None:
-            d["beam_altitudes_deg"] = list(self.beam_altitudes_deg)
+        for key in ("beam_altitudes_deg", "beam_heights_m"):
+            if getattr(self, key) is not None:
+                d[key] = list(getattr(self, key))
         if self.reflectivity_scale is not None:
             d["reflectivity_scale"] = list(self.reflectivity_scale)
         return d
@@ -141,8 +151,9 @@ class SensorProfile:
                         "incidence_exponent"):
                 if key in d:
                     d[key] = float(d[key])
-            if d.get("beam_altitudes_deg") is not None:
-                d["beam_altitudes_deg"] = tuple(float(a) for a in d["beam_altitudes_deg"])
+            for key in ("beam_altitudes_deg", "beam_heights_m"):
+                if d.get(key) is not None:
+                    d[key] = tuple(float(a) for a in d[key])
             if d.get("near_range") is not None:
                 d["near_range"] = NearRangeModel(**{k: float(v) for k, v in d["near_range"].items()})
             if d.get("reflectivity_scale") is not None:

@@ -8,7 +8,7 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-from ..core.errors import AnnotatorError, file_error
+from ..core.errors import file_error
 from ..core.scan import Scan
 from ._formats import LAYOUT_DIRS, SCAN_SUFFIXES, default_label_path, load_scan
 

@@ -1,0 +1,408 @@
+"""Geometric regions on a range image: ground, and the depth-connected region around a click.
+
+Pure numpy + OpenCV, vectorised (loops run over image rows or a handful of labels, never over
+pixels). Everything works on a :class:`~annotator.core.projection.RangeProjection` and the scan's
+(N, 3) points; images are (H, W) with row 0 at the top, and columns wrap round the 360-degree
+seam (column W - 1 neighbours column 0).
+
+- :func:`ground_pixels`: a column-wise scan from the lowest row up, each pixel compared with
+  the last ground pixel below it (a slope test that steps over objects standing on the ground),
+  then a horizontal majority vote.
+- :func:`depth_links`: the Bogoslavskyi-Stachniss angle criterion between 4-neighbours.
+- :func:`label_components`: connected components of those links, joined across the seam.
+- :func:`mask_components`: connected components of a plain mask, joined across the seam.
+- :func:`region_labels`: every pixel's segment (once per scan); :func:`connected_region`: the
+  region around one seed pixel (ground excluded unless the seed is on ground, then the
+  connected ground component).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from .core.errors import AnnotatorError
+from .core.projection import RangeProjection
+
+BoolImage = npt.NDArray[np.bool_]
+
+
+def _check_points(projection: RangeProjection, points: np.ndarray) -> np.ndarray:
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise AnnotatorError(f"points must be (N, 3), got shape {points.shape}")
+    if len(points) != len(projection.pixel_row):
+        raise AnnotatorError(f"{len(points)} points but the projection maps {len(projection.pixel_row)}")
+    return points
+
+
+def _estimate_sensor_height(z: np.ndarray, filled: np.ndarray) -> float:
+    """Height of the sensor over the ground: minus the median z of the lowest return per column.
+
+    The lowest beam of a column usually hits the ground right around the vehicle; columns whose
+    lowest return is an object or a wall only raise the median a little.
+    """
+    h, w = filled.shape
+    any_col = filled.any(axis=0)
+    if not any_col.any():
+        return 0.0
+    lowest = h - 1 - np.argmax(filled[::-1], axis=0)  # last filled row of each column
+    cols = np.flatnonzero(any_col)
+    return float(-np.median(z[lowest[cols], cols]))
+
+
+def ground_pixels(
+    projection: RangeProjection,
+    points: npt.ArrayLike,
+    *,
+    max_slope_deg: float = 20.0,
+    tolerance_m: float = 0.03,
+    min_step_m: float = 0.05,
+    max_rise_m: float = 0.1,
+    far_slope_deg: float = 2.0,
+    sensor_height: Optional[float] = None,
+    vote_width: int = 9,
+) -> BoolImage:
+    """(H, W) bool: pixels whose owner lies on the ground.
+
+    Each column is walked from its lowest row up, keeping the last ground point (horizontal
+    distance ``d_g``, height ``z_g``), which starts under the sensor at (0, -sensor_height). A
+    pixel is ground when it lies at least ``min_step_m`` farther out than that point and within
+    ``|dz| <= tan(max_slope) * dd + tolerance`` of its height: slopes and hills pass, vertical
+    faces (cars, trunks, walls: no gain in distance) fail, and ground seen again behind an
+    object still passes because it is compared with the ground in front, not with the object.
+    Past such an object (a non-ground return since the last ground pixel) the allowed rise is
+    capped at ``max_rise + tan(far_slope) * dd``, so tree crowns and bushes far behind the last
+    ground pixel do not pass as a slope. A horizontal majority vote over ``vote_width`` columns
+    then removes isolated decisions.
+
+    The defaults were chosen on RELLIS-3D 000104 (ground IoU 0.914); held out, SemanticKITTI
+    000750 scores 0.935 on the points owning their pixel (``bench/regions.py``).
+
+    Args:
+        projection: the scan's range image (H, W).
+        points: (N, 3) scan coordinates in the sensor frame (z up), file order.
+        sensor_height: metres above the ground; default: estimated from the lowest returns.
+    Returns:
+        (H, W) bool, False on empty pixels.
+    """
+    if not 0.0 < max_slope_deg < 90.0:
+        raise AnnotatorError(f"max_slope_deg must lie in (0, 90), not {max_slope_deg}")
+    points = _check_points(projection, np.asarray(points))
+    filled = projection.filled
+    h, w = filled.shape
+    own = projection.owner[filled]
+    dist = np.zeros((h, w), np.float32)
+    z = np.zeros((h, w), np.float32)
+    dist[filled] = np.hypot(points[own, 0], points[own, 1])
+    z[filled] = points[own, 2]
+    height = _estimate_sensor_height(z, filled) if sensor_height is None else float(sensor_height)
+    slope = math.tan(math.radians(max_slope_deg))
+    far = math.tan(math.radians(far_slope_deg))
+    d_g = np.zeros(w, np.float32)
+    z_g = np.full(w, -height, np.float32)
+    blocked = np.zeros(w, bool)  # a non-ground return lies between the pixel and the last ground
+    ground = np.zeros((h, w), bool)
+    dd, dz, lim, cap = (np.empty(w, np.float32) for _ in range(4))
+    for r in range(h - 1, -1, -1):  # bottom row first; vectorised over the columns
+        np.subtract(dist[r], d_g, out=dd)
+        np.multiply(dd, np.float32(slope), out=lim)
+        np.multiply(dd, np.float32(far), out=cap)
+        cap += np.float32(max_rise_m)
+        np.minimum(lim, cap, out=cap)
+        np.copyto(lim, cap, where=blocked)
+        lim += np.float32(tolerance_m)
+        np.subtract(z[r], z_g, out=dz)
+        np.abs(dz, out=dz)
+        ok = ground[r]
+        np.less_equal(dz, lim, out=ok)
+        ok &= dd >= min_step_m  # empty pixels (distance 0) never pass
+        np.copyto(d_g, dist[r], where=ok)
+        np.copyto(z_g, z[r], where=ok)
+        blocked |= filled[r]
+        blocked &= ~ok
+    if vote_width > 1 and w > 1:
+        ground = _row_majority(ground, filled, vote_width)
+    return ground
+
+
+def _row_majority(mask: BoolImage, filled: BoolImage, width: int) -> BoolImage:
+    """Majority of ``mask`` among the filled pixels of a ``width``-column window (wrapping)."""
+    pad = min(width // 2, mask.shape[1] - 1)
+    kernel = np.ones((1, 2 * pad + 1), np.float32)
+    wrap = lambda a: cv2.copyMakeBorder(a.astype(np.float32), 0, 0, pad, pad, cv2.BORDER_WRAP)  # noqa: E731
+    votes = cv2.filter2D(wrap(mask & filled), -1, kernel, borderType=cv2.BORDER_CONSTANT)[:, pad:-pad]
+    count = cv2.filter2D(wrap(filled), -1, kernel, borderType=cv2.BORDER_CONSTANT)[:, pad:-pad]
+    return filled & (2 * votes > count)
+
+
+def close_holes(valid: BoolImage, max_hole: int = 2, *, wrap: bool = True) -> tuple[BoolImage, np.ndarray, np.ndarray]:
+    """The small holes of a range image and the pixel each one copies.
+
+    Runs of at most ``max_hole`` empty pixels with filled pixels on both sides close with the
+    nearer side's value (the left/upper one on ties), along rows first (across the seam with
+    ``wrap``), then along columns.
+
+    Args:
+        valid: (H, W) bool, True where a point owns the pixel.
+    Returns:
+        ``(holes, rows, cols)``: (H, W) bool pixels that close, and (K,) source row and column
+        of each (in ``np.nonzero(holes)`` order); close an image with
+        ``img[holes] = img[rows, cols]``.
+    """
+    valid = np.asarray(valid, bool)
+    h, w = valid.shape
+    if max_hole <= 0:
+        return np.zeros_like(valid), np.zeros(0, np.intp), np.zeros(0, np.intp)
+    step_h, fill_h = _nearest_filled(valid, max_hole, axis=1, wrap=wrap)
+    after = valid | fill_h
+    step_v, fill_v = _nearest_filled(after, max_hole, axis=0, wrap=False)
+    holes = fill_h | fill_v
+    rows, cols = np.nonzero(holes)
+    horiz = fill_h[rows, cols]
+    src_r = np.where(horiz, rows, rows + step_v[rows, cols])
+    # A vertical source may itself be a pixel closed along its row: follow it to its own source.
+    src_c = (cols + np.where(horiz | fill_h[src_r, cols], step_h[src_r, cols], 0)) % w
+    return holes, src_r, src_c
+
+
+def _nearest_filled(valid: BoolImage, max_hole: int, *, axis: int, wrap: bool) -> tuple[np.ndarray, BoolImage]:
+    """Signed offset along ``axis`` from each empty pixel to the nearer filled pixel, and
+    whether the pixel lies in a run of at most ``max_hole`` empty pixels closed on both sides.
+    A loop over offsets 1..max_hole, vectorised over the image."""
+    n = valid.shape[axis]
+
+    def shifted(k: int) -> BoolImage:  # valid at index + k along the axis (False past the ends)
+        if wrap:
+            return np.roll(valid, -k, axis=axis)
+        out = np.zeros_like(valid)
+        src = [slice(None)] * 2
+        dst = [slice(None)] * 2
+        if abs(k) < n:
+            src[axis] = slice(k, None) if k > 0 else slice(None, n + k)
+            dst[axis] = slice(None, n - k) if k > 0 else slice(-k, None)
+            out[tuple(dst)] = valid[tuple(src)]
+        return out
+
+    before = np.zeros(valid.shape, np.int16)  # distance to the filled pixel before (0: none within reach)
+    after = np.zeros(valid.shape, np.int16)
+    for k in range(max_hole, 0, -1):  # nearest wins: written last
+        before[shifted(-k)] = k
+        after[shifted(k)] = k
+    fill = ~valid & (before > 0) & (after > 0) & (before + after - 1 <= max_hole)
+    step = np.where(before <= after, -before, after).astype(np.intp)
+    return step, fill
+
+
+def row_elevation_steps(projection: RangeProjection, points: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """(H - 1,) angle in radians between the beams of rows r and r + 1.
+
+    From the mean elevation of each row's owner points; rows without points are interpolated
+    and a degenerate result falls back to the mean step over the image.
+    """
+    points = _check_points(projection, np.asarray(points))
+    filled = projection.filled
+    h = filled.shape[0]
+    if h < 2:
+        return np.zeros(0)
+    row_of, _ = np.nonzero(filled)
+    z = points[projection.owner[filled], 2].astype(np.float64)
+    elev = np.arcsin(np.clip(z / np.maximum(projection.range_image[filled], 1e-9), -1.0, 1.0))
+    count = np.bincount(row_of, minlength=h)
+    have = count > 0
+    if have.sum() < 2:
+        return np.full(h - 1, math.radians(0.5))
+    row_elev = np.bincount(row_of, elev, minlength=h) / np.maximum(count, 1)
+    rows = np.arange(h)
+    row_elev = np.interp(rows, rows[have], row_elev[have])
+    steps = np.abs(np.diff(row_elev))
+    mean = abs(row_elev[have][-1] - row_elev[have][0]) / max(1, rows[have][-1] - rows[have][0])
+    return np.where(steps > 1e-5, steps, max(mean, 1e-4))
+
+
+def depth_links(
+    range_image: npt.NDArray[np.float32],
+    valid: BoolImage,
+    row_steps: npt.ArrayLike,
+    *,
+    angle_deg: float = 5.0,
+    wrap: bool = True,
+) -> tuple[BoolImage, BoolImage]:
+    """Bogoslavskyi-Stachniss links between 4-neighbouring pixels.
+
+    For neighbours with ranges d1 >= d2 and beam angle psi between them, the angle
+    beta = atan2(d2 sin psi, d1 - d2 cos psi) is large on one surface and small across a depth
+    jump; they link when beta > ``angle_deg``.
+
+    Args:
+        range_image: (H, W) metres. valid: (H, W) bool.
+        row_steps: (H - 1,) beam angle in radians between rows r and r + 1.
+        wrap: link column W - 1 with column 0 (360-degree scans).
+    Returns:
+        ``(right, down)``: (H, W) bool, pixel (r, c) linked with (r, c + 1 mod W) (the last
+        column is False without ``wrap``); (H - 1, W) bool, (r, c) linked with (r + 1, c).
+    """
+    h, w = range_image.shape
+    right = valid & np.roll(valid, -1, axis=1) & _linked(range_image, np.roll(range_image, -1, axis=1),
+                                                          _min_ratio(2 * math.pi / w, angle_deg))
+    if not wrap:
+        right[:, -1] = False
+    k = _min_ratio(np.asarray(row_steps, dtype=np.float64).reshape(-1, 1), angle_deg).astype(np.float32)
+    down = valid[:-1] & valid[1:] & _linked(range_image[:-1], range_image[1:], k)
+    return right, down
+
+
+def _min_ratio(psi, angle_deg: float):
+    """Smallest near/far range ratio with beta > angle: beta = atan2(d2 sin psi, d1 - d2 cos psi)
+    exceeds theta exactly when d2 / d1 > tan(theta) / (sin psi + tan(theta) cos psi)."""
+    t = math.tan(math.radians(angle_deg))
+    return t / (np.sin(psi) + t * np.cos(psi))
+
+
+def _linked(a: np.ndarray, b: np.ndarray, min_ratio) -> BoolImage:
+    return np.minimum(a, b) > min_ratio * np.maximum(a, b)
+
+
+def label_components(nodes: BoolImage, right: BoolImage, down: BoolImage) -> npt.NDArray[np.int32]:
+    """(H, W) int32 component id per pixel (0 outside ``nodes``), ids 1..K.
+
+    Links are edges of a 4-neighbour graph: ``right`` (H, W) joins (r, c) with (r, c + 1 mod W),
+    ``down`` (H - 1, W) joins (r, c) with (r + 1, c); only links between two nodes count. Solved
+    with one OpenCV labelling of a (2H - 1, 2W) grid that holds the nodes at even positions and
+    the links between them, then a merge of the labels joined across the seam.
+    """
+    h, w = nodes.shape
+    right = right & nodes & np.roll(nodes, -1, axis=1)
+    down = down & nodes[:-1] & nodes[1:]
+    grid = np.zeros((2 * h - 1, 2 * w), np.uint8)
+    grid[::2, ::2] = nodes
+    grid[::2, 1::2] = right  # the last column holds the seam links: joined below
+    grid[1::2, ::2] = down
+    n, lab = cv2.connectedComponents(grid, connectivity=4, ltype=cv2.CV_32S)
+    labels = lab[::2, ::2].copy()
+    seam = right[:, -1]
+    if seam.any():
+        parent = np.arange(n)
+        for a, b in {(int(x), int(y)) for x, y in zip(labels[seam, -1], labels[seam, 0])}:
+            ra, rb = _find(parent, a), _find(parent, b)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+        _, dense = np.unique(_roots(parent), return_inverse=True)
+        labels = dense.astype(np.int32)[labels]  # label 0 (background) stays 0: its root is 0
+    return labels
+
+
+def _find(parent: np.ndarray, i: int) -> int:
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = int(parent[i])
+    return i
+
+
+def _roots(parent: np.ndarray) -> np.ndarray:
+    """Roots of every entry of a union-find array by pointer jumping (vectorised)."""
+    roots = parent.copy()
+    while True:
+        nxt = roots[roots]
+        if np.array_equal(nxt, roots):
+            return roots
+        roots = nxt
+
+
+def mask_components(mask: BoolImage, *, connectivity: int = 8, wrap: bool = True) -> npt.NDArray[np.int32]:
+    """(H, W) int32 connected components of a plain (H, W) bool mask, ids 1..K, 0 outside;
+    with ``wrap``, components touching across the 360-degree seam are one."""
+    if connectivity not in (4, 8):
+        raise AnnotatorError(f"connectivity must be 4 or 8, not {connectivity}")
+    mask = np.asarray(mask, bool)
+    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=connectivity, ltype=cv2.CV_32S)
+    if not wrap or n <= 2 or mask.shape[1] < 2:
+        return labels
+    left, right = labels[:, 0], labels[:, -1]
+    pairs = [(right, left)]
+    if connectivity == 8:
+        pairs += [(right[:-1], left[1:]), (right[1:], left[:-1])]
+    parent = np.arange(n)
+    for a_col, b_col in pairs:
+        both = (a_col > 0) & (b_col > 0)
+        for a, b in {(int(x), int(y)) for x, y in zip(a_col[both], b_col[both])}:
+            ra, rb = _find(parent, a), _find(parent, b)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    _, dense = np.unique(_roots(parent), return_inverse=True)
+    return dense.astype(np.int32)[labels]
+
+
+def region_labels(
+    projection: RangeProjection,
+    points: npt.ArrayLike,
+    exclude: Optional[BoolImage] = None,
+    *,
+    angle_deg: float = 5.0,
+    max_hole: int = 2,
+    wrap: bool = True,
+) -> npt.NDArray[np.int32]:
+    """(H, W) int32 segment id of every pixel: what :func:`connected_region` returns, for all
+    seeds at once (compute once per scan, then ``labels == labels[r, c]`` per click; 0 = empty).
+
+    Off ``exclude`` (default: :func:`ground_pixels`), segments are components over
+    Bogoslavskyi-Stachniss links (:func:`depth_links`, ``angle_deg``; 5 degrees, chosen on
+    RELLIS-3D 000104 where foliage falls apart at the usual 10, see bench/regions.py) among the pixels outside
+    ``exclude``: an object stops at depth jumps and where it stands on the ground. On
+    ``exclude``, they are its plain 4-connected components (the ground patches). Holes of up to
+    ``max_hole`` empty pixels are bridged and belong to the segment around them.
+
+    Args:
+        projection: the scan's range image (H, W).
+        points: (N, 3) scan coordinates, file order.
+        exclude: (H, W) bool, or None for the scan's ground.
+    """
+    h, w = projection.shape
+    if exclude is None:
+        exclude = ground_pixels(projection, points)
+    exclude = np.asarray(exclude, bool)
+    if exclude.shape != (h, w):
+        raise AnnotatorError(f"exclude mask is {exclude.shape}, the range image {(h, w)}")
+    holes, hr, hc = close_holes(projection.filled, max_hole, wrap=wrap)
+    valid = projection.filled | holes
+    ex = exclude & projection.filled
+    ex[holes] = exclude[hr, hc] & projection.filled[hr, hc]
+    rng = projection.range_image.copy()
+    rng[holes] = projection.range_image[hr, hc]
+    right, down = depth_links(rng, valid, row_elevation_steps(projection, points), angle_deg=angle_deg, wrap=wrap)
+    objects = label_components(valid & ~ex, right, down)
+    ground = mask_components(ex, connectivity=4, wrap=wrap)
+    return np.where(ground > 0, ground + objects.max(), objects).astype(np.int32)
+
+
+def connected_region(
+    projection: RangeProjection,
+    points: npt.ArrayLike,
+    seed: tuple[int, int],
+    exclude: Optional[BoolImage] = None,
+    **options,
+) -> BoolImage:
+    """(H, W) bool: the depth-connected region of the range image around ``seed``.
+
+    The seed's segment of :func:`region_labels` (same ``exclude`` and ``options``): off the
+    ground, the object surface reached without crossing a depth jump or the ground; on the
+    ground, the connected ground patch holding the seed.
+
+    Args:
+        projection: the scan's range image (H, W).
+        points: (N, 3) scan coordinates, file order.
+        seed: (row, col) of a filled pixel.
+        exclude: (H, W) bool, or None for the scan's ground.
+    """
+    h, w = projection.shape
+    r, c = (int(v) for v in seed)
+    if not (0 <= r < h and 0 <= c < w):
+        raise AnnotatorError(f"seed pixel ({r}, {c}) lies outside the {h}x{w} range image")
+    if not projection.filled[r, c]:
+        raise AnnotatorError(f"seed pixel ({r}, {c}) is empty (no point projects there)")
+    labels = region_labels(projection, points, exclude, **options)
+    return labels == labels[r, c]

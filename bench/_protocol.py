@@ -1,0 +1,154 @@
+"""The benchmark scans and the standard object/click protocol, shared by clicks.py and regions.py.
+
+Objects are connected components, in the range image, of every non-void ground-truth class
+with at least ``min_points`` points (8-connected, joined across the 360-degree seam). A click
+goes to the pixel of a region farthest from its boundary (distance transform; the top and
+bottom image rows count as boundary, the seam does not).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from _common import SHARED
+
+from annotator.core import Scan
+from annotator.core.labels import semantic_of
+from annotator.core.ontology import load_ontology
+from annotator.core.projection import RangeProjection
+from annotator.io import load_scan
+from annotator.prepared import PreparedScan
+from annotator.regions import mask_components
+
+# Ground classes (raw ids) per ontology, for ground IoU.
+GROUND_IDS = {
+    "rellis": (1, 3, 10, 23, 31, 33),  # dirt, grass, asphalt, concrete, puddle, mud
+    "semantic-kitti": (40, 44, 48, 49, 60, 72),  # road, parking, sidewalk, other-ground, lane-marking, terrain
+}
+
+
+@dataclass
+class BenchScan:
+    """One benchmark scan with its ground truth.
+
+    Attributes:
+        name: ``group/frame``, e.g. ``"rellis/000104"``.
+        prepared: the scan with its derived arrays, as the app and the segmenter see them.
+        gt: (N,) uint32 raw semantic id per point.
+        ignore: ids that are void (neither hit nor error).
+        presets: pseudo-RGB presets the scan supports (None: all).
+        ontology: ontology name of ``gt`` (for ground classes), or None.
+    """
+
+    name: str
+    prepared: PreparedScan
+    gt: np.ndarray
+    ignore: tuple[int, ...] = (0,)
+    presets: Optional[set[str]] = None
+    ontology: Optional[str] = None
+
+    @property
+    def scan(self) -> Scan:
+        return self.prepared.scan
+
+    @property
+    def projection(self) -> RangeProjection:
+        return self.prepared.projection
+
+    @property
+    def labelled(self) -> np.ndarray:
+        """(N,) bool: valid points whose ground truth is not void."""
+        return ~np.isin(self.gt, self.ignore) & self.scan.valid
+
+
+def _bench_scan(name, scan, gt, **kw) -> BenchScan:
+    return BenchScan(name, PreparedScan(scan), np.asarray(gt, np.uint32), **kw)
+
+
+def load_scans(demo_frames: int = 2, *, only: Optional[str] = None, rellis_sensor: Optional[str] = None) -> list[BenchScan]:
+    """The benchmark scans: generated demo frames, RELLIS-3D 000104, SemanticKITTI 000750 and
+    KITTI 004139 (objects only, everything else void) when ../shared/data holds them."""
+    out: list[BenchScan] = []
+    want = lambda name: only is None or only in name  # noqa: E731
+    if demo_frames and want("demo"):
+        root = Path(tempfile.gettempdir()) / f"clicks_demo_{demo_frames}"
+        if not (root / "sequences" / "00" / "velodyne" / f"{demo_frames - 1:06d}.bin").exists():
+            from annotator.cli import main
+
+            main(["demo-data", str(root), "--frames", str(demo_frames)])
+        for k in range(demo_frames):
+            scan = load_scan(root / "sequences" / "00" / "velodyne" / f"{k:06d}.bin")
+            out.append(_bench_scan(f"demo/{k:06d}", scan, semantic_of(scan.labels), ontology="rellis"))
+    rellis = SHARED / "rellis" / "000104.bin"
+    if rellis.exists() and want("rellis/000104"):
+        scan = load_scan(rellis, rellis_sensor)
+        out.append(_bench_scan("rellis/000104", scan, semantic_of(scan.labels), ontology="rellis"))
+    sk = SHARED / "semantickitti-o3dml" / "000750_points.npy"
+    if sk.exists() and want("semantickitti/000750"):
+        scan = load_scan(sk)
+        train = np.load(SHARED / "semantickitti-o3dml" / "000750_labels.npy").reshape(-1)
+        raw = load_ontology("semantic-kitti").to_raw(train)
+        out.append(_bench_scan("semantickitti/000750", scan, raw, presets={"rrr", "hhh"}, ontology="semantic-kitti"))
+    kitti = SHARED / "kitti" / "004139.bin"
+    if kitti.exists() and want("kitti/004139"):
+        scan = load_scan(kitti, labels=False)
+        objects = semantic_of(np.fromfile(SHARED / "kitti" / "004139_objects.label", dtype=np.uint32))
+        out.append(_bench_scan("kitti/004139", scan, objects))
+    return out
+
+
+def objects_of(bs: BenchScan, min_points: int = 200) -> list[tuple[int, np.ndarray]]:
+    """(semantic id, (N,) bool points) of each object, largest first.
+
+    An object is a connected component (8-connected, across the seam) of one non-void class
+    in the range image; its points are the points of that class in its pixels, hidden ones
+    included.
+    """
+    proj, gt = bs.projection, bs.gt
+    owner_gt = np.zeros(proj.shape, np.int64) - 1
+    owner_gt[proj.filled] = gt[proj.owner[proj.filled]]
+    out = []
+    for cls in np.unique(gt[bs.scan.valid]):
+        if cls in bs.ignore:
+            continue
+        comp = mask_components(owner_gt == cls, connectivity=8)
+        counts = np.bincount(_point_components(proj, comp, gt == cls), minlength=comp.max() + 1)
+        for k in np.flatnonzero(counts[1:] >= min_points) + 1:
+            pts = proj.points_in(comp == k) & (gt == cls)
+            out.append((int(cls), pts))
+    out.sort(key=lambda o: -int(o[1].sum()))
+    return out
+
+
+def _point_components(proj: RangeProjection, comp: np.ndarray, members: np.ndarray) -> np.ndarray:
+    """Component id of the pixel of every member point (0 where the pixel is in no component)."""
+    idx = np.flatnonzero(members & proj.projected)
+    return comp[proj.pixel_row[idx], proj.pixel_col[idx]]
+
+
+def boundary_distance(region: np.ndarray) -> np.ndarray:
+    """(H, W) float32 distance of each pixel of a bool region to its boundary (0 outside).
+
+    The top and bottom borders count as boundary; the left and right ones do not (the image
+    wraps round, so the distance transform runs on a wrap-padded copy).
+    """
+    region = np.asarray(region, bool)
+    pad = min(region.shape[1], 128)
+    padded = cv2.copyMakeBorder(region.astype(np.uint8), 1, 1, pad, pad, cv2.BORDER_WRAP)
+    padded[0], padded[-1] = 0, 0
+    return cv2.distanceTransform(padded, cv2.DIST_L2, 5)[1:-1, pad:-pad]
+
+
+def farthest_from_boundary(region: np.ndarray) -> tuple[int, int]:
+    """(row, col) of the pixel of an (H, W) bool region farthest from its boundary."""
+    if not np.any(region):
+        raise ValueError("empty region: nowhere to click")
+    dist = boundary_distance(region)
+    r, c = np.unravel_index(int(dist.argmax()), dist.shape)
+    return int(r), int(c)

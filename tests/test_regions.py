@@ -1,0 +1,201 @@
+"""Geometric regions: ground and depth-connected regions on ray-cast scenes and on RELLIS-3D."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from annotator.core.errors import AnnotatorError
+from annotator.io import load_scan
+from annotator.core.projection import RangeProjection, project
+from annotator.regions import (close_holes, connected_region, depth_links, ground_pixels, mask_components,
+                               region_labels)
+
+H, W = 32, 512
+SENSOR_HEIGHT = 1.7
+
+
+def _rays(rows: int = H, cols: int = W, up_deg: float = 5.0, down_deg: float = -25.0) -> np.ndarray:
+    """(rows, cols, 3) unit rays of an organised sensor with the SemanticKITTI column convention."""
+    elev = np.radians(np.linspace(up_deg, down_deg, rows))
+    azim = np.pi * (1.0 - 2.0 * (np.arange(cols) + 0.5) / cols)  # col = 0.5 (1 - atan2 / pi) W
+    e, a = np.meshgrid(elev, azim, indexing="ij")
+    return np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
+
+
+def _box_hit(rays: np.ndarray, lo, hi) -> np.ndarray:
+    """Ray parameter where each ray enters the axis-aligned box [lo, hi] (inf on a miss)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = (np.asarray(lo) - 0.0) / rays
+        t1 = (np.asarray(hi) - 0.0) / rays
+    near = np.nanmax(np.minimum(t0, t1), axis=-1)
+    far = np.nanmin(np.maximum(t0, t1), axis=-1)
+    return np.where((far >= near) & (near > 0), near, np.inf)
+
+
+def _scene(boxes, *, max_range: float = 60.0, slope_deg: float = 0.0):
+    """Ray-cast a ground plane at z = -1.7 m (rising ``slope_deg`` along +x, so a hill ahead and
+    a valley behind) plus boxes; returns (projection, points, box id image).
+
+    Every pixel with a hit owns one point (an organised, lossless range image); box id 0 is
+    the ground, -1 empty, k >= 1 the k-th box.
+    """
+    rays = _rays()
+    dz = rays[..., 2] - np.tan(np.radians(slope_deg)) * rays[..., 0]  # z - s x along the ray
+    with np.errstate(divide="ignore"):
+        t_ground = np.where(dz < 0, -SENSOR_HEIGHT / dz, np.inf)
+    hits = [t_ground] + [_box_hit(rays, lo, hi) for lo, hi in boxes]
+    t = np.min(hits, axis=0)
+    which = np.argmin(hits, axis=0)
+    ok = t < max_range
+    which = np.where(ok, which, -1)
+    points = (rays * np.where(ok, t, 0)[..., None]).reshape(-1, 3).astype(np.float32)
+    owner = np.where(ok.ravel(), np.arange(H * W), -1).reshape(H, W)
+    rr, cc = np.indices((H, W))
+    proj = RangeProjection(
+        range_image=np.where(ok, t, 0).astype(np.float32), owner=owner.astype(np.int64),
+        pixel_row=np.where(ok, rr, -1).ravel().astype(np.int32), pixel_col=np.where(ok, cc, -1).ravel().astype(np.int32),
+        lin=np.where(ok.ravel(), np.arange(H * W), -1).astype(np.int64))
+    return proj, points, which
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / (a | b).sum())
+
+
+# A 2 m cube standing on the ground 8 m ahead (+x: the middle column), and one behind the seam (-x).
+FRONT = ((7.0, -1.0, -SENSOR_HEIGHT), (9.0, 1.0, 0.3))
+SEAM = ((-9.0, -1.0, -SENSOR_HEIGHT), (-7.0, 1.0, 0.3))
+
+
+def test_ground_and_box_separate():
+    proj, points, which = _scene([FRONT])
+    ground = ground_pixels(proj, points)
+    assert _iou(ground, which == 0) > 0.97
+    box = which == 1
+    bottom = box & ~np.roll(box, -1, axis=0)  # its lowest pixel per column, where it meets the ground
+    assert not ground[box & ~bottom].any()
+    seed = tuple(np.argwhere(box)[box.sum() // 2])
+    region = connected_region(proj, points, seed, ground)
+    assert _iou(region, box) > 0.9
+    assert not (region & (which == 0) & ground).any()  # never spills onto the ground
+
+
+def test_region_on_ground_is_the_ground_component():
+    proj, points, which = _scene([FRONT])
+    ground = ground_pixels(proj, points)
+    seed = tuple(np.argwhere(ground)[0])
+    region = connected_region(proj, points, seed, ground)
+    assert _iou(region, ground) > 0.99 and not (region & ~ground).any()
+    assert (region & (which == 1)).sum() <= (which == 1).any(axis=0).sum()  # the box: its bottom row at most
+
+
+def test_region_wraps_round_the_seam():
+    proj, points, which = _scene([SEAM])
+    box = which == 1
+    assert box[:, 0].any() and box[:, -1].any(), "the box must straddle the seam"
+    rows = np.flatnonzero(box[:, 0])
+    region = connected_region(proj, points, (int(rows[len(rows) // 2]), 0))
+    assert region[:, -1].any() and _iou(region, box) > 0.9
+    # without wrapping, the box splits in two at the seam
+    cut = connected_region(proj, points, (int(rows[len(rows) // 2]), 0), wrap=False)
+    assert not cut[:, -1].any()
+
+
+def test_depth_jump_splits_touching_objects():
+    near = ((5.0, -2.0, -SENSOR_HEIGHT), (5.5, 0.0, 0.3))  # left half in the image (y < 0)
+    far = ((12.0, -0.2, -SENSOR_HEIGHT), (12.5, 3.0, 0.3))
+    proj, points, which = _scene([near, far])
+    a, b = which == 1, which == 2
+    # the two boxes are neighbours in the image: some column pair has one on each side
+    assert (a[:, :-1] & b[:, 1:]).any() or (b[:, :-1] & a[:, 1:]).any()
+    ground = ground_pixels(proj, points)
+    labels = region_labels(proj, points, ground)
+    la, lb = set(np.unique(labels[a & ~ground])), set(np.unique(labels[b & ~ground]))
+    assert len(la) == 1 and len(lb) == 1 and not la & lb
+
+
+def test_ground_follows_a_hill():
+    proj, points, which = _scene([], slope_deg=12.0)
+    assert (which == 0).sum() > 0.4 * H * W
+    assert _iou(ground_pixels(proj, points), which == 0) > 0.97
+    # the slope limit is what lets it pass: at 8 degrees the hill straight ahead is not ground
+    ahead = np.zeros((H, W), bool)
+    ahead[:, W // 2 - 8:W // 2 + 8] = True
+    far_up = ahead & (which == 0) & (points[:, 0] > 6).reshape(H, W)
+    assert far_up.sum() > 20 and ground_pixels(proj, points, max_slope_deg=8.0)[far_up].mean() < 0.2
+
+
+def test_depth_links_angle_criterion():
+    w = 2048  # 0.18 degrees between columns
+    rng = np.full((1, w), 10.0, np.float32)
+    rng[0, 50:] = 10.05  # 0.5 % farther: the same surface
+    rng[0, 100:200] = 20.0  # a jump to a wall twice as far
+    right, down = depth_links(rng, np.ones_like(rng, bool), np.zeros(0), angle_deg=10.0, wrap=True)
+    assert right[0, 49] and not right[0, 99] and right[0, 150] and not right[0, 199]
+    assert right[0, -1]  # column W - 1 links to column 0 across the seam
+    assert not depth_links(rng, np.ones_like(rng, bool), np.zeros(0), wrap=False)[0][0, -1]
+    assert down.shape == (0, w)
+
+
+def test_small_holes_close_and_open_borders_do_not():
+    valid = np.ones((3, 8), bool)
+    valid[1, 3:5] = False  # a 2-pixel hole inside a row
+    valid[0, 0] = False  # on the seam: closes across it (columns 7 and 1)
+    valid[2, :] = True
+    holes, rows, cols = close_holes(valid, 2)
+    assert holes.sum() == 3 and holes[1, 3] and holes[1, 4] and holes[0, 0]
+    src = {(int(r), int(c)): (int(a), int(b)) for r, c, a, b in zip(*np.nonzero(holes), rows, cols)}
+    assert src[(1, 3)] == (1, 2) and src[(1, 4)] == (1, 5)
+    assert src[(0, 0)] == (0, 7)  # across the seam: column 7 is as near as column 1
+    assert not close_holes(valid, 2, wrap=False)[0][0, 0]  # without wrap the hole is open to one side
+    long_run = np.ones((2, 8), bool)
+    long_run[:, 4:7] = False  # three empty columns: longer than max_hole, they stay open
+    assert not close_holes(long_run, 2)[0].any()
+    assert close_holes(long_run, 3)[0][:, 4:7].all()
+
+
+def test_mask_components_join_across_the_seam():
+    m = np.zeros((4, 10), bool)
+    m[1, :2] = True
+    m[1, -2:] = True
+    m[3, 4] = True
+    lab = mask_components(m, connectivity=8)
+    assert lab[1, 0] == lab[1, -1] and lab[3, 4] != lab[1, 0] and lab.max() == 2
+    assert mask_components(m, wrap=False).max() == 3
+
+
+def test_bad_input_is_one_clear_error():
+    proj, points, which = _scene([FRONT])
+    with pytest.raises(AnnotatorError, match="outside"):
+        connected_region(proj, points, (H, 0))
+    empty = tuple(np.argwhere(which == -1)[0])
+    with pytest.raises(AnnotatorError, match="empty"):
+        connected_region(proj, points, empty)
+    with pytest.raises(AnnotatorError, match=r"\(N, 3\)"):
+        ground_pixels(proj, points[:, :2])
+    with pytest.raises(AnnotatorError, match="points but"):
+        ground_pixels(proj, points[:10])
+    with pytest.raises(AnnotatorError, match="exclude mask"):
+        region_labels(proj, points, np.zeros((2, 2), bool))
+
+
+RELLIS_GROUND = (1, 3, 10, 23, 31, 33)
+
+
+def test_rellis_ground_and_person(rellis_bin):
+    scan = load_scan(rellis_bin)
+    proj = project(scan)
+    sem = scan.labels & 0xFFFF
+    ground = ground_pixels(proj, scan.points)
+    labelled = scan.valid & (sem > 0)
+    pred, gt = proj.points_in(ground), np.isin(sem, RELLIS_GROUND)
+    assert _iou(pred & labelled, gt & labelled) > 0.88
+    # the person (1,310 points) is one depth-connected region, cut from the ground it stands on
+    person = sem == 17
+    pix = np.zeros(proj.shape, bool)
+    pix[proj.pixel_row[person], proj.pixel_col[person]] = True
+    seed = tuple(np.argwhere(pix)[pix.sum() // 2])
+    region = proj.points_in(connected_region(proj, scan.points, seed, ground)) & labelled
+    assert (region & person).sum() > 0.97 * region.sum()  # no grass or bush leaks in
+    assert (region & person).sum() > 0.8 * person.sum()
