@@ -42,17 +42,23 @@ class SegmenterConfig:
     narrow objects both keep detail); chosen before the candidate rule, on the demo and
     RELLIS-3D 000104 (``bench/clicks.py --window W --view-height H`` re-measures).
 
-    The candidate rule (``geometry_prior``, ``previous_decay``, ``segment_weight``,
-    ``continuity``, ``join_seams``) was chosen on RELLIS-3D 000104 alone (``rin``, the 12
-    largest objects of the standard protocol, ``bench/clicks.py --only rellis --set F=V``);
-    the demo, SemanticKITTI 000750 and KITTI 004139 only report it. Mean IoU at clicks 1 / 5
-    / 10 there: geometry_prior 0.8 with the previous mask kept at full score 0.443 / 0.489 /
-    0.509 (no click ever lowers IoU, but later clicks hardly help); previous_decay 0.7 0.443 /
-    0.572 / 0.568; segment_weight 0 (SAM's own scores) 0.367 / 0.375 / 0.354; join_seams on
-    0.372 / 0.534 / 0.560 (SAM in the next window over-extends ground regions), so it is off;
-    previous_decay 0.5 with continuity 0: 0.443 / 0.629 / 0.623 but 2.5 drops per object
-    (masks flip between clicks); refine_candidates off: 0.443 / 0.462 / 0.512; click_weight 2:
-    0.443 / 0.561 / 0.486. The chosen rule: 0.443 / 0.572 / 0.568, 0.33 drops per object.
+    The candidate rule was chosen on RELLIS-3D 000104 alone (``rin``, the 12 largest objects
+    of the standard protocol, ``bench/clicks.py --only rellis --set FIELD=VALUE``); the demo,
+    SemanticKITTI 000750 and KITTI 004139 only report it. Kept: geometry_prior 0.5,
+    previous_decay 0.7, segment_weight 1, continuity 1, ground_continuity 0,
+    refine_candidates on, click_weight 0, join_seams off. Mean IoU at clicks 1 / 5 / 10 of the
+    alternatives tried (each from the rule of its time):
+    - geometry_prior 0.8, previous mask kept at full score: 0.443 / 0.489 / 0.509 (no click
+      lowers IoU, but later clicks hardly help); previous_decay 0.7 then: 0.443 / 0.572 / 0.568;
+    - segment_weight 0 (SAM's own scores): 0.367 / 0.375 / 0.354;
+    - join_seams on: 0.372 / 0.534 / 0.560 (SAM in the next window over-extends ground regions);
+    - previous_decay 0.5, continuity 0: 0.443 / 0.629 / 0.623, but 2.5 drops per object;
+    - refine_candidates off: 0.443 / 0.462 / 0.512; click_weight 2: 0.443 / 0.561 / 0.486;
+    - ground_continuity, as mean IoU over all 10 clicks, RELLIS rin / SemanticKITTI rrr (held
+      out), applied after any ground click: 1: 0.531 / 0.265, 0.25: 0.545 / 0.271, 0: 0.552 /
+      0.277, but then a negative click on the ground at a person's feet let a bad SAM mask win
+      (the RELLIS person test: IoU 0.34); applied only while labelling the ground itself (kept):
+      0.545 / 0.281.
     Windows of the same angle on narrower images (SemanticKITTI 000750 is 1024 columns wide:
     384-column windows) were tried there: 0.200 / 0.267 / 0.307 -> 0.225 / 0.264 / 0.292, no gain.
     """
@@ -76,6 +82,7 @@ class SegmenterConfig:
     click_weight: float = 0.0  # SAM's scores are multiplied by (share of all clicks its raw mask honours)^this
     refine_candidates: bool = True  # refining decodes give all SAM candidates too (else SAM's own pick)
     segment_weight: float = 1.0  # on an object click, SAM's scores are multiplied by IoU(mask, clicked segment)^this
+    ground_continuity: float = 0.0  # the same after a ground click while labelling the ground
     continuity: float = 1.0  # after the first click, scores are multiplied by IoU(candidate, corrected previous)^this
 
 
@@ -108,6 +115,7 @@ class RefineState:
     windows: dict[int, tuple] = field(default_factory=dict)
     mask: Optional[npt.NDArray[np.bool_]] = None
     score: float = 0.0
+    clicks: frozenset = frozenset()  # (row, col, positive) of the prompt these belong to
 
 
 _BACKENDS: dict[tuple[str, Optional[int]], SamOnnxBackend] = {}
@@ -271,14 +279,21 @@ class SamSegmenter:
             # so one click never throws away what the earlier ones got right.
             kept_before = repair(state.mask | others, segments, solid, pos, neg)
             prev_active = previous.get(active)
-            proposals = [replace(x, score=x.score * _iou2d(x.mask, kept_before) ** c.continuity) for x in proposals]
+            new = _clicks(pos, neg) - state.clicks
+            # labelling the ground itself (every positive click on it), a click on the ground asks
+            # for more than the small patch the previous mask can take: there SAM's masks are
+            # weighed by ground_continuity instead
+            on_ground = (bool(new) and not solid[segments[pos[:, 0], pos[:, 1]]].any()
+                         and all(not solid[segments[r, col]] for r, col, _ in new))
+            exponent = c.ground_continuity if on_ground else c.continuity
+            proposals = [replace(x, score=x.score * _iou2d(x.mask, kept_before) ** exponent) for x in proposals]
             proposals.append(Candidate(kept_before, state.score * c.previous_decay, "previous",
                                        low_res=prev_active[2] if prev_active is not None else None, window=active))
         ranked = rank(proposals)
         if c.join_seams and ranked and ranked[0].window >= 0:
             joined = self._across_edges(prepared, preset, win, ranked[0].mask, active, neg)
             ranked[0] = replace(ranked[0], mask=repair(joined, segments, solid, pos, neg))
-        return Segmentation(ranked, kept, active, *active_clicks)
+        return Segmentation(ranked, kept, active, *active_clicks, _clicks(pos, neg))
 
     def _across_edges(self, prepared: PreparedScan, preset: str, win: ScanWindows, mask: npt.NDArray[np.bool_],
                       active: int, negative: np.ndarray, *, band: int = 2, seeds: int = 3) -> npt.NDArray[np.bool_]:
@@ -347,6 +362,7 @@ class Segmentation:
     active: int
     active_xy: np.ndarray
     active_labels: np.ndarray
+    clicks: frozenset = frozenset()
 
     def state(self, choice: int = 0) -> RefineState:
         """The refinement state to pass with the next prompt when candidate ``choice`` is kept."""
@@ -354,7 +370,11 @@ class Segmentation:
         chosen = self.candidates[choice]
         if chosen.low_res is not None:  # a geometric candidate: SAM decodes afresh next time
             windows[self.active] = (self.active_xy, self.active_labels, chosen.low_res)
-        return RefineState(windows, chosen.mask, chosen.score)
+        return RefineState(windows, chosen.mask, chosen.score, self.clicks)
+
+
+def _clicks(pos: np.ndarray, neg: np.ndarray) -> frozenset:
+    return frozenset([(int(r), int(c), True) for r, c in pos] + [(int(r), int(c), False) for r, c in neg])
 
 
 def _clicks_kept(mask: npt.NDArray[np.bool_], pos: np.ndarray, neg: np.ndarray) -> float:
