@@ -58,7 +58,11 @@ class SegmenterConfig:
       out), applied after any ground click: 1: 0.531 / 0.265, 0.25: 0.545 / 0.271, 0: 0.552 /
       0.277, but then a negative click on the ground at a person's feet let a bad SAM mask win
       (the RELLIS person test: IoU 0.34); applied only while labelling the ground itself (kept):
-      0.545 / 0.281.
+      0.545 / 0.281;
+    - SAM's own pick on refining clicks and no held previous mask (what the segmenter did
+      before the candidates): 0.443 / 0.629 / 0.613, mean over 10 clicks 0.572, but 2.5 drops
+      per object (the mask flips on every other click); holding only negative clicks: 0.443 /
+      0.486 / 0.589.
     Windows of the same angle on narrower images (SemanticKITTI 000750 is 1024 columns wide:
     384-column windows) were tried there: 0.200 / 0.267 / 0.307 -> 0.225 / 0.264 / 0.292, no gain.
     """
