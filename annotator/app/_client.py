@@ -310,9 +310,9 @@ class ClientUI:
 
     def _mask_message(self) -> str:
         p = self.prompt
-        which = (f" · candidate {p.shown + 1}/{len(p.candidates)}: {p.candidates[p.shown].label} (M: next)"
-                 if p is not None and len(p.candidates) > 1 else "")
-        return f"mask: {int(self.mask.sum())} points{which}"
+        if p is not None and len(p.candidates) > 1:  # the point count is in the status line already
+            return f"candidate {p.shown + 1}/{len(p.candidates)}: {p.candidates[p.shown].label} (M: next)"
+        return "mask ready"
 
     @_reported
     def next_candidate(self) -> None:
