@@ -20,7 +20,6 @@ import functools
 import threading
 import traceback
 import weakref
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Optional, Protocol
@@ -114,15 +113,14 @@ class Session:
         segmenter: the 2D segmenter of prompts; or ``segmenter_factory`` makes it on the first
             click (default: a new SAM segmenter).
         preset: pseudo-RGB channels SAM sees (``"rin"``: range, intensity, near-range reflectivity).
-        history: an earlier history of this scan to continue (the workspace keeps it on eviction).
         autosave: write the labels (atomically) after every edit, so none is ever lost.
         journal: keep the undo history in a journal beside the labels (``annotator._journal``),
-            so undo works across restarts; read back here when no ``history`` is given.
+            so undo works across restarts and after a workspace closed the session; read back here.
     """
 
     def __init__(self, prepared: PreparedScan, *, label_path: Optional[Path] = None,
                  segmenter: Optional[Segmenter] = None, segmenter_factory: Optional[Callable[[], Segmenter]] = None,
-                 preset: str = "rin", history: Optional[History] = None, autosave: bool = False,
+                 preset: str = "rin", autosave: bool = False,
                  journal: bool = False) -> None:
         scan = prepared.scan
         self.prepared = prepared
@@ -133,10 +131,10 @@ class Session:
         self.labels: npt.NDArray[np.uint32] = (
             scan.labels.copy() if scan.labels is not None else np.zeros(len(scan), dtype=np.uint32)
         )
-        self.history = history or History()
+        self.history = History()
         self.journal = Journal(self.label_path) if journal else None
         self.journal_path_hint = self.label_path.name
-        if self.journal is not None and history is None:
+        if self.journal is not None:
             self.journal.load(self.labels, self.history)
         self.revision = 0  # bumped on every change; clients compare it to know they are stale
         self.saved_revision = 0
@@ -205,19 +203,14 @@ class Session:
     def retire(self) -> bool:
         """Close the session for good if nothing would be lost: no unsaved edits, no open prompt.
 
-        Returns False (and changes nothing) otherwise. Later edits raise; the caller keeps
-        ``history`` (see ``Workspace``).
+        Returns False (and changes nothing) otherwise. Later edits raise; the history stays in
+        the journal, if the session keeps one.
         """
         with self._lock:
             if self.revision != self.saved_revision or any(not p.closed for p in self._prompts):
                 return False
             self._retired = True
             return True
-
-    def labels_checksum(self) -> int:
-        """crc32 of the labels (to tell whether a kept history still fits a label file)."""
-        with self._lock:
-            return zlib.crc32(self.labels.tobytes())
 
     @property
     def open_prompts(self) -> int:

@@ -10,10 +10,9 @@ frame's labels change::
     ws.on_change(lambda frame, revision: ...)
     data = ws.export_zip()            # SemanticKITTI layout, names as on disk
 
-Eviction never drops work: a session with unsaved edits or an open prompt handle stays, an
-evicted session refuses further edits, and its undo history is kept and handed back when the
-frame is reopened (if its label file is still the one the history ends with).
-Sessions keep a journal beside their labels, so undo also works after a restart.
+Eviction never drops work: a session with unsaved edits or an open prompt handle stays, and
+an evicted session refuses further edits. Sessions keep their undo history in a journal beside
+their labels, so it comes back when a frame is reopened, after eviction or a restart alike.
 """
 
 from __future__ import annotations
@@ -22,19 +21,16 @@ import io
 import threading
 import traceback
 import zipfile
-import zlib
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Literal, Optional
 
-import numpy as np
-
 from .core.errors import AnnotatorError
 from .core.labels import read_labels
 from .io import Frame, open_dataset
 from .prepared import PreparedScan, check_preset
-from .session import History, Segmenter, Session
+from .session import Segmenter, Session
 
 ChangeListener = Callable[[int, int], None]
 Stage = Literal["closed", "opening", "encoding", "ready", "failed"]
@@ -82,7 +78,6 @@ class Workspace:
         self._segmenter = segmenter
         self._segmenter_config = segmenter_config
         self._sessions: "OrderedDict[int, Session]" = OrderedDict()
-        self._histories: dict[int, tuple[History, int]] = {}  # evicted sessions' history and label checksum
         self._preparation: dict[int, Preparation] = {}
         self._opening: dict[int, threading.Lock] = {}
         self._listeners: list[ChangeListener] = []
@@ -144,14 +139,8 @@ class Workspace:
     def _open(self, i: int) -> Session:
         frame = self.dataset.frames[i]
         scan = self.dataset.load(i)
-        with self._lock:
-            kept = self._histories.pop(i, None)
-        history = None
-        if kept is not None and kept[1] == zlib.crc32(np.ascontiguousarray(scan.labels if scan.labels is not None
-                                                                            else np.zeros(len(scan), np.uint32)).tobytes()):
-            history = kept[0]  # the labels on disk are still the ones this history ends with
         session = Session(PreparedScan(scan), label_path=frame.label_path, segmenter_factory=lambda: self.segmenter,
-                          preset=self.preset, history=history, autosave=self.autosave, journal=True)
+                          preset=self.preset, autosave=self.autosave, journal=True)
         session.subscribe(lambda revision, i=i: self._notify(i, revision))
         return session
 
@@ -164,8 +153,7 @@ class Workspace:
             session = self._sessions[old]
             if old == keep_frame or not session.retire():
                 continue
-            del self._sessions[old]
-            self._histories[old] = (session.history, session.labels_checksum())
+            del self._sessions[old]  # its history is in its journal
             self._preparation.pop(old, None)
 
     # -- preparation ------------------------------------------------------------------
