@@ -46,14 +46,15 @@ class SegmenterConfig:
     of the standard protocol, ``bench/clicks.py --only rellis --set FIELD=VALUE``); the demo,
     SemanticKITTI 000750 and KITTI 004139 only report it. Kept: geometry_prior 0.5,
     previous_decay 0.7, segment_weight 1, continuity 1, ground_continuity 0,
-    refine_candidates on, click_weight 0, join_seams off. Mean IoU at clicks 1 / 5 / 10 of the
+    refine_candidates on, join_seams off. Mean IoU at clicks 1 / 5 / 10 of the
     alternatives tried (each from the rule of its time):
     - geometry_prior 0.8, previous mask kept at full score: 0.443 / 0.489 / 0.509 (no click
       lowers IoU, but later clicks hardly help); previous_decay 0.7 then: 0.443 / 0.572 / 0.568;
     - segment_weight 0 (SAM's own scores): 0.367 / 0.375 / 0.354;
     - join_seams on: 0.372 / 0.534 / 0.560 (SAM in the next window over-extends ground regions);
     - previous_decay 0.5, continuity 0: 0.443 / 0.629 / 0.623, but 2.5 drops per object;
-    - refine_candidates off: 0.443 / 0.462 / 0.512; click_weight 2: 0.443 / 0.561 / 0.486;
+    - refine_candidates off: 0.443 / 0.462 / 0.512; SAM's scores also times the squared share
+      of all clicks its raw mask honours: 0.443 / 0.561 / 0.486;
     - ground_continuity, as mean IoU over all 10 clicks, RELLIS rin / SemanticKITTI rrr (held
       out), applied after any ground click: 1: 0.531 / 0.265, 0.25: 0.545 / 0.271, 0: 0.552 /
       0.277, but then a negative click on the ground at a person's feet let a bad SAM mask win
@@ -83,7 +84,6 @@ class SegmenterConfig:
     ground_prior: float = 0.5  # the ground patch's score
     join_seams: bool = False  # continue the best mask into the next window when it runs into a window edge (see below)
     previous_decay: float = 0.7  # the corrected previous mask keeps its score times this
-    click_weight: float = 0.0  # SAM's scores are multiplied by (share of all clicks its raw mask honours)^this
     refine_candidates: bool = True  # refining decodes give all SAM candidates too (else SAM's own pick)
     segment_weight: float = 1.0  # on an object click, SAM's scores are multiplied by IoU(mask, clicked segment)^this
     ground_continuity: float = 0.0  # the same after a ground click while labelling the ground
@@ -231,6 +231,7 @@ class SamSegmenter:
             raise AnnotatorError("a prompt needs a positive click or a box")
         windows = {pick_view(win.views, float(col)) for col in pos[:, 1]} | {active}
         previous = state.windows if state is not None else {}
+        clicks = _clicks(pos, neg)
         kept: dict[int, tuple] = {}
         others = np.zeros(win.image.shape[:2], dtype=bool)
         sam: list[Candidate] = []
@@ -266,8 +267,7 @@ class SamSegmenter:
         first = state is None or state.mask is None
         weigh_segment = first and clicked is not None  # a first click on an object: SAM's masks should match its segment
         proposals = [replace(x, score=x.score * consistency(x.mask, segments, areas, solid)
-                             * (_iou2d(x.mask, clicked) ** c.segment_weight if weigh_segment else 1.0)
-                             * _clicks_kept(x.mask, pos, neg) ** c.click_weight)
+                             * (_iou2d(x.mask, clicked) ** c.segment_weight if weigh_segment else 1.0))
                      for x in sam]
         if c.snap:
             proposals = [replace(x, mask=snap(x.mask, segments, areas, solid, min_share=c.snap_share),
@@ -283,7 +283,7 @@ class SamSegmenter:
             # so one click never throws away what the earlier ones got right.
             kept_before = repair(state.mask | others, segments, solid, pos, neg)
             prev_active = previous.get(active)
-            new = _clicks(pos, neg) - state.clicks
+            new = clicks - state.clicks
             # labelling the ground itself (every positive click on it), a click on the ground asks
             # for more than the small patch the previous mask can take: there SAM's masks are
             # weighed by ground_continuity instead
@@ -297,7 +297,7 @@ class SamSegmenter:
         if c.join_seams and ranked and ranked[0].window >= 0:
             joined = self._across_edges(prepared, preset, win, ranked[0].mask, active, neg)
             ranked[0] = replace(ranked[0], mask=repair(joined, segments, solid, pos, neg))
-        return Segmentation(ranked, kept, active, *active_clicks, _clicks(pos, neg))
+        return Segmentation(ranked, kept, active, *active_clicks, clicks)
 
     def _across_edges(self, prepared: PreparedScan, preset: str, win: ScanWindows, mask: npt.NDArray[np.bool_],
                       active: int, negative: np.ndarray, *, band: int = 2, seeds: int = 3) -> npt.NDArray[np.bool_]:
@@ -381,24 +381,18 @@ def _clicks(pos: np.ndarray, neg: np.ndarray) -> frozenset:
     return frozenset([(int(r), int(c), True) for r, c in pos] + [(int(r), int(c), False) for r, c in neg])
 
 
-def _clicks_kept(mask: npt.NDArray[np.bool_], pos: np.ndarray, neg: np.ndarray) -> float:
-    """Share of the clicks a mask honours as SAM drew it: positives inside, negatives outside."""
-    n = len(pos) + len(neg)
-    if n == 0:
-        return 1.0
-    kept = np.count_nonzero(mask[pos[:, 0], pos[:, 1]]) + np.count_nonzero(~mask[neg[:, 0], neg[:, 1]])
-    return kept / n
-
-
 def _iou2d(a: npt.NDArray[np.bool_], b: npt.NDArray[np.bool_]) -> float:
     union = np.count_nonzero(a | b)
     return np.count_nonzero(a & b) / union if union else 0.0
 
 
+def _click_set(xy: np.ndarray, labels: np.ndarray) -> set:
+    return {(float(x), float(y), float(c)) for (x, y), c in zip(xy, labels)}
+
+
 def _same_clicks(old_xy: np.ndarray, old_labels: np.ndarray, xy: np.ndarray, labels: np.ndarray) -> bool:
     """True when a window's clicks are the ones it had (as sets)."""
-    old = {(float(x), float(y), float(c)) for (x, y), c in zip(old_xy, old_labels)}
-    return len(xy) == len(old_xy) and old == {(float(x), float(y), float(c)) for (x, y), c in zip(xy, labels)}
+    return len(xy) == len(old_xy) and _click_set(old_xy, old_labels) == _click_set(xy, labels)
 
 
 def _one_click_added(old_xy: np.ndarray, old_labels: np.ndarray, xy: np.ndarray, labels: np.ndarray) -> bool:
@@ -409,9 +403,8 @@ def _one_click_added(old_xy: np.ndarray, old_labels: np.ndarray, xy: np.ndarray,
     """
     if len(xy) != len(old_xy) + 1:
         return False
-    old = {(float(x), float(y), float(c)) for (x, y), c in zip(old_xy, old_labels)}
-    new = {(float(x), float(y), float(c)) for (x, y), c in zip(xy, labels)}
-    return len(new) == len(xy) and old <= new
+    new = _click_set(xy, labels)
+    return len(new) == len(xy) and _click_set(old_xy, old_labels) <= new
 
 
 def disk_cache_mb_from_env() -> int:

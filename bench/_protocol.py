@@ -26,13 +26,6 @@ from annotator.io import load_scan
 from annotator.prepared import PreparedScan
 from annotator.regions import mask_components
 
-# Ground classes (raw ids) per ontology, for ground IoU.
-GROUND_IDS = {
-    "rellis": (1, 3, 10, 23, 31, 33),  # dirt, grass, asphalt, concrete, puddle, mud
-    "semantic-kitti": (40, 44, 48, 49, 60, 72),  # road, parking, sidewalk, other-ground, lane-marking, terrain
-}
-
-
 @dataclass
 class BenchScan:
     """One benchmark scan with its ground truth.

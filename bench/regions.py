@@ -18,7 +18,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from _protocol import GROUND_IDS, farthest_from_boundary, load_scans, objects_of
+from _protocol import farthest_from_boundary, load_scans, objects_of
 
 from annotator.backprojection import backproject
 from annotator.core.ontology import load_ontology
@@ -56,8 +56,8 @@ def main() -> None:
         labels = region_labels(proj, pts, ground, angle_deg=args.angle, max_hole=args.max_hole)
         g_ms = _ms(lambda: ground_pixels(proj, pts))
         l_ms = _ms(lambda: region_labels(proj, pts, ground, angle_deg=args.angle, max_hole=args.max_hole))
-        if bs.ontology in GROUND_IDS:
-            gt = np.isin(bs.gt, GROUND_IDS[bs.ontology])
+        if bs.ontology is not None:  # ground classes from the ontology file
+            gt = np.isin(bs.gt, sorted(load_ontology(bs.ontology).ground_ids))
             pred = proj.points_in(ground)
             own = _iou(pred, gt, bs.labelled & proj.is_owner)
             every = _iou(pred, gt, bs.labelled)
