@@ -82,10 +82,10 @@ class Journal:
 
         try:
             data = self.path.read_bytes()
-        except FileNotFoundError:
+        except OSError:  # none yet, or unreadable: no history (an unwritable folder shows on the first save)
             return 0
         if not data.startswith(MAGIC):  # not ours, or emptied: start a fresh journal
-            self._rewrite(history, labels)
+            self.rewrite(history, labels)
             return 0
         want = labels_crc(labels)
         done: list[Edit] = []
@@ -106,6 +106,7 @@ class Journal:
             if kind == EDIT:
                 done.append(Edit(arrays[0].astype(np.int64), arrays[1].astype(np.uint32),
                                  arrays[2].astype(np.uint32), text))
+                del done[: max(0, len(done) - history.limit)]  # as History.push drops them: undo ends alike
                 undone.clear()
             elif kind == UNDO and done:
                 undone.append(done.pop())
@@ -117,10 +118,10 @@ class Journal:
             best = ([], [])
         history.done[:] = best[0][-history.limit:]
         history.undone[:] = best[1]
-        self._rewrite(history, labels)
+        self.rewrite(history, labels)
         return len(history.done)
 
-    def _rewrite(self, history: "History", labels: npt.NDArray[np.uint32]) -> None:
+    def rewrite(self, history: "History", labels: npt.NDArray[np.uint32]) -> None:
         """The journal anew: the done edits, their checksums replayed from the current labels."""
         state = labels.copy()
         for edit in reversed(history.done):

@@ -29,7 +29,7 @@ import numpy.typing as npt
 
 from ._journal import EDIT, REDO, UNDO, Journal
 from .backprojection import backproject
-from .core.errors import AnnotatorError
+from .core.errors import AnnotatorError, SaveError
 from .core.labels import instance_of, pack_labels, semantic_of, write_labels
 from .core.scan import Scan
 from .io import default_label_path, load_scan
@@ -116,12 +116,13 @@ class Session:
         autosave: write the labels (atomically) after every edit, so none is ever lost.
         journal: keep the undo history in a journal beside the labels (``annotator._journal``),
             so undo works across restarts and after a workspace closed the session; read back here.
+        classes: the semantic ids ``assign`` accepts (an ontology's); None: any 16-bit id.
     """
 
     def __init__(self, prepared: PreparedScan, *, label_path: Optional[Path] = None,
                  segmenter: Optional[Segmenter] = None, segmenter_factory: Optional[Callable[[], Segmenter]] = None,
                  preset: str = "rin", autosave: bool = False,
-                 journal: bool = False) -> None:
+                 journal: bool = False, classes: Optional[frozenset[int]] = None) -> None:
         scan = prepared.scan
         self.prepared = prepared
         self.preset = check_preset(preset)
@@ -133,11 +134,13 @@ class Session:
         )
         self.history = History()
         self.journal = Journal(self.label_path) if journal else None
-        self.journal_path_hint = self.label_path.name
+        self.classes = classes
         if self.journal is not None:
             self.journal.load(self.labels, self.history)
         self.revision = 0  # bumped on every change; clients compare it to know they are stale
         self.saved_revision = 0
+        self.save_error: Optional[str] = None  # why the last save of the labels failed; None once saved
+        self._journal_stale = False  # a journal append failed: rewritten from the history on the next save
         self.autosave = autosave
         self._lock = threading.RLock()
         self._segmenter = segmenter
@@ -251,8 +254,15 @@ class Session:
 
         ``instance=None`` takes the next free instance id; pass 0 for stuff classes.
         """
+        if isinstance(semantic, bool) or not isinstance(semantic, (int, np.integer)):
+            raise AnnotatorError(f"semantic id {semantic!r} is not an integer")
         if not 0 <= semantic <= 0xFFFF:
             raise AnnotatorError(f"semantic id {semantic} outside 0..65535")
+        if self.classes is not None and semantic not in self.classes:
+            raise AnnotatorError(f"semantic id {semantic} is not a class of the ontology")
+        if instance is not None and (isinstance(instance, bool) or not isinstance(instance, (int, np.integer))
+                                     or not 0 <= instance <= 0xFFFF):
+            raise AnnotatorError(f"instance id {instance!r} outside 0..65535")
         with self._lock:
             idx = self._indices(mask)
             if protect:
@@ -307,11 +317,30 @@ class Session:
             return self.revision != self.saved_revision
 
     def save(self, path: str | Path | None = None) -> Path:
-        """Write the labels atomically as a SemanticKITTI ``.label`` file; returns its path."""
+        """Write the labels atomically as a SemanticKITTI ``.label`` file; returns its path.
+
+        A failed write of the session's own file raises ``SaveError`` and leaves the session
+        dirty, with the reason in ``save_error``, so the next edit or ``save()`` retries it.
+        """
         with self._lock:
-            out = write_labels(Path(path) if path else self.label_path, self.labels)
-            if path is None or Path(path) == self.label_path:
+            own = path is None or Path(path) == self.label_path
+            target = Path(path) if path else self.label_path
+            try:
+                out = write_labels(target, self.labels)
+            except OSError as exc:
+                reason = f"{target}: labels not saved ({exc.strerror or exc})"
+                if own:
+                    self.save_error = reason
+                raise SaveError(reason + "; the edits are kept in memory and saving is retried") from None
+            if own:
                 self.saved_revision = self.revision
+                self.save_error = None
+                if self._journal_stale and self.journal is not None:  # written again now that the disk takes writes
+                    try:
+                        self.journal.rewrite(self.history, self.labels)
+                        self._journal_stale = False
+                    except OSError:
+                        pass
             return out
 
     def labels_copy(self) -> npt.NDArray[np.uint32]:
@@ -350,19 +379,15 @@ class Session:
 
     def _changed(self, kind: int, edit: Edit) -> None:
         self.revision += 1
-        journal_error = None
-        if self.journal is not None:  # before the labels: a crash in between cuts the history, never corrupts it
+        if self.journal is not None and not self._journal_stale:
+            # before the labels: a crash in between cuts the history, never corrupts it
             try:
                 self.journal.append(kind, edit, self.labels)
-            except OSError as exc:  # the labels matter more: go on without the journal
-                journal_error = exc
+            except OSError:  # a partial journal must not be replayed; the next good save rewrites it
                 self.journal.discard()
-                self.journal = None
+                self._journal_stale = True
         if self.autosave:
             self.save()
-        if journal_error is not None:
-            raise AnnotatorError(f"{self.journal_path_hint}: the undo journal could not be written ({journal_error}); "
-                                 "the labels are saved, but undo will not survive a restart")
 
 
 class Prompt:

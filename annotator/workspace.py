@@ -26,7 +26,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Literal, Optional
 
-from .core.errors import AnnotatorError
+from .core.atomic import remove_stale_temps
+from .core.errors import AnnotatorError, SaveError
+from .core.ontology import Ontology
 from .core.labels import read_labels
 from .io import Frame, open_dataset
 from .prepared import PreparedScan, check_preset
@@ -65,12 +67,20 @@ class Workspace:
             made on first use (loading the model takes about a second).
         keep: sessions kept open beyond those that cannot be evicted.
         autosave: sessions write their labels after every edit.
+        ontology: when given, sessions refuse class ids it does not define.
+
+    Temp files that killed writes left in the label folders are removed on opening.
     """
 
     def __init__(self, path: str | Path, *, profile=None, labels_dir: "str | Path | None" = None,
                  preset: str = "rin", segmenter: Optional[Segmenter] = None, segmenter_config=None,
-                 keep: int = 4, autosave: bool = True) -> None:
+                 keep: int = 4, autosave: bool = True, ontology: Optional[Ontology] = None) -> None:
+        if labels_dir is not None and Path(labels_dir).exists() and not Path(labels_dir).is_dir():
+            raise AnnotatorError(f"{labels_dir}: --labels-dir is a file, not a folder")
         self.dataset = open_dataset(path, profile, labels_dir=labels_dir)
+        self.ontology = ontology
+        for folder in {Path(f.label_path).parent for f in self.dataset.frames}:
+            remove_stale_temps(folder)
         self.profile = profile
         self.preset = check_preset(preset)
         self.keep = keep
@@ -140,7 +150,8 @@ class Workspace:
         frame = self.dataset.frames[i]
         scan = self.dataset.load(i)
         session = Session(PreparedScan(scan), label_path=frame.label_path, segmenter_factory=lambda: self.segmenter,
-                          preset=self.preset, autosave=self.autosave, journal=True)
+                          preset=self.preset, autosave=self.autosave, journal=True,
+                          classes=frozenset(self.ontology.labels) if self.ontology is not None else None)
         session.subscribe(lambda revision, i=i: self._notify(i, revision))
         return session
 
@@ -247,21 +258,35 @@ class Workspace:
                 zf.writestr(frame.export_path, data)
         return buf.getvalue()
 
+    def unsaved(self) -> list[int]:
+        """Frames whose open sessions hold edits not yet on disk (a save failed)."""
+        with self._lock:
+            return [i for i, s in self._sessions.items() if s.dirty]
+
+    def save_all(self) -> list[str]:
+        """Save every session with unsaved edits (each one, even when another fails); returns the failures."""
+        with self._lock:
+            sessions = [(i, s) for i, s in self._sessions.items() if s.dirty]
+        errors = []
+        for i, session in sessions:
+            try:
+                session.save()
+            except AnnotatorError as exc:
+                errors.append(str(exc))
+            else:
+                self._notify(i, session.revision)  # tabs drop their unsaved warning
+        return errors
+
     def close(self) -> None:
-        """Stop background preparation (after the window being encoded) and save every dirty session."""
+        """Stop background preparation (after the window being encoded) and save every dirty session.
+
+        Raises ``SaveError`` naming every frame whose edits could not be written.
+        """
         self._closing.set()
         with self._lock:
             threads = list(self._threads.values())
         for t in threads:
             t.join(timeout=30)
-        with self._lock:
-            sessions = list(self._sessions.values())
-        errors = []
-        for session in sessions:  # every one, even when one cannot be saved
-            if session.dirty:
-                try:
-                    session.save()
-                except Exception as exc:
-                    errors.append(f"{session.label_path}: {exc}")
+        errors = self.save_all()
         if errors:
-            raise AnnotatorError("could not save: " + "; ".join(errors))
+            raise SaveError(f"{len(errors)} frame(s) have edits that are not on disk: " + "; ".join(errors))

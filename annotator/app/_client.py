@@ -391,7 +391,11 @@ class ClientUI:
             self.set_message("discarded", palette=False)
 
     def current_class(self) -> int:
-        return int(self._gui_class.value.split(" ", 1)[0])
+        """The class chosen in the dropdown; one the ontology lacks (a hand-made message) is refused."""
+        text = str(self._gui_class.value).split(" ", 1)[0]
+        if not text.isdigit() or int(text) not in self.app.ontology.labels:
+            raise AnnotatorError(f"class {self._gui_class.value!r} is not in the ontology")
+        return int(text)
 
     # -- GUI -------------------------------------------------------------------------------
     def set_message(self, text: str, *, palette: bool = True) -> None:
@@ -411,12 +415,18 @@ class ClientUI:
                 "prompt_ms": round(self.last_prompt_ms, 1), "server_ms": round(self.last_server_ms, 1),
                 "prepared": prep.stage == "ready", "stage": prep.stage, "encoded": prep.encoded,
                 "windows": prep.windows, "preparation_error": prep.error,
+                "unsaved": s.dirty, "save_error": s.save_error or "",
                 "message": self.message}
 
     def refresh_panel(self, *, palette: bool = True) -> None:
         st = self.status()
+        warning = ""
+        if st["save_error"]:  # stays until a save succeeds, whatever the status line says meanwhile
+            warning = (f'<div id="ann-unsaved" style="background:#c62828;color:white;padding:0.3em;font-weight:bold">'
+                       f'NOT SAVED: {html.escape(st["save_error"])}. Edits are kept and saving is retried; '
+                       f'do not close the server until this goes away.</div>')
         self._gui_status.content = (
-            f'<div id="ann-status" data-json="{html.escape(json.dumps(st))}" style="font-size:0.8em">'
+            f'{warning}<div id="ann-status" data-json="{html.escape(json.dumps(st))}" style="font-size:0.8em">'
             f'{html.escape(st["name"])} ({st["frame"] + 1}/{st["frames"]}) &middot; rev {st["revision"]} &middot; '
             f'mask {st["mask_points"]} pts &middot; {html.escape(self.message)}</div>')
         if palette:  # class counts change with labels only, not with the mask
@@ -455,7 +465,7 @@ class ClientUI:
         self._gui_mode.on_update(lambda _: self._set_mode(self._gui_mode.value))
         view.on_click(lambda e: self.view_3d() if e.target.value == "3D" else self.view_image())
         actions.on_click(lambda e: {"Accept (A)": self.accept, "Discard": self.discard,
-                                    "New instance": self.new_instance}[e.target.value]())
+                                    "New instance": self.new_instance}.get(e.target.value, lambda: None)())
         history.on_click(lambda e: self.undo() if e.target.value.startswith("Undo") else self.redo())
         export.on_click(lambda _: self.export())
         cmds = {
@@ -478,6 +488,8 @@ class ClientUI:
 
     @_reported
     def _set_mode(self, mode: str) -> None:
+        if mode not in colors.COLOR_MODES:  # only a hand-made message can send another
+            raise AnnotatorError(f"unknown colour mode {mode!r}")
         self.mode = mode
         if self._gui_mode.value != mode:
             self._gui_mode.value = mode

@@ -13,16 +13,26 @@ the same scan. Usable in-process::
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import html
+import io
+import socket
 import threading
 from pathlib import Path
-from typing import Optional
+from typing import Iterable, Optional
 
 import numpy as np
 
+from ..core.atomic import atomic_write_bytes
+from ..core.errors import AnnotatorError
 from ..core.ontology import load_ontology
 from ..workspace import Workspace
 from ._client import POINT_SIZE, ClientUI, class_counts
+from ._guard import WILDCARD_HOSTS, AccessGuard, guarded_start, is_loopback
+
+
+SAVE_RETRY_S = 3.0  # how often labels whose save failed are written again
 
 
 class AnnotationApp:
@@ -51,35 +61,86 @@ class AnnotationApp:
             # Read the cache cap now, so a bad ANNOTATOR_EMBEDDING_CACHE_MB stops `serve` at start.
             config = SegmenterConfig(threads=int(sam_threads) if sam_threads else None,
                                      disk_cache_mb=disk_cache_mb_from_env())
-        self.workspace = Workspace(path, profile=sensor, labels_dir=labels_dir, preset=preset, segmenter=segmenter,
-                                   segmenter_config=config)
-        self.workspace.on_change(self._labels_changed)
         self.ontology = load_ontology(ontology)
+        self.workspace = Workspace(path, profile=sensor, labels_dir=labels_dir, preset=preset, segmenter=segmenter,
+                                   segmenter_config=config, ontology=self.ontology)
+        self.workspace.on_change(self._labels_changed)
         self.click_tolerance_rad = float(np.deg2rad(click_tolerance_deg))
         self.point_size = float(point_size)
         self.server = None
+        self.host = "127.0.0.1"
+        self.guard: Optional[AccessGuard] = None
         self._clients: dict[int, ClientUI] = {}
         self._lock = threading.RLock()  # guards _clients
+        self._stopping = threading.Event()
 
     # -- lifecycle -------------------------------------------------------------------------
-    def start(self, *, host: str = "127.0.0.1", port: int = 8080) -> int:
-        """Start serving (non-blocking); returns the bound port (``port=0`` picks a free one)."""
+    def check_first_frame(self) -> None:
+        """Open the first scan, build its image and try its label folder now: a bad scan, sensor or
+        preset, or labels that cannot be written, raise ``AnnotatorError`` before anyone edits."""
+        if len(self.workspace) == 0:
+            raise AnnotatorError("no scans to serve")
+        session = self.workspace.session(0)
+        session.prepared.pseudo_rgb(session.preset)
+        folder = session.label_path.parent
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(folder / ".annotator-write-test", b"")
+            (folder / ".annotator-write-test").unlink()
+        except OSError as exc:
+            raise AnnotatorError(f"{folder}: labels cannot be written there ({exc.strerror or exc}); "
+                                 "give a writable folder with --labels-dir") from None
+
+    def start(self, *, host: str = "127.0.0.1", port: int = 8080, allow_hosts: Iterable[str] = ()) -> int:
+        """Start serving (non-blocking); returns the bound port (``port=0`` picks a free one).
+
+        Every request is checked (``_guard``): beyond loopback it needs the token of ``url``.
+        ``allow_hosts`` adds host names a browser may use (a reverse proxy's). A host that
+        cannot be bound or a port outside 0..65535 raises ``AnnotatorError`` at once.
+        """
         import viser
 
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        check_bind(host, port)
+        self.guard = AccessGuard.for_bind(host, allow_hosts)
+        self.host = host
+        with contextlib.redirect_stdout(io.StringIO()):  # viser's banner shows the URL without the token
+            self.server = guarded_start(lambda: viser.ViserServer(host=host, port=port, verbose=False), self.guard)
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_share_button=False)
         self.server.scene.set_up_direction("+z")
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         self.workspace.prefetch(0)
+        self._stopping.clear()
+        threading.Thread(target=self._retry_saves, name="retry-saves", daemon=True).start()
         return int(self.server.get_port())
 
+    @property
+    def url(self) -> str:
+        """The address to open in a browser (with the token when the server needs one)."""
+        if self.host in WILDCARD_HOSTS:
+            host = socket.gethostname()
+        else:
+            host = "localhost" if is_loopback(self.host) else self.host
+        if ":" in host:
+            host = f"[{host}]"
+        query = f"/?token={self.guard.token}" if self.guard.token else ""
+        return f"http://{host}:{self.server.get_port()}{query}"
+
     def stop(self) -> None:
-        """Save every dirty session and stop the server."""
-        self.workspace.close()
-        if self.server is not None:
-            self.server.stop()
-            self.server = None
+        """Save every dirty session and stop the server; raises ``SaveError`` when edits could not be saved."""
+        self._stopping.set()
+        try:
+            self.workspace.close()
+        finally:
+            if self.server is not None:
+                self.server.stop()
+                self.server = None
+
+    def _retry_saves(self) -> None:
+        """Every few seconds, write again the labels whose save failed (the tab shows them unsaved meanwhile)."""
+        while not self._stopping.wait(SAVE_RETRY_S):
+            if self.workspace.unsaved():
+                self.workspace.save_all()
 
     @property
     def clients(self) -> list[ClientUI]:
@@ -127,6 +188,24 @@ class AnnotationApp:
         for ui in self.clients:
             if ui.frame == frame:
                 ui.labels_changed()
+
+
+def check_bind(host: str, port: int) -> None:
+    """Raise ``AnnotatorError`` unless ``host:port`` can be served (viser would hang on a bad one)."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise AnnotatorError(f"--port {port}: not a port number (0..65535; 0 picks a free one)")
+    try:
+        infos = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise AnnotatorError(f"--host {host}: not an address of this machine ({exc})") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            if exc.errno != errno.EADDRINUSE:  # a busy port is fine: viser takes the next free one
+                raise AnnotatorError(f"--host {host} --port {port}: cannot listen there ({exc.strerror})") from None
 
 
 def hide_software_gl_warning(client) -> None:

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import signal
+import sys
 import time
+
+from ..core.errors import AnnotatorError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -12,7 +16,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Serve the browser annotation tool: SAM click prompts, box tools, undo/redo, "
                     "autosave of SemanticKITTI .label files after every edit.")
     p.add_argument("path", metavar="PATH", help="scan file, folder of scans, or SemanticKITTI/RELLIS-3D dataset")
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1: this machine only; any other needs the printed URL's token)")
+    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="another host name browsers use to reach the server, e.g. a reverse proxy's (repeatable)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 picks a free one)")
     p.add_argument("--labels-dir", metavar="DIR", default=None, help="read and write labels here instead of beside the scans")
     p.add_argument("--ontology", default="rellis", help="rellis, semantic-kitti or an ontology file (default rellis)")
@@ -30,18 +37,34 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..app import AnnotationApp
+    from ..app._guard import is_loopback
+    from ..app._server import check_bind
 
+    # Everything a user can get wrong fails here, in one line, before the URL is printed.
+    check_bind(args.host, args.port)
+    if args.sam_threads is not None and args.sam_threads < 1:
+        raise AnnotatorError(f"--sam-threads {args.sam_threads}: must be at least 1")
+    if not args.point_size > 0 or args.point_size == float("inf"):
+        raise AnnotatorError(f"--point-size {args.point_size}: must be a positive number of metres")
     app = AnnotationApp(args.path, labels_dir=args.labels_dir, ontology=args.ontology, sensor=args.sensor,
                         preset=args.preset, sam_threads=args.sam_threads,
                         point_size=args.point_size)
-    port = app.start(host=args.host, port=args.port)
-    host = "localhost" if args.host in ("127.0.0.1", "0.0.0.0", "::") else args.host
-    print(f"annotator: serving {len(app.workspace)} scan(s) from {args.path} at http://{host}:{port}", flush=True)
+    app.check_first_frame()
+    signal.signal(signal.SIGTERM, _interrupt)  # `kill` saves like Ctrl-C does
+    app.start(host=args.host, port=args.port, allow_hosts=args.allow_host)
+    if not is_loopback(args.host):
+        print(f"annotator: warning: serving beyond this machine on {args.host or 'every interface'} without "
+              "encryption; anyone with the URL (it holds the access token) can edit the labels", file=sys.stderr)
+    print(f"annotator: serving {len(app.workspace)} scan(s) from {args.path} at {app.url}", flush=True)
     try:
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
         pass
     finally:
-        app.stop()
+        app.stop()  # a SaveError here (edits not on disk) exits 2 with the frames named
     return 0
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt

@@ -15,3 +15,7 @@ class AnnotatorError(Exception):
 def file_error(path: str | Path, problem: str) -> AnnotatorError:
     """An error that names the file first: ``<path>: <problem>``."""
     return AnnotatorError(f"{path}: {problem}")
+
+
+class SaveError(AnnotatorError):
+    """Labels could not be written (disk full, read-only folder, ...); the edit is kept in memory."""

@@ -1,0 +1,192 @@
+"""No silent loss: failed saves are kept, shown and retried; killed writers leave nothing behind;
+every acknowledged edit and its undo history survive a SIGKILL of the server at any moment.
+
+Failures are real ones (the label folder replaced by a file), not mocked calls.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from annotator.core.errors import AnnotatorError, SaveError
+from annotator.core.labels import read_labels, semantic_of
+from annotator.workspace import Workspace
+from test_workspace import DiskSegmenter, _scans
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _break(folder: Path) -> None:
+    """Make ``folder`` unwritable for real, even as root: a file takes its place."""
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.move(folder, folder.with_name(folder.name + ".moved"))
+    folder.write_text("not a folder")
+
+
+def _mend(folder: Path) -> None:
+    folder.unlink()
+    shutil.move(folder.with_name(folder.name + ".moved"), folder)
+
+
+def test_a_failed_save_is_kept_reported_and_retried(tmp_path):
+    labels = tmp_path / "labels"
+    ws = Workspace(_scans(tmp_path / "scans", n=2), labels_dir=labels, segmenter=DiskSegmenter())
+    s = ws.session(0)
+    s.assign(np.arange(30), semantic=3, instance=0)
+    _break(labels)
+    with pytest.raises(SaveError, match="labels not saved"):
+        s.assign(np.arange(30, 90), semantic=17)
+    assert s.dirty and "labels not saved" in s.save_error
+    assert semantic_of(s.labels[30:90]).tolist() == [17] * 60, "the edit stays in memory"
+    assert ws.unsaved() == [0] and ws.save_all(), "retrying while the disk still refuses fails again"
+    with pytest.raises(SaveError, match="not on disk"):
+        ws.close()  # shutdown says so (serve exits non-zero)
+
+    _mend(labels)
+    assert ws.save_all() == [] and not s.dirty and s.save_error is None
+    np.testing.assert_array_equal(read_labels(labels / "000000.label"), s.labels)
+    # the journal that could not be written is rebuilt on that save: undo survives a restart
+    again = Workspace(tmp_path / "scans", labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+    assert again.undo().description.startswith("assign 17")
+    assert again.undo().description.startswith("assign 3")
+
+
+def test_stale_temp_files_are_removed_at_start_and_fresh_ones_kept(tmp_path):
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    stale, fresh = labels / ".000000.label.abc123.tmp", labels / ".000001.label.def456.tmp"
+    stale.write_bytes(b"")
+    fresh.write_bytes(b"")
+    old = time.time() - 3600
+    os.utime(stale, (old, old))
+    keep = labels / "notes.tmp"  # not ours: not hidden
+    keep.write_text("mine")
+    Workspace(_scans(tmp_path / "scans", n=2), labels_dir=labels, segmenter=DiskSegmenter())
+    assert not stale.exists() and fresh.exists() and keep.exists()
+
+
+def test_class_ids_outside_the_ontology_are_refused(tmp_path):
+    from annotator.core.ontology import load_ontology
+
+    ws = Workspace(_scans(tmp_path / "scans", n=1), labels_dir=tmp_path / "labels", segmenter=DiskSegmenter(),
+                   ontology=load_ontology("rellis"))
+    s = ws.session(0)
+    s.assign(np.arange(5), semantic=17)
+    for bad in (2, 65535, 65536, -1, "abc", True, 3.5):
+        with pytest.raises(AnnotatorError):
+            s.assign(np.arange(5, 10), semantic=bad)
+    with pytest.raises(AnnotatorError):
+        s.assign(np.arange(5, 10), semantic=17, instance=70000)
+    assert s.revision == 1 and not s.labels[5:10].any()
+
+
+_EDITOR = textwrap.dedent("""
+    import sys, numpy as np
+    sys.path.insert(0, {tests!r})
+    from test_workspace import DiskSegmenter
+    from annotator.workspace import Workspace
+    ws = Workspace({scans!r}, labels_dir={labels!r}, segmenter=DiskSegmenter())
+    s = ws.session(0)
+    rng = np.random.default_rng(int(sys.argv[1]))
+    print("ready", s.history.done.__len__(), flush=True)
+    while True:
+        if rng.random() < 0.25 and s.history.done:
+            s.undo()
+        else:
+            start = int(rng.integers(0, 2900))
+            s.assign(np.arange(start, start + int(rng.integers(1, 100))), semantic=int(rng.choice([3, 17, 4])))
+        # acknowledged: the edit is on disk (autosave) and its journal record fsynced
+        print("ack", s.revision, len(s.history.done), int(s.labels.astype(np.uint64).sum()), "end", flush=True)
+""")
+
+
+def test_sigkill_at_random_moments_loses_no_acknowledged_edit_nor_its_history(tmp_path):
+    scans, labels = _scans(tmp_path / "scans", n=1), tmp_path / "labels"
+    script = tmp_path / "editor.py"
+    script.write_text(_EDITOR.format(tests=str(REPO / "tests"), scans=str(scans), labels=str(labels)))
+    rng = np.random.default_rng(0)
+    kills = checked = 0
+    for round_ in range(22):
+        proc = subprocess.Popen([sys.executable, str(script), str(round_)], stdout=subprocess.PIPE, text=True,
+                                cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+        assert proc.stdout.readline().startswith("ready")
+        time.sleep(float(rng.uniform(0.05, 0.4)))
+        proc.send_signal(signal.SIGKILL)
+        out, _ = proc.communicate()
+        kills += 1
+        acks = [line.split() for line in out.splitlines() if line.startswith("ack") and line.endswith(" end")]
+        if not acks:
+            continue
+        _, _, done, checksum, _ = acks[-1]
+        s = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+        # the last acknowledged state, or one edit past it (killed between its write and its ack)
+        on_disk = int(s.labels.astype(np.uint64).sum())
+        history = len(s.history.done)
+        if on_disk != int(checksum):  # the edit (+1, or none at the history's limit) or undo (-1) in flight
+            in_flight = {int(done) - 1, int(done) + 1} | ({int(done)} if int(done) == s.history.limit else set())
+            assert history in in_flight, "only the edit in flight may differ from the last ack"
+        else:
+            assert history == int(done), "the undo history came back whole"
+        before = s.labels.copy()
+        if history:  # the history fits the labels: undoing and redoing the last edit is exact
+            edit = s.undo()
+            np.testing.assert_array_equal(s.labels[edit.indices], edit.before)
+            s.redo()
+            np.testing.assert_array_equal(s.labels, before)
+        assert len(read_labels(labels / "000000.label")) == len(s.labels), "never a half-written label file"
+        checked += 1
+    assert kills >= 20 and checked >= 15
+
+
+def test_the_tab_shows_a_failed_save_until_a_retry_writes_it(tmp_path):
+    from _fake_viser import connect
+
+    from annotator.app import AnnotationApp
+
+    labels = tmp_path / "labels"
+    app = AnnotationApp(_scans(tmp_path / "scans", n=1), labels_dir=labels, segmenter=DiskSegmenter())
+    client, ui = connect(app)
+    other_client, other = connect(app)
+    ui.add_prompt(int(np.flatnonzero(ui.session.projection.is_owner)[100]))
+    _break(labels)
+    client.press("A")
+    status = ui.status()
+    assert status["unsaved"] and "labels not saved" in status["save_error"]
+    assert "NOT SAVED" in ui._gui_status.content and "NOT SAVED" in other._gui_status.content
+    assert "error:" in status["message"]
+    _mend(labels)
+    assert app.workspace.save_all() == []  # what the server's retry thread does every few seconds
+    assert not ui.status()["unsaved"] and "NOT SAVED" not in ui._gui_status.content
+    np.testing.assert_array_equal(read_labels(labels / "000000.label"), ui.session.labels)
+    app.workspace.close()
+
+
+def test_a_hostile_tab_cannot_break_the_others_nor_write_foreign_classes(tmp_path):
+    from _fake_viser import connect
+
+    from annotator.app import AnnotationApp
+
+    app = AnnotationApp(_scans(tmp_path / "scans", n=1), labels_dir=tmp_path / "labels", segmenter=DiskSegmenter())
+    bad_client, bad = connect(app)
+    good_client, good = connect(app)
+    bad._gui_mode.value = "no-such-mode"
+    bad._gui_mode.fire("update")
+    assert "unknown colour mode" in bad.status()["message"]
+    bad._gui_class.value = "65535 forged"
+    bad.add_prompt(int(np.flatnonzero(bad.session.projection.is_owner)[50]))
+    bad_client.press("A")
+    assert "not in the ontology" in bad.status()["message"] and not bad.session.labels.any()
+    good.add_prompt(int(np.flatnonzero(good.session.projection.is_owner)[300]))
+    good_client.press("A")
+    assert good.session.labels.any() and good.status()["revision"] == 1
+    app.workspace.close()
