@@ -7,7 +7,10 @@ writing the journal and writing the labels, a torn last record, or labels change
 tool never give a history that does not fit the labels: the history is cut there instead.
 
 Record: ``<u32 body length><u32 crc32 of body><body>``; body: ``<u8 kind><u32 n><u32 labels
-crc><u16 text length><text><n x u32 indices><n x u32 before><n x u32 after>``.
+crc><u32 back><u16 text length><text><u16 author length><author><n x u32 indices><n x u32
+before><n x u32 after>``. An undo or redo names its edit by ``back``, its distance from the top
+of the done or undone stack (each person undoes their own edits, not always the newest), and
+holds the points it actually changed.
 """
 
 from __future__ import annotations
@@ -26,10 +29,11 @@ from .core.atomic import atomic_write_bytes
 if TYPE_CHECKING:
     from .session import Edit, History
 
-MAGIC = b"LAJ1"
+MAGIC = b"LAJ2"  # LAJ1 journals (no authors) are started afresh; their labels are untouched
 EDIT, UNDO, REDO = 0, 1, 2
 _HEAD = struct.Struct("<II")
-_BODY = struct.Struct("<BIIH")
+_BODY = struct.Struct("<BIII")
+_TEXT = struct.Struct("<H")
 
 
 def journal_path(label_path: Path) -> Path:
@@ -41,12 +45,22 @@ def labels_crc(labels: npt.NDArray[np.uint32]) -> int:
     return zlib.crc32(np.ascontiguousarray(labels, dtype=np.uint32).tobytes())
 
 
-def _record(kind: int, edit: "Edit", crc: int) -> bytes:
-    text = edit.description.encode("utf-8")[:0xFFFF]
-    n = edit.size
-    body = (_BODY.pack(kind, n, crc, len(text)) + text + edit.indices.astype("<u4").tobytes()
-            + edit.before.astype("<u4").tobytes() + edit.after.astype("<u4").tobytes())
+def _text(value: str) -> bytes:
+    data = value.encode("utf-8")[:0xFFFF]
+    return _TEXT.pack(len(data)) + data
+
+
+def _record(kind: int, edit: "Edit", crc: int, back: int = 0) -> bytes:
+    body = (_BODY.pack(kind, edit.size, crc, back) + _text(edit.description) + _text(edit.author)
+            + edit.indices.astype("<u4").tobytes() + edit.before.astype("<u4").tobytes()
+            + edit.after.astype("<u4").tobytes())
     return _HEAD.pack(len(body), zlib.crc32(body)) + body
+
+
+def _read_text(body: bytes, off: int) -> tuple[str, int]:
+    (size,) = _TEXT.unpack_from(body, off)
+    off += _TEXT.size
+    return body[off: off + size].decode("utf-8", "replace"), off + size
 
 
 class Journal:
@@ -55,14 +69,14 @@ class Journal:
     def __init__(self, label_path: Path) -> None:
         self.path = journal_path(Path(label_path))
 
-    def append(self, kind: int, edit: "Edit", labels: npt.NDArray[np.uint32]) -> None:
-        """Record an edit (or its undo/redo) and the checksum of the labels after it, durably."""
+    def append(self, kind: int, edit: "Edit", labels: npt.NDArray[np.uint32], back: int = 0) -> None:
+        """Record an edit (or an undo/redo ``back`` from its stack's top) and the labels' checksum after it, durably."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         new = not self.path.exists()
         with open(self.path, "ab") as f:
             if new:
                 f.write(MAGIC)
-            f.write(_record(kind, edit, labels_crc(labels)))
+            f.write(_record(kind, edit, labels_crc(labels), back))
             f.flush()
             os.fsync(f.fileno())
 
@@ -78,7 +92,7 @@ class Journal:
 
         The journal is rewritten compactly (done edits only) so it never grows without bound.
         """
-        from .session import Edit
+        from .session import Edit, History
 
         try:
             data = self.path.read_bytes()
@@ -88,8 +102,7 @@ class Journal:
             self.rewrite(history, labels)
             return 0
         want = labels_crc(labels)
-        done: list[Edit] = []
-        undone: list[Edit] = []
+        replay = History(limit=1 << 30)
         best: Optional[tuple[list, list]] = None
         pos = len(MAGIC)
         while pos + _HEAD.size <= len(data):
@@ -98,22 +111,24 @@ class Journal:
             if len(body) < size or zlib.crc32(body) != crc:
                 break  # a torn last record
             pos += _HEAD.size + size
-            kind, n, after_crc, tlen = _BODY.unpack_from(body)
+            kind, n, after_crc, back = _BODY.unpack_from(body)
             off = _BODY.size
-            text = body[off: off + tlen].decode("utf-8", "replace")
-            off += tlen
+            text, off = _read_text(body, off)
+            author, off = _read_text(body, off)
             arrays = np.frombuffer(body, "<u4", count=3 * n, offset=off).reshape(3, n)
-            if kind == EDIT:
-                done.append(Edit(arrays[0].astype(np.int64), arrays[1].astype(np.uint32),
-                                 arrays[2].astype(np.uint32), text))
-                del done[: max(0, len(done) - history.limit)]  # as History.push drops them: undo ends alike
-                undone.clear()
-            elif kind == UNDO and done:
-                undone.append(done.pop())
-            elif kind == REDO and undone:
-                done.append(undone.pop())
-            if after_crc == want:
-                best = (list(done), list(undone))
+            edit = Edit(arrays[0].astype(np.int64), arrays[1].astype(np.uint32), arrays[2].astype(np.uint32),
+                        text, author)
+            if kind == EDIT:  # as History.push, but nothing drops off before the end
+                replay.done.append(edit)
+                replay.undone[:] = [e for e in replay.undone if e.author != author]
+            elif kind == UNDO and back < len(replay.done):  # the record holds the points it reverted
+                k = len(replay.done) - 1 - back
+                replay.undo_at(k, np.isin(replay.done[k].indices, edit.indices))
+            elif kind == REDO and back < len(replay.undone):
+                k = len(replay.undone) - 1 - back
+                replay.redo_at(k, np.isin(replay.undone[k].indices, edit.indices))
+            if after_crc == want:  # copies: later undos rebase the edits in place
+                best = ([e.copy() for e in replay.done], [e.copy() for e in replay.undone])
         if best is None:
             best = ([], [])
         history.done[:] = best[0][-history.limit:]

@@ -22,7 +22,7 @@ import traceback
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Optional, Protocol
+from typing import TYPE_CHECKING, Callable, Collection, Optional, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -49,21 +49,33 @@ class Segmenter(Protocol):
 
 @dataclass(frozen=True)
 class Edit:
-    """One reversible change: the points it touched and their labels before and after."""
+    """One reversible change: the points it touched, their labels before and after, who made it."""
 
     indices: npt.NDArray[np.int64]
     before: npt.NDArray[np.uint32]
     after: npt.NDArray[np.uint32]
     description: str = ""
+    author: str = ""  # "" for edits of the API and CLI; the app names each tab
 
     @property
     def size(self) -> int:
         return len(self.indices)
 
+    def copy(self) -> "Edit":
+        return Edit(self.indices.copy(), self.before.copy(), self.after.copy(), self.description, self.author)
+
+    def only(self, keep: npt.NDArray[np.bool_]) -> "Edit":
+        """This edit restricted to the points where ``keep`` is True."""
+        return Edit(self.indices[keep], self.before[keep], self.after[keep], self.description, self.author)
+
 
 @dataclass
 class History:
-    """Undo and redo stacks of edits (bounded: the oldest edits drop off)."""
+    """Undo and redo stacks of edits (bounded: the oldest edits drop off).
+
+    Several people may edit one scan: each undoes and redoes their own edits (``latest``),
+    and a new edit ends only its author's redo.
+    """
 
     limit: int = 500
     done: list[Edit] = field(default_factory=list)
@@ -71,8 +83,42 @@ class History:
 
     def push(self, edit: Edit) -> None:
         self.done.append(edit)
-        self.undone.clear()
+        self.undone[:] = [e for e in self.undone if e.author != edit.author]
         del self.done[: max(0, len(self.done) - self.limit)]
+
+    def undo_at(self, k: int, reverted: npt.NDArray[np.bool_]) -> Edit:
+        """Move ``done[k]`` to the redo stack, reverted on the ``reverted`` of its points; returns that part.
+
+        Its other points were relabelled by later edits: the first of those now starts from
+        the label before ``done[k]``, so undoing it later never brings this edit back.
+        """
+        full = self.done.pop(k)
+        part = full.only(reverted)
+        remaining, values = full.indices[~reverted], full.before[~reverted]  # sorted, as edits' indices are
+        for later in self.done[k:]:
+            if not remaining.size:
+                break
+            hit = np.isin(later.indices, remaining)
+            if hit.any():
+                later.before[hit] = values[np.searchsorted(remaining, later.indices[hit])]
+                rest = ~np.isin(remaining, later.indices[hit])
+                remaining, values = remaining[rest], values[rest]
+        self.undone.append(part)
+        return part
+
+    def redo_at(self, k: int, applied: npt.NDArray[np.bool_]) -> Edit:
+        """Move ``undone[k]`` back to the top of the done stack, kept on its ``applied`` points; returns that part."""
+        part = self.undone.pop(k).only(applied)
+        self.done.append(part)
+        return part
+
+    @staticmethod
+    def latest(stack: list[Edit], others: Collection[str]) -> Optional[int]:
+        """Index of the newest edit in ``stack`` not made by one of ``others``, or None."""
+        for k in range(len(stack) - 1, -1, -1):
+            if stack[k].author not in others:
+                return k
+        return None
 
 
 def _edit(method):
@@ -249,7 +295,7 @@ class Session:
 
     @_edit
     def assign(self, mask: npt.ArrayLike, semantic: int, instance: Optional[int] = None, *,
-               protect: bool = False, description: str = "") -> Edit:
+               protect: bool = False, description: str = "", author: str = "") -> Edit:
         """Label the masked points (bool (N,) or indices); ``protect`` leaves labelled points alone.
 
         ``instance=None`` takes the next free instance id; pass 0 for stuff classes.
@@ -269,46 +315,57 @@ class Session:
                 idx = idx[semantic_of(self.labels[idx]) == 0]
             inst = self.next_instance() if instance is None else int(instance)
             new = pack_labels(np.full(len(idx), semantic), np.full(len(idx), inst))
-            return self._apply(idx, new, description or f"assign {semantic}/{inst}")
+            return self._apply(idx, new, description or f"assign {semantic}/{inst}", author)
 
     @_edit
-    def erase(self, mask: npt.ArrayLike) -> Edit:
+    def erase(self, mask: npt.ArrayLike, *, author: str = "") -> Edit:
         """Set the masked points back to unlabelled (0)."""
         with self._lock:
             idx = self._indices(mask)
-            return self._apply(idx, np.zeros(len(idx), dtype=np.uint32), "erase")
+            return self._apply(idx, np.zeros(len(idx), dtype=np.uint32), "erase", author)
 
     @_edit
-    def set_labels(self, labels: npt.ArrayLike, description: str = "replace labels") -> Edit:
+    def set_labels(self, labels: npt.ArrayLike, description: str = "replace labels", *, author: str = "") -> Edit:
         """Replace every label (e.g. with pre-labels) as one undoable edit."""
         labels = np.asarray(labels, dtype=np.uint32)
         with self._lock:
             if labels.shape != self.labels.shape:
                 raise AnnotatorError(f"labels have {labels.shape[0]} entries, the scan {len(self.labels)} points")
-            return self._apply(np.arange(len(labels)), labels, description)
+            return self._apply(np.arange(len(labels)), labels, description, author)
 
     @_edit
-    def undo(self) -> Optional[Edit]:
-        """Revert the last edit; returns it, or None when there is nothing to undo."""
+    def undo(self, *, others: Collection[str] = ()) -> Optional[Edit]:
+        """Revert the newest edit not made by one of ``others`` (the other people editing now).
+
+        Points someone relabelled since keep that label: only those still as the edit left
+        them go back. Returns what was reverted, or None when there is nothing to undo.
+        """
         with self._lock:
-            if not self.history.done:
+            k = self.history.latest(self.history.done, others)
+            if k is None:
                 return None
-            edit = self.history.done.pop()
+            back = len(self.history.done) - 1 - k
+            full = self.history.done[k]
+            edit = self.history.undo_at(k, self.labels[full.indices] == full.after)
             self.labels[edit.indices] = edit.before
-            self.history.undone.append(edit)
-            self._changed(UNDO, edit)
+            self._changed(UNDO, edit, back)
             return edit
 
     @_edit
-    def redo(self) -> Optional[Edit]:
-        """Re-apply the last undone edit; returns it, or None."""
+    def redo(self, *, others: Collection[str] = ()) -> Optional[Edit]:
+        """Re-apply the newest undone edit not made by one of ``others``; returns it, or None.
+
+        As with undo, points relabelled since the undo keep their label.
+        """
         with self._lock:
-            if not self.history.undone:
+            k = self.history.latest(self.history.undone, others)
+            if k is None:
                 return None
-            edit = self.history.undone.pop()
+            back = len(self.history.undone) - 1 - k
+            undone = self.history.undone[k]
+            edit = self.history.redo_at(k, self.labels[undone.indices] == undone.before)
             self.labels[edit.indices] = edit.after
-            self.history.done.append(edit)
-            self._changed(REDO, edit)
+            self._changed(REDO, edit, back)
             return edit
 
     @property
@@ -367,22 +424,23 @@ class Session:
             raise AnnotatorError(f"point index out of range 0..{len(self.scan) - 1}")
         return idx
 
-    def _apply(self, idx: npt.NDArray[np.int64], new: npt.NDArray[np.uint32], description: str) -> Edit:
+    def _apply(self, idx: npt.NDArray[np.int64], new: npt.NDArray[np.uint32], description: str,
+               author: str) -> Edit:
         before = self.labels[idx].copy()
         changed = before != new
-        edit = Edit(idx[changed], before[changed], new[changed], description)
+        edit = Edit(idx[changed], before[changed], new[changed], description, author)
         if edit.size:
             self.labels[edit.indices] = edit.after
             self.history.push(edit)
             self._changed(EDIT, edit)
         return edit
 
-    def _changed(self, kind: int, edit: Edit) -> None:
+    def _changed(self, kind: int, edit: Edit, back: int = 0) -> None:
         self.revision += 1
         if self.journal is not None and not self._journal_stale:
             # before the labels: a crash in between cuts the history, never corrupts it
             try:
-                self.journal.append(kind, edit, self.labels)
+                self.journal.append(kind, edit, self.labels, back)
             except OSError:  # a partial journal must not be replayed; the next good save rewrites it
                 self.journal.discard()
                 self._journal_stale = True

@@ -100,7 +100,7 @@ _EDITOR = textwrap.dedent("""
     rng = np.random.default_rng(int(sys.argv[1]))
     print("ready", s.history.done.__len__(), flush=True)
     while True:
-        if rng.random() < 0.25 and s.history.done:
+        if rng.random() < 0.45 and s.history.done:
             s.undo()
         else:
             start = int(rng.integers(0, 2900))
@@ -132,9 +132,10 @@ def test_sigkill_at_random_moments_loses_no_acknowledged_edit_nor_its_history(tm
         # the last acknowledged state, or one edit past it (killed between its write and its ack)
         on_disk = int(s.labels.astype(np.uint64).sum())
         history = len(s.history.done)
-        if on_disk != int(checksum):  # the edit (+1, or none at the history's limit) or undo (-1) in flight
-            in_flight = {int(done) - 1, int(done) + 1} | ({int(done)} if int(done) == s.history.limit else set())
-            assert history in in_flight, "only the edit in flight may differ from the last ack"
+        # (the editor undoes often enough that its history stays below History.limit: no edit drops off)
+        assert int(done) < s.history.limit
+        if on_disk != int(checksum):  # the edit (+1) or undo (-1) in flight when it was killed
+            assert history in (int(done) - 1, int(done) + 1), "only the edit in flight may differ from the last ack"
         else:
             assert history == int(done), "the undo history came back whole"
         before = s.labels.copy()
@@ -190,3 +191,72 @@ def test_a_hostile_tab_cannot_break_the_others_nor_write_foreign_classes(tmp_pat
     good_client.press("A")
     assert good.session.labels.any() and good.status()["revision"] == 1
     app.workspace.close()
+
+
+def test_each_tab_undoes_its_own_edits_and_keeps_the_others(tmp_path):
+    from _fake_viser import connect
+
+    from annotator.app import AnnotationApp
+
+    scans, labels = _scans(tmp_path / "scans", n=1), tmp_path / "labels"
+    app = AnnotationApp(scans, labels_dir=labels, segmenter=DiskSegmenter())
+    a_client, a = connect(app)
+    b_client, b = connect(app)
+    s = a.session
+    s.assign(np.arange(0, 100), semantic=3, instance=0, author=a.author)
+    s.assign(np.arange(50, 150), semantic=17, author=b.author)  # overlaps a's edit
+    a_client.press("Z")  # a undoes its own edit, not b's newer one
+    assert a.status()["message"].startswith("undid assign 3")
+    assert not s.labels[:50].any(), "a's points nobody else touched go back"
+    assert (semantic_of(s.labels[50:150]) == 17).all(), "b's edit, on top of a's, stays"
+    a_client.press("Z")
+    assert a.status()["message"] == "nothing to undo"
+    a_client.press("Y")
+    assert (semantic_of(s.labels[:50]) == 3).all() and (semantic_of(s.labels[50:150]) == 17).all()
+    b_client.press("Z")
+    assert not s.labels[100:150].any() and (semantic_of(s.labels[:50]) == 3).all()
+    assert not s.labels[50:100].any(), "a undid its edit there: b's undo must not bring it back"
+    expected = s.labels.copy()
+    app.workspace.close()
+
+    # a restart: the tabs are new, the edits are of tabs that left: anyone may undo them, newest first
+    again = AnnotationApp(scans, labels_dir=labels, segmenter=DiskSegmenter())
+    c_client, c = connect(again)
+    np.testing.assert_array_equal(c.session.labels, expected)
+    c_client.press("Y")
+    assert c.status()["message"].startswith("redid assign 17")
+    c_client.press("Z")
+    c_client.press("Z")
+    assert c.status()["message"].startswith("undid assign 3") and not c.session.labels.any()
+    again.workspace.close()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_journal_gives_back_the_exact_history_of_several_authors(tmp_path, seed):
+    scans, labels = _scans(tmp_path / "scans", n=1, points=400), tmp_path / "labels"
+    s = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+    rng = np.random.default_rng(seed)
+    authors = ["tab-1", "tab-2", ""]
+    for _ in range(60):
+        me = str(rng.choice(authors))
+        others = [a for a in authors if a != me]
+        op = rng.random()
+        if op < 0.3:
+            s.undo(others=others)
+        elif op < 0.45:
+            s.redo(others=others)
+        else:
+            start = int(rng.integers(0, 380))
+            s.assign(np.arange(start, min(400, start + int(rng.integers(1, 60)))), semantic=int(rng.integers(1, 30)),
+                     author=me)
+    again = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+    np.testing.assert_array_equal(again.labels, s.labels)
+    for mine, back in ((s.history.done, again.history.done), (s.history.undone, again.history.undone)):
+        assert [(e.author, e.description) for e in mine] == [(e.author, e.description) for e in back]
+        for a, b in zip(mine, back):
+            np.testing.assert_array_equal(a.indices, b.indices)
+            np.testing.assert_array_equal(a.before, b.before)
+            np.testing.assert_array_equal(a.after, b.after)
+    while again.undo() is not None:  # undoing everything, whoever made it, gives the empty scan back
+        pass
+    assert not again.labels.any()

@@ -69,6 +69,7 @@ class ClientUI:
         from ._picking import matrix_quat
 
         self.app, self.client = app, client
+        self.author = f"tab-{client.client_id}"  # who made an edit, for per-tab undo
         self.frame = frame
         self.prompt = None  # this tab's prompt handle on the current frame's session
         self.mask: Optional[npt.NDArray[np.bool_]] = None  # the preview: the prompt's mask, plus box additions
@@ -345,16 +346,18 @@ class ClientUI:
             self._draw_markers()
             self.message = f"labelled {int(mask.sum())} points as {name}"
         # outside the tab's lock: the session tells every tab, and each redraw takes its tab's lock
-        s.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"accept {name}")
+        s.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"accept {name}",
+                 author=self.author)
 
     @_reported
     def undo(self) -> None:
-        edit = self.session.undo()
+        """Undo this tab's newest edit (or one of a tab that left): other tabs' edits stay."""
+        edit = self.session.undo(others=self.app.authors_except(self))
         self.set_message("nothing to undo" if edit is None else f"undid {edit.description}")
 
     @_reported
     def redo(self) -> None:
-        edit = self.session.redo()
+        edit = self.session.redo(others=self.app.authors_except(self))
         self.set_message("nothing to redo" if edit is None else f"redid {edit.description}")
 
     def assign_box(self, mask: npt.NDArray[np.bool_], session=None) -> None:
@@ -373,11 +376,12 @@ class ClientUI:
         s = session or self.session
         self.message = f"{action}: {int(mask.sum())} points in the box"
         if action == "erase":
-            s.erase(mask)
+            s.erase(mask, author=self.author)
         else:
             semantic = self.current_class()
             instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
-            s.assign(mask, semantic, instance, protect=self._gui_protect.value, description="box assign")
+            s.assign(mask, semantic, instance, protect=self._gui_protect.value, description="box assign",
+                     author=self.author)
 
     @_reported
     def discard(self) -> None:

@@ -148,6 +148,10 @@ class AnnotationApp:
         with self._lock:
             return list(self._clients.values())
 
+    def authors_except(self, ui: ClientUI) -> frozenset[str]:
+        """The other connected tabs: their edits are not ``ui``'s to undo (edits of tabs that left are)."""
+        return frozenset(other.author for other in self.clients if other is not ui)
+
     def _connect(self, client) -> None:
         hide_software_gl_warning(client)
         others = self.clients
