@@ -1,0 +1,291 @@
+"""Zero-shot proposals: pre-labels for any scan without a trained model.
+
+Three steps, all on the scan's range image (``PreparedScan.projection``)::
+
+    proposals = propose(prepared, segmenter, ProposalConfig())   # segmenter None: geometry only
+    labels = prelabels(proposals, session_labels)                  # accepted labels stay as they are
+
+1. *Ground*: :func:`annotator.regions.ground_pixels` (the column walk; on RELLIS-3D 000104 it
+   scores ground IoU 0.914 against Patchwork++'s 0.885, so Patchwork++ is not used, see
+   ``bench/proposals.py``), one proposal.
+2. *Clusters*: the non-ground pixels split by the Bogoslavskyi-Stachniss angle test
+   (:func:`annotator.regions.region_labels`, here at ``angle_deg``), one proposal per
+   cluster of at least ``min_points`` points.
+3. *SAM refinement* (with a segmenter): each cluster that fits one SAM window is prompted
+   with a click at its pixel farthest from its boundary plus its pixel box (never the click
+   alone: that gives masks of tens of thousands of points). The rule: of SAM's candidate
+   masks, the one with the highest pixel IoU with the cluster; when that IoU reaches
+   ``min_agreement`` the proposal becomes the cluster's pixels inside SAM's mask (SAM trims,
+   it never adds: its masks reach past the cluster into the neighbours), else the cluster
+   stands as it was. The IoU is the proposal's score either way. On RELLIS-3D 000104 SAM
+   mostly acts as a confidence test: the clusters it agrees with are the pure ones (0.958
+   before trimming, 0.963 after), the others 0.85.
+
+Every point lies in at most one proposal. Things get class 0 ("unknown") until a person
+names them; the ground gets the ontology's ground class when it has only one, else 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal, Optional
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from .backprojection import backproject
+from .core.errors import AnnotatorError
+from .core.labels import instance_of, pack_labels
+from .core.ontology import Ontology
+from .prepared import PreparedScan, check_preset
+from .regions import ground_pixels, region_labels
+
+if TYPE_CHECKING:
+    from .segmenter import SamSegmenter
+
+Kind = Literal["ground", "thing", "stuff"]
+BoolImage = npt.NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class ProposalConfig:
+    """Thresholds of :func:`propose`.
+
+    The defaults were chosen on RELLIS-3D 000104 alone (``bench/proposals.py``); the
+    synthetic demo, SemanticKITTI 000750 and KITTI 004139 are held out and only reported.
+
+    Attributes:
+        angle_deg: Bogoslavskyi-Stachniss angle of the clusters. 10 (the paper's value):
+            RELLIS cluster purity 0.904 at ``min_points`` 30, coverage 0.53; 8: 0.888, 12: 0.912
+            but coverage 0.48, 15: 0.912, coverage 0.39; 5 (the click segments'): 0.87.
+        max_hole: empty pixels bridged inside a cluster (as ``region_labels``).
+        min_points: smallest cluster offered, in points; smaller ones stay unlabelled (30:
+            RELLIS purity 0.904, coverage 0.53; 50: 0.900, 0.49; 100: 0.894, 0.42).
+        stuff_columns: a cluster wider than this many image columns is ``"stuff"`` (tree
+            lines, walls, hedges: too wide for one SAM window); narrower ones are ``"thing"``.
+        refine: prompt SAM with click + box when a segmenter is given.
+        refine_min_points: smaller clusters are not sent to SAM (a decode costs 50-200 ms on
+            2 cores; RELLIS: 30: 16 s per scan, trimmed purity 0.961; 100: 5.8 s, 0.972).
+        preset: pseudo-RGB channels SAM sees (``"rin"``, as the app).
+        box_margin: pixels added round the cluster's box on each side.
+        min_agreement: SAM's mask trims the cluster only when their pixel IoU reaches this
+            (RELLIS, purity of the proposals SAM trims: 0.4: 0.919, 0.5: 0.963, 0.6: 0.983
+            but 7 of 58 clusters).
+        geometry_score: the score of a proposal that has only geometry behind it.
+        ground_class: raw class id for the ground proposal (None: the ontology's guess).
+    """
+
+    angle_deg: float = 10.0
+    max_hole: int = 2
+    min_points: int = 30
+    stuff_columns: int = 512
+    refine: bool = True
+    refine_min_points: int = 100
+    preset: str = "rin"
+    box_margin: int = 2
+    min_agreement: float = 0.5
+    geometry_score: float = 0.5
+    ground_class: Optional[int] = None
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """One pre-label: a set of points and what they probably are.
+
+    Attributes:
+        indices: (K,) int64 point indices, file order, sorted.
+        kind: ``"ground"``, ``"thing"`` (a compact cluster) or ``"stuff"`` (a wide one).
+        semantic: suggested raw class id; 0 = unknown, for a person to name.
+        score: in [0, 1], higher first: SAM's agreement with the cluster (pixel IoU) when
+            SAM was asked, else ``geometry_score``.
+        refined: True when SAM's mask was kept.
+    """
+
+    indices: npt.NDArray[np.int64]
+    kind: Kind
+    semantic: int = 0
+    score: float = 0.5
+    refined: bool = False
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+def ground_class_guess(ontology: Optional[Ontology]) -> int:
+    """The ontology's ground class when it has exactly one, else 0 (unknown)."""
+    if ontology is None or len(ontology.ground_ids) != 1:
+        return 0
+    return int(next(iter(ontology.ground_ids)))
+
+
+def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
+            config: ProposalConfig = ProposalConfig(), *, ontology: Optional[Ontology] = None) -> list[Proposal]:
+    """Zero-shot proposals of one scan: the ground, then clusters best first (disjoint).
+
+    Args:
+        prepared: the scan with its projection.
+        segmenter: SAM on the scan's windows (``annotator.segmenter.SamSegmenter``), or None
+            for geometry only.
+        config: thresholds.
+        ontology: for the ground's class guess (see :func:`ground_class_guess`).
+    """
+    if not 0.0 < config.angle_deg < 90.0:
+        raise AnnotatorError(f"angle_deg must lie in (0, 90), not {config.angle_deg}")
+    preset = check_preset(config.preset)
+    proj = prepared.projection
+    points = prepared.scan.points
+    ranges = prepared.ranges
+    filled = proj.filled
+    # the same memo key as the segmenter's: one ground per scan whoever asks first
+    ground = prepared.memo("ground", lambda: ground_pixels(proj, points))
+    out: list[Proposal] = []
+    ground_idx = np.flatnonzero(proj.points_in(ground & filled))
+    if len(ground_idx):
+        semantic = config.ground_class if config.ground_class is not None else ground_class_guess(ontology)
+        out.append(Proposal(ground_idx, "ground", int(semantic), config.geometry_score))
+
+    clusters = _clusters(prepared, ground, config)
+    if clusters is None:
+        return out
+    seg, ids = clusters
+    refine = segmenter is not None and config.refine
+    # every point's cluster: its pixel's, when its range agrees with the pixel's owner
+    # (backproject's rule); grouped once for all clusters
+    point_seg = np.zeros(len(points), np.int64)
+    point_seg[backproject(filled, proj, ranges)] = 1
+    ok = point_seg > 0
+    point_seg[ok] = seg[proj.pixel_row[ok], proj.pixel_col[ok]]
+    order = np.argsort(point_seg, kind="stable")
+    bounds = np.searchsorted(point_seg[order], np.r_[ids, ids + 1])
+    members = {int(sid): order[a:b] for sid, a, b in zip(ids, bounds[: len(ids)], bounds[len(ids):])}
+    spans = _column_spans(seg, ids)
+    things = []
+    for sid, (start, width) in zip(ids, spans):
+        kind: Kind = "stuff" if width > config.stuff_columns else "thing"
+        idx, score, refined = members[int(sid)], config.geometry_score, False
+        if refine and kind == "thing" and len(idx) >= config.refine_min_points:
+            cluster = seg == sid
+            sam = _sam_mask(prepared, segmenter, preset, cluster, (start, width), config)
+            if sam is not None:
+                score = _iou(sam, cluster)
+                if score >= config.min_agreement:
+                    # SAM trims the cluster; what it adds beyond stays out (on RELLIS the added
+                    # pixels cut the refined proposals' purity from 0.963 to 0.933)
+                    idx = np.flatnonzero(backproject(sam & cluster, proj, ranges))
+                    refined = True
+        if len(idx) >= config.min_points:
+            things.append(Proposal(np.sort(idx), kind, 0, float(score), refined))
+    return out + sorted(things, key=lambda p: (-p.score, -len(p)))  # best first; ties: larger first
+
+
+def _clusters(prepared: PreparedScan, ground: BoolImage, config: ProposalConfig
+              ) -> Optional[tuple[npt.NDArray[np.int32], npt.NDArray[np.int64]]]:
+    """(H, W) segment map and the ids of the non-ground segments with >= ``min_points`` points."""
+    proj = prepared.projection
+    seg = prepared.memo(f"proposal_segments:{config.angle_deg}:{config.max_hole}", lambda: region_labels(
+        proj, prepared.scan.points, ground, angle_deg=config.angle_deg, max_hole=config.max_hole))
+    seg = np.where(proj.filled, seg, 0)  # bridged holes own no point
+    is_ground = np.zeros(int(seg.max()) + 1, bool)
+    is_ground[np.unique(seg[ground & proj.filled])] = True
+    is_ground[0] = True
+    ok = proj.projected
+    counts = np.bincount(seg[proj.pixel_row[ok], proj.pixel_col[ok]], minlength=len(is_ground))
+    ids = np.flatnonzero((counts >= config.min_points) & ~is_ground)
+    return (seg, ids) if len(ids) else None
+
+
+def _column_spans(seg: npt.NDArray[np.int32], ids: npt.NDArray[np.int64]) -> list[tuple[int, int]]:
+    """(first column, width) of the columns each segment occupies, the 360-degree seam allowed
+    inside: a span starts after the segment's widest run of empty columns."""
+    w = seg.shape[1]
+    lookup = np.full(int(seg.max()) + 1, -1, np.int64)
+    lookup[ids] = np.arange(len(ids))
+    rows, cols = np.nonzero(seg > 0)
+    k = lookup[seg[rows, cols]]
+    keep = k >= 0
+    occupied = np.zeros((len(ids), w), bool)
+    occupied[k[keep], cols[keep]] = True
+    out = []
+    for row in occupied:  # one pass per cluster over W columns, not per pixel
+        used = np.flatnonzero(row)
+        gaps = np.diff(np.r_[used, used[0] + w])  # gap after each occupied column, wrapping
+        j = int(np.argmax(gaps))
+        out.append((int(used[(j + 1) % len(used)]), w - int(gaps[j]) + 1))
+    return out
+
+
+def _sam_mask(prepared: PreparedScan, segmenter: "SamSegmenter", preset: str, cluster: BoolImage,
+              span: tuple[int, int], config: ProposalConfig) -> Optional[BoolImage]:
+    """SAM's candidate closest to ``cluster`` for a click at its deepest pixel + its pixel box,
+    or None when the box fits no window."""
+    h, w = cluster.shape
+    start, width = span
+    m = config.box_margin
+    views = segmenter.windows(prepared, preset).views
+    left, right = start - m, start + width - 1 + m  # unwrapped source columns
+    span_w = right - left  # box width in columns, minus one
+    lefts = [float(v.to_view([[float(left % w), 0.0]])[0, 0]) for v in views]
+    # windows holding the whole box, unbroken; the one where it sits most centred
+    fits = [k for k, u in enumerate(lefts) if u >= 0 and u + span_w <= views[k].width - 1]
+    if not fits:
+        return None
+    k = max(fits, key=lambda j: min(lefts[j], views[j].width - 1 - lefts[j] - span_w))
+    view = views[k]
+    rows = np.flatnonzero(cluster.any(axis=1))
+    cols = (start + np.arange(width)) % w
+    crop = cluster[:, cols]  # the cluster unwrapped across the seam
+    depth = cv2.distanceTransform(np.pad(crop, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    r, c = np.unravel_index(int(np.argmax(depth)), depth.shape)
+    click = view.to_view([[float(cols[c]), float(r)]])
+    x0 = lefts[k]
+    box = [x0, view.to_view([[0.0, float(max(rows[0] - m, 0))]])[0, 1],
+           x0 + span_w, view.to_view([[0.0, float(min(rows[-1] + m, h - 1))]])[0, 1]]
+    pred = segmenter.predictor.predict(click, [1.0], box=box, multimask=True,
+                                       embedding=segmenter.encode_view(prepared, preset, k))
+    masks = [view.to_source(mk, fill=False) for mk in pred.masks]
+    return max(masks, key=lambda mk: _iou(mk, cluster))
+
+
+def _iou(a: BoolImage, b: BoolImage) -> float:
+    union = np.count_nonzero(a | b)
+    return np.count_nonzero(a & b) / union if union else 0.0
+
+
+def proposal_index(proposals: list[Proposal], num_points: int) -> npt.NDArray[np.int32]:
+    """(N,) int32 position of each point's proposal in ``proposals``, -1 where none."""
+    out = np.full(num_points, -1, np.int32)
+    for k, p in enumerate(proposals):
+        if len(p.indices) and (p.indices.min() < 0 or p.indices.max() >= num_points):
+            raise AnnotatorError(f"proposal {k} holds point indices outside 0..{num_points - 1}")
+        out[p.indices] = k
+    return out
+
+
+def prelabels(proposals: list[Proposal], labels: npt.ArrayLike) -> npt.NDArray[np.uint32]:
+    """(N,) uint32 packed labels: ``labels`` where accepted (!= 0), else the proposals' pre-labels.
+
+    The ground and stuff with a known class get (class, instance 0); every other non-ground
+    proposal gets its own instance id after the largest one in ``labels`` (class 0 while
+    unknown), so each stays selectable until a person names it.
+
+    Args:
+        proposals: from :func:`propose` (disjoint).
+        labels: (N,) uint32 packed labels of the scan; non-zero ones are never changed.
+    """
+    labels = np.asarray(labels, np.uint32)
+    if labels.ndim != 1:
+        raise AnnotatorError(f"labels must be (N,), got shape {labels.shape}")
+    out = labels.copy()
+    free = labels == 0
+    instance = int(instance_of(labels).max(initial=0))
+    for p in proposals:
+        idx = p.indices[free[p.indices]]
+        if p.kind == "ground" or (p.kind == "stuff" and p.semantic):
+            out[idx] = pack_labels(np.full(len(idx), p.semantic))
+            continue
+        instance += 1
+        if instance > 0xFFFF:
+            raise AnnotatorError("more than 65535 instances in one scan: accept or erase some proposals first")
+        out[idx] = pack_labels(np.full(len(idx), p.semantic), np.full(len(idx), instance))
+    return out
