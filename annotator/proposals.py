@@ -265,9 +265,10 @@ def proposal_index(proposals: list[Proposal], num_points: int) -> npt.NDArray[np
 def prelabels(proposals: list[Proposal], labels: npt.ArrayLike) -> npt.NDArray[np.uint32]:
     """(N,) uint32 packed labels: ``labels`` where accepted (!= 0), else the proposals' pre-labels.
 
-    The ground and stuff with a known class get (class, instance 0); every other non-ground
-    proposal gets its own instance id after the largest one in ``labels`` (class 0 while
-    unknown), so each stays selectable until a person names it.
+    The ground and stuff with a known class get (class, instance 0); every other proposal,
+    the ground of unknown class included, gets its own instance id after the largest one in
+    ``labels`` (class 0 while unknown), so each stays visible and selectable until a person
+    names it.
 
     Args:
         proposals: from :func:`propose` (disjoint).
@@ -281,7 +282,7 @@ def prelabels(proposals: list[Proposal], labels: npt.ArrayLike) -> npt.NDArray[n
     instance = int(instance_of(labels).max(initial=0))
     for p in proposals:
         idx = p.indices[free[p.indices]]
-        if p.kind == "ground" or (p.kind == "stuff" and p.semantic):
+        if p.semantic and p.kind in ("ground", "stuff"):
             out[idx] = pack_labels(np.full(len(idx), p.semantic))
             continue
         instance += 1

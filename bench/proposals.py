@@ -180,7 +180,8 @@ def main() -> None:
         lab = bs.labelled
         ontology = load_ontology(bs.ontology) if bs.ontology else None
         g_ms, geo = _ms(lambda: propose(_fresh(bs), None, config, ontology=ontology))
-        text = f"{bs.name:<22} {len(geo) - 1:>4} clusters, geometry {g_ms:6.1f} ms"
+        stuff = sum(p.kind == "stuff" for p in geo)
+        text = f"{bs.name:<22} {len(geo) - 1:>4} clusters ({stuff} stuff), geometry {g_ms:6.1f} ms"
         if ontology is not None:
             gt_ground = np.isin(semantic_of(bs.gt), sorted(ontology.ground_ids))
             ours = _ground_of(geo, n)

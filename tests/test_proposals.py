@@ -105,6 +105,11 @@ def test_prelabels_never_overwrite_accepted_labels(demo):
     assert np.all(out[free & (where < 0)] == 0)  # no proposal: stays unlabelled
     # a second pass over its own output changes nothing: everything labelled counts as accepted
     assert np.array_equal(prelabels(proposals, out), out)
+    # a ground of unknown class is an instance of class 0 like the things, so it stays visible
+    unknown = prelabels(propose(demo, None, ProposalConfig()), np.zeros(n, np.uint32))
+    ground = proposals[0].indices
+    assert np.all(semantic_of(unknown[ground]) == 0) and len(np.unique(instance_of(unknown[ground]))) == 1
+    assert instance_of(unknown[ground])[0] > 0
 
 
 def test_bad_input_is_a_one_line_error(demo):
