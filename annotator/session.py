@@ -334,6 +334,19 @@ class Session:
             return self._apply(np.arange(len(labels)), labels, description, author)
 
     @_edit
+    def prelabel(self, labels: npt.ArrayLike, *, description: str = "pre-labels", author: str = "") -> Edit:
+        """Write pre-labels (N,) into the unlabelled points only, as one undoable edit.
+
+        Points labelled meanwhile (another tab accepted a mask while the model ran) keep their label.
+        """
+        labels = np.asarray(labels, dtype=np.uint32)
+        with self._lock:
+            if labels.shape != self.labels.shape:
+                raise AnnotatorError(f"pre-labels have {labels.shape[0]} entries, the scan {len(self.labels)} points")
+            idx = np.flatnonzero((self.labels == 0) & (labels != 0))
+            return self._apply(idx, labels[idx], description, author)
+
+    @_edit
     def undo(self, *, others: Collection[str] = ()) -> Optional[Edit]:
         """Revert the newest edit not made by one of ``others`` (the other people editing now).
 

@@ -148,3 +148,32 @@ def test_m_cycles_the_candidates_of_the_last_click(app, demo):
     for _ in range(len(labels) - 1):
         client.press("M")
     assert ui.prompt.shown == 0 and np.array_equal(ui.mask, first)
+
+
+def test_prelabel_button_fills_only_unlabelled_points_and_p_walks_the_proposals(app, demo):
+    client, ui = connect(app)
+    gt = _truth(demo)
+    person = (gt & 0xFFFF) == PERSON
+    s = ui.session
+    s.assign(person, semantic=PERSON, author=ui.author)  # accepted before pre-labelling
+    accepted = s.labels.copy()
+    ui.prelabel_scan(wait=True)
+    st = ui.status()
+    assert "pre-labelled" in st["message"] and "press P" in st["message"], st["message"]
+    assert len(ui.proposals) >= 3  # RELLIS has several ground classes: even the ground waits to be named
+    changed = s.labels != accepted
+    assert not (changed & (accepted != 0)).any(), "accepted labels are never overwritten"
+    named = 0
+    for cls in (GRASS, VEHICLE):
+        client.press("P")
+        assert ui.mask is not None and ui.mask.any()
+        assert not (semantic_of(s.labels[ui.mask]) != 0).any(), "a proposal only holds unnamed points"
+        ui._gui_class.value = next(n for n in ui._gui_class.options if n.startswith(f"{cls} "))
+        client.press("A")
+        named += 1
+    assert (semantic_of(s.labels) == GRASS).sum() > 1000
+    assert ((s.labels != 0) >= (accepted != 0)).all() and (s.labels[accepted != 0] == accepted[accepted != 0]).all()
+    for _ in range(named + (1 if changed.any() else 0)):
+        client.press("Z")
+    np.testing.assert_array_equal(s.labels, accepted)
+

@@ -120,3 +120,14 @@ def test_components_drop_a_leak_onto_the_wall():
     seed = np.flatnonzero(obj)[:1]
     kept = largest_components(leak, proj, seed)
     assert kept[obj].mean() > 0.95 and kept[~obj].mean() < 0.01
+
+
+def test_prelabels_never_overwrite_labels_accepted_meanwhile(session):
+    session.assign(np.arange(10), semantic=3, instance=0)
+    edit = session.prelabel(np.full(len(session.labels), 9, np.uint32))
+    assert edit.size == len(session.labels) - 10
+    assert (session.labels[:10] == 3).all() and (session.labels[10:] == 9).all()
+    session.undo()
+    assert (session.labels[:10] == 3).all() and not session.labels[10:].any()
+    with pytest.raises(AnnotatorError):
+        session.prelabel(np.zeros(3, np.uint32))

@@ -41,6 +41,7 @@ IMAGE_ROT = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 HOTKEYS = [("A", "accept mask as current class/instance"), ("escape", "discard mask and prompts"),
            ("Q", "toggle negative clicks"), ("M", "show the next candidate mask of the last click"),
            ("N", "new instance"), ("Z", "undo"), ("Y", "redo"),
+           ("P", "show the next pre-label proposal to name as the mask"),
            ("C", "cycle colour mode"), ("R", "toggle 3D / range image view"),
            ("arrowright", "next scan"), ("arrowleft", "previous scan")]
 
@@ -80,6 +81,8 @@ class ClientUI:
         self.last_server_ms = 0.0  # click event to the mask's points queued for sending
         self._t_event: Optional[float] = None
         self.message = ""
+        self.proposals: list[npt.NDArray[np.int64]] = []  # point indices of pre-label proposals to name (P)
+        self._prelabel_job: Optional[threading.Thread] = None
         self.lock = threading.RLock()
         self._image_wxyz = matrix_quat(IMAGE_ROT)
         self._cloud = None
@@ -125,6 +128,7 @@ class ClientUI:
                 self.prompt.close()  # the old frame may be evicted now
             self.frame = int(np.clip(frame, 0, len(self.app.workspace) - 1))
             self.mask = None
+            self.proposals = []  # they were the old frame's
             self.message = ""
             s = self.session
             self.prompt = s.prompt()
@@ -383,6 +387,58 @@ class ClientUI:
             s.assign(mask, semantic, instance, protect=self._gui_protect.value, description="box assign",
                      author=self.author)
 
+    # -- pre-labels --------------------------------------------------------------------------
+    @_reported
+    def prelabel_scan(self, *, wait: bool = False) -> None:
+        """Pre-label the scan in the background (``AnnotationApp.prelabels``): one undoable edit
+        into unlabelled points; proposals of unknown class wait for **P**. ``wait``: block (tests)."""
+        with self.lock:
+            if self._prelabel_job is not None and self._prelabel_job.is_alive():
+                self.set_message("pre-labelling is under way", palette=False)
+                return
+            session = self.session
+            self._prelabel_job = threading.Thread(target=self._prelabel, args=(session,), name="prelabel",
+                                                  daemon=True)
+            self.set_message("pre-labelling the scan ...", palette=False)
+        self._prelabel_job.start()
+        if wait:
+            self._prelabel_job.join()
+
+    @_reported
+    def _prelabel(self, session) -> None:
+        labels, to_name, source = self.app.prelabels(session)
+        edit = session.prelabel(labels, description=f"pre-label ({source})", author=self.author)
+        with self.lock:
+            if session is self.session:
+                self.proposals = to_name
+        hint = f"; {len(to_name)} proposals to name: press P" if to_name else ""
+        self.set_message(f"pre-labelled {edit.size} points ({source}){hint}")
+
+    @_reported
+    def next_proposal(self) -> None:
+        """Show the next proposal whose points are still unnamed as the mask (pick a class, then A)."""
+        with self.lock:
+            s = self.session
+            while self.proposals:
+                idx = self.proposals.pop(0)
+                idx = idx[semantic_of(s.labels[idx]) == 0]
+                if idx.size:
+                    break
+            else:
+                self.set_message("no proposals left to name (Pre-label scan makes them)", palette=False)
+                return
+            mask = np.zeros(len(s.scan), bool)
+            mask[idx] = True
+            if self.prompt is not None:
+                self.prompt.clear()
+            self.mask = mask
+            self.mask_seq += 1
+            self._draw_markers()
+            self._draw_mask()
+            self._draw_image_soon()
+            self.set_message(f"proposal: {idx.size} points, {len(self.proposals)} more; pick a class and press A",
+                             palette=False)
+
     @_reported
     def discard(self) -> None:
         with self.lock:
@@ -452,6 +508,7 @@ class ClientUI:
             self._gui_box = gui.add_dropdown("Shift-drag box", ("assign", "erase", "add to mask"), initial_value="assign")
             actions = gui.add_button_group("Mask", ("Accept (A)", "Discard", "New instance"))
             history = gui.add_button_group("Edit", ("Undo (Z)", "Redo (Y)"))
+            prelabel = gui.add_button("Pre-label scan")
         with gui.add_folder("Data"):
             export = gui.add_button("Export labels (.zip)")
         with gui.add_folder("Classes & progress"):
@@ -472,9 +529,10 @@ class ClientUI:
                                     "New instance": self.new_instance}.get(e.target.value, lambda: None)())
         history.on_click(lambda e: self.undo() if e.target.value.startswith("Undo") else self.redo())
         export.on_click(lambda _: self.export())
+        prelabel.on_click(lambda _: self.prelabel_scan())
         cmds = {
             "A": self.accept, "escape": self.discard, "N": self.new_instance, "Z": self.undo,
-            "Y": self.redo, "Q": self._toggle_negative, "M": self.next_candidate,
+            "Y": self.redo, "Q": self._toggle_negative, "M": self.next_candidate, "P": self.next_proposal,
             "C": lambda: self._set_mode(colors.COLOR_MODES[(colors.COLOR_MODES.index(self.mode) + 1) % len(colors.COLOR_MODES)]),
             "R": lambda: self.view_image() if getattr(self, "view", "3d") == "3d" else self.view_3d(),
             "arrowright": lambda: self.load_frame(self.frame + 1), "arrowleft": lambda: self.load_frame(self.frame - 1),

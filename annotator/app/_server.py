@@ -167,6 +167,22 @@ class AnnotationApp:
         if ui is not None:
             ui.close()
 
+    # -- pre-labels --------------------------------------------------------------------------
+    def prelabels(self, session) -> tuple[np.ndarray, list[np.ndarray], str]:
+        """Pre-labels of a session's scan: (N,) labels, the proposals a person must name, their source.
+
+        Zero-shot proposals (``annotator.proposals``): the ground with the ontology's ground
+        class, the rest as clusters (SAM-trimmed when the segmenter is SAM) left to name with P.
+        """
+        from ..proposals import ProposalConfig, propose, prelabels
+
+        segmenter = self.workspace.segmenter
+        sam = segmenter if hasattr(segmenter, "encode_view") else None  # a stand-in segmenter: geometry only
+        proposals = propose(session.prepared, sam, ProposalConfig(preset=session.preset), ontology=self.ontology)
+        known = [p for p in proposals if p.semantic]
+        unknown = [p.indices for p in proposals if not p.semantic]
+        return prelabels(known, session.labels_copy()), unknown, "zero-shot proposals"
+
     # -- shared per-frame views -------------------------------------------------------------
     def palette_html(self, frame: int) -> str:
         s = self.workspace.session(frame)
