@@ -131,8 +131,9 @@ class Journal:
                 best = ([e.copy() for e in replay.done], [e.copy() for e in replay.undone])
         if best is None:
             best = ([], [])
-        history.done[:] = best[0][-history.limit:]
+        history.done[:] = best[0]
         history.undone[:] = best[1]
+        history.trim()
         self.rewrite(history, labels)
         return len(history.done)
 

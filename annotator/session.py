@@ -61,6 +61,10 @@ class Edit:
     def size(self) -> int:
         return len(self.indices)
 
+    @property
+    def nbytes(self) -> int:
+        return self.indices.nbytes + self.before.nbytes + self.after.nbytes
+
     def copy(self) -> "Edit":
         return Edit(self.indices.copy(), self.before.copy(), self.after.copy(), self.description, self.author)
 
@@ -71,20 +75,39 @@ class Edit:
 
 @dataclass
 class History:
-    """Undo and redo stacks of edits (bounded: the oldest edits drop off).
+    """Undo and redo stacks of edits, bounded in count and in bytes: the oldest edits drop off.
 
     Several people may edit one scan: each undoes and redoes their own edits (``latest``),
-    and a new edit ends only its author's redo.
+    and a new edit ends only its author's redo. The byte bound matters on big scans: one
+    accept on a 2 M-point scan can change 1.2 M points, 19 MB of history.
     """
 
     limit: int = 500
+    max_bytes: int = 256 << 20
     done: list[Edit] = field(default_factory=list)
     undone: list[Edit] = field(default_factory=list)
 
     def push(self, edit: Edit) -> None:
         self.done.append(edit)
         self.undone[:] = [e for e in self.undone if e.author != edit.author]
+        self.trim()
+
+    def trim(self) -> None:
+        """Drop the oldest done edits beyond ``limit`` or ``max_bytes`` (the newest always stays)."""
         del self.done[: max(0, len(self.done) - self.limit)]
+        total = self.nbytes
+        drop = 0
+        while total > self.max_bytes and drop < len(self.done) - 1:
+            total -= self.done[drop].nbytes
+            drop += 1
+        del self.done[:drop]
+        while total > self.max_bytes and len(self.undone) > 1:  # redo goes too, oldest first
+            total -= self.undone.pop(0).nbytes
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes the edits of both stacks hold."""
+        return sum(e.nbytes for e in self.done) + sum(e.nbytes for e in self.undone)
 
     def undo_at(self, k: int, reverted: npt.NDArray[np.bool_]) -> Edit:
         """Move ``done[k]`` to the redo stack, reverted on the ``reverted`` of its points; returns that part.

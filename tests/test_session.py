@@ -131,3 +131,16 @@ def test_prelabels_never_overwrite_labels_accepted_meanwhile(session):
     assert (session.labels[:10] == 3).all() and not session.labels[10:].any()
     with pytest.raises(AnnotatorError):
         session.prelabel(np.zeros(3, np.uint32))
+
+
+def test_history_is_bounded_in_bytes_not_only_in_edits(session):
+    session.history.max_bytes = 3 * 16 * 300  # three edits of 300 points (int64 index + 2 x uint32)
+    for k in range(6):
+        session.assign(np.arange(300), semantic=3 + k, instance=0)
+    assert len(session.history.done) == 3 and session.history.nbytes <= session.history.max_bytes
+    while session.undo() is not None:
+        pass
+    assert (semantic_of(session.labels[:300]) == 5).all(), "the three newest edits undo; older ones dropped off"
+    session.history.max_bytes = 10
+    session.assign(np.arange(400), semantic=20, instance=0)
+    assert len(session.history.done) == 1, "the newest edit always stays undoable"
