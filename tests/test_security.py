@@ -135,31 +135,40 @@ def test_guard_rules_without_a_server():
     assert guard.refusal(Headers(ok, Origin="https://annotate.lab.example"), "/", 8080) is None
 
 
+@pytest.fixture
+def busy_port():
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        yield held.getsockname()[1]
+
+
 def _serve_cli(*args, timeout=60):
     return subprocess.run([sys.executable, "-m", "annotator", "serve", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=REPO)
 
 
 @pytest.mark.parametrize("make_args", [
-    lambda d, t: [str(d), "--port", "99999"],
-    lambda d, t: [str(d), "--port", "-1"],
-    lambda d, t: [str(d), "--host", "nosuch.invalid"],
-    lambda d, t: [str(d), "--host", "10.254.254.254", "--port", "0"],
-    lambda d, t: [str(d), "--sensor", "nosuch"],
-    lambda d, t: [str(d), "--preset", "rqq"],
-    lambda d, t: [str(d), "--ontology", str(t / "not-an-ontology.json")],
-    lambda d, t: [str(d), "--labels-dir", str(t / "a-file")],
-    lambda d, t: [str(t / "corrupt")],
-    lambda d, t: [str(t / "missing")],
-    lambda d, t: [str(d), "--sam-threads", "0"],
-    lambda d, t: [str(d), "--point-size", "nan"],
+    lambda d, t, busy: [str(d), "--port", "99999"],
+    lambda d, t, busy: [str(d), "--port", "-1"],
+    lambda d, t, busy: [str(d), "--host", "nosuch.invalid"],
+    lambda d, t, busy: [str(d), "--host", "10.254.254.254", "--port", "0"],
+    lambda d, t, busy: [str(d), "--sensor", "nosuch"],
+    lambda d, t, busy: [str(d), "--preset", "rqq"],
+    lambda d, t, busy: [str(d), "--ontology", str(t / "not-an-ontology.json")],
+    lambda d, t, busy: [str(d), "--labels-dir", str(t / "a-file")],
+    lambda d, t, busy: [str(t / "corrupt")],
+    lambda d, t, busy: [str(t / "missing")],
+    lambda d, t, busy: [str(d), "--sam-threads", "0"],
+    lambda d, t, busy: [str(d), "--point-size", "nan"],
+    lambda d, t, busy: [str(d), "--port", str(busy)],
 ])
-def test_serve_refuses_bad_start_in_one_line(demo, tmp_path, make_args):
+def test_serve_refuses_bad_start_in_one_line(demo, tmp_path, make_args, busy_port):
     (tmp_path / "not-an-ontology.json").write_text("{ nope")
     (tmp_path / "a-file").write_text("")
     (tmp_path / "corrupt").mkdir()
     (tmp_path / "corrupt" / "000000.bin").write_bytes(b"\x00" * 7)
-    result = _serve_cli(*make_args(demo / "data", tmp_path))  # a hang fails through the timeout
+    result = _serve_cli(*make_args(demo / "data", tmp_path, busy_port))  # a hang fails through the timeout
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("annotator: error: "), result.stderr

@@ -224,8 +224,9 @@ def check_bind(host: str, port: int) -> None:
         try:
             probe.bind(address)
         except OSError as exc:
-            if exc.errno != errno.EADDRINUSE:  # a busy port is fine: viser takes the next free one
-                raise AnnotatorError(f"--host {host} --port {port}: cannot listen there ({exc.strerror})") from None
+            if exc.errno == errno.EADDRINUSE:  # viser would quietly take the next port: say so instead
+                raise AnnotatorError(f"--port {port}: already in use (another server?); pick another or --port 0") from None
+            raise AnnotatorError(f"--host {host} --port {port}: cannot listen there ({exc.strerror})") from None
 
 
 def hide_software_gl_warning(client) -> None:
