@@ -18,18 +18,19 @@ PACKAGES = ("annotator", "calibration", "sam_adapter", "web_assets")
 LAYERS = [
     ("assets", ("web_assets",)),
     ("core", ("annotator.core",)),
-    ("pure", ("calibration", "sam_adapter", "annotator.io", "annotator.backprojection", "annotator.regions")),
+    ("pure", ("calibration", "sam_adapter", "annotator.io", "annotator.backprojection", "annotator.regions",
+              "annotator.propagation")),
     ("prepared", ("annotator.prepared",)),
     ("segmenter+session", ("annotator.segmenter", "annotator.candidates", "annotator.session", "annotator._journal",
                            "annotator.evaluation", "annotator.demo", "annotator.proposals")),
-    ("workspace", ("annotator.workspace",)),
+    ("workspace", ("annotator.workspace", "annotator.batch")),
     ("top", ("annotator.app", "annotator.commands", "annotator.cli", "annotator.__main__")),
 ]
 # What each layer may import besides itself and the layers below it: nothing extra, except
 # that the pure layer's members do not see each other (calibration and sam_adapter see only
 # the core; io and back-projection see the core).
 PURE_MAY_USE = {"calibration": set(), "sam_adapter": set(), "annotator.io": set(), "annotator.backprojection": set(),
-                "annotator.regions": set()}
+                "annotator.regions": set(), "annotator.propagation": set()}
 UI_ONLY = ("viser", "playwright")  # third-party modules only the app layer imports
 
 

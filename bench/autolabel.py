@@ -1,0 +1,105 @@
+"""Auto-labelling on the synthetic sequence: propagation coverage/accuracy for K = 2, 5, 10,
+mIoU of proposals / propagation against the truth, throughput of the local and Ray engines.
+
+    python bench/autolabel.py [--frames 20] [--ks 2,5,10] [--sam] [--ray] [--workers 2]
+
+Chosen on: the gates (0.1 m + 1 % of range) come from the issue's measurement on the
+synthetic sequence; nothing here is tuned on it further. Keyframes get the truth as "person"
+labels, so propagation is measured alone. Throughput is scans per minute on this machine,
+local vs Ray in the same run (ratios, not absolute times, carry over).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from annotator.batch import SOURCE_PROPAGATED, Autolabel, AutolabelConfig, output_paths  # noqa: E402
+from annotator.core.labels import read_labels, semantic_of  # noqa: E402
+from annotator.demo import DemoConfig, generate_demo  # noqa: E402
+from annotator.core.ontology import load_ontology  # noqa: E402
+from annotator.evaluation import Confusion  # noqa: E402
+
+
+def _person_dir(data: Path, root: Path, every: int, n: int) -> Path:
+    person = root / f"person-k{every}"
+    (person / "00").mkdir(parents=True, exist_ok=True)
+    for i in range(0, n, every):
+        shutil.copy(data / "sequences" / "00" / "labels" / f"{i:06d}.label", person / "00" / f"{i:06d}.label")
+    return person
+
+
+def propagation(data: Path, root: Path, n: int, k: int, **config) -> dict:
+    out = root / f"out-k{k}-{'-'.join(f'{a}{b}' for a, b in config.items())}"
+    job = Autolabel(data, out, AutolabelConfig(proposals=False, propagate=k, **config),
+                    labels_dir=_person_dir(data, root, k, n), resume=False)
+    t0 = time.perf_counter()
+    job.run(progress=False)
+    seconds = time.perf_counter() - t0
+    covered = right = total = 0
+    for f in job.labeler.dataset.frames:
+        if f.seq_index % k == 0:
+            continue
+        truth = semantic_of(read_labels(data / "sequences" / "00" / "labels" / f"{f.name}.label"))
+        label, source, _ = output_paths(out, f)
+        got = semantic_of(read_labels(label))
+        src = np.fromfile(source, np.uint8)
+        valid = truth != 0
+        carried = (src == SOURCE_PROPAGATED) & valid
+        total += int(valid.sum())
+        covered += int(carried.sum())
+        right += int((got[carried] == truth[carried]).sum())
+    return {"k": k, "coverage": covered / max(1, total), "accuracy": right / max(1, covered), "seconds": seconds}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--ks", default="2,5,10")
+    ap.add_argument("--sam", action="store_true", help="also time proposals trimmed by SAM")
+    ap.add_argument("--ray", action="store_true", help="time the Ray engine beside the local one")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    root = Path(tempfile.mkdtemp(prefix="bench-autolabel-"))
+    data = root / "data"
+    generate_demo(data, DemoConfig(frames=args.frames, seed=3))
+    print(f"synthetic sequence: {args.frames} frames in {data}")
+    print("\npropagation from truth keyframes (gate 0.1 m + 1 % of range)")
+    print(f"{'K':>3} {'coverage':>9} {'accuracy':>9} {'s/frame':>8}")
+    for k in (int(v) for v in args.ks.split(",")):
+        r = propagation(data, root, args.frames, k)
+        print(f"{r['k']:>3} {r['coverage']:9.3f} {r['accuracy']:9.3f} {r['seconds'] / args.frames:8.3f}")
+
+    print("\nproposals on every frame: accuracy where they name a class (the ground), share of points named "
+          "(last frame); throughput")
+    rows = []
+    for engine, sam in [("local", False)] + ([("local", True)] if args.sam else []) + \
+            ([("ray", False)] if args.ray else []):
+        out = root / f"prop-{engine}-{int(sam)}"
+        job = Autolabel(data, out, AutolabelConfig(proposals=True, sam=sam), labels_dir=root / "nobody")
+        summary = job.run(engine=engine, workers=args.workers if engine == "ray" else 1, progress=False)
+        conf = Confusion.empty(load_ontology("rellis"))
+        for f in job.labeler.dataset.frames:
+            truth = read_labels(data / "sequences" / "00" / "labels" / f"{f.name}.label")
+            got = read_labels(output_paths(out, f)[0])
+            named = semantic_of(got) != 0  # the classes proposals name (the ground), where they name one
+            conf.add(got[named], truth[named])
+        rows.append((engine, sam, summary["scans_per_minute"], conf.accuracy(), float(named.mean())))
+    base = rows[0][2]
+    print(f"{'engine':>6} {'SAM':>4} {'scans/min':>10} {'ratio':>6} {'named acc':>10} {'named share':>12}")
+    for engine, sam, rate, acc, share in rows:
+        print(f"{engine:>6} {str(sam):>4} {rate:10.1f} {rate / base:6.2f} {acc:10.3f} {share:12.3f}")
+    shutil.rmtree(root, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
