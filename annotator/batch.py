@@ -44,7 +44,7 @@ from .core.atomic import atomic_write, atomic_write_text
 from .core.errors import AnnotatorError
 from .core.labels import pack_labels, read_labels, semantic_of, write_labels
 from .core.ontology import load_ontology
-from .io import Dataset, Frame, open_dataset
+from .io import Dataset, Frame, open_dataset, read_poses
 from .prepared import PreparedScan, check_preset
 from .propagation import carry_labels, consensus_labels
 
@@ -115,6 +115,11 @@ def output_paths(out: Path, frame: Frame) -> tuple[Path, Path, Path]:
     return label, label.with_suffix(".source"), label.with_suffix(".confidence")
 
 
+def odometry_path(out: Path, sequence: str) -> Path:
+    """Where the KISS-ICP poses of a sequence without poses.txt are stored: OUT/sequences/XX/poses.txt."""
+    return out / "sequences" / (sequence or "00") / "poses.txt"
+
+
 def keyframes(dataset: Dataset, person: set[int], propagate: int) -> list[int]:
     """Frames labelled on their own: all (``propagate`` 0), else every K-th of a sequence and the person-labelled."""
     if propagate == 0:
@@ -142,6 +147,7 @@ class Labeler:
         self.ontology = load_ontology(config.ontology)
         self._segmenter = None
         self._model = None
+        self._odometry: dict[str, Optional[npt.NDArray[np.float64]]] = {}
 
     # -- the Ray / pool entry point -----------------------------------------------------
     def __call__(self, batch: dict[str, npt.NDArray]) -> dict[str, npt.NDArray]:
@@ -166,6 +172,18 @@ class Labeler:
             return f"{self.dataset.frames[i].scan_path}: {type(exc).__name__}: {exc}"
 
     # -- the two kinds of frame ---------------------------------------------------------
+    def pose(self, i: int) -> Optional[npt.NDArray[np.float64]]:
+        """Frame ``i``'s pose: the dataset's (poses.txt), else the KISS-ICP one ``Autolabel`` stored in OUT."""
+        pose = self.dataset.pose(i)
+        if pose is not None:
+            return pose
+        frame = self.dataset.frames[i]
+        if frame.sequence not in self._odometry:
+            path = odometry_path(self.out, frame.sequence)
+            self._odometry[frame.sequence] = read_poses(path) if path.exists() else None
+        poses = self._odometry[frame.sequence]
+        return poses[frame.seq_index] if poses is not None and frame.seq_index < len(poses) else None
+
     def person_labels(self, i: int, num_points: int) -> Optional[npt.NDArray[np.uint32]]:
         path = self.dataset.frames[i].label_path
         return read_labels(path, num_points) if path.exists() else None
@@ -216,10 +234,10 @@ class Labeler:
         """Labels carried from the nearer keyframes of the sequence (person labels win)."""
         frame = self.dataset.frames[i]
         scan = self.dataset.load(i, labels=False)
+        scan.pose = self.pose(i)
         n = len(scan)
         if scan.pose is None:
-            raise AnnotatorError(f"{frame.scan_path}: no pose for this frame (the sequence needs poses.txt "
-                                 "to propagate labels)")
+            raise AnnotatorError(f"{frame.scan_path}: no pose for this frame (poses.txt or KISS-ICP's)")
         labels = np.zeros(n, np.uint32)
         source = np.zeros(n, np.uint8)
         confidence = np.zeros(n, np.float16)
@@ -230,6 +248,7 @@ class Labeler:
         carried = []  # (world points, labels) of the labelled points of each keyframe, nearer first
         for k in self._nearest_keyframes(frame):
             key_scan = self.dataset.load(k, labels=False)
+            key_scan.pose = self.pose(k)
             if key_scan.pose is None:
                 continue
             key_labels = read_labels(output_paths(self.out, self.dataset.frames[k])[0], len(key_scan))
@@ -344,6 +363,22 @@ class Autolabel:
         done = (lambda i: output_paths(self.out, lab.dataset.frames[i])[0].exists()) if self.resume else (lambda i: False)
         return [i for i in keys if not done(i)], [i for i in rest if not done(i)]
 
+    def ensure_poses(self) -> list[str]:
+        """Compute (KISS-ICP) and store in OUT the poses of every sequence without poses.txt; returns those sequences."""
+        from .odometry import format_poses, kiss_icp_poses
+
+        lab = self.labeler
+        made = []
+        for seq in lab.dataset.sequences:
+            frames = [f for f in lab.dataset.frames if f.sequence == seq]
+            if lab.dataset.pose(frames[0].index) is not None or odometry_path(self.out, seq).exists():
+                continue
+            scans = (lab.dataset.load(f.index, labels=False) for f in frames)
+            poses = kiss_icp_poses(s.points[s.valid] for s in scans)
+            atomic_write_text(odometry_path(self.out, seq), format_poses(poses))
+            made.append(seq)
+        return made
+
     def run(self, *, engine: str = "local", workers: int = 1, progress: bool = True) -> dict:
         """Label every frame still to do; returns (and writes as ``autolabel_summary.json``) the summary."""
         if engine not in ("local", "ray"):
@@ -352,6 +387,8 @@ class Autolabel:
             raise AnnotatorError(f"--workers {workers}: must be at least 1")
         t0 = time.perf_counter()
         keys, rest = self.plan()
+        if rest:
+            self.ensure_poses()
         total = len(keys) + len(rest)
         bar = _Progress(total, enabled=progress)
         results: dict[int, str] = {}

@@ -73,6 +73,27 @@ def test_propagation_covers_the_sequence_accurately(demo, tmp_path):
     assert covered / total >= 0.93 and right / covered >= 0.98, (covered / total, right / covered)
 
 
+def test_a_sequence_without_poses_gets_kiss_icp_odometry(demo, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(demo, data)
+    (data / "sequences" / "00" / "poses.txt").unlink()
+    job = Autolabel(data, tmp_path / "out", AutolabelConfig(proposals=False, propagate=5),
+                    labels_dir=_person(tmp_path, demo, [0, 5]))
+    summary = job.run(progress=False)
+    assert summary["labelled"] == 10 and (tmp_path / "out" / "sequences" / "00" / "poses.txt").exists()
+    right = covered = total = 0
+    for f in job.labeler.dataset.frames:
+        if f.seq_index in (0, 5):
+            continue
+        truth = semantic_of(_truth(demo, f.name))
+        label, source, _ = output_paths(tmp_path / "out", f)
+        got, src = semantic_of(read_labels(label)), np.fromfile(source, np.uint8)
+        carried = (src == SOURCE_PROPAGATED) & (truth != 0)
+        total, covered = total + int((truth != 0).sum()), covered + int(carried.sum())
+        right += int((got[carried] == truth[carried]).sum())
+    assert covered / total >= 0.9 and right / covered >= 0.97, (covered / total, right / covered)
+
+
 def test_person_labels_are_never_overwritten_by_proposals(demo, tmp_path):
     person = _person(tmp_path, demo, [0], keep=lambda lab: semantic_of(lab) == 17)  # only the people
     job = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=True, sam=False), labels_dir=person)

@@ -22,7 +22,8 @@ LAYERS = [
               "annotator.propagation")),
     ("prepared", ("annotator.prepared",)),
     ("segmenter+session", ("annotator.segmenter", "annotator.candidates", "annotator.session", "annotator._journal",
-                           "annotator.evaluation", "annotator.demo", "annotator.proposals", "annotator.prelabel")),
+                           "annotator.evaluation", "annotator.demo", "annotator.proposals", "annotator.prelabel",
+                           "annotator.odometry")),
     ("workspace", ("annotator.workspace", "annotator.batch")),
     ("top", ("annotator.app", "annotator.commands", "annotator.cli", "annotator.__main__")),
 ]
