@@ -17,10 +17,8 @@ their labels, so it comes back when a frame is reopened, after eviction or a res
 
 from __future__ import annotations
 
-import io
 import threading
 import traceback
-import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -237,26 +235,32 @@ class Workspace:
                 traceback.print_exc()
 
     # -- export and shutdown ----------------------------------------------------------
-    def export_zip(self) -> bytes:
-        """SemanticKITTI-layout labels of every labelled frame as a zip, named as on disk.
+    def export_zip(self, *, submission: bool = False) -> bytes:
+        """SemanticKITTI-layout labels of every labelled frame as a zip, named as on disk, checked
+        against their scans and the ontology (``annotator.export``, as ``annotator export``).
 
         A frame is in the zip when its label file exists or its open session has edits; open
-        sessions give their labels from memory.
+        sessions give their labels from memory. ``submission``: the ``predictions/`` layout, every frame.
         """
-        buf = io.BytesIO()
-        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
-            for i, frame in enumerate(self.dataset.frames):
-                with self._lock:
-                    session = self._sessions.get(i)
-                on_disk = Path(frame.label_path).exists()
-                if session is not None and (session.revision or on_disk):
-                    data = session.labels_copy().tobytes()
-                elif on_disk:
-                    data = read_labels(frame.label_path).tobytes()
-                else:
-                    continue
-                zf.writestr(frame.export_path, data)
-        return buf.getvalue()
+        from .export import export_entries, zip_bytes
+
+        def session_of(i: int) -> Optional[Session]:
+            with self._lock:
+                return self._sessions.get(i)
+
+        def labels_of(i: int):
+            frame, session = self.dataset.frames[i], session_of(i)
+            on_disk = Path(frame.label_path).exists()
+            if session is not None and (session.revision or on_disk):
+                return session.labels_copy()
+            return read_labels(frame.label_path) if on_disk else None
+
+        def point_count(i: int) -> int:
+            session = session_of(i)
+            return len(session.scan) if session is not None else len(self.dataset.load(i, labels=False))
+
+        return zip_bytes(export_entries(self.dataset, labels_of, self.ontology, submission=submission,
+                                        point_count=point_count))
 
     def unsaved(self) -> list[int]:
         """Frames whose open sessions hold edits not yet on disk (a save failed)."""

@@ -253,7 +253,7 @@ def test_shift_drag_box_assigns_and_export_matches_disk(app, demo):
         with page.expect_download(timeout=30000) as download:
             page.get_by_role("button", name="Export labels (.zip)").click()
         with zipfile.ZipFile(download.value.path()) as zf:
-            names = zf.namelist()
+            names = [n for n in zf.namelist() if not n.endswith("/")]  # files; folder entries aside
             assert "sequences/00/labels/000000.label" in names, names
             for name in names:
                 m = re.fullmatch(r"sequences/(\d{2})/labels/(\d{6})\.label", name)

@@ -181,8 +181,14 @@ def test_retired_preset_names_are_refused(tmp_path):
 
 
 def _export_names(ws: Workspace) -> list[str]:
+    """The zip's files; its folder entries must be there too (benchmark validators look for them)."""
     with zipfile.ZipFile(_io.BytesIO(ws.export_zip())) as zf:
-        return sorted(zf.namelist())
+        names = zf.namelist()
+    files = sorted(n for n in names if not n.endswith("/"))
+    for f in files:
+        parts = f.split("/")[:-1]
+        assert all("/".join(parts[:k]) + "/" in names for k in range(1, len(parts) + 1)), names
+    return files
 
 
 def test_export_names_match_label_files_for_a_rellis_sequence(tmp_path, rellis_bin):
