@@ -10,9 +10,8 @@ One pipeline, two passes, the same code whoever runs it::
    sequence and every frame a person has labelled. Each gets its person labels (never
    changed), and pre-labels in its unlabelled points: zero-shot proposals
    (``annotator.proposals``) and/or a trained model.
-2. *Propagated frames* (the others): each point takes the label of its nearest labelled
-   point of the nearer keyframe, in world coordinates (the sequence's poses), when that point
-   lies within ``gate_m + gate_rel * range``; the other keyframe fills what is left.
+2. *Propagated frames* (the others): labels carried from the nearer keyframes, in world
+   coordinates (the sequence's poses, or KISS-ICP's): ``annotator.propagation.propagate``.
 
 Every frame writes, atomically and in this order, ``NAME.source`` (uint8 per point: 0 none,
 1 person, 2 propagated, 3 model, 4 proposal), ``NAME.confidence`` (float16 in [0, 1]) and
@@ -46,7 +45,7 @@ from .core.labels import pack_labels, read_labels, semantic_of, write_labels
 from .core.ontology import load_ontology
 from .io import Dataset, Frame, open_dataset, read_poses
 from .prepared import PreparedScan, check_preset
-from .propagation import carry_labels, consensus_labels
+from .propagation import PropagationConfig, propagate, to_world
 
 SOURCE_NONE, SOURCE_PERSON, SOURCE_PROPAGATED, SOURCE_MODEL, SOURCE_PROPOSAL = 0, 1, 2, 3, 4
 SOURCE_NAMES = {SOURCE_NONE: "none", SOURCE_PERSON: "person", SOURCE_PROPAGATED: "propagated",
@@ -62,15 +61,7 @@ class AutolabelConfig:
         sam: trim the proposals with SAM click + box (slow: about 6 s a scan on 2 cores).
         model: a pre-label model (``annotator train`` / ``export-onnx``), or None.
         propagate: keyframe spacing K; 0 labels every frame on its own.
-        gate_m, gate_rel: a propagated label is taken from a keyframe point at most
-            ``gate_m + gate_rel * range`` away (0.1 m + 1 %: on the synthetic sequence with
-            K = 5 this gave 91.6 % coverage at 98.7 % accuracy, the issue's measurement).
-        consensus_gate, consensus_k: points the tight gate leaves out take the label their
-            ``consensus_k`` nearest keyframe points share, when all lie within
-            ``consensus_gate`` times the gate (ground between two keyframe rings, mostly).
-            Chosen on the synthetic sequence seed 0 (10 frames, K = 5: consensus_gate 1 (off):
-            coverage 0.836 at accuracy 0.989; 2: 0.923 / 0.988; 4: 0.961 / 0.987; 6: 0.973 /
-            0.986); held out, seed 3 (20 frames): 4 gives 0.975 / 0.989 (``bench/autolabel.py``).
+        propagation: how labels are carried (``annotator.propagation.PropagationConfig``).
         ontology: class ids of the ground guess and of the summary's class names.
         preset: pseudo-RGB channels SAM sees.
         threads: onnxruntime / torch threads per worker.
@@ -80,10 +71,7 @@ class AutolabelConfig:
     sam: bool = True
     model: Optional[str] = None
     propagate: int = 0
-    gate_m: float = 0.1
-    gate_rel: float = 0.01
-    consensus_gate: float = 4.0
-    consensus_k: int = 5
+    propagation: PropagationConfig = PropagationConfig()
     ontology: str = "rellis"
     preset: str = "rin"
     threads: int = 1
@@ -91,8 +79,9 @@ class AutolabelConfig:
     def __post_init__(self) -> None:
         if self.propagate < 0:
             raise AnnotatorError(f"--propagate {self.propagate}: must be 0 (off) or a keyframe spacing >= 1")
-        if not (self.gate_m >= 0 and self.gate_rel >= 0):
-            raise AnnotatorError("propagation gates must be >= 0")
+        p = self.propagation
+        if not (p.gate_m >= 0 and p.gate_rel >= 0 and p.consensus_gate >= 1 and p.consensus_k >= 1):
+            raise AnnotatorError("propagation gates must be >= 0, the consensus gate >= 1 and k >= 1")
         if self.threads < 1:
             raise AnnotatorError(f"threads {self.threads}: must be at least 1")
         check_preset(self.preset)
@@ -238,14 +227,7 @@ class Labeler:
         n = len(scan)
         if scan.pose is None:
             raise AnnotatorError(f"{frame.scan_path}: no pose for this frame (poses.txt or KISS-ICP's)")
-        labels = np.zeros(n, np.uint32)
-        source = np.zeros(n, np.uint8)
-        confidence = np.zeros(n, np.float16)
-        world = _to_world(scan.points, scan.pose)
-        ranges = np.linalg.norm(scan.points, axis=1)
-        todo = scan.valid.copy()
-        gate = self.config.gate_m + self.config.gate_rel * ranges
-        carried = []  # (world points, labels) of the labelled points of each keyframe, nearer first
+        keys = []  # (world points, labels) of the labelled points of each keyframe, nearer first
         for k in self._nearest_keyframes(frame):
             key_scan = self.dataset.load(k, labels=False)
             key_scan.pose = self.pose(k)
@@ -253,26 +235,15 @@ class Labeler:
                 continue
             key_labels = read_labels(output_paths(self.out, self.dataset.frames[k])[0], len(key_scan))
             keep = key_scan.valid & (semantic_of(key_labels) != 0)
-            carried.append((_to_world(key_scan.points[keep], key_scan.pose), key_labels[keep]))
-        for key_world, key_labels in carried:  # 1-NN in the tight gate: the nearer keyframe first
-            got, dist = carry_labels(key_world, world[todo], gate[todo])
-            took = got >= 0
-            idx = np.flatnonzero(todo)[took]
-            labels[idx] = key_labels[got[took]]
-            source[idx] = SOURCE_PROPAGATED
-            confidence[idx] = np.clip(1.0 - dist[took] / np.maximum(gate[idx], 1e-6), 0.0, 1.0)
-            todo[idx] = False
-        if carried and todo.any():  # the rest: a wider gate where the neighbours of both keyframes agree
-            key_world = np.concatenate([w for w, _ in carried])
-            key_labels = np.concatenate([lab for _, lab in carried])
-            wide = self.config.consensus_gate * gate[todo]
-            got, dist = consensus_labels(key_world, key_labels, world[todo], wide, k=self.config.consensus_k)
-            took = got != 0
-            idx = np.flatnonzero(todo)[took]
-            labels[idx] = got[took]
-            source[idx] = SOURCE_PROPAGATED
-            confidence[idx] = np.clip(0.5 * (1.0 - dist[took] / np.maximum(wide[took], 1e-6)), 0.0, 0.5)
-            todo[idx] = False
+            keys.append((to_world(key_scan.points[keep], key_scan.pose), key_labels[keep]))
+        labels = np.zeros(n, np.uint32)
+        confidence = np.zeros(n, np.float16)
+        valid = scan.valid
+        got, conf = propagate(keys, to_world(scan.points[valid], scan.pose),
+                              np.linalg.norm(scan.points[valid], axis=1), self.config.propagation)
+        labels[valid], confidence[valid] = got, conf
+        source = np.where(labels != 0, SOURCE_PROPAGATED, SOURCE_NONE).astype(np.uint8)
+        todo = valid & (labels == 0)
         if self.config.model and todo.any():  # what no keyframe reaches: the model's guess
             model_labels, model_conf = self.model.predict(PreparedScan(scan))
             fill = todo & (model_labels != 0)
@@ -327,10 +298,6 @@ class Labeler:
         atomic_write(source, lambda f: f.write(result.source.astype(np.uint8).tobytes()))
         atomic_write(confidence, lambda f: f.write(result.confidence.astype("<f2").tobytes()))
         write_labels(label, result.labels)
-
-
-def _to_world(points: npt.NDArray[np.float32], pose: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    return points.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
 
 
 class Autolabel:

@@ -1,11 +1,13 @@
-"""Carrying labels from one scan to another: nearest labelled point within a gate, in world coordinates.
+"""Carrying labels from keyframes to another scan of the sequence, in world coordinates.
 
-A pure function of arrays (poses already applied), so the batch runner and the app share it::
+Pure functions of arrays (poses applied by ``to_world``), shared by the batch runner and the app::
 
-    got, dist = carry_labels(key_world, frame_world, gate)   # got[j] = key point index, -1 if none
+    labels, confidence = propagate([(key_world, key_labels), ...], frame_world, ranges)
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -64,3 +66,63 @@ def consensus_labels(source: npt.NDArray[np.floating], labels: npt.NDArray[np.ui
     ok = (dist[:, -1] <= np.broadcast_to(np.asarray(gate, np.float64), (len(query),))) & (found == found[:, :1]).all(1)
     out[ok], distance[ok] = found[ok, 0], dist[ok, -1]
     return out, distance
+
+
+@dataclass(frozen=True)
+class PropagationConfig:
+    """How labels are carried from keyframes to a scan (``propagate``).
+
+    Attributes:
+        gate_m, gate_rel: a label is taken from the nearest keyframe point at most
+            ``gate_m + gate_rel * range`` away (0.1 m + 1 %: on the synthetic sequence with
+            K = 5 this gave 91.6 % coverage at 98.7 % accuracy, the issue's measurement).
+        consensus_gate, consensus_k: points the tight gate leaves out take the label their
+            ``consensus_k`` nearest keyframe points share, when all lie within
+            ``consensus_gate`` times the gate (ground between two keyframe rings, mostly).
+            Chosen on the synthetic sequence seed 0 (10 frames, K = 5: consensus_gate 1 (off):
+            coverage 0.836 at accuracy 0.989; 2: 0.923 / 0.988; 4: 0.961 / 0.987; 6: 0.973 /
+            0.986); held out, seed 3 (20 frames): 4 gives 0.975 / 0.989 (``bench/autolabel.py``).
+    """
+
+    gate_m: float = 0.1
+    gate_rel: float = 0.01
+    consensus_gate: float = 4.0
+    consensus_k: int = 5
+
+
+def propagate(keys: list[tuple[npt.NDArray[np.floating], npt.NDArray[np.uint32]]], query: npt.NDArray[np.floating],
+              ranges: npt.NDArray[np.floating], config: PropagationConfig = PropagationConfig()
+              ) -> tuple[npt.NDArray[np.uint32], npt.NDArray[np.float32]]:
+    """Labels for ``query`` (Q, 3) world points from keyframes' (world points, labels), nearer keyframe first.
+
+    Each point takes its nearest keyframe point's label within the tight gate (the first
+    keyframe, then the next fills gaps), else the label the nearest points of all keyframes
+    share within the wide gate. Returns (Q,) labels (0: none reached) and confidences: 1 at
+    distance 0 falling to 0 at the gate; at most 0.5 for consensus labels.
+    """
+    labels = np.zeros(len(query), np.uint32)
+    confidence = np.zeros(len(query), np.float32)
+    todo = np.ones(len(query), bool)
+    gate = config.gate_m + config.gate_rel * np.asarray(ranges, np.float64)
+    for key_points, key_labels in keys:
+        got, dist = carry_labels(key_points, query[todo], gate[todo])
+        took = got >= 0
+        idx = np.flatnonzero(todo)[took]
+        labels[idx] = key_labels[got[took]]
+        confidence[idx] = np.clip(1.0 - dist[took] / np.maximum(gate[idx], 1e-6), 0.0, 1.0)
+        todo[idx] = False
+    if keys and todo.any():
+        all_points = np.concatenate([p for p, _ in keys])
+        all_labels = np.concatenate([lab for _, lab in keys])
+        wide = config.consensus_gate * gate[todo]
+        got, dist = consensus_labels(all_points, all_labels, query[todo], wide, k=config.consensus_k)
+        took = got != 0
+        idx = np.flatnonzero(todo)[took]
+        labels[idx] = got[took]
+        confidence[idx] = np.clip(0.5 * (1.0 - dist[took] / np.maximum(wide[took], 1e-6)), 0.0, 0.5)
+    return labels, confidence
+
+
+def to_world(points: npt.NDArray[np.floating], pose: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """(N, 3) sensor-frame points in world coordinates through a (4, 4) sensor-to-world pose."""
+    return np.asarray(points, np.float64) @ pose[:3, :3].T + pose[:3, 3]

@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from annotator.batch import SOURCE_PROPAGATED, Autolabel, AutolabelConfig, output_paths  # noqa: E402
 from annotator.core.labels import read_labels, semantic_of  # noqa: E402
+from annotator.propagation import PropagationConfig  # noqa: E402
 from annotator.demo import DemoConfig, generate_demo  # noqa: E402
 from annotator.core.ontology import load_ontology  # noqa: E402
 from annotator.evaluation import Confusion  # noqa: E402
@@ -39,7 +40,7 @@ def _person_dir(data: Path, root: Path, every: int, n: int) -> Path:
 
 def propagation(data: Path, root: Path, n: int, k: int, **config) -> dict:
     out = root / f"out-k{k}-{'-'.join(f'{a}{b}' for a, b in config.items())}"
-    job = Autolabel(data, out, AutolabelConfig(proposals=False, propagate=k, **config),
+    job = Autolabel(data, out, AutolabelConfig(proposals=False, propagate=k, propagation=PropagationConfig(**config)),
                     labels_dir=_person_dir(data, root, k, n), resume=False)
     t0 = time.perf_counter()
     job.run(progress=False)
