@@ -177,3 +177,20 @@ def test_prelabel_button_fills_only_unlabelled_points_and_p_walks_the_proposals(
         client.press("Z")
     np.testing.assert_array_equal(s.labels, accepted)
 
+
+
+def test_propagate_to_next_carries_labels_as_one_undoable_edit(app, demo):
+    client, ui = connect(app)
+    truth0 = _truth(demo)
+    ui.session.set_labels(truth0, author=ui.author)
+    ui.propagate_next()
+    assert ui.frame == 1 and ui.status()["message"].startswith("propagated"), ui.status()["message"]
+    truth1 = read_labels(demo / "data" / "sequences" / "00" / "labels" / "000001.label")
+    got = semantic_of(ui.session.labels)
+    labelled = semantic_of(truth1) != 0
+    carried = labelled & (got != 0)
+    assert carried.sum() / labelled.sum() > 0.9 and (got[carried] == semantic_of(truth1)[carried]).mean() > 0.97
+    client.press("Z")
+    assert not ui.session.labels.any()
+    ui.propagate_next()
+    assert "last scan" in ui.status()["message"]

@@ -415,6 +415,33 @@ class ClientUI:
         self.set_message(f"pre-labelled {edit.size} points ({source}){hint}")
 
     @_reported
+    def propagate_next(self) -> None:
+        """Carry this scan's labels to the next one (poses needed) as a pre-label edit there, and go to it."""
+        from ..propagation import propagate, to_world
+
+        ws = self.app.workspace
+        here, there = self.frame, self.frame + 1
+        if there >= len(ws) or ws.frames[there].sequence != ws.frames[here].sequence:
+            raise AnnotatorError("this is the last scan of its sequence: nothing to propagate to")
+        pose_here, pose_there = ws.dataset.pose(here), ws.dataset.pose(there)
+        if pose_here is None or pose_there is None:
+            raise AnnotatorError("the sequence has no poses.txt: labels cannot be carried between scans "
+                                 "(annotator autolabel --propagate stores KISS-ICP poses)")
+        source, target = ws.session(here), ws.session(there)
+        labels = source.labels_copy()
+        keep = source.scan.valid & (semantic_of(labels) != 0)
+        if not keep.any():
+            raise AnnotatorError("this scan has no labels to propagate yet")
+        valid = target.scan.valid
+        got, _ = propagate([(to_world(source.scan.points[keep], pose_here), labels[keep])],
+                           to_world(target.scan.points[valid], pose_there), np.linalg.norm(target.scan.points[valid], axis=1))
+        carried = np.zeros(len(target.scan), np.uint32)
+        carried[valid] = got
+        edit = target.prelabel(carried, description=f"propagated from {ws.name(here)}", author=self.author)
+        self.load_frame(there)
+        self.set_message(f"propagated {edit.size} points from {ws.name(here)} (unlabelled points only); Z undoes")
+
+    @_reported
     def next_proposal(self) -> None:
         """Show the next proposal whose points are still unnamed as the mask (pick a class, then A)."""
         with self.lock:
@@ -509,6 +536,7 @@ class ClientUI:
             actions = gui.add_button_group("Mask", ("Accept (A)", "Discard", "New instance"))
             history = gui.add_button_group("Edit", ("Undo (Z)", "Redo (Y)"))
             prelabel = gui.add_button("Pre-label scan")
+            carry = gui.add_button("Propagate to next scan")
         with gui.add_folder("Data"):
             export = gui.add_button("Export labels (.zip)")
         with gui.add_folder("Classes & progress"):
@@ -530,6 +558,7 @@ class ClientUI:
         history.on_click(lambda e: self.undo() if e.target.value.startswith("Undo") else self.redo())
         export.on_click(lambda _: self.export())
         prelabel.on_click(lambda _: self.prelabel_scan())
+        carry.on_click(lambda _: self.propagate_next())
         cmds = {
             "A": self.accept, "escape": self.discard, "N": self.new_instance, "Z": self.undo,
             "Y": self.redo, "Q": self._toggle_negative, "M": self.next_candidate, "P": self.next_proposal,
