@@ -55,6 +55,22 @@ class Confusion:
         iou = self.iou()
         return float(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan")
 
+    def official(self) -> dict:
+        """The semantic-kitti-api evaluator's numbers (``iouEval``): per-class IoU with 1e-15 in
+        the union, mIoU over every non-ignored class (absent ones count 0), and its accuracy,
+        which leaves out labelled points predicted as an ignored class."""
+        m = self.matrix.astype(np.float64)
+        ignore = list(self.ontology.ignore_training_ids)
+        include = np.array([c for c in range(m.shape[0]) if c not in ignore], dtype=np.int64)
+        m[ignore, :] = 0  # points whose ground truth is ignored
+        tp = np.diag(m).copy()
+        fp = m.sum(axis=0) - tp
+        fn = m.sum(axis=1) - tp
+        iou = tp / (tp + fp + fn + 1e-15)
+        accuracy = tp.sum() / (tp[include].sum() + fp[include].sum() + 1e-15)
+        return {"iou": iou, "miou": float(iou[include].mean()) if include.size else float("nan"),
+                "accuracy": float(accuracy)}
+
     def accuracy(self) -> float:
         m = self.matrix.copy()
         m[list(self.ontology.ignore_training_ids), :] = 0
@@ -63,10 +79,13 @@ class Confusion:
 
     def to_dict(self) -> dict:
         iou = self.iou()
+        official = self.official()
         return {
             "ontology": self.ontology.name,
             "miou": self.miou(),
             "accuracy": self.accuracy(),
+            "miou_official": official["miou"],
+            "accuracy_official": official["accuracy"],
             "points": int(self.matrix[1:, :].sum()),
             "iou": {self.ontology.training_name(i): (None if np.isnan(v) else float(v))
                     for i, v in enumerate(iou) if i not in self.ontology.ignore_training_ids},
