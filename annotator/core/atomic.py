@@ -7,6 +7,8 @@ import tempfile
 from pathlib import Path
 from typing import Callable, IO
 
+from .errors import FileAccessError, os_problem
+
 # mkstemp creates 0600 files; give ours the permissions a plain open() would (0666 minus umask).
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -14,10 +16,18 @@ _FILE_MODE = 0o666 & ~_UMASK
 
 
 def atomic_write(path: str | Path, write: Callable[[IO[bytes]], None]) -> Path:
-    """Write ``path`` through ``write(fileobj)`` so readers see the old or the new file, never half."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    """Write ``path`` through ``write(fileobj)`` so readers see the old or the new file, never half.
+
+    A target that is a folder or not a regular file, a parent that is a file, or a failed write
+    (full disk, read-only folder) raise ``FileAccessError`` (an ``AnnotatorError`` and an
+    ``OSError`` with its errno), and no temp file is left behind.
+    """
+    path = check_output_path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise FileAccessError(path, _write_problem(exc), exc.errno) from None
     try:
         os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as f:
@@ -25,13 +35,32 @@ def atomic_write(path: str | Path, write: Callable[[IO[bytes]], None]) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(exc, OSError) and not isinstance(exc, FileAccessError):
+            raise FileAccessError(path, _write_problem(exc), exc.errno) from None
         raise
     return path
+
+
+def check_output_path(path: str | Path) -> Path:
+    """Refuse an output path that is a folder, a FIFO or a device, or whose parent is a file (before any work)."""
+    path = Path(path)
+    if path.is_dir():
+        raise FileAccessError(path, "is a folder: give a file path to write")
+    if os.path.lexists(path) and not path.is_file() and not path.is_symlink():
+        raise FileAccessError(path, "exists and is not a regular file (a FIFO or a device?): will not write over it")
+    parent = next((p for p in path.parents if os.path.lexists(p)), None)
+    if parent is not None and not parent.is_dir():
+        raise FileAccessError(path, f"cannot write there: {parent} is a file, not a folder")
+    return path
+
+
+def _write_problem(exc: OSError) -> str:
+    return f"cannot write: {exc.strerror or exc}" if exc.strerror else os_problem(exc, "output")
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:

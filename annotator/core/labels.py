@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
 from .atomic import atomic_write
-from .errors import file_error
+from .errors import FileAccessError, file_error, open_regular_file, os_problem
 
 SEMANTIC_MASK = np.uint32(0xFFFF)
 
@@ -40,17 +41,26 @@ def instance_of(labels: npt.NDArray[np.uint32]) -> npt.NDArray[np.uint32]:
 
 
 def read_labels(path: str | Path, num_points: int | None = None) -> npt.NDArray[np.uint32]:
-    """Read a ``.label`` file; with ``num_points``, check that it matches its scan."""
+    """Read a ``.label`` file; with ``num_points``, check that it matches its scan.
+
+    Anything but a readable regular file (a folder, a FIFO, a device, a broken or looping
+    symlink) is refused with a one-line ``AnnotatorError``, never a hang.
+    """
     path = Path(path)
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise file_error(path, "label file not found") from None
-    if size % 4:
-        raise file_error(path, f"size {size} B is not a multiple of 4 (uint32 labels): truncated file?")
-    labels = np.fromfile(path, dtype="<u4")
-    if num_points is not None and labels.size != num_points:
-        raise file_error(path, f"has {labels.size} labels but its scan has {num_points} points")
+    if not os.path.lexists(path):
+        raise file_error(path, "label file not found")
+    with open_regular_file(path, "label file") as f:
+        size = os.fstat(f.fileno()).st_size
+        if size % 4:
+            raise file_error(path, f"size {size} B is not a multiple of 4 (uint32 labels): truncated file?")
+        if num_points is not None and size // 4 != num_points:
+            raise file_error(path, f"has {size // 4} labels but its scan has {num_points} points")
+        try:
+            labels = np.fromfile(f, dtype="<u4")
+        except OSError as exc:
+            raise FileAccessError(path, os_problem(exc, "label file"), exc.errno) from None
+    if labels.size != size // 4:
+        raise file_error(path, f"read {labels.size} labels of the {size // 4} its size promises: changed while read?")
     return labels.astype(np.uint32, copy=False)
 
 
