@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -12,7 +13,7 @@ import numpy.typing as npt
 
 from web_assets import asset_path, list_assets
 
-from .errors import AnnotatorError, file_error
+from .errors import AnnotatorError, file_error, read_regular_text
 
 
 @dataclass(frozen=True)
@@ -89,31 +90,103 @@ class Ontology:
 
     @classmethod
     def from_dict(cls, data: dict, *, source: str = "<dict>", bgr: bool = False) -> "Ontology":
-        """Build from our JSON layout or a SemanticKITTI-style yaml dict (``color_map``, BGR)."""
+        """Build from our JSON layout or a SemanticKITTI-style yaml dict (``color_map``, BGR).
+
+        Every id is checked: raw ids must fit the 16-bit semantic half of a ``.label``, training
+        ids lie in 0..1023 and each one ``learning_map`` uses must be in ``learning_map_inv``.
+        """
+        if not isinstance(data, dict):
+            raise file_error(source, "not a valid ontology: expected a mapping with labels, colours, "
+                                     f"learning_map and learning_map_inv, not {type(data).__name__}")
         try:
-            labels = {int(k): str(v) for k, v in data["labels"].items()}
-            if "colors_rgb" in data:
-                colors = {int(k): tuple(int(c) for c in v) for k, v in data["colors_rgb"].items()}
-            else:
-                colors = {int(k): tuple(int(c) for c in v) for k, v in data["color_map"].items()}
-                if bgr:
-                    colors = {k: v[::-1] for k, v in colors.items()}
-            lmap = {int(k): int(v) for k, v in data["learning_map"].items()}
-            linv = {int(k): int(v) for k, v in data["learning_map_inv"].items()}
-            stuff = frozenset(int(k) for k in data.get("stuff", ()))
-            ground = frozenset(int(k) for k in data.get("ground", ()))
-        except (KeyError, AttributeError, TypeError, ValueError) as exc:
-            raise file_error(source, f"not a valid ontology (needs labels, colours, learning_map, learning_map_inv): {exc}") from None
+            labels = {_raw_id(k, "labels"): str(v) for k, v in _mapping(data, "labels").items()}
+            ckey = "colors_rgb" if "colors_rgb" in data else "color_map"
+            colors = {_raw_id(k, ckey): _rgb(v, f"{ckey}[{k}]") for k, v in _mapping(data, ckey).items()}
+            if bgr and ckey == "color_map":
+                colors = {k: v[::-1] for k, v in colors.items()}
+            lmap = {_raw_id(k, "learning_map"): _training_id(v, "learning_map")
+                    for k, v in _mapping(data, "learning_map").items()}
+            linv = {_training_id(k, "learning_map_inv"): _raw_id(v, "learning_map_inv")
+                    for k, v in _mapping(data, "learning_map_inv").items()}
+            stuff = frozenset(_raw_id(k, "stuff") for k in _id_list(data, "stuff", ()))
+            ground = frozenset(_raw_id(k, "ground") for k in _id_list(data, "ground", ()))
+            ignore = tuple(_training_id(i, "ignore_training_ids") for i in _id_list(data, "ignore_training_ids", (0,)))
+            if not linv:
+                raise ValueError("learning_map_inv is empty")
+            unknown = sorted((set(lmap.values()) | set(ignore)) - set(linv))
+            if unknown:
+                raise ValueError(f"training id(s) {', '.join(map(str, unknown[:5]))} used by learning_map or "
+                                 "ignore_training_ids are missing from learning_map_inv")
+        except ValueError as exc:
+            raise file_error(source, f"not a valid ontology: {exc}") from None
         return cls(
             name=str(data.get("name", Path(source).stem)),
             labels=labels,
             colors_rgb=colors,
             learning_map=lmap,
             learning_map_inv=linv,
-            ignore_training_ids=tuple(int(i) for i in data.get("ignore_training_ids", (0,))),
+            ignore_training_ids=ignore,
             stuff_ids=stuff,
             ground_ids=ground,
         )
+
+
+# Training ids index a confusion matrix (C x C): a few hundred classes at most in practice.
+MAX_TRAINING_ID = 1023
+
+
+def _whole(v: object, where: str) -> int:
+    """A whole number from a JSON/yaml id (an int, an integral float or a decimal string), never a bool."""
+    if isinstance(v, bool):
+        raise ValueError(f"{where}: id {v!r} is a boolean, not a number")
+    if isinstance(v, str):
+        text = v.strip()
+        if not text.lstrip("-").isdigit():
+            raise ValueError(f"{where}: id {v!r} is not a whole number")
+        return int(text)
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, (float, np.floating)) and float(v).is_integer():
+        return int(v)
+    raise ValueError(f"{where}: id {v!r} is not a whole number")
+
+
+def _raw_id(v: object, where: str) -> int:
+    i = _whole(v, where)
+    if not 0 <= i <= 0xFFFF:
+        raise ValueError(f"{where}: class id {i} does not fit the 16-bit semantic label (0..65535)")
+    return i
+
+
+def _training_id(v: object, where: str) -> int:
+    i = _whole(v, where)
+    if not 0 <= i <= MAX_TRAINING_ID:
+        raise ValueError(f"{where}: training id {i} outside 0..{MAX_TRAINING_ID}")
+    return i
+
+
+def _mapping(data: dict, key: str) -> dict:
+    if key not in data:
+        raise ValueError(f"{key} is missing (needs labels, colours, learning_map, learning_map_inv)")
+    if not isinstance(data[key], dict):
+        raise ValueError(f"{key} must be a mapping of ids, not {type(data[key]).__name__}")
+    return data[key]
+
+
+def _id_list(data: dict, key: str, default: tuple) -> list:
+    v = data.get(key, default)
+    if not isinstance(v, (list, tuple)):
+        raise ValueError(f"{key} must be a list of ids, not {v!r}")
+    return list(v)
+
+
+def _rgb(v: object, where: str) -> tuple[int, int, int]:
+    if not isinstance(v, (list, tuple)) or len(v) != 3:
+        raise ValueError(f"{where}: a colour needs three components, not {v!r}")
+    rgb = tuple(_whole(c, where) for c in v)
+    if not all(0 <= c <= 255 for c in rgb):
+        raise ValueError(f"{where}: colour components must lie in 0..255, not {list(rgb)}")
+    return rgb  # type: ignore[return-value]
 
 
 def available_ontologies() -> list[str]:
@@ -135,15 +208,26 @@ def load_ontology(name_or_path: "str | Path | Ontology") -> Ontology:
         path = asset_path("ontologies", f"{key}.json")
     else:
         path = Path(text)
-        if not path.exists():
+        if not os.path.lexists(path):
             raise AnnotatorError(
                 f"unknown ontology {text!r}: use one of {', '.join(available_ontologies())} or a .json/.yaml file"
             )
-    try:
-        if path.suffix.lower() in (".yaml", ".yml"):
-            import yaml
+    text = read_regular_text(path, "ontology")
+    if path.suffix.lower() in (".yaml", ".yml"):
+        import yaml
 
-            return Ontology.from_dict(yaml.safe_load(path.read_text()), source=str(path), bgr=True)
-        return Ontology.from_dict(json.loads(path.read_text()), source=str(path))
-    except (OSError, ValueError) as exc:
-        raise file_error(path, f"cannot read ontology: {exc}") from None
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            problem = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise file_error(path, f"cannot read ontology: not valid YAML ({problem})") from None
+        except RecursionError:
+            raise file_error(path, "cannot read ontology: YAML nested too deeply") from None
+        return Ontology.from_dict(data, source=str(path), bgr=True)
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise file_error(path, f"cannot read ontology: not valid JSON ({exc})") from None
+    except RecursionError:
+        raise file_error(path, "cannot read ontology: JSON nested too deeply") from None
+    return Ontology.from_dict(data, source=str(path))

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Optional
@@ -18,7 +20,7 @@ import numpy as np
 from web_assets import asset_path, list_assets
 
 from .atomic import atomic_write_text
-from .errors import AnnotatorError, file_error
+from .errors import AnnotatorError, file_error, read_regular_text
 
 Organization = Optional[Literal["column_major", "row_major"]]
 
@@ -30,6 +32,13 @@ class NearRangeModel:
     k: float = 0.031
     d: float = -1.40
     r_n: float = 12.0
+
+    def __post_init__(self) -> None:
+        for key, low in (("k", 0.0), ("d", None), ("r_n", 0.0)):
+            v = getattr(self, key)
+            if not _is_number(v) or not math.isfinite(v) or (low is not None and v <= low):
+                need = "a finite number" + (" above 0" if low is not None else "")
+                raise AnnotatorError(f"near_range.{key} must be {need}, not {v!r}")
 
     def eta(self, range_m: np.ndarray, floor: float = 1e-3) -> np.ndarray:
         """eta(R) for ranges in metres, 1 beyond ``r_n`` and at least ``floor`` (never 0 or negative)."""
@@ -89,21 +98,10 @@ class SensorProfile:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.rows <= 0 or self.columns <= 0:
-            raise AnnotatorError(f"sensor profile {self.name!r}: rows and columns must be positive")
-        if self.beam_altitudes_deg is not None and len(self.beam_altitudes_deg) != self.rows:
-            raise AnnotatorError(
-                f"sensor profile {self.name!r}: {len(self.beam_altitudes_deg)} beam altitudes "
-                f"for {self.rows} rows"
-            )
-        if self.beam_heights_m is not None and (self.beam_altitudes_deg is None or len(self.beam_heights_m) != self.rows):
-            raise AnnotatorError(f"sensor profile {self.name!r}: beam_heights_m needs beam_altitudes_deg and "
-                                 f"one height per row ({self.rows})")
-        if self.fov_up_deg <= self.fov_down_deg:
-            raise AnnotatorError(f"sensor profile {self.name!r}: fov_up_deg must exceed fov_down_deg")
-        if not 0.0 <= self.incidence_exponent <= 2.0:
-            raise AnnotatorError(f"sensor profile {self.name!r}: incidence_exponent must lie in [0, 2], "
-                                 f"not {self.incidence_exponent}")
+        try:
+            _check_profile(self)
+        except ValueError as exc:
+            raise AnnotatorError(f"sensor profile {self.name!r}: {exc}") from None
 
     @property
     def organized(self) -> bool:
@@ -145,28 +143,94 @@ class SensorProfile:
             raise file_error(source, f"sensor profile is missing field(s): {', '.join(missing)}")
         d = dict(data)
         try:
-            d["rows"] = int(d["rows"])
-            d["columns"] = int(d["columns"])
-            for key in ("fov_up_deg", "fov_down_deg", "intensity_scale", "intensity_max", "min_range", "max_range",
-                        "incidence_exponent"):
-                if key in d:
-                    d[key] = float(d[key])
-            for key in ("beam_altitudes_deg", "beam_heights_m"):
+            for key in ("rows", "columns"):  # JSON writers may say 64.0; the range image needs an int
+                if _is_number(d[key]) and math.isfinite(d[key]) and float(d[key]).is_integer():
+                    d[key] = int(d[key])
+            for key in ("beam_altitudes_deg", "beam_heights_m", "reflectivity_scale"):
                 if d.get(key) is not None:
-                    d[key] = tuple(float(a) for a in d[key])
+                    if not isinstance(d[key], list):
+                        raise ValueError(f"{key} must be a list of numbers, not {d[key]!r}")
+                    d[key] = tuple(d[key])
             if d.get("near_range") is not None:
-                d["near_range"] = NearRangeModel(**{k: float(v) for k, v in d["near_range"].items()})
-            if d.get("reflectivity_scale") is not None:
-                lo, hi = (float(v) for v in d["reflectivity_scale"])
-                d["reflectivity_scale"] = (lo, hi)
-            if d.get("organization") not in (None, "column_major", "row_major"):
-                raise ValueError(f"organization must be column_major, row_major or null, not {d['organization']!r}")
-        except (TypeError, ValueError) as exc:
+                nr = d["near_range"]
+                if not isinstance(nr, dict) or set(nr) != {"k", "d", "r_n"}:
+                    raise ValueError(f"near_range must be an object with k, d and r_n, not {nr!r}")
+                d["near_range"] = NearRangeModel(**nr)
+        except (TypeError, ValueError, AnnotatorError) as exc:
             raise file_error(source, f"bad sensor profile field: {exc}") from None
         try:
             return cls(**d)
         except AnnotatorError as exc:
             raise file_error(source, str(exc)) from None
+
+
+# Bounds of a plausible LiDAR: larger grids would only allocate huge range images.
+MAX_ROWS, MAX_COLUMNS, MAX_PIXELS = 4096, 65536, 1 << 22
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _check_profile(p: "SensorProfile") -> None:
+    """Raise ValueError naming the first field of ``p`` that has the wrong type or an impossible value."""
+    if not isinstance(p.name, str) or not p.name.strip():
+        raise ValueError(f"name must be a non-empty string, not {p.name!r}")
+    for key, top in (("rows", MAX_ROWS), ("columns", MAX_COLUMNS)):
+        v = getattr(p, key)
+        if not _is_number(v) or not float(v).is_integer() or not 1 <= v <= top:
+            raise ValueError(f"{key} must be a whole number in 1..{top}, not {v!r}")
+    if p.rows * p.columns > MAX_PIXELS:
+        raise ValueError(f"rows x columns = {p.rows * p.columns:,} pixels, more than the {MAX_PIXELS:,} a range image may have")
+    for key in ("fov_up_deg", "fov_down_deg"):
+        _finite(key, getattr(p, key), -90.0, 90.0)
+    if p.fov_up_deg <= p.fov_down_deg:
+        raise ValueError("fov_up_deg must exceed fov_down_deg")
+    if p.beam_altitudes_deg is not None:
+        _sequence("beam_altitudes_deg", p.beam_altitudes_deg, -90.0, 90.0)
+        if len(p.beam_altitudes_deg) != p.rows:
+            raise ValueError(f"{len(p.beam_altitudes_deg)} beam altitudes for {p.rows} rows")
+    if p.beam_heights_m is not None:
+        _sequence("beam_heights_m", p.beam_heights_m, -10.0, 10.0)
+        if p.beam_altitudes_deg is None or len(p.beam_heights_m) != p.rows:
+            raise ValueError(f"beam_heights_m needs beam_altitudes_deg and one height per row ({p.rows})")
+    if p.organization not in (None, "column_major", "row_major"):
+        raise ValueError(f"organization must be column_major, row_major or null, not {p.organization!r}")
+    for key in ("intensity_scale", "intensity_max"):
+        _finite(key, getattr(p, key), 0.0, None, open_low=True)
+    _finite("min_range", p.min_range, 0.0, None)
+    _finite("max_range", p.max_range, 0.0, None, open_low=True)
+    if p.max_range <= p.min_range:
+        raise ValueError(f"max_range ({p.max_range}) must exceed min_range ({p.min_range})")
+    if p.near_range is not None and not isinstance(p.near_range, NearRangeModel):
+        raise ValueError(f"near_range must be an object with k, d and r_n, not {p.near_range!r}")
+    if p.reflectivity_scale is not None:
+        _sequence("reflectivity_scale", p.reflectivity_scale, None, None)
+        if len(p.reflectivity_scale) != 2 or not p.reflectivity_scale[0] < p.reflectivity_scale[1]:
+            raise ValueError(f"reflectivity_scale must be two numbers [low, high] with low < high, "
+                             f"not {list(p.reflectivity_scale)}")
+    _finite("incidence_exponent", p.incidence_exponent, 0.0, 2.0)
+    for key in ("vendor", "description"):
+        if not isinstance(getattr(p, key), str):
+            raise ValueError(f"{key} must be a string, not {getattr(p, key)!r}")
+    if not isinstance(p.extra, dict):
+        raise ValueError(f"extra must be an object, not {p.extra!r}")
+
+
+def _finite(key: str, v: Any, low: Optional[float], high: Optional[float], *, open_low: bool = False) -> None:
+    if not _is_number(v) or not math.isfinite(v):
+        raise ValueError(f"{key} must be a finite number, not {v!r}")
+    if low is not None and (v < low or (open_low and v == low)):
+        raise ValueError(f"{key} must be {'above' if open_low else 'at least'} {low:g}, not {v!r}")
+    if high is not None and v > high:
+        raise ValueError(f"{key} must lie in [{low:g}, {high:g}], not {v!r}")
+
+
+def _sequence(key: str, values: Any, low: Optional[float], high: Optional[float]) -> None:
+    if not isinstance(values, (tuple, list)):
+        raise ValueError(f"{key} must be a list of numbers, not {values!r}")
+    for i, v in enumerate(values):
+        _finite(f"{key}[{i}]", v, low, high)
 
 
 def available_profiles() -> list[str]:
@@ -182,12 +246,20 @@ def load_profile(name_or_path: "str | Path | SensorProfile") -> SensorProfile:
     path = Path(text)
     if text.lower() in available_profiles():
         path = asset_path("sensors", f"{text.lower()}.json")
-    elif not path.suffix == ".json" or not path.exists():
+    elif not path.suffix == ".json" or not os.path.lexists(path):
         raise AnnotatorError(
             f"unknown sensor {text!r}: use one of {', '.join(available_profiles())} or a profile .json file"
         )
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise file_error(path, f"cannot read sensor profile: {exc}") from None
+    data = _read_json(path, "sensor profile")
     return SensorProfile.from_dict(data, source=str(path))
+
+
+def _read_json(path: Path, what: str) -> Any:
+    """Parsed JSON of a regular file; unreadable, non-JSON or absurdly nested files are one-line errors."""
+    text = read_regular_text(path, what)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise file_error(path, f"cannot read {what}: not valid JSON ({exc})") from None
+    except RecursionError:
+        raise file_error(path, f"cannot read {what}: JSON nested too deeply") from None
