@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Optional
 
 import numpy as np
 
-from ..core.errors import file_error
+from ..core.errors import FileAccessError, check_regular_file, file_error, os_problem, read_regular_text
 from ..core.scan import Scan
 from ._formats import LAYOUT_DIRS, SCAN_SUFFIXES, default_label_path, load_scan
 
@@ -80,7 +81,7 @@ class Dataset:
     def load(self, i: int, *, labels: bool = True) -> Scan:
         """Load frame ``i`` with its labels (when they exist) and pose."""
         f = self.frames[i]
-        label = f.label_path if labels and f.label_path.exists() else False
+        label = f.label_path if labels and os.path.lexists(f.label_path) else False
         scan = load_scan(f.scan_path, self.sensor, labels=label, frame=f.recording_frame or 0)
         scan.pose = self.pose(i)
         return scan
@@ -88,32 +89,67 @@ class Dataset:
 
 def read_poses(path: Path, calib: Optional[Path] = None) -> np.ndarray:
     """KITTI ``poses.txt``: (F, 4, 4); with a ``calib.txt`` holding ``Tr``, poses move to the LiDAR frame."""
-    try:
-        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except ValueError as exc:
-        raise file_error(path, f"not a KITTI poses file: {exc}") from None
-    if rows.shape[1] != 12:
-        raise file_error(path, f"each pose line needs 12 numbers (3x4 row-major), found {rows.shape[1]}")
+    rows = [line.split() for line in read_regular_text(path, "KITTI poses file").splitlines() if line.strip()]
+    if not rows:
+        raise file_error(path, "has no poses (expected one line of 12 numbers per frame)")
+    for number, row in enumerate(rows, start=1):
+        if len(row) != 12:
+            raise file_error(path, f"each pose line needs 12 numbers (3x4 row-major), line {number} has {len(row)}")
+    values = _numbers(path, [t for row in rows for t in row], "pose")
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, :4] = rows.reshape(-1, 3, 4)
-    tr = _read_tr(calib) if calib is not None and calib.exists() else None
+    poses[:, :3, :4] = values.reshape(-1, 3, 4)
+    tr = _read_tr(calib) if calib is not None and os.path.lexists(calib) else None
     if tr is not None:
         poses = np.linalg.inv(tr) @ poses @ tr
     return poses
 
 
+def _numbers(path: Path, tokens: list[str], what: str) -> np.ndarray:
+    """float64 values of text tokens; words, NaN and inf are errors naming the file."""
+    try:
+        values = np.array(tokens, dtype=np.float64)
+    except ValueError:
+        bad = next(t for t in tokens if not _is_number(t))
+        raise file_error(path, f"{what} value {bad[:20]!r} is not a number") from None
+    if not np.isfinite(values).all():
+        raise file_error(path, f"{what} values must be finite, found {values[~np.isfinite(values)][0]}")
+    return values
+
+
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+        return True
+    except ValueError:
+        return False
+
+
 def _read_tr(calib: Path) -> Optional[np.ndarray]:
-    for line in calib.read_text().splitlines():
+    """The ``Tr`` (velodyne -> camera) matrix of a KITTI ``calib.txt``, or None when it has none."""
+    for line in read_regular_text(calib, "KITTI calib file").splitlines():
         key, _, vals = line.partition(":")
         if key.strip() == "Tr":
+            tokens = vals.split()
+            if len(tokens) != 12:
+                raise file_error(calib, f"Tr needs 12 numbers (3x4 row-major), found {len(tokens)}")
             m = np.eye(4)
-            m[:3, :4] = np.array(vals.split(), dtype=np.float64).reshape(3, 4)
+            m[:3, :4] = _numbers(calib, tokens, "Tr").reshape(3, 4)
+            if abs(np.linalg.det(m[:3, :3])) < 1e-6:
+                raise file_error(calib, "Tr has a singular rotation part: not a rigid transform")
             return m
     return None
 
 
 def _scan_files(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SCAN_SUFFIXES)
+    return sorted(p for p in _list_dir(folder) if p.is_file() and p.suffix.lower() in SCAN_SUFFIXES)
+
+
+def _list_dir(folder: Path) -> list[Path]:
+    """The entries of a folder; one that cannot be listed is an error naming it."""
+    try:
+        return list(folder.iterdir())
+    except OSError as exc:
+        raise FileAccessError(folder, os_problem(exc, "folder"), exc.errno) from None
 
 
 def _sequence_frames(seq_dir: Path, seq: str, layout: str, labels_root: Optional[Path], start: int) -> list[Frame]:
@@ -142,9 +178,10 @@ def open_dataset(path: str | Path, sensor=None, *, labels_dir: "str | Path | Non
     """
     root = Path(path)
     labels_root = Path(labels_dir) if labels_dir else None
-    if not root.exists():
+    if not os.path.lexists(root):
         raise file_error(root, "no such file or folder")
-    if root.is_file():
+    if not root.is_dir():
+        check_regular_file(root, "scan")  # FIFOs, devices, broken or looping symlinks: a clear error
         label = (labels_root / f"{root.stem}.label") if labels_root else default_label_path(root)
         frames = [Frame(0, "", root, label)]
         if root.suffix.lower() in (".pcap", ".osf"):
@@ -154,15 +191,18 @@ def open_dataset(path: str | Path, sensor=None, *, labels_dir: "str | Path | Non
             frames = [Frame(k, "", root, (labels_root or root.parent) / f"{root.stem}_{k:06d}.label", recording_frame=k)
                       for k in range(n)]
         return Dataset(root, "single", frames, {}, sensor=sensor)
+    try:
+        frames, poses, layout = _list_frames(root, labels_root)
+    except PermissionError as exc:  # is_dir() raises it for folders we may not search
+        raise FileAccessError(exc.filename or root, os_problem(exc, "folder"), exc.errno) from None
+    if not frames:
+        raise file_error(root, f"no scans found (looked for {', '.join(SCAN_SUFFIXES)} files and SemanticKITTI/RELLIS-3D layouts)")
+    return Dataset(root, layout, frames, poses, sensor=sensor)
 
-    seq_dirs: list[tuple[str, Path]] = []
-    if (root / "sequences").is_dir():
-        seq_dirs = [(d.name, d) for d in sorted((root / "sequences").iterdir()) if d.is_dir()]
-    elif _detect_sequence_layout(root):
-        seq_dirs = [(root.name, root)]
-    else:
-        seq_dirs = [(d.name, d) for d in sorted(root.iterdir()) if d.is_dir() and _detect_sequence_layout(d)]
 
+def _list_frames(root: Path, labels_root: Optional[Path]) -> tuple[list[Frame], dict[str, np.ndarray], str]:
+    """The frames, poses per sequence and layout name of a dataset folder."""
+    seq_dirs = _sequence_dirs(root)
     frames: list[Frame] = []
     poses: dict[str, np.ndarray] = {}
     layout = "flat"
@@ -172,12 +212,19 @@ def open_dataset(path: str | Path, sensor=None, *, labels_dir: "str | Path | Non
             continue
         layout = seq_layout
         frames += _sequence_frames(seq_dir, seq, seq_layout, labels_root, len(frames))
-        if (seq_dir / "poses.txt").exists():
+        if os.path.lexists(seq_dir / "poses.txt"):
             poses[seq] = read_poses(seq_dir / "poses.txt", seq_dir / "calib.txt")
     if not seq_dirs:
         for k, p in enumerate(_scan_files(root)):
             label = (labels_root / f"{p.stem}.label") if labels_root else default_label_path(p)
             frames.append(Frame(k, "", p, label))
-    if not frames:
-        raise file_error(root, f"no scans found (looked for {', '.join(SCAN_SUFFIXES)} files and SemanticKITTI/RELLIS-3D layouts)")
-    return Dataset(root, layout, frames, poses, sensor=sensor)
+    return frames, poses, layout
+
+
+def _sequence_dirs(root: Path) -> list[tuple[str, Path]]:
+    """(name, folder) of each sequence under a dataset root: a SemanticKITTI root, one sequence, or RELLIS-3D."""
+    if (root / "sequences").is_dir():
+        return [(d.name, d) for d in sorted(_list_dir(root / "sequences")) if d.is_dir()]
+    if _detect_sequence_layout(root):
+        return [(root.name, root)]
+    return [(d.name, d) for d in sorted(_list_dir(root)) if d.is_dir() and _detect_sequence_layout(d)]

@@ -5,9 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable, Optional
 
+import os
+import tokenize
+
 import numpy as np
 
-from ..core.errors import AnnotatorError, file_error
+from ..core.errors import AnnotatorError, FileAccessError, file_error, open_regular_file, os_problem
 from ..core.labels import read_labels
 from ..core.sensors import SensorProfile, available_profiles, load_profile
 from . import _ouster
@@ -51,10 +54,7 @@ def _detect_bin(path: Path, data: Optional[np.ndarray] = None) -> str:
     if "os1_cloud_node" in path.parent.name:
         return "rellis-ouster-bin"
     if data is None:
-        size = path.stat().st_size
-        if size % 16 or size == 0:
-            return "kitti-bin"  # the loader reports the size problem
-        data = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+        data = _read_records(path, 4)
     os1 = load_profile("os1-64")
     if len(data) == os1.points_per_scan and _looks_column_major(data[:, :3], os1.rows):
         return "rellis-ouster-bin"
@@ -79,12 +79,13 @@ def find_label_file(scan_path: Path) -> Optional[Path]:
     """The ``.label`` file of a scan: beside it, or in the sibling labels folder of the layout."""
     stem = scan_path.stem
     beside = scan_path.with_suffix(".label")
-    if beside.exists():
+    # lexists: a broken or looping symlink, or a FIFO, is reported by read_labels, not ignored
+    if os.path.lexists(beside):
         return beside
     sibling = _LABEL_DIRS.get(scan_path.parent.name)
     if sibling:
         cand = scan_path.parent.parent / sibling / f"{stem}.label"
-        if cand.exists():
+        if os.path.lexists(cand):
             return cand
     return None
 
@@ -121,18 +122,17 @@ def load_scan(
         AnnotatorError: a missing, empty, truncated or corrupt file, or labels that do not match.
     """
     path = Path(path)
-    if not path.exists():
-        raise file_error(path, "no such file")
-    if path.is_dir():
-        raise file_error(path, "is a folder, not a scan (use open_dataset for folders)")
-    if path.stat().st_size == 0:
-        raise file_error(path, "file is empty")
+    with open_regular_file(path, "scan", hint="use open_dataset for folders") as f:
+        if os.fstat(f.fileno()).st_size == 0:
+            raise file_error(path, "file is empty")
+    if frame < 0:
+        raise AnnotatorError(f"frame {frame}: frames of a recording are numbered from 0")
     if format is not None and format not in FORMATS:
         raise AnnotatorError(f"unknown format {format!r}: use one of {', '.join(FORMATS)}")
     profile = load_profile(sensor) if sensor is not None else None
     if format in _BIN_SENSORS or (format is None and path.suffix.lower() == ".bin"):
         data = _read_records(path, 4)  # read once: detection looks at the same records
-        scan = _scan_from_bin(data, format or _detect_bin(path, data), profile)
+        scan = _scan_from_bin(data, format or _detect_bin(path, data), profile, path)
     else:
         scan = _LOADERS[format or detect_format(path)](path, profile, frame)
     scan.path = path
@@ -147,20 +147,31 @@ def load_scan(
 
 def _valid_mask(points: np.ndarray, profile: SensorProfile) -> np.ndarray:
     finite = np.isfinite(points).all(axis=1)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", over="ignore"):  # 1e30 coordinates are out of range, not an error
         r = np.linalg.norm(np.where(finite[:, None], points, 0.0), axis=1)
     return finite & (r >= profile.min_range) & (r <= profile.max_range)
 
 
 def _read_records(path: Path, width: int) -> np.ndarray:
-    size = path.stat().st_size
+    """(N, width) float32 records of a KITTI-style ``.bin``; NaN/inf anywhere in a record is corruption."""
     record = 4 * width
-    if size % record:
-        raise file_error(path, f"size {size} B is not a multiple of {record} B (float32 x,y,z,intensity records): truncated file?")
-    data = np.fromfile(path, dtype="<f4").reshape(-1, width)
+    with open_regular_file(path, "scan") as f:
+        size = os.fstat(f.fileno()).st_size
+        if size % record:
+            raise file_error(path, f"size {size} B is not a multiple of {record} B (float32 x,y,z,intensity records): truncated file?")
+        try:
+            data = np.fromfile(f, dtype="<f4")
+        except OSError as exc:
+            raise FileAccessError(path, os_problem(exc, "scan"), exc.errno) from None
+    if data.size * 4 != size:
+        raise file_error(path, f"read {data.size * 4} B of {size} B: the file changed while being read")
+    data = data.reshape(-1, width)
     bad = ~np.isfinite(data[:, :3]).all(axis=1)
     if bad.any():
         raise file_error(path, f"{int(bad.sum())} points have NaN/inf coordinates: corrupt scan")
+    bad = ~np.isfinite(data[:, 3:]).all(axis=1)
+    if bad.any():
+        raise file_error(path, f"{int(bad.sum())} points have NaN/inf intensity: corrupt scan")
     return data
 
 
@@ -171,47 +182,74 @@ def _organised_index(n: int, profile: SensorProfile) -> tuple[np.ndarray, np.nda
     return (idx // profile.columns).astype(np.int32), (idx % profile.columns).astype(np.int32)
 
 
-def _scan_from_arrays(points, intensity, profile, fmt, *, organised, extra=None, valid=None) -> Scan:
-    points = np.ascontiguousarray(points, dtype=np.float32)
+def _scan_from_arrays(points, intensity, profile, fmt, *, organised, extra=None, valid=None, path=None) -> Scan:
+    with np.errstate(over="ignore"):  # float64 beyond float32's range becomes inf: an invalid point
+        points = np.ascontiguousarray(points, dtype=np.float32)
+        inten = np.asarray(intensity, dtype=np.float32)
     ring = column = None
     if organised:
         if len(points) != profile.points_per_scan:
-            raise AnnotatorError(
-                f"sensor {profile.name!r} is organised {profile.rows}x{profile.columns} "
-                f"but the scan has {len(points)} points"
-            )
+            raise file_error(path or "scan", f"sensor {profile.name!r} is organised {profile.rows}x{profile.columns} "
+                                             f"but the scan has {len(points)} points")
         ring, column = _organised_index(len(points), profile)
     mask = _valid_mask(points, profile) if valid is None else (valid & _valid_mask(points, profile))
     clean = np.where(mask[:, None], points, np.float32(0.0)).astype(np.float32)  # NaN-free for callers
-    inten = np.nan_to_num(np.asarray(intensity, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    inten = np.nan_to_num(inten, nan=0.0, posinf=0.0, neginf=0.0)
     return Scan(points=clean, intensity=inten, valid=mask, sensor=profile, format=fmt,
                 ring=ring, column=column, extra=extra or {})
 
 
-def _scan_from_bin(data: np.ndarray, fmt: str, profile: Optional[SensorProfile]) -> Scan:
+def _scan_from_bin(data: np.ndarray, fmt: str, profile: Optional[SensorProfile], path: Optional[Path] = None) -> Scan:
     """A scan from (N, 4) x,y,z,i records; Velodyne files are never organised (firing order)."""
     profile = profile or load_profile(_BIN_SENSORS[fmt])
     organised = profile.organized and fmt != "vlp-bin"
-    return _scan_from_arrays(data[:, :3], data[:, 3], profile, fmt, organised=organised)
+    return _scan_from_arrays(data[:, :3], data[:, 3], profile, fmt, organised=organised, path=path)
 
 
 def _load_npy(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
-    try:
-        data = np.load(path, allow_pickle=False)
-    except ValueError as exc:
-        raise file_error(path, f"not a readable .npy array: {exc}") from None
-    if data.ndim != 2 or data.shape[1] not in (3, 4):
-        raise file_error(path, f"expected an (N,3) or (N,4) array, got shape {data.shape}")
-    if data.shape[0] == 0:
-        raise file_error(path, "array has no points")
-    if not np.isfinite(data[:, :3]).all():
-        raise file_error(path, f"{int((~np.isfinite(data[:, :3]).all(1)).sum())} points have NaN/inf coordinates: corrupt scan")
+    data = _read_npy(path)
     profile = profile or load_profile("hdl-64e")
     intensity = data[:, 3] if data.shape[1] == 4 else np.zeros(len(data), np.float32)
-    scan = _scan_from_arrays(data[:, :3], intensity, profile, "npy", organised=False)
+    scan = _scan_from_arrays(data[:, :3], intensity, profile, "npy", organised=False, path=path)
     if data.shape[1] == 3:
         scan.extra["no_intensity"] = np.ones(1, bool)  # marker: the file carried no intensity
     return scan
+
+
+def _read_npy(path: Path) -> np.ndarray:
+    """An (N, 3) or (N, 4) real-valued array from a ``.npy``, its header checked before any data is read."""
+    fmt = np.lib.format
+    with open_regular_file(path, "scan") as f:
+        size = os.fstat(f.fileno()).st_size
+        if f.read(4) == b"PK\x03\x04":
+            raise file_error(path, "is a .npz archive, not a .npy array: save the points with np.save")
+        f.seek(0)
+        try:
+            version = fmt.read_magic(f)
+            shape, fortran, dtype = (fmt.read_array_header_1_0(f) if version == (1, 0)
+                                     else fmt.read_array_header_2_0(f))
+        except (ValueError, SyntaxError, TypeError, EOFError, OverflowError, tokenize.TokenError) as exc:
+            # numpy parses the header dict with tokenize and ast: these are its ways to say "garbage"
+            raise file_error(path, f"not a readable .npy array: {(str(exc).splitlines() or [''])[0][:200]}") from None
+        if dtype.hasobject or dtype.kind not in "fiu" or dtype.fields is not None:
+            raise file_error(path, f"holds {dtype} values: expected real numbers (float or integer x,y,z[,intensity])")
+        if len(shape) != 2 or shape[1] not in (3, 4):
+            raise file_error(path, f"expected an (N,3) or (N,4) array, got shape {shape}")
+        if shape[0] == 0:
+            raise file_error(path, "array has no points")
+        need = shape[0] * shape[1] * dtype.itemsize
+        if size - f.tell() < need:
+            raise file_error(path, f"array data is truncated: {size - f.tell()} B for shape {shape} of {dtype}")
+        try:
+            data = np.fromfile(f, dtype=dtype, count=shape[0] * shape[1])
+        except OSError as exc:
+            raise FileAccessError(path, os_problem(exc, "scan"), exc.errno) from None
+    data = data.reshape(shape[::-1]).T if fortran else data.reshape(shape)
+    data = data.astype(data.dtype.newbyteorder("="), copy=False)
+    bad = ~np.isfinite(data).all(axis=1)
+    if bad.any():
+        raise file_error(path, f"{int(bad.sum())} points have NaN/inf coordinates or intensity: corrupt scan")
+    return data
 
 
 def _point_file_scan(path, fields, profile, fmt, organised_hint) -> Scan:
@@ -225,22 +263,40 @@ def _point_file_scan(path, fields, profile, fmt, organised_hint) -> Scan:
     if intensity is None:
         intensity = np.zeros(n, np.float32)
         extra["no_intensity"] = np.ones(1, bool)
-    ring = fields.get("ring")
+    ring = _ring_field(path, fields.get("ring"))
     if profile is None:
-        profile = _guess_organised_profile(n, int(ring.max()) + 1 if ring is not None else 0) or load_profile("hdl-64e")
+        profile = _guess_organised_profile(n, int(ring.max()) + 1 if ring is not None and n else 0) or load_profile("hdl-64e")
         # Point files carry the sensor's raw intensity; only RELLIS-3D's .bin stores raw / 65535.
         profile = profile.replace(intensity_scale=1.0)
+    if ring is not None and n and int(ring.max()) >= profile.rows:
+        raise file_error(path, f"ring field reaches {int(ring.max())} but sensor {profile.name!r} has {profile.rows} rows: "
+                               "pass --sensor with a profile of that many beams")
     organised = False
     if n == profile.points_per_scan and profile.organized:
         if ring is not None:
             expect, _ = _organised_index(n, profile)
-            organised = bool(np.array_equal(ring.astype(np.int32), expect))
+            organised = bool(np.array_equal(ring, expect))
         else:
             organised = organised_hint
-    scan = _scan_from_arrays(xyz, intensity, profile, fmt, organised=organised, extra=extra)
+    scan = _scan_from_arrays(xyz, intensity, profile, fmt, organised=organised, extra=extra, path=path)
     if ring is not None and not organised:
-        scan.ring = ring.astype(np.int32)  # rings without a column grid still help projection
+        scan.ring = ring  # rings without a column grid still help projection
     return scan
+
+
+def _ring_field(path: Path, ring: Optional[np.ndarray]) -> Optional[np.ndarray]:
+    """A file's ``ring`` field as int32 beam numbers; negative, fractional or NaN rings are corruption."""
+    if ring is None:
+        return None
+    r = np.asarray(ring)
+    if r.dtype.kind == "f":
+        with np.errstate(invalid="ignore"):
+            bad = ~np.isfinite(r) | (r != np.round(r))
+        if bad.any():
+            raise file_error(path, f"ring field holds {r[bad][0]!r}: rings are whole beam numbers")
+    if r.size and (r.min() < 0 or r.max() > 0xFFFF):
+        raise file_error(path, f"ring field holds {r.min() if r.min() < 0 else r.max()}: rings are beam numbers 0..rows-1")
+    return r.astype(np.int32)
 
 
 def _guess_organised_profile(n: int, rings: int) -> Optional[SensorProfile]:
@@ -264,7 +320,7 @@ def _load_pcd(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
 def _load_ouster(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
     xyz, fields, info = _ouster.read_ouster_frame(path, frame)
     guessed = str(info.prod_line).lower().replace("os-", "os")  # "OS-1-128" -> packaged "os1-128"
-    meta_profile = _ouster.profile_from_metadata(info, name=profile.name if profile else guessed)
+    meta_profile = _ouster.profile_from_metadata(info, name=profile.name if profile else guessed, path=path)
     if profile is None and guessed in available_profiles():
         profile = load_profile(guessed)
     if profile is not None:
@@ -274,11 +330,14 @@ def _load_ouster(path: Path, profile: Optional[SensorProfile], frame: int) -> Sc
                                        organization="row_major")
     # SIGNAL is the raw return strength; low-bandwidth profiles only carry REFLECTIVITY.
     key = "signal" if "signal" in fields else "reflectivity"
+    if key not in fields:
+        raise file_error(path, "the recording has neither a SIGNAL nor a REFLECTIVITY field")
     extra = {k: v for k, v in fields.items()}
     extra["intensity_source"] = np.array([key])
     rng = fields.get("range")
     valid = rng > 0 if rng is not None else None
-    return _scan_from_arrays(xyz, fields[key].astype(np.float32), meta_profile, "ouster", organised=True, extra=extra, valid=valid)
+    return _scan_from_arrays(xyz, fields[key].astype(np.float32), meta_profile, "ouster", organised=True, extra=extra,
+                             valid=valid, path=path)
 
 
 _LOADERS: dict[str, Callable[[Path, Optional[SensorProfile], int], Scan]] = {

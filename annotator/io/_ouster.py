@@ -7,7 +7,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..core.errors import AnnotatorError, file_error
+from ..core.errors import AnnotatorError, check_regular_file, file_error
 from ..core.sensors import SensorProfile
 
 
@@ -42,16 +42,21 @@ def _common_prefix(a: str, b: str) -> str:
     return a[:i]
 
 
-def profile_from_metadata(info, name: str) -> SensorProfile:
+def profile_from_metadata(info, name: str, path: Optional[Path] = None) -> SensorProfile:
     """A sensor profile built from the sensor's own metadata (rows, columns, beam angles)."""
     rows = int(info.format.pixels_per_column)
     cols = int(info.format.columns_per_frame)
     alts = tuple(float(a) for a in info.beam_altitude_angles)
-    return SensorProfile(
-        name=name, rows=rows, columns=cols, fov_up_deg=max(alts), fov_down_deg=min(alts),
-        beam_altitudes_deg=alts, organization="row_major", intensity_scale=1.0,
-        intensity_max=65535.0, vendor="ouster", description=f"{info.prod_line} from recording metadata",
-    )
+    if not alts:
+        raise file_error(path or "recording", "sensor metadata has no beam altitude angles")
+    try:
+        return SensorProfile(
+            name=name, rows=rows, columns=cols, fov_up_deg=max(alts), fov_down_deg=min(alts),
+            beam_altitudes_deg=alts, organization="row_major", intensity_scale=1.0,
+            intensity_max=65535.0, vendor="ouster", description=f"{info.prod_line} from recording metadata",
+        )
+    except AnnotatorError as exc:
+        raise file_error(path or "recording", f"sensor metadata: {exc}") from None
 
 
 def count_frames(path: Path, meta: Optional[Path] = None) -> int:
@@ -60,17 +65,28 @@ def count_frames(path: Path, meta: Optional[Path] = None) -> int:
 
 
 def _iter_frames(path: Path, meta: Optional[Path]):
+    check_regular_file(path, "Ouster recording")
     core, open_source = _sdk()
     meta = meta or find_metadata(path)
+    if meta is not None:
+        check_regular_file(meta, "sensor metadata")
     kwargs = {"meta": [str(meta)]} if meta and path.suffix.lower() == ".pcap" else {}
     if path.suffix.lower() == ".pcap" and not meta:
         raise file_error(path, "no sensor metadata .json found beside the pcap: put the sensor's metadata file next to it, named like the pcap with .json")
     try:
         source = open_source(str(path), **kwargs)
     except Exception as exc:  # the sdk raises plain RuntimeErrors for unreadable files
-        raise file_error(path, f"ouster-sdk cannot open it: {exc}") from None
+        # the sdk's messages span several lines: one line for the CLI
+        raise file_error(path, f"ouster-sdk cannot open it: {' '.join(str(exc).split())[:300]}") from None
     info = source.sensor_info[0]
-    for frames in source:
+    frames_of = iter(source)
+    while True:
+        try:
+            frames = next(frames_of)
+        except StopIteration:
+            return
+        except RuntimeError as exc:  # corrupt packets part way through
+            raise file_error(path, f"ouster-sdk cannot decode it: {' '.join(str(exc).split())[:300]}") from None
         # ouster-sdk >= 0.14 yields one FrameSet (a list of per-sensor frames) per sweep.
         frame = frames if type(frames).__name__ == "LidarFrame" else frames[0]
         if frame is None:
