@@ -17,7 +17,7 @@ from typing import Iterator, Optional, Sequence
 
 import numpy as np
 
-from ..core.atomic import atomic_write, atomic_write_text
+from ..core.atomic import atomic_write, atomic_write_text, check_output_path
 from ..core.errors import AnnotatorError, file_error
 
 
@@ -189,8 +189,15 @@ def run_apply(args: argparse.Namespace) -> int:
 
     if args.out.suffix != ".npy":
         raise AnnotatorError(f"--out must end in .npy, not {args.out.name!r}")
+    prof_path = args.out.with_name(args.out.stem + ".profile.json")
+    for out in (args.out, args.bin, prof_path):  # refuse unusable outputs before any work
+        if out is not None:
+            check_output_path(out)
     profile = load_profile(args.profile) if args.profile else None
     scan = load_scan(args.scan, labels=False)
+    if profile is not None and profile.organized and len(scan) != profile.points_per_scan:
+        raise AnnotatorError(f"{args.scan}: has {len(scan)} points but profile {profile.name!r} is organised "
+                             f"{profile.rows}x{profile.columns} ({profile.points_per_scan} points)")
     profile = profile or scan.sensor
     cal = calibrate(scan, profile, normals=args.normals)
     rec = cal.to_records()
@@ -200,7 +207,6 @@ def run_apply(args: argparse.Namespace) -> int:
         data = cal.xyzirn(scan.points, scan.intensity)
         atomic_write(args.bin, lambda fh: fh.write(np.ascontiguousarray(data, "<f4").tobytes()))
         written.append(args.bin)
-    prof_path = args.out.with_name(args.out.stem + ".profile.json")
     profile.save(prof_path)
     written.append(prof_path)
     v = cal.valid

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
-from ..core.errors import AnnotatorError, file_error
+import numpy as np
+
+from ..core.errors import AnnotatorError, FileAccessError, check_regular_file, file_error, os_problem
 from ..evaluation import Confusion
 from ..core.labels import read_labels
 from ..core.ontology import load_ontology
@@ -27,8 +30,12 @@ def register(subparsers) -> None:
 def label_pairs(pred: Path, gt: Path) -> list[tuple[Path, Path]]:
     """Matching (prediction, ground truth) label files; every prediction needs its ground truth."""
     for p in (pred, gt):
-        if not p.exists():
+        if not os.path.lexists(p):
             raise file_error(p, "no such file or folder")
+        if p.is_dir():
+            _check_listable(p)
+        else:
+            check_regular_file(p, "label file")
     if pred.is_file() and gt.is_file():
         return [(pred, gt)]
     if pred.is_file() != gt.is_file():
@@ -51,6 +58,14 @@ def label_pairs(pred: Path, gt: Path) -> list[tuple[Path, Path]]:
     return pairs
 
 
+def _check_listable(folder: Path) -> None:
+    """rglob skips folders it may not read: refuse an unreadable top folder instead of finding no labels."""
+    try:
+        os.listdir(folder)
+    except OSError as exc:
+        raise FileAccessError(folder, os_problem(exc, "folder"), exc.errno) from None
+
+
 def run(args: argparse.Namespace) -> int:
     ontology = load_ontology(args.ontology)
     conf = Confusion.empty(ontology)
@@ -60,6 +75,13 @@ def run(args: argparse.Namespace) -> int:
         if len(pred) != len(gt):
             raise file_error(p, f"has {len(pred)} labels but its ground truth {g} has {len(gt)}")
         conf.add(pred, gt)
+    scored = np.delete(conf.matrix, list(ontology.ignore_training_ids), axis=0).sum()
+    if scored == 0:  # no IoU can be computed: say so rather than print mIoU nan
+        total = int(conf.matrix.sum())
+        where = f"{args.gt}" if len(pairs) > 1 else f"{pairs[0][1]}"
+        raise file_error(where, "the label files hold no points: nothing to evaluate" if total == 0 else
+                         f"the ground truth has no labelled point ({total} points, all unlabelled or ignored "
+                         f"in ontology {ontology.name}): nothing to evaluate")
     result = conf.to_dict() | {"scans": len(pairs)}
     if args.json:
         print(json.dumps(result, indent=1))

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 
+from ..core.errors import AnnotatorError, file_error
 from ..core.scan import Scan
 from ..io import FORMATS, load_scan, open_dataset
 from ..core.labels import semantic_of
@@ -20,7 +21,8 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.add_argument("--format", choices=FORMATS, help="force the scan format")
     p.add_argument("--sensor", help="sensor profile name or .json (default: detected)")
-    p.add_argument("--frame", type=int, default=0, help="frame of an Ouster recording")
+    p.add_argument("--frame", type=int, default=None,
+                   help="frame to describe: of an Ouster recording or a dataset (default 0)")
     p.set_defaults(func=run)
 
 
@@ -81,11 +83,19 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     path = Path(args.path)
+    frame = 0 if args.frame is None else args.frame
+    if frame < 0:
+        raise AnnotatorError(f"--frame {frame}: frames are numbered from 0")
     if path.is_file() and path.suffix.lower() not in (".pcap", ".osf"):
-        info = scan_info(load_scan(path, args.sensor, format=args.format, frame=args.frame))
+        if frame != 0:
+            raise AnnotatorError(f"{path}: --frame {frame} given, but a single scan has only frame 0 "
+                                 "(--frame picks a frame of a recording or a dataset)")
+        info = scan_info(load_scan(path, args.sensor, format=args.format))
         print(json.dumps(info, indent=1)) if args.json else _print_scan(info)
         return 0
     ds = open_dataset(path, args.sensor)
+    if frame >= len(ds):
+        raise file_error(path, f"has {len(ds)} frame(s), numbered 0..{len(ds) - 1}: there is no frame {frame}")
     labelled = sum(1 for f in ds.frames if f.label_path.exists())
     info = {
         "path": str(path),
@@ -94,13 +104,14 @@ def run(args: argparse.Namespace) -> int:
         "sequences": {s: sum(1 for f in ds.frames if f.sequence == s) for s in ds.sequences},
         "labelled_frames": labelled,
         "poses": sorted(ds.poses),
-        "first": scan_info(ds.load(0)),
+        "frame": frame,
+        "scan": scan_info(ds.load(frame)),
     }
     if args.json:
         print(json.dumps(info, indent=1))
     else:
         print(f"{path}: {ds.layout} dataset, {len(ds)} frames in {len(ds.sequences)} sequence(s), "
               f"{labelled} labelled, poses for {len(ds.poses)} sequence(s)")
-        print("first frame:")
-        _print_scan(info["first"])
+        print(f"frame {frame}:")
+        _print_scan(info["scan"])
     return 0
