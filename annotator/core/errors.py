@@ -68,12 +68,14 @@ def _a(what: str) -> str:
 def open_regular_file(path: str | Path, what: str = "file", *, hint: str = "") -> BinaryIO:
     """Open ``path`` for binary reading, refusing folders, FIFOs, devices, sockets and broken or looping symlinks.
 
-    The file is opened non-blocking, so a FIFO without a writer never hangs, then checked with
-    ``fstat`` on the open descriptor (no window between check and read). Every refusal is a
-    one-line ``FileAccessError`` naming the file; ``hint`` is appended to the folder message.
+    The path is checked with ``stat`` before it is opened (a device or FIFO is never opened), then
+    opened non-blocking (a FIFO swapped in meanwhile cannot hang it) and checked again with
+    ``fstat`` on the open descriptor. Every refusal is a one-line ``FileAccessError`` naming the
+    file; ``hint`` is appended to the folder message.
     """
     path = Path(path)
     try:
+        _refuse_non_regular(path, os.stat(path).st_mode, what, hint)  # before open: opening a device can act
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError as exc:
         if os.path.lexists(path):
@@ -81,19 +83,24 @@ def open_regular_file(path: str | Path, what: str = "file", *, hint: str = "") -
                                   exc.errno) from None
         raise FileAccessError(path, f"no such file (the {what} is missing)", exc.errno) from None
     except OSError as exc:
+        if isinstance(exc, FileAccessError):
+            raise
         raise FileAccessError(path, os_problem(exc, what), exc.errno) from None
     try:
-        mode = os.fstat(fd).st_mode
-        if not stat.S_ISREG(mode):
-            kind = next((text for test, text in _KINDS if test(mode)), "is not a regular file")
-            extra = f": {hint}" if hint and stat.S_ISDIR(mode) else ""
-            raise FileAccessError(path, f"{kind}, not a regular file (expected {_a(what)}){extra}")
+        _refuse_non_regular(path, os.fstat(fd).st_mode, what, hint)  # the file opened is the file checked
         flags = fcntl.fcntl(fd, fcntl.F_GETFL)
         fcntl.fcntl(fd, fcntl.F_SETFL, flags & ~os.O_NONBLOCK)
         return os.fdopen(fd, "rb")
     except BaseException:
         os.close(fd)
         raise
+
+
+def _refuse_non_regular(path: Path, mode: int, what: str, hint: str) -> None:
+    if not stat.S_ISREG(mode):
+        kind = next((text for test, text in _KINDS if test(mode)), "is not a regular file")
+        extra = f": {hint}" if hint and stat.S_ISDIR(mode) else ""
+        raise FileAccessError(path, f"{kind}, not a regular file (expected {_a(what)}){extra}")
 
 
 def check_regular_file(path: str | Path, what: str = "file", *, hint: str = "") -> Path:
