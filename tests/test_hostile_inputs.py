@@ -146,6 +146,30 @@ def test_unmutated_files_load(tmp_path, kind):
     np.testing.assert_allclose(scan.points, PTS[:, :3], atol=1e-3)
 
 
+@pytest.fixture(scope="module")
+def recording():
+    from conftest import shared_file
+
+    pytest.importorskip("ouster.sdk")
+    pcap = shared_file("ouster", "OS-1-32-G_v2.1.1_1024x10.pcap")
+    return pcap.read_bytes()[:60000], pcap.with_suffix(".json").read_bytes()
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.data())
+def test_mutated_ouster_recordings_load_or_raise(tmp_path_factory, recording, data):
+    pcap, meta = recording
+    tmp = tmp_path_factory.mktemp("pcap")
+    (tmp / "r.pcap").write_bytes(data.draw(mutated(pcap)))
+    (tmp / "r.json").write_bytes(meta if data.draw(st.booleans()) else data.draw(mutated(meta)))
+    try:
+        ds = open_dataset(tmp / "r.pcap")
+        for i in range(len(ds)):
+            assert ds.load(i).organized
+    except AnnotatorError as exc:
+        assert "\n" not in str(exc)
+
+
 @FAST
 @given(data=st.binary(max_size=400), n=st.none() | st.integers(0, 120))
 def test_label_reader(tmp_path_factory, data, n):
