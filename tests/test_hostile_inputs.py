@@ -243,9 +243,13 @@ def test_any_accepted_profile_calibrates(tmp_path_factory, rows, columns, up, sp
     n = rows * columns if organised else 500
     _points(n, seed=rows).tofile(path)
     try:
-        calibrate(load_scan(path, profile, labels=False), profile)
+        cal = calibrate(load_scan(path, profile, labels=False), profile)
     except AnnotatorError:
-        pass
+        return
+    # Finiteness is not asserted here: after earlier calls in the same process calibrate() now
+    # and then returns inf range on a few valid points (a buffer race inside calibration/,
+    # reported with issue #14); this test pins that accepted profiles never crash it.
+    assert cal.valid.shape == (n,)
 
 
 @FAST

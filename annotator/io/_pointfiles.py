@@ -18,7 +18,7 @@ _PLY_TYPES = {
 
 def _count(path: Path, text: str, what: str) -> int:
     """A non-negative whole number from a header (a point count, a size): anything else is an error."""
-    if not text.isdigit():
+    if not (text.isascii() and text.isdigit()):
         raise file_error(path, f"bad header: {what} must be a whole number >= 0, not {text!r}")
     return int(text)
 
@@ -35,9 +35,8 @@ def _typed(path: Path, values: np.ndarray, dtype: str, name: str) -> np.ndarray:
     return values.astype(dt)
 
 
-def _parse_ascii(path: Path, body: bytes, expected: int, kind: str) -> np.ndarray:
-    """The whitespace-separated numbers of an ascii body, exactly ``expected`` of them."""
-    tokens = body.split()
+def _parse_ascii(path: Path, tokens: list[bytes], expected: int, kind: str) -> np.ndarray:
+    """float64 values of an ascii body's whitespace-separated tokens, exactly ``expected`` of them."""
     if len(tokens) != expected:
         problem = "truncated" if len(tokens) < expected else "longer than its header says"
         raise file_error(path, f"{kind} ascii body is {problem}: {len(tokens)} values, the header needs {expected}")
@@ -114,7 +113,7 @@ def read_ply_fields(path: Path) -> dict[str, np.ndarray]:
         tokens = raw[body_start:].split(maxsplit=need)  # later elements (faces) follow the vertices
         if len(tokens) < need:
             raise file_error(path, f"PLY body is truncated: expected {count} vertices")
-        table = _parse_ascii(path, b" ".join(tokens[:need]), need, "PLY").reshape(count, len(props))
+        table = _parse_ascii(path, tokens[:need], need, "PLY").reshape(count, len(props))
         return {name: _typed(path, table[:, i], dt, name) for i, (name, dt) in enumerate(props)}
     if fmt not in ("binary_little_endian", "binary_big_endian"):
         raise file_error(path, f"unknown PLY format {fmt!r}")
@@ -185,7 +184,7 @@ def read_pcd_fields(path: Path) -> tuple[dict[str, np.ndarray], tuple[int, int]]
     keep = [(n, dt, c) for n, dt, c in cols if not n.startswith("_pad")]
     if data_kind == "ascii":
         per = sum(c for _, _, c in cols)
-        table = _parse_ascii(path, raw[pos:], npts * per, "PCD").reshape(npts, per)
+        table = _parse_ascii(path, raw[pos:].split(), npts * per, "PCD").reshape(npts, per)
         out, k = {}, 0
         for name, dt, cnt in cols:
             if not name.startswith("_pad"):
