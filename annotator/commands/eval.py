@@ -22,7 +22,9 @@ def register(subparsers) -> None:
                     "of .label files, or two SemanticKITTI-layout roots (matched by relative path).")
     p.add_argument("pred", help="predicted .label file or folder")
     p.add_argument("gt", help="ground-truth .label file, folder or dataset root")
-    p.add_argument("--ontology", default="rellis", help="rellis, semantic-kitti or a .json/.yaml file (default: rellis)")
+    p.add_argument("--ontology", default=None,
+                   help="rellis, semantic-kitti or a .json/.yaml file (default: the packaged one whose classes "
+                        "hold every id of the ground truth)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=run)
 
@@ -41,21 +43,58 @@ def label_pairs(pred: Path, gt: Path) -> list[tuple[Path, Path]]:
     if pred.is_file() != gt.is_file():
         raise AnnotatorError(f"{pred} and {gt}: give two files or two folders")
     pairs = []
-    gt_files = {p.relative_to(gt).as_posix(): p for p in gt.rglob("*.label")}
+    gt_files: dict[tuple[str, str], list[Path]] = {}
+    for p in gt.rglob("*.label"):
+        gt_files.setdefault(frame_key(p, gt), []).append(p)
     by_stem: dict[str, list[Path]] = {}
-    for p in gt_files.values():
+    for p in gt.rglob("*.label"):
         by_stem.setdefault(p.stem, []).append(p)
     for p in sorted(pred.rglob("*.label")):
-        rel = p.relative_to(pred).as_posix()
-        match = gt_files.get(rel)
-        if match is None and len(by_stem.get(p.stem, [])) == 1:
-            match = by_stem[p.stem][0]  # flat predictions against a layout: unique stem match
-        if match is None:
-            raise file_error(p, "has no matching ground-truth label file")
-        pairs.append((p, match))
+        seq, stem = frame_key(p, pred)
+        if seq is not None:  # a sequence named: only that sequence's frame will do
+            found = gt_files.get((seq, stem), [])
+        else:  # flat predictions: a frame name unique in the ground truth
+            found = by_stem.get(stem, [])
+        if len(found) != 1:
+            where = f" of sequence {seq}" if seq is not None else ""
+            raise file_error(p, f"has no matching ground-truth label file (frame {stem}{where})" if not found else
+                             f"matches {len(found)} ground-truth files (frame {stem} in several sequences: "
+                             "give predictions in a sequences/XX/ layout)")
+        pairs.append((p, found[0]))
     if not pairs:
         raise file_error(pred, "contains no .label files")
     return pairs
+
+
+def frame_key(path: Path, root: Path) -> tuple[str | None, str]:
+    """(sequence, frame) of a label file: the folder after ``sequences/`` (``labels/`` or
+    ``predictions/`` below it alike), else the first folder of its path under ``root``, else None."""
+    parts = path.relative_to(root).parts[:-1]
+    full = path.resolve().parts
+    if "sequences" in full:
+        k = len(full) - 1 - full[::-1].index("sequences")
+        if k + 1 < len(full) - 1:
+            return full[k + 1], path.stem
+    return (parts[0] if parts else None), path.stem
+
+
+def detect_ontology(pairs: list[tuple[Path, Path]]):
+    """The packaged ontology whose classes hold every ground-truth id, or a clear error."""
+    from ..core.ontology import available_ontologies
+    from ..core.labels import semantic_of
+
+    ids = set()
+    for _, g in pairs[:50]:
+        ids |= set(np.unique(semantic_of(read_labels(g))).tolist())
+    fits = [o for o in (load_ontology(name) for name in available_ontologies()) if ids <= set(o.labels)]
+    if not ids - {0} and fits:  # nothing labelled: any ontology says "nothing to evaluate"
+        return fits[0]
+    if len(fits) != 1:
+        shown = sorted(ids)[:12]
+        raise AnnotatorError(f"cannot tell the ontology of the ground truth (ids {shown}): "
+                             + ("no packaged ontology has them all" if not fits else
+                                f"{' and '.join(o.name for o in fits)} both fit") + "; give --ontology")
+    return fits[0]
 
 
 def _check_listable(folder: Path) -> None:
@@ -67,9 +106,9 @@ def _check_listable(folder: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    ontology = load_ontology(args.ontology)
-    conf = Confusion.empty(ontology)
     pairs = label_pairs(Path(args.pred), Path(args.gt))
+    ontology = load_ontology(args.ontology) if args.ontology else detect_ontology(pairs)
+    conf = Confusion.empty(ontology)
     for p, g in pairs:
         gt, pred = read_labels(g), read_labels(p)
         if len(pred) != len(gt):
@@ -89,5 +128,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"{len(pairs)} scan(s), {result['points']:,} labelled points, ontology {ontology.name}")
     for name, v in result["iou"].items():
         print(f"  {name:<16} {'   -' if v is None else f'{100 * v:5.1f}'}")
-    print(f"  {'mIoU':<16} {100 * result['miou']:5.1f}")
+    print(f"  {'mIoU':<16} {100 * result['miou']:5.1f}  (classes present)")
+    print(f"  {'mIoU official':<16} {100 * result['miou_official']:5.1f}  (every class, absent ones 0: semantic-kitti-api)")
+    print(f"  {'accuracy':<16} {100 * result['accuracy']:5.1f}")
+    print(f"  {'acc. official':<16} {100 * result['accuracy_official']:5.1f}  (predictions of ignored classes left out)")
     return 0

@@ -110,7 +110,12 @@ class Ontology:
                     for k, v in _mapping(data, "learning_map_inv").items()}
             stuff = frozenset(_raw_id(k, "stuff") for k in _id_list(data, "stuff", ()))
             ground = frozenset(_raw_id(k, "ground") for k in _id_list(data, "ground", ()))
-            ignore = tuple(_training_id(i, "ignore_training_ids") for i in _id_list(data, "ignore_training_ids", (0,)))
+            if "ignore_training_ids" not in data and isinstance(data.get("learning_ignore"), dict):
+                # a semantic-kitti.yaml: learning_ignore maps training ids to True when ignored
+                ignore = tuple(sorted(_training_id(k, "learning_ignore") for k, v in data["learning_ignore"].items()
+                                      if v is True))
+            else:
+                ignore = tuple(_training_id(i, "ignore_training_ids") for i in _id_list(data, "ignore_training_ids", (0,)))
             if not linv:
                 raise ValueError("learning_map_inv is empty")
             unknown = sorted((set(lmap.values()) | set(ignore)) - set(linv))
@@ -129,6 +134,29 @@ class Ontology:
             stuff_ids=stuff,
             ground_ids=ground,
         )
+
+
+def _colours_given_as_rgb(data) -> bool:
+    """Whether a yaml's ``color_map`` holds RGB despite the schema's BGR.
+
+    RELLIS-3D's own ``rellis.yaml`` says "bgr" but holds RGB triples (read as BGR, 15 of its 20
+    colours flip): when a packaged ontology has the same classes, the order that reproduces its
+    colours on more classes wins; otherwise the schema's BGR.
+    """
+    try:
+        names = {int(k): str(v) for k, v in data["labels"].items()}
+        given = {int(k): tuple(int(c) for c in v) for k, v in data["color_map"].items()}
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return False
+    for name in available_ontologies():
+        known = load_ontology(name)
+        shared = [k for k in names if known.labels.get(k) == names[k] and k in given and k in known.colors_rgb]
+        if len(shared) < 0.8 * max(1, len(names)):
+            continue
+        as_rgb = sum(given[k] == known.colors_rgb[k] for k in shared)
+        as_bgr = sum(given[k][::-1] == known.colors_rgb[k] for k in shared)
+        return as_rgb > as_bgr
+    return False
 
 
 # Training ids index a confusion matrix (C x C): a few hundred classes at most in practice.
@@ -223,7 +251,7 @@ def load_ontology(name_or_path: "str | Path | Ontology") -> Ontology:
             raise file_error(path, f"cannot read ontology: not valid YAML ({problem})") from None
         except RecursionError:
             raise file_error(path, "cannot read ontology: YAML nested too deeply") from None
-        return Ontology.from_dict(data, source=str(path), bgr=True)
+        return Ontology.from_dict(data, source=str(path), bgr=not _colours_given_as_rgb(data))
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
