@@ -163,3 +163,14 @@ def test_ray_engine_gives_the_local_labels_bit_for_bit(demo, tmp_path):
                                                                              progress=False)
     assert summary["labelled"] == 10 and summary["engine"] == "ray"
     assert _outputs(tmp_path / "ray") == _outputs(tmp_path / "local")
+
+
+def test_the_autolabel_output_opens_as_the_apps_labels_dir(demo, tmp_path):
+    from annotator.workspace import Workspace
+
+    Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=True, sam=False),
+              labels_dir=tmp_path / "nobody").run(progress=False)
+    ws = Workspace(demo, labels_dir=tmp_path / "out", segmenter=object())
+    session = ws.session(2)
+    assert session.label_path == tmp_path / "out" / "sequences" / "00" / "labels" / "000002.label"
+    np.testing.assert_array_equal(session.labels, read_labels(session.label_path))  # review them in the app

@@ -156,7 +156,7 @@ def _sequence_frames(seq_dir: Path, seq: str, layout: str, labels_root: Optional
     scan_dir, label_dir = LAYOUT_DIRS[layout]
     out = []
     for k, p in enumerate(_scan_files(seq_dir / scan_dir)):
-        lbl_dir = (labels_root / seq if labels_root else seq_dir / label_dir)
+        lbl_dir = (_labels_folder(labels_root, seq) if labels_root else seq_dir / label_dir)
         out.append(Frame(start + k, seq, p, lbl_dir / f"{p.stem}.label", seq_index=k))
     return out
 
@@ -182,13 +182,14 @@ def open_dataset(path: str | Path, sensor=None, *, labels_dir: "str | Path | Non
         raise file_error(root, "no such file or folder")
     if not root.is_dir():
         check_regular_file(root, "scan")  # FIFOs, devices, broken or looping symlinks: a clear error
-        label = (labels_root / f"{root.stem}.label") if labels_root else default_label_path(root)
+        label = (_labels_folder(labels_root, "") / f"{root.stem}.label") if labels_root else default_label_path(root)
         frames = [Frame(0, "", root, label)]
         if root.suffix.lower() in (".pcap", ".osf"):
             from ._ouster import count_frames
 
             n = count_frames(root)
-            frames = [Frame(k, "", root, (labels_root or root.parent) / f"{root.stem}_{k:06d}.label", recording_frame=k)
+            folder = _labels_folder(labels_root, "") if labels_root else root.parent
+            frames = [Frame(k, "", root, folder / f"{root.stem}_{k:06d}.label", recording_frame=k)
                       for k in range(n)]
         return Dataset(root, "single", frames, {}, sensor=sensor)
     try:
@@ -198,6 +199,14 @@ def open_dataset(path: str | Path, sensor=None, *, labels_dir: "str | Path | Non
     if not frames:
         raise file_error(root, f"no scans found (looked for {', '.join(SCAN_SUFFIXES)} files and SemanticKITTI/RELLIS-3D layouts)")
     return Dataset(root, layout, frames, poses, sensor=sensor)
+
+
+def _labels_folder(labels_root: Path, seq: str) -> Path:
+    """Where ``--labels-dir`` keeps a sequence's labels: ``DIR/<seq>/``, or ``DIR/sequences/<seq>/labels/``
+    when DIR is a SemanticKITTI-layout tree (an ``annotator autolabel`` or ``export`` output)."""
+    if (labels_root / "sequences").is_dir():
+        return labels_root / "sequences" / (seq or "00") / "labels"
+    return labels_root / seq if seq else labels_root
 
 
 def _list_frames(root: Path, labels_root: Optional[Path]) -> tuple[list[Frame], dict[str, np.ndarray], str]:
@@ -216,7 +225,7 @@ def _list_frames(root: Path, labels_root: Optional[Path]) -> tuple[list[Frame], 
             poses[seq] = read_poses(seq_dir / "poses.txt", seq_dir / "calib.txt")
     if not seq_dirs:
         for k, p in enumerate(_scan_files(root)):
-            label = (labels_root / f"{p.stem}.label") if labels_root else default_label_path(p)
+            label = (_labels_folder(labels_root, "") / f"{p.stem}.label") if labels_root else default_label_path(p)
             frames.append(Frame(k, "", p, label))
     return frames, poses, layout
 
