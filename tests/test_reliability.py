@@ -260,3 +260,47 @@ def test_the_journal_gives_back_the_exact_history_of_several_authors(tmp_path, s
     while again.undo() is not None:  # undoing everything, whoever made it, gives the empty scan back
         pass
     assert not again.labels.any()
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 256 KiB tmpfs (needs root, as in CI): a real full disk and a real read-only folder."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)], capture_output=True,
+                          check=False)
+    if made.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (not root?): {made.stderr.decode().strip()}")
+    yield mount
+    subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def test_a_full_disk_and_a_read_only_folder_lose_nothing(tmp_path, small_disk):
+    labels = small_disk / "labels"
+    ws = Workspace(_scans(tmp_path / "scans", n=1), labels_dir=labels, segmenter=DiskSegmenter())
+    s = ws.session(0)
+    s.assign(np.arange(100), semantic=3, instance=0)
+    filler = small_disk / "filler"
+    with open(filler, "wb", buffering=0) as f:  # fill the disk to the last block
+        try:
+            while True:
+                f.write(b"\0" * 1024)
+        except OSError:
+            pass
+    with pytest.raises(SaveError, match="labels not saved"):
+        s.assign(np.arange(100, 200), semantic=17)
+    assert s.dirty and "No space left" in s.save_error
+    assert not [p for p in labels.iterdir() if p.name.endswith(".tmp")], "no temp file left on the full disk"
+    filler.unlink()
+    assert ws.save_all() == [] and not s.dirty
+    np.testing.assert_array_equal(read_labels(labels / "000000.label"), s.labels)
+
+    subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
+    with pytest.raises(SaveError, match="labels not saved"):
+        s.assign(np.arange(200, 300), semantic=4, instance=0)
+    assert "Read-only" in s.save_error
+    subprocess.run(["mount", "-o", "remount,rw", str(small_disk)], check=True)
+    assert ws.save_all() == []
+    np.testing.assert_array_equal(read_labels(labels / "000000.label"), s.labels)
+    again = Workspace(tmp_path / "scans", labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+    assert [e.description.split("/")[0] for e in again.history.done] == ["assign 3", "assign 17", "assign 4"]
