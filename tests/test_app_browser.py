@@ -195,7 +195,7 @@ def test_click_accept_undo_redo_reload(app, demo):
         ui2.discard()
 
 
-def test_two_tabs_see_each_others_edits(app, demo):
+def test_two_tabs_see_each_others_edits_and_undo_their_own(app, demo):
     from annotator.app import _browser as B
 
     url = f"http://127.0.0.1:{app.port}"
@@ -212,8 +212,11 @@ def test_two_tabs_see_each_others_edits(app, demo):
         st = B.wait_status(page_b, lambda st: st["revision"] > rev)
         assert st["revision"] == s.revision
         assert (ui_b.point_colors()[pick] == app.ontology.colors([3])[0]).all()
-        page_b.keyboard.press("z")  # undo from the other tab
-        B.wait_status(page_a, lambda st: st["revision"] > rev + 1)
+        page_b.keyboard.press("z")  # the other tab's undo leaves tab A's edit alone
+        B.wait_status(page_b, lambda st: st["message"] == "nothing to undo")
+        assert ((s.labels[pick] & 0xFFFF) == 3).all() and s.revision == rev + 1
+        page_a.keyboard.press("z")  # tab A undoes its own edit; tab B sees it
+        B.wait_status(page_b, lambda st: st["revision"] > rev + 1)
         assert ((s.labels[pick] & 0xFFFF) == 0).all()
 
 
