@@ -10,7 +10,9 @@ Record: ``<u32 body length><u32 crc32 of body><body>``; body: ``<u8 kind><u32 n>
 crc><u32 back><u16 text length><text><u16 author length><author><n x u32 indices><n x u32
 before><n x u32 after>``. An undo or redo names its edit by ``back``, its distance from the top
 of the done or undone stack (each person undoes their own edits, not always the newest), and
-holds the points it actually changed.
+holds the points it actually changed. Replay drops old edits exactly as ``History`` did (by
+count and bytes), so the history comes back as it was. Compaction writes the done edits as
+EDIT records and the redo stack as UNDONE records.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ if TYPE_CHECKING:
     from .session import Edit, History
 
 MAGIC = b"LAJ2"  # LAJ1 journals (no authors) are started afresh; their labels are untouched
-EDIT, UNDO, REDO = 0, 1, 2
+EDIT, UNDO, REDO, UNDONE = 0, 1, 2, 3  # UNDONE: an entry of the redo stack, as a compacted journal lists it
 _HEAD = struct.Struct("<II")
 _BODY = struct.Struct("<BIII")
 _TEXT = struct.Struct("<H")
@@ -102,7 +104,7 @@ class Journal:
             self.rewrite(history, labels)
             return 0
         want = labels_crc(labels)
-        replay = History(limit=1 << 30)
+        replay = History(limit=history.limit, max_bytes=history.max_bytes)  # drops edits as the session did
         best: Optional[tuple[list, list]] = None
         pos = len(MAGIC)
         while pos + _HEAD.size <= len(data):
@@ -118,9 +120,10 @@ class Journal:
             arrays = np.frombuffer(body, "<u4", count=3 * n, offset=off).reshape(3, n)
             edit = Edit(arrays[0].astype(np.int64), arrays[1].astype(np.uint32), arrays[2].astype(np.uint32),
                         text, author)
-            if kind == EDIT:  # as History.push, but nothing drops off before the end
-                replay.done.append(edit)
-                replay.undone[:] = [e for e in replay.undone if e.author != author]
+            if kind == EDIT:
+                replay.push(edit)
+            elif kind == UNDONE:
+                replay.undone.append(edit)
             elif kind == UNDO and back < len(replay.done):  # the record holds the points it reverted
                 k = len(replay.done) - 1 - back
                 replay.undo_at(k, np.isin(replay.done[k].indices, edit.indices))
@@ -133,7 +136,6 @@ class Journal:
             best = ([], [])
         history.done[:] = best[0]
         history.undone[:] = best[1]
-        history.trim()
         self.rewrite(history, labels)
         return len(history.done)
 
@@ -146,10 +148,6 @@ class Journal:
         for edit in history.done:
             state[edit.indices] = edit.after
             parts.append(_record(EDIT, edit, labels_crc(state)))
-        for edit in reversed(history.undone):  # keep redo: undo records after re-applying
-            state[edit.indices] = edit.after
-            parts.append(_record(EDIT, edit, labels_crc(state)))
-        for edit in history.undone:
-            state[edit.indices] = edit.before
-            parts.append(_record(UNDO, edit, labels_crc(state)))
+        crc = labels_crc(state)  # == the labels' own: the redo stack changes no label
+        parts += [_record(UNDONE, edit, crc) for edit in history.undone]
         atomic_write_bytes(self.path, b"".join(parts))

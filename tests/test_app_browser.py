@@ -212,11 +212,13 @@ def test_two_tabs_see_each_others_edits_and_undo_their_own(app, demo):
         st = B.wait_status(page_b, lambda st: st["revision"] > rev)
         assert st["revision"] == s.revision
         assert (ui_b.point_colors()[pick] == app.ontology.colors([3])[0]).all()
-        page_b.keyboard.press("z")  # the other tab's undo leaves tab A's edit alone
-        B.wait_status(page_b, lambda st: st["message"] == "nothing to undo")
-        assert ((s.labels[pick] & 0xFFFF) == 3).all() and s.revision == rev + 1
+        ui_b.set_message("")
+        page_b.keyboard.press("z")  # tab B's undo leaves tab A's edit alone (it may undo earlier tests' edits)
+        st = B.wait_status(page_b, lambda st: st["message"].startswith(("nothing to undo", "undid")))
+        assert "box assign" not in st["message"] and ((s.labels[pick] & 0xFFFF) == 3).all()
+        rev = s.revision
         page_a.keyboard.press("z")  # tab A undoes its own edit; tab B sees it
-        B.wait_status(page_b, lambda st: st["revision"] > rev + 1)
+        B.wait_status(page_b, lambda st: st["revision"] > rev)
         assert ((s.labels[pick] & 0xFFFF) == 0).all()
 
 

@@ -100,7 +100,7 @@ _EDITOR = textwrap.dedent("""
     rng = np.random.default_rng(int(sys.argv[1]))
     print("ready", s.history.done.__len__(), flush=True)
     while True:
-        if rng.random() < 0.45 and s.history.done:
+        if rng.random() < 0.3 and s.history.done:  # the history reaches its limit: old edits drop off
             s.undo()
         else:
             start = int(rng.integers(0, 2900))
@@ -115,7 +115,7 @@ def test_sigkill_at_random_moments_loses_no_acknowledged_edit_nor_its_history(tm
     script = tmp_path / "editor.py"
     script.write_text(_EDITOR.format(tests=str(REPO / "tests"), scans=str(scans), labels=str(labels)))
     rng = np.random.default_rng(0)
-    kills = checked = 0
+    kills = checked = reached = 0
     for round_ in range(22):
         proc = subprocess.Popen([sys.executable, str(script), str(round_)], stdout=subprocess.PIPE, text=True,
                                 cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
@@ -128,14 +128,14 @@ def test_sigkill_at_random_moments_loses_no_acknowledged_edit_nor_its_history(tm
         if not acks:
             continue
         _, _, done, checksum, _ = acks[-1]
+        reached = max(reached, max(int(a[2]) for a in acks))
         s = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
         # the last acknowledged state, or one edit past it (killed between its write and its ack)
         on_disk = int(s.labels.astype(np.uint64).sum())
         history = len(s.history.done)
-        # (the editor undoes often enough that its history stays below History.limit: no edit drops off)
-        assert int(done) < s.history.limit
-        if on_disk != int(checksum):  # the edit (+1) or undo (-1) in flight when it was killed
-            assert history in (int(done) - 1, int(done) + 1), "only the edit in flight may differ from the last ack"
+        if on_disk != int(checksum):  # the edit (+1, or none at the history's limit) or undo (-1) in flight
+            in_flight = {int(done) - 1, int(done) + 1} | ({int(done)} if int(done) == s.history.limit else set())
+            assert history in in_flight, "only the edit in flight may differ from the last ack"
         else:
             assert history == int(done), "the undo history came back whole"
         before = s.labels.copy()
@@ -147,6 +147,7 @@ def test_sigkill_at_random_moments_loses_no_acknowledged_edit_nor_its_history(tm
         assert len(read_labels(labels / "000000.label")) == len(s.labels), "never a half-written label file"
         checked += 1
     assert kills >= 20 and checked >= 15
+    assert reached == 500, "the run reached History.limit, so dropping old edits was replayed too"
 
 
 def test_the_tab_shows_a_failed_save_until_a_retry_writes_it(tmp_path):
