@@ -1,0 +1,501 @@
+"""Load on the annotation server: simulated tabs speaking viser's websocket protocol click and accept.
+
+The real server runs as its own process (``python -m annotator serve DATA --port 0``) with real
+SAM. Each simulated tab is a websocket client that speaks viser's wire protocol (no browser):
+it sends a camera, then every 1/rate seconds a scene click (a ray from above the sensor at a
+random projected point), and every fifth action an accept (the "A" command). A tab waits for
+its previous action's answer; a tick that finds it still waiting is skipped (counted).
+
+Measured per tab, from the ``#ann-status`` element the app sends (its ``mask_seq`` and
+``revision``):
+  click latency  click sent -> the first status whose mask_seq rose (the mask was drawn)
+  ack latency    accept sent -> the first status with the accept's message and a higher revision
+                 (the edit was journalled and saved; another tab's edit landing between the
+                 accept and its own save can end one early)
+  errors         a status message "error: ..." / "internal error ...", a dropped connection,
+                 an answer that did not come within --timeout
+  memory         the server's VmHWM / VmRSS (/proc/PID/status) before and after each phase
+
+Every accept labels the mask as a thing class with a new instance and "Protect labelled points"
+off, so each accept changes every masked point and lands in the undo history (the worst case
+for its size). A baseline of 1 tab for 10 s runs first in the same server; the ratios
+loaded/baseline of p50 and p95 are printed. Usage::
+
+    python bench/load.py [--clients 10] [--rate 5] [--seconds 60] [--data SCAN_OR_DATASET]
+
+Default data: the synthetic demo (2 frames, generated once under the temp folder). SAM
+embeddings are cached across runs in $ANNOTATOR_EMBEDDING_CACHE (default /tmp/load-emb).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import html
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import msgspec
+import numpy as np
+import viser
+import websockets
+import zstandard
+from viser import _messages as vm
+
+REPO = Path(__file__).resolve().parents[1]
+CLICK_ORIGIN = np.array([0.0, 0.0, 5.0])  # rays start 5 m above the sensor, like a camera looking down on the scan
+STATUS_RE = re.compile(r'id="ann-status" data-json="([^"]*)"')
+
+
+# -- viser wire format ------------------------------------------------------------------------
+def decode_frame(frame: bytes, zstd: zstandard.ZstdDecompressor) -> list[dict]:
+    """Messages (dicts with a "type") of one server->client websocket frame.
+
+    Layout (viser.infra._infra._message_producer): u64 decompressed size, u64 compressed size,
+    zstd msgpack {"messages": [...]}, then raw binary buffers, which are not needed here.
+    """
+    size = int.from_bytes(frame[0:8], "little")
+    csize = int.from_bytes(frame[8:16], "little")
+    inner = msgspec.msgpack.decode(zstd.decompress(frame[16:16 + csize], max_output_size=size))
+    return inner["messages"]
+
+
+def encode(message: vm.Message) -> bytes:
+    """A client->server message, as viser's browser client sends it."""
+    return msgspec.msgpack.encode(message.as_serializable_dict())
+
+
+def camera_message() -> vm.ViewerCameraMessage:
+    """The first camera a browser reports; viser calls the app's on-connect only after it."""
+    return vm.ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=(-22.0, 0.0, 18.0), fov=1.0, near=0.01,
+                                  far=1000.0, image_height=720, image_width=1280, look_at=(8.0, 0.0, 0.0),
+                                  up_direction=(0.0, 0.0, 1.0))
+
+
+# -- one simulated tab --------------------------------------------------------------------------
+@dataclass
+class Stats:
+    """What the tabs of one phase measured."""
+
+    clicks: int = 0
+    answered: int = 0
+    missed: int = 0  # "no point under the click": answered, without a mask
+    accepts: int = 0
+    acked: int = 0
+    nothing: int = 0  # "nothing to accept": answered, no edit
+    skipped: int = 0  # ticks that found the previous action still waiting
+    t_drive: float = 0.0  # perf_counter when the tabs, connected and set up, began to click
+    points_changed: int = 0
+    click_ms: list[float] = field(default_factory=list)
+    ack_ms: list[float] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+
+
+class Tab:
+    """One simulated browser tab: a websocket client that tracks the app's status element."""
+
+    def __init__(self, name: str, port: int, stats: Stats, timeout_s: float) -> None:
+        self.name, self.port, self.stats, self.timeout_s = name, port, stats, timeout_s
+        self.status: Optional[dict] = None
+        self.uuids: dict[str, str] = {}  # "accept", "class", "protect" -> GUI / command uuid
+        self.class_options: tuple[str, ...] = ()
+        self.changed = asyncio.Event()  # set on every new status
+        self.ws = None
+        self._reader: Optional[asyncio.Task] = None
+        self.closed_reason: Optional[str] = None
+
+    async def connect(self) -> None:
+        url = f"ws://127.0.0.1:{self.port}"
+        self.ws = await websockets.connect(
+            url, subprotocols=[f"viser-v{viser.__version__}"], origin=f"http://127.0.0.1:{self.port}",
+            max_size=None, open_timeout=30, ping_interval=None, compression=None)
+        self._reader = asyncio.create_task(self._read())
+        await self.ws.send(encode(camera_message()))
+
+    async def close(self) -> None:
+        if self.ws is not None:
+            await self.ws.close()
+        if self._reader is not None:
+            await asyncio.gather(self._reader, return_exceptions=True)
+
+    async def _read(self) -> None:
+        zstd = zstandard.ZstdDecompressor()
+        try:
+            async for frame in self.ws:
+                for m in decode_frame(frame, zstd):
+                    self._handle(m)
+        except websockets.ConnectionClosed as exc:
+            self.closed_reason = f"connection closed ({exc})"
+        except Exception as exc:  # a frame this client cannot read: a bench bug, say so
+            self.closed_reason = f"reader failed ({type(exc).__name__}: {exc})"
+        else:
+            self.closed_reason = "connection closed by the server"
+        self.changed.set()
+
+    def _handle(self, m: dict) -> None:
+        kind = m.get("type")
+        content = None
+        if kind == "GuiHtmlMessage":  # the status element is made empty, then filled by updates
+            content = m["props"]["content"]
+        elif kind == "GuiUpdateMessage" and isinstance(m["updates"].get("content"), str):
+            content = m["updates"]["content"]
+        elif kind == "RegisterCommandMessage" and m["props"]["hotkey"] == "A":
+            self.uuids["accept"] = m["uuid"]
+        elif kind == "GuiDropdownMessage" and m["props"]["label"] == "Class":
+            self.uuids["class"], self.class_options = m["uuid"], tuple(m["props"]["options"])
+        elif kind == "GuiCheckboxMessage" and m["props"]["label"] == "Protect labelled points":
+            self.uuids["protect"] = m["uuid"]
+        if content is not None and 'id="ann-status"' in content:
+            found = STATUS_RE.search(content)
+            if found:
+                self.status = json.loads(html.unescape(found.group(1)))
+                self.status["t"] = time.perf_counter()
+                self.changed.set()
+
+    async def wait_for(self, pred, timeout_s: float) -> Optional[dict]:
+        """The first status (this one included) for which ``pred`` holds, or None after the timeout / a drop."""
+        end = time.perf_counter() + timeout_s
+        while True:
+            if self.status is not None and pred(self.status):
+                return self.status
+            if self.closed_reason is not None:
+                return None
+            left = end - time.perf_counter()
+            if left <= 0:
+                return None
+            self.changed.clear()
+            try:
+                await asyncio.wait_for(self.changed.wait(), left)
+            except asyncio.TimeoutError:
+                pass
+
+    async def setup(self, thing_class: str) -> None:
+        """Wait for the GUI, then pick a thing class and turn "Protect labelled points" off."""
+        st = await self.wait_for(lambda s: True, self.timeout_s)
+        if st is None or not {"accept", "class", "protect"} <= set(self.uuids):
+            raise RuntimeError(f"{self.name}: no status / GUI from the server ({self.closed_reason or 'timeout'})")
+        await self.ws.send(encode(vm.GuiUpdateMessage(self.uuids["class"], {"value": thing_class})))
+        await self.ws.send(encode(vm.GuiUpdateMessage(self.uuids["protect"], {"value": False})))
+
+    def _error_in(self, st: dict) -> Optional[str]:
+        msg = st.get("message", "")
+        return msg if msg.startswith(("error:", "internal error")) else None
+
+    async def click(self, target: np.ndarray) -> None:
+        st0 = self.status
+        seq0, t0 = st0["mask_seq"], time.perf_counter()
+        d = target - CLICK_ORIGIN
+        msg = vm.ScenePointerMessage(event_type="click", ray_origin=tuple(float(v) for v in CLICK_ORIGIN),
+                                     ray_direction=tuple(float(v) for v in d / np.linalg.norm(d)),
+                                     screen_pos=((0.5, 0.5),), modifier=None)
+        self.stats.clicks += 1
+        await self.ws.send(encode(msg))
+        st = await self.wait_for(lambda s: s is not st0 and (s["mask_seq"] > seq0 or self._error_in(s)
+                                                             or s["message"] == "no point under the click"),
+                                 self.timeout_s)
+        self._answer(st, t0, "click", lambda s: s["mask_seq"] > seq0)
+
+    async def accept(self) -> None:
+        st0 = self.status
+        rev0, t0 = st0["revision"], time.perf_counter()
+        self.stats.accepts += 1
+        await self.ws.send(encode(vm.CommandTriggerMessage(self.uuids["accept"])))
+        st = await self.wait_for(lambda s: s is not st0 and (
+            (s["revision"] > rev0 and s["message"].startswith("labelled "))
+            or self._error_in(s) or s["message"].startswith("nothing to accept")), self.timeout_s)
+        self._answer(st, t0, "accept", lambda s: s["revision"] > rev0 and s["message"].startswith("labelled "))
+
+    def _answer(self, st: Optional[dict], t0: float, what: str, ok) -> None:
+        if st is None:
+            self.stats.errors.append(f"{self.name}: {what}: {self.closed_reason or f'no answer in {self.timeout_s:g} s'}")
+            return
+        err = self._error_in(st)
+        if err:
+            self.stats.errors.append(f"{self.name}: {what}: {err}")
+            return
+        ms = (st["t"] - t0) * 1000
+        if what == "click":
+            self.stats.answered += 1
+            if ok(st):
+                self.stats.click_ms.append(ms)
+            else:
+                self.stats.missed += 1
+        elif ok(st):
+            self.stats.acked += 1
+            self.stats.ack_ms.append(ms)
+            self.stats.points_changed += int(st["message"].split()[1])
+        else:
+            self.stats.nothing += 1
+
+
+async def drive(tab: Tab, targets: np.ndarray, rate: float, seconds: float, seed: int) -> None:
+    """Tick at ``rate``: the next action (4 clicks, then an accept) when the last one is answered."""
+    rng = np.random.default_rng(seed)
+    busy: Optional[asyncio.Task] = None
+    n = 0
+    start = time.perf_counter()
+    k = 0
+    while True:
+        tick = start + k / rate
+        if tick >= start + seconds:
+            break
+        await asyncio.sleep(max(0.0, tick - time.perf_counter()))
+        k += 1
+        if tab.closed_reason is not None:
+            break
+        if busy is not None and not busy.done():
+            tab.stats.skipped += 1
+            continue
+        if n % 5 == 4 and tab.status and tab.status["mask_points"] > 0:
+            busy = asyncio.create_task(tab.accept())
+        else:
+            busy = asyncio.create_task(tab.click(targets[rng.integers(len(targets))]))
+        n += 1
+    if busy is not None:
+        await busy  # its answer or its timeout
+
+
+async def run_phase(port: int, clients: int, rate: float, seconds: float, targets: np.ndarray, thing_class: str,
+                    timeout_s: float, seed: int) -> Stats:
+    stats = Stats()
+    tabs = [Tab(f"tab{k}", port, stats, timeout_s) for k in range(clients)]
+    try:
+        await asyncio.gather(*(t.connect() for t in tabs))
+        await asyncio.gather(*(t.setup(thing_class) for t in tabs))
+        await asyncio.sleep(1.0)  # the class and protect updates reach the server first
+        stats.t_drive = time.perf_counter()
+        await asyncio.gather(*(drive(t, targets, rate, seconds, seed + k) for k, t in enumerate(tabs)))
+    finally:
+        await asyncio.gather(*(t.close() for t in tabs), return_exceptions=True)
+    return stats
+
+
+async def wait_ready(port: int, timeout_s: float) -> dict:
+    """Connect probe tabs until the first frame's status says stage "ready"."""
+    end = time.perf_counter() + timeout_s
+    while time.perf_counter() < end:
+        tab = Tab("probe", port, Stats(), 30)
+        await tab.connect()
+        st = await tab.wait_for(lambda s: True, 30)
+        await tab.close()
+        if st is None:
+            raise RuntimeError(f"probe tab got no status ({tab.closed_reason or 'timeout'})")
+        if st["stage"] == "failed":
+            raise RuntimeError(f"first frame failed: {st['preparation_error']}")
+        if st["stage"] == "ready":
+            return st
+        await asyncio.sleep(2.0)
+    raise RuntimeError(f"first frame not ready after {timeout_s:g} s")
+
+
+# -- the server process ---------------------------------------------------------------------------
+def proc_status(pid: int) -> dict[str, int]:
+    """VmRSS and VmHWM of a process, in MiB."""
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            out[key] = int(value.split()[0]) // 1024
+    return out
+
+
+class MemorySampler:
+    """VmRSS of a process every ``period_s`` in a thread: (perf_counter, MiB) pairs."""
+
+    def __init__(self, pid: int, period_s: float = 0.5) -> None:
+        self.pid, self.period_s = pid, period_s
+        self.samples: list[tuple[float, int]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> "MemorySampler":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _run(self) -> None:
+        while True:
+            try:
+                self.samples.append((time.perf_counter(), proc_status(self.pid)["VmRSS"]))
+            except (OSError, KeyError):  # the server exited
+                return
+            if self._stop.wait(self.period_s):
+                return
+
+    def at(self, t: float) -> int:
+        """RSS of the last sample at or before ``t`` (the first sample if none)."""
+        k = max(0, int(np.searchsorted([x for x, _ in self.samples], t, side="right")) - 1)
+        return self.samples[k][1]
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def wait_idle(pid: int, *, busy_below: float = 0.15, limit_s: float = 180.0) -> None:
+    """Wait until the server uses under ``busy_below`` of a core over a second (e.g. the next frame's prefetch is done)."""
+    end = time.time() + limit_s
+    while time.time() < end:
+        c0 = cpu_seconds(pid)
+        time.sleep(1.0)
+        if cpu_seconds(pid) - c0 < busy_below:
+            return
+
+
+def start_server(data: Path, labels: Path, log) -> tuple[subprocess.Popen, int]:
+    env = dict(os.environ)
+    env.setdefault("ANNOTATOR_EMBEDDING_CACHE", "/tmp/load-emb")
+    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    proc = subprocess.Popen([sys.executable, "-m", "annotator", "serve", str(data), "--port", "0",
+                             "--labels-dir", str(labels)], stdout=subprocess.PIPE, stderr=log, text=True, env=env,
+                            cwd=REPO)
+    line = proc.stdout.readline()
+    found = re.search(r"serving .* at http://[^:/]+:(\d+)", line)
+    if not found:
+        proc.kill()
+        raise RuntimeError(f"server did not print its URL: {line.strip()!r} (log: {log.name})")
+    return proc, int(found.group(1))
+
+
+def click_targets(data: Path) -> np.ndarray:
+    """(K, 3) points of the first frame a click may aim at: those owning a range-image pixel (visible)."""
+    from annotator.io import open_dataset
+    from annotator.prepared import PreparedScan
+
+    prepared = PreparedScan(open_dataset(data).load(0))
+    proj = prepared.projection
+    return prepared.scan.points[proj.owner[proj.filled]].astype(np.float64)
+
+
+def thing_option(tab_options: tuple[str, ...]) -> str:
+    from annotator.core.ontology import load_ontology
+
+    ont = load_ontology("rellis")
+    for opt in tab_options:
+        if not ont.is_stuff(int(opt.split(" ", 1)[0])):
+            return opt
+    return tab_options[0]
+
+
+async def class_options(port: int) -> tuple[str, ...]:
+    tab = Tab("probe", port, Stats(), 30)
+    await tab.connect()
+    await tab.wait_for(lambda s: True, 30)
+    await tab.close()
+    return tab.class_options
+
+
+# -- report ---------------------------------------------------------------------------------------
+def pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(xs, q)) if xs else float("nan")
+
+
+def report(name: str, s: Stats, clients: int, seconds: float, mem: dict, sampler: MemorySampler) -> None:
+    print(f"\n{name}: {clients} tab(s), {seconds:g} s")
+    print(f"  clicks sent {s.clicks}, answered {s.answered} (no point hit {s.missed}), skipped ticks {s.skipped}")
+    print(f"  accepts sent {s.accepts}, acknowledged {s.acked} (nothing to accept {s.nothing}), "
+          f"points changed {s.points_changed} ({s.points_changed * 16 / 2**20:.1f} MiB of history at 16 B/point)")
+    print(f"  errors {len(s.errors)}")
+    for e in s.errors[:10]:
+        print(f"    {e}")
+    print(f"  click latency p50 {pct(s.click_ms, 50):.0f} ms, p95 {pct(s.click_ms, 95):.0f} ms "
+          f"(max {max(s.click_ms, default=float('nan')):.0f})")
+    print(f"  ack latency   p50 {pct(s.ack_ms, 50):.0f} ms, p95 {pct(s.ack_ms, 95):.0f} ms "
+          f"(max {max(s.ack_ms, default=float('nan')):.0f})")
+    print(f"  server RSS {mem['before']['VmRSS']} -> {mem['after']['VmRSS']} MiB, "
+          f"peak (VmHWM) {mem['before']['VmHWM']} -> {mem['after']['VmHWM']} MiB "
+          f"(+{mem['after']['VmHWM'] - mem['before']['VmHWM']} MiB)")
+    marks = [sampler.at(s.t_drive + f * seconds) for f in (0, 0.25, 0.5, 0.75, 1.0)]
+    print(f"  server RSS when the tabs were connected {marks[0]} MiB; at 25/50/75/100 % of the run "
+          f"{'/'.join(str(m) for m in marks[1:])} MiB; sampled max {max(m for _, m in sampler.samples)} MiB")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--clients", type=int, default=10)
+    ap.add_argument("--rate", type=float, default=5.0, help="actions per second per tab")
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--baseline-seconds", type=float, default=10.0, help="the 1-tab baseline (0: none)")
+    ap.add_argument("--data", type=Path, default=None, help="scan, folder or dataset (default: the 2-frame demo)")
+    ap.add_argument("--timeout", type=float, default=30.0, help="seconds an answer may take before it is an error")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    tmp = Path(tempfile.mkdtemp(prefix="load-bench-"))
+    data = args.data
+    if data is None:
+        data = Path(tempfile.gettempdir()) / "load_demo_2"
+        if not (data / "sequences" / "00" / "velodyne" / "000001.bin").exists():
+            subprocess.run([sys.executable, "-m", "annotator", "demo-data", str(data), "--frames", "2"], check=True,
+                           env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL)
+    log = open(tmp / "server.log", "w")
+    targets = click_targets(data)
+    t0 = time.perf_counter()
+    proc, port = start_server(data, tmp / "labels", log)
+    ok = False
+    try:
+        st = asyncio.run(wait_ready(port, 600))
+        wait_idle(proc.pid)
+        print(f"server pid {proc.pid} port {port}: {st['name']} ready after {time.perf_counter() - t0:.1f} s; "
+              f"{len(targets)} click targets; log {log.name}")
+        thing = thing_option(asyncio.run(class_options(port)))
+        phases = []
+        if args.baseline_seconds > 0:
+            phases.append(("baseline", 1, args.baseline_seconds))
+        phases.append(("load", args.clients, args.seconds))
+        results = {}
+        for k, (name, clients, seconds) in enumerate(phases):
+            before, cpu0, own0 = proc_status(proc.pid), cpu_seconds(proc.pid), time.process_time()
+            load0 = os.getloadavg()[0]
+            with MemorySampler(proc.pid) as sampler:
+                stats = asyncio.run(run_phase(port, clients, args.rate, seconds, targets, thing, args.timeout,
+                                              args.seed + 100 * k))
+            if proc.poll() is not None:
+                stats.errors.append(f"server exited with code {proc.returncode}")
+            mem = {"before": before, "after": proc_status(proc.pid) if proc.poll() is None else before}
+            report(name, stats, clients, seconds, mem, sampler)
+            if proc.poll() is None:
+                print(f"  CPU: server {cpu_seconds(proc.pid) - cpu0:.1f} s, these simulated tabs "
+                      f"{time.process_time() - own0:.1f} s; machine load average {load0:.1f} -> "
+                      f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+            results[name] = stats
+            wait_idle(proc.pid, limit_s=60)
+        if "baseline" in results:
+            b, lo = results["baseline"], results["load"]
+            print(f"\nratios {args.clients} tabs / 1 tab: click p50 {pct(lo.click_ms, 50) / pct(b.click_ms, 50):.2f}x, "
+                  f"p95 {pct(lo.click_ms, 95) / pct(b.click_ms, 95):.2f}x; ack p50 "
+                  f"{pct(lo.ack_ms, 50) / pct(b.ack_ms, 50):.2f}x, p95 {pct(lo.ack_ms, 95) / pct(b.ack_ms, 95):.2f}x")
+        print(f"accepted class {thing!r}, protect off; thing class: every accept a new instance")
+        ok = True
+    finally:
+        proc.terminate()
+        try:
+            rc = proc.wait(60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            rc = proc.wait()
+        log.close()
+        print(f"server stopped, exit code {rc}")
+    if ok and rc == 0:
+        shutil.rmtree(tmp, ignore_errors=True)
+    else:
+        print(f"server log and labels kept in {tmp}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
