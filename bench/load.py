@@ -238,12 +238,12 @@ class Tab:
             self.stats.nothing += 1
 
 
-async def drive(tab: Tab, targets: np.ndarray, rate: float, seconds: float, seed: int) -> None:
-    """Tick at ``rate``: the next action (4 clicks, then an accept) when the last one is answered."""
+async def drive(tab: Tab, targets: np.ndarray, rate: float, seconds: float, seed: int, offset_s: float) -> None:
+    """Tick at ``rate``, from ``offset_s`` on: the next action (4 clicks, then an accept) when the last one is answered."""
     rng = np.random.default_rng(seed)
     busy: Optional[asyncio.Task] = None
     n = 0
-    start = time.perf_counter()
+    start = time.perf_counter() + offset_s
     k = 0
     while True:
         tick = start + k / rate
@@ -274,7 +274,9 @@ async def run_phase(port: int, clients: int, rate: float, seconds: float, target
         await asyncio.gather(*(t.setup(thing_class) for t in tabs))
         await asyncio.sleep(1.0)  # the class and protect updates reach the server first
         stats.t_drive = time.perf_counter()
-        await asyncio.gather(*(drive(t, targets, rate, seconds, seed + k) for k, t in enumerate(tabs)))
+        # people do not click in step: tab k's ticks are k/clients of a period later
+        await asyncio.gather(*(drive(t, targets, rate, seconds, seed + k, k / (clients * rate))
+                               for k, t in enumerate(tabs)))
     finally:
         await asyncio.gather(*(t.close() for t in tabs), return_exceptions=True)
     return stats
@@ -294,7 +296,7 @@ async def wait_ready(port: int, timeout_s: float) -> dict:
             raise RuntimeError(f"first frame failed: {st['preparation_error']}")
         if st["stage"] == "ready":
             return st
-        await asyncio.sleep(2.0)
+        await asyncio.sleep(5.0)
     raise RuntimeError(f"first frame not ready after {timeout_s:g} s")
 
 
@@ -381,6 +383,24 @@ def click_targets(data: Path) -> np.ndarray:
     return prepared.scan.points[proj.owner[proj.filled]].astype(np.float64)
 
 
+def big_scan(data: Path, points: int, out: Path) -> Path:
+    """A synthetic unorganised KITTI-style .bin of ``points`` points: the first frame's returns
+    repeated, each copy turned about z and scaled by 0.9-1.1 (no such scan in ../shared/data)."""
+    from annotator.io import open_dataset
+
+    scan = open_dataset(data).load(0)
+    v = scan.points[scan.valid].astype(np.float32)
+    i = scan.intensity[scan.valid].astype(np.float32)
+    rng = np.random.default_rng(0)
+    copies = []
+    for _ in range(-(-points // len(v))):
+        a, k = rng.uniform(0, 2 * np.pi), rng.uniform(0.9, 1.1)
+        rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], np.float32) * k
+        copies.append(np.column_stack([v @ rot.T, i]))
+    np.concatenate(copies)[:points].astype(np.float32).tofile(out)
+    return out
+
+
 def thing_option(tab_options: tuple[str, ...]) -> str:
     from annotator.core.ontology import load_ontology
 
@@ -431,7 +451,11 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--baseline-seconds", type=float, default=10.0, help="the 1-tab baseline (0: none)")
     ap.add_argument("--data", type=Path, default=None, help="scan, folder or dataset (default: the 2-frame demo)")
+    ap.add_argument("--points", type=int, default=0,
+                    help="serve instead a synthetic unorganised scan of this many points made from the data's first frame")
     ap.add_argument("--timeout", type=float, default=30.0, help="seconds an answer may take before it is an error")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="load phases one after another, new tabs each (memory must not grow round on round)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
@@ -442,6 +466,8 @@ def main() -> int:
         if not (data / "sequences" / "00" / "velodyne" / "000001.bin").exists():
             subprocess.run([sys.executable, "-m", "annotator", "demo-data", str(data), "--frames", "2"], check=True,
                            env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL)
+    if args.points:
+        data = big_scan(data, args.points, tmp / f"big{args.points}.bin")
     log = open(tmp / "server.log", "w")
     targets = click_targets(data)
     t0 = time.perf_counter()
@@ -456,7 +482,7 @@ def main() -> int:
         phases = []
         if args.baseline_seconds > 0:
             phases.append(("baseline", 1, args.baseline_seconds))
-        phases.append(("load", args.clients, args.seconds))
+        phases += [("load" if r == 0 else f"load round {r + 1}", args.clients, args.seconds) for r in range(args.rounds)]
         results = {}
         for k, (name, clients, seconds) in enumerate(phases):
             before, cpu0, own0 = proc_status(proc.pid), cpu_seconds(proc.pid), time.process_time()
@@ -474,6 +500,8 @@ def main() -> int:
                       f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
             results[name] = stats
             wait_idle(proc.pid, limit_s=60)
+            if proc.poll() is None:
+                print(f"  server RSS once the tabs had left and it was idle: {proc_status(proc.pid)['VmRSS']} MiB")
         if "baseline" in results:
             b, lo = results["baseline"], results["load"]
             print(f"\nratios {args.clients} tabs / 1 tab: click p50 {pct(lo.click_ms, 50) / pct(b.click_ms, 50):.2f}x, "
