@@ -2,9 +2,10 @@
 
 The real server runs as its own process (``python -m annotator serve DATA --port 0``) with real
 SAM. Each simulated tab is a websocket client that speaks viser's wire protocol (no browser):
-it sends a camera, then every 1/rate seconds a scene click (a ray from above the sensor at a
-random projected point), and every fifth action an accept (the "A" command). A tab waits for
-its previous action's answer; a tick that finds it still waiting is skipped (counted).
+it sends a camera, then every 1/rate seconds a scene click (a ray from 5 m above the sensor
+at a random point that owns a range-image pixel), and every fifth action an accept (the "A"
+command). A tab waits for its previous action's answer; a tick that finds it still waiting is
+skipped (counted). Tabs tick out of step (tab k starts k/clients of a period late).
 
 Measured per tab, from the ``#ann-status`` element the app sends (its ``mask_seq`` and
 ``revision``):
@@ -12,9 +13,13 @@ Measured per tab, from the ``#ann-status`` element the app sends (its ``mask_seq
   ack latency    accept sent -> the first status with the accept's message and a higher revision
                  (the edit was journalled and saved; another tab's edit landing between the
                  accept and its own save can end one early)
-  errors         a status message "error: ..." / "internal error ...", a dropped connection,
-                 an answer that did not come within --timeout
-  memory         the server's VmHWM / VmRSS (/proc/PID/status) before and after each phase
+  errors         an answer "error: ..." / "internal error ...", a dropped connection, an
+                 answer that did not come within --timeout (status lines that turned to an
+                 error for any reason are counted too)
+  memory         the server's VmRSS / VmHWM (/proc/PID/status) before and after each phase,
+                 sampled every 0.5 s through it, and once the tabs have left
+  CPU            seconds the server and the simulated tabs used (the machine's load is printed:
+                 other work on the same cores stretches every latency)
 
 Every accept labels the mask as a thing class with a new instance and "Protect labelled points"
 off, so each accept changes every masked point and lands in the undo history (the worst case
@@ -22,6 +27,11 @@ for its size). A baseline of 1 tab for 10 s runs first in the same server; the r
 loaded/baseline of p50 and p95 are printed. Usage::
 
     python bench/load.py [--clients 10] [--rate 5] [--seconds 60] [--data SCAN_OR_DATASET]
+                         [--points 2100000] [--rounds 3] [--timeout 30]
+
+``--points N`` serves a synthetic unorganised N-point scan built from the data's first frame
+(../shared/data has no multi-million-point scan); ``--rounds R`` runs the load R times with new
+tabs, to see whether memory keeps growing.
 
 Default data: the synthetic demo (2 frames, generated once under the temp folder). SAM
 embeddings are cached across runs in $ANNOTATOR_EMBEDDING_CACHE (default /tmp/load-emb).
@@ -94,6 +104,8 @@ class Stats:
     acked: int = 0
     nothing: int = 0  # "nothing to accept": answered, no edit
     skipped: int = 0  # ticks that found the previous action still waiting
+    lost: int = 0  # actions whose tab's connection dropped before the answer (the drop is the error)
+    error_lines: int = 0  # status lines that turned to an error message, whatever caused them
     t_drive: float = 0.0  # perf_counter when the tabs, connected and set up, began to click
     points_changed: int = 0
     click_ms: list[float] = field(default_factory=list)
@@ -158,8 +170,11 @@ class Tab:
         if content is not None and 'id="ann-status"' in content:
             found = STATUS_RE.search(content)
             if found:
+                before = self.status
                 self.status = json.loads(html.unescape(found.group(1)))
                 self.status["t"] = time.perf_counter()
+                if self._error_in(self.status) and (before is None or before["message"] != self.status["message"]):
+                    self.stats.error_lines += 1
                 self.changed.set()
 
     async def wait_for(self, pred, timeout_s: float) -> Optional[dict]:
@@ -217,7 +232,10 @@ class Tab:
 
     def _answer(self, st: Optional[dict], t0: float, what: str, ok) -> None:
         if st is None:
-            self.stats.errors.append(f"{self.name}: {what}: {self.closed_reason or f'no answer in {self.timeout_s:g} s'}")
+            if self.closed_reason is not None:
+                self.stats.lost += 1  # drive() reports the drop
+            else:
+                self.stats.errors.append(f"{self.name}: {what}: no answer in {self.timeout_s:g} s")
             return
         err = self._error_in(st)
         if err:
@@ -263,10 +281,13 @@ async def drive(tab: Tab, targets: np.ndarray, rate: float, seconds: float, seed
         n += 1
     if busy is not None:
         await busy  # its answer or its timeout
+    if tab.closed_reason is not None:
+        tab.stats.errors.append(f"{tab.name}: dropped: {tab.closed_reason}")
 
 
 async def run_phase(port: int, clients: int, rate: float, seconds: float, targets: np.ndarray, thing_class: str,
                     timeout_s: float, seed: int) -> Stats:
+    """Connect ``clients`` tabs, set them up, drive them for ``seconds``, close them; what they measured."""
     stats = Stats()
     tabs = [Tab(f"tab{k}", port, stats, timeout_s) for k in range(clients)]
     try:
@@ -344,6 +365,7 @@ class MemorySampler:
 
 
 def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds a process has used."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
@@ -359,6 +381,7 @@ def wait_idle(pid: int, *, busy_below: float = 0.15, limit_s: float = 180.0) -> 
 
 
 def start_server(data: Path, labels: Path, log) -> tuple[subprocess.Popen, int]:
+    """``annotator serve DATA --port 0`` of this checkout, as its own process; (process, port from its URL)."""
     env = dict(os.environ)
     env.setdefault("ANNOTATOR_EMBEDDING_CACHE", "/tmp/load-emb")
     env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -402,6 +425,7 @@ def big_scan(data: Path, points: int, out: Path) -> Path:
 
 
 def thing_option(tab_options: tuple[str, ...]) -> str:
+    """The first class of the dropdown that has instances (serve's default ontology, rellis)."""
     from annotator.core.ontology import load_ontology
 
     ont = load_ontology("rellis")
@@ -412,6 +436,7 @@ def thing_option(tab_options: tuple[str, ...]) -> str:
 
 
 async def class_options(port: int) -> tuple[str, ...]:
+    """The options of the app's class dropdown, read by a probe tab."""
     tab = Tab("probe", port, Stats(), 30)
     await tab.connect()
     await tab.wait_for(lambda s: True, 30)
@@ -421,6 +446,7 @@ async def class_options(port: int) -> tuple[str, ...]:
 
 # -- report ---------------------------------------------------------------------------------------
 def pct(xs: list[float], q: float) -> float:
+    """The q-th percentile, NaN when nothing was measured."""
     return float(np.percentile(xs, q)) if xs else float("nan")
 
 
@@ -429,7 +455,8 @@ def report(name: str, s: Stats, clients: int, seconds: float, mem: dict, sampler
     print(f"  clicks sent {s.clicks}, answered {s.answered} (no point hit {s.missed}), skipped ticks {s.skipped}")
     print(f"  accepts sent {s.accepts}, acknowledged {s.acked} (nothing to accept {s.nothing}), "
           f"points changed {s.points_changed} ({s.points_changed * 16 / 2**20:.1f} MiB of history at 16 B/point)")
-    print(f"  errors {len(s.errors)}")
+    print(f"  errors {len(s.errors)} (actions lost with a dropped tab {s.lost}; "
+          f"status lines that turned to an error message {s.error_lines})")
     for e in s.errors[:10]:
         print(f"    {e}")
     print(f"  click latency p50 {pct(s.click_ms, 50):.0f} ms, p95 {pct(s.click_ms, 95):.0f} ms "
@@ -439,6 +466,8 @@ def report(name: str, s: Stats, clients: int, seconds: float, mem: dict, sampler
     print(f"  server RSS {mem['before']['VmRSS']} -> {mem['after']['VmRSS']} MiB, "
           f"peak (VmHWM) {mem['before']['VmHWM']} -> {mem['after']['VmHWM']} MiB "
           f"(+{mem['after']['VmHWM'] - mem['before']['VmHWM']} MiB)")
+    if not sampler.samples:
+        return
     marks = [sampler.at(s.t_drive + f * seconds) for f in (0, 0.25, 0.5, 0.75, 1.0)]
     print(f"  server RSS when the tabs were connected {marks[0]} MiB; at 25/50/75/100 % of the run "
           f"{'/'.join(str(m) for m in marks[1:])} MiB; sampled max {max(m for _, m in sampler.samples)} MiB")
