@@ -537,7 +537,10 @@ def main() -> int:
                   f"p95 {pct(lo.click_ms, 95) / pct(b.click_ms, 95):.2f}x; ack p50 "
                   f"{pct(lo.ack_ms, 50) / pct(b.ack_ms, 50):.2f}x, p95 {pct(lo.ack_ms, 95) / pct(b.ack_ms, 95):.2f}x")
         print(f"accepted class {thing!r}, protect off; thing class: every accept a new instance")
-        ok = True
+        log.flush()
+        tracebacks = (tmp / "server.log").read_text(errors="replace").count("Traceback (most recent call last)")
+        print(f"server log: {tracebacks} tracebacks")
+        ok = not tracebacks and not any(r.errors for r in results.values())
     finally:
         proc.terminate()
         try:
@@ -549,9 +552,9 @@ def main() -> int:
         print(f"server stopped, exit code {rc}")
     if ok and rc == 0:
         shutil.rmtree(tmp, ignore_errors=True)
-    else:
-        print(f"server log and labels kept in {tmp}")
-    return 0
+        return 0
+    print(f"errors: server log and labels kept in {tmp}")
+    return 1
 
 
 if __name__ == "__main__":
