@@ -19,6 +19,7 @@ import html
 import io
 import socket
 import threading
+import traceback
 from pathlib import Path
 from typing import Iterable, Optional
 
@@ -207,7 +208,10 @@ class AnnotationApp:
         """A frame's labels changed (saved already): every tab on it redraws its colours."""
         for ui in self.clients:
             if ui.frame == frame:
-                ui.labels_changed()
+                try:
+                    ui.labels_changed()
+                except Exception:  # one tab's failed redraw (it may be closing) must not keep the others stale
+                    traceback.print_exc()
 
 
 def check_bind(host: str, port: int) -> None:
