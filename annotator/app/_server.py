@@ -167,6 +167,7 @@ class AnnotationApp:
             ui = self._clients.pop(client.client_id, None)
         if ui is not None:
             ui.close()
+        release_free_memory()
 
     # -- pre-labels --------------------------------------------------------------------------
     def prelabels(self, session) -> tuple[np.ndarray, list[np.ndarray], str]:
@@ -212,6 +213,17 @@ class AnnotationApp:
                     ui.labels_changed()
                 except Exception:  # one tab's failed redraw (it may be closing) must not keep the others stale
                     traceback.print_exc()
+
+
+def release_free_memory() -> None:
+    """Give freed heap back to the OS (glibc keeps it otherwise: RSS grew ~80 MiB per round of
+    10 tabs in ``bench/load.py`` although no Python object stayed behind)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: nothing to do
+        pass
 
 
 def check_bind(host: str, port: int) -> None:
