@@ -422,8 +422,9 @@ class Session:
                 out = write_labels(target, self.labels)
             except OSError as exc:
                 reason = f"{target}: labels not saved ({exc.strerror or exc})"
-                if own:
-                    self.save_error = reason
+                if not own:
+                    raise SaveError(reason) from None
+                self.save_error = reason
                 raise SaveError(reason + "; the edits are kept in memory and saving is retried") from None
             if own:
                 self.saved_revision = self.revision
