@@ -425,8 +425,7 @@ class ClientUI:
             raise AnnotatorError("this is the last scan of its sequence: nothing to propagate to")
         pose_here, pose_there = ws.dataset.pose(here), ws.dataset.pose(there)
         if pose_here is None or pose_there is None:
-            raise AnnotatorError("the sequence has no poses.txt: labels cannot be carried between scans "
-                                 "(annotator autolabel --propagate stores KISS-ICP poses)")
+            raise AnnotatorError("the sequence has no poses.txt: labels cannot be carried between scans")
         source, target = ws.session(here), ws.session(there)
         labels = source.labels_copy()
         keep = source.scan.valid & (semantic_of(labels) != 0)
