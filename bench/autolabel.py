@@ -26,8 +26,6 @@ from annotator.batch import SOURCE_PROPAGATED, Autolabel, AutolabelConfig, outpu
 from annotator.core.labels import read_labels, semantic_of  # noqa: E402
 from annotator.propagation import PropagationConfig  # noqa: E402
 from annotator.demo import DemoConfig, generate_demo  # noqa: E402
-from annotator.core.ontology import load_ontology  # noqa: E402
-from annotator.evaluation import Confusion  # noqa: E402
 
 
 def _person_dir(data: Path, root: Path, every: int, n: int) -> Path:
@@ -79,25 +77,17 @@ def main() -> int:
         r = propagation(data, root, args.frames, k)
         print(f"{r['k']:>3} {r['coverage']:9.3f} {r['accuracy']:9.3f} {r['seconds'] / args.frames:8.3f}")
 
-    print("\nproposals on every frame: accuracy where they name a class (the ground), share of points named "
-          "(last frame); throughput")
+    print("\nthroughput: proposals on every frame (scans per minute on this machine; ratio to the first row)")
     rows = []
     for engine, sam in [("local", False)] + ([("local", True)] if args.sam else []) + \
             ([("ray", False)] if args.ray else []):
         out = root / f"prop-{engine}-{int(sam)}"
         job = Autolabel(data, out, AutolabelConfig(proposals=True, sam=sam), labels_dir=root / "nobody")
         summary = job.run(engine=engine, workers=args.workers if engine == "ray" else 1, progress=False)
-        conf = Confusion.empty(load_ontology("rellis"))
-        for f in job.labeler.dataset.frames:
-            truth = read_labels(data / "sequences" / "00" / "labels" / f"{f.name}.label")
-            got = read_labels(output_paths(out, f)[0])
-            named = semantic_of(got) != 0  # the classes proposals name (the ground), where they name one
-            conf.add(got[named], truth[named])
-        rows.append((engine, sam, summary["scans_per_minute"], conf.accuracy(), float(named.mean())))
-    base = rows[0][2]
-    print(f"{'engine':>6} {'SAM':>4} {'scans/min':>10} {'ratio':>6} {'named acc':>10} {'named share':>12}")
-    for engine, sam, rate, acc, share in rows:
-        print(f"{engine:>6} {str(sam):>4} {rate:10.1f} {rate / base:6.2f} {acc:10.3f} {share:12.3f}")
+        rows.append((engine, args.workers if engine == "ray" else 1, sam, summary["scans_per_minute"]))
+    print(f"{'engine':>6} {'workers':>7} {'SAM':>4} {'scans/min':>10} {'ratio':>6}")
+    for engine, workers, sam, rate in rows:
+        print(f"{engine:>6} {workers:>7} {str(sam):>4} {rate:10.1f} {rate / rows[0][3]:6.2f}")
     shutil.rmtree(root, ignore_errors=True)
     return 0
 
