@@ -21,7 +21,7 @@ LAYERS = [
     ("pure", ("calibration", "sam_adapter", "annotator.io", "annotator.backprojection", "annotator.regions")),
     ("prepared", ("annotator.prepared",)),
     ("segmenter+session", ("annotator.segmenter", "annotator.candidates", "annotator.session", "annotator._journal",
-                           "annotator.evaluation", "annotator.demo")),
+                           "annotator.evaluation", "annotator.demo", "annotator.prelabel")),
     ("workspace", ("annotator.workspace",)),
     ("top", ("annotator.app", "annotator.commands", "annotator.cli", "annotator.__main__")),
 ]
