@@ -79,7 +79,7 @@ def table(args: argparse.Namespace) -> None:
             frames = labelled_frames(demo, config, onto)
             train_set, test_set = frames[:20], frames[20:30]
             cfg = TrainConfig(config=config, width=args.width, minutes=args.minutes, seed=args.seed,
-                              threads=args.threads, lr=args.lr)
+                              threads=args.threads, lr=args.lr, log_signal=not args.linear_signal)
             t0 = time.perf_counter()
             ckpt = train(train_set, [], cfg, onto, Path(tmp) / f"{config}.pt",
                          log=lambda line, c=config: print(f"  [{c}] {line}", flush=True))
@@ -118,7 +118,8 @@ def main() -> int:
     p.add_argument("--minutes", type=float, default=5.0, help="training minutes per configuration")
     p.add_argument("--width", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--lr", type=float, default=5e-3)
+    p.add_argument("--lr", type=float, default=1e-2)
+    p.add_argument("--linear-signal", action="store_true", help="z-score intensity/reflectivity linearly (the paper)")
     p.add_argument("--configs", nargs="+", default=["rxyzi", "rxyzn", "rxyzirn", "rxyzi_gau"])
     p.add_argument("--json", default=None, help="also write the table as JSON here")
     args = p.parse_args()

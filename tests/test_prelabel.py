@@ -17,9 +17,9 @@ from annotator.cli import main
 from annotator.core.errors import AnnotatorError
 from annotator.core.ontology import load_ontology
 from annotator.demo import DemoConfig, generate_demo
-from annotator.prelabel import (INPUT_CONFIGS, Normalization, Prelabeler, SalsaNext, TrainConfig, count_parameters,
-                                knn_labels, labelled_frames, load_model, load_weights, official_state_dict,
-                                read_checkpoint, save_checkpoint, train)
+from annotator.prelabel import (INPUT_CONFIGS, Normalization, Prelabeler, SalsaNext, TrainConfig, class_weights,
+                                count_parameters, knn_labels, labelled_frames, load_model, load_weights,
+                                lovasz_softmax, official_state_dict, read_checkpoint, save_checkpoint, train)
 from annotator.prelabel._train import _crop
 
 REPO = Path(__file__).resolve().parents[1]
@@ -113,6 +113,11 @@ def test_channels_follow_the_paper_and_are_z_scored(frames):
         vals = z[:, c][filled[:, c]]
         assert abs(vals.mean()) < 1e-3 and vals.std() == pytest.approx(1, abs=1e-3)
     assert np.all(z[~filled] == 0)
+    # intensity and reflectivity are z-scored in log space (they span orders of magnitude)
+    assert norm.log_offset[:4] == (0.0,) * 4 and norm.log_offset[4] > 0
+    lin = Normalization.fit(INPUT_CONFIGS["rxyzn"], [fr.images for fr in frames], log_signal=False)
+    assert lin.log_offset == (0.0,) * 5 and lin.mean[:4] == pytest.approx(norm.mean[:4])
+    assert Normalization.from_dict(norm.to_dict()) == norm
 
 
 def test_crop_augmentation_keeps_geometry_consistent(frames):
@@ -189,6 +194,22 @@ def test_onnx_gives_the_same_labels_as_torch(trained, frames, tmp_path):
     pl = Prelabeler(tmp_path / "m.onnx")
     x = pl.inputs(prepared)[..., :400]
     assert pl.logits(np.pad(x, [(0, 0), (0, 0), (0, 0), (0, 16)])).shape[-1] == 416
+
+
+def test_losses_match_their_definitions():
+    """Lovasz-softmax of one-hot predictions is the mean Jaccard loss of the classes present;
+    the class weights are inverse square-root frequencies."""
+    rng = np.random.default_rng(0)
+    y = torch.from_numpy(rng.integers(0, 5, (2, 8, 16)))
+    pred = torch.from_numpy(np.where(rng.random((2, 8, 16)) < 0.7, y.numpy(), rng.integers(1, 5, (2, 8, 16))))
+    probs = torch.nn.functional.one_hot(pred, 5).permute(0, 3, 1, 2).float()
+    keep = y > 0
+    ious = [((pred == c) & (y == c) & keep).sum() / (((pred == c) | (y == c)) & keep).sum()
+            for c in torch.unique(y[keep]).tolist()]
+    assert float(lovasz_softmax(probs, y)) == pytest.approx(1 - float(torch.stack(ious).mean()), abs=1e-6)
+    assert float(lovasz_softmax(torch.nn.functional.one_hot(y, 5).permute(0, 3, 1, 2).float(), y)) == 0
+    w = class_weights([100, 400, 100, 0])
+    assert w[0] == 0 and w[3] == 0 and w[2] / w[1] == pytest.approx(2.0) and w[1:3].mean() == pytest.approx(1.0)
 
 
 def test_knn_labels_points_hidden_behind_a_pixel_owner():

@@ -29,7 +29,9 @@ def register(subparsers) -> None:
     p.add_argument("--threads", type=int, default=None, metavar="T", help="torch threads (default: all cores but one)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="default: CUDA when present")
     p.add_argument("--batch-size", type=int, default=2, metavar="B", help="crops per step (default 2)")
-    p.add_argument("--lr", type=float, default=5e-3, help="initial Adam learning rate, cosine-decayed (default 0.005)")
+    p.add_argument("--linear-signal", action="store_true",
+                   help="z-score intensity and reflectivity linearly (the paper) instead of in log space")
+    p.add_argument("--lr", type=float, default=1e-2, help="initial Adam learning rate, cosine-decayed (default 0.01)")
     p.set_defaults(func=run)
 
 
@@ -46,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
     if args.batch_size < 1:
         raise AnnotatorError(f"--batch-size must be at least 1, not {args.batch_size}")
     cfg = TrainConfig(config=args.config, width=args.width, epochs=args.epochs, minutes=args.minutes,
-                      batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads, device=args.device)
+                      batch_size=args.batch_size, lr=args.lr, log_signal=not args.linear_signal, seed=args.seed,
+                      threads=args.threads, device=args.device)
     train_dataset(args.dataset, cfg, args.out, resume=args.resume, labels_dir=args.labels_dir,
                   ontology=args.ontology, val_frames=args.val_frames, sensor=args.sensor,
                   log=lambda line: print(line, flush=True))

@@ -54,18 +54,38 @@ def channel_images(prepared: PreparedScan, channels: tuple[str, ...]) -> npt.NDA
     return out
 
 
+# Return-strength channels: they span orders of magnitude (I ~ rho / R^2), so by default they are
+# z-scored in log space (log(v + 1 % of the median)); see ``Normalization.fit``.
+SIGNAL_CHANNELS = ("intensity", "reflectivity", "near_range_reflectivity")
+
+
 @dataclass(frozen=True)
 class Normalization:
-    """Per-channel z-scoring with statistics of the training data; empty pixels become 0."""
+    """Per-channel z-scoring with statistics of the training data; empty pixels become 0.
+
+    Attributes:
+        channels: channel keys, in input order.
+        mean, std: of each channel (after the log, where one applies).
+        log_offset: per channel, 0 for none, else values become log(max(v, 0) + offset) first.
+    """
 
     channels: tuple[str, ...]
     mean: tuple[float, ...]
     std: tuple[float, ...]
+    log_offset: tuple[float, ...] = ()
 
     @classmethod
-    def fit(cls, channels: tuple[str, ...], images: list[npt.NDArray[np.float32]]) -> "Normalization":
-        """Mean and std of every channel over the finite pixels of (C, H, W) ``images``."""
+    def fit(cls, channels: tuple[str, ...], images: list[npt.NDArray[np.float32]], *,
+            log_signal: bool = True) -> "Normalization":
+        """Mean and std of every channel over the finite pixels of (C, H, W) ``images``; with
+        ``log_signal`` the ``SIGNAL_CHANNELS`` are measured (and later applied) in log space."""
         stack = np.concatenate([im.reshape(len(channels), -1) for im in images], axis=1).astype(np.float64)
+        offsets = []
+        for k, name in enumerate(channels):
+            row = stack[k]
+            pos = row[np.isfinite(row) & (row > 0)]
+            offsets.append(float(0.01 * np.median(pos)) if log_signal and name in SIGNAL_CHANNELS and pos.size else 0.0)
+        stack = _log(stack, np.asarray(offsets))
         ok = np.isfinite(stack)
         n = np.maximum(ok.sum(axis=1), 1)
         vals = np.where(ok, stack, 0.0)
@@ -73,21 +93,38 @@ class Normalization:
         var = (np.where(ok, stack - mean[:, None], 0.0) ** 2).sum(axis=1) / n
         std = np.sqrt(var)
         std = np.where(std > 1e-12, std, 1.0)
-        return cls(tuple(channels), tuple(float(v) for v in mean), tuple(float(v) for v in std))
+        return cls(tuple(channels), tuple(float(v) for v in mean), tuple(float(v) for v in std), tuple(offsets))
 
     def apply(self, images: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         """(..., C, H, W) raw images -> z-scored float32, NaN (empty) -> 0."""
+        if self.log_offset and any(self.log_offset):
+            images = _log(images, np.asarray(self.log_offset), axis=-3)
         mean = np.asarray(self.mean, np.float32)[:, None, None]
         std = np.asarray(self.std, np.float32)[:, None, None]
         out = (images - mean) / std
         return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32, copy=False)
 
     def to_dict(self) -> dict:
-        return {"channels": list(self.channels), "mean": list(self.mean), "std": list(self.std)}
+        return {"channels": list(self.channels), "mean": list(self.mean), "std": list(self.std),
+                "log_offset": list(self.log_offset)}
 
     @classmethod
     def from_dict(cls, data: dict) -> "Normalization":
-        return cls(tuple(data["channels"]), tuple(float(v) for v in data["mean"]), tuple(float(v) for v in data["std"]))
+        return cls(tuple(data["channels"]), tuple(float(v) for v in data["mean"]), tuple(float(v) for v in data["std"]),
+                   tuple(float(v) for v in data.get("log_offset", ())))
+
+
+def _log(values: np.ndarray, offsets: np.ndarray, axis: int = 0) -> np.ndarray:
+    """log(max(v, 0) + offset) along the channel ``axis`` where offset > 0; other channels unchanged."""
+    out = np.array(values, dtype=values.dtype if values.dtype.kind == "f" else np.float64, copy=True)
+    for k in np.flatnonzero(offsets > 0):
+        sl = np.take(out, k, axis=axis)
+        with np.errstate(invalid="ignore"):
+            logged = np.log(np.maximum(sl, 0) + offsets[k])
+        idx = [slice(None)] * out.ndim
+        idx[axis] = k
+        out[tuple(idx)] = logged
+    return out
 
 
 def pad_to_16(images: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:

@@ -21,14 +21,13 @@ def class_weights(counts: npt.ArrayLike, ignore: tuple[int, ...] = (0,)) -> npt.
 
 
 def _lovasz_grad(gt_sorted: torch.Tensor) -> torch.Tensor:
-    """Gradient of the Lovasz extension of the Jaccard loss w.r.t. sorted errors (Berman et al.)."""
-    gts = gt_sorted.sum()
-    intersection = gts - gt_sorted.cumsum(0)
-    union = gts + (1 - gt_sorted).cumsum(0)
+    """Gradient of the Lovasz extension of the Jaccard loss w.r.t. errors sorted along each
+    row (Berman et al.); (K, P) ground truth of K classes at once."""
+    gts = gt_sorted.sum(1, keepdim=True)
+    intersection = gts - gt_sorted.cumsum(1)
+    union = gts + (1 - gt_sorted).cumsum(1)
     jaccard = 1.0 - intersection / union
-    if len(gt_sorted) > 1:
-        jaccard[1:] = jaccard[1:] - jaccard[:-1]
-    return jaccard
+    return torch.cat((jaccard[:, :1], jaccard[:, 1:] - jaccard[:, :-1]), 1)
 
 
 def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, ignore: int = 0) -> torch.Tensor:
@@ -38,19 +37,18 @@ def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, ignore: int = 0) -
         probs: (B, C, H, W) class probabilities. labels: (B, H, W) int64 training ids.
     """
     c = probs.shape[1]
-    p = probs.permute(0, 2, 3, 1).reshape(-1, c)
+    p = probs.permute(1, 0, 2, 3).reshape(c, -1)
     y = labels.reshape(-1)
     keep = y != ignore
-    p, y = p[keep], y[keep]
+    p, y = p[:, keep], y[keep]
     if y.numel() == 0:
         return probs.sum() * 0.0
-    losses = []
-    for cls in torch.unique(y).tolist():  # over classes, not points
-        fg = (y == cls).float()
-        errors = (fg - p[:, cls]).abs()
-        errors_sorted, perm = torch.sort(errors, descending=True)
-        losses.append(torch.dot(errors_sorted, _lovasz_grad(fg[perm])))
-    return torch.stack(losses).mean()
+    present = torch.unique(y)
+    fg = (y[None, :] == present[:, None]).to(p.dtype)  # (K, P)
+    errors = (fg - p[present]).abs()
+    errors_sorted, perm = torch.sort(errors, dim=1, descending=True)  # every class in one sort
+    grad = _lovasz_grad(torch.gather(fg, 1, perm))
+    return (errors_sorted * grad).sum(1).mean()
 
 
 def segmentation_loss(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

@@ -49,6 +49,8 @@ class TrainConfig:
         lr, weight_decay: Adam; the learning rate decays along a cosine over the run.
         point_dropout: largest share of pixels emptied per crop.
         reflectivity_weight: weight of the reflectivity head's loss (``rxyzi_gau``).
+        log_signal: z-score intensity and reflectivity in log space (they span orders of
+            magnitude); False z-scores them linearly, as the paper describes.
         seed: numpy and torch seed.
         threads: torch threads; None leaves one core free.
         device: ``"auto"`` (CUDA when present), ``"cpu"`` or ``"cuda"``.
@@ -60,10 +62,11 @@ class TrainConfig:
     minutes: Optional[float] = None
     batch_size: int = 2
     crop_width: int = 512
-    lr: float = 5e-3
+    lr: float = 1e-2
     weight_decay: float = 1e-4
     point_dropout: float = 0.1
     reflectivity_weight: float = 0.1
+    log_signal: bool = True
     seed: int = 0
     threads: Optional[int] = None
     device: str = "auto"
@@ -230,13 +233,14 @@ def train(train_frames: list[LabelledFrame], val_frames: list[LabelledFrame], cf
         gauss = ckpt.get("reflectivity_classes")
         target_norm = Normalization.from_dict(ckpt["target_normalization"]) if ckpt.get("target_normalization") else None
     else:
-        norm = Normalization.fit(channels, [f.images for f in train_frames])
+        norm = Normalization.fit(channels, [f.images for f in train_frames], log_signal=cfg.log_signal)
         spec = ModelSpec(cfg.config, cfg.width, num_classes, norm, dict(ontology.learning_map_inv), ontology.name)
         counts = np.bincount(np.concatenate([f.labels.ravel() for f in train_frames]), minlength=num_classes)
         weights = class_weights(counts[:num_classes], ontology.ignore_training_ids)
         target_norm, gauss = None, None
         if spec.reflectivity_head:
-            target_norm = Normalization.fit((REFLECTIVITY_TARGET,), [f.target[None] for f in train_frames])
+            target_norm = Normalization.fit((REFLECTIVITY_TARGET,), [f.target[None] for f in train_frames],
+                                            log_signal=cfg.log_signal)
             gauss = _class_gaussians(train_frames, target_norm, num_classes)
 
     model = spec.build().to(device)
