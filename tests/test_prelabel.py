@@ -19,7 +19,8 @@ from annotator.core.ontology import load_ontology
 from annotator.demo import DemoConfig, generate_demo
 from annotator.prelabel import (INPUT_CONFIGS, Normalization, Prelabeler, SalsaNext, TrainConfig, class_weights,
                                 count_parameters, knn_labels, labelled_frames, load_model, load_weights,
-                                lovasz_softmax, official_state_dict, read_checkpoint, save_checkpoint, train)
+                                lovasz_softmax, official_state_dict, onnx_bytes, read_checkpoint, save_checkpoint,
+                                train)
 from annotator.prelabel._train import _crop
 
 REPO = Path(__file__).resolve().parents[1]
@@ -190,6 +191,13 @@ def test_onnx_gives_the_same_labels_as_torch(trained, frames, tmp_path):
     np.testing.assert_array_equal(in_memory, eager)
     assert set(np.unique(eager)) <= set(RELLIS.labels)  # raw ids
     assert np.all(eager[~prepared.scan.valid] == 0)
+    # exporting leaves the network as it was (the exporter once put it back into training mode)
+    model, spec, _ = load_model(path)
+    x = torch.from_numpy(Prelabeler(path).inputs(prepared))
+    with torch.no_grad():
+        before = model(x)
+        onnx_bytes(model, spec)
+        assert not model.training and torch.equal(model(x), before)
     # dynamic width: a narrower (padded) image runs too
     pl = Prelabeler(tmp_path / "m.onnx")
     x = pl.inputs(prepared)[..., :400]

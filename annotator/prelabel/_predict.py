@@ -44,13 +44,15 @@ def onnx_bytes(model: torch.nn.Module, spec: ModelSpec) -> bytes:
     width dynamic), with the spec in the model's metadata."""
     import onnx
 
-    model = model.eval().cpu()
+    was_training = model.training
+    wrapper = _Logits(model.cpu()).eval()  # the exporter restores the wrapper's mode on every child afterwards
     dummy = torch.zeros(1, spec.in_channels, 64, 512)
     buf = io.BytesIO()
-    torch.onnx.export(_Logits(model), (dummy,), buf, dynamo=False, input_names=["input"], output_names=["logits"],
+    torch.onnx.export(wrapper, (dummy,), buf, dynamo=False, input_names=["input"], output_names=["logits"],
                       dynamic_axes={"input": {0: "batch", 2: "height", 3: "width"},
                                     "logits": {0: "batch", 2: "height", 3: "width"}},
                       opset_version=17)
+    model.train(was_training)
     proto = onnx.load_from_string(buf.getvalue())
     entry = proto.metadata_props.add()
     entry.key, entry.value = METADATA_KEY, json.dumps(spec.to_dict())
