@@ -243,6 +243,9 @@ def test_train_cli_refuses_bad_requests(demo, tmp_path, capsys):
     (unlabelled / scan.name).write_bytes(scan.read_bytes())
     assert main(["train", str(unlabelled), "--epochs", "1", "--out", str(tmp_path / "m.pt")]) == 2
     assert "no labelled frames" in capsys.readouterr().err
+    (unlabelled / f"{scan.stem}.label").write_bytes(np.zeros(64 * 2048, np.uint32).tobytes())  # nothing labelled
+    assert main(["train", str(unlabelled), "--epochs", "1", "--out", str(tmp_path / "m.pt")]) == 2
+    assert "no labelled frames" in capsys.readouterr().err and not (tmp_path / "m.pt").exists()
     assert main(["train", str(demo), "--config", "rgb", "--epochs", "1", "--out", str(tmp_path / "m.pt")]) == 2
     assert "unknown input configuration" in capsys.readouterr().err
     assert main(["train", str(demo), "--out", str(tmp_path / "m.pt")]) == 2

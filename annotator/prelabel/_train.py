@@ -91,7 +91,8 @@ class LabelledFrame:
 
     Attributes:
         name: frame name (label file stem, with its sequence).
-        prepared: the prepared scan (projection, calibration).
+        prepared: the prepared scan (projection, calibration); ``train_dataset`` drops it for
+            training frames once their images are made, to keep memory per frame small.
         point_labels: (N,) training ids per point.
         images: (C, H, W) raw input channels (NaN where empty).
         target: (H, W) raw reflectivity target of the ``_gau`` head, or None.
@@ -99,7 +100,7 @@ class LabelledFrame:
     """
 
     name: str
-    prepared: PreparedScan
+    prepared: Optional[PreparedScan]
     point_labels: npt.NDArray[np.int32]
     images: npt.NDArray[np.float32]
     target: Optional[npt.NDArray[np.float32]]
@@ -116,8 +117,10 @@ def labelled_frames(dataset: str | Path, config: str, ontology: Ontology, *, lab
         if not frame.label_path.exists():
             continue
         scan = ds.load(i)
-        prepared = PreparedScan(scan)
         point_labels = ontology.to_training(scan.labels)
+        if not (point_labels > 0).any():
+            continue  # a label file with nothing labelled in this ontology's training classes
+        prepared = PreparedScan(scan)
         proj = prepared.projection
         target = channel_images(prepared, (REFLECTIVITY_TARGET,))[0] if config.endswith("_gau") else None
         out.append(LabelledFrame(f"{frame.sequence}/{frame.name}" if frame.sequence else frame.name, prepared,
@@ -266,6 +269,8 @@ def train(train_frames: list[LabelledFrame], val_frames: list[LabelledFrame], cf
     def done() -> bool:
         return (cfg.epochs is not None and epoch >= cfg.epochs) or elapsed >= budget
 
+    if done():
+        log(f"{out} already holds {epoch} epoch(s), {elapsed / 60:.1f} min: raise --epochs or --minutes to go on")
     while not done():
         epoch += 1
         t0 = time.perf_counter()
@@ -345,6 +350,8 @@ def train_dataset(dataset: str | Path, cfg: TrainConfig, out: str | Path, *, res
     train_set, val_set = split_frames(frames, val_frames, previous)
     if not train_set:
         raise file_error(dataset, "every labelled frame is held out: nothing left to train on")
+    for f in train_set:
+        f.prepared = None  # training reads only the images; held-out frames keep theirs for evaluation
     log(f"{len(train_set)} training frame(s), {len(val_set)} held out, config {cfg.config}, width {cfg.width}, "
         f"ontology {onto.name}")
     return train(train_set, val_set, cfg, onto, out, resume=resume, log=log)
