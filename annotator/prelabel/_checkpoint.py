@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from ..core.atomic import atomic_write_bytes
-from ..core.errors import AnnotatorError, file_error
+from ..core.errors import file_error
 from ..core.ontology import load_ontology
 from ._channels import INPUT_CONFIGS, OFFICIAL_MEAN, OFFICIAL_STD, Normalization, check_config
 from ._model import SalsaNext
