@@ -9,7 +9,11 @@ One pipeline, two passes, the same code whoever runs it::
 1. *Keyframes*: every frame when ``propagate`` is 0; else every ``propagate``-th frame of a
    sequence and every frame a person has labelled. Each gets its person labels (never
    changed), and pre-labels in its unlabelled points: zero-shot proposals
-   (``annotator.proposals``) and/or a trained model.
+   (``annotator.proposals``) and/or a trained model (``annotator.prelabel``). With both, each
+   cluster takes the model's majority class when it holds over half its points (one class per
+   object, an instance id per thing) and the ground keeps the model's per-point classes: on the
+   synthetic sequence (seed 3, a model trained on seed 0) mIoU 0.742 model alone, 0.775 with
+   proposals; the majority over the ground too gave 0.519 (``bench/autolabel.py --model``).
 2. *Propagated frames* (the others): labels carried from the nearer keyframes, in world
    coordinates (the sequence's poses, or KISS-ICP's): ``annotator.propagation.propagate``.
 
@@ -41,7 +45,7 @@ import numpy.typing as npt
 
 from .core.atomic import atomic_write, atomic_write_text
 from .core.errors import AnnotatorError
-from .core.labels import pack_labels, read_labels, semantic_of, write_labels
+from .core.labels import instance_of, pack_labels, read_labels, semantic_of, write_labels
 from .core.ontology import load_ontology
 from .io import Dataset, Frame, open_dataset, read_poses
 from .prepared import PreparedScan, check_preset
@@ -188,30 +192,38 @@ class Labeler:
         prepared = PreparedScan(scan)
         model_labels = None
         if self.config.model:
-            model_labels, model_conf = self.model.predict(prepared)
+            model_labels, model_conf = self.model.predict_with_confidence(prepared)
             free = model_labels != 0
             labels[free], source[free], confidence[free] = model_labels[free], SOURCE_MODEL, model_conf[free]
-        if self.config.proposals:
-            self._add_proposals(prepared, labels, source, confidence, model_labels)
+        if self.config.proposals:  # instance ids above the person's, so no two objects share one
+            first = int(instance_of(person).max(initial=0)) if person is not None else 0
+            self._add_proposals(prepared, labels, source, confidence, model_labels, first)
         if person is not None:
             mine = semantic_of(person) != 0
             labels[mine], source[mine], confidence[mine] = person[mine], SOURCE_PERSON, 1.0
         return FrameLabels(labels, source, confidence)
 
-    def _add_proposals(self, prepared: PreparedScan, labels, source, confidence, model_labels) -> None:
+    def _add_proposals(self, prepared: PreparedScan, labels, source, confidence, model_labels,
+                       first_instance: int) -> None:
         from .proposals import ProposalConfig, propose
 
         segmenter = self.segmenter if self.config.sam else None
         proposals = propose(prepared, segmenter, ProposalConfig(preset=self.config.preset), ontology=self.ontology)
-        instance = 0
+        instance = first_instance
         for p in proposals:
             idx = p.indices
             semantic = p.semantic
-            if model_labels is not None:  # a proposal takes the model's majority class inside it
+            if model_labels is not None:
+                if p.kind == "ground":  # the ground holds several classes (grass, mud, asphalt): the model's stay
+                    continue
                 inside = semantic_of(model_labels[idx])
                 inside = inside[inside != 0]
-                if inside.size:
-                    semantic = int(np.bincount(inside).argmax())
+                if not inside.size:
+                    continue
+                votes = np.bincount(inside)
+                if votes.max() < 0.5 * inside.size:  # no clear majority: a mixed cluster keeps the model's labels
+                    continue
+                semantic = int(votes.argmax())  # a cluster takes the model's majority class: one class per object
             is_stuff = p.kind == "ground" or self.ontology.is_stuff(semantic)
             if not is_stuff:
                 instance += 1
@@ -245,7 +257,7 @@ class Labeler:
         source = np.where(labels != 0, SOURCE_PROPAGATED, SOURCE_NONE).astype(np.uint8)
         todo = valid & (labels == 0)
         if self.config.model and todo.any():  # what no keyframe reaches: the model's guess
-            model_labels, model_conf = self.model.predict(PreparedScan(scan))
+            model_labels, model_conf = self.model.predict_with_confidence(PreparedScan(scan))
             fill = todo & (model_labels != 0)
             labels[fill], source[fill], confidence[fill] = model_labels[fill], SOURCE_MODEL, model_conf[fill]
         person = self.person_labels(i, n)
@@ -286,9 +298,9 @@ class Labeler:
     @property
     def model(self):
         if self._model is None:
-            from .prelabel import load_prelabeler
+            from .prelabel import Prelabeler
 
-            self._model = load_prelabeler(self.config.model, threads=self.config.threads)
+            self._model = Prelabeler(self.config.model, threads=self.config.threads)
         return self._model
 
     # -- output -------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """Auto-labelling on the synthetic sequence: propagation coverage/accuracy for K = 2, 5, 10,
 mIoU of proposals / propagation against the truth, throughput of the local and Ray engines.
 
-    python bench/autolabel.py [--frames 20] [--ks 2,5,10] [--sam] [--ray] [--workers 2]
+    python bench/autolabel.py [--frames 20] [--ks 2,5,10] [--sam] [--ray] [--workers 2] [--model MODEL.pt]
 
 Chosen on: the gates (0.1 m + 1 % of range) come from the issue's measurement on the
 synthetic sequence; nothing here is tuned on it further. Keyframes get the truth as "person"
@@ -25,7 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from annotator.batch import SOURCE_PROPAGATED, Autolabel, AutolabelConfig, output_paths  # noqa: E402
 from annotator.core.labels import read_labels, semantic_of  # noqa: E402
 from annotator.propagation import PropagationConfig  # noqa: E402
+from annotator.core.ontology import load_ontology  # noqa: E402
 from annotator.demo import DemoConfig, generate_demo  # noqa: E402
+from annotator.evaluation import Confusion  # noqa: E402
 
 
 def _person_dir(data: Path, root: Path, every: int, n: int) -> Path:
@@ -66,6 +68,8 @@ def main() -> int:
     ap.add_argument("--sam", action="store_true", help="also time proposals trimmed by SAM")
     ap.add_argument("--ray", action="store_true", help="time the Ray engine beside the local one")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--model", default=None,
+                    help="a pre-label model (annotator train): mIoU of proposals / model / both / model + propagation")
     args = ap.parse_args()
     root = Path(tempfile.mkdtemp(prefix="bench-autolabel-"))
     data = root / "data"
@@ -88,6 +92,24 @@ def main() -> int:
     print(f"{'engine':>6} {'workers':>7} {'SAM':>4} {'scans/min':>10} {'ratio':>6}")
     for engine, workers, sam, rate in rows:
         print(f"{engine:>6} {workers:>7} {str(sam):>4} {rate:10.1f} {rate / rows[0][3]:6.2f}")
+    if args.model:
+        print(f"\nmIoU against the truth, every frame (model {args.model}; proposals without SAM)")
+        print(f"{'mode':<28} {'mIoU':>6} {'official':>9} {'accuracy':>9} {'scans/min':>10}")
+        modes = [("proposals only", dict(proposals=True, sam=False)),
+                 ("model only", dict(proposals=False, model=args.model)),
+                 ("model + proposals", dict(proposals=True, sam=False, model=args.model)),
+                 ("model, --propagate 5", dict(proposals=False, model=args.model, propagate=5))]
+        for name, cfg in modes:
+            out = root / f"model-{name.replace(' ', '_')}"
+            job = Autolabel(data, out, AutolabelConfig(**cfg), labels_dir=root / "nobody")
+            summary = job.run(progress=False)
+            conf = Confusion.empty(load_ontology("rellis"))
+            for f in job.labeler.dataset.frames:
+                conf.add(read_labels(output_paths(out, f)[0]),
+                         read_labels(data / "sequences" / "00" / "labels" / f"{f.name}.label"))
+            official = conf.official()
+            print(f"{name:<28} {conf.miou():6.3f} {official['miou']:9.3f} {conf.accuracy():9.3f} "
+                  f"{summary['scans_per_minute']:10.1f}")
     shutil.rmtree(root, ignore_errors=True)
     return 0
 

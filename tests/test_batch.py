@@ -174,3 +174,34 @@ def test_the_autolabel_output_opens_as_the_apps_labels_dir(demo, tmp_path):
     session = ws.session(2)
     assert session.label_path == tmp_path / "out" / "sequences" / "00" / "labels" / "000002.label"
     np.testing.assert_array_equal(session.labels, read_labels(session.label_path))  # review them in the app
+
+
+def test_a_model_prelabels_keyframes_and_proposals_take_its_majority(demo, tmp_path):
+    import torch
+
+    from annotator.core.ontology import load_ontology
+    from annotator.prelabel import TrainConfig, labelled_frames, train
+
+    torch.set_num_threads(1)
+    rellis = load_ontology("rellis")
+    frames = labelled_frames(demo, "rxyzn", rellis)
+    model = tmp_path / "model.pt"
+    train(frames[:2], [], TrainConfig(config="rxyzn", width=4, epochs=1, crop_width=256, threads=1), rellis, model,
+          log=lambda _: None)
+    person = _person(tmp_path, demo, [0], keep=lambda lab: semantic_of(lab) == 17)
+    job = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=True, sam=False, model=str(model)),
+                    labels_dir=person)
+    job.run(progress=False)
+    from annotator.batch import SOURCE_MODEL
+
+    for f in job.labeler.dataset.frames[:2]:
+        label, source, confidence = output_paths(tmp_path / "out", f)
+        got, src, conf = read_labels(label), np.fromfile(source, np.uint8), np.fromfile(confidence, "<f2")
+        assert (src == SOURCE_MODEL).sum() > 1000 and ((conf[src == SOURCE_MODEL] > 0) & (conf[src == SOURCE_MODEL] <= 1)).all()
+        for k in np.unique(got[src == SOURCE_PROPOSAL] >> 16):
+            if k:  # each thing proposal carries one class (the model's majority) and its own instance id
+                assert len(np.unique(semantic_of(got[(got >> 16) == k]))) == 1
+                assert (src[(got >> 16) == k] == SOURCE_PROPOSAL).all(), "no instance id shared with the person's"
+        if f.seq_index == 0:  # the person's labels stay
+            mine = semantic_of(_truth(demo, f.name)) == 17
+            assert (src[mine] == SOURCE_PERSON).all()

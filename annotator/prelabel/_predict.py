@@ -142,14 +142,32 @@ class Prelabeler:
 
     def predict_training_ids(self, prepared: PreparedScan) -> npt.NDArray[np.int64]:
         """(N,) training ids of every point (0 for points without a pixel)."""
+        return self._predict(prepared)[0]
+
+    def _predict(self, prepared: PreparedScan) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
         proj = prepared.projection
-        image = predict_image_labels(self.logits(self.inputs(prepared)), proj.shape)
-        return knn_labels(proj.range_image, image, proj.pixel_row, proj.pixel_col, prepared.ranges,
-                          self.spec.num_classes)
+        logits = self.logits(self.inputs(prepared))
+        image = predict_image_labels(logits, proj.shape)
+        train = knn_labels(proj.range_image, image, proj.pixel_row, proj.pixel_col, prepared.ranges,
+                           self.spec.num_classes)
+        z = logits[0, :, : proj.shape[0], : proj.shape[1]].astype(np.float64)
+        z = np.exp(z - z.max(axis=0))
+        top = (z[1:].max(axis=0) / z.sum(axis=0)).astype(np.float32)  # softmax probability of the class chosen (never 0)
+        confidence = np.zeros(len(train), np.float32)
+        ok = proj.pixel_row >= 0
+        confidence[ok] = top[proj.pixel_row[ok], proj.pixel_col[ok]]
+        return train, confidence
+
+    def predict_with_confidence(self, prepared: PreparedScan) -> tuple[npt.NDArray[np.uint32], npt.NDArray[np.float32]]:
+        """(N,) raw label ids and (N,) the softmax probability of the class at each point's pixel."""
+        train, confidence = self._predict(prepared)
+        return self._raw(train), confidence
 
     def predict(self, prepared: PreparedScan) -> npt.NDArray[np.uint32]:
         """(N,) raw semantic label ids per point in file order (0 for invalid points)."""
-        train = self.predict_training_ids(prepared)
+        return self._raw(self.predict_training_ids(prepared))
+
+    def _raw(self, train: npt.NDArray[np.int64]) -> npt.NDArray[np.uint32]:
         inv = np.zeros(self.spec.num_classes, np.uint32)
         for t, raw in self.spec.learning_map_inv.items():
             if 0 <= t < self.spec.num_classes:
