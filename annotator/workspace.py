@@ -171,6 +171,11 @@ class Workspace:
         with self._lock:
             return self._preparation.get(i, Preparation("closed"))
 
+    def encoding(self) -> bool:
+        """Whether some frame's SAM windows are being encoded now (background work should yield)."""
+        with self._lock:
+            return any(p.stage == "encoding" for p in self._preparation.values())
+
     def prepare(self, i: int) -> Preparation:
         """Open frame ``i``, build its image and encode its SAM windows (blocking).
 

@@ -24,7 +24,7 @@ LAYERS = [
     ("segmenter+session", ("annotator.segmenter", "annotator.candidates", "annotator.session", "annotator._journal",
                            "annotator.evaluation", "annotator.demo", "annotator.proposals", "annotator.prelabel",
                            "annotator.odometry")),
-    ("workspace", ("annotator.workspace", "annotator.batch", "annotator.export")),
+    ("workspace", ("annotator.workspace", "annotator.batch", "annotator.export", "annotator.learning")),
     ("top", ("annotator.app", "annotator.commands", "annotator.cli", "annotator.__main__")),
 ]
 # What each layer may import besides itself and the layers below it: nothing extra, except

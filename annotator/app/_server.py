@@ -49,12 +49,16 @@ class AnnotationApp:
         segmenter: the 2D segmenter (default: SAM with ``sam_threads`` onnxruntime threads;
             1 leaves a core to the browser when both run on one small machine).
         point_size: drawn point size in metres; every frame's cost grows with it on software WebGL.
+        model: a pre-label model (``annotator train``): "Pre-label scan" uses it (zero-shot
+            proposals without one); reloaded when the file changes.
+        learn: fine-tune ``model`` in the background on the labels people accept
+            (``annotator.learning``; paused while SAM encodes). The model is made on the first round.
     """
 
     def __init__(self, path: str | Path, *, labels_dir: "str | Path | None" = None, ontology: str = "rellis",
                  sensor: Optional[str] = None, preset: str = "rin", segmenter=None,
                  click_tolerance_deg: float = 0.6, sam_threads: Optional[int] = None,
-                 point_size: float = POINT_SIZE) -> None:
+                 point_size: float = POINT_SIZE, model: "str | Path | None" = None, learn: bool = False) -> None:
         config = None
         if segmenter is None:
             from ..segmenter import SegmenterConfig, disk_cache_mb_from_env
@@ -74,6 +78,18 @@ class AnnotationApp:
         self._clients: dict[int, ClientUI] = {}
         self._lock = threading.RLock()  # guards _clients
         self._stopping = threading.Event()
+        self.model_path = Path(model) if model else None
+        self._prelabeler = None
+        self._prelabeler_mtime = None
+        self.learner = None
+        if learn:
+            from ..learning import BackgroundLearner, LearnerConfig
+
+            if self.model_path is None:
+                raise AnnotatorError("--learn needs --model: the file the background training writes")
+            self.learner = BackgroundLearner(path, self.model_path, labels_dir=labels_dir,
+                                             config=LearnerConfig(ontology=ontology))
+            self.workspace.on_change(lambda frame, revision: self.learner.labels_changed())
 
     # -- lifecycle -------------------------------------------------------------------------
     def check_first_frame(self) -> None:
@@ -113,6 +129,9 @@ class AnnotationApp:
         self.workspace.prefetch(0)
         self._stopping.clear()
         threading.Thread(target=self._retry_saves, name="retry-saves", daemon=True).start()
+        if self.learner is not None:
+            self.learner.start()
+            threading.Thread(target=self._yield_to_sam, name="learner-pause", daemon=True).start()
         return int(self.server.get_port())
 
     @property
@@ -130,12 +149,22 @@ class AnnotationApp:
     def stop(self) -> None:
         """Save every dirty session and stop the server; raises ``SaveError`` when edits could not be saved."""
         self._stopping.set()
+        if self.learner is not None:
+            self.learner.stop()
         try:
             self.workspace.close()
         finally:
             if self.server is not None:
                 self.server.stop()
                 self.server = None
+
+    def _yield_to_sam(self) -> None:
+        """Background training stops while SAM encodes a scan, so the first click is not slowed."""
+        while not self._stopping.wait(0.25):
+            if self.workspace.encoding():
+                self.learner.pause()
+            else:
+                self.learner.resume()
 
     def _retry_saves(self) -> None:
         """Every few seconds, write again the labels whose save failed (the tab shows them unsaved meanwhile)."""
@@ -173,9 +202,13 @@ class AnnotationApp:
     def prelabels(self, session) -> tuple[np.ndarray, list[np.ndarray], str]:
         """Pre-labels of a session's scan: (N,) labels, the proposals a person must name, their source.
 
-        Zero-shot proposals (``annotator.proposals``): the ground with the ontology's ground
+        The pre-label model when one is configured and trained (``annotator.prelabel``), else
+        zero-shot proposals (``annotator.proposals``): the ground with the ontology's ground
         class, the rest as clusters (SAM-trimmed when the segmenter is SAM) left to name with P.
         """
+        model = self.prelabeler()
+        if model is not None:
+            return model.predict(session.prepared), [], f"model {self.model_path.name}"
         from ..proposals import ProposalConfig, propose, prelabels
 
         segmenter = self.workspace.segmenter
@@ -184,6 +217,18 @@ class AnnotationApp:
         known = [p for p in proposals if p.semantic]
         unknown = [p.indices for p in proposals if not p.semantic]
         return prelabels(known, session.labels_copy()), unknown, "zero-shot proposals"
+
+    def prelabeler(self):
+        """The pre-label model, loaded again whenever its file changed (background training); None without one."""
+        if self.model_path is None or not self.model_path.exists():
+            return None
+        mtime = self.model_path.stat().st_mtime_ns
+        with self._lock:
+            if self._prelabeler is None or mtime != self._prelabeler_mtime:
+                from ..prelabel import Prelabeler
+
+                self._prelabeler, self._prelabeler_mtime = Prelabeler(self.model_path, threads=1), mtime
+            return self._prelabeler
 
     # -- shared per-frame views -------------------------------------------------------------
     def palette_html(self, frame: int) -> str:

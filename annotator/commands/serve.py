@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+from pathlib import Path
 import sys
 import time
 
@@ -32,6 +33,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="onnxruntime threads for SAM (default: every core; 1 leaves a core to a browser on the same machine)")
     p.add_argument("--point-size", type=float, default=0.05, metavar="M",
                    help="drawn point size in metres (default 0.05; smaller draws faster without a GPU)")
+    p.add_argument("--model", default=None, metavar="MODEL",
+                   help="pre-label model (.pt/.onnx from annotator train) for the Pre-label scan button "
+                        "(default: zero-shot proposals)")
+    p.add_argument("--learn", action="store_true",
+                   help="fine-tune --model in the background on accepted labels (one thread, niced, paused "
+                        "while SAM encodes; made on the first round when the file does not exist yet)")
     p.set_defaults(func=run)
 
 
@@ -48,7 +55,11 @@ def run(args: argparse.Namespace) -> int:
         raise AnnotatorError(f"--point-size {args.point_size}: must be a positive number of metres")
     app = AnnotationApp(args.path, labels_dir=args.labels_dir, ontology=args.ontology, sensor=args.sensor,
                         preset=args.preset, sam_threads=args.sam_threads,
-                        point_size=args.point_size)
+                        point_size=args.point_size, model=args.model, learn=args.learn)
+    if args.model and not args.learn:
+        if not Path(args.model).is_file():
+            raise AnnotatorError(f"{args.model}: no such model file (train one with annotator train, or add --learn)")
+        app.prelabeler()  # a bad model file fails here, in one line
     app.check_first_frame()
     signal.signal(signal.SIGTERM, _interrupt)  # `kill` saves like Ctrl-C does
     app.start(host=args.host, port=args.port, allow_hosts=args.allow_host)
