@@ -172,9 +172,43 @@ def parse_split(values: list[str], sequences: list[str]) -> dict[str, list[str]]
     return split
 
 
+def mmdet3d_entries(dataset: Dataset, entries: list[Entry], split: Optional[dict[str, list[str]]] = None,
+                    prefix: str = "semantickitti") -> list[Entry]:
+    """What mmdetection3d's ``SemanticKittiDataset`` reads beside the labels: each labelled scan as a
+    KITTI ``velodyne/NAME.bin`` (float32 x, y, z, intensity; no-returns kept, so labels line up)
+    and ``{prefix}_infos_{split}.pkl`` (``metainfo`` + ``data_list`` with ``lidar_points``,
+    ``pts_semantic_mask_path``, ``sample_id``), as its ``create_data.py`` writes them."""
+    import pickle
+
+    out: list[Entry] = []
+    by_split: dict[str, list[dict]] = {}
+    split_of = {seq: name for name, seqs in (split or {}).items() for seq in seqs}
+    for e in entries:
+        frame = e.frame
+        if frame is None:
+            continue
+        scan = dataset.load(frame.index, labels=False)
+        records = np.zeros((len(scan), 4), np.float32)
+        records[:, :3] = scan.points
+        records[:, 3] = scan.intensity
+        seq = frame.sequence or "00"
+        lidar = f"sequences/{seq}/velodyne/{frame.name}.bin"
+        out.append(Entry(lidar, records.tobytes(), frame))
+        by_split.setdefault(split_of.get(frame.sequence, "train"), []).append({
+            "lidar_points": {"lidar_path": lidar, "num_pts_feats": 4},
+            "pts_semantic_mask_path": e.path, "sample_id": f"{seq}{frame.name}"})
+    for name, data_list in by_split.items():
+        info = {"metainfo": {"DATASET": "SemanticKITTI"}, "data_list": data_list}
+        out.append(Entry(f"{prefix}_infos_{name}.pkl", pickle.dumps(info, protocol=4)))
+    return out
+
+
 def export(dataset: Dataset, labels_of: LabelsOf, ontology: Ontology, out: str | Path, *, split=None,
-           submission: bool = False, as_zip: bool = False, stats: bool = True) -> dict:
-    """Write a checked export to ``out`` (a folder, or ``out`` as a zip); returns a summary."""
+           submission: bool = False, as_zip: bool = False, stats: bool = True, mmdet3d: bool = False) -> dict:
+    """Write a checked export to ``out`` (a folder, or ``out`` as a zip); returns a summary.
+
+    ``mmdet3d``: also the scans as KITTI ``.bin`` and mmdetection3d's info pickles (``mmdet3d_entries``).
+    """
     out = Path(out)
     entries = export_entries(dataset, labels_of, ontology, submission=submission)
     if not entries:
@@ -182,10 +216,13 @@ def export(dataset: Dataset, labels_of: LabelsOf, ontology: Ontology, out: str |
     labelled = [e.frame.index for e in entries if e.frame is not None]
     config = data_config(ontology, entries, split=split, stats=channel_stats(dataset, labelled) if stats else None)
     name = "semantic-kitti.yaml" if ontology.name.lower().startswith("semantic") else f"{ontology.name}.yaml"
+    if mmdet3d:
+        entries = entries + mmdet3d_entries(dataset, entries, split)
     if as_zip:
         entries = entries + [Entry(name, config.encode())]
         atomic_write_bytes(out, zip_bytes(entries))
     else:
         write_tree(entries, out)
         atomic_write_text(out / name, config)
-    return {"frames": len(labelled), "out": str(out), "config": name, "submission": submission}
+    return {"frames": len(labelled), "out": str(out), "config": name, "submission": submission,
+            "format": "mmdet3d" if mmdet3d else "semantic-kitti"}

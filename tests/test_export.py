@@ -98,3 +98,21 @@ def test_submission_has_every_frame_and_folder_entries(demo, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "annotator", "export", str(demo), "--out", str(tmp_path / "x"),
                           "--split", "train=42"], capture_output=True, text=True, cwd=REPO, check=False)
     assert bad.returncode == 2 and bad.stderr.startswith("annotator: error: --split")
+
+
+def test_mmdet3d_format_writes_scans_and_info_pickles(demo, tmp_path):
+    import pickle
+
+    dataset = open_dataset(demo)
+    result = subprocess.run([sys.executable, "-m", "annotator", "export", str(demo), "--out", str(tmp_path / "mm"),
+                             "--format", "mmdet3d", "--split", "train=00", "--no-stats"], capture_output=True,
+                            text=True, cwd=REPO, check=False)
+    assert result.returncode == 0, result.stderr
+    info = pickle.loads((tmp_path / "mm" / "semantickitti_infos_train.pkl").read_bytes())
+    assert info["metainfo"]["DATASET"] == "SemanticKITTI" and len(info["data_list"]) == len(dataset)
+    for item, frame in zip(info["data_list"], dataset.frames):
+        points = np.fromfile(tmp_path / "mm" / item["lidar_points"]["lidar_path"], np.float32).reshape(-1, 4)
+        labels = read_labels(tmp_path / "mm" / item["pts_semantic_mask_path"])
+        scan = dataset.load(frame.index, labels=False)
+        assert item["lidar_points"]["num_pts_feats"] == 4 and len(points) == len(labels) == len(scan)
+        np.testing.assert_array_equal(points[:, :3], scan.points)

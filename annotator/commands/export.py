@@ -25,8 +25,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--submission", action="store_true",
                    help="benchmark layout: sequences/XX/predictions/, every frame present (unlabelled ones as 0)")
     p.add_argument("--no-stats", action="store_true", help="skip the per-channel statistics (they read every scan)")
-    p.add_argument("--format", choices=("semantic-kitti",), default="semantic-kitti",
-                   help="output format (semantic-kitti; mmdet3d info files are not written yet)")
+    p.add_argument("--format", choices=("semantic-kitti", "mmdet3d"), default="semantic-kitti",
+                   help="semantic-kitti (labels + data config) or mmdet3d (also the scans as KITTI .bin and "
+                        "mmdetection3d's semantickitti_infos_<split>.pkl)")
     p.set_defaults(func=run)
 
 
@@ -50,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
         return read_labels(path) if path.exists() else None
 
     summary = export(dataset, labels_of, ontology, out, split=parse_split(args.split, dataset.sequences),
-                     submission=args.submission, as_zip=args.zip, stats=not args.no_stats)
+                     submission=args.submission, as_zip=args.zip, stats=not args.no_stats,
+                     mmdet3d=args.format == "mmdet3d")
     print(json.dumps(summary))
     return 0
