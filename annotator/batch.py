@@ -31,6 +31,7 @@ on a cluster ``OUT`` and the dataset must be on a shared file system.
 
 from __future__ import annotations
 
+import bisect
 import json
 import os
 import sys
@@ -141,6 +142,7 @@ class Labeler:
         self._segmenter = None
         self._model = None
         self._odometry: dict[str, Optional[npt.NDArray[np.float64]]] = {}
+        self._keys: Optional[dict[str, list[tuple[int, int]]]] = None
 
     # -- the Ray / pool entry point -----------------------------------------------------
     def __call__(self, batch: dict[str, npt.NDArray]) -> dict[str, npt.NDArray]:
@@ -267,20 +269,21 @@ class Labeler:
         return FrameLabels(labels, source, confidence)
 
     def _nearest_keyframes(self, frame: Frame) -> list[int]:
-        """The sequence's keyframes before and after ``frame``, nearer first."""
-        keys = [f for f in self.dataset.frames if f.sequence == frame.sequence
-                and output_paths(self.out, f)[0].exists() and f.index in self.key_set]
-        before = [f for f in keys if f.seq_index < frame.seq_index]
-        after = [f for f in keys if f.seq_index > frame.seq_index]
-        near = [f for f in (before[-1:] + after[:1])]
-        near.sort(key=lambda f: abs(f.seq_index - frame.seq_index))
-        return [f.index for f in near]
-
-    @property
-    def key_set(self) -> set[int]:
-        if not hasattr(self, "_key_set"):
-            self._key_set = set(keyframes(self.dataset, self.person_frames(), self.config.propagate))
-        return self._key_set
+        """The sequence's keyframes just before and after ``frame`` that have output, nearer first."""
+        if self._keys is None:  # per sequence, keyframes sorted by position: found by bisection, not a scan
+            self._keys = {}
+            person = self.person_frames()
+            for k in keyframes(self.dataset, person, self.config.propagate):
+                f = self.dataset.frames[k]
+                self._keys.setdefault(f.sequence, []).append((f.seq_index, k))
+            for entries in self._keys.values():
+                entries.sort()
+        entries = self._keys.get(frame.sequence, [])
+        at = bisect.bisect_left(entries, (frame.seq_index, -1))
+        before = entries[max(0, at - 1): at]
+        after = [e for e in entries[at: at + 2] if e[0] > frame.seq_index][:1]
+        near = [k for _, k in sorted(before + after, key=lambda e: abs(e[0] - frame.seq_index))]
+        return [k for k in near if output_paths(self.out, self.dataset.frames[k])[0].exists()]
 
     def person_frames(self) -> set[int]:
         """Frames with labels a person made (label files where person labels are read)."""
