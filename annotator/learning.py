@@ -17,6 +17,7 @@ each epoch (``annotator train``), so a reader always sees a whole checkpoint.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -145,8 +146,9 @@ class BackgroundLearner:
             with self._lock:
                 if self._stop.is_set():
                     return
-                self._process = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                                 preexec_fn=lambda: os.nice(19))
+                # `nice` rather than a preexec_fn: forking a threaded server with one is unsafe
+                niced = ["nice", "-n", "19", *cmd] if shutil.which("nice") else cmd
+                self._process = subprocess.Popen(niced, stdout=log, stderr=subprocess.STDOUT, env=env)
                 if self._paused:
                     self._process.send_signal(signal.SIGSTOP)
             code = self._process.wait()
