@@ -179,6 +179,19 @@ def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
     return out + sorted(things, key=lambda p: (-p.score, -len(p)))  # best first; ties: larger first
 
 
+def refine_region(prepared: PreparedScan, segmenter: "SamSegmenter", region: BoolImage,
+                  config: ProposalConfig = ProposalConfig()) -> Optional[BoolImage]:
+    """SAM's mask for one (H, W) pixel region (a click at its deepest pixel + its pixel box), the
+    candidate closest to it; None when the box fits no window or they agree less than ``min_agreement``."""
+    if not region.any():
+        return None
+    span = _column_spans(region.astype(np.int32), np.array([1]))[0]
+    mask = _sam_mask(prepared, segmenter, check_preset(config.preset), region, span, config)
+    if mask is None or _iou(mask, region) < config.min_agreement:
+        return None
+    return mask
+
+
 def _clusters(prepared: PreparedScan, ground: BoolImage, config: ProposalConfig
               ) -> Optional[tuple[npt.NDArray[np.int32], npt.NDArray[np.int64]]]:
     """(H, W) segment map and the ids of the non-ground segments with >= ``min_points`` points."""

@@ -30,7 +30,7 @@ def app(demo, sam_model, tmp_path):
 
     app = AnnotationApp(demo / "data", labels_dir=tmp_path / "labels")
     yield app
-    app.workspace.close()
+    app.stop()
 
 
 def _truth(demo):
@@ -194,3 +194,30 @@ def test_propagate_to_next_carries_labels_as_one_undoable_edit(app, demo):
     assert not ui.session.labels.any()
     ui.propagate_next()
     assert "last scan" in ui.status()["message"]
+
+
+def test_propagated_objects_come_back_as_sam_prompts_with_their_class_and_instance(app, demo):
+    client, ui = connect(app)
+    truth0 = _truth(demo)
+    ui.session.set_labels(truth0, author=ui.author)
+    ui.propagate_next()
+    import time
+
+    t0 = time.time()
+    while "to confirm" not in ui.status()["message"] and time.time() - t0 < 180:  # SAM encodes the new scan
+        time.sleep(0.2)
+    assert "carried objects to confirm" in ui.status()["message"], ui.status()["message"]
+    things = {(int(v & 0xFFFF), int(v >> 16)) for v in np.unique(truth0) if v >> 16 and not app.ontology.is_stuff(int(v & 0xFFFF))}
+    offered = {(sem, inst) for _, sem, inst in ui.proposals}
+    assert offered and offered <= things
+    client.press("P")
+    sem, inst = int(ui._gui_class.value.split(" ", 1)[0]), ui.instance
+    assert (sem, inst) in things and ui.mask.any()
+    client.press("A")
+    got = ui.session.labels[ui.session.labels >> 16 == inst]
+    assert (got & 0xFFFF == sem).all()
+    truth1 = read_labels(demo / "data" / "sequences" / "00" / "labels" / "000001.label")
+    member = truth1 == ((inst << 16) | sem)
+    mine = ui.session.labels == ((inst << 16) | sem)
+    if member.any():  # SAM's mask grows the carried object towards the whole object in the new scan
+        assert (mine & member).sum() / max(1, (mine | member).sum()) > 0.5

@@ -81,7 +81,8 @@ class ClientUI:
         self.last_server_ms = 0.0  # click event to the mask's points queued for sending
         self._t_event: Optional[float] = None
         self.message = ""
-        self.proposals: list[npt.NDArray[np.int64]] = []  # point indices of pre-label proposals to name (P)
+        # pre-label proposals to name with P: (point indices, class or None, instance or None)
+        self.proposals: list[tuple[npt.NDArray[np.int64], Optional[int], Optional[int]]] = []
         self._prelabel_job: Optional[threading.Thread] = None
         self.lock = threading.RLock()
         self._image_wxyz = matrix_quat(IMAGE_ROT)
@@ -218,7 +219,10 @@ class ClientUI:
         self.refresh_panel()
 
     def close(self) -> None:
-        """The tab went away: release its prompt handle."""
+        """The tab went away: wait for its background pre-label job, release its prompt handle."""
+        job = self._prelabel_job
+        if job is not None and job.is_alive():
+            job.join(timeout=120)  # SAM inside it must not be cut off at interpreter exit
         if self.prompt is not None:
             self.prompt.close()
 
@@ -410,7 +414,7 @@ class ClientUI:
         edit = session.prelabel(labels, description=f"pre-label ({source})", author=self.author)
         with self.lock:
             if session is self.session:
-                self.proposals = to_name
+                self.proposals = [(idx, None, None) for idx in to_name]
         hint = f"; {len(to_name)} proposals to name: press P" if to_name else ""
         self.set_message(f"pre-labelled {edit.size} points ({source}){hint}")
 
@@ -438,16 +442,56 @@ class ClientUI:
         carried[valid] = got
         edit = target.prelabel(carried, description=f"propagated from {ws.name(here)}", author=self.author)
         self.load_frame(there)
-        self.set_message(f"propagated {edit.size} points from {ws.name(here)} (unlabelled points only); Z undoes")
+        self.set_message(f"propagated {edit.size} points from {ws.name(here)} (unlabelled points only); Z undoes; "
+                         "prompting SAM with the carried objects ...")
+        with self.lock:  # one background job per tab, as Pre-label scan
+            self._prelabel_job = threading.Thread(target=self._offer_carried_objects, args=(target, carried),
+                                                  name="carried-objects", daemon=True)
+        self._prelabel_job.start()
 
     @_reported
+    def _offer_carried_objects(self, session, carried: npt.NDArray[np.uint32]) -> None:
+        """Each carried thing (an instance of a non-stuff class) prompts SAM with click + box on the new
+        scan; its mask, less points labelled otherwise, is offered with its class and instance (P, then A)."""
+        from ..backprojection import backproject
+        from ..proposals import ProposalConfig, refine_region
+
+        segmenter = self.app.workspace.segmenter
+        sam = segmenter if hasattr(segmenter, "encode_view") else None
+        proj = session.projection
+        owner = proj.is_owner
+        offers = []
+        for label in np.unique(carried[carried >> 16 != 0]):
+            semantic, instance = int(label & 0xFFFF), int(label >> 16)
+            if self.app.ontology.is_stuff(semantic):
+                continue
+            points = np.flatnonzero(carried == label)
+            region = np.zeros(proj.shape, bool)
+            own = points[owner[points]]
+            region[proj.pixel_row[own], proj.pixel_col[own]] = True
+            mask = refine_region(session.prepared, sam, region, ProposalConfig(preset=session.preset)) if sam else None
+            grown = backproject(mask, proj, session.prepared.ranges) if mask is not None else np.zeros(len(carried), bool)
+            labels = session.labels_copy()
+            take = (grown & (labels == 0)) | (labels == label)  # SAM's extra points, and the carried ones still there
+            if take.any():
+                offers.append((np.flatnonzero(take), semantic, instance))
+        with self.lock:
+            if session is self.session:
+                self.proposals = offers
+        self.set_message(f"{len(offers)} carried objects to confirm: P shows each with its class and instance, A accepts")
+    @_reported
     def next_proposal(self) -> None:
-        """Show the next proposal whose points are still unnamed as the mask (pick a class, then A)."""
+        """Show the next proposal whose points are still unnamed as the mask (pick a class, then A);
+        a carried object comes with its class and instance chosen."""
         with self.lock:
             s = self.session
             while self.proposals:
-                idx = self.proposals.pop(0)
-                idx = idx[semantic_of(s.labels[idx]) == 0]
+                idx, semantic, instance = self.proposals.pop(0)
+                current = s.labels[idx]
+                keep = semantic_of(current) == 0  # unnamed points, and a carried object's own points
+                if semantic is not None:
+                    keep |= current == ((instance << 16) | semantic)
+                idx = idx[keep]
                 if idx.size:
                     break
             else:
@@ -459,11 +503,15 @@ class ClientUI:
                 self.prompt.clear()
             self.mask = mask
             self.mask_seq += 1
+            if semantic is not None:  # a carried object: A gives it the same class and instance as before
+                self._gui_class.value = next(n for n in self._gui_class.options if n.split(" ", 1)[0] == str(semantic))
+                self.instance = instance
             self._draw_markers()
             self._draw_mask()
             self._draw_image_soon()
-            self.set_message(f"proposal: {idx.size} points, {len(self.proposals)} more; pick a class and press A",
-                             palette=False)
+            what = "pick a class and press A" if semantic is None else \
+                f"{self.app.ontology.labels.get(semantic, semantic)} instance {instance}: press A"
+            self.set_message(f"proposal: {idx.size} points, {len(self.proposals)} more; {what}", palette=False)
 
     @_reported
     def discard(self) -> None:

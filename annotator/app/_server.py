@@ -149,6 +149,8 @@ class AnnotationApp:
     def stop(self) -> None:
         """Save every dirty session and stop the server; raises ``SaveError`` when edits could not be saved."""
         self._stopping.set()
+        for ui in self.clients:  # their background jobs end before the sessions are saved
+            ui.close()
         if self.learner is not None:
             self.learner.stop()
         try:
