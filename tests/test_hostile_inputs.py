@@ -706,3 +706,21 @@ def test_large_text_files_are_refused(tmp_path):
     with pytest.raises(FileAccessError, match="more than the 100 B"):
         read_regular_text(path, "sensor profile", max_bytes=100)
     assert json.loads(read_regular_text(path, "sensor profile")) == HDL
+
+
+@pytest.mark.parametrize("key", ["HEIGHT", "POINTS", "VIEWPOINT"])
+def test_pcd_header_line_without_its_value(tmp_path, key):
+    """Found by the mutation suite: ``HEIGHT`` with no number was an IndexError."""
+    from annotator.io import load_scan
+
+    lines = {"HEIGHT": "HEIGHT 1", "POINTS": "POINTS 2", "VIEWPOINT": "VIEWPOINT 0 0 0 1 0 0 0"}
+    header = "\n".join(["# .PCD v0.7", "VERSION 0.7", "FIELDS x y z", "SIZE 4 4 4", "TYPE F F F", "COUNT 1 1 1",
+                        "WIDTH 2", key if key == "HEIGHT" else lines["HEIGHT"], lines["VIEWPOINT"] if key != "VIEWPOINT" else key,
+                        key if key == "POINTS" else lines["POINTS"], "DATA ascii", "1 2 3", "4 5 6", ""])
+    path = tmp_path / "empty.pcd"
+    path.write_text(header)
+    if key == "VIEWPOINT":  # a viewpoint is not read: an empty one is harmless
+        assert len(load_scan(path)) == 2
+        return
+    with pytest.raises(AnnotatorError, match=f"empty {key}"):
+        load_scan(path)

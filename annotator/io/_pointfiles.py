@@ -170,9 +170,12 @@ def read_pcd_fields(path: Path) -> tuple[dict[str, np.ndarray], tuple[int, int]]
     dup = sorted({n for n in real if real.count(n) > 1})
     if dup:
         raise file_error(path, f"bad PCD header: field {dup[0]!r} appears twice in FIELDS")
+    for key in ("HEIGHT", "POINTS"):  # optional, but a line of the key without its value is a broken header
+        if key in header and not header[key]:
+            raise file_error(path, f"bad PCD header: an empty {key} line")
     width = _count(path, header["WIDTH"][0], "WIDTH")
     height = _count(path, header.get("HEIGHT", ["1"])[0], "HEIGHT")
-    npts = _count(path, header["POINTS"][0], "POINTS") if header.get("POINTS") else width * height
+    npts = _count(path, header["POINTS"][0], "POINTS") if "POINTS" in header else width * height
     if npts != width * height:
         raise file_error(path, f"bad PCD header: POINTS {npts} differs from WIDTH x HEIGHT = {width} x {height}")
     data_kind = header["DATA"][0].lower()
