@@ -89,7 +89,7 @@ def main() -> int:
             # scan switch with a prefetched embedding: hotkey -> the new scan's status in the DOM
             page.mouse.move(5, 400)
             t0 = page.evaluate("performance.now()")
-            page.keyboard.press("ArrowRight")
+            page.keyboard.press("PageDown")
             B.wait_status(page, lambda st: st["frame"] == 1 and st["prepared"])
             t_switch = page.evaluate("""(t0) => { for (const [t, s] of window.__ann.status)
                  if (t >= t0 && s.frame === 1) return t - t0; return null; }""", t0)

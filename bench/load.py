@@ -3,7 +3,7 @@
 The real server runs as its own process (``python -m annotator serve DATA --port 0``) with real
 SAM. Each simulated tab is a websocket client that speaks viser's wire protocol (no browser):
 it sends a camera, then every 1/rate seconds a scene click (a ray from 5 m above the sensor
-at a random point that owns a range-image pixel), and every fifth action an accept (the "A"
+at a random point that owns a range-image pixel), and every fifth action an accept (the "Enter"
 command). A tab waits for its previous action's answer; a tick that finds it still waiting is
 skipped (counted). Tabs tick out of step (tab k starts k/clients of a period late).
 
@@ -161,7 +161,7 @@ class Tab:
             content = m["props"]["content"]
         elif kind == "GuiUpdateMessage" and isinstance(m["updates"].get("content"), str):
             content = m["updates"]["content"]
-        elif kind == "RegisterCommandMessage" and m["props"]["hotkey"] == "A":
+        elif kind == "RegisterCommandMessage" and m["props"]["hotkey"] == "enter":
             self.uuids["accept"] = m["uuid"]
         elif kind == "GuiDropdownMessage" and m["props"]["label"] == "Class":
             self.uuids["class"], self.class_options = m["uuid"], tuple(m["props"]["options"])

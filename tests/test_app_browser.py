@@ -139,8 +139,11 @@ def test_click_accept_undo_redo_reload(app, demo):
         B.choose(page, "Class", f"{PERSON} person", ui._gui_class)  # the dropdown, clicked
         rev = B.status(page)["revision"]
         page.mouse.move(5, 400)
-        page.keyboard.press("a")  # accept hotkey
+        camera = np.array(ui.client.camera.position)
+        page.keyboard.press("Enter")  # accept hotkey
         B.wait_status(page, lambda st: st["revision"] > rev)
+        time.sleep(0.5)  # a held camera key would have moved the view by now
+        assert np.linalg.norm(np.array(ui.client.camera.position) - camera) < 1e-3, "accepting moved the camera"
         on_disk = read_labels(label_file)
         assert _iou((on_disk & 0xFFFF) == PERSON, member) >= 0.8
         page.keyboard.press("z")  # undo
@@ -154,9 +157,15 @@ def test_click_accept_undo_redo_reload(app, demo):
         vmember = inst == int(np.unique(inst[sem == VEHICLE])[0])
         clicks, iou = _label_object(page, ui, vmember)
         assert iou >= 0.8 and clicks <= 3, (clicks, iou)
-        B.choose(page, "Class", f"{VEHICLE} vehicle", ui._gui_class)
+        keys = ui.app.palette_html(0)  # the class table shows each number key beside its class
+        digit = next(k for k, (raw, _) in zip("1234567890", sorted((r, n) for r, n in ui.app.ontology.labels.items()
+                                                                       if r != 0)) if raw == VEHICLE)
+        assert f"<kbd>{digit}</kbd>" in keys
+        page.keyboard.press(digit)  # the number key picks the class
+        B.wait_status(page, lambda st: st["message"].startswith(f"class {VEHICLE} "))
+        assert ui._gui_class.value == f"{VEHICLE} vehicle"
         rev = B.status(page)["revision"]
-        page.keyboard.press("a")
+        page.keyboard.press("Enter")
         B.wait_status(page, lambda st: st["revision"] > rev)
         saved = read_labels(label_file)
 
@@ -309,7 +318,7 @@ def test_rellis_person_click_accept(tmp_path):
             accepted = ui.mask.copy()
             B.choose(page, "Class", f"{PERSON} person", ui._gui_class)
             rev = B.status(page)["revision"]
-            page.keyboard.press("a")
+            page.keyboard.press("Enter")
             B.wait_status(page, lambda st: st["revision"] > rev)
             saved = read_labels(tmp_path / "labels" / "000104.label")
             assert len(saved) == len(truth)

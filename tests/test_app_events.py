@@ -56,10 +56,10 @@ def test_serving_computes_calibration_and_image_once_per_scan(app, demo):
     ui.add_prompt(_inside(ui, vehicle))
     for _ in range(5):
         client.press("C")  # every colour mode, reflectivity included, then labels again
-    client.press("arrowright")
+    client.press("pagedown")
     ui.add_prompt(int(np.flatnonzero(ui.session.projection.is_owner)[500]))
-    client.press("arrowleft")
-    client.press("A")
+    client.press("pageup")
+    client.press("enter")
     for k in range(2):
         app.workspace.prepare(k)  # the background work of both scans, done
         prepared = app.workspace.session(k).prepared
@@ -82,7 +82,7 @@ def test_hotkeys_drive_the_session_and_the_disk(app, demo, tmp_path):
     assert ui.mask is not None and ui.mask[_inside(ui, person)]
     shown = ui.mask.copy()
     ui._gui_class.value = f"{PERSON} person"
-    client.press("A")
+    client.press("enter")
     label_file = tmp_path / "labels" / "00" / "000000.label"
     on_disk = read_labels(label_file)
     assert np.array_equal(semantic_of(on_disk) == PERSON, shown), "what was shown is what was saved"
@@ -96,7 +96,7 @@ def test_hotkeys_drive_the_session_and_the_disk(app, demo, tmp_path):
     grass = sem == GRASS
     ui.add_prompt(_inside(ui, grass))
     ui._gui_class.value = f"{GRASS} grass"
-    client.press("A")
+    client.press("enter")
     saved = read_labels(label_file)
     assert (semantic_of(saved) == GRASS).any()
     assert not instance_of(saved)[semantic_of(saved) == GRASS].any()
@@ -104,7 +104,7 @@ def test_hotkeys_drive_the_session_and_the_disk(app, demo, tmp_path):
 
 def test_errors_reach_the_status_line(app):
     client, ui = connect(app)
-    client.press("A")
+    client.press("enter")
     assert "nothing to accept" in ui.message
     no_return = np.flatnonzero(~ui.session.scan.valid)
     if no_return.size:
@@ -169,7 +169,7 @@ def test_prelabel_button_fills_only_unlabelled_points_and_p_walks_the_proposals(
         assert ui.mask is not None and ui.mask.any()
         assert not (semantic_of(s.labels[ui.mask]) != 0).any(), "a proposal only holds unnamed points"
         ui._gui_class.value = next(n for n in ui._gui_class.options if n.startswith(f"{cls} "))
-        client.press("A")
+        client.press("enter")
         named += 1
     assert (semantic_of(s.labels) == GRASS).sum() > 1000
     assert ((s.labels != 0) >= (accepted != 0)).all() and (s.labels[accepted != 0] == accepted[accepted != 0]).all()
@@ -213,7 +213,7 @@ def test_propagated_objects_come_back_as_sam_prompts_with_their_class_and_instan
     client.press("P")
     sem, inst = int(ui._gui_class.value.split(" ", 1)[0]), ui.instance
     assert (sem, inst) in things and ui.mask.any()
-    client.press("A")
+    client.press("enter")
     got = ui.session.labels[ui.session.labels >> 16 == inst]
     assert (got & 0xFFFF == sem).all()
     truth1 = read_labels(demo / "data" / "sequences" / "00" / "labels" / "000001.label")

@@ -38,12 +38,15 @@ IMAGE_STRETCH = 4.0  # vertical exaggeration of the (very wide) range image
 IMAGE_CENTER = np.array([80.0, 0.0, 40.0])
 # image local x -> world -y, local y -> world +z, normal -> world -x (faces the origin)
 IMAGE_ROT = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-HOTKEYS = [("A", "accept mask as current class/instance"), ("escape", "discard mask and prompts"),
-           ("Q", "toggle negative clicks"), ("M", "show the next candidate mask of the last click"),
+# None of these is one of viser's camera keys (W A S D Q E and the arrows move the camera while
+# held), so a hotkey never moves the view. The digits pick classes (CLASS_KEYS).
+HOTKEYS = [("enter", "accept mask as current class/instance"), ("escape", "discard mask and prompts"),
+           ("X", "toggle negative clicks"), ("M", "show the next candidate mask of the last click"),
            ("N", "new instance"), ("Z", "undo"), ("Y", "redo"),
            ("P", "show the next pre-label proposal to name as the mask"),
            ("C", "cycle colour mode"), ("R", "toggle 3D / range image view"),
-           ("arrowright", "next scan"), ("arrowleft", "previous scan")]
+           ("pagedown", "next scan"), ("pageup", "previous scan")]
+CLASS_KEYS = ("1", "2", "3", "4", "5", "6", "7", "8", "9", "0")  # the first ten classes of the dropdown
 
 
 def _reported(method: Callable) -> Callable:
@@ -577,10 +580,10 @@ class ClientUI:
         with gui.add_folder("Label"):
             names = [f"{k} {v}" for k, v in sorted(app.ontology.labels.items()) if k != 0]
             self._gui_class = gui.add_dropdown("Class", names, initial_value=names[0])
-            self._gui_negative = gui.add_checkbox("Negative clicks (Q)", False)
+            self._gui_negative = gui.add_checkbox("Negative clicks (X)", False)
             self._gui_protect = gui.add_checkbox("Protect labelled points", True)
             self._gui_box = gui.add_dropdown("Shift-drag box", ("assign", "erase", "add to mask"), initial_value="assign")
-            actions = gui.add_button_group("Mask", ("Accept (A)", "Discard", "New instance"))
+            actions = gui.add_button_group("Mask", ("Accept (Enter)", "Discard", "New instance"))
             history = gui.add_button_group("Edit", ("Undo (Z)", "Redo (Y)"))
             prelabel = gui.add_button("Pre-label scan")
             carry = gui.add_button("Propagate to next scan")
@@ -590,9 +593,11 @@ class ClientUI:
             self._gui_palette = gui.add_html("")
         with gui.add_folder("Help", expand_by_default=False):
             gui.add_markdown(
-                "Click a point (3D) or a pixel (range image, **R**) to prompt SAM; **Q** toggles "
-                "negative clicks. **A** accepts the mask as the class and instance; shift-drag a "
-                "box to assign/erase. Protect keeps labelled points. Every edit saves at once.\n\n"
+                "Click a point (3D) or a pixel (range image, **R**) to prompt SAM; **X** toggles "
+                "negative clicks. **Enter** accepts the mask as the class and instance; **1**-**9**, "
+                "**0** pick a class (the key column of the class table); shift-drag a box to "
+                "assign/erase. Protect keeps labelled points. Every edit saves at once. W A S D Q E "
+                "and the arrow keys move the camera.\n\n"
                 + "\n".join(f"- `{k}`: {d}" for k, d in HOTKEYS))
         del next_b
 
@@ -600,22 +605,31 @@ class ClientUI:
         prev_b.on_click(lambda e: self.load_frame(self.frame + (1 if e.target.value == "Next" else -1)))
         self._gui_mode.on_update(lambda _: self._set_mode(self._gui_mode.value))
         view.on_click(lambda e: self.view_3d() if e.target.value == "3D" else self.view_image())
-        actions.on_click(lambda e: {"Accept (A)": self.accept, "Discard": self.discard,
+        actions.on_click(lambda e: {"Accept (Enter)": self.accept, "Discard": self.discard,
                                     "New instance": self.new_instance}.get(e.target.value, lambda: None)())
         history.on_click(lambda e: self.undo() if e.target.value.startswith("Undo") else self.redo())
         export.on_click(lambda _: self.export())
         prelabel.on_click(lambda _: self.prelabel_scan())
         carry.on_click(lambda _: self.propagate_next())
         cmds = {
-            "A": self.accept, "escape": self.discard, "N": self.new_instance, "Z": self.undo,
-            "Y": self.redo, "Q": self._toggle_negative, "M": self.next_candidate, "P": self.next_proposal,
+            "enter": self.accept, "escape": self.discard, "N": self.new_instance, "Z": self.undo,
+            "Y": self.redo, "X": self._toggle_negative, "M": self.next_candidate, "P": self.next_proposal,
             "C": lambda: self._set_mode(colors.COLOR_MODES[(colors.COLOR_MODES.index(self.mode) + 1) % len(colors.COLOR_MODES)]),
             "R": lambda: self.view_image() if getattr(self, "view", "3d") == "3d" else self.view_3d(),
-            "arrowright": lambda: self.load_frame(self.frame + 1), "arrowleft": lambda: self.load_frame(self.frame - 1),
+            "pagedown": lambda: self.load_frame(self.frame + 1), "pageup": lambda: self.load_frame(self.frame - 1),
         }
         for key, desc in HOTKEYS:
             cmd = gui.add_command(desc[0].upper() + desc[1:], hotkey=key)
             cmd.on_trigger(lambda _e, f=cmds[key]: f())
+        for key, option in zip(CLASS_KEYS, names):
+            cmd = gui.add_command(f"Class {option}", hotkey=key)
+            cmd.on_trigger(lambda _e, o=option: self.choose_class(o))
+
+    @_reported
+    def choose_class(self, option: str) -> None:
+        """Make ``option`` (a dropdown entry, "3 grass") the class the next accept assigns."""
+        self._gui_class.value = option
+        self.set_message(f"class {option}", palette=False)
 
     @_reported
     def export(self) -> None:

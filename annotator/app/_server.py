@@ -29,7 +29,7 @@ from ..core.atomic import atomic_write_bytes
 from ..core.errors import AnnotatorError
 from ..core.ontology import load_ontology
 from ..workspace import Workspace
-from ._client import POINT_SIZE, ClientUI, class_counts
+from ._client import CLASS_KEYS, POINT_SIZE, ClientUI, class_counts
 from ._guard import WILDCARD_HOSTS, AccessGuard, guarded_start, is_loopback
 
 
@@ -239,12 +239,12 @@ class AnnotationApp:
         total = max(1, int(s.scan.valid.sum()))
         done = total - counts.get(0, 0)
         rows = []
-        for raw, name in sorted(self.ontology.labels.items()):
-            if raw == 0:
-                continue
+        classes = [(raw, name) for raw, name in sorted(self.ontology.labels.items()) if raw != 0]
+        for k, (raw, name) in enumerate(classes):
             r, g, b = (int(c) for c in self.ontology.colors([raw])[0])
             n = counts.get(raw, 0)
-            rows.append(f'<tr><td><span style="display:inline-block;width:0.9em;height:0.9em;'
+            key = CLASS_KEYS[k] if k < len(CLASS_KEYS) else ""  # the number key that picks it
+            rows.append(f'<tr><td><kbd>{key}</kbd></td><td><span style="display:inline-block;width:0.9em;height:0.9em;'
                         f'background:rgb({r},{g},{b})"></span></td><td>{raw}</td><td>{html.escape(name)}</td>'
                         f'<td style="text-align:right">{n}</td><td style="text-align:right">{100 * n / total:.1f}%</td></tr>')
         return (f'<div id="ann-progress" data-labelled="{done / total:.4f}" style="font-size:0.8em">'
