@@ -48,7 +48,7 @@ from .core.atomic import atomic_write, atomic_write_text
 from .core.errors import AnnotatorError
 from .core.labels import instance_of, pack_labels, read_labels, semantic_of, write_labels
 from .core.ontology import load_ontology
-from .io import Dataset, Frame, open_dataset, read_poses
+from .io import Dataset, Frame, format_poses, open_dataset, read_poses
 from .prepared import PreparedScan, check_preset
 from .propagation import PropagationConfig, propagate, to_world
 
@@ -347,7 +347,7 @@ class Autolabel:
 
     def ensure_poses(self) -> list[str]:
         """Compute (KISS-ICP) and store in OUT the poses of every sequence without poses.txt; returns those sequences."""
-        from .odometry import format_poses, kiss_icp_poses
+        from .odometry import kiss_icp_poses
 
         lab = self.labeler
         made = []

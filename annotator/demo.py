@@ -27,6 +27,7 @@ from .core.atomic import atomic_write_bytes, atomic_write_text
 from .core.errors import AnnotatorError
 from .core.labels import pack_labels, write_labels
 from .core.sensors import NearRangeModel, SensorProfile, load_profile
+from .io import format_poses
 
 GRASS, TREE, POLE, VEHICLE, LOG, PERSON, FENCE, BUSH = 3, 4, 5, 8, 15, 17, 18, 19
 CONCRETE, BARRIER, PUDDLE, MUD, RUBBLE = 23, 27, 31, 33, 34
@@ -489,8 +490,7 @@ def generate_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> DemoSummar
     scene = DemoScene(cfg)
     atomic_write_text(seq / "demo_truth.json", json.dumps(scene.truth(), indent=1) + "\n")
     atomic_write_text(seq / "calib.txt", "Tr: " + " ".join(f"{v:.6e}" for v in np.eye(4)[:3].ravel()) + "\n")
-    poses = "".join(" ".join(f"{v:.9e}" for v in p[:3].ravel()) + "\n" for p in scene.poses)
-    atomic_write_text(seq / "poses.txt", poses)
+    atomic_write_text(seq / "poses.txt", format_poses(scene.poses))
     valid = 0
     for i in range(cfg.frames):
         fr = scene.frame(i)

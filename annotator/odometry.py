@@ -35,8 +35,3 @@ def kiss_icp_poses(scans: Iterable[npt.NDArray[np.floating]], *, max_range_m: fl
         odometry.register_frame(points, np.zeros(len(points)))
         poses.append(odometry.last_pose.copy())
     return np.array(poses, np.float64).reshape(-1, 4, 4)
-
-
-def format_poses(poses: npt.NDArray[np.float64]) -> str:
-    """KITTI ``poses.txt`` text: one row-major 3x4 matrix per line."""
-    return "".join(" ".join(f"{v:.9e}" for v in p[:3].ravel()) + "\n" for p in poses)

@@ -12,6 +12,7 @@ import numpy as np
 from ..core.errors import FileAccessError, check_regular_file, file_error, os_problem, read_regular_text
 from ..core.scan import Scan
 from ._formats import LAYOUT_DIRS, SCAN_SUFFIXES, default_label_path, load_scan
+from ._pointfiles import _is_float
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,11 @@ class Dataset:
         return scan
 
 
+def format_poses(poses: np.ndarray) -> str:
+    """KITTI ``poses.txt`` text of (F, 4, 4) poses: one row-major 3x4 matrix per line (``read_poses`` reads it)."""
+    return "".join(" ".join(f"{v:.9e}" for v in p[:3].ravel()) + "\n" for p in poses)
+
+
 def read_poses(path: Path, calib: Optional[Path] = None) -> np.ndarray:
     """KITTI ``poses.txt``: (F, 4, 4); with a ``calib.txt`` holding ``Tr``, poses move to the LiDAR frame."""
     rows = [line.split() for line in read_regular_text(path, "KITTI poses file").splitlines() if line.strip()]
@@ -109,19 +115,11 @@ def _numbers(path: Path, tokens: list[str], what: str) -> np.ndarray:
     try:
         values = np.array(tokens, dtype=np.float64)
     except ValueError:
-        bad = next(t for t in tokens if not _is_number(t))
+        bad = next(t for t in tokens if not _is_float(t))
         raise file_error(path, f"{what} value {bad[:20]!r} is not a number") from None
     if not np.isfinite(values).all():
         raise file_error(path, f"{what} values must be finite, found {values[~np.isfinite(values)][0]}")
     return values
-
-
-def _is_number(token: str) -> bool:
-    try:
-        float(token)
-        return True
-    except ValueError:
-        return False
 
 
 def _read_tr(calib: Path) -> Optional[np.ndarray]:

@@ -47,7 +47,7 @@ def _parse_ascii(path: Path, tokens: list[bytes], expected: int, kind: str) -> n
         raise file_error(path, f"{kind} ascii body holds {bad[:20].decode('ascii', 'replace')!r}, not a number") from None
 
 
-def _is_float(token: bytes) -> bool:
+def _is_float(token: "bytes | str") -> bool:
     try:
         float(token)
         return True
