@@ -36,7 +36,7 @@ import json
 import os
 import sys
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional
@@ -143,6 +143,7 @@ class Labeler:
         self._model = None
         self._odometry: dict[str, Optional[npt.NDArray[np.float64]]] = {}
         self._keys: Optional[dict[str, list[tuple[int, int]]]] = None
+        self._key_points: OrderedDict = OrderedDict()  # keyframe -> (world points, labels), the last few
 
     # -- the Ray / pool entry point -----------------------------------------------------
     def __call__(self, batch: dict[str, npt.NDArray]) -> dict[str, npt.NDArray]:
@@ -241,15 +242,7 @@ class Labeler:
         n = len(scan)
         if scan.pose is None:
             raise AnnotatorError(f"{frame.scan_path}: no pose for this frame (poses.txt or KISS-ICP's)")
-        keys = []  # (world points, labels) of the labelled points of each keyframe, nearer first
-        for k in self._nearest_keyframes(frame):
-            key_scan = self.dataset.load(k, labels=False)
-            key_scan.pose = self.pose(k)
-            if key_scan.pose is None:
-                continue
-            key_labels = read_labels(output_paths(self.out, self.dataset.frames[k])[0], len(key_scan))
-            keep = key_scan.valid & (semantic_of(key_labels) != 0)
-            keys.append((to_world(key_scan.points[keep], key_scan.pose), key_labels[keep]))
+        keys = [key for key in map(self._keyframe_points, self._nearest_keyframes(frame)) if key is not None]
         labels = np.zeros(n, np.uint32)
         confidence = np.zeros(n, np.float16)
         valid = scan.valid
@@ -267,6 +260,22 @@ class Labeler:
             mine = semantic_of(person) != 0
             labels[mine], source[mine], confidence[mine] = person[mine], SOURCE_PERSON, 1.0
         return FrameLabels(labels, source, confidence)
+
+    def _keyframe_points(self, k: int) -> Optional[tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32]]]:
+        """(world points, labels) of keyframe ``k``'s labelled points, None without a pose; the frames
+        between two keyframes all read them, so the last few are kept."""
+        if k not in self._key_points:
+            scan = self.dataset.load(k, labels=False)
+            pose = self.pose(k)
+            entry = None
+            if pose is not None:
+                labels = read_labels(output_paths(self.out, self.dataset.frames[k])[0], len(scan))
+                keep = scan.valid & (semantic_of(labels) != 0)
+                entry = (to_world(scan.points[keep], pose), labels[keep])
+            self._key_points[k] = entry
+            while len(self._key_points) > 3:
+                self._key_points.popitem(last=False)
+        return self._key_points[k]
 
     def _nearest_keyframes(self, frame: Frame) -> list[int]:
         """The sequence's keyframes just before and after ``frame`` that have output, nearer first."""
