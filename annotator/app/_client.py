@@ -464,6 +464,7 @@ class ClientUI:
         proj = session.projection
         owner = proj.is_owner
         offers = []
+        labels = session.labels_copy()  # the carried pre-labels are in; one copy for every object
         for label in np.unique(carried[carried >> 16 != 0]):
             semantic, instance = int(label & 0xFFFF), int(label >> 16)
             if self.app.ontology.is_stuff(semantic):
@@ -474,7 +475,6 @@ class ClientUI:
             region[proj.pixel_row[own], proj.pixel_col[own]] = True
             mask = refine_region(session.prepared, sam, region, ProposalConfig(preset=session.preset)) if sam else None
             grown = backproject(mask, proj, session.prepared.ranges) if mask is not None else np.zeros(len(carried), bool)
-            labels = session.labels_copy()
             take = (grown & (labels == 0)) | (labels == label)  # SAM's extra points, and the carried ones still there
             if take.any():
                 offers.append((np.flatnonzero(take), semantic, instance))
