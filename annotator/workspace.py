@@ -87,6 +87,7 @@ class Workspace:
         self._segmenter_config = segmenter_config
         self._sessions: "OrderedDict[int, Session]" = OrderedDict()
         self._preparation: dict[int, Preparation] = {}
+        self._focus: dict[int, float] = {}  # frame -> range image column to encode first (a click)
         self._opening: dict[int, threading.Lock] = {}
         self._listeners: list[ChangeListener] = []
         self._threads: dict[int, threading.Thread] = {}
@@ -191,14 +192,23 @@ class Workspace:
                 return self.preparation(i)
             views = segmenter.windows(session.prepared, session.preset).views
             self._set_stage(i, "encoding", 0, len(views))
-            for n, k in enumerate(segmenter.encode_order(session.prepared, session.preset), start=1):
-                if self._closing.is_set():
-                    break
+            done: set[int] = set()
+            while len(done) < len(views) and not self._closing.is_set():
+                # asked again after every window: a click (focus) moves its window to the front
+                order = segmenter.encode_order(session.prepared, session.preset, near_column=self._focus.get(i))
+                k = next(k for k in order if k not in done)
                 encode(session.prepared, session.preset, k)
+                done.add(k)
+                n = len(done)
                 self._set_stage(i, "encoding" if n < len(views) else "ready", n, len(views))
         except Exception as exc:  # shown to the user, never swallowed
             self._fail(i, exc)
         return self.preparation(i)
+
+    def focus(self, i: int, column: float) -> None:
+        """Encode next the SAM window of frame ``i`` holding range image ``column`` (where a person clicked)."""
+        with self._lock:
+            self._focus[i] = float(column)
 
     def prefetch(self, i: int) -> Optional[threading.Thread]:
         """Prepare frame ``i`` in a background thread (no-op when out of range, prepared or under way)."""
