@@ -70,6 +70,9 @@ class FakeGui:
     def add_dropdown(self, label, options, initial_value=None) -> Handle:
         return self._add("dropdown", label, options=tuple(options), value=initial_value or options[0])
 
+    def add_slider(self, label, min, max, step, initial_value, **kw) -> Handle:
+        return self._add("slider", label, value=initial_value, min=min, max=max, step=step)
+
     def add_checkbox(self, label, initial_value) -> Handle:
         return self._add("checkbox", label, value=initial_value)
 

@@ -34,19 +34,33 @@ if TYPE_CHECKING:
 
 POINT_SIZE = 0.05  # metres (default of AnnotationApp.point_size); "square": the cheapest shape to draw
 IMAGE_WIDTH_M = 100.0  # the range image stands in the scene, ahead of and above the scan
-IMAGE_STRETCH = 4.0  # vertical exaggeration of the (very wide) range image
 IMAGE_CENTER = np.array([80.0, 0.0, 40.0])
 # image local x -> world -y, local y -> world +z, normal -> world -x (faces the origin)
 IMAGE_ROT = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+IMAGE_ROW_PX = 4.5  # drawn height of one sensor row at a 1280 px wide canvas (the image spans the width)
+MARKER_SIZE = 0.2  # metres: click markers (positive: green circles, negative: red diamonds, pending: yellow)
+POSITIVE_RGB, NEGATIVE_RGB, PENDING_RGB, POLYGON_RGB = (0, 200, 0), (230, 0, 0), (255, 200, 0), (255, 120, 0)
+BLINK_S = (0.6, 0.3)  # the mask preview is shown, then hidden (the labels under it show), in turn
+TOOLS = ("SAM click", "brush", "eraser", "polygon")
+HEIGHT_OFF = 30.0  # metres: the height filter at its top hides nothing
 # None of these is one of viser's camera keys (W A S D Q E and the arrows move the camera while
 # held), so a hotkey never moves the view. The digits pick classes (CLASS_KEYS).
-HOTKEYS = [("enter", "accept mask as current class/instance"), ("escape", "discard mask and prompts"),
+HOTKEYS = [("enter", "accept mask as current class/instance (polygon tool: label the polygon)"),
+           ("escape", "discard mask and prompts (polygon tool: its vertices)"),
+           ("backspace", "take back the last click (the mask of the others stays)"),
            ("X", "toggle negative clicks"), ("M", "show the next candidate mask of the last click"),
            ("N", "new instance"), ("Z", "undo"), ("Y", "redo"),
+           ("T", "next tool (SAM click, brush, eraser, polygon)"),
            ("P", "show the next pre-label proposal to name as the mask"),
            ("C", "cycle colour mode"), ("R", "toggle 3D / range image view"),
            ("pagedown", "next scan"), ("pageup", "previous scan")]
 CLASS_KEYS = ("1", "2", "3", "4", "5", "6", "7", "8", "9", "0")  # the first ten classes of the dropdown
+
+
+def image_stretch(rows: int, cols: int) -> float:
+    """Vertical stretch of a (rows, cols) range image: each row ~IMAGE_ROW_PX px at 1280 px wide, 32-128 rows."""
+    ratio = float(np.clip(rows * IMAGE_ROW_PX / 1280.0, 0.08, 0.5))  # drawn height / width
+    return ratio * cols / rows
 
 
 def _reported(method: Callable) -> Callable:
@@ -78,14 +92,21 @@ class ClientUI:
         self.prompt = None  # this tab's prompt handle on the current frame's session
         self.mask: Optional[npt.NDArray[np.bool_]] = None  # the preview: the prompt's mask, plus box additions
         self.mode = "labels"
+        self.view = "3d"
         self.instance: Optional[int] = None  # None: a new instance id on every accept
         self.mask_seq = 0  # bumps whenever this tab's mask preview changes
         self.last_prompt_ms = 0.0  # Session.prompt (with its lock wait) of the last prompt
         self.last_server_ms = 0.0  # click event to the mask's points queued for sending
         self._t_event: Optional[float] = None
         self.message = ""
+        self.busy = ""  # what this tab waits for now ("segmenting the click ..."), "" when idle
+        self.pending: Optional[tuple[int, bool]] = None  # the click being segmented: (point, positive)
+        self.marker_seq = 0  # bumps whenever the click markers change
         # pre-label proposals to name with P: (point indices, class or None, instance or None)
         self.proposals: list[tuple[npt.NDArray[np.int64], Optional[int], Optional[int]]] = []
+        self.polygon: list[tuple[float, float]] = []  # polygon tool vertices: screen (u, v) or image (row, col)
+        self.hidden_classes: set[int] = set()
+        self.max_height: Optional[float] = None  # the height filter: points above it are hidden
         self._prelabel_job: Optional[threading.Thread] = None
         self.lock = threading.RLock()
         self._image_wxyz = matrix_quat(IMAGE_ROT)
@@ -94,9 +115,12 @@ class ClientUI:
         self._mask_idx = np.zeros(0, np.int64)
         self._image = None
         self._image_timer: Optional[threading.Timer] = None
-        self._markers = None
+        self._markers: list = []
+        self._closed = threading.Event()
         self._build_gui()
         self.load_frame(frame, camera=True)
+        self._ticker = threading.Thread(target=self._tick, name=f"tab-{client.client_id}-ticker", daemon=True)
+        self._ticker.start()
 
     # -- scene ---------------------------------------------------------------------------
     @property
@@ -112,10 +136,17 @@ class ClientUI:
         return self.prompt.negative if self.prompt is not None else []
 
     def base_colors(self, idx: npt.NDArray[np.int64]) -> npt.NDArray[np.uint8]:
-        """(K, 3) uint8 colours of the current mode (no mask) of points ``idx`` (file order)."""
+        """(K, 3) uint8 colours of the current mode (no mask) of points ``idx`` (file order).
+
+        Scalar modes keep labelled points in their class colour (the "labels over scalars" box).
+        """
+        labels = self.session.labels[idx]
         if self.mode == "labels":
-            return colors.label_colors(self.session.labels[idx], self.app.ontology)
-        return colors.scalar_colors(self.session.prepared, self.mode)[idx]
+            return colors.label_colors(labels, self.app.ontology)
+        scalar = colors.scalar_colors(self.session.prepared, self.mode)[idx]
+        if self._gui_overlay.value:
+            return colors.overlay_labels(scalar, labels, self.app.ontology)
+        return scalar
 
     def point_colors(self) -> npt.NDArray[np.uint8]:
         """(N, 3) colours the browser was sent, in file order (no-returns, not shown: 0)."""
@@ -125,6 +156,29 @@ class ClientUI:
             out[self._mask_idx] = self._mask_cloud.colors[: self._mask_idx.size]
         return out
 
+    def shown_mask(self) -> npt.NDArray[np.bool_]:
+        """(N,) True for the points drawn: returns, of a shown class, not above the height filter."""
+        s = self.session
+        keep = s.scan.valid.copy()
+        if self.hidden_classes:
+            keep &= ~np.isin(semantic_of(s.labels), np.fromiter(self.hidden_classes, np.int64))
+        if self.max_height is not None:
+            keep &= s.scan.points[:, 2] <= self.max_height
+        return keep
+
+    def _add_cloud(self) -> None:
+        """(Re)send the scan's drawn points (after a scan change, or a class / height filter change)."""
+        s = self.session
+        # Only returns are drawn (no-returns are ~40% of an OS1 scan); _shown maps the
+        # drawn points back to file order for colours, clicks and boxes.
+        self._shown = np.flatnonzero(self.shown_mask())
+        self._shown_set = np.zeros(len(s.scan), bool)
+        self._shown_set[self._shown] = True
+        self._cloud = self.client.scene.add_point_cloud(
+            "/scan", points=s.scan.points[self._shown].astype(np.float32), colors=self.base_colors(self._shown),
+            point_size=self.app.point_size, point_shape="square", point_shading="flat", precision="float32",
+            visible=self.view == "3d")
+
     @_reported
     def load_frame(self, frame: int, *, camera: bool = False) -> None:
         with self.lock:
@@ -133,15 +187,12 @@ class ClientUI:
             self.frame = int(np.clip(frame, 0, len(self.app.workspace) - 1))
             self.mask = None
             self.proposals = []  # they were the old frame's
+            self.polygon = []
             self.message = ""
             s = self.session
             self.prompt = s.prompt()
-            # Only returns are drawn (no-returns are ~40% of an OS1 scan); _shown maps the
-            # drawn points back to file order for colours, clicks and boxes.
-            self._shown = np.flatnonzero(s.scan.valid)
-            self._cloud = self.client.scene.add_point_cloud(
-                "/scan", points=s.scan.points[self._shown].astype(np.float32), colors=self.base_colors(self._shown),
-                point_size=self.app.point_size, point_shape="square", point_shading="flat", precision="float32")
+            self.max_height = None if self._gui_height.value >= HEIGHT_OFF else float(self._gui_height.value)
+            self._add_cloud()
             self._draw_mask()  # after /scan: drawn later, so the mask wins the depth ties
             self._draw_markers()
             self._image_rgb = s.prepared.pseudo_rgb(s.preset)
@@ -149,22 +200,53 @@ class ClientUI:
             if camera:
                 self.view_3d()
             self._gui_frame.value = self.frame
+            self._gui_legend.content = colors.legend_html(s.prepared, self.mode)
             self.refresh_panel()
             self.client.flush()
-            # this scan first (when not prepared yet), then the next one, once this one is drawn
+            # This scan first (when not prepared yet); the next one only once this one is ready,
+            # so the two never share the cores while a person waits for this one.
             self.app.workspace.prefetch(self.frame)
-            timer = threading.Timer(0.5, self.app.workspace.prefetch, args=(self.frame + 1,))
-            timer.daemon = True
-            timer.start()
+            threading.Thread(target=self._prefetch_next, args=(self.frame,), name="prefetch-next", daemon=True).start()
+
+    def _prefetch_next(self, frame: int) -> None:
+        ws = self.app.workspace
+        while not self._closed.is_set() and self.frame == frame and ws.preparation(frame).stage not in ("ready", "failed"):
+            time.sleep(0.25)
+        if self.frame == frame and not self._closed.is_set():
+            ws.prefetch(frame + 1)
+
+    # -- the range image ----------------------------------------------------------------------
+    def image_size_m(self) -> tuple[float, float]:
+        """(width, height) of the range image in the scene, metres (the stretch suits the sensor's rows)."""
+        h, w = self._image_rgb.shape[:2]
+        return IMAGE_WIDTH_M, IMAGE_WIDTH_M * h / w * image_stretch(h, w)
+
+    def image_pixels(self) -> npt.NDArray[np.uint8]:
+        """(H, W, 3) the range image as drawn: pseudo-RGB, labels blended in, the mask, click crosses."""
+        s = self.session
+        img = colors.image_with_labels(self._image_rgb, s.projection, s.labels, self.app.ontology)
+        img = colors.image_with_mask(img, s.projection, self.mask)
+        clicks = [(i, POSITIVE_RGB) for i in self.positive] + [(i, NEGATIVE_RGB) for i in self.negative]
+        if self.pending is not None:
+            clicks.append((self.pending[0], PENDING_RGB))
+        proj = s.projection
+        pix = [(int(proj.pixel_row[i]), int(proj.pixel_col[i]), rgb) for i, rgb in clicks if proj.pixel_row[i] >= 0]
+        if self.view == "image":
+            pix += [(int(r), int(c), POLYGON_RGB) for r, c in self.polygon]
+        return colors.image_markers(img, pix)
 
     def _draw_image(self) -> None:
-        img = colors.image_with_mask(self._image_rgb, self.session.projection, self.mask)
-        h, w = img.shape[:2]
+        img = self.image_pixels()
+        width, height = self.image_size_m()
+        if self._image is not None and tuple(self._image.image.shape) != tuple(img.shape):
+            self._image.remove()  # another sensor: another size
+            self._image = None
         if self._image is None:
+            # No per-image on_click: viser washes a clickable image yellow under the cursor (hiding
+            # the mask); the scene's click handler hits the image plane instead (on_click).
             self._image = self.client.scene.add_image(
-                "/range_image", img, IMAGE_WIDTH_M, IMAGE_WIDTH_M * h / w * IMAGE_STRETCH, format="png",
-                position=tuple(IMAGE_CENTER), wxyz=tuple(self._image_wxyz), cast_shadow=False, receive_shadow=False)
-            self._image.on_click(self._on_image_click)
+                "/range_image", img, width, height, format="png", position=tuple(IMAGE_CENTER),
+                wxyz=tuple(self._image_wxyz), cast_shadow=False, receive_shadow=False, visible=self.view == "image")
         else:
             self._image.image = img
 
@@ -181,6 +263,28 @@ class ClientUI:
         self._image_timer.daemon = True
         self._image_timer.start()
 
+    def image_pixel_of_ray(self, origin, direction) -> Optional[tuple[int, int]]:
+        """The (row, col) of the range image a click ray hits, None when it misses the image."""
+        o, d = np.asarray(origin, float), np.asarray(direction, float)
+        normal = IMAGE_ROT[:, 2]
+        denom = d @ normal
+        if abs(denom) < 1e-9:
+            return None
+        hit = o + d * ((IMAGE_CENTER - o) @ normal / denom)
+        local = IMAGE_ROT.T @ (hit - IMAGE_CENTER)
+        width, height = self.image_size_m()
+        h, w = self._image_rgb.shape[:2]
+        col = int(np.floor((local[0] / width + 0.5) * w))
+        row = int(np.floor((0.5 - local[1] / height) * h))
+        return (row, col) if 0 <= row < h and 0 <= col < w else None
+
+    def pixel_world(self, row: float, col: float) -> npt.NDArray[np.float64]:
+        """World position of the centre of range image pixel (row, col) (the inverse of image_pixel_of_ray)."""
+        h, w = self._image_rgb.shape[:2]
+        width, height = self.image_size_m()
+        local = np.array([((col + 0.5) / w - 0.5) * width, (0.5 - (row + 0.5) / h) * height, 0.0])
+        return IMAGE_CENTER + IMAGE_ROT @ local
+
     def _small_cloud(self, name: str, idx_or_points, rgb, size: float, shape: str):
         """A small point cloud (mask, prompt markers), or None when there is nothing to draw.
 
@@ -193,41 +297,71 @@ class ClientUI:
         if len(pts) == 1:
             pts, rgb = np.repeat(pts, 2, axis=0), np.repeat(rgb, 2, axis=0)
         return self.client.scene.add_point_cloud(name, points=pts, colors=rgb, point_size=size, point_shape=shape,
-                                                 point_shading="flat", precision="float32")
+                                                 point_shading="flat", precision="float32", visible=self.view == "3d")
 
     def _draw_mask(self) -> None:
-        """The mask preview: its points only, blended with the mode's colours, over the scan."""
+        """The mask preview: its points only, in the mask colour, a little larger, over the scan (it blinks)."""
         s = self.session
-        idx = np.flatnonzero(self.mask & s.scan.valid) if self.mask is not None else np.zeros(0, np.int64)
+        idx = np.flatnonzero(self.mask & self._shown_set) if self.mask is not None else np.zeros(0, np.int64)
         self._mask_idx = idx
         if self._mask_cloud is not None:
             self._mask_cloud.remove()
             self._mask_cloud = None
         if idx.size:
-            rgb = colors.overlay_mask(self.base_colors(idx), np.ones(idx.size, bool))
-            self._mask_cloud = self._small_cloud("/mask", s.scan.points[idx], rgb, self.app.point_size * 1.25, "square")
+            rgb = colors.overlay_mask(self.base_colors(idx), np.ones(idx.size, bool), alpha=0.85)
+            self._mask_cloud = self._small_cloud("/mask", s.scan.points[idx], rgb, self.app.point_size * 1.5, "square")
 
     def _draw_markers(self) -> None:
-        if self._markers is not None:
-            self._markers.remove()
-            self._markers = None
-        prompts = self.positive + self.negative
-        if prompts:
-            rgb = [(0, 200, 0)] * len(self.positive) + [(230, 0, 0)] * len(self.negative)
-            self._markers = self._small_cloud("/prompts", self.session.scan.points[prompts], rgb, 0.2, "circle")
+        """A marker at every click: positive green circles, negative red diamonds, the pending one yellow."""
+        for handle in self._markers:
+            handle.remove()
+        self._markers = []
+        pts = self.session.scan.points
+        groups = [("/prompts/positive", self.positive, POSITIVE_RGB, "circle"),
+                  ("/prompts/negative", self.negative, NEGATIVE_RGB, "diamond")]
+        if self.pending is not None:
+            groups.append(("/prompts/pending", [self.pending[0]], PENDING_RGB, "circle" if self.pending[1] else "diamond"))
+        for name, idx, rgb, shape in groups:
+            if idx:
+                self._markers.append(self._small_cloud(name, pts[idx], [rgb] * len(idx), MARKER_SIZE, shape))
+        if self.polygon and self.view == "3d":
+            self._markers.append(self._small_cloud("/prompts/polygon", self._polygon_world, [POLYGON_RGB] * len(self.polygon),
+                                                   MARKER_SIZE * 0.6, "square"))
+        self.marker_seq += 1
 
     def labels_changed(self) -> None:
         """The frame's labels changed (this tab's edit or another's): redraw colours and counts."""
+        if self.hidden_classes:  # a point may have moved into or out of a hidden class
+            with self.lock:
+                self._add_cloud()
         self.refresh_colors()
         self.refresh_panel()
 
     def close(self) -> None:
         """The tab went away: wait for its background pre-label job, release its prompt handle."""
+        self._closed.set()
         job = self._prelabel_job
         if job is not None and job.is_alive():
             job.join(timeout=120)  # SAM inside it must not be cut off at interpreter exit
         if self.prompt is not None:
             self.prompt.close()
+
+    def _tick(self) -> None:
+        """Blink the mask preview, and keep the busy indicator current while the scan prepares."""
+        shown, last = True, None
+        while not self._closed.wait(BLINK_S[0] if shown else BLINK_S[1]):
+            cloud = self._mask_cloud
+            shown = not shown if cloud is not None and self.app.blink else True
+            try:
+                if cloud is not None:
+                    cloud.visible = shown and self.view == "3d"
+                prep = self.app.workspace.preparation(self.frame)
+                now = (self.frame, prep.stage, prep.encoded, self.busy)
+                if now != last:
+                    last = now
+                    self.refresh_panel(palette=False)
+            except Exception:  # the tab is closing; its handles may be gone
+                pass
 
     def refresh_colors(self, *, image: bool = True) -> None:
         with self.lock:
@@ -236,70 +370,92 @@ class ClientUI:
             if image:
                 self._draw_image()
 
+    def _set_view(self, view: str) -> None:
+        """Show the 3D scan or the range image, never both: the other is hidden, not in the way."""
+        with self.lock:
+            self.view = view
+            self._cloud.visible = view == "3d"
+            for handle in self._markers + ([self._mask_cloud] if self._mask_cloud is not None else []):
+                handle.visible = view == "3d"
+            self._image.visible = view == "image"
+            self.polygon = []
+            self.refresh_panel(palette=False)
+
     def view_3d(self) -> None:
         cam = self.client.camera
         cam.up_direction = (0.0, 0.0, 1.0)
         pos, target = np.array([-22.0, 0.0, 18.0]), np.array([8.0, 0.0, 0.0])
         cam.position, cam.look_at = tuple(pos), tuple(target)
-        self.view = "3d"
+        self._set_view("3d")
 
     def view_image(self) -> None:
+        """The range image across the whole canvas width, alone (the 3D scan is hidden meanwhile)."""
         cam = self.client.camera
         cam.up_direction = (0.0, 0.0, 1.0)
-        dist = 0.8 * IMAGE_WIDTH_M / (np.tan(cam.fov / 2) * cam.aspect)  # image fills ~60% of the width
-        side = np.array([0.0, -0.16 * IMAGE_WIDTH_M * 1.6, 0.0])  # keep it left of the control panel
-        cam.position, cam.look_at = tuple(IMAGE_CENTER + side - np.array([dist, 0, 0])), tuple(IMAGE_CENTER + side)
-        self.view = "image"
+        width, _ = self.image_size_m()
+        dist = 0.5 * width / (np.tan(cam.fov / 2) * cam.aspect)  # the image spans the canvas width
+        cam.position, cam.look_at = tuple(IMAGE_CENTER - np.array([dist, 0, 0])), tuple(IMAGE_CENTER)
+        self._set_view("image")
 
     # -- prompting -----------------------------------------------------------------------
     @_reported
-    def on_click(self, origin, direction) -> None:
+    def on_click(self, origin, direction, screen_pos: Optional[tuple[float, float]] = None) -> None:
+        """A click in the scene: on a point in 3D, on a pixel in the range image view; the tool decides."""
         self._t_event = time.perf_counter()
         with self.lock:
-            s, prompt = self.session, self.prompt
-        idx = nearest_to_ray(s.scan.points, s.projection.projected, origin, direction,
-                             tolerance_rad=self.app.click_tolerance_rad)
+            s, prompt, tool = self.session, self.prompt, self._gui_tool.value
+        if self.view == "image":
+            pixel = self.image_pixel_of_ray(origin, direction)
+            if pixel is None:
+                self.set_message("the click is outside the range image", palette=False)
+                return
+            if tool == "polygon":
+                return self.add_polygon_vertex(pixel)
+            idx = self.pixel_point(*pixel)
+        else:
+            if tool == "polygon":
+                if screen_pos is None:
+                    raise AnnotatorError("this click has no screen position for a polygon vertex")
+                return self.add_polygon_vertex(tuple(screen_pos), ray=(origin, direction))
+            idx = nearest_to_ray(s.scan.points, self._shown_set, origin, direction,
+                                 tolerance_rad=self.app.click_tolerance_rad)
+            if idx is None:
+                self.set_message("no point under the click", palette=False)
         if idx is None:
-            self.set_message("no point under the click")
             return
+        if tool in ("brush", "eraser"):
+            return self.brush(idx, erase=tool == "eraser")
         self.add_prompt(idx, prompt=prompt)
 
-    @_reported
-    def _on_image_click(self, event) -> None:
-        o, d = np.asarray(event.ray_origin, float), np.asarray(event.ray_direction, float)
-        normal = IMAGE_ROT[:, 2]
-        denom = d @ normal
-        if abs(denom) < 1e-9:
-            return
-        hit = o + d * ((IMAGE_CENTER - o) @ normal / denom)
-        local = IMAGE_ROT.T @ (hit - IMAGE_CENTER)
-        h, w = self._image_rgb.shape[:2]
-        col = int((local[0] / IMAGE_WIDTH_M + 0.5) * w)
-        row = int((0.5 - local[1] / (IMAGE_WIDTH_M * h / w * IMAGE_STRETCH)) * h)
-        self.add_pixel_prompt(row, col)
-
-    @_reported
-    def add_pixel_prompt(self, row: int, col: int) -> None:
-        """A prompt on pixel (row, col) of the range image: its owner point, or the nearest owner in the row."""
+    def pixel_point(self, row: int, col: int) -> Optional[int]:
+        """The point of range image pixel (row, col): its owner, or the nearest owner within 3 columns of the row."""
         proj = self.session.projection
         h, w = proj.shape
         if not (0 <= row < h and 0 <= col < w):
-            return
+            return None
         owners = proj.owner[row]
         if owners[col] < 0:
             filled = np.flatnonzero(owners >= 0)
             if not filled.size or np.abs(filled - col).min() > 3:
-                self.set_message("empty pixel")
-                return
+                self.set_message("empty pixel", palette=False)
+                return None
             col = int(filled[np.argmin(np.abs(filled - col))])
-        self.add_prompt(int(owners[col]))
+        return int(owners[col])
+
+    @_reported
+    def add_pixel_prompt(self, row: int, col: int) -> None:
+        """A prompt on pixel (row, col) of the range image: its owner point, or the nearest owner in the row."""
+        idx = self.pixel_point(row, col)
+        if idx is not None:
+            self.add_prompt(idx)
 
     @_reported
     def add_prompt(self, idx: int, *, negative: Optional[bool] = None, prompt=None) -> None:
         """A click on point ``idx``: the tab's prompt handle segments, the preview shows the mask.
 
-        ``prompt``: the handle the click was aimed at; when the tab has moved to another scan
-        since, the click is dropped (its point index belongs to the other scan).
+        A marker shows the click at once (yellow while SAM works: the scan's embedding may still
+        be computing), then the mask and the click's own marker. ``prompt``: the handle the click
+        was aimed at; when the tab has moved to another scan since, the click is dropped.
         """
         negative = self._gui_negative.value if negative is None else negative
         t0 = time.perf_counter()
@@ -307,10 +463,24 @@ class ClientUI:
         with self.lock:
             if prompt is not None and prompt is not self.prompt:
                 return
+            s = self.session
+            prep = self.app.workspace.preparation(self.frame)
+            waiting = prep.stage in ("opening", "encoding")
+            if waiting:  # the windows of this click first, then the rest (Workspace.focus)
+                self.app.workspace.focus(self.frame, float(s.projection.pixel_col[int(idx)]))
+            self.pending = (int(idx), not negative)
+            self.busy = "segmenting the click (the scan's SAM windows are still encoding)" if waiting else "segmenting the click"
+            self._draw_markers()
+            if waiting or self.view == "image":
+                self._draw_image()
+            self.refresh_panel(palette=False)
+            self.client.flush()  # the marker now, before SAM runs
             try:
                 self.mask = self.prompt.click(int(idx), positive=not negative)
             except ImportError as exc:
                 raise AnnotatorError(f"SAM is not available ({exc}); use the box tools") from None
+            finally:
+                self.pending, self.busy = None, ""
             self.last_prompt_ms = (time.perf_counter() - t0) * 1000
             self.mask_seq += 1
             self._draw_mask()  # the mask's points first: what the user waits for
@@ -319,6 +489,20 @@ class ClientUI:
             self.set_message(self._mask_message(), palette=False)
             self.client.flush()  # send the mask now, in its own message window
             self._draw_image_soon()  # the range image (PNG) a moment later, in a later window
+
+    @_reported
+    def undo_click(self) -> None:
+        """Take the last click back: the mask of the clicks before it is shown again (not discarded)."""
+        with self.lock:
+            if self.prompt is None or not self.prompt.clicks:
+                self.set_message("no click to take back", palette=False)
+                return
+            self.mask = self.prompt.undo_click()
+            self.mask_seq += 1
+            self._draw_mask()
+            self._draw_markers()
+            self.set_message(f"took back the last click; {len(self.prompt.clicks)} left", palette=False)
+            self._draw_image_soon()
 
     def _mask_message(self) -> str:
         p = self.prompt
@@ -393,6 +577,110 @@ class ClientUI:
             instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
             s.assign(mask, semantic, instance, protect=self._gui_protect.value, description="box assign",
                      author=self.author)
+
+    @_reported
+    def brush(self, idx: int, *, erase: bool = False) -> None:
+        """Paint the current class (or erase to unlabelled) on the drawn points within the brush radius
+        (metres, in 3D) of point ``idx``: one undoable edit per dab."""
+        with self.lock:
+            s = self.session
+            radius = float(self._gui_radius.value)
+            d = s.scan.points - s.scan.points[int(idx)]
+            mask = self._shown_set & (np.einsum("ij,ij->i", d, d) <= radius * radius)
+        if erase:
+            self.message = f"erased {int(mask.sum())} points (brush {radius:g} m)"
+            s.erase(mask, author=self.author)
+            return
+        semantic = self.current_class()
+        instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
+        name = self.app.ontology.labels.get(semantic, semantic)
+        self.message = f"brush: {int(mask.sum())} points as {name} ({radius:g} m)"
+        s.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"brush {name}",
+                 author=self.author)
+
+    @_reported
+    def add_polygon_vertex(self, vertex: tuple[float, float], *, ray=None) -> None:
+        """A polygon tool vertex: screen (u, v) in the 3D view, (row, col) in the range image view."""
+        with self.lock:
+            self.polygon.append((float(vertex[0]), float(vertex[1])))
+            if self.view == "3d":
+                o, d = np.asarray(ray[0], float), np.asarray(ray[1], float)
+                hit = nearest_to_ray(self.session.scan.points, self._shown_set, o, d,
+                                     tolerance_rad=self.app.click_tolerance_rad)
+                at = self.session.scan.points[hit] if hit is not None else o + 15.0 * d / np.linalg.norm(d)
+                self._polygon_world = getattr(self, "_polygon_world", [])[: len(self.polygon) - 1] + [at]
+                self._draw_markers()
+            else:
+                self._draw_image()
+            n = len(self.polygon)
+            self.set_message(f"polygon: {n} vertices" + ("; Enter labels the points inside, Escape drops it" if n >= 3 else ""),
+                             palette=False)
+
+    @_reported
+    def close_polygon(self) -> None:
+        """Label the drawn points inside the polygon with the current class (one undoable edit)."""
+        from ._picking import points_in_polygon, project_to_screen
+
+        with self.lock:
+            if len(self.polygon) < 3:
+                self.set_message("a polygon needs 3 vertices or more", palette=False)
+                return
+            s, poly = self.session, np.asarray(self.polygon)
+            if self.view == "3d":  # the camera of now: keep it still while placing vertices
+                cam = self.client.camera
+                uv, front = project_to_screen(s.scan.points, cam.position, cam.wxyz, cam.fov, cam.aspect)
+                mask = front & points_in_polygon(uv, poly)
+            else:
+                proj = s.projection
+                rc = np.stack([proj.pixel_row, proj.pixel_col], axis=1).astype(np.float64) + 0.5
+                mask = (proj.pixel_row >= 0) & points_in_polygon(rc, poly)
+            mask &= self._shown_set
+            self.polygon = []
+            self._draw_markers()
+        semantic = self.current_class()
+        instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
+        name = self.app.ontology.labels.get(semantic, semantic)
+        self.message = f"polygon: {int(mask.sum())} points as {name}"
+        s.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"polygon {name}",
+                 author=self.author)
+        if self.view == "image":
+            self._draw_image_soon()
+
+    def _enter(self) -> None:
+        (self.close_polygon if self._gui_tool.value == "polygon" and self.polygon else self.accept)()
+
+    def _escape(self) -> None:
+        if self.polygon:
+            with self.lock:
+                self.polygon = []
+                self._draw_markers()
+                self._draw_image_soon()
+            self.set_message("polygon dropped", palette=False)
+        else:
+            self.discard()
+
+    @_reported
+    def set_class_shown(self, semantic: int, shown: bool) -> None:
+        """Show or hide the points of one class (0: unlabelled); hidden points take no clicks or brushes."""
+        with self.lock:
+            (self.hidden_classes.discard if shown else self.hidden_classes.add)(int(semantic))
+            self._redraw_filtered()
+        name = self.app.ontology.labels.get(int(semantic), "unlabelled") if semantic else "unlabelled"
+        self.set_message(f"{'showing' if shown else 'hiding'} {name}", palette=False)
+
+    @_reported
+    def set_max_height(self, z: Optional[float]) -> None:
+        """Hide the points above ``z`` metres (None: none), to reach the ground under trees."""
+        with self.lock:
+            self.max_height = None if z is None or z >= HEIGHT_OFF else float(z)
+            self._redraw_filtered()
+        self.set_message("height filter off" if self.max_height is None else f"hiding points above z = {self.max_height:g} m",
+                         palette=False)
+
+    def _redraw_filtered(self) -> None:
+        self._add_cloud()
+        self._draw_mask()
+        self._draw_markers()
 
     # -- pre-labels --------------------------------------------------------------------------
     @_reported
@@ -553,7 +841,24 @@ class ClientUI:
                 "prepared": prep.stage == "ready", "stage": prep.stage, "encoded": prep.encoded,
                 "windows": prep.windows, "preparation_error": prep.error,
                 "unsaved": s.dirty, "save_error": s.save_error or "",
+                "busy": self.busy_text(prep), "markers": len(self.positive) + len(self.negative) + (self.pending is not None),
+                "marker_seq": self.marker_seq, "view": self.view, "tool": self._gui_tool.value,
+                "polygon": len(self.polygon), "hidden": sorted(self.hidden_classes), "shown_points": int(self._shown.size),
                 "message": self.message}
+
+    def busy_text(self, prep) -> str:
+        """The busy indicator: what the tab waits for ("encoding window 2/4"), "ready", or the error."""
+        if prep.stage == "failed":
+            return f"error: {prep.error}"
+        if prep.stage == "opening":
+            work = "opening the scan"
+        elif prep.stage == "encoding":
+            work = f"encoding window {min(prep.encoded + 1, prep.windows)}/{prep.windows}"
+        else:
+            work = ""
+        if self.busy:
+            return f"{self.busy}; {work}" if work else self.busy
+        return work or "ready"
 
     def refresh_panel(self, *, palette: bool = True) -> None:
         st = self.status()
@@ -562,8 +867,13 @@ class ClientUI:
             warning = (f'<div id="ann-unsaved" style="background:#c62828;color:white;padding:0.3em;font-weight:bold">'
                        f'NOT SAVED: {html.escape(st["save_error"])}. Edits are kept and saving is retried; '
                        f'do not close the server until this goes away.</div>')
+        busy = st["busy"]
+        tone = "#c62828" if busy.startswith("error") else ("#2e7d32" if busy == "ready" else "#ef6c00")
+        spin = "" if busy == "ready" or busy.startswith("error") else "&#x231B; "
         self._gui_status.content = (
-            f'{warning}<div id="ann-status" data-json="{html.escape(json.dumps(st))}" style="font-size:0.8em">'
+            f'{warning}<div id="ann-busy" data-busy="{html.escape(busy)}" style="background:{tone};color:white;'
+            f'padding:0.15em 0.4em;font-size:0.85em;font-weight:bold">{spin}{html.escape(busy)}</div>'
+            f'<div id="ann-status" data-json="{html.escape(json.dumps(st))}" style="font-size:0.8em">'
             f'{html.escape(st["name"])} ({st["frame"] + 1}/{st["frames"]}) &middot; rev {st["revision"]} &middot; '
             f'mask {st["mask_points"]} pts &middot; {html.escape(self.message)}</div>')
         if palette:  # class counts change with labels only, not with the mask
@@ -577,9 +887,15 @@ class ClientUI:
             prev_b, next_b = gui.add_button_group("Go", ("Previous", "Next")), None
             self._gui_mode = gui.add_dropdown("Colour", colors.COLOR_MODES, initial_value="labels")
             view = gui.add_button_group("View", ("3D", "Range image"))
+            self._gui_overlay = gui.add_checkbox("Labels over scalar colours", True)
+            self._gui_legend = gui.add_html("")
+            self._gui_height = gui.add_slider("Hide above z (m)", min=-5.0, max=HEIGHT_OFF, step=0.25,
+                                              initial_value=HEIGHT_OFF)
         with gui.add_folder("Label"):
             names = [f"{k} {v}" for k, v in sorted(app.ontology.labels.items()) if k != 0]
             self._gui_class = gui.add_dropdown("Class", names, initial_value=names[0])
+            self._gui_tool = gui.add_dropdown("Click tool (T)", TOOLS, initial_value=TOOLS[0])
+            self._gui_radius = gui.add_slider("Brush radius (m)", min=0.1, max=5.0, step=0.1, initial_value=0.5)
             self._gui_negative = gui.add_checkbox("Negative clicks (X)", False)
             self._gui_protect = gui.add_checkbox("Protect labelled points", True)
             self._gui_box = gui.add_dropdown("Shift-drag box", ("assign", "erase", "add to mask"), initial_value="assign")
@@ -591,19 +907,30 @@ class ClientUI:
             export = gui.add_button("Export labels (.zip)")
         with gui.add_folder("Classes & progress"):
             self._gui_palette = gui.add_html("")
+        with gui.add_folder("Show classes", expand_by_default=False):
+            shows = [(0, gui.add_checkbox("Show unlabelled", True))]
+            shows += [(k, gui.add_checkbox(f"Show {k} {v}", True)) for k, v in sorted(app.ontology.labels.items()) if k != 0]
         with gui.add_folder("Help", expand_by_default=False):
             gui.add_markdown(
                 "Click a point (3D) or a pixel (range image, **R**) to prompt SAM; **X** toggles "
-                "negative clicks. **Enter** accepts the mask as the class and instance; **1**-**9**, "
-                "**0** pick a class (the key column of the class table); shift-drag a box to "
-                "assign/erase. Protect keeps labelled points. Every edit saves at once. W A S D Q E "
-                "and the arrow keys move the camera.\n\n"
+                "negative clicks, **Backspace** takes the last click back. The mask preview is mint "
+                "green and blinks; unlabelled points are pale grey. **Enter** accepts the mask as the "
+                "class and instance; **1**-**9**, **0** pick a class (the key column of the class "
+                "table); shift-drag a box to assign/erase. Click tools (**T**): the brush paints the "
+                "class on the points within its radius of the clicked point, the eraser unlabels them, "
+                "the polygon takes a vertex per click (keep the camera still) and **Enter** labels the "
+                "points inside. Protect keeps labelled points. Every edit saves at once and **Z** "
+                "undoes it. W A S D Q E and the arrow keys move the camera.\n\n"
                 + "\n".join(f"- `{k}`: {d}" for k, d in HOTKEYS))
         del next_b
 
         self._gui_frame.on_update(lambda _: self._gui_frame.value != self.frame and self.load_frame(int(self._gui_frame.value)))
         prev_b.on_click(lambda e: self.load_frame(self.frame + (1 if e.target.value == "Next" else -1)))
         self._gui_mode.on_update(lambda _: self._set_mode(self._gui_mode.value))
+        self._gui_overlay.on_update(lambda _: self.refresh_colors(image=False))
+        self._gui_height.on_update(lambda _: self.set_max_height(float(self._gui_height.value)))
+        for semantic, box in shows:
+            box.on_update(lambda _e, k=semantic, b=box: self.set_class_shown(k, bool(b.value)))
         view.on_click(lambda e: self.view_3d() if e.target.value == "3D" else self.view_image())
         actions.on_click(lambda e: {"Accept (Enter)": self.accept, "Discard": self.discard,
                                     "New instance": self.new_instance}.get(e.target.value, lambda: None)())
@@ -612,7 +939,8 @@ class ClientUI:
         prelabel.on_click(lambda _: self.prelabel_scan())
         carry.on_click(lambda _: self.propagate_next())
         cmds = {
-            "enter": self.accept, "escape": self.discard, "N": self.new_instance, "Z": self.undo,
+            "enter": self._enter, "escape": self._escape, "backspace": self.undo_click, "N": self.new_instance,
+            "Z": self.undo, "T": lambda: setattr(self._gui_tool, "value", TOOLS[(TOOLS.index(self._gui_tool.value) + 1) % len(TOOLS)]),
             "Y": self.redo, "X": self._toggle_negative, "M": self.next_candidate, "P": self.next_proposal,
             "C": lambda: self._set_mode(colors.COLOR_MODES[(colors.COLOR_MODES.index(self.mode) + 1) % len(colors.COLOR_MODES)]),
             "R": lambda: self.view_image() if getattr(self, "view", "3d") == "3d" else self.view_3d(),
@@ -645,6 +973,7 @@ class ClientUI:
         self.mode = mode
         if self._gui_mode.value != mode:
             self._gui_mode.value = mode
+        self._gui_legend.content = colors.legend_html(self.session.prepared, mode)
         self.refresh_colors(image=False)
         self.refresh_panel()
 

@@ -3,7 +3,10 @@
 Colour modes: ``labels`` (ontology colours), ``reflectivity`` (near-range calibrated, from the
 scan's ``PreparedScan``), ``intensity``, ``range``, ``height``.
 Scalar modes are scaled with robust percentiles of the valid points and mapped through a
-turbo-like colour ramp. The current mask is blended over any mode.
+turbo-like colour ramp (``scalar_legend`` gives the range and units shown beside it); labelled
+points keep their class colour over a scalar mode (``overlay_labels``). The mask preview has a
+colour of its own (``MASK_RGB``, far from every packaged ontology colour) and blinks; unlabelled
+points are a pale grey no class uses.
 """
 
 from __future__ import annotations
@@ -20,8 +23,16 @@ from ..prepared import PreparedScan
 
 ColorMode = Literal["labels", "reflectivity", "intensity", "range", "height"]
 COLOR_MODES: tuple[str, ...] = ("labels", "reflectivity", "intensity", "range", "height")
-MASK_RGB = np.array([255, 0, 200], dtype=np.float32)  # magenta: visible over every ontology colour
-UNLABELLED_RGB = np.array([170, 170, 170], dtype=np.uint8)
+# Mint green: the colour farthest (>= 110 in RGB) from every colour of the packaged ontologies
+# (magenta was SemanticKITTI road, 40 away); tests/test_app_events.py checks every packaged one.
+MASK_RGB = np.array([45, 255, 120], dtype=np.float32)
+# Pale grey, dim on viser's white background: RELLIS concrete is (170, 170, 170), the old grey.
+UNLABELLED_RGB = np.array([225, 225, 225], dtype=np.uint8)
+MASK_DISTANCE = 100.0  # the least RGB distance between the mask colour and any class colour
+UNLABELLED_DISTANCE = 75.0  # ... between the unlabelled grey and any class colour
+# Per mode: the channel's unit and whether the ramp is logarithmic.
+MODE_UNITS = {"reflectivity": ("calibrated, unitless", False), "intensity": ("sensor units", False),
+              "range": ("m, log scale", True), "height": ("m", False)}
 _RAMP = np.array([  # turbo-like anchors, dark blue -> cyan -> green -> yellow -> red
     [48, 18, 59], [70, 107, 227], [40, 187, 236], [49, 242, 153],
     [162, 252, 60], [237, 208, 58], [251, 128, 34], [210, 49, 5], [122, 4, 3]], dtype=np.float32)
@@ -54,6 +65,20 @@ MODE_CHANNELS = {"reflectivity": "near_range_reflectivity", "intensity": "intens
                  "height": "height"}
 
 
+def scalar_legend(prepared: PreparedScan, mode: str) -> tuple[float, float, str]:
+    """(low, high, unit) of a scalar mode: the channel values at the ends of its ramp, once per scan."""
+    if mode not in MODE_CHANNELS:
+        raise ValueError(f"unknown colour mode {mode!r}; choose from {', '.join(COLOR_MODES)}")
+
+    def compute() -> tuple[float, float, str]:
+        values = prepared.values(MODE_CHANNELS[mode])
+        ok = prepared.scan.valid & np.isfinite(values)
+        lo, hi = np.percentile(values[ok], (2.0, 98.0)) if ok.any() else (0.0, 0.0)
+        return float(lo), float(hi), MODE_UNITS[mode][0]
+
+    return prepared.memo(f"legend:{mode}", compute)
+
+
 def scalar_colors(prepared: PreparedScan, mode: str) -> npt.NDArray[np.uint8]:
     """(N, 3) uint8 colours of a scalar mode (reflectivity, intensity, range, height), once per scan.
 
@@ -64,7 +89,7 @@ def scalar_colors(prepared: PreparedScan, mode: str) -> npt.NDArray[np.uint8]:
 
     def compute() -> npt.NDArray[np.uint8]:
         values = prepared.values(MODE_CHANNELS[mode])
-        if mode == "range":
+        if MODE_UNITS[mode][1]:
             values = np.log1p(values)
         ok = prepared.scan.valid & np.isfinite(values)
         out = ramp(robust_unit(values, ok))
@@ -73,6 +98,29 @@ def scalar_colors(prepared: PreparedScan, mode: str) -> npt.NDArray[np.uint8]:
         return out
 
     return prepared.memo(f"colors:{mode}", compute)
+
+
+def legend_html(prepared: PreparedScan, mode: str) -> str:
+    """The panel legend of a scalar mode: the ramp with its low and high values and unit ("" for labels)."""
+    if mode not in MODE_CHANNELS:
+        return ""
+    lo, hi, unit = scalar_legend(prepared, mode)
+    stops = ", ".join(f"rgb({r:.0f},{g:.0f},{b:.0f})" for r, g, b in _RAMP)
+    return (f'<div id="ann-legend" data-mode="{mode}" data-low="{lo:.4g}" data-high="{hi:.4g}" data-unit="{unit}" '
+            f'style="font-size:0.8em"><div style="height:0.8em;background:linear-gradient(to right, {stops})"></div>'
+            f'<div style="display:flex;justify-content:space-between"><span>{lo:.3g}</span>'
+            f'<span>{mode} ({unit}); labelled points keep their class colour</span><span>{hi:.3g}</span></div></div>')
+
+
+def overlay_labels(scalar: npt.NDArray[np.uint8], labels: npt.NDArray[np.uint32],
+                   ontology: Ontology) -> npt.NDArray[np.uint8]:
+    """(N, 3) scalar-mode colours with labelled points (of (N,) packed labels) in their class colour (copy)."""
+    out = np.array(scalar, dtype=np.uint8, copy=True)
+    sem = semantic_of(labels)
+    named = sem != 0
+    if named.any():
+        out[named] = ontology.colors(sem[named]).astype(np.uint8)
+    return out
 
 
 def label_colors(labels: npt.NDArray[np.uint32], ontology: Ontology) -> npt.NDArray[np.uint8]:
@@ -93,15 +141,50 @@ def overlay_mask(colors: npt.NDArray[np.uint8], mask: npt.NDArray[np.bool_] | No
     return out
 
 
+def _pixels(projection: RangeProjection, points: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+    """(H, W) True where a pixel holds one of the (N,) ``points``."""
+    ok = points & (projection.pixel_row >= 0)
+    pix = np.zeros(projection.shape, dtype=bool)
+    pix[projection.pixel_row[ok], projection.pixel_col[ok]] = True
+    return pix
+
+
 def image_with_mask(image: npt.NDArray[np.uint8], projection: RangeProjection,
-                    mask: npt.NDArray[np.bool_] | None, *, alpha: float = 0.6) -> npt.NDArray[np.uint8]:
+                    mask: npt.NDArray[np.bool_] | None, *, alpha: float = 0.8) -> npt.NDArray[np.uint8]:
     """Overlay the (N,) point mask on the (H, W, 3) image through each pixel's owner (copy)."""
     if mask is None or not mask.any():
         return image
-    proj = projection
-    ok = mask & (proj.pixel_row >= 0)
-    pix = np.zeros(proj.shape, dtype=bool)
-    pix[proj.pixel_row[ok], proj.pixel_col[ok]] = True
+    pix = _pixels(projection, mask)
     out = image.copy()
     out[pix] = (image[pix].astype(np.float32) * (1 - alpha) + MASK_RGB * alpha).astype(np.uint8)
+    return out
+
+
+def image_with_labels(image: npt.NDArray[np.uint8], projection: RangeProjection, labels: npt.NDArray[np.uint32],
+                      ontology: Ontology, *, alpha: float = 0.65) -> npt.NDArray[np.uint8]:
+    """The (H, W, 3) image with each labelled pixel's class colour blended in (owner's label; copy)."""
+    proj = projection
+    sem = np.zeros(proj.shape, np.uint32)
+    own = proj.is_owner
+    sem[proj.pixel_row[own], proj.pixel_col[own]] = semantic_of(labels[own])
+    named = sem != 0
+    out = np.array(image, dtype=np.uint8, copy=True)
+    if named.any():
+        rgb = ontology.colors(sem[named]).astype(np.float32)
+        out[named] = (out[named].astype(np.float32) * (1 - alpha) + rgb * alpha).astype(np.uint8)
+    return out
+
+
+def image_markers(image: npt.NDArray[np.uint8], pixels: list[tuple[int, int, tuple[int, int, int]]], *,
+                  radius: int = 2) -> npt.NDArray[np.uint8]:
+    """The (H, W, 3) image with a white cross, ``rgb`` at its centre, at each (row, col, rgb) (copy)."""
+    if not pixels:
+        return image
+    out = image.copy()
+    h, w = out.shape[:2]
+    for row, col, rgb in pixels:  # a handful of clicks: drawn one by one
+        rs, cs = slice(max(0, row - radius), min(h, row + radius + 1)), slice(max(0, col - 3 * radius), min(w, col + 3 * radius + 1))
+        out[rs, col % w] = (255, 255, 255)
+        out[row, cs] = (255, 255, 255)
+        out[max(0, row - 1):row + 2, max(0, col - 1):col + 2] = rgb
     return out

@@ -53,12 +53,14 @@ class AnnotationApp:
             proposals without one); reloaded when the file changes.
         learn: fine-tune ``model`` in the background on the labels people accept
             (``annotator.learning``; paused while SAM encodes). The model is made on the first round.
+        blink: the mask preview blinks (off: it stays, e.g. for screenshots).
     """
 
     def __init__(self, path: str | Path, *, labels_dir: "str | Path | None" = None, ontology: str = "rellis",
                  sensor: Optional[str] = None, preset: str = "rin", segmenter=None,
                  click_tolerance_deg: float = 0.6, sam_threads: Optional[int] = None,
-                 point_size: float = POINT_SIZE, model: "str | Path | None" = None, learn: bool = False) -> None:
+                 point_size: float = POINT_SIZE, model: "str | Path | None" = None, learn: bool = False,
+                 blink: bool = True) -> None:
         config = None
         if segmenter is None:
             from ..segmenter import SegmenterConfig, disk_cache_mb_from_env
@@ -72,6 +74,7 @@ class AnnotationApp:
         self.workspace.on_change(self._labels_changed)
         self.click_tolerance_rad = float(np.deg2rad(click_tolerance_deg))
         self.point_size = float(point_size)
+        self.blink = bool(blink)
         self.server = None
         self.host = "127.0.0.1"
         self.guard: Optional[AccessGuard] = None
@@ -190,7 +193,7 @@ class AnnotationApp:
         ui = ClientUI(self, client, others[0].frame if others else 0)
         with self._lock:
             self._clients[client.client_id] = ui
-        client.scene.on_click()(lambda e: ui.on_click(e.ray_origin, e.ray_direction))
+        client.scene.on_click()(lambda e: ui.on_click(e.ray_origin, e.ray_direction, getattr(e, "screen_pos", None)))
         client.scene.on_rect_select(modifier="shift")(ui.on_rect)
 
     def _disconnect(self, client) -> None:
