@@ -221,3 +221,151 @@ def test_propagated_objects_come_back_as_sam_prompts_with_their_class_and_instan
     mine = ui.session.labels == ((inst << 16) | sem)
     if member.any():  # SAM's mask grows the carried object towards the whole object in the new scan
         assert (mine & member).sum() / max(1, (mine | member).sum()) > 0.5
+
+
+def test_mask_and_unlabelled_colours_are_far_from_every_packaged_class_colour():
+    from annotator.app import _colors as colors
+    from annotator.core.ontology import available_ontologies, load_ontology
+
+    names = available_ontologies()
+    assert {"rellis", "semantic-kitti"} <= set(names), names
+    for name in names:
+        onto = load_ontology(name)
+        ids = [k for k in onto.labels if k != 0]
+        rgb = onto.colors(ids).astype(np.float64)
+        to_mask = np.linalg.norm(rgb - colors.MASK_RGB, axis=1)
+        to_grey = np.linalg.norm(rgb - colors.UNLABELLED_RGB.astype(np.float64), axis=1)
+        assert to_mask.min() >= colors.MASK_DISTANCE, (name, ids[int(np.argmin(to_mask))], to_mask.min())
+        assert to_grey.min() >= colors.UNLABELLED_DISTANCE, (name, ids[int(np.argmin(to_grey))], to_grey.min())
+    assert np.linalg.norm(colors.MASK_RGB - colors.UNLABELLED_RGB) >= colors.MASK_DISTANCE
+
+
+def test_scalar_modes_keep_labels_and_show_a_legend(app, demo):
+    from annotator.app import _colors as colors
+
+    client, ui = connect(app)
+    s = ui.session
+    grass = np.flatnonzero((semantic_of(_truth(demo)) == GRASS) & s.scan.valid)[:300]
+    s.assign(np.isin(np.arange(len(s.scan)), grass), GRASS, author=ui.author)
+    for mode in ("reflectivity", "intensity", "range", "height"):
+        ui._set_mode(mode)
+        shown = ui.point_colors()
+        assert (shown[grass] == app.ontology.colors([GRASS])[0]).all(), mode
+        other = s.scan.valid & (s.labels == 0)
+        assert np.array_equal(shown[other], colors.scalar_colors(s.prepared, mode)[other]), mode
+        legend = ui._gui_legend.content
+        lo, hi, unit = colors.scalar_legend(s.prepared, mode)
+        values = s.prepared.values(colors.MODE_CHANNELS[mode])[s.scan.valid]
+        assert f'data-mode="{mode}"' in legend and unit in legend and lo < hi
+        assert np.mean(values < lo) < 0.05 and np.mean(values > hi) < 0.05, mode
+    ui._gui_overlay.value = False
+    ui.refresh_colors(image=False)
+    assert np.array_equal(ui.point_colors()[grass], colors.scalar_colors(s.prepared, "height")[grass])
+    ui._set_mode("labels")
+    assert ui._gui_legend.content == ""
+    assert (ui.point_colors()[s.scan.valid & (s.labels == 0)] == colors.UNLABELLED_RGB).all()
+
+
+def test_brush_and_eraser_paint_within_the_radius_one_undoable_edit_each(app, demo, tmp_path):
+    client, ui = connect(app)
+    s = ui.session
+    sem = semantic_of(_truth(demo))
+    centre = _inside(ui, sem == GRASS)
+    ui._gui_class.value = f"{GRASS} grass"
+    ui._gui_radius.value = 1.5
+    # the click path: a ray from the camera through the point, with the brush tool
+    ui._gui_tool.value = "brush"
+    cam = np.asarray(ui.client.camera.position, float)
+    ui.on_click(cam, s.scan.points[centre] - cam)
+    near = s.scan.valid & (np.linalg.norm(s.scan.points - s.scan.points[centre], axis=1) <= 1.5)
+    painted = semantic_of(s.labels) == GRASS
+    assert near.sum() > 20
+    assert _iou(painted, near) > 0.9 and "brush" in ui.message  # centred on the point the ray hit (near it)
+    on_disk = read_labels(tmp_path / "labels" / "00" / "000000.label")
+    assert np.array_equal(semantic_of(on_disk) == GRASS, painted)
+    ui._gui_tool.value = "eraser"
+    ui._gui_radius.value = 0.5
+    ui.brush(centre, erase=True)
+    small = s.scan.valid & (np.linalg.norm(s.scan.points - s.scan.points[centre], axis=1) <= 0.5)
+    assert not s.labels[small].any() and (semantic_of(s.labels) == GRASS).sum() == painted.sum() - (painted & small).sum()
+    client.press("Z")
+    assert np.array_equal(semantic_of(s.labels) == GRASS, painted)
+    client.press("Z")
+    assert not s.labels.any()
+
+
+def _iou(a, b) -> float:
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def test_polygon_on_the_range_image_labels_the_points_inside(app, demo):
+    client, ui = connect(app)
+    s = ui.session
+    client.press("R")
+    assert ui.view == "image" and ui._image.visible and not ui._cloud.visible
+    client.press("T")
+    client.press("T")
+    client.press("T")
+    assert ui._gui_tool.value == "polygon"
+    ui._gui_class.value = f"{VEHICLE} vehicle"
+    proj = s.projection
+    h, w = proj.shape
+    r0, r1, c0, c1 = h // 3, 2 * h // 3, w // 4, w // 2
+    cam = np.asarray(ui.client.camera.position, float)
+    for r, c in ((r0, c0), (r0, c1), (r1, c1), (r1, c0)):  # pixel corners: their centres are (r + .5, c + .5)
+        ui.on_click(cam, ui.pixel_world(r - 0.5, c - 0.5) - cam)
+    assert ui.status()["polygon"] == 4
+    client.press("enter")
+    row, col = proj.pixel_row, proj.pixel_col
+    inside = s.scan.valid & (row >= r0) & (row < r1) & (col >= c0) & (col < c1)
+    assert inside.sum() > 100
+    np.testing.assert_array_equal(semantic_of(s.labels) == VEHICLE, inside)
+    assert ui.status()["polygon"] == 0
+    img = ui.image_pixels()  # the labels are drawn on the range image
+    vehicle_pix = np.zeros(proj.shape, bool)
+    vehicle_pix[row[inside & proj.is_owner], col[inside & proj.is_owner]] = True
+    assert not np.array_equal(img[vehicle_pix], ui._image_rgb[vehicle_pix])
+    client.press("Z")
+    assert not s.labels.any()
+
+
+def test_hidden_classes_and_the_height_filter_hide_points_from_view_and_clicks(app, demo):
+    client, ui = connect(app)
+    s = ui.session
+    sem = semantic_of(_truth(demo))
+    vehicle = (sem == VEHICLE) & s.scan.valid
+    s.assign(vehicle, VEHICLE, author=ui.author)
+    box = client.gui.handles[f"Show {VEHICLE} vehicle"]
+    box.value = False
+    box.fire("update")
+    assert VEHICLE in ui.hidden_classes
+    assert not ui._shown_set[vehicle].any() and ui._shown_set[s.scan.valid & ~vehicle].all()
+    assert len(client.scene.nodes["/scan"].points) == int((s.scan.valid & ~vehicle).sum())
+    cam = np.asarray(ui.client.camera.position, float)
+    target = _inside(ui, vehicle)
+    ui.on_click(cam, s.scan.points[target] - cam)
+    assert ui.prompt.clicks == [] or not vehicle[ui.prompt.clicks[-1][0]], "a hidden point took a click"
+    ui.set_class_shown(VEHICLE, True)
+    assert ui._shown_set[vehicle].all()
+    ui.set_max_height(0.5)
+    assert not ui._shown_set[s.scan.points[:, 2] > 0.5].any()
+    assert ui._shown_set[s.scan.valid & (s.scan.points[:, 2] <= 0.5)].all()
+    ui.set_max_height(None)
+    assert ui._shown_set.sum() == s.scan.valid.sum()
+
+
+def test_backspace_takes_back_the_last_click_and_keeps_the_mask_of_the_others(app, demo):
+    client, ui = connect(app)
+    gt = _truth(demo)
+    vehicle = semantic_of(gt) == VEHICLE
+    v = _inside(ui, vehicle)
+    ui.add_prompt(v)
+    first = ui.mask.copy()
+    ground = np.flatnonzero((semantic_of(gt) == GRASS) & ui.session.projection.is_owner)
+    ui.add_prompt(int(ground[0]))
+    assert len(ui.prompt.clicks) == 2
+    client.press("backspace")
+    assert ui.prompt.clicks == [(v, True)] and np.array_equal(ui.mask, first)
+    client.press("backspace")
+    assert ui.prompt.clicks == [] and ui.mask is None
+    assert ui.status()["markers"] == 0
