@@ -187,20 +187,18 @@ def test_click_accept_undo_redo_reload(app, demo):
         ui2.view_image()
         time.sleep(1.5)
         page.screenshot(path=str(ARTIFACTS / "app_range_image.png"))
-        # a click on the scene image (range image) at a vehicle pixel prompts SAM through that pixel
-        from types import SimpleNamespace
-
-        from annotator.app import _client as C
-
+        # a click on the range image at a vehicle pixel prompts SAM through that pixel (the scene's
+        # click handler hits the image plane: the image itself takes no clicks, so no hover wash)
+        assert not ui2._cloud.visible and ui2._image.visible, "the range image view shows the image alone"
         proj = ui2.session.projection
         vpix = np.flatnonzero(vmember & proj.is_owner)
         r, c = int(proj.pixel_row[vpix[len(vpix) // 2]]), int(proj.pixel_col[vpix[len(vpix) // 2]])
-        h, w = proj.shape
-        local = np.array([(c + 0.5) / w - 0.5, 0.5 - (r + 0.5) / h, 0.0]) * [C.IMAGE_WIDTH_M, C.IMAGE_WIDTH_M * h / w * C.IMAGE_STRETCH, 0]
-        world = C.IMAGE_CENTER + C.IMAGE_ROT @ local
+        world = ui2.pixel_world(r, c)
         cam = np.asarray(ui2.client.camera.position)
-        ui2._on_image_click(SimpleNamespace(ray_origin=tuple(cam), ray_direction=tuple(world - cam)))
+        ui2.on_click(tuple(cam), tuple(world - cam))
         assert _iou(ui2.mask, vmember) >= 0.8
+        page.wait_for_timeout(1200)
+        page.screenshot(path=str(ARTIFACTS / "app_range_image_mask.png"))
         ui2.discard()
 
 
@@ -328,5 +326,126 @@ def test_rellis_person_click_accept(tmp_path):
             assert ((saved[~person] & 0xFFFF) == 0).all(), "only the accepted mask is labelled"
             page.wait_for_timeout(800)
             page.screenshot(path=str(ARTIFACTS / "app_rellis_labelled.png"))
+    finally:
+        app.stop()
+
+
+def test_brush_polygon_hide_class_and_undo_through_the_page(app, demo):
+    from annotator.app import _browser as B
+    from annotator.app._picking import points_in_polygon, project_to_screen
+    from annotator.core.labels import read_labels
+
+    ARTIFACTS.mkdir(exist_ok=True)
+    label_file = demo / "labels" / "00" / "000000.label"
+    sem = _truth(demo) & 0xFFFF
+    with B.browser_page(f"http://127.0.0.1:{app.port}") as page:
+        ui = app.clients[-1]
+        B.wait_camera(ui, (-22.0, 0.0, 18.0))
+        s = ui.session
+        start = s.labels.copy()
+        # a brush stroke: three dabs on the ground with the grass class (number key), radius 1 m
+        B.choose(page, "Click tool (T)", "brush", ui._gui_tool)
+        ui._gui_radius.value = 1.0
+        digit = next(k for k, raw in zip("1234567890", sorted(r for r in app.ontology.labels if r)) if raw == GRASS)
+        page.keyboard.press(digit)
+        B.wait_status(page, lambda st: st["message"].startswith(f"class {GRASS} "))
+        ground = np.flatnonzero((sem == GRASS) & s.projection.is_owner & (s.labels == 0))
+        near = ground[np.argsort(np.linalg.norm(s.scan.points[ground, :2] - [6.0, 0.0], axis=1))]
+        painted = np.zeros(len(s.labels), bool)
+        for dab in range(3):
+            target = B.clickable_point(ui, near[dab * 40:], (sem == GRASS), page=page)
+            assert target is not None, "no visible grass to brush"
+            before, rev = s.labels.copy(), s.revision
+            x, y = B.screen_of(page, ui, s.scan.points[target])
+            page.mouse.click(x, y)
+            st = B.wait_status(page, lambda st: st["revision"] > rev)
+            hit = st["hit"]
+            d = np.linalg.norm(s.scan.points - s.scan.points[hit], axis=1)
+            expected = ui._shown_set & (d <= 1.0) & (before == 0)  # protect labelled points is on
+            got = s.labels != before
+            np.testing.assert_array_equal(got, expected)
+            assert ((s.labels[got] & 0xFFFF) == GRASS).all()
+            painted |= got
+        assert painted.sum() > 30
+        assert np.array_equal(read_labels(label_file) != start, painted), "the stroke is on disk"
+        page.wait_for_timeout(600)
+        page.screenshot(path=str(ARTIFACTS / "app_brush.png"))
+        for _ in range(3):  # each dab is its own edit
+            rev = s.revision
+            page.keyboard.press("z")
+            B.wait_status(page, lambda st: st["revision"] > rev)
+        np.testing.assert_array_equal(s.labels, start)
+
+        # a polygon from four clicked vertices, Enter labels what is inside
+        B.choose(page, "Click tool (T)", "polygon", ui._gui_tool)
+        box = B.canvas_box(page)
+        corners = [(0.10, 0.62), (0.40, 0.60), (0.42, 0.90), (0.08, 0.92)]
+        for k, (u, v) in enumerate(corners, start=1):
+            page.mouse.click(box["x"] + u * box["width"], box["y"] + v * box["height"])
+            B.wait_status(page, lambda st: st["polygon"] == k)
+        rev = s.revision
+        page.keyboard.press("Enter")
+        B.wait_status(page, lambda st: st["revision"] > rev and st["polygon"] == 0)
+        cam = ui.client.camera
+        uv, front = project_to_screen(s.scan.points, cam.position, cam.wxyz, cam.fov, cam.aspect)
+        expected = front & points_in_polygon(uv, corners) & ui._shown_set & (start == 0)
+        got = s.labels != start
+        assert expected.sum() > 200, "the polygon should hold ground points"
+        assert _iou(got, expected) >= 0.97, _iou(got, expected)  # vertices land on whole pixels
+        assert ((s.labels[got] & 0xFFFF) == GRASS).all()
+        rev = s.revision
+        page.keyboard.press("z")
+        B.wait_status(page, lambda st: st["revision"] > rev)
+        np.testing.assert_array_equal(s.labels, start)
+
+        # hide a class: its points leave the view (and the clicks), showing it brings them back
+        labelled = int(np.flatnonzero(start)[0]) if start.any() else None
+        hide = int(start[labelled] & 0xFFFF) if labelled is not None else 0  # unlabelled when nothing is labelled
+        name = f"Show {hide} {app.ontology.labels[hide]}" if hide else "Show unlabelled"
+        page.get_by_text("Show classes", exact=True).click()
+        page.get_by_label(name, exact=True).click()
+        B.wait_status(page, lambda st: hide in st["hidden"])
+        members = s.scan.valid & ((s.labels & 0xFFFF) == hide)
+        assert not ui._shown_set[members].any() and ui._shown_set[s.scan.valid & ~members].all()
+        assert B.status(page)["shown_points"] == int((s.scan.valid & ~members).sum())
+        page.get_by_label(name, exact=True).click()
+        B.wait_status(page, lambda st: hide not in st["hidden"])
+        assert ui._shown_set[s.scan.valid].all()
+        B.choose(page, "Click tool (T)", "SAM click", ui._gui_tool)
+
+
+def test_cold_first_click_marks_at_once_and_the_busy_indicator_says_ready(demo, tmp_path, monkeypatch):
+    from annotator.app import AnnotationApp
+    from annotator.app import _browser as B
+
+    ARTIFACTS.mkdir(exist_ok=True)
+    monkeypatch.setenv("ANNOTATOR_EMBEDDING_CACHE", "")  # no disk cache: this app encodes from scratch
+    app = AnnotationApp(demo / "data", labels_dir=tmp_path / "labels")
+    port = app.start(port=0)
+    try:
+        with B.browser_page(f"http://127.0.0.1:{port}") as page:
+            ui = app.clients[-1]
+            B.wait_camera(ui, (-22.0, 0.0, 18.0))
+            st = B.status(page)
+            busy = page.locator("#ann-busy").first.inner_text()
+            assert st["stage"] in ("opening", "encoding"), f"the scan was ready before the page: {st}"
+            assert "encoding window" in busy or "opening" in busy, busy
+            sem = _truth(demo) & 0xFFFF
+            target = B.clickable_point(ui, _instance_candidates(ui, sem == VEHICLE), sem == VEHICLE, page=page)
+            x, y = B.screen_of(page, ui, ui.session.scan.points[target])
+            page.mouse.click(x, y)
+            B.wait_status(page, lambda st: st["markers"] >= 1)
+            page.screenshot(path=str(ARTIFACTS / "app_busy.png"))
+            st = B.wait_status(page, lambda st: st["mask_seq"] > 0, timeout=120)
+            assert st["busy"] in ("ready", "") or "encoding window" in st["busy"], st["busy"]
+            seen = page.evaluate("() => window.__ann.status.map(([t, s]) => [s.markers, s.mask_seq, s.busy])")
+            first_marker = next(k for k, (m, seq, _) in enumerate(seen) if m >= 1)
+            first_mask = next(k for k, (_, seq, _) in enumerate(seen) if seq > 0)
+            assert first_marker < first_mask, "the click's marker came after its mask"
+            assert "segmenting the click" in seen[first_marker][2], seen[first_marker]
+            assert any("encoding window" in b for _, _, b in seen), "the encoding progress was never shown"
+            B.wait_status(page, lambda st: st["busy"] == "ready", timeout=180)
+            assert page.locator("#ann-busy").first.inner_text().strip().endswith("ready")
+            assert ui.mask[target]
     finally:
         app.stop()

@@ -102,6 +102,7 @@ class ClientUI:
         self.busy = ""  # what this tab waits for now ("segmenting the click ..."), "" when idle
         self.pending: Optional[tuple[int, bool]] = None  # the click being segmented: (point, positive)
         self.marker_seq = 0  # bumps whenever the click markers change
+        self.last_hit: Optional[int] = None  # the point the last scene click hit (any tool)
         # pre-label proposals to name with P: (point indices, class or None, instance or None)
         self.proposals: list[tuple[npt.NDArray[np.int64], Optional[int], Optional[int]]] = []
         self.polygon: list[tuple[float, float]] = []  # polygon tool vertices: screen (u, v) or image (row, col)
@@ -423,6 +424,7 @@ class ClientUI:
                 self.set_message("no point under the click", palette=False)
         if idx is None:
             return
+        self.last_hit = int(idx)
         if tool in ("brush", "eraser"):
             return self.brush(idx, erase=tool == "eraser")
         self.add_prompt(idx, prompt=prompt)
@@ -842,7 +844,7 @@ class ClientUI:
                 "windows": prep.windows, "preparation_error": prep.error,
                 "unsaved": s.dirty, "save_error": s.save_error or "",
                 "busy": self.busy_text(prep), "markers": len(self.positive) + len(self.negative) + (self.pending is not None),
-                "marker_seq": self.marker_seq, "view": self.view, "tool": self._gui_tool.value,
+                "marker_seq": self.marker_seq, "hit": self.last_hit, "view": self.view, "tool": self._gui_tool.value,
                 "polygon": len(self.polygon), "hidden": sorted(self.hidden_classes), "shown_points": int(self._shown.size),
                 "message": self.message}
 
