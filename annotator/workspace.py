@@ -66,13 +66,19 @@ class Workspace:
         keep: sessions kept open beyond those that cannot be evicted.
         autosave: sessions write their labels after every edit.
         ontology: when given, sessions refuse class ids it does not define.
+        import_labels: with ``labels_dir``, a scan whose labels are not there yet (no label file,
+            no journal) starts from the dataset's own labels beside the scans, as one undoable
+            edit saved to ``labels_dir``; never over labels already in ``labels_dir``. A demo
+            sequence (``demo_truth.json``) is not imported: its labels are the ground truth to
+            check against, and the demo is labelled from scratch.
 
     Temp files that killed writes left in the label folders are removed on opening.
     """
 
     def __init__(self, path: str | Path, *, profile=None, labels_dir: "str | Path | None" = None,
                  preset: str = "rin", segmenter: Optional[Segmenter] = None, segmenter_config=None,
-                 keep: int = 4, autosave: bool = True, ontology: Optional[Ontology] = None) -> None:
+                 keep: int = 4, autosave: bool = True, ontology: Optional[Ontology] = None,
+                 import_labels: bool = False) -> None:
         if labels_dir is not None and Path(labels_dir).exists() and not Path(labels_dir).is_dir():
             raise AnnotatorError(f"{labels_dir}: --labels-dir is a file, not a folder")
         self.dataset = open_dataset(path, profile, labels_dir=labels_dir)
@@ -93,6 +99,13 @@ class Workspace:
         self._threads: dict[int, threading.Thread] = {}
         self._closing = threading.Event()
         self._lock = threading.RLock()
+        # where the dataset itself keeps each frame's labels (None: no import)
+        self._own_labels: Optional[list[Path]] = None
+        self.imported: dict[int, str] = {}  # frame -> what the import did ("imported ... from ...", or why not)
+        if labels_dir is not None and import_labels:
+            own = open_dataset(path, profile).frames
+            if len(own) == len(self.dataset.frames):
+                self._own_labels = [Path(f.label_path) for f in own]
 
     # -- frames -----------------------------------------------------------------------
     def __len__(self) -> int:
@@ -151,8 +164,29 @@ class Workspace:
         session = Session(PreparedScan(scan), label_path=frame.label_path, segmenter_factory=lambda: self.segmenter,
                           preset=self.preset, autosave=self.autosave, journal=True,
                           classes=frozenset(self.ontology.labels) if self.ontology is not None else None)
+        self._import_labels(i, session)
         session.subscribe(lambda revision, i=i: self._notify(i, revision))
         return session
+
+    def _import_labels(self, i: int, session: Session) -> None:
+        """Start frame ``i`` from the dataset's own labels when ``labels_dir`` has none for it yet."""
+        from ._journal import journal_path
+
+        if self._own_labels is None:
+            return
+        own, mine = self._own_labels[i], Path(self.dataset.frames[i].label_path)
+        if own == mine or not own.is_file() or mine.exists() or journal_path(mine).exists():
+            return  # nothing to import, or the user's labels (or edits) are there: never overwritten
+        if (self.dataset.frames[i].scan_path.parent.parent / "demo_truth.json").is_file():
+            self.imported[i] = f"not imported {own.name}: the demo's labels are its ground truth"
+            return
+        try:
+            labels = read_labels(own)
+            session.set_labels(labels, description=f"import {own}", author="import")
+        except AnnotatorError as exc:
+            self.imported[i] = f"labels beside the scan not imported: {exc}"
+            return
+        self.imported[i] = f"imported {int((labels != 0).sum())} labelled points from {own}; Z undoes"
 
     def _evict(self, keep_frame: int) -> None:
         """Close the least recently used sessions beyond ``keep``; never ``keep_frame``, nor one
