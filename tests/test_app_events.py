@@ -369,3 +369,44 @@ def test_backspace_takes_back_the_last_click_and_keeps_the_mask_of_the_others(ap
     client.press("backspace")
     assert ui.prompt.clicks == [] and ui.mask is None
     assert ui.status()["markers"] == 0
+
+
+def test_labels_beside_the_scans_are_imported_once_and_never_over_the_users(demo, sam_model, tmp_path):
+    import shutil
+
+    from annotator.app import AnnotationApp
+    from annotator.core.labels import write_labels
+
+    data = tmp_path / "data"
+    shutil.copytree(demo / "data", data)
+    (data / "sequences" / "00" / "demo_truth.json").unlink()  # a dataset with labels of its own, not the demo
+    labels = tmp_path / "labels"
+    truth0 = read_labels(data / "sequences" / "00" / "labels" / "000000.label")
+    truth1 = read_labels(data / "sequences" / "00" / "labels" / "000001.label")
+    mine = np.zeros_like(truth1)
+    mine[:10] = GRASS
+    write_labels(labels / "00" / "000001.label", mine)  # a user's labels of frame 1 are there already
+    app = AnnotationApp(data, labels_dir=labels)
+    try:
+        client, ui = connect(app)
+        assert np.array_equal(ui.session.labels, truth0) and ui.message.startswith("imported"), ui.message
+        assert np.array_equal(read_labels(labels / "00" / "000000.label"), truth0), "the import is saved"
+        client.press("Z")  # the import is one undoable edit
+        assert not ui.session.labels.any() and not read_labels(labels / "00" / "000000.label").any()
+        client.press("pagedown")
+        assert np.array_equal(ui.session.labels, mine) and not ui.message.startswith("imported")
+        assert not np.array_equal(mine, truth1)
+    finally:
+        app.stop()
+    app = AnnotationApp(data, labels_dir=labels)  # again: frame 0 has labels in labels_dir now (empty)
+    try:
+        _, ui = connect(app)
+        assert not ui.session.labels.any() and ui.message == ""
+    finally:
+        app.stop()
+    app = AnnotationApp(demo / "data", labels_dir=tmp_path / "demo-labels")  # the demo: labelled from scratch
+    try:
+        _, ui = connect(app)
+        assert not ui.session.labels.any() and "ground truth" in ui.message, ui.message
+    finally:
+        app.stop()

@@ -189,8 +189,8 @@ class ClientUI:
             self.mask = None
             self.proposals = []  # they were the old frame's
             self.polygon = []
-            self.message = ""
             s = self.session
+            self.message = self.app.workspace.imported.get(self.frame, "")  # "" clears the last scan's message
             self.prompt = s.prompt()
             self.max_height = None if self._gui_height.value >= HEIGHT_OFF else float(self._gui_height.value)
             self._add_cloud()

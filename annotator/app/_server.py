@@ -54,13 +54,15 @@ class AnnotationApp:
         learn: fine-tune ``model`` in the background on the labels people accept
             (``annotator.learning``; paused while SAM encodes). The model is made on the first round.
         blink: the mask preview blinks (off: it stays, e.g. for screenshots).
+        import_labels: with ``labels_dir``, a scan with no labels there yet starts from the
+            dataset's own labels beside it (``Workspace``; never over existing labels, not for the demo).
     """
 
     def __init__(self, path: str | Path, *, labels_dir: "str | Path | None" = None, ontology: str = "rellis",
                  sensor: Optional[str] = None, preset: str = "rin", segmenter=None,
                  click_tolerance_deg: float = 0.6, sam_threads: Optional[int] = None,
                  point_size: float = POINT_SIZE, model: "str | Path | None" = None, learn: bool = False,
-                 blink: bool = True) -> None:
+                 blink: bool = True, import_labels: bool = True) -> None:
         config = None
         if segmenter is None:
             from ..segmenter import SegmenterConfig, disk_cache_mb_from_env
@@ -70,7 +72,7 @@ class AnnotationApp:
                                      disk_cache_mb=disk_cache_mb_from_env())
         self.ontology = load_ontology(ontology)
         self.workspace = Workspace(path, profile=sensor, labels_dir=labels_dir, preset=preset, segmenter=segmenter,
-                                   segmenter_config=config, ontology=self.ontology)
+                                   segmenter_config=config, ontology=self.ontology, import_labels=import_labels)
         self.workspace.on_change(self._labels_changed)
         self.click_tolerance_rad = float(np.deg2rad(click_tolerance_deg))
         self.point_size = float(point_size)
