@@ -383,15 +383,18 @@ def test_brush_polygon_hide_class_and_undo_through_the_page(app, demo):
         for k, (u, v) in enumerate(corners, start=1):
             page.mouse.click(box["x"] + u * box["width"], box["y"] + v * box["height"])
             B.wait_status(page, lambda st: st["polygon"] == k)
+        vertices = np.array(ui.polygon)  # where the page put them: on the clicked pixels
+        px = np.array([box["width"], box["height"]])
+        assert (np.abs(vertices - corners) * px).max() <= 1.5, (vertices, corners)
         rev = s.revision
         page.keyboard.press("Enter")
         B.wait_status(page, lambda st: st["revision"] > rev and st["polygon"] == 0)
         cam = ui.client.camera
         uv, front = project_to_screen(s.scan.points, cam.position, cam.wxyz, cam.fov, cam.aspect)
-        expected = front & points_in_polygon(uv, corners) & ui._shown_set & (start == 0)
+        expected = front & points_in_polygon(uv, vertices) & ui._shown_set & (start == 0)
         got = s.labels != start
         assert expected.sum() > 200, "the polygon should hold ground points"
-        assert _iou(got, expected) >= 0.97, _iou(got, expected)  # vertices land on whole pixels
+        np.testing.assert_array_equal(got, expected)
         assert ((s.labels[got] & 0xFFFF) == GRASS).all()
         rev = s.revision
         page.keyboard.press("z")
