@@ -1,71 +1,82 @@
-"""Browser-measured latency of the annotation app (headless chromium, software WebGL).
+"""Browser-measured latency of the annotation app (headless chromium, software WebGL), before and after.
 
-Prints the median time from a click on the canvas to the mask's colours arriving (the status
-element is sent right after the colours on the same websocket, so its arrival bounds them),
-and the time of a scan switch whose embedding was prefetched. Usage::
+Per source tree (this one, and with ``--repo DIR`` an older checkout, e.g. main at 9d267dd
+made with ``git archive 9d267dd | tar -x -C DIR``), in a fresh process each, without the disk
+embedding cache:
 
-    python bench/app_latency.py [--clicks 12] [--data DEMO_DIR] [--sam-threads 1]
+- cold first click: the page is opened as soon as the server runs and a vehicle is clicked at
+  once, while SAM still encodes the scan: pointerdown to the first status that shows the click's
+  marker (trees without a pending marker draw it with the mask: then it is the mask time), and
+  to the mask (the first mask of a freshly opened scan);
+- warm clicks, once the scan is encoded: the median time from a click on the canvas to the
+  mask's status arriving (the status element is sent right after the mask's points on the same
+  websocket, so its arrival bounds them).
+
+Usage::
+
+    python bench/app_latency.py [--repo BEFORE_DIR] [--clicks 12] [--sam-threads 1]
 
 ``--sam-threads 1`` (default) leaves the second core of a 2-core machine to chromium, whose
-software WebGL renders on the CPU; 0 lets onnxruntime use every core.
-
-Also printed: ``Session.prompt`` time and the server's click-event-to-mask-sent time. The rest
-is the browser: the click itself makes viser draw a frame (camera controls), and on software
-WebGL one frame of the scan costs ~20-200 ms of CPU (its point count and size), which the
-status update and the mask wait behind. Clicks are aimed at points on the canvas itself, not
-under the control panel (a click there never reaches the scene).
+software WebGL renders on the CPU. Ratios after/before are printed when ``--repo`` is given.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import shutil
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+REPO = Path(__file__).resolve().parents[1]
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--clicks", type=int, default=12)
-    ap.add_argument("--data", type=Path, default=None, help="demo folder (default: generate 2 frames)")
-    ap.add_argument("--sam-threads", type=int, default=1, help="onnxruntime threads (0: every core)")
-    ap.add_argument("--point-size", type=float, default=None, help="drawn point size, metres (default: the app's)")
-    args = ap.parse_args()
 
+def measure(data: Path, clicks: int, sam_threads: int) -> dict:
+    """Cold first click and warm click latencies of the tree on ``sys.path`` (run in a fresh process)."""
     from annotator.app import AnnotationApp
     from annotator.app import _browser as B
     from annotator.core.labels import read_labels
 
-    tmp = Path(tempfile.mkdtemp(prefix="app-bench-"))
-    data = args.data
-    if data is None:
-        from annotator.demo import DemoConfig, generate_demo
-
-        data = tmp / "demo"
-        generate_demo(data, DemoConfig(frames=2))
     gt = read_labels(data / "sequences" / "00" / "labels" / "000000.label")
-    extra = {} if args.point_size is None else {"point_size": args.point_size}
-    app = AnnotationApp(data, labels_dir=tmp / "labels", sam_threads=args.sam_threads or None, **extra)
+    inst = gt >> 16
+    objects = [k for k in np.unique(inst) if k and (inst == k).sum() > 60]
+    tmp = Path(tempfile.mkdtemp(prefix="app-bench-"))
+    app = AnnotationApp(data, labels_dir=tmp / "labels", sam_threads=sam_threads or None)
     port = app.start(port=0)
+    out: dict = {}
     try:
-        while not (app.workspace.preparation(0).stage in ("ready", "failed")):
-            time.sleep(0.2)
         with B.browser_page(f"http://127.0.0.1:{port}") as page:
             ui = app.clients[-1]
-            B.wait_camera(ui, (-22.0, 0.0, 18.0))
-            while not app.workspace.preparation(1).stage in ("ready", "failed"):  # the next scan's embedding, prefetched in the background
+            B.wait_camera(ui, (-22.0, 0.0, 18.0), timeout=60)
+            out["stage_at_first_click"] = app.workspace.preparation(0).stage
+            vehicle = inst == max(objects, key=lambda k: int((inst == k).sum()))
+            idx = np.flatnonzero(vehicle & ui.session.projection.is_owner)
+            target = B.clickable_point(ui, idx[:: max(1, len(idx) // 40)], vehicle, page=page)
+            x, y = B.screen_of(page, ui, ui.session.scan.points[target])
+            page.mouse.click(x, y)
+            B.wait_status(page, lambda st: st["mask_seq"] > 0, timeout=180)
+            out["cold_marker_ms"], out["cold_mask_ms"] = page.evaluate("""() => {
+              const a = window.__ann, t0 = a.down[a.down.length - 1];
+              let marker = null, mask = null;
+              for (const [t, s] of a.status) {
+                if (t < t0) continue;
+                if (marker === null && ((s.markers || 0) >= 1 || s.mask_seq > 0)) marker = t - t0;
+                if (mask === null && s.mask_seq > 0) mask = t - t0;
+              }
+              return [marker, mask]; }""")
+            ui.discard()
+            t0 = time.time()
+            while app.workspace.preparation(0).stage not in ("ready", "failed") and time.time() - t0 < 300:
                 time.sleep(0.2)
-            inst = gt >> 16
-            objects = [k for k in np.unique(inst) if k and (inst == k).sum() > 60]
-            lat, server, total, missed = [], [], [], 0
-            seen = []  # server-side click events, to tell a lost click from a slow one
-            on_click = ui.on_click
-            ui.on_click = lambda o, d: (seen.append(time.time()), on_click(o, d))
-            for k in (objects * 3)[: args.clicks]:
+            lat, missed = [], 0
+            for k in (objects * 3)[:clicks]:
                 member = inst == k
                 s = ui.session
                 idx = np.flatnonzero(member & s.projection.is_owner)
@@ -76,32 +87,64 @@ def main() -> int:
                     B.click_point(page, ui, target, timeout=10)
                 except TimeoutError:  # the click never reached the server (seen under heavy load)
                     missed += 1
-                    print(f"lost click: server saw {len(seen)} clicks of {len(lat) + missed} sent")
                     continue
                 ms = B.last_latency_ms(page)
                 if ms is not None:
                     lat.append(ms)
-                    st = B.status(page)
-                    server.append(st["prompt_ms"])
-                    total.append(st["server_ms"])
                 ui.discard()
                 time.sleep(0.3)
-            # scan switch with a prefetched embedding: hotkey -> the new scan's status in the DOM
-            page.mouse.move(5, 400)
-            t0 = page.evaluate("performance.now()")
-            page.keyboard.press("PageDown")
-            B.wait_status(page, lambda st: st["frame"] == 1 and st["prepared"])
-            t_switch = page.evaluate("""(t0) => { for (const [t, s] of window.__ann.status)
-                 if (t >= t0 && s.frame === 1) return t - t0; return null; }""", t0)
-            print(f"click -> mask colours (browser): median {statistics.median(lat):.0f} ms, "
-                  f"p90 {np.percentile(lat, 90):.0f} ms over {len(lat)} clicks "
-                  f"(server: Session.prompt median {statistics.median(server):.0f} ms, click event to mask sent "
-                  f"{statistics.median(total):.0f} ms; {missed} clicks lost; "
-                  f"sam threads {args.sam_threads or 'all'}, point size {app.point_size} m)")
-            print(f"scan switch with prefetched embedding (browser): {t_switch:.0f} ms")
+            out.update(warm_median_ms=statistics.median(lat), warm_p90_ms=float(np.percentile(lat, 90)),
+                       warm_clicks=len(lat), missed=missed)
     finally:
         app.stop()
         shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def run_tree(tree: Path, data: Path, args) -> dict:
+    """``measure`` in a fresh python process importing ``annotator`` from ``tree``."""
+    env = dict(os.environ, PYTHONPATH=str(tree), ANNOTATOR_EMBEDDING_CACHE="", OMP_NUM_THREADS="1",
+               OMP_WAIT_POLICY="PASSIVE")
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--data", str(data),
+           "--clicks", str(args.clicks), "--sam-threads", str(args.sam_threads)]
+    done = subprocess.run(cmd, env=env, cwd=tree, capture_output=True, text=True, timeout=1800)
+    if done.returncode != 0:
+        sys.exit(f"the run in {tree} failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repo", type=Path, default=None, help="the 'before' source tree (e.g. main at 9d267dd)")
+    ap.add_argument("--clicks", type=int, default=12)
+    ap.add_argument("--data", type=Path, default=None, help="demo folder (default: generate 2 frames)")
+    ap.add_argument("--sam-threads", type=int, default=1, help="onnxruntime threads (0: every core)")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        print(json.dumps(measure(args.data, args.clicks, args.sam_threads)))
+        return 0
+    tmp = Path(tempfile.mkdtemp(prefix="app-bench-data-"))
+    try:
+        data = args.data
+        if data is None:
+            sys.path.insert(0, str(REPO))
+            from annotator.demo import DemoConfig, generate_demo
+
+            data = tmp / "demo"
+            generate_demo(data, DemoConfig(frames=2))
+        trees = ([("before", args.repo.resolve())] if args.repo else []) + [("after", REPO)]
+        results = {name: run_tree(tree, data, args) for name, tree in trees}
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    for name, r in results.items():
+        print(f"{name:6s}: cold first click -> marker {r['cold_marker_ms']:.0f} ms, -> mask {r['cold_mask_ms']:.0f} ms "
+              f"(scan {r['stage_at_first_click']} at the click); warm click -> mask median {r['warm_median_ms']:.0f} ms, "
+              f"p90 {r['warm_p90_ms']:.0f} ms over {r['warm_clicks']} clicks ({r['missed']} lost); "
+              f"sam threads {args.sam_threads or 'all'}")
+    if "before" in results:
+        b, a = results["before"], results["after"]
+        print("after/before: " + ", ".join(f"{k} {a[k] / b[k]:.2f}" for k in ("cold_marker_ms", "cold_mask_ms", "warm_median_ms")))
     return 0
 
 
