@@ -289,7 +289,8 @@ def test_rellis_person_click_accept(tmp_path):
     truth = read_labels(RELLIS_SCAN.with_suffix(".label"))
     member = (truth & 0xFFFF) == PERSON
     assert member.sum() > 100, "RELLIS frame 104 has a person (raw id 17)"
-    app = AnnotationApp(RELLIS_SCAN, labels_dir=tmp_path / "labels")  # the shared folder is read-only
+    # the shared folder is read-only; the scan's own labels are not imported: the person is clicked from scratch
+    app = AnnotationApp(RELLIS_SCAN, labels_dir=tmp_path / "labels", import_labels=False)
     port = app.start(port=0)
     try:
         t0 = time.time()
