@@ -232,12 +232,16 @@ def test_mask_and_unlabelled_colours_are_far_from_every_packaged_class_colour():
     for name in names:
         onto = load_ontology(name)
         ids = [k for k in onto.labels if k != 0]
-        rgb = onto.colors(ids).astype(np.float64)
-        to_mask = np.linalg.norm(rgb - colors.MASK_RGB, axis=1)
-        to_grey = np.linalg.norm(rgb - colors.UNLABELLED_RGB.astype(np.float64), axis=1)
+        lab = colors.lab(onto.colors(ids))
+        to_mask = np.linalg.norm(lab - colors.lab(colors.MASK_RGB), axis=1)
+        to_grey = np.linalg.norm(lab - colors.lab(colors.UNLABELLED_RGB), axis=1)
         assert to_mask.min() >= colors.MASK_DISTANCE, (name, ids[int(np.argmin(to_mask))], to_mask.min())
         assert to_grey.min() >= colors.UNLABELLED_DISTANCE, (name, ids[int(np.argmin(to_grey))], to_grey.min())
-    assert np.linalg.norm(colors.MASK_RGB - colors.UNLABELLED_RGB) >= colors.MASK_DISTANCE
+    for other in (colors.UNLABELLED_RGB, (255, 255, 255)):  # the grey and viser's white background
+        assert np.linalg.norm(colors.lab(colors.MASK_RGB) - colors.lab(other)) >= colors.MASK_DISTANCE
+    # the Lab conversion itself: white, black and a pure red at their textbook values
+    np.testing.assert_allclose(colors.lab([[255, 255, 255], [0, 0, 0], [255, 0, 0]]),
+                               [[100, 0, 0], [0, 0, 0], [53.24, 80.09, 67.20]], atol=0.3)
 
 
 def test_scalar_modes_keep_labels_and_show_a_legend(app, demo):

@@ -915,8 +915,8 @@ class ClientUI:
         with gui.add_folder("Help", expand_by_default=False):
             gui.add_markdown(
                 "Click a point (3D) or a pixel (range image, **R**) to prompt SAM; **X** toggles "
-                "negative clicks, **Backspace** takes the last click back. The mask preview is mint "
-                "green and blinks; unlabelled points are pale grey. **Enter** accepts the mask as the "
+                "negative clicks, **Backspace** takes the last click back. The mask preview is olive "
+                "and blinks; unlabelled points are pale grey. **Enter** accepts the mask as the "
                 "class and instance; **1**-**9**, **0** pick a class (the key column of the class "
                 "table); shift-drag a box to assign/erase. Click tools (**T**): the brush paints the "
                 "class on the points within its radius of the clicked point, the eraser unlabels them, "

@@ -23,19 +23,30 @@ from ..prepared import PreparedScan
 
 ColorMode = Literal["labels", "reflectivity", "intensity", "range", "height"]
 COLOR_MODES: tuple[str, ...] = ("labels", "reflectivity", "intensity", "range", "height")
-# Mint green: the colour farthest (>= 110 in RGB) from every colour of the packaged ontologies
-# (magenta was SemanticKITTI road, 40 away); tests/test_app_events.py checks every packaged one.
-MASK_RGB = np.array([45, 255, 120], dtype=np.float32)
+# Olive: about the colour farthest (CIELAB delta E 40) from every class colour of the packaged
+# ontologies, the unlabelled grey and the white background (magenta was SemanticKITTI road,
+# delta E 5; a mint green was 28 from RELLIS tree). tests/test_app_events.py checks them all.
+MASK_RGB = np.array([144, 144, 8], dtype=np.float32)
 # Pale grey, dim on viser's white background: RELLIS concrete is (170, 170, 170), the old grey.
 UNLABELLED_RGB = np.array([225, 225, 225], dtype=np.uint8)
-MASK_DISTANCE = 100.0  # the least RGB distance between the mask colour and any class colour
-UNLABELLED_DISTANCE = 75.0  # ... between the unlabelled grey and any class colour
+MASK_DISTANCE = 35.0  # the least CIELAB delta E between the mask colour and any class colour
+UNLABELLED_DISTANCE = 15.0  # ... between the unlabelled grey and any class colour
 # Per mode: the channel's unit and whether the ramp is logarithmic.
 MODE_UNITS = {"reflectivity": ("calibrated, unitless", False), "intensity": ("sensor units", False),
               "range": ("m, log scale", True), "height": ("m", False)}
 _RAMP = np.array([  # turbo-like anchors, dark blue -> cyan -> green -> yellow -> red
     [48, 18, 59], [70, 107, 227], [40, 187, 236], [49, 242, 153],
     [162, 252, 60], [237, 208, 58], [251, 128, 34], [210, 49, 5], [122, 4, 3]], dtype=np.float32)
+
+
+def lab(rgb: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """(..., 3) sRGB in 0..255 -> CIELAB (D65): distances there follow how different colours look."""
+    c = np.asarray(rgb, dtype=np.float64) / 255.0
+    c = np.where(c > 0.04045, ((c + 0.055) / 1.055) ** 2.4, c / 12.92)
+    m = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]])
+    xyz = c @ m.T / np.array([0.9505, 1.0, 1.089])
+    f = np.where(xyz > 0.008856, np.cbrt(xyz), 7.787 * xyz + 16 / 116)
+    return np.stack([116 * f[..., 1] - 16, 500 * (f[..., 0] - f[..., 1]), 200 * (f[..., 1] - f[..., 2])], axis=-1)
 
 
 def ramp(values: npt.NDArray[np.float32]) -> npt.NDArray[np.uint8]:
@@ -151,12 +162,19 @@ def _pixels(projection: RangeProjection, points: npt.NDArray[np.bool_]) -> npt.N
 
 def image_with_mask(image: npt.NDArray[np.uint8], projection: RangeProjection,
                     mask: npt.NDArray[np.bool_] | None, *, alpha: float = 0.8) -> npt.NDArray[np.uint8]:
-    """Overlay the (N,) point mask on the (H, W, 3) image through each pixel's owner (copy)."""
+    """Overlay the (N,) point mask on the (H, W, 3) image through each pixel's owner, with a white
+    outline (its edge pixels), so it stands out from any image colour (copy)."""
     if mask is None or not mask.any():
         return image
     pix = _pixels(projection, mask)
     out = image.copy()
     out[pix] = (image[pix].astype(np.float32) * (1 - alpha) + MASK_RGB * alpha).astype(np.uint8)
+    inner = pix.copy()
+    inner[1:] &= pix[:-1]
+    inner[:-1] &= pix[1:]
+    inner[:, 1:] &= pix[:, :-1]
+    inner[:, :-1] &= pix[:, 1:]
+    out[pix & ~inner] = 255
     return out
 
 
