@@ -179,18 +179,20 @@ def image_with_mask(image: npt.NDArray[np.uint8], projection: RangeProjection,
 
 
 def image_with_labels(image: npt.NDArray[np.uint8], projection: RangeProjection, labels: npt.NDArray[np.uint32],
-                      ontology: Ontology, *, alpha: float = 0.65) -> npt.NDArray[np.uint8]:
-    """The (H, W, 3) image with each labelled pixel's class colour blended in (owner's label; copy)."""
+                      ontology: Ontology, *, alpha: float = 0.8) -> npt.NDArray[np.uint8]:
+    """The (H, W, 3) image as the range image view draws it: in dark grey (its luminance, at most
+    115 of 255), each labelled pixel (its owner's label) in its class colour, so labels, light
+    grey concrete too, read apart from the image (copy)."""
     proj = projection
+    grey = image.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32) * 0.45
+    out = np.repeat(grey[..., None], 3, axis=2)
     sem = np.zeros(proj.shape, np.uint32)
     own = proj.is_owner
     sem[proj.pixel_row[own], proj.pixel_col[own]] = semantic_of(labels[own])
     named = sem != 0
-    out = np.array(image, dtype=np.uint8, copy=True)
     if named.any():
-        rgb = ontology.colors(sem[named]).astype(np.float32)
-        out[named] = (out[named].astype(np.float32) * (1 - alpha) + rgb * alpha).astype(np.uint8)
-    return out
+        out[named] = out[named] * (1 - alpha) + ontology.colors(sem[named]).astype(np.float32) * alpha
+    return out.astype(np.uint8)
 
 
 def image_markers(image: npt.NDArray[np.uint8], pixels: list[tuple[int, int, tuple[int, int, int]]], *,
