@@ -871,7 +871,7 @@ class ClientUI:
                        f'do not close the server until this goes away.</div>')
         busy = st["busy"]
         tone = "#c62828" if busy.startswith("error") else ("#2e7d32" if busy == "ready" else "#ef6c00")
-        spin = "" if busy == "ready" or busy.startswith("error") else "&#x231B; "
+        spin = "" if busy == "ready" or busy.startswith("error") else "&#9679; "
         self._gui_status.content = (
             f'{warning}<div id="ann-busy" data-busy="{html.escape(busy)}" style="background:{tone};color:white;'
             f'padding:0.15em 0.4em;font-size:0.85em;font-weight:bold">{spin}{html.escape(busy)}</div>'
@@ -916,7 +916,7 @@ class ClientUI:
             gui.add_markdown(
                 "Click a point (3D) or a pixel (range image, **R**) to prompt SAM; **X** toggles "
                 "negative clicks, **Backspace** takes the last click back. The mask preview is olive "
-                "and blinks; unlabelled points are pale grey. **Enter** accepts the mask as the "
+                "and blinks; unlabelled points are pale blue-grey. **Enter** accepts the mask as the "
                 "class and instance; **1**-**9**, **0** pick a class (the key column of the class "
                 "table); shift-drag a box to assign/erase. Click tools (**T**): the brush paints the "
                 "class on the points within its radius of the clicked point, the eraser unlabels them, "

@@ -27,8 +27,8 @@ COLOR_MODES: tuple[str, ...] = ("labels", "reflectivity", "intensity", "range", 
 # ontologies, the unlabelled grey and the white background (magenta was SemanticKITTI road,
 # delta E 5; a mint green was 28 from RELLIS tree). tests/test_app_events.py checks them all.
 MASK_RGB = np.array([144, 144, 8], dtype=np.float32)
-# Pale grey, dim on viser's white background: RELLIS concrete is (170, 170, 170), the old grey.
-UNLABELLED_RGB = np.array([225, 225, 225], dtype=np.uint8)
+# A pale blue-grey, dim on viser's white background (delta E 19 from it): RELLIS concrete is the old grey 170.
+UNLABELLED_RGB = np.array([200, 205, 220], dtype=np.uint8)
 MASK_DISTANCE = 35.0  # the least CIELAB delta E between the mask colour and any class colour
 UNLABELLED_DISTANCE = 15.0  # ... between the unlabelled grey and any class colour
 # Per mode: the channel's unit and whether the ramp is logarithmic.
