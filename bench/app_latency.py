@@ -61,7 +61,9 @@ def measure(data: Path, clicks: int, sam_threads: int) -> dict:
             target = B.clickable_point(ui, idx[:: max(1, len(idx) // 40)], vehicle, page=page)
             x, y = B.screen_of(page, ui, ui.session.scan.points[target])
             page.mouse.click(x, y)
-            B.wait_status(page, lambda st: st["mask_seq"] > 0, timeout=180)
+            st = B.wait_status(page, lambda st: st["mask_seq"] > 0, timeout=180)
+            out["cold_server_marker_ms"] = st.get("marker_ms")  # click event -> marker sent (trees that send one)
+            out["cold_server_mask_ms"] = st["server_ms"]
             out["cold_marker_ms"], out["cold_mask_ms"] = page.evaluate("""() => {
               const a = window.__ann, t0 = a.down[a.down.length - 1];
               let marker = null, mask = null;
@@ -75,7 +77,7 @@ def measure(data: Path, clicks: int, sam_threads: int) -> dict:
             t0 = time.time()
             while app.workspace.preparation(0).stage not in ("ready", "failed") and time.time() - t0 < 300:
                 time.sleep(0.2)
-            lat, missed = [], 0
+            lat, prompt_ms, missed = [], [], 0
             for k in (objects * 3)[:clicks]:
                 member = inst == k
                 s = ui.session
@@ -91,10 +93,11 @@ def measure(data: Path, clicks: int, sam_threads: int) -> dict:
                 ms = B.last_latency_ms(page)
                 if ms is not None:
                     lat.append(ms)
+                    prompt_ms.append(B.status(page)["prompt_ms"])
                 ui.discard()
                 time.sleep(0.3)
             out.update(warm_median_ms=statistics.median(lat), warm_p90_ms=float(np.percentile(lat, 90)),
-                       warm_clicks=len(lat), missed=missed)
+                       warm_prompt_ms=statistics.median(prompt_ms), warm_clicks=len(lat), missed=missed)
     finally:
         app.stop()
         shutil.rmtree(tmp, ignore_errors=True)
@@ -138,10 +141,12 @@ def main() -> int:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     for name, r in results.items():
+        marker = r.get("cold_server_marker_ms")
         print(f"{name:6s}: cold first click -> marker {r['cold_marker_ms']:.0f} ms, -> mask {r['cold_mask_ms']:.0f} ms "
-              f"(scan {r['stage_at_first_click']} at the click); warm click -> mask median {r['warm_median_ms']:.0f} ms, "
-              f"p90 {r['warm_p90_ms']:.0f} ms over {r['warm_clicks']} clicks ({r['missed']} lost); "
-              f"sam threads {args.sam_threads or 'all'}")
+              f"(server: event -> marker sent {'-' if marker is None else f'{marker:.0f}'} ms, -> mask sent "
+              f"{r['cold_server_mask_ms']:.0f} ms; scan {r['stage_at_first_click']} at the click); warm click -> mask "
+              f"median {r['warm_median_ms']:.0f} ms, p90 {r['warm_p90_ms']:.0f} ms over {r['warm_clicks']} clicks "
+              f"(Session.prompt median {r['warm_prompt_ms']:.0f} ms; {r['missed']} lost); sam threads {args.sam_threads or 'all'}")
     if "before" in results:
         b, a = results["before"], results["after"]
         print("after/before: " + ", ".join(f"{k} {a[k] / b[k]:.2f}" for k in ("cold_marker_ms", "cold_mask_ms", "warm_median_ms")))

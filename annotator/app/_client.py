@@ -97,6 +97,7 @@ class ClientUI:
         self.mask_seq = 0  # bumps whenever this tab's mask preview changes
         self.last_prompt_ms = 0.0  # Session.prompt (with its lock wait) of the last prompt
         self.last_server_ms = 0.0  # click event to the mask's points queued for sending
+        self.last_marker_ms = 0.0  # click event to the pending marker queued (a click that waits for SAM's windows)
         self._t_event: Optional[float] = None
         self.message = ""
         self.busy = ""  # what this tab waits for now ("segmenting the click ..."), "" when idle
@@ -455,8 +456,8 @@ class ClientUI:
     def add_prompt(self, idx: int, *, negative: Optional[bool] = None, prompt=None) -> None:
         """A click on point ``idx``: the tab's prompt handle segments, the preview shows the mask.
 
-        A marker shows the click at once (yellow while SAM works: the scan's embedding may still
-        be computing), then the mask and the click's own marker. ``prompt``: the handle the click
+        While the scan's SAM windows still encode (a wait of seconds), a yellow marker shows the
+        click at once; then the mask and the click's own marker (warm, they come together). ``prompt``: the handle the click
         was aimed at; when the tab has moved to another scan since, the click is dropped.
         """
         negative = self._gui_negative.value if negative is None else negative
@@ -472,11 +473,13 @@ class ClientUI:
                 self.app.workspace.focus(self.frame, float(s.projection.pixel_col[int(idx)]))
             self.pending = (int(idx), not negative)
             self.busy = "segmenting the click (the scan's SAM windows are still encoding)" if waiting else "segmenting the click"
-            self._draw_markers()
-            if waiting or self.view == "image":
-                self._draw_image()
-            self.refresh_panel(palette=False)
-            self.client.flush()  # the marker now, before SAM runs
+            if waiting:  # a long wait: the marker now, before SAM runs (warm, it comes with the mask)
+                self._draw_markers()
+                if self.view == "image":
+                    self._draw_image()
+                self.refresh_panel(palette=False)
+                self.client.flush()
+                self.last_marker_ms = (time.perf_counter() - t_event) * 1000
             try:
                 self.mask = self.prompt.click(int(idx), positive=not negative)
             except ImportError as exc:
@@ -840,6 +843,7 @@ class ClientUI:
                 "candidate": self.prompt.shown if self.prompt is not None and self.prompt.candidates else None,
                 "candidates": [c.label for c in self.prompt.candidates] if self.prompt is not None else [],
                 "prompt_ms": round(self.last_prompt_ms, 1), "server_ms": round(self.last_server_ms, 1),
+                "marker_ms": round(self.last_marker_ms, 1),
                 "prepared": prep.stage == "ready", "stage": prep.stage, "encoded": prep.encoded,
                 "windows": prep.windows, "preparation_error": prep.error,
                 "unsaved": s.dirty, "save_error": s.save_error or "",
