@@ -8,7 +8,7 @@ embedding cache:
   once, while SAM still encodes the scan: pointerdown to the first status that shows the click's
   marker (trees without a pending marker draw it with the mask: then it is the mask time), and
   to the mask (the first mask of a freshly opened scan);
-- warm clicks, once the scan is encoded: the median time from a click on the canvas to the
+- warm clicks, once the scan and the next one are encoded (nothing left in the background): the median time from a click on the canvas to the
   mask's status arriving (the status element is sent right after the mask's points on the same
   websocket, so its arrival bounds them).
 
@@ -74,8 +74,8 @@ def measure(data: Path, clicks: int, sam_threads: int) -> dict:
               }
               return [marker, mask]; }""")
             ui.discard()
-            t0 = time.time()
-            while app.workspace.preparation(0).stage not in ("ready", "failed") and time.time() - t0 < 300:
+            t0 = time.time()  # warm: this scan and the next one (prefetched) encoded, nothing in the background
+            while any(app.workspace.preparation(k).stage not in ("ready", "failed") for k in (0, 1)) and time.time() - t0 < 300:
                 time.sleep(0.2)
             lat, prompt_ms, missed = [], [], 0
             for k in (objects * 3)[:clicks]:
