@@ -451,5 +451,18 @@ def test_cold_first_click_marks_at_once_and_the_busy_indicator_says_ready(demo, 
             B.wait_status(page, lambda st: st["busy"] == "ready", timeout=180)
             assert page.locator("#ann-busy").first.inner_text().strip().endswith("ready")
             assert ui.mask[target]
+            # a second click, then Backspace: the second is taken back, the first click's mask stays
+            hit = ui.prompt.clicks[0][0]  # the point the page's click hit (a neighbour of target, maybe)
+            solo = app.workspace.session(0).prompt()
+            first = solo.click(hit)  # the first click alone, now that every window is encoded
+            solo.close()
+            ground = np.flatnonzero((sem == GRASS) & ui.session.projection.is_owner)
+            other = B.clickable_point(ui, ground[::50], sem == GRASS, page=page)
+            B.click_point(page, ui, other)
+            assert B.status(page)["positive"] == 2
+            seq = B.status(page)["mask_seq"]
+            page.keyboard.press("Backspace")
+            st = B.wait_status(page, lambda st: st["mask_seq"] > seq)
+            assert st["positive"] == 1 and st["markers"] == 1 and np.array_equal(ui.mask, first)
     finally:
         app.stop()
