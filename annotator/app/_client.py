@@ -324,8 +324,9 @@ class ClientUI:
         if self.pending is not None:
             groups.append(("/prompts/pending", [self.pending[0]], PENDING_RGB, "circle" if self.pending[1] else "diamond"))
         for name, idx, rgb, shape in groups:
-            if idx:
-                self._markers.append(self._small_cloud(name, pts[idx], [rgb] * len(idx), MARKER_SIZE, shape))
+            if idx:  # the pending one larger: it must catch the eye during a wait of seconds, even far away
+                size = MARKER_SIZE * (3 if name.endswith("pending") else 1)
+                self._markers.append(self._small_cloud(name, pts[idx], [rgb] * len(idx), size, shape))
         if self.polygon and self.view == "3d":
             self._markers.append(self._small_cloud("/prompts/polygon", self._polygon_world, [POLYGON_RGB] * len(self.polygon),
                                                    MARKER_SIZE * 0.6, "square"))
