@@ -414,3 +414,42 @@ def test_labels_beside_the_scans_are_imported_once_and_never_over_the_users(demo
         assert not ui.session.labels.any() and "ground truth" in ui.message, ui.message
     finally:
         app.stop()
+
+
+def test_a_click_moves_its_window_to_the_front_of_the_scan_encoding(app):
+    """Workspace.focus (what a click on a scan still encoding calls): its window is encoded next."""
+    import threading
+
+    from sam_adapter._pseudo_rgb import pick_view
+
+    ws = app.workspace
+    seg = ws.segmenter
+    s = ws.session(1)
+    views = seg.windows(s.prepared, s.preset).views
+    last = len(views) - 1
+    col = (views[last].x0 + views[last].width / 2) % s.projection.shape[1]
+    assert pick_view(views, col) == last and last >= 2
+    order, first_done, go = [], threading.Event(), threading.Event()
+    real = seg.encode_view
+
+    def encode_view(prepared, preset, k):  # the real encoder, the order recorded; waits after the first
+        order.append(k)
+        out = real(prepared, preset, k)
+        if len(order) == 1:
+            first_done.set()
+            go.wait(60)
+        return out
+
+    seg.encode_view = encode_view
+    try:
+        job = threading.Thread(target=ws.prepare, args=(1,))
+        job.start()
+        assert first_done.wait(120)
+        assert ws.preparation(1).stage == "encoding" and ws.preparation(1).encoded == 0
+        ws.focus(1, col)  # a click on the last window while the first is encoding
+        go.set()
+        job.join(300)
+    finally:
+        del seg.encode_view
+    assert order[0] == 0 and order[1] == last, order
+    assert sorted(order) == list(range(len(views))) and ws.preparation(1).stage == "ready"
