@@ -41,7 +41,12 @@ class Workspace:
     """Scratch arrays reused across calls, by name and shape (a name may be used at several shapes).
 
     Values never survive a call: whatever a function returns to its caller is a fresh array.
+    Within one call a name is looked up again to reach what an earlier step left there (the
+    coordinates "pts", a quadrant's offsets), so arrays are only dropped by ``trim`` between
+    calls, never inside ``__call__``.
     """
+
+    MAX_ARRAYS = 512  # many scan sizes over time: start afresh beyond this
 
     def __init__(self) -> None:
         self._arrays: dict[tuple, np.ndarray] = {}
@@ -50,10 +55,13 @@ class Workspace:
         key = (name, shape, dtype)
         a = self._arrays.get(key)
         if a is None:
-            if len(self._arrays) >= 512:  # many sizes over time: start afresh
-                self._arrays.clear()
             a = self._arrays[key] = np.empty(shape, dtype)
         return a
+
+    def trim(self) -> None:
+        """Drop every array when there are too many; only at the start of a top-level call."""
+        if len(self._arrays) >= self.MAX_ARRAYS:
+            self._arrays.clear()
 
 
 _local = threading.local()
@@ -89,12 +97,18 @@ def parallel(tasks: list) -> list:
             if _POOL is None:
                 _POOL = ThreadPoolExecutor(max_workers=THREADS - 1, thread_name_prefix="calibration",
                                            initializer=lambda: setattr(_local, "in_pool", True))
-    futures = [_POOL.submit(t) for t in tasks[1:]]
+    futures = [_POOL.submit(_pool_task, t) for t in tasks[1:]]
     try:
         first = tasks[0]()
     finally:
         rest = [f.result() for f in futures]
     return [first] + rest
+
+
+def _pool_task(task):
+    """One task in a pool thread: its workspace is used by one task at a time, so trimming here is safe."""
+    workspace().trim()
+    return task()
 
 
 def chunks(n: int, parts: int = 0, align: int = 1) -> list[tuple[int, int]]:
@@ -577,6 +591,7 @@ def normal_planes(scan: Scan, profile: Optional[SensorProfile] = None, *, projec
         raise AnnotatorError(f"unknown normal method {method!r}: use auto, range_image or knn")
     profile = profile or scan.sensor
     ws = ws or workspace()
+    ws.trim()  # before the first lookup: the caller reads "pts" and the planes after this returns
     n_pts = len(scan)
     valid = scan.valid
     points = scan.points

@@ -492,3 +492,51 @@ def test_demo_sequence_normals_and_fit(tmp_path):
     fit = fit_near_range(collect_samples(scans, scans[0].sensor))
     r = np.linspace(3, 11, 30)
     assert np.max(np.abs(fit.model.eta(r) - NearRangeModel(**truth).eta(r))) < 0.05
+
+
+def _random_cloud(profile: SensorProfile, n: int, rng: np.random.Generator) -> Scan:
+    az = rng.uniform(-np.pi, np.pi, n)
+    el = np.radians(rng.uniform(profile.fov_down_deg, profile.fov_up_deg, n))
+    r = rng.uniform(2.0, 30.0, n)
+    p = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], 1).astype(np.float32)
+    return Scan(points=p, intensity=rng.uniform(1, 200, n).astype(np.float32), valid=np.ones(n, bool),
+                sensor=profile, format="synthetic")
+
+
+def test_many_scans_in_one_process_calibrate_as_one_at_a_time():
+    """Scans of many sizes in one thread (and in two at once) give the values of a fresh thread each.
+
+    Hundreds of sizes overflow the per-thread scratch workspace; it used to be emptied in the
+    middle of a call, so a later lookup of "pts" (or a quadrant's diagonal offsets) got a fresh,
+    unfilled array: wrong values, inf or garbage, for a few scans per process.
+    """
+    import threading
+
+    profile = SensorProfile(name="cloud", rows=8, columns=64, fov_up_deg=10.0, fov_down_deg=-20.0, intensity_max=255.0)
+    rng = np.random.default_rng(0)
+    scans = [_random_cloud(profile, 300 + 3 * k, rng) for k in range(700)]
+
+    def in_fresh_thread(scan: Scan) -> np.ndarray:
+        out = {}
+        t = threading.Thread(target=lambda: out.setdefault("n", calibrate(scan, normals="range_image").near_range_reflectivity))
+        t.start()
+        t.join()
+        return out["n"]
+
+    alone = [in_fresh_thread(s) for s in scans]
+    results: dict[int, np.ndarray] = {}
+
+    def run(indices) -> None:
+        for i in indices:
+            results[i] = calibrate(scans[i], normals="range_image").near_range_reflectivity
+
+    run(range(len(scans)))
+    wrong = [i for i in range(len(scans)) if not np.array_equal(results[i], alone[i])]
+    assert not wrong, f"{len(wrong)} scans calibrated in one thread differ from one at a time: {wrong[:5]}"
+    threads = [threading.Thread(target=run, args=(range(k, len(scans), 2),)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wrong = [i for i in range(len(scans)) if not np.array_equal(results[i], alone[i])]
+    assert not wrong, f"{len(wrong)} scans calibrated in two threads differ from one at a time: {wrong[:5]}"
