@@ -10,6 +10,14 @@ profile's default, so calibration code has something real to recover:
 
 The output is a SemanticKITTI-layout sequence (RELLIS-3D raw ids, intensity stored as raw/65535,
 organised column-major) plus per-point reflectivity and normals and ``demo_truth.json``.
+
+``DemoConfig(sensor="vlp-32c")`` renders the same scene (same seed: same geometry and poses)
+as a second, Velodyne-like sensor: its 32 beams, and a vendor-style 8-bit intensity with its
+own near-range curve, incidence response and only partly compensated range falloff::
+
+    i = round(255 * (g * rho * |n . r_hat|^gamma_v * eta_v(R) * min(1, R_ref / R)^p)^s * (1 + noise)), 0..255
+
+so cross-sensor transfer can be measured with ground truth on both sensors.
 """
 
 from __future__ import annotations
@@ -63,6 +71,16 @@ class DemoConfig:
     ground_cell_m: float = 0.5
     ground_margin_m: float = 80.0
     reflectivity: dict[int, float] = field(default_factory=lambda: dict(DEFAULT_REFLECTIVITY))
+    # The vendor-style 8-bit response of Velodyne profiles (``sensor="vlp-32c"``), see the module docstring.
+    vendor_gain: float = 1.2  # g
+    vendor_compression: float = 0.7  # s: the vendor's nonlinear 8-bit mapping
+    vendor_incidence_exponent: float = 0.5  # gamma_v: surfaces look less angle-dependent than Lambertian
+    vendor_range_exponent: float = 0.5  # p: falloff the vendor calibration leaves beyond R_ref
+    vendor_range_ref_m: float = 10.0  # R_ref
+    vendor_eta_k: float = 0.12  # eta_v: a shorter, steeper near-range curve than the Ouster-like one
+    vendor_eta_d: float = -0.5
+    vendor_eta_r_n: float = 8.0
+    vendor_noise_rel: float = 0.03
 
     def __post_init__(self) -> None:
         if self.frames < 1:
@@ -73,6 +91,10 @@ class DemoConfig:
     @property
     def near_range(self) -> NearRangeModel:
         return NearRangeModel(k=self.eta_k, d=self.eta_d, r_n=self.eta_r_n)
+
+    @property
+    def vendor_near_range(self) -> NearRangeModel:
+        return NearRangeModel(k=self.vendor_eta_k, d=self.vendor_eta_d, r_n=self.vendor_eta_r_n)
 
 
 # ---------------------------------------------------------------- mesh primitives (local frame)
@@ -331,6 +353,8 @@ class DemoScene:
         import open3d as o3d
 
         self.cfg, self.profile = cfg, load_profile(cfg.sensor)
+        # Velodyne profiles get the vendor-style 8-bit intensity; the rest the Ouster-like 16-bit one.
+        self.vendor8 = self.profile.vendor == "velodyne"
         rng = np.random.default_rng([cfg.seed, 1])
         length = (cfg.frames - 1) * cfg.frame_spacing_m
         terrain, path = _Terrain(rng), _Path(rng, -cfg.ground_margin_m, length + cfg.ground_margin_m)
@@ -399,19 +423,48 @@ class DemoScene:
         normals *= np.where(dot > 0, -1.0, 1.0)[:, None]  # face the sensor
         cos = np.abs(dot)
         rho = np.where(valid, self.tri_rho[prim], 0).astype(np.float32)
-        eta = cfg.near_range.eta(t, floor=0.0).astype(np.float64)
         noise = np.random.default_rng([cfg.seed, 2, index]).standard_normal(len(t))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            raw = cfg.intensity_constant * eta * rho * cos / t**2 * (1 + cfg.noise_rel * noise)
-        raw = np.where(valid, np.clip(np.rint(raw), 0, 65535), 0.0)
+        if self.vendor8:
+            raw = self._vendor_intensity(t, rho, cos, noise, valid)
+            stored = raw  # 0-255 as the vendor reports it (RELLIS-3D's VLP-32C files)
+        else:
+            eta = cfg.near_range.eta(t, floor=0.0).astype(np.float64)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                raw = cfg.intensity_constant * eta * rho * cos / t**2 * (1 + cfg.noise_rel * noise)
+            raw = np.where(valid, np.clip(np.rint(raw), 0, 65535), 0.0)
+            stored = raw / 65535.0
         xyz = d * t[:, None]
-        points = np.concatenate([xyz, (raw / 65535.0)[:, None]], 1).astype(np.float32)
+        points = np.concatenate([xyz, stored[:, None]], 1).astype(np.float32)
         labels = pack_labels(np.where(valid, self.tri_sem[prim], 0), np.where(valid, self.tri_inst[prim], 0))
         return DemoFrame(points, labels, rho, np.where(valid[:, None], normals, 0).astype(np.float32),
                          t.astype(np.float32), raw)
 
+    def _vendor_intensity(self, t: np.ndarray, rho: np.ndarray, cos: np.ndarray, noise: np.ndarray,
+                          valid: np.ndarray) -> np.ndarray:
+        """The vendor-style 8-bit intensity (module docstring) of ranges ``t``, float64 0..255, 0 where invalid."""
+        cfg = self.cfg
+        eta = cfg.vendor_near_range.eta(t, floor=0.0).astype(np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            falloff = np.minimum(1.0, cfg.vendor_range_ref_m / np.maximum(t, 1e-6)) ** cfg.vendor_range_exponent
+            x = cfg.vendor_gain * rho * np.abs(cos) ** cfg.vendor_incidence_exponent * eta * falloff
+            i = 255.0 * np.maximum(x, 0.0) ** cfg.vendor_compression * (1 + cfg.vendor_noise_rel * noise)
+        return np.where(valid, np.clip(np.rint(i), 0, 255), 0.0)
+
     def truth(self) -> dict:
         """The demo_truth.json content: everything needed to check calibration against truth."""
+        cfg = self.cfg
+        if self.vendor8:
+            return {**self._truth(), "near_range": {"k": cfg.vendor_eta_k, "d": cfg.vendor_eta_d, "r_n": cfg.vendor_eta_r_n},
+                    "intensity_scale": 1.0, "noise_rel": cfg.vendor_noise_rel,
+                    "vendor": {"gain": cfg.vendor_gain, "compression": cfg.vendor_compression,
+                               "incidence_exponent": cfg.vendor_incidence_exponent,
+                               "range_exponent": cfg.vendor_range_exponent, "range_ref_m": cfg.vendor_range_ref_m},
+                    "model": "stored intensity = round(255 * (gain * rho * |n.r|^incidence_exponent * eta(R) * "
+                             "min(1, range_ref_m / R)^range_exponent)^compression * (1 + noise_rel * N(0,1))) "
+                             "clipped to [0, 255]; eta(R) = 1 - exp(-k max(R + d, 0)^2) for R < r_n else 1"}
+        return self._truth()
+
+    def _truth(self) -> dict:
         cfg = self.cfg
         return {
             "generator": GENERATOR, "version": 1, "seed": cfg.seed, "frames": cfg.frames,

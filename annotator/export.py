@@ -25,6 +25,7 @@ from .core.errors import AnnotatorError
 from .core.labels import semantic_of
 from .core.ontology import Ontology
 from .io import Dataset, Frame
+from .prepared import PreparedScan
 
 LabelsOf = Callable[[int], Optional[npt.NDArray[np.uint32]]]  # frame index -> labels, or None when unlabelled
 
@@ -110,7 +111,8 @@ def channel_stats(dataset: Dataset, frames: Optional[list[int]] = None) -> dict[
     for i in (range(len(dataset)) if frames is None else frames):
         scan = dataset.load(i, labels=False)
         pts = scan.points[scan.valid].astype(np.float64)
-        values = np.column_stack([np.linalg.norm(pts, axis=1), pts, scan.intensity[scan.valid].astype(np.float64)])
+        intensity = PreparedScan(scan).stored_intensity()  # mapped when the profile has a cross-sensor map
+        values = np.column_stack([np.linalg.norm(pts, axis=1), pts, intensity[scan.valid].astype(np.float64)])
         total += values.sum(axis=0)
         square += (values ** 2).sum(axis=0)
         n += len(values)
@@ -190,7 +192,7 @@ def mmdet3d_entries(dataset: Dataset, entries: list[Entry], split: Optional[dict
         scan = dataset.load(frame.index, labels=False)
         records = np.zeros((len(scan), 4), np.float32)
         records[:, :3] = scan.points
-        records[:, 3] = scan.intensity
+        records[:, 3] = PreparedScan(scan).stored_intensity()
         seq = frame.sequence or "00"
         lidar = f"sequences/{seq}/velodyne/{frame.name}.bin"
         out.append(Entry(lidar, records.tobytes(), frame))

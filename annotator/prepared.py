@@ -119,6 +119,15 @@ class PreparedScan:
 
         return self.memo(f"pseudo_rgb:{letters}", build)
 
+    def stored_intensity(self) -> npt.NDArray[np.float32]:
+        """(N,) intensity as a file of this sensor stores it; with a cross-sensor map, the mapped
+        values as a file of the target stores them (raw / the target's ``intensity_scale``)."""
+        cmap = self.profile.cross_sensor
+        if cmap is None:
+            return self.scan.intensity
+        return self.memo("stored_intensity", lambda: (self.values("intensity")
+                                                      / np.float32(cmap.target_intensity_scale)).astype(np.float32))
+
     # -- memo -----------------------------------------------------------------------------
     def memo(self, name: str, compute: Callable[[], T]) -> T:
         """``compute()`` once per ``name`` for this scan (thread-safe); later calls return the result.
@@ -150,6 +159,9 @@ class PreparedScan:
         if channel == "range":
             return self.ranges
         if channel == "intensity":
+            if self.profile.cross_sensor is not None:  # mapped onto the target's raw units by calibration
+                cal = self.calibration
+                return np.where(cal.valid, cal.intensity, 0).astype(np.float32)
             # Raw sensor units (the profile's scale), as calibration uses them.
             return np.where(scan.valid, scan.intensity * np.float32(self.profile.intensity_scale), 0).astype(np.float32)
         if channel == "height":

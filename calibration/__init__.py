@@ -15,8 +15,8 @@ normals and nearest-neighbour pairing, matplotlib for plots. The pipeline:
 - ``class_statistics`` / ``plot_report``: per-class spread and range dependence, and plots.
 """
 
-from ._cross_sensor import (CrossSensorMap, Pairs, fit_cross_sensor, pair_points, quaternion_matrix,
-                            read_extrinsics, transform_points)
+from ._cross_sensor import (CrossSensorMap, Pairs, alternate_sectors, fit_cross_sensor, held_out_agreement, pair_points,
+                            quaternion_matrix, read_extrinsics, transform_points)
 from ._fit import (ClassFit, IncidenceFit, NearRangeFit, Samples, collect_samples, fit_eta_curve,
                    fit_incidence_exponent, fit_near_range)
 from ._normals import NormalEstimate, estimate_normals, knn_normals, range_image_normals
@@ -28,9 +28,9 @@ __all__ = [
     "RECORD_FIELDS", "Calibration", "ClassFit", "ClassStat", "CrossSensorMap", "IncidenceFit",
     "NearRangeFit",
     "NormalEstimate", "Pairs", "Samples",
-    "calibrate", "check_scan", "class_statistics", "coefficient_of_variation", "collect_samples",
+    "alternate_sectors", "calibrate", "check_scan", "class_statistics", "coefficient_of_variation", "collect_samples",
     "estimate_normals", "fit_cross_sensor", "fit_eta_curve", "fit_incidence_exponent", "fit_near_range", "fit_reflectivity_scale",
-    "format_table", "knn_normals", "near_range_eta", "pair_points", "plot_report",
+    "format_table", "held_out_agreement", "knn_normals", "near_range_eta", "pair_points", "plot_report",
     "quaternion_matrix", "range_image_normals", "rankdata", "read_extrinsics", "robust_cv",
     "spearman", "transform_points",
 ]

@@ -26,7 +26,7 @@ import numpy.typing as npt
 from annotator.core.atomic import atomic_write_text
 from annotator.core.errors import AnnotatorError, file_error
 from annotator.core import Scan
-from annotator.core.sensors import SensorProfile
+from annotator.core.sensors import CROSS_SENSOR_FORMS, CrossSensorForm, CrossSensorModel, SensorProfile
 
 from ._reflectivity import check_scan
 
@@ -159,7 +159,11 @@ def pair_points(source: Scan, target: Scan, extrinsics: np.ndarray, *, direction
 
 @dataclass(frozen=True)
 class CrossSensorMap:
-    """log(I_target) = c0 + c1 log(1 + i_source) + sum_j w_j max(R - knot_j, 0).
+    """log(y) = c0 + c1 log(1 + i_source) [+ c2 log(cos alpha_source)] + sum_j w_j max(R - knot_j, 0).
+
+    ``form`` says what y is: ``"raw"``, the target's raw intensity (the mapped scan is then
+    calibrated with the target's constants), or ``"near_range_reflectivity"``, the target's
+    near-range reflectivity itself (fitted straight onto it, with the incidence term c2).
 
     Attributes:
         intercept, slope: c0, c1.
@@ -168,6 +172,8 @@ class CrossSensorMap:
         target_profile: the target profile (dict) whose near-range model and scale apply.
         max_intensity: clip of the mapped raw intensity (the target's ``intensity_max``).
         stats: fit and pairing numbers for the report.
+        form: ``"raw"`` or ``"near_range_reflectivity"``.
+        incidence_slope: c2 (0 for the raw form).
     """
 
     intercept: float
@@ -179,15 +185,28 @@ class CrossSensorMap:
     target_profile: dict[str, Any]
     max_intensity: float
     stats: dict[str, Any] = field(default_factory=dict)
+    form: CrossSensorForm = "raw"
+    incidence_slope: float = 0.0
+
+    def to_model(self) -> CrossSensorModel:
+        """The map as a sensor profile's ``cross_sensor`` field (target constants included)."""
+        target = SensorProfile.from_dict(self.target_profile, source="cross-sensor map target_profile")
+        return CrossSensorModel(
+            target=target.name, form=self.form, intercept=self.intercept, slope=self.slope, knots=self.knots,
+            weights=self.weights, incidence_slope=self.incidence_slope,
+            target_intensity_scale=target.intensity_scale, target_intensity_max=self.max_intensity,
+            target_near_range=target.near_range, target_incidence_exponent=target.incidence_exponent,
+            target_reflectivity_scale=target.reflectivity_scale, target_fitted=target.calibration_fitted)
+
+    def source_profile(self, source: SensorProfile) -> SensorProfile:
+        """``source`` with this map as its ``cross_sensor`` field: calibration then applies it everywhere."""
+        return source.replace(cross_sensor=self.to_model())
 
     def raw(self, intensity: npt.ArrayLike, range_m: npt.ArrayLike) -> npt.NDArray[np.float32]:
-        """Mapped raw target intensity (N,) of source intensities and source ranges (m)."""
-        i = np.asarray(intensity, np.float64)
-        r = np.asarray(range_m, np.float64)
-        z = self.intercept + self.slope * np.log1p(np.maximum(i, 0.0))
-        for k, w in zip(self.knots, self.weights):
-            z += w * np.maximum(r - k, 0.0)
-        return np.clip(np.exp(np.minimum(z, 50.0)), 0.0, self.max_intensity).astype(np.float32)
+        """Mapped raw target intensity (N,) of source intensities and source ranges (m) (raw form only)."""
+        if self.form != "raw":
+            raise AnnotatorError(f"this cross-sensor map gives {self.form}, not raw intensity")
+        return self.to_model().predict(intensity, range_m)
 
     def apply(self, scan: Scan) -> Scan:
         """A copy of ``scan`` with mapped intensity and a sensor profile that calibrates it like the target.
@@ -197,6 +216,8 @@ class CrossSensorMap:
         its intensity is stored in raw units (``intensity_scale`` 1).
         """
         check_scan(scan)
+        if self.form != "raw":
+            raise AnnotatorError(f"this cross-sensor map gives {self.form}: calibrate with source_profile() instead")
         from dataclasses import replace
 
         target = SensorProfile.from_dict(self.target_profile, source="cross-sensor map target_profile")
@@ -211,7 +232,9 @@ class CrossSensorMap:
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "model": "log(I_target) = intercept + slope * log(1 + i_source) + sum_j weights[j] * max(R - knots[j], 0)",
+            "model": "log(y) = intercept + slope * log(1 + i_source) + incidence_slope * log(cos_source) "
+                     "+ sum_j weights[j] * max(R - knots[j], 0); y: the target's form",
+            "form": self.form, "incidence_slope": self.incidence_slope,
             "intercept": self.intercept, "slope": self.slope, "knots": list(self.knots),
             "weights": list(self.weights), "source_sensor": self.source_sensor,
             "target_sensor": self.target_sensor, "max_intensity": self.max_intensity,
@@ -230,13 +253,18 @@ class CrossSensorMap:
                        knots=tuple(float(k) for k in d["knots"]), weights=tuple(float(w) for w in d["weights"]),
                        source_sensor=str(d["source_sensor"]), target_sensor=str(d["target_sensor"]),
                        target_profile=dict(d["target_profile"]), max_intensity=float(d["max_intensity"]),
-                       stats=dict(d.get("stats", {})))
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+                       stats=dict(d.get("stats", {})), form=str(d.get("form", "raw")),
+                       incidence_slope=float(d.get("incidence_slope", 0.0)))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
             raise file_error(path, f"not a cross-sensor map: {exc}") from None
 
 
-def _design(intensity: np.ndarray, range_m: np.ndarray, knots: Sequence[float]) -> np.ndarray:
+def _design(intensity: np.ndarray, range_m: np.ndarray, knots: Sequence[float],
+            cos_incidence: Optional[np.ndarray] = None) -> np.ndarray:
+    """Columns: 1, log(1 + i), [log cos], then max(R - knot, 0) per knot (``CrossSensorModel.predict``'s terms)."""
     cols = [np.ones_like(range_m), np.log1p(np.maximum(intensity, 0.0))]
+    if cos_incidence is not None:
+        cols.append(np.log(np.clip(cos_incidence, 1e-3, 1.0)))
     cols += [np.maximum(range_m - k, 0.0) for k in knots]
     return np.stack(cols, axis=1)
 
@@ -258,28 +286,80 @@ def robust_lstsq(a: np.ndarray, y: np.ndarray, *, iterations: int = 20, huber: f
 
 def fit_cross_sensor(source: Scan, target: Scan, pairs: Pairs, target_profile: SensorProfile, *,
                      knots: Sequence[float] = (0.0, 2.0, 4.0, 6.0, 8.0, 12.0, 20.0, 40.0),
-                     train: Optional[np.ndarray] = None) -> CrossSensorMap:
+                     train: Optional[np.ndarray] = None, form: CrossSensorForm = "raw") -> CrossSensorMap:
     """Fit the mapping on paired points (only ``train`` pairs when given, a (P,) bool mask).
 
-    Target intensity is in the target's raw units; pairs with zero intensity on either side
-    are left out (the log is undefined and they carry no gain information).
+    ``form="raw"``: onto the target's raw intensity. ``form="near_range_reflectivity"``: onto
+    the target's near-range reflectivity (calibrated with ``target_profile``), with the source's
+    incidence angle as a further term. Pairs with zero on either side are left out (the log is
+    undefined and they carry no gain information).
     """
+    from ._reflectivity import calibrate
+
     check_scan(source)
     check_scan(target)
-    i_s = source.raw_intensity[pairs.source_index].astype(np.float64)
-    i_t = target.raw_intensity[pairs.target_index].astype(np.float64)
-    r_s = np.linalg.norm(source.points[pairs.source_index], axis=1).astype(np.float64)
-    use = (i_t > 0) & (i_s > 0)
+    if form not in CROSS_SENSOR_FORMS:
+        raise AnnotatorError(f"cross-sensor form must be {' or '.join(CROSS_SENSOR_FORMS)}, not {form!r}")
+    si, ti = pairs.source_index, pairs.target_index
+    i_s = source.raw_intensity[si].astype(np.float64)
+    r_s = np.linalg.norm(source.points[si], axis=1).astype(np.float64)
+    cos_s = None
+    if form == "raw":
+        y = target.raw_intensity[ti].astype(np.float64)
+        use = np.ones(si.size, bool)
+    else:
+        tcal = calibrate(target, target_profile.replace(cross_sensor=None))
+        scal = calibrate(source, source.sensor.replace(cross_sensor=None))  # its geometry: cos(alpha)
+        y = tcal.near_range_reflectivity[ti].astype(np.float64)
+        cos_s = scal.cos_incidence[si].astype(np.float64)
+        use = tcal.valid[ti] & scal.valid[si]
+    use &= (y > 0) & (i_s > 0)
     if train is not None:
         use &= train
     if use.sum() < 50:
         raise AnnotatorError(f"only {int(use.sum())} co-located pairs with intensity on both sensors: cannot fit a mapping")
     knots = tuple(k for k in knots if k < np.percentile(r_s[use], 95))
-    x, sigma = robust_lstsq(_design(i_s[use], r_s[use], knots), np.log(i_t[use]))
+    x, sigma = robust_lstsq(_design(i_s[use], r_s[use], knots, None if cos_s is None else cos_s[use]), np.log(y[use]))
+    c2 = 0.0
+    if cos_s is not None:
+        c2, x = float(x[2]), np.delete(x, 2)
     stats = {"pairs": int(pairs.source_index.size), "fit_pairs": int(use.sum()), "residual_sigma_log": sigma,
              "direction": pairs.direction, "nn_median_m": pairs.nn_median, "gate_m": pairs.gate,
              "pair_distance_median_m": float(np.median(pairs.distance))}
     return CrossSensorMap(intercept=float(x[0]), slope=float(x[1]), knots=knots, weights=tuple(float(v) for v in x[2:]),
                           source_sensor=source.sensor.name, target_sensor=target_profile.name,
-                          target_profile=target_profile.to_dict(), max_intensity=float(target_profile.intensity_max),
-                          stats=stats)
+                          target_profile=target_profile.replace(cross_sensor=None).to_dict(),
+                          max_intensity=float(target_profile.intensity_max), stats=stats, form=form,
+                          incidence_slope=c2)
+
+
+def alternate_sectors(points: npt.NDArray[np.float32], width_deg: float = 30.0) -> npt.NDArray[np.bool_]:
+    """(N,) True for points in even ``width_deg`` azimuth sectors: a spatial train / held-out split."""
+    az = np.degrees(np.arctan2(points[:, 1], points[:, 0])) + 180.0
+    return (np.floor(az / width_deg).astype(int) % 2) == 0
+
+
+def held_out_agreement(source: Scan, target: Scan, pairs: Pairs, maps: Sequence[CrossSensorMap],
+                       target_profile: SensorProfile, held_out: npt.NDArray[np.bool_]) -> dict[str, Any]:
+    """Rank correlation (Spearman) of each map's near-range reflectivity with the target's, on held-out pairs.
+
+    Every map is applied the way every command applies it (through the source profile's
+    ``cross_sensor`` field); the pairs are those of ``held_out`` (a (P,) mask) where both
+    calibrations are valid, the same pairs for every map. Keys: ``"pairs"``, ``"unmapped"``
+    (the source's raw intensity) and each map's ``form``.
+    """
+    from ._reflectivity import calibrate
+    from ._report import spearman
+
+    tcal = calibrate(target, target_profile.replace(cross_sensor=None))
+    cals = [calibrate(source, m.source_profile(source.sensor)) for m in maps]
+    si, ti = pairs.source_index, pairs.target_index
+    keep = held_out & tcal.valid[ti]
+    for c in cals:
+        keep &= c.valid[si]
+    si, ti = si[keep], ti[keep]
+    truth = tcal.near_range_reflectivity[ti]
+    out: dict[str, Any] = {"pairs": int(si.size), "unmapped": spearman(source.raw_intensity[si], truth)}
+    for m, c in zip(maps, cals):
+        out[m.form] = spearman(c.near_range_reflectivity[si], truth)
+    return out

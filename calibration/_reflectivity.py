@@ -11,7 +11,7 @@ land in a stable range from scan to scan.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Optional, Sequence
 
 import numpy as np
@@ -154,6 +154,9 @@ def calibrate(scan: Scan, profile: Optional[SensorProfile] = None, *, projection
         AnnotatorError: the scan has no intensity or no valid point.
     """
     profile = profile or scan.sensor
+    if profile.cross_sensor is not None and intensity is None:
+        return _calibrate_mapped(scan, profile, projection=projection, normals=normals, smooth=smooth,
+                                 flat_tol=flat_tol, min_cos=min_cos, min_range=min_range)
     if intensity is None:
         check_scan(scan)
     elif scan.num_valid == 0:
@@ -222,6 +225,33 @@ def calibrate(scan: Scan, profile: Optional[SensorProfile] = None, *, projection
     return Calibration(range=rng, normals=normals_out, cos_incidence=cos, intensity=inten, reflectivity=refl,
                        near_range_reflectivity=nrefl, valid=valid, normal_ok=normal_ok & valid, scale=float(scale),
                        normal_method=method, profile=profile)
+
+
+def _calibrate_mapped(scan: Scan, profile: SensorProfile, **options) -> Calibration:
+    """``calibrate`` through the profile's cross-sensor map: every value on the target's scale.
+
+    The result's ``profile`` is the source geometry with the target's constants
+    (``CrossSensorModel.target_profile``), so ``eta()`` and the scale are the target's.
+    """
+    check_scan(scan)
+    cmap = profile.cross_sensor
+    target = cmap.target_profile(profile)
+    raw = scan.raw_intensity
+    if cmap.form == "raw":
+        mapped = cmap.predict(raw, scan.range) * scan.valid
+        return calibrate(scan, target, intensity=mapped, **options)
+    # The map gives near-range reflectivity itself; the geometry pass supplies R and cos(alpha).
+    cal = calibrate(scan, target, intensity=raw, **options)
+    v = cal.valid
+    nrefl = cmap.predict(raw, cal.range, cal.cos_incidence) * v
+    refl = nrefl * near_range_eta(cal.range, target.near_range)
+    # Back through the target's model: I = rho cos^gamma / (R^2 scale).
+    cos_term = np.power(np.maximum(cal.cos_incidence, np.float32(min(options.get("min_cos", 0.1), 1.0))),
+                        np.float32(target.incidence_exponent))
+    inten = np.divide(refl * cos_term, np.maximum(cal.range, np.float32(1e-3)) ** 2 * np.float32(cal.scale)) * v
+    inten = np.minimum(inten, np.float32(target.intensity_max))
+    return replace(cal, intensity=inten.astype(np.float32), reflectivity=refl.astype(np.float32),
+                   near_range_reflectivity=nrefl.astype(np.float32))
 
 
 def fit_reflectivity_scale(values: npt.ArrayLike, *, percentiles: Sequence[float] = (1.0, 99.0)) -> tuple[float, float]:

@@ -5,7 +5,8 @@
   profile).
 - ``apply SCAN --profile P --out OUT.npy [--bin OUT.bin]``: per-point calibrated values.
 - ``report SCANS_OR_DATASET --profile P --out report.png``: plots and the per-class table.
-- ``fit-cross --source S --target T --extrinsics E --out map.json``: cross-sensor mapping.
+- ``fit-cross --source S --target T --extrinsics E --out map.json``: cross-sensor mapping, and
+  ``map.profile.json``, the source profile with the map in it (every command then applies it).
 """
 
 from __future__ import annotations
@@ -83,7 +84,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     x.add_argument("--source-sensor", help="source profile (default: detected)")
     x.add_argument("--target-sensor", help="target scan's profile (default: detected)")
     x.add_argument("--target-profile", help="profile whose eta and scale apply after mapping (default: the target's)")
-    x.add_argument("--out", required=True, type=Path, metavar="map.json")
+    x.add_argument("--form", choices=("raw", "near_range_reflectivity"), default="raw",
+                   help="what the map predicts: the target's raw intensity (then calibrated with the target's "
+                        "constants; default) or its near-range reflectivity directly; both are measured")
+    x.add_argument("--out", required=True, type=Path, metavar="map.json",
+                   help="the map; beside it MAP.profile.json, the source profile with the map as its cross_sensor "
+                        "field (use it as --sensor / --profile anywhere)")
     x.set_defaults(func=run_fit_cross)
 
 
@@ -155,6 +161,9 @@ def run_fit(args: argparse.Namespace) -> int:
         raise AnnotatorError(f"--near-range must exceed 1 m, not {args.near_range}")
     gamma = _incidence_exponent(args.incidence_exponent)
     base = _first_profile(args.inputs, args.profile)
+    if base.cross_sensor is not None:
+        raise AnnotatorError(f"profile {base.name!r} maps onto {base.cross_sensor.target!r} (cross_sensor): "
+                             "fit the sensor's own profile, without the map")
     samples = collect_samples(_scans(args.inputs, args.profile, args.max_frames), base, ignore=ignore,
                               normals=args.normals)
     fit = fit_near_range(samples, r_n=args.near_range, bin_width=args.bin_width, names=onto.labels,
@@ -204,7 +213,8 @@ def run_apply(args: argparse.Namespace) -> int:
     atomic_write(args.out, lambda fh: np.save(fh, rec, allow_pickle=False))
     written = [args.out]
     if args.bin:
-        data = cal.xyzirn(scan.points, scan.intensity)
+        # With a cross-sensor map the intensity column is the mapped one (the target's raw units).
+        data = cal.xyzirn(scan.points, None if profile.cross_sensor is not None else scan.intensity)
         atomic_write(args.bin, lambda fh: fh.write(np.ascontiguousarray(data, "<f4").tobytes()))
         written.append(args.bin)
     profile.save(prof_path)
@@ -283,22 +293,33 @@ def run_report(args: argparse.Namespace) -> int:
 
 
 def run_fit_cross(args: argparse.Namespace) -> int:
-    from calibration import calibrate, fit_cross_sensor, pair_points, read_extrinsics, spearman
+    from calibration import (alternate_sectors, calibrate, fit_cross_sensor, held_out_agreement, pair_points,
+                             read_extrinsics, spearman)
 
     from ..io import load_scan
     from ..core.sensors import load_profile
 
+    if args.out.suffix != ".json":
+        raise AnnotatorError(f"--out must end in .json, not {args.out.name!r}")
+    prof_path = args.out.with_name(args.out.stem + ".profile.json")
+    for out in (args.out, prof_path):
+        check_output_path(out)
     source = load_scan(args.source, args.source_sensor)
     target = load_scan(args.target, args.target_sensor)
     target_profile = load_profile(args.target_profile) if args.target_profile else target.sensor
+    if source.sensor.cross_sensor is not None or target_profile.cross_sensor is not None:
+        raise AnnotatorError("fit-cross takes profiles without a cross_sensor map (the source's raw intensity "
+                             "is what it maps; the target's own constants are what it maps onto)")
     extr, key = read_extrinsics(args.extrinsics, args.key)
     pairs = pair_points(source, target, extr, direction=args.direction, max_distance=args.max_distance)
     # Fit on alternate 30-degree azimuth sectors, evaluate on the others (held out).
-    p = source.points[pairs.source_index]
-    train = (np.floor((np.degrees(np.arctan2(p[:, 1], p[:, 0])) + 180.0) / 30.0).astype(int) % 2) == 0
-    cmap = fit_cross_sensor(source, target, pairs, target_profile, train=train)
+    train = alternate_sectors(source.points[pairs.source_index])
+    maps = {form: fit_cross_sensor(source, target, pairs, target_profile, train=train, form=form)
+            for form in ("raw", "near_range_reflectivity")}
+    cmap = maps[args.form]
+    forms = held_out_agreement(source, target, pairs, list(maps.values()), target_profile, ~train)
     tcal = calibrate(target, target_profile)
-    mapped = cmap.apply(source)
+    mapped = maps["raw"].apply(source)
     scal = calibrate(mapped)
     test = ~train
     si, ti = pairs.source_index[test], pairs.target_index[test]
@@ -310,12 +331,15 @@ def run_fit_cross(args: argparse.Namespace) -> int:
                      "after": spearman(mapped.intensity[si], tcal.intensity[ti])},
         "near_range_reflectivity": {"before": spearman(source.raw_intensity[si], tcal.near_range_reflectivity[ti]),
                                     "after": spearman(scal.near_range_reflectivity[si], tcal.near_range_reflectivity[ti])},
+        # Each form's mapped near-range reflectivity against the target's, through the source profile.
+        "forms": forms,
     }
     stats = dict(cmap.stats, extrinsics=str(args.extrinsics), key=key, evaluation=ev)
     from dataclasses import replace
 
     cmap = replace(cmap, stats=stats)
     cmap.save(args.out)
+    cmap.source_profile(source.sensor).save(prof_path)
     nn = pairs.nn_median
     print(f"direction: {pairs.direction} (median NN distance as given {nn.get('as-given', float('nan')):.3f} m, "
           f"inverse {nn.get('inverse', float('nan')):.3f} m); {pairs.source_index.size} pairs within {pairs.gate} m")
@@ -324,5 +348,11 @@ def run_fit_cross(args: argparse.Namespace) -> int:
     print(f"held-out rank correlation with the target's raw intensity: {ev['raw_form']['before']:.3f} -> "
           f"{ev['raw_form']['after']:.3f}; with its near-range reflectivity: "
           f"{ev['near_range_reflectivity']['before']:.3f} -> {ev['near_range_reflectivity']['after']:.3f}")
-    print(f"wrote {args.out}")
+    print(f"held-out rank correlation of mapped with target near-range reflectivity ({forms['pairs']} pairs): "
+          f"unmapped {forms['unmapped']:.3f}, raw-form map {forms['raw']:.3f}, reflectivity-target map "
+          f"{forms['near_range_reflectivity']:.3f} (saved: {args.form})")
+    if not target_profile.calibration_fitted:
+        print(f"note: target profile {target_profile.name!r} is an unfitted default; fit it with "
+              "'annotator calibrate fit' and pass it as --target-profile")
+    print(f"wrote {args.out} and {prof_path} (use it as --sensor)")
     return 0

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..core.errors import AnnotatorError
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -21,12 +23,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("out", metavar="OUT", type=Path, help="output folder")
     p.add_argument("--frames", type=int, default=10, metavar="N", help="number of frames, 1 m apart (default 10)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="scene and noise seed (default 0)")
+    p.add_argument("--sensor", default="os1-64", metavar="NAME",
+                   help="the sensor that scans the scene (default os1-64); vlp-32c renders the same scene with "
+                        "32 beams and a vendor-style 8-bit intensity (a second sensor for cross-sensor tests)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from ..demo import DemoConfig, generate_demo  # open3d loads only when this command runs
 
-    summary = generate_demo(args.out, DemoConfig(frames=args.frames, seed=args.seed))
+    from ..core.sensors import load_profile
+
+    profile = load_profile(args.sensor)
+    if profile.beam_altitudes_deg is None:
+        raise AnnotatorError(f"--sensor {args.sensor}: the demo needs a profile with beam_altitudes_deg")
+    summary = generate_demo(args.out, DemoConfig(frames=args.frames, seed=args.seed, sensor=profile.name))
     print(summary.line())
     return 0

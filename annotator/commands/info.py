@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 import numpy as np
 
@@ -90,8 +91,10 @@ def run(args: argparse.Namespace) -> int:
         if frame != 0:
             raise AnnotatorError(f"{path}: --frame {frame} given, but a single scan has only frame 0 "
                                  "(--frame picks a frame of a recording or a dataset)")
-        info = scan_info(load_scan(path, args.sensor, format=args.format))
+        scan = load_scan(path, args.sensor, format=args.format)
+        info = scan_info(scan)
         print(json.dumps(info, indent=1)) if args.json else _print_scan(info)
+        _warn_unfitted(scan.sensor)
         return 0
     ds = open_dataset(path, args.sensor)
     if frame >= len(ds):
@@ -105,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
         "labelled_frames": labelled,
         "poses": sorted(ds.poses),
         "frame": frame,
-        "scan": scan_info(ds.load(frame)),
+        "scan": scan_info(scan := ds.load(frame)),
     }
     if args.json:
         print(json.dumps(info, indent=1))
@@ -114,4 +117,14 @@ def run(args: argparse.Namespace) -> int:
               f"{labelled} labelled, poses for {len(ds.poses)} sequence(s)")
         print(f"frame {frame}:")
         _print_scan(info["scan"])
+    _warn_unfitted(scan.sensor)
     return 0
+
+
+def _warn_unfitted(profile) -> None:
+    """The one-line warning of an unfitted profile, on stderr (stdout stays parseable with --json)."""
+    from ..core.sensors import unfitted_warning
+
+    line = unfitted_warning(profile)
+    if line:
+        print(f"annotator: warning: {line}", file=sys.stderr)

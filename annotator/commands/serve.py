@@ -61,6 +61,11 @@ def run(args: argparse.Namespace) -> int:
             raise AnnotatorError(f"{args.model}: no such model file (train one with annotator train, or add --learn)")
         app.prelabeler()  # a bad model file fails here, in one line
     app.check_first_frame()
+    from ..core.sensors import unfitted_warning
+
+    unfitted = unfitted_warning(app.workspace.session(0).prepared.profile)
+    if unfitted:
+        print(f"annotator: warning: {unfitted}", file=sys.stderr)
     signal.signal(signal.SIGTERM, _interrupt)  # `kill` saves like Ctrl-C does
     app.start(host=args.host, port=args.port, allow_hosts=args.allow_host)
     if not is_loopback(args.host):

@@ -49,6 +49,94 @@ class NearRangeModel:
         return np.maximum(eta, floor).astype(np.float32)
 
 
+CrossSensorForm = Literal["raw", "near_range_reflectivity"]
+CROSS_SENSOR_FORMS = ("raw", "near_range_reflectivity")
+
+
+@dataclass(frozen=True)
+class CrossSensorModel:
+    """This sensor's intensity on another sensor's scale (``annotator calibrate fit-cross``).
+
+    log(y) = intercept + slope log(1 + i) + incidence_slope log(cos alpha) + sum_j weights[j] max(R - knots[j], 0),
+    with i this sensor's raw intensity, R its range (m) and alpha its incidence angle. ``form``
+    says what y is: ``"raw"``, the target's raw intensity (calibrated afterwards with the
+    target's constants below), or ``"near_range_reflectivity"``, the target's near-range
+    reflectivity itself (its reflectivity and intensity follow by inverting the target's model).
+
+    Attributes:
+        target: the target profile's name.
+        target_*: the target's calibration constants that the mapped values are calibrated with.
+        target_fitted: whether those constants came from ``calibrate fit`` (not a packaged default).
+    """
+
+    target: str
+    form: CrossSensorForm
+    intercept: float
+    slope: float
+    knots: tuple[float, ...] = ()
+    weights: tuple[float, ...] = ()
+    incidence_slope: float = 0.0
+    target_intensity_scale: float = 1.0
+    target_intensity_max: float = 1.0
+    target_near_range: Optional[NearRangeModel] = None
+    target_incidence_exponent: float = 1.0
+    target_reflectivity_scale: Optional[tuple[float, float]] = None
+    target_fitted: bool = False
+
+    def __post_init__(self) -> None:
+        try:
+            _check_cross(self)
+        except ValueError as exc:
+            raise AnnotatorError(f"cross_sensor: {exc}") from None
+
+    def predict(self, intensity: np.ndarray, range_m: np.ndarray,
+                cos_incidence: Optional[np.ndarray] = None) -> np.ndarray:
+        """(N,) float32 mapped values (``form``) of raw intensities, ranges (m) and cos(incidence) (default 1)."""
+        z = self.intercept + self.slope * np.log1p(np.maximum(np.asarray(intensity, np.float64), 0.0))
+        r = np.asarray(range_m, np.float64)
+        for k, w in zip(self.knots, self.weights):
+            z += w * np.maximum(r - k, 0.0)
+        if self.incidence_slope and cos_incidence is not None:
+            z += self.incidence_slope * np.log(np.clip(np.asarray(cos_incidence, np.float64), 1e-3, 1.0))
+        top = self.target_intensity_max if self.form == "raw" else np.inf
+        return np.clip(np.exp(np.minimum(z, 50.0)), 0.0, top).astype(np.float32)
+
+    def target_profile(self, source: "SensorProfile") -> "SensorProfile":
+        """``source``'s geometry with the target's calibration constants, for values already in target raw units."""
+        return source.replace(name=f"{source.name}->{self.target}", intensity_scale=1.0,
+                              intensity_max=self.target_intensity_max, near_range=self.target_near_range,
+                              incidence_exponent=self.target_incidence_exponent,
+                              reflectivity_scale=self.target_reflectivity_scale, cross_sensor=None)
+
+    @classmethod
+    def from_dict(cls, data: Any) -> "CrossSensorModel":
+        """Build from parsed JSON; ValueError naming the first bad key."""
+        if not isinstance(data, dict):
+            raise ValueError(f"cross_sensor must be an object, not {data!r}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown cross_sensor field(s): {', '.join(unknown)}")
+        missing = [k for k in ("target", "form", "intercept", "slope") if k not in data]
+        if missing:
+            raise ValueError(f"cross_sensor is missing field(s): {', '.join(missing)}")
+        d = dict(data)
+        for key in ("knots", "weights", "target_reflectivity_scale"):
+            if d.get(key) is not None:
+                if not isinstance(d[key], list):
+                    raise ValueError(f"cross_sensor.{key} must be a list of numbers, not {d[key]!r}")
+                d[key] = tuple(d[key])
+        nr = d.get("target_near_range")
+        if nr is not None:
+            if not isinstance(nr, dict) or set(nr) != {"k", "d", "r_n"}:
+                raise ValueError(f"cross_sensor.target_near_range must be an object with k, d and r_n, not {nr!r}")
+            try:
+                d["target_near_range"] = NearRangeModel(**nr)
+            except AnnotatorError as exc:
+                raise ValueError(f"cross_sensor.target_{exc}") from None
+        return cls(**d)
+
+
 @dataclass(frozen=True)
 class SensorProfile:
     """Geometry and conventions of one LiDAR model.
@@ -76,6 +164,8 @@ class SensorProfile:
         incidence_exponent: gamma of the incidence model I ~ rho cos(alpha)^gamma / R^2; 1 is
             Lambertian (the paper's model), lower values suit surfaces that scatter more evenly
             (``annotator calibrate fit`` measures it from labelled scans).
+        cross_sensor: a map of this sensor's intensity onto another sensor's scale; calibration
+            applies it, so every consumer sees the target's units (``calibrate fit-cross``).
     """
 
     name: str
@@ -95,6 +185,7 @@ class SensorProfile:
     near_range: Optional[NearRangeModel] = None
     reflectivity_scale: Optional[tuple[float, float]] = None
     incidence_exponent: float = 1.0
+    cross_sensor: Optional[CrossSensorModel] = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -107,6 +198,13 @@ class SensorProfile:
     def organized(self) -> bool:
         """True when files of this sensor store one point per beam and azimuth step."""
         return self.organization is not None
+
+    @property
+    def calibration_fitted(self) -> bool:
+        """True when the reflectivity constants were fitted (``calibrate fit``, or a map onto a fitted target)."""
+        if self.cross_sensor is not None:
+            return self.cross_sensor.target_fitted
+        return "calibration_fit" in self.extra
 
     @property
     def points_per_scan(self) -> int:
@@ -156,6 +254,8 @@ class SensorProfile:
                 if not isinstance(nr, dict) or set(nr) != {"k", "d", "r_n"}:
                     raise ValueError(f"near_range must be an object with k, d and r_n, not {nr!r}")
                 d["near_range"] = NearRangeModel(**nr)
+            if d.get("cross_sensor") is not None:
+                d["cross_sensor"] = CrossSensorModel.from_dict(d["cross_sensor"])
         except (TypeError, ValueError, AnnotatorError) as exc:
             raise file_error(source, f"bad sensor profile field: {exc}") from None
         try:
@@ -210,11 +310,41 @@ def _check_profile(p: "SensorProfile") -> None:
             raise ValueError(f"reflectivity_scale must be two numbers [low, high] with low < high, "
                              f"not {list(p.reflectivity_scale)}")
     _finite("incidence_exponent", p.incidence_exponent, 0.0, 2.0)
+    if p.cross_sensor is not None and not isinstance(p.cross_sensor, CrossSensorModel):
+        raise ValueError(f"cross_sensor must be an object (see CrossSensorModel), not {p.cross_sensor!r}")
     for key in ("vendor", "description"):
         if not isinstance(getattr(p, key), str):
             raise ValueError(f"{key} must be a string, not {getattr(p, key)!r}")
     if not isinstance(p.extra, dict):
         raise ValueError(f"extra must be an object, not {p.extra!r}")
+
+
+def _check_cross(m: CrossSensorModel) -> None:
+    """Raise ValueError naming the first field of ``m`` that has the wrong type or an impossible value."""
+    if not isinstance(m.target, str) or not m.target.strip():
+        raise ValueError(f"target must be a non-empty string, not {m.target!r}")
+    if m.form not in CROSS_SENSOR_FORMS:
+        raise ValueError(f"form must be {' or '.join(CROSS_SENSOR_FORMS)}, not {m.form!r}")
+    for key in ("intercept", "slope", "incidence_slope"):
+        _finite(key, getattr(m, key), None, None)
+    _sequence("knots", m.knots, 0.0, 1000.0)
+    _sequence("weights", m.weights, None, None)
+    if len(m.knots) != len(m.weights):
+        raise ValueError(f"{len(m.knots)} knots but {len(m.weights)} weights: want one weight per knot")
+    if any(b <= a for a, b in zip(m.knots, m.knots[1:])):
+        raise ValueError(f"knots must increase, not {list(m.knots)}")
+    for key in ("target_intensity_scale", "target_intensity_max"):
+        _finite(key, getattr(m, key), 0.0, None, open_low=True)
+    if m.target_near_range is not None and not isinstance(m.target_near_range, NearRangeModel):
+        raise ValueError(f"target_near_range must be an object with k, d and r_n, not {m.target_near_range!r}")
+    _finite("target_incidence_exponent", m.target_incidence_exponent, 0.0, 2.0)
+    if m.target_reflectivity_scale is not None:
+        _sequence("target_reflectivity_scale", m.target_reflectivity_scale, None, None)
+        sc = m.target_reflectivity_scale
+        if len(sc) != 2 or not sc[0] < sc[1]:
+            raise ValueError(f"target_reflectivity_scale must be [low, high] with low < high, not {list(sc)}")
+    if not isinstance(m.target_fitted, bool):
+        raise ValueError(f"target_fitted must be true or false, not {m.target_fitted!r}")
 
 
 def _finite(key: str, v: Any, low: Optional[float], high: Optional[float], *, open_low: bool = False) -> None:
@@ -231,6 +361,20 @@ def _sequence(key: str, values: Any, low: Optional[float], high: Optional[float]
         raise ValueError(f"{key} must be a list of numbers, not {values!r}")
     for i, v in enumerate(values):
         _finite(f"{key}[{i}]", v, low, high)
+
+
+def unfitted_warning(profile: SensorProfile) -> Optional[str]:
+    """One line for a profile whose reflectivity constants were never fitted to the sensor, else None."""
+    if profile.calibration_fitted:
+        return None
+    if profile.cross_sensor is not None:
+        what = f"maps onto {profile.cross_sensor.target!r}, whose reflectivity constants were not fitted"
+    else:
+        eta = "the paper's eta(R)" if profile.near_range else "no near-range model"
+        what = f"is an unfitted default (incidence exponent {profile.incidence_exponent:g}, {eta})"
+    return (f"sensor profile {profile.name!r} {what}: its reflectivity can spread classes more than raw "
+            "intensity (RELLIS-3D frame 104: grass and bush); fit it with 'annotator calibrate fit "
+            "LABELLED_SCANS --out PROFILE.json' and pass --sensor PROFILE.json")
 
 
 def available_profiles() -> list[str]:
