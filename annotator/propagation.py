@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from .core.geometry import transform_points
+
 
 def carry_labels(source: npt.NDArray[np.floating], query: npt.NDArray[np.floating],
                  gate: "float | npt.NDArray[np.floating]") -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
@@ -125,4 +127,4 @@ def propagate(keys: list[tuple[npt.NDArray[np.floating], npt.NDArray[np.uint32]]
 
 def to_world(points: npt.NDArray[np.floating], pose: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """(N, 3) sensor-frame points in world coordinates through a (4, 4) sensor-to-world pose."""
-    return np.asarray(points, np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    return transform_points(points, pose)

@@ -25,6 +25,7 @@ import numpy.typing as npt
 
 from annotator.core.atomic import atomic_write_text
 from annotator.core.errors import AnnotatorError, file_error
+from annotator.core.geometry import transform_points as core_transform
 from annotator.core import Scan
 from annotator.core.sensors import CROSS_SENSOR_FORMS, CrossSensorForm, CrossSensorModel, SensorProfile
 
@@ -87,8 +88,8 @@ def read_extrinsics(path: str | Path, key: Optional[str] = None) -> tuple[np.nda
 
 
 def transform_points(points: npt.NDArray[np.float32], m: np.ndarray) -> npt.NDArray[np.float32]:
-    """(N, 3) points mapped by the (4, 4) transform ``m``."""
-    return (points.astype(np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+    """(N, 3) float32 points mapped by the (4, 4) transform ``m`` (``annotator.core.geometry``'s, in float32)."""
+    return core_transform(points, m).astype(np.float32)
 
 
 def nearest(target: npt.NDArray[np.float32], query: npt.NDArray[np.float32]) -> tuple[np.ndarray, np.ndarray]:

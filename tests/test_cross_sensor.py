@@ -305,3 +305,18 @@ def test_rellis_both_map_forms_beat_the_unmapped_intensity():
     got = held_out_agreement(vel, os1, pairs, maps, os1.sensor, ~train)
     assert got["pairs"] > 2000
     assert got["raw"] > got["unmapped"] + 0.1 and got["near_range_reflectivity"] > got["unmapped"] + 0.1
+
+
+def test_one_rigid_transform_for_pairing_and_propagation():
+    from annotator.core.geometry import transform_points as core
+    from annotator.propagation import to_world
+    from calibration import quaternion_matrix, transform_points
+
+    m = np.eye(4)
+    m[:3, :3] = quaternion_matrix(0.9, 0.1, -0.2, 0.3)
+    m[:3, 3] = [1000.0, -2000.0, 3.0]  # far from the origin: float64 keeps the centimetres
+    p = np.random.default_rng(0).normal(0, 20, (100, 3)).astype(np.float32)
+    want = p.astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    assert core(p, m).dtype == np.float64 and np.allclose(core(p, m), want, atol=1e-9)
+    assert np.array_equal(to_world(p, m), core(p, m))
+    assert transform_points(p, m).dtype == np.float32 and np.array_equal(transform_points(p, m), core(p, m).astype(np.float32))
