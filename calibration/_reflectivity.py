@@ -137,7 +137,9 @@ def calibrate(scan: Scan, profile: Optional[SensorProfile] = None, *, projection
     Args:
         scan: the points, intensity and validity of one sweep (``annotator.core.Scan``).
         profile: sensor profile with the near-range model and reflectivity scale; default the
-            scan's own. Its ``intensity_scale`` converts stored intensity to raw units.
+            scan's own. Its ``intensity_scale`` converts stored intensity to raw units. With a
+            ``cross_sensor`` map the intensity is mapped onto the target first and every value
+            is on the target's scale (the result's ``profile``: this geometry, the target's constants).
         projection: the scan's grid (``annotator.core.projection.project``), whose range image
             the normals come from; computed here when None. Pass the one you already have so
             that calibration, SAM's image and the app share one grid.
