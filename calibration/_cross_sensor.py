@@ -214,20 +214,25 @@ class CrossSensorMap:
 
         The copy's profile keeps the source geometry (rows, beams, organisation) and takes the
         target's near-range model, incidence exponent, reflectivity scale and intensity limits;
-        its intensity is stored in raw units (``intensity_scale`` 1).
+        its intensity is stored in raw units (``intensity_scale`` 1). For the reflectivity-target
+        form that intensity is the one its reflectivity implies under the target's model (what
+        ``calibrate`` with ``source_profile`` gives), so calibrating the copy gives the map's values.
         """
         check_scan(scan)
-        if self.form != "raw":
-            raise AnnotatorError(f"this cross-sensor map gives {self.form}: calibrate with source_profile() instead")
         from dataclasses import replace
 
+        from ._reflectivity import calibrate
+
         target = SensorProfile.from_dict(self.target_profile, source="cross-sensor map target_profile")
-        rng = np.linalg.norm(scan.points, axis=1)
-        mapped = self.raw(scan.raw_intensity, rng) * scan.valid
+        if self.form == "raw":
+            rng = np.linalg.norm(scan.points, axis=1)
+            mapped = self.raw(scan.raw_intensity, rng) * scan.valid
+        else:
+            mapped = calibrate(scan, self.source_profile(scan.sensor)).intensity
         profile = scan.sensor.replace(
             name=f"{scan.sensor.name}->{target.name}", intensity_scale=1.0, intensity_max=target.intensity_max,
             near_range=target.near_range, reflectivity_scale=target.reflectivity_scale,
-            incidence_exponent=target.incidence_exponent,
+            incidence_exponent=target.incidence_exponent, cross_sensor=None,
             extra={**scan.sensor.extra, "cross_sensor_map": {"from": self.source_sensor, "to": self.target_sensor}})
         return replace(scan, intensity=mapped.astype(np.float32), sensor=profile, extra=dict(scan.extra))
 

@@ -116,6 +116,16 @@ def test_calibration_applies_the_raw_form_map_like_the_mapped_scan(pair):
     assert not np.allclose(cal.near_range_reflectivity[cal.valid], own.near_range_reflectivity[cal.valid])
 
 
+def test_reflectivity_target_map_applied_to_a_scan_calibrates_to_its_values(pair):
+    b, cmap = pair["b"], pair["maps"]["near_range_reflectivity"]
+    mapped = cmap.apply(b)  # the scan-level form bench/calibration_accuracy.py and fit-cross's report use
+    assert mapped.sensor.cross_sensor is None and mapped.sensor.intensity_scale == 1.0
+    again, direct = calibrate(mapped), calibrate(b, cmap.source_profile(b.sensor))
+    v = again.valid & direct.valid
+    assert v.sum() > 0.99 * direct.valid.sum()
+    assert np.allclose(again.near_range_reflectivity[v], direct.near_range_reflectivity[v], rtol=1e-3)
+
+
 def test_reflectivity_target_map_is_consistent_with_the_target_model(pair):
     b = pair["b"]
     prof = load_profile(pair["profiles"]["near_range_reflectivity"])

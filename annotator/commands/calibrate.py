@@ -84,9 +84,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     x.add_argument("--source-sensor", help="source profile (default: detected)")
     x.add_argument("--target-sensor", help="target scan's profile (default: detected)")
     x.add_argument("--target-profile", help="profile whose eta and scale apply after mapping (default: the target's)")
-    x.add_argument("--form", choices=("raw", "near_range_reflectivity"), default="raw",
-                   help="what the map predicts: the target's raw intensity (then calibrated with the target's "
-                        "constants; default) or its near-range reflectivity directly; both are measured")
+    x.add_argument("--form", choices=("raw", "near_range_reflectivity"), default="near_range_reflectivity",
+                   help="what the map predicts: the target's near-range reflectivity directly (default: it agrees "
+                        "better on held-out pairs, RELLIS-3D and the demo) or its raw intensity (then calibrated "
+                        "with the target's constants and the source's normals); both are measured")
     x.add_argument("--out", required=True, type=Path, metavar="map.json",
                    help="the map; beside it MAP.profile.json, the source profile with the map as its cross_sensor "
                         "field (use it as --sensor / --profile anywhere)")
