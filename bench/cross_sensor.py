@@ -15,7 +15,8 @@ forms, and the class spread of the packaged OS1-64 profile.
     mIoU, and each mIoU as a ratio of the B-raw column of the same model.
 (b) RELLIS-3D frame 104, Velodyne VLP-32C -> Ouster OS1-64: held-out (alternate 30-degree
     sectors) rank correlation of mapped Velodyne near-range reflectivity with the Ouster's,
-    raw-form map against the reflectivity-target map, fitted and measured in one run.
+    raw-form map against the reflectivity-target map, fitted and measured in one run, for the
+    packaged os1-64 target and one fitted (`calibrate fit`) on frame 104 itself.
 (c) RELLIS-3D frame 104: per-class coefficient of variation (std / mean) of raw intensity, the
     packaged os1-64 profile's near-range reflectivity (and reflectivity without eta), and the
     Ouster firmware's reflectivity field, with the ratio to raw intensity.
@@ -163,17 +164,27 @@ def part_b(args: argparse.Namespace) -> None:
     if not (d / "vel000104.bin").exists():
         print(f"  skipped: {d} not found")
         return
+    from annotator.cli import main
+    from annotator.core.sensors import load_profile
+
     vel, os1 = load_scan(d / "vel000104.bin"), load_scan(d / "000104.bin")
     ext, _ = read_extrinsics(d / "vel2os1.yaml")
     pairs = pair_points(vel, os1, ext)
     train = alternate_sectors(vel.points[pairs.source_index])
-    maps = [fit_cross_sensor(vel, os1, pairs, os1.sensor, train=train, form=f) for f in ("raw", "near_range_reflectivity")]
-    got = held_out_agreement(vel, os1, pairs, maps, os1.sensor, ~train)
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    fitted = work / "rellis_os1_fitted.json"
+    if main(["calibrate", "fit", str(d / "000104.bin"), "--out", str(fitted)]) != 0:
+        raise SystemExit("calibrate fit failed on RELLIS-3D frame 104")
     print(f"  {pairs.source_index.size} pairs within {pairs.gate} m, fitted on {int(train.sum())} (even 30-degree "
-          f"sectors), measured on {got['pairs']} held-out pairs; target profile: packaged os1-64")
-    print(f"  Spearman with Ouster near-range reflectivity: unmapped Velodyne intensity {got['unmapped']:.3f}, "
-          f"raw-form map {got['raw']:.3f} ({got['raw'] / got['unmapped']:.2f}x), reflectivity-target map "
-          f"{got['near_range_reflectivity']:.3f} ({got['near_range_reflectivity'] / got['unmapped']:.2f}x)")
+          f"sectors), measured on the held-out rest")
+    for label, target in (("packaged os1-64", os1.sensor), ("os1-64 fitted on frame 104 (in-sample)", load_profile(fitted))):
+        maps = [fit_cross_sensor(vel, os1, pairs, target, train=train, form=f) for f in ("raw", "near_range_reflectivity")]
+        got = held_out_agreement(vel, os1, pairs, maps, target, ~train)
+        print(f"  target {label}: Spearman with the Ouster's near-range reflectivity on {got['pairs']} pairs: "
+              f"unmapped {got['unmapped']:.3f}, raw-form map {got['raw']:.3f} ({got['raw'] / got['unmapped']:.2f}x), "
+              f"reflectivity-target map {got['near_range_reflectivity']:.3f} "
+              f"({got['near_range_reflectivity'] / got['unmapped']:.2f}x)")
 
 
 def part_c(args: argparse.Namespace) -> None:

@@ -85,9 +85,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     x.add_argument("--target-sensor", help="target scan's profile (default: detected)")
     x.add_argument("--target-profile", help="profile whose eta and scale apply after mapping (default: the target's)")
     x.add_argument("--form", choices=("raw", "near_range_reflectivity"), default="near_range_reflectivity",
-                   help="what the map predicts: the target's near-range reflectivity directly (default: it agrees "
-                        "better on held-out pairs, RELLIS-3D and the demo) or its raw intensity (then calibrated "
-                        "with the target's constants and the source's normals); both are measured")
+                   help="what the map predicts: the target's near-range reflectivity directly (default: much "
+                        "closer on the demo's held-out pairs, within 0.02 of the raw form on RELLIS-3D) or its raw "
+                        "intensity (then calibrated with the target's constants and the source's normals); both "
+                        "are measured and printed")
     x.add_argument("--out", required=True, type=Path, metavar="map.json",
                    help="the map; beside it MAP.profile.json, the source profile with the map as its cross_sensor "
                         "field (use it as --sensor / --profile anywhere)")
