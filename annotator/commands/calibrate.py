@@ -268,7 +268,12 @@ def run_report(args: argparse.Namespace) -> int:
     data = {k: np.concatenate(v) for k, v in parts.items()}
     classes = _class_ids(args.classes, onto, data["labels"])
     fit = incidence = None
-    if labelled:
+    mapped = base.cross_sensor is not None
+    if mapped:  # values are on the target's scale: its constants are the ones in use, and nothing here refits them
+        print(f"note: profile {base.name!r} maps onto {base.cross_sensor.target!r}: the plots show mapped values "
+              "and the target's eta(R); eta and gamma are not refitted")
+        base = base.cross_sensor.target_profile(base)
+    if labelled and not mapped:
         r_n = args.near_range or (base.near_range.r_n if base.near_range else 12.0)
         samples = collect_samples(labelled, base, normals=args.normals)
         fit = fit_near_range(samples, r_n=r_n, names=onto.labels, incidence_exponent=base.incidence_exponent)
