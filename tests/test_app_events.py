@@ -270,6 +270,23 @@ def test_scalar_modes_keep_labels_and_show_a_legend(app, demo):
     assert (ui.point_colors()[s.scan.valid & (s.labels == 0)] == colors.UNLABELLED_RGB).all()
 
 
+def test_reflectivity_legend_says_unscaled_unless_the_profile_has_a_scale(demo):
+    """The packaged os1-64 has no reflectivity_scale: its values are I R^2 / cos / eta (~1e5), not unitless."""
+    from annotator.app import _colors as colors
+    from annotator.io import open_dataset
+    from annotator.prepared import PreparedScan
+
+    scan = open_dataset(demo / "data").load(0)
+    raw = PreparedScan(scan)
+    lo, hi, unit = colors.scalar_legend(raw, "reflectivity")
+    assert raw.profile.reflectivity_scale is None and hi > 1e3
+    assert unit.startswith("unscaled") and "os1-64" in unit and "calibrated" not in unit
+    assert "unscaled" in colors.legend_html(raw, "reflectivity")
+    scaled = PreparedScan(scan, raw.profile.replace(reflectivity_scale=(lo, hi)))
+    lo_s, hi_s, unit_s = colors.scalar_legend(scaled, "reflectivity")
+    assert unit_s == "calibrated, unitless" and hi_s == pytest.approx(1.0, rel=1e-3)
+
+
 def test_brush_and_eraser_paint_within_the_radius_one_undoable_edit_each(app, demo, tmp_path):
     client, ui = connect(app)
     s = ui.session

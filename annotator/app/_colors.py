@@ -11,6 +11,7 @@ points are a pale grey no class uses.
 
 from __future__ import annotations
 
+import html
 from typing import Literal
 
 import numpy as np
@@ -31,7 +32,8 @@ MASK_RGB = np.array([144, 144, 8], dtype=np.float32)
 UNLABELLED_RGB = np.array([200, 205, 220], dtype=np.uint8)
 MASK_DISTANCE = 35.0  # the least CIELAB delta E between the mask colour and any class colour
 UNLABELLED_DISTANCE = 15.0  # ... between the unlabelled grey and any class colour
-# Per mode: the channel's unit and whether the ramp is logarithmic.
+# Per mode: the channel's unit and whether the ramp is logarithmic. Reflectivity is unitless only
+# when the profile has a reflectivity_scale (``scalar_legend`` says which).
 MODE_UNITS = {"reflectivity": ("calibrated, unitless", False), "intensity": ("sensor units", False),
               "range": ("m, log scale", True), "height": ("m", False)}
 _RAMP = np.array([  # turbo-like anchors, dark blue -> cyan -> green -> yellow -> red
@@ -85,7 +87,12 @@ def scalar_legend(prepared: PreparedScan, mode: str) -> tuple[float, float, str]
         values = prepared.values(MODE_CHANNELS[mode])
         ok = prepared.scan.valid & np.isfinite(values)
         lo, hi = np.percentile(values[ok], (2.0, 98.0)) if ok.any() else (0.0, 0.0)
-        return float(lo), float(hi), MODE_UNITS[mode][0]
+        unit = MODE_UNITS[mode][0]
+        if mode == "reflectivity" and not prepared.calibration.scaled:
+            # calibrate() applies no scale without one: I R^2 / cos / eta in raw units * m^2 (1e4-1e6)
+            unit = (f"unscaled, sensor units x m^2: profile {prepared.calibration.profile.name} has no "
+                    "reflectivity_scale (annotator calibrate fit)")
+        return float(lo), float(hi), unit
 
     return prepared.memo(f"legend:{mode}", compute)
 
@@ -116,6 +123,7 @@ def legend_html(prepared: PreparedScan, mode: str) -> str:
     if mode not in MODE_CHANNELS:
         return ""
     lo, hi, unit = scalar_legend(prepared, mode)
+    unit = html.escape(unit)  # it may hold a profile's name
     stops = ", ".join(f"rgb({r:.0f},{g:.0f},{b:.0f})" for r, g, b in _RAMP)
     return (f'<div id="ann-legend" data-mode="{mode}" data-low="{lo:.4g}" data-high="{hi:.4g}" data-unit="{unit}" '
             f'style="font-size:0.8em"><div style="height:0.8em;background:linear-gradient(to right, {stops})"></div>'
