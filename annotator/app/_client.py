@@ -597,11 +597,16 @@ class ClientUI:
             self.message = f"erased {int(mask.sum())} points (brush {radius:g} m)"
             s.erase(mask, author=self.author)
             return
+        self._assign_chosen(s, mask, "brush", f" ({radius:g} m)")
+
+    def _assign_chosen(self, s, mask: npt.NDArray[np.bool_], what: str, note: str = "") -> None:
+        """Label ``mask`` (N,) of session ``s`` as the chosen class and instance: one undoable edit,
+        "``what`` CLASS"; outside the tab's lock (the session tells every tab, each redraw takes its lock)."""
         semantic = self.current_class()
         instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
         name = self.app.ontology.labels.get(semantic, semantic)
-        self.message = f"brush: {int(mask.sum())} points as {name} ({radius:g} m)"
-        s.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"brush {name}",
+        self.message = f"{what}: {int(mask.sum())} points as {name}{note}"
+        s.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"{what} {name}",
                  author=self.author)
 
     @_reported
@@ -643,12 +648,7 @@ class ClientUI:
             mask &= self._shown_set
             self.polygon = []
             self._draw_markers()
-        semantic = self.current_class()
-        instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
-        name = self.app.ontology.labels.get(semantic, semantic)
-        self.message = f"polygon: {int(mask.sum())} points as {name}"
-        s.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"polygon {name}",
-                 author=self.author)
+        self._assign_chosen(s, mask, "polygon")
         if self.view == "image":
             self._draw_image_soon()
 
