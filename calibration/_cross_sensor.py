@@ -223,16 +223,13 @@ class CrossSensorMap:
 
         from ._reflectivity import calibrate
 
-        target = SensorProfile.from_dict(self.target_profile, source="cross-sensor map target_profile")
+        model = self.to_model()
         if self.form == "raw":
             rng = np.linalg.norm(scan.points, axis=1)
-            mapped = self.raw(scan.raw_intensity, rng) * scan.valid
+            mapped = model.predict(scan.raw_intensity, rng) * scan.valid
         else:
             mapped = calibrate(scan, self.source_profile(scan.sensor)).intensity
-        profile = scan.sensor.replace(
-            name=f"{scan.sensor.name}->{target.name}", intensity_scale=1.0, intensity_max=target.intensity_max,
-            near_range=target.near_range, reflectivity_scale=target.reflectivity_scale,
-            incidence_exponent=target.incidence_exponent, cross_sensor=None,
+        profile = model.target_profile(scan.sensor).replace(
             extra={**scan.sensor.extra, "cross_sensor_map": {"from": self.source_sensor, "to": self.target_sensor}})
         return replace(scan, intensity=mapped.astype(np.float32), sensor=profile, extra=dict(scan.extra))
 
