@@ -138,3 +138,16 @@ def test_cli_refuses_foreign_folder(tmp_path, capsys):
     assert err.startswith("annotator: error:") and "not empty" in err and "\n" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
     assert main(["demo-data", str(tmp_path / "x"), "--frames", "0"]) == 2
+
+
+def test_cli_sensor_must_be_a_packaged_name(tmp_path, capsys):
+    """A profile .json is refused in one line: the demo's files are read back by the packaged name."""
+    from annotator.core.sensors import asset_path
+
+    custom = tmp_path / "mine.json"
+    custom.write_text(asset_path("sensors", "vlp-32c.json").read_text())
+    for bad in (str(custom), "nope"):
+        assert main(["demo-data", str(tmp_path / "out"), "--frames", "1", "--sensor", bad]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("annotator: error:") and "vlp-32c" in err and "\n" not in err, err
+    assert not (tmp_path / "out").exists()

@@ -32,8 +32,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..demo import DemoConfig, generate_demo  # open3d loads only when this command runs
 
-    from ..core.sensors import load_profile
+    from ..core.sensors import available_profiles, load_profile
 
+    if args.sensor.lower() not in available_profiles():  # the demo's files are read back by the packaged name
+        raise AnnotatorError(f"--sensor {args.sensor}: the demo renders a packaged sensor, one of "
+                             f"{', '.join(available_profiles())}")
     profile = load_profile(args.sensor)
     if profile.beam_altitudes_deg is None:
         raise AnnotatorError(f"--sensor {args.sensor}: the demo needs a profile with beam_altitudes_deg")
