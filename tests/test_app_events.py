@@ -366,6 +366,17 @@ def test_hidden_classes_and_the_height_filter_hide_points_from_view_and_clicks(a
     target = _inside(ui, vehicle)
     ui.on_click(cam, s.scan.points[target] - cam)
     assert ui.prompt.clicks == [] or not vehicle[ui.prompt.clicks[-1][0]], "a hidden point took a click"
+    ui.view_image()  # nor in the range image view
+    cam = np.asarray(ui.client.camera.position, float)
+    pixel = ui.pixel_world(s.projection.pixel_row[target], s.projection.pixel_col[target])
+    clicks = list(ui.prompt.clicks)
+    ui.on_click(cam, pixel - cam)
+    assert ui.prompt.clicks == clicks and "hidden" in ui.message, ui.message
+    ui.view_3d()
+    ui._gui_protect.value = False  # an accepted mask that reaches under a hidden class leaves it alone
+    ui.mask = vehicle | ((sem == GRASS) & s.scan.valid)
+    ui.accept()
+    assert (semantic_of(s.labels[vehicle]) == VEHICLE).all() and (semantic_of(s.labels[(sem == GRASS) & s.scan.valid]) != 0).all()
     ui.set_class_shown(VEHICLE, True)
     assert ui._shown_set[vehicle].all()
     ui.set_max_height(0.5)

@@ -415,6 +415,9 @@ class ClientUI:
             if tool == "polygon":
                 return self.add_polygon_vertex(pixel)
             idx = self.pixel_point(*pixel)
+            if idx is not None and not self._shown_set[idx]:  # as in 3D: hidden points take no clicks
+                self.set_message("that pixel's point is hidden (Show classes, Hide above z)", palette=False)
+                return
         else:
             if tool == "polygon":
                 if screen_pos is None:
@@ -541,6 +544,8 @@ class ClientUI:
             instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
             name = self.app.ontology.labels.get(semantic, semantic)
             mask, s = self.mask, self.session  # the frame the mask belongs to, even if the tab moves on
+            if self.hidden_classes or self.max_height is not None:
+                mask = mask & self._shown_set  # what the preview shows: hidden points keep their labels
             self.prompt.clear()
             self.mask = None
             self.mask_seq += 1
