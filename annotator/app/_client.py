@@ -111,6 +111,9 @@ class ClientUI:
         self.max_height: Optional[float] = None  # the height filter: points above it are hidden
         self._prelabel_job: Optional[threading.Thread] = None
         self.lock = threading.RLock()
+        # refresh_panel runs on event threads and the ticker; it reads and writes under this (short)
+        # lock, so the status last written is never an older one (self.lock is held through SAM runs)
+        self._panel_lock = threading.Lock()
         self._image_wxyz = matrix_quat(IMAGE_ROT)
         self._cloud = None
         self._mask_cloud = None
@@ -351,7 +354,7 @@ class ClientUI:
 
     def _tick(self) -> None:
         """Blink the mask preview, and keep the busy indicator current while the scan prepares."""
-        shown, last = True, None
+        shown, last, failed = True, None, ""
         while not self._closed.wait(BLINK_S[0] if shown else BLINK_S[1]):
             cloud = self._mask_cloud
             shown = not shown if cloud is not None and self.app.blink else True
@@ -363,8 +366,12 @@ class ClientUI:
                 if now != last:
                     last = now
                     self.refresh_panel(palette=False)
-            except Exception:  # the tab is closing; its handles may be gone
-                pass
+            except Exception as exc:
+                if self._closed.is_set():
+                    break  # the tab is closing; its handles may be gone
+                if repr(exc) != failed:  # a bug: in the server log once, and the ticker goes on
+                    failed = repr(exc)
+                    traceback.print_exc()
 
     def refresh_colors(self, *, image: bool = True) -> None:
         with self.lock:
@@ -873,6 +880,11 @@ class ClientUI:
         return work or "ready"
 
     def refresh_panel(self, *, palette: bool = True) -> None:
+        """Redraw the busy bar and the status line (and with ``palette`` the class table) from now's state."""
+        with self._panel_lock:
+            self._refresh_panel(palette)
+
+    def _refresh_panel(self, palette: bool) -> None:
         st = self.status()
         warning = ""
         if st["save_error"]:  # stays until a save succeeds, whatever the status line says meanwhile
