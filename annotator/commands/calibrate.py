@@ -86,9 +86,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     x.add_argument("--target-profile", help="profile whose eta and scale apply after mapping (default: the target's)")
     x.add_argument("--form", choices=("raw", "near_range_reflectivity"), default="near_range_reflectivity",
                    help="what the map predicts: the target's near-range reflectivity directly (default: much "
-                        "closer on the demo's held-out pairs, within 0.02 of the raw form on RELLIS-3D) or its raw "
-                        "intensity (then calibrated with the target's constants and the source's normals); both "
-                        "are measured and printed")
+                        "closer on the demo's held-out pairs, within 0.03 of the raw form in rank correlation on "
+                        "RELLIS-3D frame 104, bench/cross_sensor.py) or its raw intensity (then calibrated with "
+                        "the target's constants and the source's normals); both are measured and printed")
     x.add_argument("--out", required=True, type=Path, metavar="map.json",
                    help="the map; beside it MAP.profile.json, the source profile with the map as its cross_sensor "
                         "field (use it as --sensor / --profile anywhere)")
