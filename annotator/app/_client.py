@@ -457,13 +457,6 @@ class ClientUI:
         return int(owners[col])
 
     @_reported
-    def add_pixel_prompt(self, row: int, col: int) -> None:
-        """A prompt on pixel (row, col) of the range image: its owner point, or the nearest owner in the row."""
-        idx = self.pixel_point(row, col)
-        if idx is not None:
-            self.add_prompt(idx)
-
-    @_reported
     def add_prompt(self, idx: int, *, negative: Optional[bool] = None, prompt=None) -> None:
         """A click on point ``idx``: the tab's prompt handle segments, the preview shows the mask.
 
