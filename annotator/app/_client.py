@@ -107,6 +107,7 @@ class ClientUI:
         # pre-label proposals to name with P: (point indices, class or None, instance or None)
         self.proposals: list[tuple[npt.NDArray[np.int64], Optional[int], Optional[int]]] = []
         self.polygon: list[tuple[float, float]] = []  # polygon tool vertices: screen (u, v) or image (row, col)
+        self._polygon_world: list = []  # in 3D: where each vertex's marker stands (the point hit, or 15 m out)
         self.hidden_classes: set[int] = set()
         self.max_height: Optional[float] = None  # the height filter: points above it are hidden
         self._prelabel_job: Optional[threading.Thread] = None
@@ -624,7 +625,7 @@ class ClientUI:
                 hit = nearest_to_ray(self.session.scan.points, self._shown_set, o, d,
                                      tolerance_rad=self.app.click_tolerance_rad)
                 at = self.session.scan.points[hit] if hit is not None else o + 15.0 * d / np.linalg.norm(d)
-                self._polygon_world = getattr(self, "_polygon_world", [])[: len(self.polygon) - 1] + [at]
+                self._polygon_world = self._polygon_world[: len(self.polygon) - 1] + [at]
                 self._draw_markers()
             else:
                 self._draw_image()
