@@ -247,9 +247,9 @@ def _calibrate_mapped(scan: Scan, profile: SensorProfile, **options) -> Calibrat
     v = cal.valid
     nrefl = cmap.predict(raw, cal.range, cal.cos_incidence) * v
     refl = nrefl * near_range_eta(cal.range, target.near_range)
-    # Back through the target's model: I = rho cos^gamma / (R^2 scale).
-    cos_term = np.power(np.maximum(cal.cos_incidence, np.float32(min(options.get("min_cos", 0.1), 1.0))),
-                        np.float32(target.incidence_exponent))
+    # Back through the target's model: I = rho cos^gamma / (R^2 scale); cos_incidence is already
+    # clamped to [min_cos, 1] where valid (and the rest is zeroed by v).
+    cos_term = np.power(cal.cos_incidence, np.float32(target.incidence_exponent))
     inten = np.divide(refl * cos_term, np.maximum(cal.range, np.float32(1e-3)) ** 2 * np.float32(cal.scale)) * v
     inten = np.minimum(inten, np.float32(target.intensity_max))
     return replace(cal, intensity=inten.astype(np.float32), reflectivity=refl.astype(np.float32),
