@@ -126,14 +126,8 @@ class CrossSensorModel:
                 if not isinstance(d[key], list):
                     raise ValueError(f"cross_sensor.{key} must be a list of numbers, not {d[key]!r}")
                 d[key] = tuple(d[key])
-        nr = d.get("target_near_range")
-        if nr is not None:
-            if not isinstance(nr, dict) or set(nr) != {"k", "d", "r_n"}:
-                raise ValueError(f"cross_sensor.target_near_range must be an object with k, d and r_n, not {nr!r}")
-            try:
-                d["target_near_range"] = NearRangeModel(**nr)
-            except AnnotatorError as exc:
-                raise ValueError(f"cross_sensor.target_{exc}") from None
+        if d.get("target_near_range") is not None:
+            d["target_near_range"] = _near_range_of(d["target_near_range"], prefix="cross_sensor.target_")
         return cls(**d)
 
 
@@ -250,10 +244,7 @@ class SensorProfile:
                         raise ValueError(f"{key} must be a list of numbers, not {d[key]!r}")
                     d[key] = tuple(d[key])
             if d.get("near_range") is not None:
-                nr = d["near_range"]
-                if not isinstance(nr, dict) or set(nr) != {"k", "d", "r_n"}:
-                    raise ValueError(f"near_range must be an object with k, d and r_n, not {nr!r}")
-                d["near_range"] = NearRangeModel(**nr)
+                d["near_range"] = _near_range_of(d["near_range"])
             if d.get("cross_sensor") is not None:
                 d["cross_sensor"] = CrossSensorModel.from_dict(d["cross_sensor"])
         except (TypeError, ValueError, AnnotatorError) as exc:
@@ -305,10 +296,7 @@ def _check_profile(p: "SensorProfile") -> None:
     if p.near_range is not None and not isinstance(p.near_range, NearRangeModel):
         raise ValueError(f"near_range must be an object with k, d and r_n, not {p.near_range!r}")
     if p.reflectivity_scale is not None:
-        _sequence("reflectivity_scale", p.reflectivity_scale, None, None)
-        if len(p.reflectivity_scale) != 2 or not p.reflectivity_scale[0] < p.reflectivity_scale[1]:
-            raise ValueError(f"reflectivity_scale must be two numbers [low, high] with low < high, "
-                             f"not {list(p.reflectivity_scale)}")
+        _scale_pair("reflectivity_scale", p.reflectivity_scale)
     _finite("incidence_exponent", p.incidence_exponent, 0.0, 2.0)
     if p.cross_sensor is not None and not isinstance(p.cross_sensor, CrossSensorModel):
         raise ValueError(f"cross_sensor must be an object (see CrossSensorModel), not {p.cross_sensor!r}")
@@ -339,12 +327,26 @@ def _check_cross(m: CrossSensorModel) -> None:
         raise ValueError(f"target_near_range must be an object with k, d and r_n, not {m.target_near_range!r}")
     _finite("target_incidence_exponent", m.target_incidence_exponent, 0.0, 2.0)
     if m.target_reflectivity_scale is not None:
-        _sequence("target_reflectivity_scale", m.target_reflectivity_scale, None, None)
-        sc = m.target_reflectivity_scale
-        if len(sc) != 2 or not sc[0] < sc[1]:
-            raise ValueError(f"target_reflectivity_scale must be [low, high] with low < high, not {list(sc)}")
+        _scale_pair("target_reflectivity_scale", m.target_reflectivity_scale)
     if not isinstance(m.target_fitted, bool):
         raise ValueError(f"target_fitted must be true or false, not {m.target_fitted!r}")
+
+
+def _near_range_of(nr: Any, *, prefix: str = "") -> NearRangeModel:
+    """The NearRangeModel of a parsed ``near_range`` object; ValueError naming ``prefix`` + the field."""
+    if not isinstance(nr, dict) or set(nr) != {"k", "d", "r_n"}:
+        raise ValueError(f"{prefix}near_range must be an object with k, d and r_n, not {nr!r}")
+    try:
+        return NearRangeModel(**nr)
+    except AnnotatorError as exc:
+        raise ValueError(f"{prefix}{exc}") from None
+
+
+def _scale_pair(key: str, sc: Any) -> None:
+    """Raise ValueError unless ``sc`` is two finite numbers [low, high] with low < high."""
+    _sequence(key, sc, None, None)
+    if len(sc) != 2 or not sc[0] < sc[1]:
+        raise ValueError(f"{key} must be two numbers [low, high] with low < high, not {list(sc)}")
 
 
 def _finite(key: str, v: Any, low: Optional[float], high: Optional[float], *, open_low: bool = False) -> None:
