@@ -125,8 +125,7 @@ class PreparedScan:
         cmap = self.profile.cross_sensor
         if cmap is None:
             return self.scan.intensity
-        return self.memo("stored_intensity", lambda: (self.values("intensity")
-                                                      / np.float32(cmap.target_intensity_scale)).astype(np.float32))
+        return self.memo("stored_intensity", lambda: cmap.stored(self.values("intensity")))
 
     # -- memo -----------------------------------------------------------------------------
     def memo(self, name: str, compute: Callable[[], T]) -> T:

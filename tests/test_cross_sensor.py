@@ -231,7 +231,9 @@ def test_calibrate_apply_uses_the_map(pair, tmp_path, capsys):
     cal = calibrate(pair["b"], load_profile(path))
     assert np.allclose(rec["near_range_reflectivity"], cal.near_range_reflectivity)
     xyzirn = np.fromfile(tmp_path / "o.bin", np.float32).reshape(-1, 6)
-    assert np.allclose(xyzirn[:, 3], cal.intensity)  # the mapped intensity, not the file's 8 bits
+    # the mapped intensity as the target's files store it (raw / 65535), as export writes it; not the file's 8 bits
+    assert np.allclose(xyzirn[:, 3], np.where(cal.valid, cal.intensity, 0) / 65535.0)
+    assert np.array_equal(xyzirn[:, 3], PreparedScan(pair["b"], load_profile(path)).stored_intensity())
     # fitting eta on a mapped profile would write the source's constants under the target's map
     assert main(["calibrate", "fit", str(b_bin), "--profile", str(path), "--out", str(tmp_path / "f.json")]) == 2
     assert "cross_sensor" in capsys.readouterr().err

@@ -215,8 +215,10 @@ def run_apply(args: argparse.Namespace) -> int:
     atomic_write(args.out, lambda fh: np.save(fh, rec, allow_pickle=False))
     written = [args.out]
     if args.bin:
-        # With a cross-sensor map the intensity column is the mapped one (the target's raw units).
-        data = cal.xyzirn(scan.points, None if profile.cross_sensor is not None else scan.intensity)
+        # The stored form, as in the scan's own file; with a cross-sensor map as a file of the
+        # target stores the mapped intensity (what export writes too).
+        cmap = profile.cross_sensor
+        data = cal.xyzirn(scan.points, scan.intensity if cmap is None else cmap.stored(cal.intensity))
         atomic_write(args.bin, lambda fh: fh.write(np.ascontiguousarray(data, "<f4").tobytes()))
         written.append(args.bin)
     profile.save(prof_path)

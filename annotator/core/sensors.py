@@ -101,6 +101,10 @@ class CrossSensorModel:
         top = self.target_intensity_max if self.form == "raw" else np.inf
         return np.clip(np.exp(np.minimum(z, 50.0)), 0.0, top).astype(np.float32)
 
+    def stored(self, intensity: np.ndarray) -> np.ndarray:
+        """(N,) float32 target raw intensities as a file of the target stores them (raw / its intensity_scale)."""
+        return (np.asarray(intensity, np.float32) / np.float32(self.target_intensity_scale)).astype(np.float32)
+
     def target_profile(self, source: "SensorProfile") -> "SensorProfile":
         """``source``'s geometry with the target's calibration constants, for values already in target raw units."""
         return source.replace(name=f"{source.name}->{self.target}", intensity_scale=1.0,
