@@ -90,8 +90,7 @@ def scalar_legend(prepared: PreparedScan, mode: str) -> tuple[float, float, str]
         unit = MODE_UNITS[mode][0]
         if mode == "reflectivity" and not prepared.calibration.scaled:
             # calibrate() applies no scale without one: I R^2 / cos / eta in raw units * m^2 (1e4-1e6)
-            unit = (f"unscaled, sensor units x m^2: profile {prepared.calibration.profile.name} has no "
-                    "reflectivity_scale (annotator calibrate fit)")
+            unit = f"unscaled, sensor units x m^2: {prepared.calibration.profile.name} has no reflectivity_scale"
         return float(lo), float(hi), unit
 
     return prepared.memo(f"legend:{mode}", compute)
