@@ -257,7 +257,8 @@ def test_cli_end_to_end_fit_cross_then_every_command(pair, tmp_path, capsys):
     assert load_profile(prof_path).cross_sensor.form == "near_range_reflectivity"
     assert main(["info", str(b_bin), "--sensor", str(prof_path)]) == 0
     assert "whose reflectivity constants were not fitted" in capsys.readouterr().err
-    assert main(["calibrate", "apply", str(b_bin), "--profile", str(prof_path), "--out", str(tmp_path / "o.npy")]) == 0
+    # --sensor, as every other command takes it (the README says so)
+    assert main(["calibrate", "apply", str(b_bin), "--sensor", str(prof_path), "--out", str(tmp_path / "o.npy")]) == 0
     rec = np.load(tmp_path / "o.npy")
     want = calibrate(load_scan(b_bin, "vlp-32c"), load_profile(prof_path)).near_range_reflectivity
     assert np.array_equal(rec["near_range_reflectivity"], want)

@@ -53,7 +53,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                    "near-range reflectivity per point (original order) as a structured "
                                    ".npy; optionally an (N, 6) float32 .bin with x,y,z,i,r,n.")
     a.add_argument("scan", type=Path, metavar="SCAN")
-    a.add_argument("--profile", help="sensor profile name or .json (default: the scan's sensor)")
+    a.add_argument("--profile", "--sensor", dest="profile", help="sensor profile name or .json (default: the scan's sensor)")
     a.add_argument("--out", required=True, type=Path, metavar="OUT.npy")
     a.add_argument("--bin", type=Path, metavar="OUT.bin", help="also write float32 x,y,z,intensity,reflectivity,near-range")
     a.add_argument("--normals", choices=("auto", "range_image", "knn"), default="auto")
