@@ -125,11 +125,7 @@ class CrossSensorModel:
         if missing:
             raise ValueError(f"cross_sensor is missing field(s): {', '.join(missing)}")
         d = dict(data)
-        for key in ("knots", "weights", "target_reflectivity_scale"):
-            if d.get(key) is not None:
-                if not isinstance(d[key], list):
-                    raise ValueError(f"cross_sensor.{key} must be a list of numbers, not {d[key]!r}")
-                d[key] = tuple(d[key])
+        _lists_to_tuples(d, ("knots", "weights", "target_reflectivity_scale"), prefix="cross_sensor.")
         if d.get("target_near_range") is not None:
             d["target_near_range"] = _near_range_of(d["target_near_range"], prefix="cross_sensor.target_")
         return cls(**d)
@@ -242,11 +238,7 @@ class SensorProfile:
             for key in ("rows", "columns"):  # JSON writers may say 64.0; the range image needs an int
                 if _is_number(d[key]) and math.isfinite(d[key]) and float(d[key]).is_integer():
                     d[key] = int(d[key])
-            for key in ("beam_altitudes_deg", "beam_heights_m", "reflectivity_scale"):
-                if d.get(key) is not None:
-                    if not isinstance(d[key], list):
-                        raise ValueError(f"{key} must be a list of numbers, not {d[key]!r}")
-                    d[key] = tuple(d[key])
+            _lists_to_tuples(d, ("beam_altitudes_deg", "beam_heights_m", "reflectivity_scale"))
             if d.get("near_range") is not None:
                 d["near_range"] = _near_range_of(d["near_range"])
             if d.get("cross_sensor") is not None:
@@ -334,6 +326,15 @@ def _check_cross(m: CrossSensorModel) -> None:
         _scale_pair("target_reflectivity_scale", m.target_reflectivity_scale)
     if not isinstance(m.target_fitted, bool):
         raise ValueError(f"target_fitted must be true or false, not {m.target_fitted!r}")
+
+
+def _lists_to_tuples(d: dict[str, Any], keys: tuple[str, ...], *, prefix: str = "") -> None:
+    """Turn the JSON lists of ``d[key]`` into tuples in place; ValueError naming ``prefix`` + the key otherwise."""
+    for key in keys:
+        if d.get(key) is not None:
+            if not isinstance(d[key], list):
+                raise ValueError(f"{prefix}{key} must be a list of numbers, not {d[key]!r}")
+            d[key] = tuple(d[key])
 
 
 def _near_range_of(nr: Any, *, prefix: str = "") -> NearRangeModel:
