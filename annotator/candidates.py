@@ -2,16 +2,19 @@
 
 SAM proposes up to four masks per decode; the range image proposes the depth-connected segment
 of the click (``annotator.regions``: an object up to its depth jumps, or the ground patch it is
-on). Every candidate is then
+on); a refining click also proposes the mask kept so far, corrected by the click. Every
+candidate is
 
-1. *scored* by one rule: ``prior x consistency``, where ``prior`` is SAM's predicted IoU (a
-   fixed ``geometry_prior`` for the geometric candidate) and ``consistency`` the share of
-   SAM's mask not spent on cutting depth segments in two (1 for a union of whole segments);
-2. *snapped* (optionally): a SAM mask becomes the union of the depth segments it covers for
-   the most part, so it ends where the surface ends, not at a window edge or mid-surface;
-3. *repaired*: each positive click's segment is added and each negative click's segment taken
+1. *snapped* (optionally, as a second candidate beside SAM's own): a SAM mask becomes the union
+   of the depth segments it covers for the most part, so it ends where the surface ends, not at
+   a window edge or mid-surface;
+2. *repaired*: each positive click's segment is added and each negative click's segment taken
    out (only a small patch around a negative that sits in a positive's own segment), so a
-   positive click is never outside its mask and a negative never inside.
+   positive click is never outside its mask and a negative never inside;
+3. *described* by a few numbers (``describe``: SAM's predicted IoU, how cleanly it follows the
+   depth segments, agreement with the clicked segment and with the previous mask, where its
+   boundary runs, its source) and *scored* by one linear rule over them (``score``), fitted on
+   labelled scans by ``bench/fit_ranker.py``.
 
 All masks are (H, W) bool on the range image; ``segments`` is the scan's (H, W) int32 segment
 map (``annotator.regions.region_labels``, 0 = empty pixel) and ``solid`` (S + 1,) bool says
@@ -23,8 +26,8 @@ a click corrects a small patch around itself.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Optional
+from dataclasses import dataclass, field
+from typing import Mapping, Optional
 
 import numpy as np
 import numpy.typing as npt
@@ -52,6 +55,7 @@ class Candidate:
     token: int = -1
     low_res: Optional[npt.NDArray[np.float32]] = None
     window: int = -1
+    features: Optional[npt.NDArray[np.float64]] = field(default=None, repr=False)  # ``describe``, for the ranking
 
     @property
     def label(self) -> str:
@@ -134,3 +138,144 @@ def repair(mask: BoolImage, segments: npt.NDArray[np.int32], solid: npt.NDArray[
 def rank(candidates: list[Candidate]) -> list[Candidate]:
     """Best first; ties keep the given order."""
     return sorted(candidates, key=lambda c: -c.score)
+
+
+# ---------------------------------------------------------------- the ranking rule
+SOURCES = ("sam", "sam+snap", "segment", "ground", "previous")
+FEATURES = (("sam_score", "consistency", "clicked_iou", "size_to_clicked", "area_share", "ground_share",
+             "ground_click_x_ground_share", "previous_iou", "refining_x_sam_score", "positives_in_raw",
+             "negatives_in_raw", "boundary_on_segment_edges", "boundary_gradient", "boundary_on_window_edges",
+             "token_0", "token_1", "token_2", "token_3")
+            + tuple(f"source_{s}" for s in SOURCES) + tuple(f"refining_x_source_{s}" for s in SOURCES)
+            + tuple(f"ground_click_x_source_{s}" for s in SOURCES))
+
+
+@dataclass(frozen=True)
+class PromptContext:
+    """What one prompt's candidates are described against (``describe``).
+
+    Attributes:
+        segments, areas, solid: the scan's depth segments (see the module docstring).
+        clicked: (H, W) bool, the object segments under the positive clicks, or None.
+        kept: (H, W) bool, the mask kept before this click, corrected by it; None on a first click.
+        positive, negative: (K, 2) (row, col) click pixels.
+        ground_click: the newest click is on a ground patch.
+        segment_edges: (H, W) bool, pixels with a 4-neighbour in another depth segment.
+        gradient: (H, W) float32, the pseudo-RGB image's gradient magnitude, about 0..1.
+        window_edges: (H, W) bool, the first and last columns of the window SAM decoded in.
+    """
+
+    segments: npt.NDArray[np.int32]
+    areas: npt.NDArray[np.int64]
+    solid: npt.NDArray[np.bool_]
+    clicked: Optional[BoolImage]
+    kept: Optional[BoolImage]
+    positive: npt.NDArray[np.int64]
+    negative: npt.NDArray[np.int64]
+    ground_click: bool
+    segment_edges: BoolImage
+    gradient: npt.NDArray[np.float32]
+    window_edges: BoolImage
+
+    @property
+    def ground(self) -> BoolImage:
+        return ~self.solid[self.segments] & (self.segments > 0)
+
+
+def _iou(a: BoolImage, b: BoolImage) -> float:
+    union = np.count_nonzero(a | b)
+    return np.count_nonzero(a & b) / union if union else 0.0
+
+
+def _share_inside(mask: BoolImage, clicks: npt.NDArray[np.int64]) -> float:
+    return float(mask[clicks[:, 0], clicks[:, 1]].mean()) if len(clicks) else 0.0
+
+
+def boundary(mask: BoolImage) -> BoolImage:
+    """Pixels of the mask with a 4-neighbour outside it (rows end at the image, columns wrap round)."""
+    inner = mask.copy()
+    inner[1:] &= mask[:-1]
+    inner[:-1] &= mask[1:]
+    inner &= np.roll(mask, 1, axis=1) & np.roll(mask, -1, axis=1)
+    return mask & ~inner
+
+
+def segment_edges(segments: npt.NDArray[np.int32]) -> BoolImage:
+    """(H, W) bool: pixels with a 4-neighbour in another segment (empty pixels count as a segment)."""
+    out = np.zeros(segments.shape, bool)
+    out[1:] |= segments[1:] != segments[:-1]
+    out[:-1] |= segments[:-1] != segments[1:]
+    out |= (segments != np.roll(segments, 1, axis=1)) | (segments != np.roll(segments, -1, axis=1))
+    return out
+
+
+def describe(ctx: PromptContext, mask: BoolImage, *, source: str, raw: Optional[BoolImage] = None,
+             sam_score: float = 0.0, token: int = -1) -> npt.NDArray[np.float64]:
+    """The feature vector (``FEATURES``) of one candidate: ``mask`` as proposed, ``raw`` SAM's own mask."""
+    raw = mask if raw is None else raw
+    area = np.count_nonzero(mask)
+    filled = max(1, int(ctx.areas[1:].sum()))
+    ground_share = np.count_nonzero(mask & ctx.ground) / area if area else 0.0
+    if ctx.clicked is not None:
+        clicked_iou = _iou(mask, ctx.clicked)
+        size = float(np.clip(np.log((area + 1) / (np.count_nonzero(ctx.clicked) + 1)), -5, 5))
+    else:
+        clicked_iou, size = 0.0, 0.0
+    refining = ctx.kept is not None
+    is_sam = source in ("sam", "sam+snap")
+    edge = boundary(mask)
+    n_edge = max(1, np.count_nonzero(edge))
+    kinds = [source == s for s in SOURCES]
+    out = ([sam_score, consistency(raw, ctx.segments, ctx.areas, ctx.solid) if is_sam else 1.0, clicked_iou, size,
+            area / filled, ground_share, ground_share * ctx.ground_click,
+            _iou(mask, ctx.kept) if refining else 0.0, sam_score * refining,
+            _share_inside(raw, ctx.positive), _share_inside(raw, ctx.negative),
+            np.count_nonzero(edge & ctx.segment_edges) / n_edge, float(ctx.gradient[edge].sum()) / n_edge,
+            np.count_nonzero(edge & ctx.window_edges) / n_edge]
+           + [is_sam and token == t for t in range(4)]
+           + kinds + [k and refining for k in kinds] + [k and ctx.ground_click for k in kinds])
+    return np.asarray(out, np.float64)
+
+
+# Fitted by ``bench/fit_ranker.py`` on RELLIS-3D 000104 (rin and rrr, objects of >= 100 points, two
+# rounds); the demo, SemanticKITTI 000750 and KITTI 004139 only report it (``bench/clicks.py``).
+RANK_WEIGHTS: Mapping[str, float] = {
+    "sam_score": 0.0735,
+    "consistency": 0.0427,
+    "clicked_iou": -0.1145,
+    "size_to_clicked": -0.0511,
+    "area_share": -0.3978,
+    "ground_share": -0.0685,
+    "ground_click_x_ground_share": 0.0207,
+    "previous_iou": 0.2929,
+    "refining_x_sam_score": -0.107,
+    "positives_in_raw": 0.0649,
+    "negatives_in_raw": -0.0411,
+    "boundary_on_segment_edges": -0.05,
+    "boundary_gradient": 0.3261,
+    "boundary_on_window_edges": 0.4057,
+    "token_0": 0.0063,
+    "token_1": -0.0238,
+    "token_2": -0.0069,
+    "token_3": -0.0159,
+    "source_sam": -0.0144,
+    "source_sam+snap": -0.0131,
+    "source_segment": 0.1043,
+    "source_ground": 0.1046,
+    "source_previous": -0.0583,
+    "refining_x_source_sam": 0.0363,
+    "refining_x_source_sam+snap": 0.0505,
+    "refining_x_source_segment": -0.1651,
+    "refining_x_source_ground": -0.1189,
+    "refining_x_source_previous": -0.0583,
+    "ground_click_x_source_sam": 0.0079,
+    "ground_click_x_source_sam+snap": 0.0101,
+    "ground_click_x_source_segment": -0.2307,
+    "ground_click_x_source_ground": -0.0365,
+    "ground_click_x_source_previous": 0.0516,
+}
+
+
+def score(features: npt.NDArray[np.float64], weights: Mapping[str, float] = RANK_WEIGHTS) -> float:
+    """A candidate's ranking score: the weighted sum of its features (an estimate of its IoU, up to a constant)."""
+    return float(np.dot(features, [weights.get(name, 0.0) for name in FEATURES]))

@@ -28,7 +28,8 @@ import numpy.typing as npt
 from sam_adapter import (EmbeddingCache, SamOnnxBackend, SamPredictor, SamView, locate_model, make_key, pick_view,
                          plan_views)
 
-from .candidates import Candidate, consistency, rank, repair, segment_areas, snap
+from .candidates import (RANK_WEIGHTS, Candidate, PromptContext, consistency, describe, rank, repair, score,
+                         segment_areas, segment_edges, snap)
 from .core.errors import AnnotatorError
 from .prepared import PreparedScan, check_preset
 from .regions import ground_pixels, mask_components, region_labels
@@ -36,36 +37,21 @@ from .regions import ground_pixels, mask_components, region_labels
 
 @dataclass(frozen=True)
 class SegmenterConfig:
-    """View geometry, model choice and the candidate rule.
+    """View geometry, model choice and which candidates a prompt gets.
 
     768-column windows stretched to 768 rows (three quarters of SAM's 1024 input, so wide and
     narrow objects both keep detail); chosen before the candidate rule, on the demo and
-    RELLIS-3D 000104 (``bench/clicks.py --window W --view-height H`` re-measures).
+    RELLIS-3D 000104 (``bench/clicks.py --window W --view-height H`` re-measures). Windows of
+    the same angle on narrower images (SemanticKITTI 000750 is 1024 columns wide: 384-column
+    windows) were tried there: IoU@1/5/10 0.200 / 0.267 / 0.307 -> 0.225 / 0.264 / 0.292, no gain.
 
-    The candidate rule was chosen on RELLIS-3D 000104 alone (``rin``, the 12 largest objects
-    of the standard protocol, ``bench/clicks.py --only rellis --set FIELD=VALUE``); the demo,
-    SemanticKITTI 000750 and KITTI 004139 only report it. Kept: geometry_prior 0.5,
-    previous_decay 0.7, segment_weight 1, continuity 1, ground_continuity 0,
-    refine_candidates on, join_seams off. Mean IoU at clicks 1 / 5 / 10 of the
-    alternatives tried (each from the rule of its time):
-    - geometry_prior 0.8, previous mask kept at full score: 0.443 / 0.489 / 0.509 (no click
-      lowers IoU, but later clicks hardly help); previous_decay 0.7 then: 0.443 / 0.572 / 0.568;
-    - segment_weight 0 (SAM's own scores): 0.367 / 0.375 / 0.354;
-    - join_seams on: 0.372 / 0.534 / 0.560 (SAM in the next window over-extends ground regions);
-    - previous_decay 0.5, continuity 0: 0.443 / 0.629 / 0.623, but 2.5 drops per object;
-    - refine_candidates off: 0.443 / 0.462 / 0.512; SAM's scores also times the squared share
-      of all clicks its raw mask honours: 0.443 / 0.561 / 0.486;
-    - ground_continuity, as mean IoU over all 10 clicks, RELLIS rin / SemanticKITTI rrr (held
-      out), applied after any ground click: 1: 0.531 / 0.265, 0.25: 0.545 / 0.271, 0: 0.552 /
-      0.277, but then a negative click on the ground at a person's feet let a bad SAM mask win
-      (the RELLIS person test: IoU 0.34); applied only while labelling the ground itself (kept):
-      0.545 / 0.281;
-    - SAM's own pick on refining clicks and no held previous mask (what the segmenter did
-      before the candidates): 0.443 / 0.629 / 0.613, mean over 10 clicks 0.572, but 2.5 drops
-      per object (the mask flips on every other click); holding only negative clicks: 0.443 /
-      0.486 / 0.589.
-    Windows of the same angle on narrower images (SemanticKITTI 000750 is 1024 columns wide:
-    384-column windows) were tried there: 0.200 / 0.267 / 0.307 -> 0.225 / 0.264 / 0.292, no gain.
+    The ranking is ``annotator.candidates.score`` with weights fitted by ``bench/fit_ranker.py``
+    on RELLIS-3D 000104 (see ``RANK_WEIGHTS``); it replaced hand-set priors (SAM's predicted
+    IoU x depth-segment consistency x agreement with the previous mask), which gave RELLIS
+    ``rin`` IoU@1/3/5 0.443 / 0.556 / 0.536 on the standard protocol where the fitted rule
+    with the corrections gives 0.537 / 0.576 / 0.560. ``join_seams`` stays off: it lowered
+    RELLIS IoU@1 from 0.443 to 0.372 under the old rule (SAM in the next window over-extends
+    ground regions).
     """
 
     window_width: int = 768
@@ -80,14 +66,9 @@ class SegmenterConfig:
     snap: bool = True  # also propose each SAM mask snapped to the depth segments it covers
     snap_share: float = 0.5  # a segment joins a snapped mask when the mask covers this share of it
     geometry: bool = True  # propose the depth segment of the clicks (and the ground patch of a ground click)
-    geometry_prior: float = 0.5  # the segment's score (SAM's candidates: predicted IoU x consistency)
-    ground_prior: float = 0.5  # the ground patch's score
-    join_seams: bool = False  # continue the best mask into the next window when it runs into a window edge (see below)
-    previous_decay: float = 0.7  # the corrected previous mask keeps its score times this
+    join_seams: bool = False  # continue the best mask into the next window when it runs into a window edge
     refine_candidates: bool = True  # refining decodes give all SAM candidates too (else SAM's own pick)
-    segment_weight: float = 1.0  # on an object click, SAM's scores are multiplied by IoU(mask, clicked segment)^this
-    ground_continuity: float = 0.0  # the same after a ground click while labelling the ground
-    continuity: float = 1.0  # after the first click, scores are multiplied by IoU(candidate, corrected previous)^this
+    rank_weights: Optional[tuple[tuple[str, float], ...]] = None  # None: annotator.candidates.RANK_WEIGHTS
 
 
 @dataclass(frozen=True)
@@ -156,6 +137,7 @@ class SamSegmenter:
                                    disk_max_bytes=max(1, mb) << 20)
         self.cache = cache
         self.predictor = SamPredictor(self.backend, cache=self.cache)
+        self.weights = dict(config.rank_weights) if config.rank_weights is not None else RANK_WEIGHTS
 
     # -- image ------------------------------------------------------------------------
     def windows(self, prepared: PreparedScan, preset: str) -> ScanWindows:
@@ -202,6 +184,20 @@ class SamSegmenter:
             return seg, areas, solid
 
         return prepared.memo("segments", compute)
+
+    def gradient(self, prepared: PreparedScan, preset: str) -> npt.NDArray[np.float32]:
+        """(H, W) gradient magnitude of the pseudo-RGB image (the largest of its channels), 1 at the 95th percentile."""
+
+        def compute():
+            image = self.windows(prepared, preset).image.astype(np.float32)
+            mag = np.zeros(image.shape[:2], np.float32)
+            for ch in range(image.shape[2]):
+                mag = np.maximum(mag, np.hypot(cv2.Sobel(image[..., ch], cv2.CV_32F, 1, 0, ksize=3),
+                                               cv2.Sobel(image[..., ch], cv2.CV_32F, 0, 1, ksize=3)))
+            scale = float(np.percentile(mag, 95)) or 1.0
+            return np.minimum(mag / scale, 2.0)
+
+        return prepared.memo(f"gradient:{preset}", compute)
 
     # -- prompts ----------------------------------------------------------------------
     def predict(self, prepared: PreparedScan, preset: str, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
@@ -260,39 +256,41 @@ class SamSegmenter:
                 part = snap(best.mask, segments, areas, solid, min_share=c.snap_share) if c.snap else best.mask
                 others |= part
                 kept[k] = (k_xy, k_lab, best.low_res, part)
-        # SAM's masks, each scored by how cleanly it follows the depth segments, then (``snap``)
-        # replaced by the whole segments it covers; the clicks' own segments as one more candidate.
+        # Every candidate: SAM's masks as decoded and snapped to the depth segments they cover,
+        # the clicks' depth segment, the ground patch of a ground click, and, refining, the mask
+        # kept so far corrected by the new click; all repaired (positives in, negatives out),
+        # described (``annotator.candidates.describe``) and ranked by one learned rule.
         ids = np.unique(segments[pos[:, 0], pos[:, 1]]) if len(pos) else np.zeros(0, np.int32)
         clicked = np.isin(segments, ids[solid[ids]]) if solid[ids].any() else None  # the clicks' object segments
-        first = state is None or state.mask is None
-        weigh_segment = first and clicked is not None  # a first click on an object: SAM's masks should match its segment
-        proposals = [replace(x, score=x.score * consistency(x.mask, segments, areas, solid)
-                             * (_iou2d(x.mask, clicked) ** c.segment_weight if weigh_segment else 1.0))
-                     for x in sam]
-        if c.snap:
-            proposals = [replace(x, mask=snap(x.mask, segments, areas, solid, min_share=c.snap_share),
-                                 source="sam+snap") for x in proposals]
+        refining = state is not None and state.mask is not None
+        new = clicks - state.clicks if refining else clicks
+        ground_click = bool(new) and all(not solid[segments[r, col]] for r, col, _ in new)
+        kept_before = repair(state.mask | others, segments, solid, pos, neg) if refining else None
+        window_edges = np.zeros(segments.shape, bool)
+        if len(win.views) > 1:
+            window_edges[:, win.views[active].columns()[[0, -1]]] = True
+        ctx = PromptContext(segments, areas, solid, clicked, kept_before, pos, neg, ground_click,
+                            prepared.memo("segment_edges", lambda: segment_edges(segments)),
+                            self.gradient(prepared, preset), window_edges)
+        proposals: list[Candidate] = []
+
+        def propose(mask, source, *, raw=None, sam_score=0.0, token=-1, low_res=None, window=-1):
+            mask = repair(mask | others, segments, solid, pos, neg)
+            f = describe(ctx, mask, source=source, raw=raw, sam_score=sam_score, token=token)
+            proposals.append(Candidate(mask, score(f, self.weights), source, token, low_res, window, f))
+
+        for x in sam:
+            propose(x.mask, "sam", sam_score=x.score, token=x.token, low_res=x.low_res, window=x.window)
+            if c.snap:
+                propose(snap(x.mask, segments, areas, solid, min_share=c.snap_share), "sam+snap", raw=x.mask,
+                        sam_score=x.score, token=x.token, low_res=x.low_res, window=x.window)
         if c.geometry and clicked is not None:
-            proposals.append(Candidate(clicked, c.geometry_prior, "segment"))
+            propose(clicked, "segment")
         if c.geometry and (~solid[ids[ids > 0]]).any():  # a click on the ground: its ground patch
-            proposals.append(Candidate(np.isin(segments, ids[(ids > 0) & ~solid[ids]]), c.ground_prior, "ground"))
-        proposals = [replace(x, mask=repair(x.mask | others, segments, solid, pos, neg)) for x in proposals]
-        if state is not None and state.mask is not None:
-            # A click corrects the mask kept so far: that mask with the click's segment added (or
-            # taken out) is a candidate, and the others are weighed by how much they agree with it,
-            # so one click never throws away what the earlier ones got right.
-            kept_before = repair(state.mask | others, segments, solid, pos, neg)
+            propose(np.isin(segments, ids[(ids > 0) & ~solid[ids]]), "ground")
+        if refining:
             prev_active = previous.get(active)
-            new = clicks - state.clicks
-            # labelling the ground itself (every positive click on it), a click on the ground asks
-            # for more than the small patch the previous mask can take: there SAM's masks are
-            # weighed by ground_continuity instead
-            on_ground = (bool(new) and not solid[segments[pos[:, 0], pos[:, 1]]].any()
-                         and all(not solid[segments[r, col]] for r, col, _ in new))
-            exponent = c.ground_continuity if on_ground else c.continuity
-            proposals = [replace(x, score=x.score * _iou2d(x.mask, kept_before) ** exponent) for x in proposals]
-            proposals.append(Candidate(kept_before, state.score * c.previous_decay, "previous",
-                                       low_res=prev_active[2] if prev_active is not None else None, window=active))
+            propose(kept_before, "previous", low_res=prev_active[2] if prev_active is not None else None, window=active)
         ranked = rank(proposals)
         if c.join_seams and ranked and ranked[0].window >= 0:
             joined = self._across_edges(prepared, preset, win, ranked[0].mask, active, neg)

@@ -16,6 +16,11 @@ Methods, all fed the same clicks of the same protocol:
             single-mask output), no refinement logic; sam_adapter directly, same model
   geometry  the depth-connected region (annotator.regions) around click 1, whatever follows
 
+Where the defaults were chosen: the view geometry on the demo and RELLIS-3D 000104; the candidate
+ranking rule (``annotator.candidates.RANK_WEIGHTS``) fitted by ``bench/fit_ranker.py`` on RELLIS-3D
+000104 alone (so RELLIS numbers are in-sample for the rule); the demo, SemanticKITTI 000750 and
+KITTI 004139 only report it. The ground/segment thresholds were chosen on RELLIS (``bench/regions.py``).
+
 Reported per dataset, preset and method: mean IoU after 1/3/5 clicks, NoC@80/85/90 (10 when
 never reached), drops (mean count per object of clicks that lowered IoU by > 0.05), median
 click latency; then the mean IoU at every click index.
@@ -226,7 +231,7 @@ def main() -> None:
     ap.add_argument("--view-height", type=int, default=SegmenterConfig.view_height, help="rows of a view after stretching")
     ap.add_argument("--no-refine", action="store_true", help="do not feed the previous mask back to SAM")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="any other SegmenterConfig field, e.g. --set continuity=0.5 --set snap=false")
+                    help="any other SegmenterConfig field, e.g. --set snap=false --set overlap=128")
     ap.add_argument("--rellis-sensor", help="sensor profile (name or .json) for the RELLIS scan, e.g. one from "
                                             "'annotator calibrate fit' (default: the packaged os1-64)")
     args = ap.parse_args()

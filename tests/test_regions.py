@@ -199,3 +199,57 @@ def test_rellis_ground_and_person(rellis_bin):
     region = proj.points_in(connected_region(proj, scan.points, seed, ground)) & labelled
     assert (region & person).sum() > 0.97 * region.sum()  # no grass or bush leaks in
     assert (region & person).sum() > 0.8 * person.sum()
+
+
+# ---------------------------------------------------------------- candidate features and the ranking rule
+def _context(segments, solid, *, clicked=None, kept=None, positive=((1, 1),), negative=()):
+    from annotator.candidates import PromptContext, segment_areas, segment_edges
+
+    pos = np.array(positive, np.int64).reshape(-1, 2)
+    return PromptContext(segments, segment_areas(segments), np.asarray(solid), clicked, kept, pos,
+                         np.array(negative, np.int64).reshape(-1, 2), False, segment_edges(segments),
+                         np.zeros(segments.shape, np.float32), np.zeros(segments.shape, bool))
+
+
+def test_rank_weights_name_every_feature_and_nothing_else():
+    from annotator.candidates import FEATURES, RANK_WEIGHTS
+
+    assert set(RANK_WEIGHTS) == set(FEATURES) and len(set(FEATURES)) == len(FEATURES)
+
+
+def test_features_of_whole_and_cut_segments():
+    from annotator.candidates import FEATURES, describe
+
+    segments = np.zeros((6, 12), np.int32)
+    segments[1:4, 1:5] = 1  # an object
+    segments[4:, :] = 2  # ground
+    ctx = _context(segments, [False, True, False])
+    whole = describe(ctx, segments == 1, source="segment")
+    f = dict(zip(FEATURES, whole))
+    assert len(whole) == len(FEATURES)
+    assert f["consistency"] == 1.0 and f["boundary_on_segment_edges"] == 1.0 and f["positives_in_raw"] == 1.0
+    assert f["source_segment"] == 1.0 and f["source_sam"] == 0.0 and f["previous_iou"] == 0.0
+    half = np.zeros_like(segments, dtype=bool)
+    half[1:4, 1:3] = True  # SAM cutting the object in two
+    g = dict(zip(FEATURES, describe(ctx, half, source="sam", sam_score=0.9, token=2)))
+    assert g["consistency"] == 0.0 and g["boundary_on_segment_edges"] < 1.0
+    assert g["sam_score"] == 0.9 and g["token_2"] == 1.0 and g["token_1"] == 0.0
+    refining = dict(zip(FEATURES, describe(_context(segments, [False, True, False], kept=segments == 1), half,
+                                           source="sam", sam_score=0.9, token=2)))
+    assert refining["previous_iou"] == 0.5 and refining["refining_x_source_sam"] == 1.0
+
+
+def test_the_rule_prefers_the_object_to_the_whole_scan_and_the_mask_kept_to_a_jump():
+    from annotator.candidates import describe, score
+
+    segments = np.zeros((64, 1024), np.int32)  # a scan-sized image: a car-sized object on the ground
+    segments[20:40, 100:140] = 1
+    segments[40:, :] = 2
+    car = segments == 1
+    everything = segments > 0  # SAM taking the whole scan
+    ctx = _context(segments, [False, True, False], clicked=car, positive=((30, 110),))
+    assert (score(describe(ctx, car, source="sam+snap", raw=car, sam_score=0.8, token=1))
+            > score(describe(ctx, everything, source="sam", sam_score=0.9, token=3)))
+    ctx = _context(segments, [False, True, False], clicked=car, kept=car, positive=((30, 110), (35, 130)))
+    assert (score(describe(ctx, car, source="previous"))
+            > score(describe(ctx, everything, source="sam", sam_score=0.9, token=0)))

@@ -1,0 +1,123 @@
+"""Fit the candidate ranking rule (``annotator.candidates.RANK_WEIGHTS``) on labelled scans.
+
+The standard click protocol of ``bench/clicks.py`` is run on every object of the fitting scans;
+at each click every candidate the segmenter proposes is recorded with its features
+(``annotator.candidates.describe``) and its point IoU with the object. The rule is a linear
+score fitted within prompts: features and IoUs are centred per prompt before a ridge
+regression, so only the order among one prompt's candidates is learned, not how hard an object
+is. States come from two simulated users per round (DAgger): one keeping the best candidate
+(oracle) and one keeping the rule's top candidate, so the rule also learns to recover from its
+own mistakes; the second round refits on the first round's rule.
+
+Default: fitted on RELLIS-3D 000104 (presets rin and rrr), every object of >= 200 points;
+``bench/clicks.py`` reports the rule on the demo, SemanticKITTI 000750 and KITTI 004139.
+
+    .venv/bin/python bench/fit_ranker.py [--only rellis] [--presets rin,rrr] [--rounds 2] [--ridge 1.0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", "")
+
+from _protocol import boundary_distance, farthest_from_boundary, load_scans, objects_of  # noqa: E402
+
+from annotator.backprojection import backproject  # noqa: E402
+from annotator.candidates import FEATURES, RANK_WEIGHTS  # noqa: E402
+from annotator.segmenter import SamSegmenter, SegmenterConfig  # noqa: E402
+
+MAX_CLICKS = 10
+
+
+def rollout(seg: SamSegmenter, bs, preset: str, obj: np.ndarray, policy: str, groups: list, key: str = "") -> list[float]:
+    """One object through the protocol; appends (features, ious) per click to ``groups``; returns the IoUs kept."""
+    proj, ranges, labelled = bs.projection, bs.prepared.ranges, bs.labelled
+    obj_pix = proj.image_of(obj, fill=False)
+    lab_pix = proj.image_of(labelled, fill=False)
+    pos, neg, state, kept_ious = [farthest_from_boundary(obj_pix)], [], None, []
+    for _ in range(MAX_CLICKS):
+        s = seg.predict(bs.prepared, preset, np.array(pos).reshape(-1, 2), np.array(neg).reshape(-1, 2), state=state)
+        masks = [backproject(c.mask, proj, ranges) for c in s.candidates]
+        ious = np.array([((m & obj & labelled).sum() / max(1, ((m | obj) & labelled).sum())) for m in masks])
+        groups.append((np.stack([c.features for c in s.candidates]), ious, key))
+        choice = int(np.argmax(ious)) if policy == "oracle" else 0
+        kept_ious.append(float(ious[choice]))
+        state = s.state(choice)
+        mpix = proj.image_of(masks[choice], fill=False)
+        fn, fp = obj_pix & ~mpix, mpix & ~obj_pix & lab_pix
+        d_fn, d_fp = boundary_distance(fn), boundary_distance(fp)
+        if d_fn.max(initial=0) == 0 and d_fp.max(initial=0) == 0:
+            break
+        if d_fn.max(initial=0) >= d_fp.max(initial=0):
+            pos.append(np.unravel_index(int(d_fn.argmax()), fn.shape))
+        else:
+            neg.append(np.unravel_index(int(d_fp.argmax()), fp.shape))
+    return kept_ious + [kept_ious[-1]] * (MAX_CLICKS - len(kept_ious))
+
+
+def fit(groups: list, ridge: float) -> dict[str, float]:
+    """Ridge regression of IoU on features, both centred within each prompt."""
+    xs, ys = [], []
+    for f, iou, _ in groups:
+        if len(iou) > 1 and np.ptp(iou) > 0:
+            xs.append(f - f.mean(0))
+            ys.append(iou - iou.mean())
+    x, y = np.concatenate(xs), np.concatenate(ys)
+    scale = x.std(0) + 1e-9  # ridge on standardised features, weights given back in raw units
+    xz = x / scale
+    w = np.linalg.solve(xz.T @ xz + ridge * len(x) * 1e-3 * np.eye(x.shape[1]), xz.T @ y) / scale
+    return {name: round(float(v), 4) for name, v in zip(FEATURES, w)}
+
+
+def top_choice_iou(groups: list, weights: dict[str, float]) -> float:
+    """Mean IoU of the rule's top candidate over the recorded prompts (off-policy)."""
+    w = np.array([weights.get(n, 0.0) for n in FEATURES])
+    return float(np.mean([iou[int(np.argmax(f @ w))] for f, iou, _ in groups]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", default="rellis", help="substring of the fitting scans' names")
+    ap.add_argument("--presets", default="rin,rrr")
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--ridge", type=float, default=1.0)
+    ap.add_argument("--max-objects", type=int, default=60)
+    ap.add_argument("--save", help="also write the recorded prompts (features, IoUs) to this .npz")
+    ap.add_argument("--min-points", type=int, default=200, help="smallest object")
+    args = ap.parse_args()
+    scans = load_scans(0, only=args.only)
+    if not scans:
+        sys.exit(f"no scan matches {args.only!r} (is ../shared/data there?)")
+    weights = dict(RANK_WEIGHTS)
+    groups: list = []
+    for rnd in range(args.rounds):
+        seg = SamSegmenter(SegmenterConfig(rank_weights=tuple(weights.items())))
+        curves = {"oracle": [], "rule": []}
+        for bs in scans:
+            for preset in args.presets.split(","):
+                if bs.presets is not None and preset not in bs.presets:
+                    continue
+                for k, (_, obj) in enumerate(objects_of(bs, args.min_points)[:args.max_objects]):
+                    for policy in curves:
+                        curves[policy].append(rollout(seg, bs, preset, obj, policy, groups, f"{bs.name}/{k}"))
+        for policy, c in curves.items():
+            print(f"round {rnd} {policy:6s} mean IoU per click:", " ".join(f"{v:.3f}" for v in np.mean(c, 0)))
+        weights = fit(groups, args.ridge)
+        print(f"round {rnd}: {len(groups)} prompts; top-choice IoU on them: fitted {top_choice_iou(groups, weights):.3f}, "
+              f"sam_score only {top_choice_iou(groups, {'sam_score': 1.0}):.3f}")
+    if args.save:
+        np.savez(args.save, keys=np.array([g[2] for g in groups]), **{f"f{k}": g[0] for k, g in enumerate(groups)},
+                 **{f"i{k}": g[1] for k, g in enumerate(groups)})
+    print("RANK_WEIGHTS = {")
+    for name, v in weights.items():
+        print(f'    "{name}": {v},')
+    print("}")
+
+
+if __name__ == "__main__":
+    main()
