@@ -117,6 +117,23 @@ def _label_object(page, ui, member: np.ndarray, *, max_clicks: int = 3) -> tuple
     return clicks, iou
 
 
+def _assert_drawn_the_right_way_round(page, image: np.ndarray) -> None:
+    """The range image in the page is the image of the scan, not upside down or mirrored: the
+    brightness profiles of its rows and columns match the image's, not the reversed ones."""
+    import cv2
+
+    shot = cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_GRAYSCALE).astype(float)
+    canvas = shot[:, : shot.shape[1] * 2 // 3]  # left of the docked panel; the background is white
+    rows = np.flatnonzero((canvas < 250).mean(axis=1) > 0.5)
+    cols = np.flatnonzero((canvas[rows] < 250).mean(axis=0) > 0.5)
+    drawn = canvas[rows[0]: rows[-1] + 1, cols[0]: cols[-1] + 1]
+    ref = cv2.resize(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32), drawn.shape[::-1],
+                     interpolation=cv2.INTER_AREA)
+    for axis, name in ((1, "rows"), (0, "columns")):
+        a, b = drawn.mean(axis=axis), ref.mean(axis=axis)
+        assert np.corrcoef(a, b)[0, 1] > np.corrcoef(a, b[::-1])[0, 1], f"the range image's {name} are drawn reversed"
+
+
 def test_click_accept_undo_redo_reload(app, demo):
     from annotator.app import _browser as B
     from annotator.core.labels import read_labels
@@ -187,6 +204,7 @@ def test_click_accept_undo_redo_reload(app, demo):
         ui2.view_image()
         time.sleep(1.5)
         page.screenshot(path=str(ARTIFACTS / "app_range_image.png"))
+        _assert_drawn_the_right_way_round(page, ui2.image_pixels())
         # a click on the range image at a vehicle pixel prompts SAM through that pixel (the scene's
         # click handler hits the image plane: the image itself takes no clicks, so no hover wash)
         assert not ui2._cloud.visible and ui2._image.visible, "the range image view shows the image alone"

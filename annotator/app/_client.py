@@ -242,7 +242,10 @@ class ClientUI:
         return colors.image_markers(img, pix)
 
     def _draw_image(self) -> None:
-        img = self.image_pixels()
+        # viser draws an image's row 0 at the plane's local -y, the bottom of this plane: send it
+        # upside down, so row 0 is drawn at the top, where image_pixel_of_ray and pixel_world put
+        # it (the browser test compares the page with image_pixels)
+        img = np.ascontiguousarray(self.image_pixels()[::-1])
         width, height = self.image_size_m()
         if self._image is not None and tuple(self._image.image.shape) != tuple(img.shape):
             self._image.remove()  # another sensor: another size
