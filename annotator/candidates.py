@@ -56,17 +56,24 @@ class Candidate:
     low_res: Optional[npt.NDArray[np.float32]] = None
     window: int = -1
     features: Optional[npt.NDArray[np.float64]] = field(default=None, repr=False)  # ``describe``, for the ranking
+    edit: str = ""  # "+" / "-": the mask kept so far with this candidate added / only its part inside kept
 
     @property
     def label(self) -> str:
-        """Short text for the app's panel, e.g. ``"SAM mask 2"`` or ``"depth segment"``."""
-        if self.source == "segment":
-            return "depth segment"
-        if self.source == "ground":
-            return "ground patch"
+        """Short text for the app's panel, e.g. ``"SAM mask 2"`` or ``"previous mask + depth segment"``."""
         if self.source == "previous":
             return "previous mask, corrected"
-        return f"SAM mask {self.token}" + (" (snapped)" if self.source == "sam+snap" else "")
+        if self.source == "segment":
+            what = "depth segment"
+        elif self.source == "ground":
+            what = "ground patch"
+        else:
+            what = f"SAM mask {self.token}" + (" (snapped)" if self.source == "sam+snap" else "")
+        if self.edit == "+":
+            return f"previous mask + {what}"
+        if self.edit == "-":
+            return f"previous mask, only its part in {what}"
+        return what
 
 
 def segment_areas(segments: npt.NDArray[np.int32]) -> npt.NDArray[np.int64]:

@@ -68,6 +68,7 @@ class SegmenterConfig:
     geometry: bool = True  # propose the depth segment of the clicks (and the ground patch of a ground click)
     join_seams: bool = False  # continue the best mask into the next window when it runs into a window edge
     refine_candidates: bool = True  # refining decodes give all SAM candidates too (else SAM's own pick)
+    monotone: bool = True  # a refining click only adds (positive) or removes (negative) points of the kept mask
     rank_weights: Optional[tuple[tuple[str, float], ...]] = None  # None: annotator.candidates.RANK_WEIGHTS
 
 
@@ -274,10 +275,18 @@ class SamSegmenter:
                             self.gradient(prepared, preset), window_edges)
         proposals: list[Candidate] = []
 
+        # A refining click edits the kept mask in its own direction only: a negative click takes
+        # points out of it, a positive one adds to it (``monotone``).
+        direction = next(iter(new))[2] if c.monotone and refining and len(new) == 1 else None
+
         def propose(mask, source, *, raw=None, sam_score=0.0, token=-1, low_res=None, window=-1):
+            if direction is not None:
+                raw = mask if raw is None else raw
+                mask = kept_before | mask if direction else kept_before & mask
             mask = repair(mask | others, segments, solid, pos, neg)
             f = describe(ctx, mask, source=source, raw=raw, sam_score=sam_score, token=token)
-            proposals.append(Candidate(mask, score(f, self.weights), source, token, low_res, window, f))
+            edit = "" if direction is None or source == "previous" else "+" if direction else "-"
+            proposals.append(Candidate(mask, score(f, self.weights), source, token, low_res, window, f, edit))
 
         for x in sam:
             propose(x.mask, "sam", sam_score=x.score, token=x.token, low_res=x.low_res, window=x.window)

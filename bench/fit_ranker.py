@@ -9,10 +9,12 @@ is. States come from two simulated users per round (DAgger): one keeping the bes
 (oracle) and one keeping the rule's top candidate, so the rule also learns to recover from its
 own mistakes; the second round refits on the first round's rule.
 
-Default: fitted on RELLIS-3D 000104 (presets rin and rrr), every object of >= 200 points;
-``bench/clicks.py`` reports the rule on the demo, SemanticKITTI 000750 and KITTI 004139.
+Default: fitted on two sensors, RELLIS-3D 000104 (Ouster OS1-64, presets rin and rrr) and
+SemanticKITTI 000750 (HDL-64E, rrr: it has no intensity), every object of >= 100 points;
+``bench/clicks.py`` reports the rule on the demo and on KITTI 004139 (held out), and on the
+fitting scans (in-sample).
 
-    .venv/bin/python bench/fit_ranker.py [--only rellis] [--presets rin,rrr] [--rounds 2] [--ridge 1.0]
+    .venv/bin/python bench/fit_ranker.py [--only rellis,semantickitti] [--presets rin,rrr] [--rounds 2] [--min-points 100]
 """
 
 from __future__ import annotations
@@ -82,7 +84,7 @@ def top_choice_iou(groups: list, weights: dict[str, float]) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", default="rellis", help="substring of the fitting scans' names")
+    ap.add_argument("--only", default="rellis,semantickitti", help="comma list of substrings of the fitting scans' names")
     ap.add_argument("--presets", default="rin,rrr")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--ridge", type=float, default=1.0)
@@ -90,7 +92,7 @@ def main() -> None:
     ap.add_argument("--save", help="also write the recorded prompts (features, IoUs) to this .npz")
     ap.add_argument("--min-points", type=int, default=200, help="smallest object")
     args = ap.parse_args()
-    scans = load_scans(0, only=args.only)
+    scans = [bs for part in args.only.split(",") for bs in load_scans(0, only=part)]
     if not scans:
         sys.exit(f"no scan matches {args.only!r} (is ../shared/data there?)")
     weights = dict(RANK_WEIGHTS)

@@ -139,7 +139,8 @@ def test_no_return_prompt_is_refused(sam_model, rellis_bin, tmp_path):
 
 
 def test_clicks_are_always_on_the_right_side_of_the_mask(sam_model, rellis_bin, tmp_path):
-    """Ten protocol clicks on several RELLIS objects: every positive point in, every negative out."""
+    """Protocol clicks on several RELLIS objects: every positive point in, every negative out; a
+    positive click only adds points to the mask, a negative one only takes points out."""
     s = Session.open(rellis_bin, labels=tmp_path / "x.label")
     gt = semantic_of(load_scan(rellis_bin).labels)
     proj = s.projection
@@ -153,7 +154,12 @@ def test_clicks_are_always_on_the_right_side_of_the_mask(sam_model, rellis_bin, 
             wrong = fn if fn.sum() >= fp.sum() else fp
             if not wrong.any():
                 break
+            before = p.mask.copy()
             p.click(_click_inside(s, wrong), positive=wrong is fn)
+            if wrong is fn:
+                assert p.mask[before].all(), f"class {cls}: a positive click took points out"
+            else:
+                assert not p.mask[~before].any(), f"class {cls}: a negative click added points"
             assert p.mask[p.positive].all(), f"class {cls}: a positive click outside its mask"
             assert not p.mask[p.negative].any(), f"class {cls}: a negative click inside its mask"
 
