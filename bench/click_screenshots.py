@@ -16,9 +16,7 @@ Each click is made on the 3D canvas at the screen position of the intended point
 says which point the click ray hit and which candidate is shown. The same intended point is
 then clicked through ``Session.prompt()`` directly, so the browser and the core can be compared.
 Screenshots (3D view with the mask, then the range image view zoomed 2x on the clicked column)
-go to ``--out`` as PNG < 300 kB. In this headless chromium the range image is drawn upside down
-(row 0, the sky, at the bottom; the mask with it), while the app maps image clicks with row 0 at
-the top (``pixel_world`` / ``image_pixel_of_ray``): seen in every image screenshot here.
+go to ``--out`` as PNG < 300 kB.
 
     .venv/bin/python bench/click_screenshots.py --out docs/screenshots [--only car]
 """
@@ -181,9 +179,8 @@ def run_case(name: str, out: Path) -> dict:
             shot = out / f"click_{name}_3d.png"
             row["png_3d"] = [shot.name, _save_png(page, shot)]
             ui.view_image()
-            # zoomed in on the clicked column (as a person zooms with the wheel), at the image's middle
-            # row: most rows stay in view, so the mask shows even though this chromium draws the
-            # image upside down (see the module docstring)
+            # zoomed in on the clicked column (as a person zooms with the wheel), at the image's
+            # middle row, so every row stays in view
             proj = s.projection
             world = ui.pixel_world((proj.shape[0] - 1) / 2, float(proj.pixel_col[target]))
             cam = ui.client.camera
