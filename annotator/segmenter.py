@@ -46,12 +46,12 @@ class SegmenterConfig:
     windows) were tried there: IoU@1/5/10 0.200 / 0.267 / 0.307 -> 0.225 / 0.264 / 0.292, no gain.
 
     The ranking is ``annotator.candidates.score`` with weights fitted by ``bench/fit_ranker.py``
-    on RELLIS-3D 000104 (see ``RANK_WEIGHTS``); it replaced hand-set priors (SAM's predicted
-    IoU x depth-segment consistency x agreement with the previous mask), which gave RELLIS
-    ``rin`` IoU@1/3/5 0.443 / 0.556 / 0.536 on the standard protocol where the fitted rule
-    with the corrections gives 0.537 / 0.576 / 0.560. ``join_seams`` stays off: it lowered
-    RELLIS IoU@1 from 0.443 to 0.372 under the old rule (SAM in the next window over-extends
-    ground regions).
+    on RELLIS-3D 000104 and SemanticKITTI 000750 (see ``RANK_WEIGHTS``); it replaced hand-set
+    priors (SAM's predicted IoU x depth-segment consistency x agreement with the previous
+    mask), which gave RELLIS ``rin`` IoU@1/3/5 0.443 / 0.556 / 0.536 on the standard protocol
+    where the fitted rule gives 0.560 / 0.576 / 0.545 and, with ``monotone``, 0.573 / 0.597 /
+    0.616. ``join_seams`` stays off: it lowered RELLIS IoU@1 from 0.443 to 0.372 under the old
+    rule (SAM in the next window over-extends ground regions).
     """
 
     window_width: int = 768

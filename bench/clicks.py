@@ -18,8 +18,8 @@ Methods, all fed the same clicks of the same protocol:
 
 Where the defaults were chosen: the view geometry on the demo and RELLIS-3D 000104; the candidate
 ranking rule (``annotator.candidates.RANK_WEIGHTS``) fitted by ``bench/fit_ranker.py`` on RELLIS-3D
-000104 alone (so RELLIS numbers are in-sample for the rule); the demo, SemanticKITTI 000750 and
-KITTI 004139 only report it. The ground/segment thresholds were chosen on RELLIS (``bench/regions.py``).
+000104 and SemanticKITTI 000750 (so their numbers are in-sample for the rule); the demo and KITTI
+004139 only report it. The ground/segment thresholds were chosen on RELLIS (``bench/regions.py``).
 
 Reported per dataset, preset and method: mean IoU after 1/3/5 clicks, NoC@80/85/90 (10 when
 never reached), drops (mean count per object of clicks that lowered IoU by > 0.05), median
