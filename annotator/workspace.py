@@ -20,9 +20,12 @@ from __future__ import annotations
 import threading
 import traceback
 from collections import OrderedDict
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Literal, Optional
+from typing import Callable, Iterator, Literal, Optional
+
+from sam_adapter import EncodeCancel, EncodeCancelled
 
 from .core.atomic import remove_stale_temps
 from .core.errors import AnnotatorError, SaveError
@@ -94,6 +97,9 @@ class Workspace:
         self._sessions: "OrderedDict[int, Session]" = OrderedDict()
         self._preparation: dict[int, Preparation] = {}
         self._focus: dict[int, float] = {}  # frame -> range image column to encode first (a click)
+        self._in_flight: dict[int, EncodeCancel] = {}  # frame -> the handle of its background encode running now
+        self._prompts_waiting = 0  # clicks waiting for SAM: background encodes hold off meanwhile
+        self._segmenter_lock = threading.Lock()
         self._opening: dict[int, threading.Lock] = {}
         self._listeners: list[ChangeListener] = []
         self._threads: dict[int, threading.Thread] = {}
@@ -121,7 +127,9 @@ class Workspace:
     @property
     def segmenter(self) -> Segmenter:
         """The segmenter every session prompts through (SAM unless one was given)."""
-        with self._lock:
+        # Not under self._lock: loading the model takes a second, and a click's marker must not
+        # wait for it (add_prompt reads the preparation stage, which takes self._lock).
+        with self._segmenter_lock:
             if self._segmenter is None:
                 from .segmenter import SamSegmenter, SegmenterConfig
 
@@ -228,10 +236,19 @@ class Workspace:
             self._set_stage(i, "encoding", 0, len(views))
             done: set[int] = set()
             while len(done) < len(views) and not self._closing.is_set():
-                # asked again after every window: a click (focus) moves its window to the front
-                order = segmenter.encode_order(session.prepared, session.preset, near_column=self._focus.get(i))
-                k = next(k for k in order if k not in done)
-                encode(session.prepared, session.preset, k)
+                cancel = self._start_background_encode(i)
+                if cancel is None:
+                    continue  # a click is waiting for SAM: asked again in a moment
+                try:
+                    # asked again after every window: a click (focus) moves its window to the front
+                    order = segmenter.encode_order(session.prepared, session.preset, near_column=self._focus.get(i))
+                    k = next(k for k in order if k not in done)
+                    encode(session.prepared, session.preset, k, cancel=cancel)
+                except EncodeCancelled:
+                    continue  # a click needed the cores: window k was not cached and stays in the queue
+                finally:
+                    with self._lock:
+                        self._in_flight.pop(i, None)
                 done.add(k)
                 n = len(done)
                 self._set_stage(i, "encoding" if n < len(views) else "ready", n, len(views))
@@ -243,6 +260,47 @@ class Workspace:
         """Encode next the SAM window of frame ``i`` holding range image ``column`` (where a person clicked)."""
         with self._lock:
             self._focus[i] = float(column)
+
+    @contextmanager
+    def prompt_waiting(self, i: int, column: float) -> Iterator[None]:
+        """While a click on frame ``i`` at range image ``column`` waits for SAM: the background encodes
+        in flight are cancelled (their windows go back in the queue), none starts until the block
+        ends, and then the click's window comes first (``focus``). The click's own encode gets the cores.
+        When that window is encoded already, only ``focus``: the background work goes on."""
+        self.focus(i, column)
+        if not self._window_missing(i, column):
+            yield
+            return
+        with self._lock:
+            self._prompts_waiting += 1
+            for cancel in self._in_flight.values():
+                cancel.cancel()
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._prompts_waiting -= 1
+
+    def _window_missing(self, i: int, column: float) -> bool:
+        """Whether the SAM window of frame ``i`` holding ``column`` still has to be encoded (True when unknown)."""
+        with self._lock:
+            session = self._sessions.get(i)
+        segmenter = self._segmenter
+        if session is None or segmenter is None or not hasattr(segmenter, "is_encoded"):
+            return True
+        k = next(iter(segmenter.encode_order(session.prepared, session.preset, near_column=column)))
+        return not segmenter.is_encoded(session.prepared, session.preset, k)
+
+    def _start_background_encode(self, i: int) -> Optional[EncodeCancel]:
+        """A cancel handle for frame ``i``'s next background encode, registered as in flight; None
+        (after a short wait) while a click waits for SAM."""
+        with self._lock:
+            if not self._prompts_waiting:
+                cancel = EncodeCancel()
+                self._in_flight[i] = cancel
+                return cancel
+        self._closing.wait(0.05)
+        return None
 
     def prefetch(self, i: int) -> Optional[threading.Thread]:
         """Prepare frame ``i`` in a background thread (no-op when out of range, prepared or under way)."""
@@ -331,13 +389,15 @@ class Workspace:
         return errors
 
     def close(self) -> None:
-        """Stop background preparation (after the window being encoded) and save every dirty session.
+        """Stop background preparation (the window being encoded is cancelled) and save every dirty session.
 
         Raises ``SaveError`` naming every frame whose edits could not be written.
         """
         self._closing.set()
         with self._lock:
             threads = list(self._threads.values())
+            for cancel in self._in_flight.values():  # no need to finish a window nobody will click
+                cancel.cancel()
         for t in threads:
             t.join(timeout=30)
         errors = self.save_all()

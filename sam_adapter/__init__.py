@@ -8,6 +8,8 @@ Layers, as in segment-anything: :class:`SamOnnxBackend` (the model), :class:`Sam
 
 from ._backend import Decoded as Decoded
 from ._backend import Embedding as Embedding
+from ._backend import EncodeCancel as EncodeCancel
+from ._backend import EncodeCancelled as EncodeCancelled
 from ._backend import SamOnnxBackend as SamOnnxBackend
 from ._backend import default_providers as default_providers
 from ._backend import sam_pick as sam_pick
@@ -47,6 +49,8 @@ __all__ = [
     "Decoded",
     "Embedding",
     "EmbeddingCache",
+    "EncodeCancel",
+    "EncodeCancelled",
     "ModelFiles",
     "ModelReport",
     "Prediction",

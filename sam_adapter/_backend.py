@@ -59,6 +59,34 @@ class Embedding:
     model_id: str
 
 
+class EncodeCancelled(RuntimeError):
+    """An encode stopped through its :class:`EncodeCancel` before it finished; it produced nothing."""
+
+
+class EncodeCancel:
+    """Stops one encode in flight from another thread: pass it to ``encode(..., cancel=...)``, then :meth:`cancel`.
+
+    onnxruntime checks ``RunOptions.terminate`` between the graph's nodes, so the run stops
+    within one node (a few ms) and raises; ``encode`` turns that into :class:`EncodeCancelled`.
+    A handle cancelled before the encode starts makes it raise at once. One handle per encode.
+    """
+
+    def __init__(self) -> None:
+        import onnxruntime as ort
+
+        self.run_options = ort.RunOptions()
+        self._cancelled = threading.Event()
+
+    def cancel(self) -> None:
+        """Ask the encode to stop (no-op once it has finished)."""
+        self._cancelled.set()
+        self.run_options.terminate = True
+
+    @property
+    def cancelled(self) -> bool:
+        return self._cancelled.is_set()
+
+
 class Decoded(NamedTuple):
     """One decoder run for one prompt: every candidate the decoder gave, in mask-token order.
 
@@ -267,18 +295,32 @@ class SamOnnxBackend:
         tensor[0, :, :h, :w] = ((resized - PIXEL_MEAN) / PIXEL_STD).transpose(2, 0, 1)
         return tensor
 
-    def encode(self, image: npt.NDArray[np.uint8]) -> Embedding:
+    def encode(self, image: npt.NDArray[np.uint8], *, cancel: EncodeCancel | None = None) -> Embedding:
         """Run the image encoder once.
 
         Args:
             image: (H, W, 3) uint8 RGB, values in [0, 255], any size.
+            cancel: lets another thread stop this run (:meth:`EncodeCancel.cancel`).
         Returns:
             :class:`Embedding` with (1, 256, 64, 64) float32 features.
+        Raises:
+            EncodeCancelled: ``cancel`` was cancelled before the run finished.
         """
         tensor = self.preprocess(image)
         dtype = _NUMPY_TYPES[self._encoder_input.type]
+        feeds = {self._encoder_input.name: tensor.astype(dtype)}
         start = time.perf_counter()
-        features = self._encoder.run(None, {self._encoder_input.name: tensor.astype(dtype)})[0]
+        if cancel is None:
+            features = self._encoder.run(None, feeds)[0]
+        else:
+            if cancel.cancelled:
+                raise EncodeCancelled("encode cancelled before it started")
+            try:
+                features = self._encoder.run(None, feeds, cancel.run_options)[0]
+            except Exception:  # onnxruntime's own exception type for a terminated run
+                if cancel.cancelled:
+                    raise EncodeCancelled("encode cancelled") from None
+                raise  # a run that finished as it was cancelled is whole: it is kept
         with self._lock:
             self.encode_calls += 1
             self.encode_seconds += time.perf_counter() - start

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from ._backend import Decoded, Embedding, SamOnnxBackend
+from ._backend import Decoded, Embedding, EncodeCancel, SamOnnxBackend
 from ._cache import EmbeddingCache
 
 _SET_IMAGE_FIRST = (
@@ -77,12 +77,15 @@ class SamPredictor:
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ image state
-    def encode(self, image: npt.NDArray[np.uint8], *, key: str | None = None) -> Embedding:
+    def encode(self, image: npt.NDArray[np.uint8], *, key: str | None = None,
+               cancel: EncodeCancel | None = None) -> Embedding:
         """Embed ``image`` without changing the current image (cache used when ``key`` is given).
 
         Args:
             image: (H, W, 3) uint8 RGB, values in [0, 255], any size.
             key: cache key (see :func:`make_key`); the caller decides what it depends on.
+            cancel: lets another thread stop the encoder run (``EncodeCancelled`` is raised
+                and the cache keeps nothing for ``key``); a cached embedding is returned anyway.
         Returns:
             The :class:`Embedding`; a cached one is reused only if it came from this model and
             an image of the same size, else it is recomputed and replaced.
@@ -90,11 +93,11 @@ class SamPredictor:
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
         if key is None or self.cache is None:
-            return self.backend.encode(image)
+            return self.backend.encode(image, cancel=cancel)
         size = (int(image.shape[0]), int(image.shape[1]))
-        item = self.cache.get_or_compute(key, lambda: self.backend.encode(image))
+        item = self.cache.get_or_compute(key, lambda: self.backend.encode(image, cancel=cancel))
         if item.model_id != self.backend.model_id or item.original_size != size:
-            item = self.backend.encode(image)
+            item = self.backend.encode(image, cancel=cancel)
             self.cache.put(key, item)
         return item
 

@@ -460,9 +460,9 @@ def test_a_click_moves_its_window_to_the_front_of_the_scan_encoding(app):
     order, first_done, go = [], threading.Event(), threading.Event()
     real = seg.encode_view
 
-    def encode_view(prepared, preset, k):  # the real encoder, the order recorded; waits after the first
+    def encode_view(prepared, preset, k, **kw):  # the real encoder, the order recorded; waits after the first
         order.append(k)
-        out = real(prepared, preset, k)
+        out = real(prepared, preset, k, **kw)
         if len(order) == 1:
             first_done.set()
             go.wait(60)
@@ -481,3 +481,65 @@ def test_a_click_moves_its_window_to_the_front_of_the_scan_encoding(app):
         del seg.encode_view
     assert order[0] == 0 and order[1] == last, order
     assert sorted(order) == list(range(len(views))) and ws.preparation(1).stage == "ready"
+
+
+def test_a_click_during_a_background_encode_cancels_it_and_gets_its_window_first(app):
+    """Workspace.prompt_waiting (what a click on a scan still encoding uses): the background encode in
+    flight is cancelled (nothing cached, its window requeued), none starts while the click's own encode
+    runs, then the rest are encoded, the cancelled window again, and every embedding is whole."""
+    import threading
+    import time
+
+    from sam_adapter import EncodeCancelled
+
+    ws = app.workspace
+    seg = ws.segmenter
+    s = ws.session(1)
+    views = seg.windows(s.prepared, s.preset).views
+    last = len(views) - 1
+    col = (views[last].x0 + views[last].width / 2) % s.projection.shape[1]
+    seg.cache.clear(disk=True)  # the session's disk cache may hold frame 1 from an earlier test
+    log, started, lock = [], threading.Event(), threading.Lock()
+    real = seg.encode_view
+
+    def encode_view(prepared, preset, k, *, cancel=None, prompt=False):  # the real encoder, calls logged
+        with lock:
+            log.append(("start", k, prompt))
+        if cancel is not None and not started.is_set():
+            started.set()
+            for _ in range(600):  # the first background encode stays in flight until the click cancels it
+                if cancel.cancelled:
+                    break
+                time.sleep(0.1)
+        try:
+            out = real(prepared, preset, k, cancel=cancel, prompt=prompt)
+        except EncodeCancelled:
+            with lock:
+                log.append(("cancelled", k, prompt))
+            raise
+        with lock:
+            log.append(("done", k, prompt))
+        return out
+
+    seg.encode_view = encode_view
+    try:
+        job = threading.Thread(target=ws.prepare, args=(1,))
+        job.start()
+        assert started.wait(120)
+        with ws.prompt_waiting(1, col):  # a click on the last window while window 0 encodes
+            seg.encode_view(s.prepared, s.preset, last, prompt=True)  # the click's own encode
+            assert seg.is_encoded(s.prepared, s.preset, last) and not seg.is_encoded(s.prepared, s.preset, 0)
+            with lock:
+                during = list(log)
+        job.join(300)
+    finally:
+        del seg.encode_view
+    # window 0 was cancelled, the click's window encoded, and no other background encode started meanwhile
+    assert during[0] == ("start", 0, False), during
+    assert sorted(during) == sorted([("start", 0, False), ("cancelled", 0, False), ("start", last, True),
+                                     ("done", last, True)]), during
+    background = [k for what, k, prompt in log[4:] if what == "done" and not prompt]
+    assert background[0] == last and sorted(background) == list(range(len(views))), log  # last: a cache hit
+    assert ws.preparation(1).stage == "ready" and all(seg.is_encoded(s.prepared, s.preset, k) for k in range(len(views)))
+    fresh = seg.backend.encode(views[0].crop(seg.windows(s.prepared, s.preset).image)).features
+    np.testing.assert_allclose(seg.encode_view(s.prepared, s.preset, 0).features, fresh, rtol=0, atol=1e-5)

@@ -26,6 +26,8 @@ from sam_adapter import (
     KNOWN_MODELS,
     Embedding,
     EmbeddingCache,
+    EncodeCancel,
+    EncodeCancelled,
     ResizeLongestSide,
     SamOnnxBackend,
     SamPredictor,
@@ -464,6 +466,44 @@ def test_cache_skips_the_encoder_and_survives_a_new_process(backend, models_dir,
     encode_calls, disk_hits, digest = out.stdout.split()
     assert (encode_calls, disk_hits) == ("0", "1")
     assert digest == hashlib.sha256(first.features.tobytes()).hexdigest()
+
+
+def test_a_cancelled_encode_caches_nothing_and_the_next_one_is_whole(backend, tmp_path):
+    """An encode cancelled from another thread (mid-run, or before it starts) raises, stores no
+    cache entry (memory or disk), and the window's next encode equals an uncancelled one."""
+    image = textured(300, 400, seed=6)
+    expected = backend.encode(image).features  # uncancelled, no cache
+    key = make_key(image.tobytes(), "cancel", backend.model_id)
+    cache = EmbeddingCache(4, disk_dir=tmp_path / "cache")
+    predictor = SamPredictor(backend, cache=cache)
+    calls = backend.encode_calls
+    cancel, outcome = EncodeCancel(), []
+
+    def run() -> None:
+        try:
+            outcome.append(predictor.encode(image, key=key, cancel=cancel))
+        except EncodeCancelled as exc:
+            outcome.append(exc)
+
+    job = threading.Thread(target=run)
+    job.start()
+    time.sleep(0.05)  # the encoder runs for a second or more here: this cancels it in flight
+    cancel.cancel()
+    job.join(120)
+    assert len(outcome) == 1 and isinstance(outcome[0], EncodeCancelled), outcome
+    assert backend.encode_calls == calls, "a cancelled run is not counted as an encode"
+    assert key not in cache and cache.get(key) is None and not list((tmp_path / "cache").glob("*.npz"))
+    with pytest.raises(EncodeCancelled):  # a handle cancelled before the run: nothing runs
+        predictor.encode(image, key=key, cancel=cancel)
+    assert key not in cache
+
+    again = predictor.encode(image, key=key, cancel=EncodeCancel())  # a fresh handle, not cancelled
+    assert again.features.shape == expected.shape
+    np.testing.assert_allclose(again.features, expected, rtol=0, atol=1e-5)
+    assert cache.get(key) is again and len(list((tmp_path / "cache").glob("*.npz"))) == 1
+    cancel_late = EncodeCancel()
+    assert predictor.encode(image, key=key, cancel=cancel_late) is again  # cached: no run to cancel
+    cancel_late.cancel()  # after the run: a no-op
 
 
 def test_cache_lru_threads_and_bad_entries(tmp_path):

@@ -11,6 +11,7 @@ letting viser's thread swallow them.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import html
 import json
@@ -474,8 +475,6 @@ class ClientUI:
             s = self.session
             prep = self.app.workspace.preparation(self.frame)
             waiting = prep.stage in ("opening", "encoding")
-            if waiting:  # the windows of this click first, then the rest (Workspace.focus)
-                self.app.workspace.focus(self.frame, float(s.projection.pixel_col[int(idx)]))
             self.pending = (int(idx), not negative)
             self.busy = "segmenting the click (the scan's SAM windows are still encoding)" if waiting else "segmenting the click"
             if waiting:  # a long wait: the marker now, before SAM runs (warm, it comes with the mask)
@@ -485,8 +484,12 @@ class ClientUI:
                 self.refresh_panel(palette=False)
                 self.client.flush()
                 self.last_marker_ms = (time.perf_counter() - t_event) * 1000
+            # while the scan encodes: this click's window first, with the cores (Workspace.prompt_waiting)
+            waits = (self.app.workspace.prompt_waiting(self.frame, float(s.projection.pixel_col[int(idx)]))
+                     if waiting else contextlib.nullcontext())
             try:
-                self.mask = self.prompt.click(int(idx), positive=not negative)
+                with waits:
+                    self.mask = self.prompt.click(int(idx), positive=not negative)
             except ImportError as exc:
                 raise AnnotatorError(f"SAM is not available ({exc}); use the box tools") from None
             finally:

@@ -68,7 +68,9 @@ class AnnotationApp:
             from ..segmenter import SegmenterConfig, disk_cache_mb_from_env
 
             # Read the cache cap now, so a bad ANNOTATOR_EMBEDDING_CACHE_MB stops `serve` at start.
-            config = SegmenterConfig(threads=int(sam_threads) if sam_threads else None,
+            # A click that waits for an encode gets every core (prompt_threads 0); the background
+            # encoding keeps to sam_threads, which may leave a core to the browser.
+            config = SegmenterConfig(threads=int(sam_threads) if sam_threads else None, prompt_threads=0,
                                      disk_cache_mb=disk_cache_mb_from_env())
         self.ontology = load_ontology(ontology)
         self.workspace = Workspace(path, profile=sensor, labels_dir=labels_dir, preset=preset, segmenter=segmenter,
