@@ -140,12 +140,21 @@ class SamSegmenter:
                                    disk_max_bytes=max(1, mb) << 20)
         self.cache = cache
         self.predictor = SamPredictor(self.backend, cache=self.cache)
-        # the same model with more threads for the encodes a prompt waits for; the cache is shared
-        self.prompt_predictor = self.predictor
-        if config.prompt_threads is not None and (config.prompt_threads or None) != config.threads:
-            self.prompt_predictor = SamPredictor(shared_backend(config.model, config.prompt_threads or None),
-                                                 cache=self.cache)
         self.weights = dict(config.rank_weights) if config.rank_weights is not None else RANK_WEIGHTS
+        # The same model with more threads for the encodes a prompt waits for (the cache is shared),
+        # loaded beside the first encodes (half a second): until it is there, prompts use ``predictor``.
+        self._prompt_predictor: Optional[SamPredictor] = None
+        if config.prompt_threads is not None and (config.prompt_threads or None) != config.threads:
+            threading.Thread(target=self._load_prompt_predictor, name="sam-prompt-backend", daemon=True).start()
+
+    def _load_prompt_predictor(self) -> None:
+        backend = shared_backend(self.config.model, self.config.prompt_threads or None)
+        self._prompt_predictor = SamPredictor(backend, cache=self.cache)
+
+    @property
+    def prompt_predictor(self) -> SamPredictor:
+        """The predictor of the encodes a prompt waits for (``config.prompt_threads``)."""
+        return self._prompt_predictor or self.predictor
 
     # -- image ------------------------------------------------------------------------
     def windows(self, prepared: PreparedScan, preset: str) -> ScanWindows:

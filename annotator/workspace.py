@@ -97,7 +97,7 @@ class Workspace:
         self._sessions: "OrderedDict[int, Session]" = OrderedDict()
         self._preparation: dict[int, Preparation] = {}
         self._focus: dict[int, float] = {}  # frame -> range image column to encode first (a click)
-        self._in_flight: dict[int, EncodeCancel] = {}  # frame -> the handle of its background encode running now
+        self._in_flight: dict[tuple[int, int], EncodeCancel] = {}  # (frame, window) of a background encode under way
         self._prompts_waiting = 0  # clicks waiting for SAM: background encodes hold off meanwhile
         self._segmenter_lock = threading.Lock()
         self._opening: dict[int, threading.Lock] = {}
@@ -236,19 +236,19 @@ class Workspace:
             self._set_stage(i, "encoding", 0, len(views))
             done: set[int] = set()
             while len(done) < len(views) and not self._closing.is_set():
-                cancel = self._start_background_encode(i)
+                # asked again after every window: a click (focus) moves its window to the front
+                order = segmenter.encode_order(session.prepared, session.preset, near_column=self._focus.get(i))
+                k = next(k for k in order if k not in done)
+                cancel = self._start_background_encode(i, k)
                 if cancel is None:
                     continue  # a click is waiting for SAM: asked again in a moment
                 try:
-                    # asked again after every window: a click (focus) moves its window to the front
-                    order = segmenter.encode_order(session.prepared, session.preset, near_column=self._focus.get(i))
-                    k = next(k for k in order if k not in done)
                     encode(session.prepared, session.preset, k, cancel=cancel)
                 except EncodeCancelled:
                     continue  # a click needed the cores: window k was not cached and stays in the queue
                 finally:
                     with self._lock:
-                        self._in_flight.pop(i, None)
+                        self._in_flight.pop((i, k), None)
                 done.add(k)
                 n = len(done)
                 self._set_stage(i, "encoding" if n < len(views) else "ready", n, len(views))
@@ -268,36 +268,40 @@ class Workspace:
         ends, and then the click's window comes first (``focus``). The click's own encode gets the cores.
         When that window is encoded already, only ``focus``: the background work goes on."""
         self.focus(i, column)
-        if not self._window_missing(i, column):
+        window = self._missing_window(i, column)
+        if window is None:
             yield
             return
         with self._lock:
             self._prompts_waiting += 1
-            for cancel in self._in_flight.values():
-                cancel.cancel()
+            for (frame, k), cancel in self._in_flight.items():
+                # the click's own window, under way: the click waits for it (cache key lock), not for a new one
+                if (frame, k) != (i, window):
+                    cancel.cancel()
         try:
             yield
         finally:
             with self._lock:
                 self._prompts_waiting -= 1
 
-    def _window_missing(self, i: int, column: float) -> bool:
-        """Whether the SAM window of frame ``i`` holding ``column`` still has to be encoded (True when unknown)."""
+    def _missing_window(self, i: int, column: float) -> Optional[int]:
+        """The SAM window of frame ``i`` holding ``column`` when it still has to be encoded (-1 when
+        unknown: the scan is still opening), None when it is encoded."""
         with self._lock:
             session = self._sessions.get(i)
         segmenter = self._segmenter
         if session is None or segmenter is None or not hasattr(segmenter, "is_encoded"):
-            return True
+            return -1
         k = next(iter(segmenter.encode_order(session.prepared, session.preset, near_column=column)))
-        return not segmenter.is_encoded(session.prepared, session.preset, k)
+        return None if segmenter.is_encoded(session.prepared, session.preset, k) else k
 
-    def _start_background_encode(self, i: int) -> Optional[EncodeCancel]:
-        """A cancel handle for frame ``i``'s next background encode, registered as in flight; None
-        (after a short wait) while a click waits for SAM."""
+    def _start_background_encode(self, i: int, k: int) -> Optional[EncodeCancel]:
+        """A cancel handle for the background encode of frame ``i``'s window ``k``, registered as in
+        flight; None (after a short wait) while a click waits for SAM."""
         with self._lock:
             if not self._prompts_waiting:
                 cancel = EncodeCancel()
-                self._in_flight[i] = cancel
+                self._in_flight[(i, k)] = cancel
                 return cancel
         self._closing.wait(0.05)
         return None
