@@ -543,3 +543,50 @@ def test_a_click_during_a_background_encode_cancels_it_and_gets_its_window_first
     assert ws.preparation(1).stage == "ready" and all(seg.is_encoded(s.prepared, s.preset, k) for k in range(len(views)))
     fresh = seg.backend.encode(views[0].crop(seg.windows(s.prepared, s.preset).image)).features
     np.testing.assert_allclose(seg.encode_view(s.prepared, s.preset, 0).features, fresh, rtol=0, atol=1e-5)
+
+
+def test_a_click_on_the_window_being_encoded_waits_for_that_encode(app):
+    """Workspace.prompt_waiting on the window whose background encode is under way: that encode is
+    not cancelled, the click gets its result, and the window is encoded once."""
+    import threading
+
+    from annotator.segmenter import shared_backend
+
+    ws = app.workspace
+    seg = ws.segmenter
+    s = ws.session(1)
+    views = seg.windows(s.prepared, s.preset).views
+    col = (views[0].x0 + views[0].width / 2) % s.projection.shape[1]
+    seg.cache.clear(disk=True)  # the session's disk cache may hold frame 1 from an earlier test
+    backends = {id(b): b for b in (seg.backend, shared_backend(seg.config.model, None))}.values()
+    runs = sum(b.encode_calls for b in backends)
+    log, started, lock = [], threading.Event(), threading.Lock()
+    real = seg.encode_view
+
+    def encode_view(prepared, preset, k, *, cancel=None, prompt=False):
+        if cancel is not None:
+            started.set()
+        try:
+            out = real(prepared, preset, k, cancel=cancel, prompt=prompt)
+        except Exception as exc:
+            with lock:
+                log.append((type(exc).__name__, k, prompt))
+            raise
+        with lock:
+            log.append(("done", k, prompt))
+        return out
+
+    seg.encode_view = encode_view
+    try:
+        job = threading.Thread(target=ws.prepare, args=(1,))
+        job.start()
+        assert started.wait(120)
+        with ws.prompt_waiting(1, col):  # a click on window 0, whose background encode just started
+            mine = seg.encode_view(s.prepared, s.preset, 0, prompt=True)
+        job.join(300)
+    finally:
+        del seg.encode_view
+    assert ("done", 0, False) in log and ("done", 0, True) in log, log
+    assert not [e for e in log if e[0] != "done"], f"nothing is cancelled: {log}"
+    assert sum(b.encode_calls for b in backends) == runs + len(views), "window 0 encoded once, not twice"
+    assert seg.encode_view(s.prepared, s.preset, 0) is mine and ws.preparation(1).stage == "ready"
