@@ -2,8 +2,10 @@
 
 SAM proposes up to four masks per decode; the range image proposes the depth-connected segment
 of the click (``annotator.regions``: an object up to its depth jumps, or the ground patch it is
-on); a refining click also proposes the mask kept so far, corrected by the click. Every
-candidate is
+on); a refining click also proposes the mask kept so far, corrected by the click, and (the
+segmenter's ``monotone`` edits) turns every other candidate into an edit of that mask in the
+click's direction: added to it for a positive click, intersected with it for a negative one.
+Every candidate is
 
 1. *snapped* (optionally, as a second candidate beside SAM's own): a SAM mask becomes the union
    of the depth segments it covers for the most part, so it ends where the surface ends, not at
