@@ -273,7 +273,7 @@ RANK_WEIGHTS: Mapping[str, float] = {
     "source_sam+snap": -0.0188,
     "source_segment": 0.1077,
     "source_ground": 0.0703,
-    "source_previous": -0.0298,
+    "source_previous": 0.0202,  # fitted -0.0298, +0.05: see below
     "refining_x_source_sam": 0.0374,
     "refining_x_source_sam+snap": 0.0281,
     "refining_x_source_segment": -0.1228,
