@@ -49,8 +49,8 @@ class SegmenterConfig:
     on RELLIS-3D 000104 and SemanticKITTI 000750 (see ``RANK_WEIGHTS``); it replaced hand-set
     priors (SAM's predicted IoU x depth-segment consistency x agreement with the previous
     mask), which gave RELLIS ``rin`` IoU@1/3/5 0.443 / 0.556 / 0.536 on the standard protocol
-    where the fitted rule gives 0.560 / 0.576 / 0.545 and, with ``monotone``, 0.573 / 0.597 /
-    0.616. ``join_seams`` stays off: it lowered RELLIS IoU@1 from 0.443 to 0.372 under the old
+    where the fitted rule gives 0.560 / 0.576 / 0.545, with ``monotone`` 0.573 / 0.597 / 0.616,
+    and with the kept mask's +0.05 (``RANK_WEIGHTS``) 0.573 / 0.608 / 0.631. ``join_seams`` stays off: it lowered RELLIS IoU@1 from 0.443 to 0.372 under the old
     rule (SAM in the next window over-extends ground regions).
     """
 
