@@ -272,11 +272,18 @@ class Workspace:
         if window is None:
             yield
             return
+        # the click's own window, under way, goes on: the click waits for it (cache key lock), not for a new one
+        with self.encoding_paused(keep=(i, window)):
+            yield
+
+    @contextmanager
+    def encoding_paused(self, *, keep: Optional[tuple[int, int]] = None) -> Iterator[None]:
+        """No background encode starts while the block runs; those in flight, but for ``keep`` (frame,
+        window), are cancelled and go back in the queue. Prompts still encode what they need."""
         with self._lock:
             self._prompts_waiting += 1
-            for (frame, k), cancel in self._in_flight.items():
-                # the click's own window, under way: the click waits for it (cache key lock), not for a new one
-                if (frame, k) != (i, window):
+            for key, cancel in self._in_flight.items():
+                if key != keep:
                     cancel.cancel()
         try:
             yield

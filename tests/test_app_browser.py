@@ -9,6 +9,8 @@ skips with the reason otherwise. Screenshots go to ``artifacts/``.
 
 from __future__ import annotations
 
+import contextlib
+
 import re
 import shutil
 import time
@@ -446,6 +448,10 @@ def test_cold_first_click_marks_at_once_and_the_busy_indicator_says_ready(demo, 
     ARTIFACTS.mkdir(exist_ok=True)
     monkeypatch.setenv("ANNOTATOR_EMBEDDING_CACHE", "")  # no disk cache: this app encodes from scratch
     app = AnnotationApp(demo / "data", labels_dir=tmp_path / "labels")
+    # the scan must still be encoding when the click comes, however fast this machine encodes:
+    # background encodes wait until the click's mask is there (the click encodes its own window)
+    paused = contextlib.ExitStack()
+    paused.enter_context(app.workspace.encoding_paused())
     port = app.start(port=0)
     try:
         with B.browser_page(f"http://127.0.0.1:{port}") as page:
@@ -462,6 +468,7 @@ def test_cold_first_click_marks_at_once_and_the_busy_indicator_says_ready(demo, 
             B.wait_status(page, lambda st: st["markers"] >= 1)
             page.screenshot(path=str(ARTIFACTS / "app_busy.png"))
             st = B.wait_status(page, lambda st: st["mask_seq"] > 0, timeout=120)
+            paused.close()  # now the other windows encode, and the bar ends at "ready"
             assert st["busy"] in ("ready", "") or "encoding window" in st["busy"], st["busy"]
             seen = page.evaluate("() => window.__ann.status.map(([t, s]) => [s.markers, s.mask_seq, s.busy])")
             first_marker = next(k for k, (m, seq, _) in enumerate(seen) if m >= 1)
@@ -486,4 +493,5 @@ def test_cold_first_click_marks_at_once_and_the_busy_indicator_says_ready(demo, 
             st = B.wait_status(page, lambda st: st["mask_seq"] > seq)
             assert st["positive"] == 1 and st["markers"] == 1 and np.array_equal(ui.mask, first)
     finally:
+        paused.close()
         app.stop()
