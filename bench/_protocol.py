@@ -145,3 +145,16 @@ def farthest_from_boundary(region: np.ndarray) -> tuple[int, int]:
     dist = boundary_distance(region)
     r, c = np.unravel_index(int(dist.argmax()), dist.shape)
     return int(r), int(c)
+
+
+def next_click(obj_pix: np.ndarray, mask_pix: np.ndarray, labelled_pix: np.ndarray) -> Optional[tuple[tuple[int, int], bool]]:
+    """The protocol's next click: ((row, col), positive) at the deepest pixel of the larger error
+    region (a missed object pixel: positive; a false positive on a non-void pixel: negative), or
+    None when nothing is left to fix."""
+    fn, fp = obj_pix & ~mask_pix, mask_pix & ~obj_pix & labelled_pix
+    d_fn, d_fp = boundary_distance(fn), boundary_distance(fp)
+    if d_fn.max(initial=0) == 0 and d_fp.max(initial=0) == 0:
+        return None
+    if d_fn.max(initial=0) >= d_fp.max(initial=0):
+        return np.unravel_index(int(d_fn.argmax()), fn.shape), True
+    return np.unravel_index(int(d_fp.argmax()), fp.shape), False

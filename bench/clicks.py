@@ -47,7 +47,7 @@ import numpy as np
 
 os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", "")  # measure the encoder, not the disk cache
 
-from _protocol import BenchScan, boundary_distance, farthest_from_boundary, load_scans, objects_of  # noqa: E402
+from _protocol import BenchScan, farthest_from_boundary, load_scans, next_click, objects_of  # noqa: E402
 
 from annotator.backprojection import backproject  # noqa: E402
 from annotator.regions import ground_pixels, region_labels  # noqa: E402
@@ -176,14 +176,10 @@ def run_object(bs: BenchScan, obj: np.ndarray, segment: Segment) -> tuple[list[f
         union = ((mask | obj) & labelled).sum()
         ious.append(float((mask & obj & labelled).sum() / union) if union else 0.0)
         mpix = proj.image_of(mask, fill=False)
-        fn, fp = obj_pix & ~mpix, mpix & ~obj_pix & lab_pix
-        d_fn, d_fp = boundary_distance(fn), boundary_distance(fp)
-        if d_fn.max(initial=0) == 0 and d_fp.max(initial=0) == 0:
+        click = next_click(obj_pix, mpix, lab_pix)
+        if click is None:
             break
-        if d_fn.max(initial=0) >= d_fp.max(initial=0):
-            pos.append(np.unravel_index(int(d_fn.argmax()), fn.shape))
-        else:
-            neg.append(np.unravel_index(int(d_fp.argmax()), fp.shape))
+        (pos if click[1] else neg).append(click[0])
     ious += [ious[-1]] * (MAX_CLICKS - len(ious))  # nothing left to fix: IoU stays
     return ious, lat
 

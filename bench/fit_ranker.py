@@ -27,7 +27,7 @@ import numpy as np
 
 os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", "")
 
-from _protocol import boundary_distance, farthest_from_boundary, load_scans, objects_of  # noqa: E402
+from _protocol import farthest_from_boundary, load_scans, next_click, objects_of  # noqa: E402
 
 from annotator.backprojection import backproject  # noqa: E402
 from annotator.candidates import FEATURES, RANK_WEIGHTS  # noqa: E402
@@ -51,14 +51,10 @@ def rollout(seg: SamSegmenter, bs, preset: str, obj: np.ndarray, policy: str, gr
         kept_ious.append(float(ious[choice]))
         state = s.state(choice)
         mpix = proj.image_of(masks[choice], fill=False)
-        fn, fp = obj_pix & ~mpix, mpix & ~obj_pix & lab_pix
-        d_fn, d_fp = boundary_distance(fn), boundary_distance(fp)
-        if d_fn.max(initial=0) == 0 and d_fp.max(initial=0) == 0:
+        click = next_click(obj_pix, mpix, lab_pix)
+        if click is None:
             break
-        if d_fn.max(initial=0) >= d_fp.max(initial=0):
-            pos.append(np.unravel_index(int(d_fn.argmax()), fn.shape))
-        else:
-            neg.append(np.unravel_index(int(d_fp.argmax()), fp.shape))
+        (pos if click[1] else neg).append(click[0])
     return kept_ious + [kept_ious[-1]] * (MAX_CLICKS - len(kept_ious))
 
 
