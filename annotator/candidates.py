@@ -29,6 +29,7 @@ a click corrects a small patch around itself.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Mapping, Optional
 
 import numpy as np
@@ -186,8 +187,9 @@ class PromptContext:
     gradient: npt.NDArray[np.float32]
     window_edges: BoolImage
 
-    @property
+    @cached_property
     def ground(self) -> BoolImage:
+        """(H, W) bool: pixels of ground patches (computed once per prompt, not per candidate)."""
         return ~self.solid[self.segments] & (self.segments > 0)
 
 
