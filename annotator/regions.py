@@ -19,7 +19,7 @@ seam (column W - 1 neighbours column 0).
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import Optional, Sequence
 
 import cv2
 import numpy as np
@@ -256,6 +256,20 @@ def depth_links(
     return right, down
 
 
+def ratio_links(range_image: npt.NDArray[np.float32], valid: BoolImage, min_ratio: float = 0.9, *,
+                wrap: bool = True) -> tuple[BoolImage, BoolImage]:
+    """Links between 4-neighbours whose ranges differ by less than a share: near / far > ``min_ratio``.
+
+    Looser than :func:`depth_links` on surfaces seen at a grazing angle and in foliage, where
+    neighbouring returns scatter in depth; returned as ``(right, down)`` like it.
+    """
+    right = valid & np.roll(valid, -1, axis=1) & _linked(range_image, np.roll(range_image, -1, axis=1), min_ratio)
+    if not wrap:
+        right[:, -1] = False
+    down = valid[:-1] & valid[1:] & _linked(range_image[:-1], range_image[1:], min_ratio)
+    return right, down
+
+
 def _min_ratio(psi, angle_deg: float):
     """Smallest near/far range ratio with beta > angle: beta = atan2(d2 sin psi, d1 - d2 cos psi)
     exceeds theta exactly when d2 / d1 > tan(theta) / (sin psi + tan(theta) cos psi)."""
@@ -406,3 +420,66 @@ def connected_region(
         raise AnnotatorError(f"seed pixel ({r}, {c}) is empty (no point projects there)")
     labels = region_labels(projection, points, exclude, **options)
     return labels == labels[r, c]
+
+
+def surface_features(projection: RangeProjection, normals: npt.NDArray[np.float32], normals_ok: BoolImage,
+                     reflectivity: Optional[npt.ArrayLike] = None, *, reflectivity_weight: float = 0.2,
+                     smooth: int = 5) -> npt.NDArray[np.float32]:
+    """(H, W, C) float32 per-pixel surface description for :func:`similar_region`.
+
+    Channels: the unit normal facing the sensor (``normals`` (3, H, W) with ``normals_ok``,
+    e.g. ``calibration.range_image_normals``: any sensor has them) and, when ``reflectivity``
+    (N,) is given, its log scaled so one robust standard deviation is ``reflectivity_weight``
+    (0.2: about the normal difference of an 11-degree turn; 0.1-0.35 were alike on RELLIS-3D
+    000104's ground, 0.7 and more worse). Each channel is averaged over ``smooth`` x ``smooth``
+    pixels with a normal against per-return noise, so the normals of rough surfaces (foliage)
+    shrink towards 0 and resemble each other. Empty pixels are 0.
+    """
+    filled = projection.filled
+    have = filled & normals_ok
+    channels = [normals[k] for k in range(3)]
+    if reflectivity is not None:
+        refl = np.asarray(reflectivity, np.float64)[np.where(filled, projection.owner, 0)]
+        good = filled & np.isfinite(refl) & (refl > 0)
+        if good.sum() > 100:
+            log = np.log(np.where(good, refl, 1.0))
+            med = float(np.median(log[good]))
+            mad = float(np.median(np.abs(log[good] - med))) * 1.4826 or 1.0
+            channels.append(np.where(good, (log - med) / mad * reflectivity_weight, 0).astype(np.float32))
+    weight = cv2.blur(have.astype(np.float32), (smooth, smooth), borderType=cv2.BORDER_REPLICATE)
+    out = np.stack([cv2.blur(np.where(have, ch, 0).astype(np.float32), (smooth, smooth),
+                             borderType=cv2.BORDER_REPLICATE) for ch in channels], axis=-1)
+    out /= np.maximum(weight, 1e-6)[..., None]
+    out[~filled] = 0
+    return out
+
+
+def similar_regions(features: npt.NDArray[np.float32], seed: tuple[int, int], tolerances: Sequence[float],
+                    allowed: BoolImage, right: BoolImage, down: BoolImage, *, patch: int = 2) -> list[BoolImage]:
+    """(H, W) bool per tolerance: the pixels of ``allowed`` reached from ``seed`` through pixels whose
+    :func:`surface_features` lie within that tolerance (Euclidean) of the seed's.
+
+    The seed's features are the mean over the allowed pixels of the (2 patch + 1)^2 patch around
+    it; steps go between 4-neighbours joined by ``right`` / ``down`` (as in :func:`label_components`).
+    One-pixel holes inside a region are filled. All empty when the seed is not allowed.
+    """
+    r, c = seed
+    h, w = allowed.shape
+    if not allowed[r, c]:
+        return [np.zeros((h, w), bool) for _ in tolerances]
+    rows = slice(max(0, r - patch), min(h, r + patch + 1))
+    cols = np.arange(c - patch, c + patch + 1) % w
+    near = allowed[rows][:, cols]
+    reference = features[rows][:, cols][near].mean(axis=0)
+    diff = features - reference.astype(np.float32)
+    distance = np.einsum("hwc,hwc->hw", diff, diff)
+    out = []
+    for tolerance in tolerances:
+        close = allowed & (distance <= tolerance * tolerance)
+        close[r, c] = True
+        comp = label_components(close, right, down)
+        region = comp == comp[r, c]
+        filled = cv2.morphologyEx(region.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)).astype(bool)
+        out.append(region | (filled & allowed))
+    return out
+

@@ -9,7 +9,7 @@ from annotator.core.errors import AnnotatorError
 from annotator.io import load_scan
 from annotator.core.projection import RangeProjection, project
 from annotator.regions import (close_holes, connected_region, depth_links, ground_pixels, mask_components,
-                               region_labels)
+                               region_labels, row_elevation_steps, similar_regions, surface_features)
 
 H, W = 32, 512
 SENSOR_HEIGHT = 1.7
@@ -126,6 +126,41 @@ def test_ground_follows_a_hill():
     assert far_up.sum() > 20 and ground_pixels(proj, points, max_slope_deg=8.0)[far_up].mean() < 0.2
 
 
+def _grow_inputs(proj, points, reflectivity=None):
+    from calibration import range_image_normals
+
+    filled = proj.filled
+    xyz = np.where(filled[None], points[np.where(filled, proj.owner, 0)].transpose(2, 0, 1), 0).astype(np.float32)
+    normals, ok = range_image_normals(xyz)
+    right, down = depth_links(proj.range_image, filled, row_elevation_steps(proj, points))
+    return surface_features(proj, normals, ok, reflectivity), right, down
+
+
+def test_like_surface_stays_on_its_plane_and_splits_by_reflectivity():
+    proj, points, which = _scene([FRONT])
+    box, ground = which == 1, which == 0
+    features, right, down = _grow_inputs(proj, points)
+    filled = proj.filled
+    # from the box's face: its face, never the ground it stands on (the normals differ by 90 degrees)
+    seed = tuple(int(v) for v in np.argwhere(box)[box.sum() // 2])
+    region = similar_regions(features, seed, (0.3,), filled, right, down)[0]
+    assert region[seed] and (region & box).sum() > 0.5 * box.sum() and not (region & ground).any()
+    # the ground in two halves of different reflectivity: a low tolerance keeps to the seed's half,
+    # a high one takes both; an allowed mask bounds the region
+    left = (points[:, 1] > 0).reshape(H, W)
+    reflectivity = np.where(left.ravel(), 0.1, 0.4).astype(np.float32)
+    features, right, down = _grow_inputs(proj, points, reflectivity)
+    everywhere = np.ones((H, W), bool)
+    right[:], down[:] = True, True  # the ground is one 4-connected patch (as the segmenter links it)
+    row = int(np.flatnonzero(ground[:, W // 4] & (proj.range_image[:, W // 4] < 15))[0])
+    seed = (row, W // 4)  # the middle of the left half (the halves meet at columns 0 and W / 2)
+    assert left[seed]
+    near, wide = similar_regions(features, seed, (0.2, 3.0), ground, right, down)
+    assert (near & ground & left).sum() > 0.8 * (ground & left).sum() and (near & ~left).sum() < 0.05 * near.sum()
+    assert (wide & ~left & ground).sum() > 0.8 * (ground & ~left).sum()
+    assert not similar_regions(features, seed, (0.2,), everywhere & ~ground, right, down)[0].any()  # seed not allowed
+
+
 def test_depth_links_angle_criterion():
     w = 2048  # 0.18 degrees between columns
     rng = np.full((1, w), 10.0, np.float32)
@@ -237,6 +272,48 @@ def test_features_of_whole_and_cut_segments():
     refining = dict(zip(FEATURES, describe(_context(segments, [False, True, False], kept=segments == 1), half,
                                            source="sam", sam_score=0.9, token=2)))
     assert refining["previous_iou"] == 0.5 and refining["refining_x_source_sam"] == 1.0
+
+
+def test_newest_click_agreement_counts_its_side_of_the_mask():
+    from dataclasses import replace
+
+    from annotator.candidates import FEATURES, describe
+
+    segments = np.ones((30, 40), np.int32)
+    segments[:, 30:] = 0  # empty columns do not count
+    ctx = replace(_context(segments, [False, True]), newest=(15, 27, False))  # a negative click
+    mask = np.zeros(segments.shape, bool)
+    mask[:, :10] = True  # far from the click: its whole neighbourhood outside
+    f = dict(zip(FEATURES, describe(ctx, mask, source="sam")))
+    assert f["newest_agrees_7"] == 1.0 and f["newest_agrees_21"] == 1.0
+    mask[:, 20:] = True  # inside but for a 5 x 5 patch: 25 of 7 x 6 pixels near, 25 + 3 x 21 of 21 x 13 farther
+    mask[13:18, 25:30] = False
+    f = dict(zip(FEATURES, describe(ctx, mask, source="previous")))
+    assert f["newest_agrees_7"] == pytest.approx(25 / 42) and f["newest_agrees_21"] == pytest.approx(88 / 273)
+    no_click = dict(zip(FEATURES, describe(_context(segments, [False, True]), mask, source="sam")))
+    assert no_click["newest_agrees_7"] == 0.0
+
+
+def test_a_refining_click_edits_only_the_error_region_it_sits_in():
+    from annotator.candidates import local_edit
+
+    a, b, c = (np.zeros((20, 60), bool) for _ in range(3))
+    a[5:15, 10:20] = True  # the mask kept so far
+    b[5:15, 20:30] = True  # missed, next to it
+    c[5:15, 45:50] = True  # somewhere else
+    b_seam = np.zeros_like(a)
+    b_seam[2:6, 55:] = True
+    b_seam[2:6, :3] = True  # an error region across the seam
+    # positive click in b: the candidate's b joins, its c does not
+    out = local_edit(a, a | b | c, (10, 25), True)
+    assert (out == (a | b)).all()
+    out = local_edit(a, a | b_seam | c, (3, 1), True)  # click at columns 0..2: the part beyond the seam comes too
+    assert (out == (a | b_seam)).all()
+    # negative click in b: only b goes, c stays though the candidate lacks it too
+    out = local_edit(a | b | c, a, (10, 25), False)
+    assert (out == (a | c)).all()
+    # a candidate that changes nothing near the click changes nothing
+    assert (local_edit(a, a | c, (10, 25), True) == a).all()
 
 
 def test_the_rule_prefers_the_object_to_the_whole_scan_and_the_mask_kept_to_a_jump():
