@@ -2,10 +2,12 @@
 
 SAM proposes up to four masks per decode; the range image proposes the depth-connected segment
 of the click (``annotator.regions``: an object up to its depth jumps, or the ground patch it is
-on); a refining click also proposes the mask kept so far, corrected by the click, and (the
-segmenter's ``monotone`` edits) turns every other candidate into an edit of that mask in the
-click's direction: added to it for a positive click, intersected with it for a negative one.
-Every candidate is
+on) and the regions of like surface grown from the newest click (``similar_regions``: alike
+normals, and reflectivity where the preset shows it; they span the whole image, so they have
+no window seams); a refining click also proposes the mask kept so far, corrected by the click,
+and (the segmenter's ``monotone`` edits) turns every other candidate into an edit of that mask
+in the click's direction and in its error region only (``local_edit``): what the candidate adds
+there for a positive click, what it leaves out there for a negative one. Every candidate is
 
 1. *snapped* (optionally, as a second candidate beside SAM's own): a SAM mask becomes the union
    of the depth segments it covers for the most part, so it ends where the surface ends, not at
@@ -15,7 +17,7 @@ Every candidate is
    positive click is never outside its mask and a negative never inside;
 3. *described* by a few numbers (``describe``: SAM's predicted IoU, how cleanly it follows the
    depth segments, agreement with the clicked segment and with the previous mask, where its
-   boundary runs, its source) and *scored* by one linear rule over them (``score``), fitted on
+   boundary runs, whether it agrees with the newest click around it, its source) and *scored* by one linear rule over them (``score``), fitted on
    labelled scans by ``bench/fit_ranker.py``.
 
 All masks are (H, W) bool on the range image; ``segments`` is the scan's (H, W) int32 segment
@@ -35,6 +37,8 @@ from typing import Mapping, Optional
 import numpy as np
 import numpy.typing as npt
 
+from .regions import mask_components
+
 BoolImage = npt.NDArray[np.bool_]
 
 
@@ -45,7 +49,7 @@ class Candidate:
     Attributes:
         mask: (H, W) bool on the range image.
         score: the ranking score (higher first).
-        source: ``"sam"`` (token ``token``), ``"sam+snap"``, ``"segment"`` / ``"ground"`` (geometry) or
+        source: ``"sam"`` (token ``token``), ``"sam+snap"``, ``"segment"`` / ``"ground"`` / ``"grow"`` (geometry) or
             ``"previous"`` (the mask kept before this click, corrected by it).
         token: SAM's mask token (0-3), -1 for geometry.
         low_res: (256, 256) float32 SAM logits to refine from on the next click, or None.
@@ -70,6 +74,8 @@ class Candidate:
             what = "depth segment"
         elif self.source == "ground":
             what = "ground patch"
+        elif self.source == "grow":
+            what = "like surface"
         else:
             what = f"SAM mask {self.token}" + (" (snapped)" if self.source == "sam+snap" else "")
         if self.edit == "+":
@@ -145,17 +151,31 @@ def repair(mask: BoolImage, segments: npt.NDArray[np.int32], solid: npt.NDArray[
     return out
 
 
+def local_edit(kept: BoolImage, mask: BoolImage, click: tuple[int, int], positive: bool, *, reach: int = 2) -> BoolImage:
+    """The kept mask changed by ``mask`` only where the click points: a positive click adds the
+    part of ``mask`` outside ``kept`` that is connected (8-neighbours, across the seam) to the
+    click's (2 reach + 1)^2 patch, a negative click takes out the part of ``kept`` outside ``mask``
+    connected to it. A click fixes the error region it sits in, and nothing far away changes."""
+    change = mask & ~kept if positive else kept & ~mask
+    r, c = click
+    near = np.zeros(kept.shape, bool)
+    _patch(near, r, c, reach, True)
+    parts = mask_components(change | near, connectivity=8)
+    part = change & (parts == parts[r, c])
+    return kept | part if positive else kept & ~part
+
+
 def rank(candidates: list[Candidate]) -> list[Candidate]:
     """Best first; ties keep the given order."""
     return sorted(candidates, key=lambda c: -c.score)
 
 
 # ---------------------------------------------------------------- the ranking rule
-SOURCES = ("sam", "sam+snap", "segment", "ground", "previous")
-FEATURES = (("sam_score", "consistency", "clicked_iou", "size_to_clicked", "area_share", "ground_share",
+SOURCES = ("sam", "sam+snap", "segment", "ground", "grow", "previous")
+FEATURES = (("sam_score", "consistency", "clicked_iou", "size_to_clicked", "size_off_clicked", "log_area", "area_share", "ground_share",
              "ground_click_x_ground_share", "previous_iou", "refining_x_sam_score", "positives_in_raw",
              "negatives_in_raw", "boundary_on_segment_edges", "boundary_gradient", "boundary_on_window_edges",
-             "token_0", "token_1", "token_2", "token_3")
+             "newest_agrees_7", "newest_agrees_21", "token_0", "token_1", "token_2", "token_3")
             + tuple(f"source_{s}" for s in SOURCES) + tuple(f"refining_x_source_{s}" for s in SOURCES)
             + tuple(f"ground_click_x_source_{s}" for s in SOURCES))
 
@@ -173,6 +193,7 @@ class PromptContext:
         segment_edges: (H, W) bool, pixels with a 4-neighbour in another depth segment.
         gradient: (H, W) float32, the pseudo-RGB image's gradient magnitude, about 0..1.
         window_edges: (H, W) bool, the first and last columns of the window SAM decoded in.
+        newest: (row, col, positive) of the click this prompt adds (a first prompt: its last positive).
     """
 
     segments: npt.NDArray[np.int32]
@@ -186,6 +207,7 @@ class PromptContext:
     segment_edges: BoolImage
     gradient: npt.NDArray[np.float32]
     window_edges: BoolImage
+    newest: Optional[tuple[int, int, bool]] = None
 
     @cached_property
     def ground(self) -> BoolImage:
@@ -220,6 +242,21 @@ def segment_edges(segments: npt.NDArray[np.int32]) -> BoolImage:
     return out
 
 
+def _agrees_near(ctx: PromptContext, mask: BoolImage, radius: int) -> float:
+    """Share of the filled pixels within ``radius`` of the newest click on its side of the mask
+    (inside for a positive click, outside for a negative one): a candidate that fixes the error
+    the click points at scores high, one that flips the click's own patch only scores low."""
+    if ctx.newest is None:
+        return 0.0
+    r, c, positive = ctx.newest
+    h, w = mask.shape
+    rows = slice(max(0, r - radius), min(h, r + radius + 1))
+    cols = np.arange(c - radius, c + radius + 1) % w
+    filled = ctx.segments[rows][:, cols] > 0
+    near = mask[rows][:, cols][filled]
+    return float(np.mean(near == positive)) if near.size else 0.0
+
+
 def describe(ctx: PromptContext, mask: BoolImage, *, source: str, raw: Optional[BoolImage] = None,
              sam_score: float = 0.0, token: int = -1) -> npt.NDArray[np.float64]:
     """The feature vector (``FEATURES``) of one candidate: ``mask`` as proposed, ``raw`` SAM's own mask."""
@@ -238,11 +275,11 @@ def describe(ctx: PromptContext, mask: BoolImage, *, source: str, raw: Optional[
     n_edge = max(1, np.count_nonzero(edge))
     kinds = [source == s for s in SOURCES]
     out = ([sam_score, consistency(raw, ctx.segments, ctx.areas, ctx.solid) if is_sam else 1.0, clicked_iou, size,
-            area / filled, ground_share, ground_share * ctx.ground_click,
+            abs(size), np.log10(area + 1), area / filled, ground_share, ground_share * ctx.ground_click,
             _iou(mask, ctx.kept) if refining else 0.0, sam_score * refining,
             _share_inside(raw, ctx.positive), _share_inside(raw, ctx.negative),
             np.count_nonzero(edge & ctx.segment_edges) / n_edge, float(ctx.gradient[edge].sum()) / n_edge,
-            np.count_nonzero(edge & ctx.window_edges) / n_edge]
+            np.count_nonzero(edge & ctx.window_edges) / n_edge, _agrees_near(ctx, mask, 3), _agrees_near(ctx, mask, 10)]
            + [is_sam and token == t for t in range(4)]
            + kinds + [k and refining for k in kinds] + [k and ctx.ground_click for k in kinds])
     return np.asarray(out, np.float64)
@@ -250,42 +287,53 @@ def describe(ctx: PromptContext, mask: BoolImage, *, source: str, raw: Optional[
 
 # Fitted by ``bench/fit_ranker.py --min-points 100 --rounds 2`` on two sensors: RELLIS-3D 000104
 # (OS1-64, rin and rrr) and SemanticKITTI 000750 (HDL-64E, rrr); the demo and KITTI 004139 only
-# report it (``bench/clicks.py``). Fitted on RELLIS alone, it did as well on SemanticKITTI (held
-# out then: IoU@1/3/5 0.279 / 0.342 / 0.410 against 0.263 / 0.341 / 0.400 now) and worse on RELLIS rrr.
+# report it (``bench/clicks.py``). A bonus for the kept mask ("previous", +0.1: off-policy on the
+# RELLIS rollouts, picks worse than the kept mask by > 0.01 fell from 7.2 % to 0.5 % of prompts) was
+# tried and dropped: on-policy it cost IoU@5 0.625 -> 0.622 on RELLIS rin, 0.609 -> 0.576 on rrr and
+# 0.495 -> 0.450 on SemanticKITTI, and the mean per-click curves still fell in places. Fitting on KITTI
+# 004139's objects too (five cars and people: more things) was worse on the rest (IoU@5 RELLIS rin
+# 0.618, SemanticKITTI 0.442, demo 0.861 against 0.625 / 0.495 / 0.874), so KITTI stays held out.
 RANK_WEIGHTS: Mapping[str, float] = {
-    "sam_score": 0.1208,
-    "consistency": 0.039,
-    "clicked_iou": -0.0607,
-    "size_to_clicked": -0.0782,
-    "area_share": -0.2758,
-    "ground_share": 0.1396,
-    "ground_click_x_ground_share": -0.0569,
-    "previous_iou": 0.2391,
-    "refining_x_sam_score": -0.1236,
-    "positives_in_raw": 0.0563,
-    "negatives_in_raw": -0.0254,
-    "boundary_on_segment_edges": 0.0067,
-    "boundary_gradient": 0.2007,
-    "boundary_on_window_edges": 0.2507,
-    "token_0": -0.0062,
-    "token_1": -0.0193,
-    "token_2": -0.0088,
-    "token_3": -0.0104,
-    "source_sam": -0.011,
-    "source_sam+snap": -0.0188,
-    "source_segment": 0.1077,
-    "source_ground": 0.0703,
-    "source_previous": 0.0202,  # fitted -0.0298, +0.05: see below
-    "refining_x_source_sam": 0.0374,
-    "refining_x_source_sam+snap": 0.0281,
-    "refining_x_source_segment": -0.1228,
-    "refining_x_source_ground": -0.1275,
-    "refining_x_source_previous": -0.0298,
-    "ground_click_x_source_sam": -0.0059,
-    "ground_click_x_source_sam+snap": 0.0096,
-    "ground_click_x_source_segment": -0.0349,
-    "ground_click_x_source_ground": -0.0031,
-    "ground_click_x_source_previous": 0.0014,
+    "sam_score": 0.1357,
+    "consistency": -0.0251,
+    "clicked_iou": -0.0235,
+    "size_to_clicked": -0.0607,
+    "size_off_clicked": 0.0116,
+    "log_area": -0.0337,
+    "area_share": -0.2109,
+    "ground_share": 0.0173,
+    "ground_click_x_ground_share": 0.2564,
+    "previous_iou": 0.3727,
+    "refining_x_sam_score": -0.0345,
+    "positives_in_raw": 0.0337,
+    "negatives_in_raw": -0.0513,
+    "boundary_on_segment_edges": 0.0353,
+    "boundary_gradient": 0.2046,
+    "boundary_on_window_edges": 0.3429,
+    "newest_agrees_7": 0.1979,
+    "newest_agrees_21": 0.0075,
+    "token_0": -0.02,
+    "token_1": -0.028,
+    "token_2": -0.0429,
+    "token_3": -0.0299,
+    "source_sam": -0.0283,
+    "source_sam+snap": -0.0456,
+    "source_segment": 0.0828,
+    "source_ground": 0.0219,
+    "source_grow": 0.0631,
+    "source_previous": -0.0025,
+    "refining_x_source_sam": 0.0174,
+    "refining_x_source_sam+snap": 0.0196,
+    "refining_x_source_segment": -0.0487,
+    "refining_x_source_ground": 0.0234,
+    "refining_x_source_grow": -0.0363,
+    "refining_x_source_previous": -0.0025,
+    "ground_click_x_source_sam": 0.0007,
+    "ground_click_x_source_sam+snap": 0.0143,
+    "ground_click_x_source_segment": 0.0138,
+    "ground_click_x_source_ground": -0.0441,
+    "ground_click_x_source_grow": -0.0095,
+    "ground_click_x_source_previous": 0.0212,
 }
 
 

@@ -25,14 +25,16 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from calibration import range_image_normals
 from sam_adapter import (EmbeddingCache, EncodeCancel, SamOnnxBackend, SamPredictor, SamView, locate_model, make_key,
                          pick_view, plan_views)
 
-from .candidates import (RANK_WEIGHTS, Candidate, PromptContext, consistency, describe, rank, repair, score,
-                         segment_areas, segment_edges, snap)
+from .candidates import (RANK_WEIGHTS, BoolImage, Candidate, PromptContext, consistency, describe, local_edit, rank,
+                         repair, score, segment_areas, segment_edges, snap)
 from .core.errors import AnnotatorError
 from .prepared import PreparedScan, check_preset
-from .regions import ground_pixels, mask_components, region_labels
+from .regions import (depth_links, ground_pixels, mask_components, ratio_links, region_labels, row_elevation_steps,
+                      similar_regions, surface_features)
 
 
 @dataclass(frozen=True)
@@ -50,8 +52,12 @@ class SegmenterConfig:
     priors (SAM's predicted IoU x depth-segment consistency x agreement with the previous
     mask), which gave RELLIS ``rin`` IoU@1/3/5 0.443 / 0.556 / 0.536 on the standard protocol
     where the fitted rule gives 0.560 / 0.576 / 0.545, with ``monotone`` 0.573 / 0.597 / 0.616,
-    and with the kept mask's +0.05 (``RANK_WEIGHTS``) 0.573 / 0.608 / 0.631. ``join_seams`` stays off: it lowered RELLIS IoU@1 from 0.443 to 0.372 under the old
-    rule (SAM in the next window over-extends ground regions).
+    and with the kept mask's +0.05 0.573 / 0.608 / 0.631 (SemanticKITTI 0.263 / 0.317 / 0.393).
+    The regions of like surface (``grow_ground``, ``grow_object``), edits local to the click's
+    error region and the refitted rule then gave RELLIS rin 0.544 / 0.603 / 0.625, SemanticKITTI
+    0.337 / 0.409 / 0.495, and on the held-out demo (rin) 0.740 / 0.800 / 0.812 -> 0.734 / 0.843 / 0.874.
+    ``join_seams`` stays off: it lowered RELLIS IoU@1 from 0.443 to 0.372 under the old rule (SAM in
+    the next window over-extends ground regions); the grown regions span the image instead.
     """
 
     window_width: int = 768
@@ -71,7 +77,15 @@ class SegmenterConfig:
     geometry: bool = True  # propose the depth segment of the clicks (and the ground patch of a ground click)
     join_seams: bool = False  # continue the best mask into the next window when it runs into a window edge
     refine_candidates: bool = True  # refining decodes give all SAM candidates too (else SAM's own pick)
-    monotone: bool = True  # a refining click only adds (positive) or removes (negative) points of the kept mask
+    # a refining click only adds (positive) or removes (negative) points of the kept mask, and only in the
+    # error region it sits in (``annotator.candidates.local_edit``)
+    monotone: bool = True
+    # Tolerances of the regions grown from the newest click through pixels of like surface (normal, and the
+    # reflectivity when the preset shows it: ``annotator.regions.similar_regions``), one candidate each, for a
+    # click on the ground and on an object; () for none. Chosen on RELLIS-3D 000104 (first clicks, the best of
+    # the three against the object): ground 0.2 best, objects (foliage) rising up to 0.5-0.7.
+    grow_ground: tuple[float, ...] = (0.1, 0.2, 0.3)
+    grow_object: tuple[float, ...] = (0.3, 0.5, 0.7)
     rank_weights: Optional[tuple[tuple[str, float], ...]] = None  # None: annotator.candidates.RANK_WEIGHTS
 
 
@@ -230,6 +244,38 @@ class SamSegmenter:
 
         return prepared.memo(f"gradient:{preset}", compute)
 
+    def surface(self, prepared: PreparedScan, preset: str) -> tuple[npt.NDArray[np.float32], BoolImage, BoolImage]:
+        """``annotator.regions.surface_features`` of the scan for ``preset`` and the 4-neighbour links a
+        grown region may step along, once per scan: depth links or ranges within 10 % off the ground
+        (foliage breaks depth links; RELLIS-3D 000104 object IoU of the best first grown region 0.17 -> 0.26),
+        any link on it."""
+        shows_reflectivity = any(letter in preset for letter in "ine")
+
+        def compute():
+            proj, points = prepared.projection, prepared.scan.points
+            filled = proj.filled
+            owner = np.where(filled, proj.owner, 0)
+            xyz = np.where(filled[None], points[owner].transpose(2, 0, 1), 0).astype(np.float32)
+            normals, ok = range_image_normals(xyz)
+            reflectivity = None
+            if shows_reflectivity:
+                try:
+                    reflectivity = prepared.values("near_range_reflectivity")
+                except AnnotatorError:  # no intensity: the normals alone
+                    pass
+            features = surface_features(proj, normals, ok, reflectivity)
+            right, down = depth_links(proj.range_image, filled, row_elevation_steps(proj, points))
+            near_right, near_down = ratio_links(proj.range_image, filled, 0.9)
+            right |= near_right
+            down |= near_down
+            segments, _, solid = self.segments(prepared)
+            ground = ~solid[segments] & (segments > 0)
+            right |= ground & np.roll(ground, -1, axis=1)
+            down |= ground[:-1] & ground[1:]
+            return features, right, down
+
+        return prepared.memo(f"surface:{shows_reflectivity}", compute)
+
     # -- prompts ----------------------------------------------------------------------
     def predict(self, prepared: PreparedScan, preset: str, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
                 box: Optional[tuple[int, int, int, int]] = None, state: Optional[RefineState] = None
@@ -288,8 +334,9 @@ class SamSegmenter:
                 others |= part
                 kept[k] = (k_xy, k_lab, best.low_res, part)
         # Every candidate: SAM's masks as decoded and snapped to the depth segments they cover,
-        # the clicks' depth segment, the ground patch of a ground click, and, refining, the mask
-        # kept so far corrected by the new click; all repaired (positives in, negatives out),
+        # the clicks' depth segment, the ground patch of a ground click, the regions of like surface
+        # grown from the newest click, and, refining, the mask kept so far corrected by the new
+        # click; all repaired (positives in, negatives out),
         # described (``annotator.candidates.describe``) and ranked by one learned rule.
         ids = np.unique(segments[pos[:, 0], pos[:, 1]]) if len(pos) else np.zeros(0, np.int32)
         clicked = np.isin(segments, ids[solid[ids]]) if solid[ids].any() else None  # the clicks' object segments
@@ -300,19 +347,23 @@ class SamSegmenter:
         window_edges = np.zeros(segments.shape, bool)
         if len(win.views) > 1:
             window_edges[:, win.views[active].columns()[[0, -1]]] = True
+        # the click this prompt adds (a first prompt: its last positive), for the candidates grown from it
+        newest = next(iter(new)) if refining and len(new) == 1 else None
+        if not refining and len(pos):
+            newest = (int(pos[-1, 0]), int(pos[-1, 1]), True)
         ctx = PromptContext(segments, areas, solid, clicked, kept_before, pos, neg, ground_click,
                             prepared.memo("segment_edges", lambda: segment_edges(segments)),
-                            self.gradient(prepared, preset), window_edges)
+                            self.gradient(prepared, preset), window_edges, newest)
         proposals: list[Candidate] = []
 
-        # A refining click edits the kept mask in its own direction only: a negative click takes
-        # points out of it, a positive one adds to it (``monotone``).
+        # A refining click edits the kept mask in its own direction, in the error region it sits in
+        # only (``monotone``): a negative click takes that region out, a positive one adds it.
         direction = next(iter(new))[2] if c.monotone and refining and len(new) == 1 else None
 
         def propose(mask, source, *, raw=None, sam_score=0.0, token=-1, low_res=None, window=-1):
             if direction is not None:
                 raw = mask if raw is None else raw
-                mask = kept_before | mask if direction else kept_before & mask
+                mask = local_edit(kept_before, mask, newest[:2], direction)
             mask = repair(mask | others, segments, solid, pos, neg)
             f = describe(ctx, mask, source=source, raw=raw, sam_score=sam_score, token=token)
             edit = "" if direction is None or source == "previous" else "+" if direction else "-"
@@ -327,6 +378,26 @@ class SamSegmenter:
             propose(clicked, "segment")
         if c.geometry and (~solid[ids[ids > 0]]).any():  # a click on the ground: its ground patch
             propose(np.isin(segments, ids[(ids > 0) & ~solid[ids]]), "ground")
+        on_ground = newest is not None and bool(ctx.ground[newest[0], newest[1]])
+        tolerances = (c.grow_ground if on_ground else c.grow_object) if newest is not None else ()
+        if tolerances:
+            # Regions of like surface grown from the newest click: a positive one adds them, a
+            # negative one takes out the part of the kept mask around it (as kept: the repaired
+            # mask has the click's own patch out already).
+            r0, c0, positive = newest
+            features, right, down = self.surface(prepared, preset)
+            allowed = ctx.ground.copy() if on_ground else (segments > 0) & ~ctx.ground
+            if not positive:
+                allowed &= state.mask | others
+            own = segments == segments[r0, c0] if positive and not on_ground else None
+            for region in similar_regions(features, (r0, c0), tolerances, allowed, right, down):
+                if own is not None:  # on an object, at least its depth segment: parts of it are SAM's to find
+                    region |= own
+                if direction is None and refining:
+                    region = kept_before | region if positive else kept_before & ~region
+                elif not positive:
+                    region = ~region
+                propose(region, "grow")
         if refining:
             prev_active = previous.get(active)
             propose(kept_before, "previous", low_res=prev_active[2] if prev_active is not None else None, window=active)

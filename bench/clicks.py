@@ -227,7 +227,8 @@ def main() -> None:
     ap.add_argument("--view-height", type=int, default=SegmenterConfig.view_height, help="rows of a view after stretching")
     ap.add_argument("--no-refine", action="store_true", help="do not feed the previous mask back to SAM")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="any other SegmenterConfig field, e.g. --set snap=false --set overlap=128")
+                    help="any other SegmenterConfig field, e.g. --set snap=false --set overlap=128 "
+                         "--set grow_object=0.5,0.7 --set grow_ground=")
     ap.add_argument("--rellis-sensor", help="sensor profile (name or .json) for the RELLIS scan, e.g. one from "
                                             "'annotator calibrate fit' (default: the packaged os1-64)")
     args = ap.parse_args()
@@ -240,9 +241,12 @@ def main() -> None:
     for item in args.set:
         name, _, text = item.partition("=")
         kind = type(getattr(SegmenterConfig, name, None))
-        if kind not in (bool, int, float):
-            ap.error(f"--set {item}: {name!r} is not a number or flag field of SegmenterConfig")
-        value = text.lower() in ("1", "true", "yes") if kind is bool else kind(text)
+        if kind not in (bool, int, float, tuple):
+            ap.error(f"--set {item}: {name!r} is not a number, flag or tuple field of SegmenterConfig")
+        if kind is tuple:  # a comma list of numbers, "" for none
+            value = tuple(float(v) for v in text.split(",") if v.strip())
+        else:
+            value = text.lower() in ("1", "true", "yes") if kind is bool else kind(text)
         config = dataclasses.replace(config, **{name: value})
     print(f"view geometry: {args.window} columns, {args.overlap} overlap, {args.view_height} rows; "
           f"refine {config.refine}; {', '.join(args.set) or 'defaults'}; crop {CROP_COLUMNS} columns", file=sys.stderr)

@@ -173,3 +173,24 @@ def test_candidates_are_ranked_and_cycle(sam_model, demo_scan):
     assert scores == sorted(scores, reverse=True) and len(scores) >= 3
     assert {c.source for c in p.candidates} >= {"sam+snap", "segment"}
     assert np.array_equal(p.cycle(), s.to_points(p.candidates[1].mask)) and p.shown == 1
+
+
+def test_regions_of_like_surface_are_candidates_and_cross_window_edges(sam_model, demo_scan):
+    """A click on the demo's ground proposes regions grown over the whole image: they stay on the
+    ground and run past the edges of the SAM window the click was decoded in (no seams)."""
+    s = Session.open(demo_scan, preset="rin")
+    gt = semantic_of(s.labels)
+    ground = gt == 3
+    p = s.prompt()
+    p.click(_click_inside(s, _largest_component(s, ground)))
+    grown = [c for c in p.candidates if c.source == "grow"]
+    assert len(grown) == 3 and all(c.label == "like surface" for c in grown)
+    window = s.segmenter.windows(s.prepared, s.preset).views[p._segmentation.active]
+    outside = np.ones(s.projection.shape[1], bool)
+    outside[window.columns()] = False
+    widest = max(grown, key=lambda c: int(c.mask.sum()))
+    assert widest.mask[:, outside].sum() > 0.2 * widest.mask.sum()
+    from annotator.core.ontology import load_ontology
+
+    surface = np.isin(gt, list(load_ontology("rellis").ground_ids)) | (gt == 0)
+    assert surface[s.to_points(widest.mask)].mean() > 0.9  # the ground classes, not what stands on them
