@@ -124,6 +124,14 @@ class FakeClient:
         self.gui = FakeGui()
         self.camera = SimpleNamespace(position=(0.0, 0.0, 0.0), look_at=(1.0, 0.0, 0.0), up_direction=(0, 0, 1),
                                       wxyz=(1.0, 0.0, 0.0, 0.0), fov=1.0, aspect=1.6)
+        self.camera_callbacks: list = []
+        self.camera.on_update = self.camera_callbacks.append
+
+    def move_camera(self, position, look_at) -> None:
+        """The person moves the camera: viser's camera callbacks run."""
+        self.camera.position, self.camera.look_at = tuple(position), tuple(look_at)
+        for fn in self.camera_callbacks:
+            fn(self.camera)
         self.downloads: list[tuple[str, bytes]] = []
         self._websock_connection = SimpleNamespace(queue_message=lambda message: None)
 

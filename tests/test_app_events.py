@@ -483,6 +483,25 @@ def test_a_click_moves_its_window_to_the_front_of_the_scan_encoding(app):
     assert sorted(order) == list(range(len(views))) and ws.preparation(1).stage == "ready"
 
 
+def test_the_window_the_camera_looks_towards_encodes_first(app):
+    """Opening a scan focuses the encoding on the window in view; moving the camera moves it."""
+    fake, ui = connect(app)
+    ws, s = app.workspace, ui.session
+    azimuths = s.projection.column_azimuths(s.scan.points)
+    seen = lambda: float(azimuths[int(ws._focus[ui.frame])])  # noqa: E731  (the column focused, as an azimuth)
+    assert abs(seen()) < 0.02  # the start view looks along +x
+    fake.move_camera((0.0, -20.0, 15.0), (0.0, 8.0, 0.0))  # orbit centre to the left of the sensor
+    assert abs(seen() - np.pi / 2) < 0.02
+    fake.move_camera((0.0, 0.0, 20.0), (0.0, 0.0, 0.0))  # straight down on the sensor: focus stays
+    assert abs(seen() - np.pi / 2) < 0.02
+    fake.move_camera((3.0, 3.0, 2.0), (0.0, 0.0, 0.0))  # orbiting the sensor, looking back towards -x -y
+    assert abs(seen() + 3 * np.pi / 4) < 0.02
+    seg = ws.segmenter
+    views = seg.windows(s.prepared, s.preset).views
+    first = next(iter(seg.encode_order(s.prepared, s.preset, near_column=ws._focus[ui.frame])))
+    assert views[first].contains(np.array([float(ws._focus[ui.frame])]))[0]
+
+
 def test_a_click_during_a_background_encode_cancels_it_and_gets_its_window_first(app):
     """Workspace.prompt_waiting (what a click on a scan still encoding uses): the background encode in
     flight is cancelled (nothing cached, its window requeued), none starts while the click's own encode

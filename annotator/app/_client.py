@@ -125,6 +125,7 @@ class ClientUI:
         self._markers: list = []
         self._closed = threading.Event()
         self._build_gui()
+        client.camera.on_update(lambda _camera: self.focus_view())
         self.load_frame(frame, camera=True)
         self._ticker = threading.Thread(target=self._tick, name=f"tab-{client.client_id}-ticker", daemon=True)
         self._ticker.start()
@@ -206,6 +207,7 @@ class ClientUI:
             self._draw_image()
             if camera:
                 self.view_3d()
+            self.focus_view()  # before prefetch: the window in view encodes first
             self._gui_frame.value = self.frame
             self._gui_legend.content = colors.legend_html(s.prepared, self.mode)
             self.refresh_panel()
@@ -402,6 +404,26 @@ class ClientUI:
         pos, target = np.array([-22.0, 0.0, 18.0]), np.array([8.0, 0.0, 0.0])
         cam.position, cam.look_at = tuple(pos), tuple(target)
         self._set_view("3d")
+
+    def focus_view(self) -> None:
+        """Encode next the SAM window the 3D camera looks towards: where a first click most likely lands.
+
+        The direction is that of the orbit centre from the sensor, or of the view when the
+        camera orbits the sensor itself.
+        """
+        if self.view != "3d":
+            return
+        cam = self.client.camera
+        target, pos = np.asarray(cam.look_at, float), np.asarray(cam.position, float)
+        toward = target if np.hypot(*target[:2]) > 2.0 else target - pos
+        if np.hypot(*toward[:2]) < 1e-6:  # looking straight down at the sensor: any window
+            return
+        frame = self.frame
+        s = self.session
+        azimuths = s.prepared.memo("column_azimuths", lambda: s.projection.column_azimuths(s.scan.points))
+        off = np.abs(np.angle(np.exp(1j * (azimuths - np.arctan2(toward[1], toward[0])))))
+        if np.isfinite(off).any():
+            self.app.workspace.focus(frame, float(np.nanargmin(off)))
 
     def view_image(self) -> None:
         """The range image across the whole canvas width, alone (the 3D scan is hidden meanwhile)."""

@@ -75,6 +75,17 @@ class RangeProjection:
         out[mask] = values[self.owner[mask]]
         return out
 
+    def column_azimuths(self, points: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
+        """(W,) horizontal direction of each image column: the circular mean of atan2(y, x) of its
+        points (radians, scan frame), NaN for an empty column; any column convention."""
+        ok = self.filled
+        own = points[self.owner[ok]]
+        cols = np.nonzero(ok)[1]
+        w = self.shape[1]
+        az = np.arctan2(own[:, 1], own[:, 0])
+        s, c = np.bincount(cols, np.sin(az), minlength=w), np.bincount(cols, np.cos(az), minlength=w)
+        return np.where(np.bincount(cols, minlength=w) > 0, np.arctan2(s, c), np.nan)
+
     def points_in(self, pixel_mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
         """(N,) True for every projected point whose pixel lies in the (H, W) ``pixel_mask``."""
         out = np.zeros(len(self.pixel_row), dtype=bool)
