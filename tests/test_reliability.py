@@ -99,6 +99,11 @@ _EDITOR = textwrap.dedent("""
     s = ws.session(0)
     rng = np.random.default_rng(int(sys.argv[1]))
     print("ready", s.history.done.__len__(), flush=True)
+    if len(sys.argv) > 2:  # fill the history up to a length and stop (no kill)
+        while len(s.history.done) < int(sys.argv[2]):
+            start = int(rng.integers(0, 2900))
+            s.assign(np.arange(start, start + int(rng.integers(1, 100))), semantic=int(rng.choice([3, 17, 4])))
+        sys.exit(0)
     while True:
         if rng.random() < 0.3 and s.history.done:  # the history reaches its limit: old edits drop off
             s.undo()
@@ -116,6 +121,11 @@ def test_sigkill_at_random_moments_loses_no_acknowledged_edit_nor_its_history(tm
     script.write_text(_EDITOR.format(tests=str(REPO / "tests"), scans=str(scans), labels=str(labels)))
     rng = np.random.default_rng(0)
     kills = checked = reached = 0
+    # The history starts a little below its limit, so the killed runs cross it on any machine speed
+    # (each run gains about 0.4 edits of history per step; a slow machine made too few steps).
+    limit = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0).history.limit
+    subprocess.run([sys.executable, str(script), "99", str(limit - 30)], check=True, cwd=REPO,
+                   stdout=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=600)
     for round_ in range(22):
         proc = subprocess.Popen([sys.executable, str(script), str(round_)], stdout=subprocess.PIPE, text=True,
                                 cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
@@ -147,7 +157,7 @@ def test_sigkill_at_random_moments_loses_no_acknowledged_edit_nor_its_history(tm
         assert len(read_labels(labels / "000000.label")) == len(s.labels), "never a half-written label file"
         checked += 1
     assert kills >= 20 and checked >= 15
-    assert reached == 500, "the run reached History.limit, so dropping old edits was replayed too"
+    assert reached == limit, "the run reached History.limit, so dropping old edits was replayed too"
 
 
 def test_the_tab_shows_a_failed_save_until_a_retry_writes_it(tmp_path):
