@@ -14,7 +14,7 @@ embedding cache:
 
 Usage::
 
-    python bench/app_latency.py [--repo BEFORE_DIR] [--clicks 12] [--sam-threads 1]
+    python bench/app_latency.py [--repo BEFORE_DIR] [--clicks 12] [--sam-threads 1] [--cold-target largest|ahead]
 
 ``--sam-threads 1`` (default) leaves the second core of a 2-core machine to chromium, whose
 software WebGL renders on the CPU. Ratios after/before are printed when ``--repo`` is given.
@@ -38,8 +38,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
-def measure(data: Path, clicks: int, sam_threads: int) -> dict:
-    """Cold first click and warm click latencies of the tree on ``sys.path`` (run in a fresh process)."""
+def measure(data: Path, clicks: int, sam_threads: int, cold_target: str = "largest") -> dict:
+    """Cold first click and warm click latencies of the tree on ``sys.path`` (run in a fresh process).
+
+    ``cold_target``: the first click goes to the largest object (``largest``), or to the object
+    most nearly straight ahead of the start view (``ahead``: the smallest |azimuth| of its centre).
+    """
     from annotator.app import AnnotationApp
     from annotator.app import _browser as B
     from annotator.core.labels import read_labels
@@ -56,7 +60,13 @@ def measure(data: Path, clicks: int, sam_threads: int) -> dict:
             ui = app.clients[-1]
             B.wait_camera(ui, (-22.0, 0.0, 18.0), timeout=60)
             out["stage_at_first_click"] = app.workspace.preparation(0).stage
-            vehicle = inst == max(objects, key=lambda k: int((inst == k).sum()))
+            pts = ui.session.scan.points
+            if cold_target == "ahead":
+                first = min(objects, key=lambda k: abs(np.arctan2(*pts[inst == k].mean(0)[[1, 0]])))
+            else:
+                first = max(objects, key=lambda k: int((inst == k).sum()))
+            vehicle = inst == first
+            out["cold_target_azimuth_deg"] = float(np.degrees(np.arctan2(*pts[vehicle].mean(0)[[1, 0]])))
             idx = np.flatnonzero(vehicle & ui.session.projection.is_owner)
             target = B.clickable_point(ui, idx[:: max(1, len(idx) // 40)], vehicle, page=page)
             x, y = B.screen_of(page, ui, ui.session.scan.points[target])
@@ -109,7 +119,7 @@ def run_tree(tree: Path, data: Path, args) -> dict:
     env = dict(os.environ, PYTHONPATH=str(tree), ANNOTATOR_EMBEDDING_CACHE="", OMP_NUM_THREADS="1",
                OMP_WAIT_POLICY="PASSIVE")
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--data", str(data),
-           "--clicks", str(args.clicks), "--sam-threads", str(args.sam_threads)]
+           "--clicks", str(args.clicks), "--sam-threads", str(args.sam_threads), "--cold-target", args.cold_target]
     done = subprocess.run(cmd, env=env, cwd=tree, capture_output=True, text=True, timeout=1800)
     if done.returncode != 0:
         sys.exit(f"the run in {tree} failed:\n{done.stderr[-3000:]}")
@@ -122,10 +132,12 @@ def main() -> int:
     ap.add_argument("--clicks", type=int, default=12)
     ap.add_argument("--data", type=Path, default=None, help="demo folder (default: generate 2 frames)")
     ap.add_argument("--sam-threads", type=int, default=1, help="onnxruntime threads (0: every core)")
+    ap.add_argument("--cold-target", choices=("largest", "ahead"), default="largest",
+                    help="the cold click's object: the largest, or the one straight ahead of the start view")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
-        print(json.dumps(measure(args.data, args.clicks, args.sam_threads)))
+        print(json.dumps(measure(args.data, args.clicks, args.sam_threads, args.cold_target)))
         return 0
     tmp = Path(tempfile.mkdtemp(prefix="app-bench-data-"))
     try:
@@ -144,7 +156,8 @@ def main() -> int:
         marker = r.get("cold_server_marker_ms")
         print(f"{name:6s}: cold first click -> marker {r['cold_marker_ms']:.0f} ms, -> mask {r['cold_mask_ms']:.0f} ms "
               f"(server: event -> marker sent {'-' if marker is None else f'{marker:.0f}'} ms, -> mask sent "
-              f"{r['cold_server_mask_ms']:.0f} ms; scan {r['stage_at_first_click']} at the click); warm click -> mask "
+              f"{r['cold_server_mask_ms']:.0f} ms; scan {r['stage_at_first_click']} at the click; target at "
+              f"{r['cold_target_azimuth_deg']:.0f} deg); warm click -> mask "
               f"median {r['warm_median_ms']:.0f} ms, p90 {r['warm_p90_ms']:.0f} ms over {r['warm_clicks']} clicks "
               f"(Session.prompt median {r['warm_prompt_ms']:.0f} ms; {r['missed']} lost); sam threads {args.sam_threads or 'all'}")
     if "before" in results:
