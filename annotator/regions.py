@@ -14,6 +14,8 @@ seam (column W - 1 neighbours column 0).
 - :func:`region_labels`: every pixel's segment (once per scan); :func:`connected_region`: the
   region around one seed pixel (ground excluded unless the seed is on ground, then the
   connected ground component).
+- :func:`surface_features` and :func:`similar_regions`: per-pixel normals (and reflectivity),
+  and the regions of like surface grown from a seed pixel, one per tolerance.
 """
 
 from __future__ import annotations
@@ -425,7 +427,7 @@ def connected_region(
 def surface_features(projection: RangeProjection, normals: npt.NDArray[np.float32], normals_ok: BoolImage,
                      reflectivity: Optional[npt.ArrayLike] = None, *, reflectivity_weight: float = 0.2,
                      smooth: int = 5) -> npt.NDArray[np.float32]:
-    """(H, W, C) float32 per-pixel surface description for :func:`similar_region`.
+    """(H, W, C) float32 per-pixel surface description for :func:`similar_regions`.
 
     Channels: the unit normal facing the sensor (``normals`` (3, H, W) with ``normals_ok``,
     e.g. ``calibration.range_image_normals``: any sensor has them) and, when ``reflectivity``

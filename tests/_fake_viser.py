@@ -126,14 +126,14 @@ class FakeClient:
                                       wxyz=(1.0, 0.0, 0.0, 0.0), fov=1.0, aspect=1.6)
         self.camera_callbacks: list = []
         self.camera.on_update = self.camera_callbacks.append
+        self.downloads: list[tuple[str, bytes]] = []
+        self._websock_connection = SimpleNamespace(queue_message=lambda message: None)
 
     def move_camera(self, position, look_at) -> None:
         """The person moves the camera: viser's camera callbacks run."""
         self.camera.position, self.camera.look_at = tuple(position), tuple(look_at)
         for fn in self.camera_callbacks:
             fn(self.camera)
-        self.downloads: list[tuple[str, bytes]] = []
-        self._websock_connection = SimpleNamespace(queue_message=lambda message: None)
 
     def flush(self) -> None:
         pass

@@ -411,7 +411,7 @@ class ClientUI:
         The direction is that of the orbit centre from the sensor, or of the view when the
         camera orbits the sensor itself.
         """
-        if self.view != "3d":
+        if self.view != "3d" or self._closed.is_set():
             return
         cam = self.client.camera
         target, pos = np.asarray(cam.look_at, float), np.asarray(cam.position, float)
