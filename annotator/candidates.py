@@ -17,8 +17,9 @@ there for a positive click, what it leaves out there for a negative one. Every c
    positive click is never outside its mask and a negative never inside;
 3. *described* by a few numbers (``describe``: SAM's predicted IoU, how cleanly it follows the
    depth segments, agreement with the clicked segment and with the previous mask, where its
-   boundary runs, whether it agrees with the newest click around it, its source) and *scored* by one linear rule over them (``score``), fitted on
-   labelled scans by ``bench/fit_ranker.py``.
+   boundary runs, whether it agrees with the newest click around it, its size, its source) and
+   *scored* by one linear rule over them (``score``), fitted on labelled scans by
+   ``bench/fit_ranker.py``.
 
 All masks are (H, W) bool on the range image; ``segments`` is the scan's (H, W) int32 segment
 map (``annotator.regions.region_labels``, 0 = empty pixel) and ``solid`` (S + 1,) bool says
@@ -49,8 +50,8 @@ class Candidate:
     Attributes:
         mask: (H, W) bool on the range image.
         score: the ranking score (higher first).
-        source: ``"sam"`` (token ``token``), ``"sam+snap"``, ``"segment"`` / ``"ground"`` / ``"grow"`` (geometry) or
-            ``"previous"`` (the mask kept before this click, corrected by it).
+        source: ``"sam"`` (token ``token``), ``"sam+snap"``, ``"segment"`` / ``"ground"`` / ``"grow"``
+            (geometry) or ``"previous"`` (the mask kept before this click, corrected by it).
         token: SAM's mask token (0-3), -1 for geometry.
         low_res: (256, 256) float32 SAM logits to refine from on the next click, or None.
         window: the SAM window it was decoded in, -1 for geometry.
@@ -172,8 +173,8 @@ def rank(candidates: list[Candidate]) -> list[Candidate]:
 
 # ---------------------------------------------------------------- the ranking rule
 SOURCES = ("sam", "sam+snap", "segment", "ground", "grow", "previous")
-FEATURES = (("sam_score", "consistency", "clicked_iou", "size_to_clicked", "size_off_clicked", "log_area", "area_share", "ground_share",
-             "ground_click_x_ground_share", "previous_iou", "refining_x_sam_score", "positives_in_raw",
+FEATURES = (("sam_score", "consistency", "clicked_iou", "size_to_clicked", "size_off_clicked", "log_area",
+             "area_share", "ground_share", "ground_click_x_ground_share", "previous_iou", "refining_x_sam_score", "positives_in_raw",
              "negatives_in_raw", "boundary_on_segment_edges", "boundary_gradient", "boundary_on_window_edges",
              "newest_agrees_7", "newest_agrees_21", "token_0", "token_1", "token_2", "token_3")
             + tuple(f"source_{s}" for s in SOURCES) + tuple(f"refining_x_source_{s}" for s in SOURCES)
