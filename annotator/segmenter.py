@@ -276,6 +276,13 @@ class SamSegmenter:
 
         return prepared.memo(f"surface:{shows_reflectivity}", compute)
 
+    def prepare_geometry(self, prepared: PreparedScan, preset: str) -> None:
+        """Compute the per-scan arrays every prompt reads (depth segments, image gradient, surface
+        features and links) ahead of the first click, off the click's path."""
+        self.segments(prepared)
+        self.gradient(prepared, preset)
+        self.surface(prepared, preset)
+
     # -- prompts ----------------------------------------------------------------------
     def predict(self, prepared: PreparedScan, preset: str, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
                 box: Optional[tuple[int, int, int, int]] = None, state: Optional[RefineState] = None

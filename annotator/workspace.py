@@ -220,7 +220,7 @@ class Workspace:
             return any(p.stage == "encoding" for p in self._preparation.values())
 
     def prepare(self, i: int) -> Preparation:
-        """Open frame ``i``, build its image and encode its SAM windows (blocking).
+        """Open frame ``i``, build its image and prompt geometry and encode its SAM windows (blocking).
 
         A failure is kept as the frame's ``Preparation`` (stage ``failed``, one-line error)
         and returned, not raised: the app shows it in the tab.
@@ -233,6 +233,9 @@ class Workspace:
                 self._set_stage(i, "ready")
                 return self.preparation(i)
             views = segmenter.windows(session.prepared, session.preset).views
+            geometry = getattr(segmenter, "prepare_geometry", None)
+            if geometry is not None:  # what a click would otherwise compute first (~0.2 s)
+                geometry(session.prepared, session.preset)
             self._set_stage(i, "encoding", 0, len(views))
             done: set[int] = set()
             while len(done) < len(views) and not self._closing.is_set():

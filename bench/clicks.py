@@ -78,7 +78,7 @@ def ours_segment(bs: BenchScan, preset: str, config: SegmenterConfig, segmenter=
     t = time.perf_counter()
     for k in seg.encode_order(bs.prepared, preset):
         seg.encode_view(bs.prepared, preset, k)
-    seg.segments(bs.prepared)
+    seg.prepare_geometry(bs.prepared, preset)  # as Workspace.prepare does: not on the first click
     encode_s = time.perf_counter() - t
     handle = {"prompt": None}
 
