@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 from _common import SHARED
 from _protocol import BenchScan, farthest_from_boundary, objects_of
+from annotator.app._browser import missing_requirements
 
 RELLIS = SHARED / "rellis" / "000104.bin"
 PCAP = SHARED / "ouster" / "OS-1-128_v2.3.0_1024x10_lb_n3.pcap"
@@ -45,24 +46,6 @@ CAR_BOX = ((-1.6, 2.6), (10.5, 11.6), (-2.1, -0.7))
 ROAD_AT = (6.0, 0.0)  # metres ahead of the sensor, on its axis
 MAX_PNG = 300_000
 IMAGE_ZOOM = 2.0
-
-
-def _requirements() -> str | None:
-    if not Path("/usr/bin/chromium").exists():
-        return "chromium not installed (apt-get install -y chromium)"
-    try:
-        import playwright  # noqa: F401
-    except ImportError:
-        return "playwright not installed (pip install playwright)"
-    from annotator.core.errors import AnnotatorError
-
-    try:
-        from sam_adapter import locate_model
-
-        locate_model(None, verify=False)
-    except (AnnotatorError, ImportError) as exc:
-        return f"SAM model unavailable: {exc}"
-    return None
 
 
 def _iou(a: np.ndarray, b: np.ndarray, over: np.ndarray | None = None) -> float:
@@ -227,7 +210,7 @@ def main() -> int:
     if not RELLIS.exists() or not PCAP.exists():
         print(f"skipped: shared data not found ({SHARED}); needs rellis/000104.bin and the OS-1-128 pcap")
         return 0
-    reason = _requirements()
+    reason = missing_requirements()
     if reason:
         print(f"skipped: {reason}")
         return 0

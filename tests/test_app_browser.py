@@ -20,31 +20,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from annotator.app._browser import missing_requirements
+
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
 PERSON, VEHICLE, GRASS = 17, 8, 3
 RELLIS_SCAN = Path(__file__).resolve().parents[2] / "shared" / "data" / "rellis" / "000104.bin"
 
 
-def _requirements() -> str | None:
-    if not Path("/usr/bin/chromium").exists():
-        return "chromium not installed (apt-get install -y chromium)"
-    try:
-        import playwright  # noqa: F401
-    except ImportError:
-        return "playwright not installed (pip install playwright)"
-    try:
-        from sam_adapter import locate_model
-
-        locate_model(None, verify=False)
-    except Exception as exc:
-        return f"SAM model unavailable: {exc}"
-    return None
-
-
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
-    reason = _requirements()
+    reason = missing_requirements()
     if reason:
         pytest.skip(reason)
     from annotator.demo import DemoConfig, generate_demo
@@ -296,7 +282,7 @@ def test_shift_drag_box_assigns_and_export_matches_disk(app, demo):
 
 
 def test_rellis_person_click_accept(tmp_path):
-    reason = _requirements()
+    reason = missing_requirements()
     if reason:
         pytest.skip(reason)
     if not RELLIS_SCAN.exists():

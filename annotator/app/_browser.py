@@ -11,6 +11,7 @@ import json
 import tempfile
 import time
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Iterator, Optional
 
 import numpy as np
@@ -37,6 +38,23 @@ TIMING_JS = """
   obs.observe(document.body, {subtree: true, childList: true, attributes: true, characterData: true});
 }
 """
+
+
+def missing_requirements() -> Optional[str]:
+    """Why a browser run cannot happen here (no Debian chromium, no Playwright, no SAM model), or None."""
+    if not Path("/usr/bin/chromium").exists():
+        return "chromium not installed (apt-get install -y chromium)"
+    try:
+        import playwright  # noqa: F401
+    except ImportError:
+        return "playwright not installed (pip install playwright)"
+    try:
+        from sam_adapter import locate_model
+
+        locate_model(None, verify=False)
+    except Exception as exc:
+        return f"SAM model unavailable: {exc}"
+    return None
 
 
 @contextmanager
