@@ -243,10 +243,13 @@ def main() -> None:
         kind = type(getattr(SegmenterConfig, name, None))
         if kind not in (bool, int, float, tuple):
             ap.error(f"--set {item}: {name!r} is not a number, flag or tuple field of SegmenterConfig")
-        if kind is tuple:  # a comma list of numbers, "" for none
-            value = tuple(float(v) for v in text.split(",") if v.strip())
-        else:
-            value = text.lower() in ("1", "true", "yes") if kind is bool else kind(text)
+        try:
+            if kind is tuple:  # a comma list of numbers, "" for none
+                value = tuple(float(v) for v in text.split(",") if v.strip())
+            else:
+                value = text.lower() in ("1", "true", "yes") if kind is bool else kind(text)
+        except ValueError:
+            ap.error(f"--set {item}: {text!r} is not a {'comma list of numbers' if kind is tuple else kind.__name__}")
         config = dataclasses.replace(config, **{name: value})
     print(f"view geometry: {args.window} columns, {args.overlap} overlap, {args.view_height} rows; "
           f"refine {config.refine}; {', '.join(args.set) or 'defaults'}; crop {CROP_COLUMNS} columns", file=sys.stderr)
