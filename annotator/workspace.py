@@ -321,14 +321,16 @@ class Workspace:
         if self._closing.is_set() or not 0 <= i < len(self):
             return None
         with self._lock:
-            if self.preparation(i).stage in ("ready", "failed"):
+            if self._closing.is_set() or self.preparation(i).stage in ("ready", "failed"):
                 return None
             running = self._threads.get(i)
             if running is not None and running.is_alive():
                 return None
             t = threading.Thread(target=self.prepare, args=(i,), name=f"prepare-{i}", daemon=True)
+            # Started under the lock: close() must never see (and join) a thread that is not yet started,
+            # and a second prefetch must see this one alive.
+            t.start()
             self._threads[i] = t
-        t.start()
         return t
 
     def _set_stage(self, i: int, stage: Stage, encoded: int = 0, windows: int = 0) -> None:

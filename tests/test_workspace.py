@@ -286,3 +286,31 @@ def test_a_journal_without_its_header_is_started_afresh(tmp_path):
     assert journal_path(s.label_path).read_bytes().startswith(MAGIC)
     again = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
     assert again.undo() is not None
+
+
+def test_close_while_a_prefetch_is_starting_its_thread(tmp_path, monkeypatch):
+    """close() racing prefetch() must join only started threads (CI once saw 'cannot join thread
+    before it is started' when close listed a thread that prefetch had registered but not yet started)."""
+    folder = _scans(tmp_path / "scans", n=2)
+    ws = Workspace(folder, labels_dir=tmp_path / "labels", segmenter=DiskSegmenter())
+    closer_errors: list[BaseException] = []
+
+    def close_in_background():
+        try:
+            ws.close()
+        except BaseException as exc:  # noqa: BLE001 - the test reports it
+            closer_errors.append(exc)
+
+    closer = threading.Thread(target=close_in_background)
+    real_start = threading.Thread.start
+
+    def slow_start(thread):
+        if thread.name.startswith("prepare-") and not closer.is_alive():
+            real_start(closer)  # close() runs while this thread is not yet started
+            closer.join(0.3)
+        real_start(thread)
+
+    monkeypatch.setattr(threading.Thread, "start", slow_start)
+    ws.prefetch(0)
+    closer.join(30)
+    assert not closer.is_alive() and closer_errors == []

@@ -732,12 +732,12 @@ class ClientUI:
                 self.set_message("pre-labelling is under way", palette=False)
                 return
             session = self.session
-            self._prelabel_job = threading.Thread(target=self._prelabel, args=(session,), name="prelabel",
-                                                  daemon=True)
+            job = threading.Thread(target=self._prelabel, args=(session,), name="prelabel", daemon=True)
             self.set_message("pre-labelling the scan ...", palette=False)
-        self._prelabel_job.start()
+            job.start()  # under the lock: nobody sees a job that is not yet started
+            self._prelabel_job = job
         if wait:
-            self._prelabel_job.join()
+            job.join()
 
     @_reported
     def _prelabel(self, session) -> None:
@@ -776,9 +776,10 @@ class ClientUI:
         self.set_message(f"propagated {edit.size} points from {ws.name(here)} (unlabelled points only); Z undoes; "
                          "prompting SAM with the carried objects ...")
         with self.lock:  # one background job per tab, as Pre-label scan
-            self._prelabel_job = threading.Thread(target=self._offer_carried_objects, args=(target, carried),
-                                                  name="carried-objects", daemon=True)
-        self._prelabel_job.start()
+            job = threading.Thread(target=self._offer_carried_objects, args=(target, carried),
+                                   name="carried-objects", daemon=True)
+            job.start()
+            self._prelabel_job = job
 
     @_reported
     def _offer_carried_objects(self, session, carried: npt.NDArray[np.uint32]) -> None:
