@@ -270,6 +270,24 @@ def test_scalar_modes_keep_labels_and_show_a_legend(app, demo):
     assert (ui.point_colors()[s.scan.valid & (s.labels == 0)] == colors.UNLABELLED_RGB).all()
 
 
+def test_unlabelled_points_are_drawn_smaller_and_move_cloud_when_labelled(app, demo):
+    """No class looks like unlabelled points: they are pale and smaller (a cloud of their own)."""
+    client, ui = connect(app)
+    s = ui.session
+    labelled, unlabelled = client.scene.nodes["/scan"], client.scene.nodes["/scan_unlabelled"]
+    assert unlabelled.point_size < labelled.point_size
+    assert len(unlabelled.points) == int(s.scan.valid.sum()) and not labelled.visible
+    grass = (semantic_of(_truth(demo)) == GRASS) & s.scan.valid
+    s.assign(grass, GRASS, author=ui.author)
+    ui.labels_changed()
+    labelled, unlabelled = client.scene.nodes["/scan"], client.scene.nodes["/scan_unlabelled"]
+    assert len(labelled.points) == int(grass.sum()) and labelled.visible
+    assert len(unlabelled.points) == int((s.scan.valid & ~grass).sum())
+    assert (ui.point_colors()[grass] == app.ontology.colors([GRASS])[0]).all()
+    ui.undo()
+    assert len(client.scene.nodes["/scan_unlabelled"].points) == int(s.scan.valid.sum())
+
+
 def test_reflectivity_legend_says_unscaled_unless_the_profile_has_a_scale(demo):
     """The packaged os1-64 has no reflectivity_scale: its values are I R^2 / cos / eta (~1e5), not unitless."""
     from annotator.app import _colors as colors
@@ -361,7 +379,8 @@ def test_hidden_classes_and_the_height_filter_hide_points_from_view_and_clicks(a
     box.fire("update")
     assert VEHICLE in ui.hidden_classes
     assert not ui._shown_set[vehicle].any() and ui._shown_set[s.scan.valid & ~vehicle].all()
-    assert len(client.scene.nodes["/scan"].points) == int((s.scan.valid & ~vehicle).sum())
+    assert ui._shown.size == int((s.scan.valid & ~vehicle).sum())
+    assert len(client.scene.nodes["/scan_unlabelled"].points) == int((s.scan.valid & (s.labels == 0)).sum())
     cam = np.asarray(ui.client.camera.position, float)
     target = _inside(ui, vehicle)
     ui.on_click(cam, s.scan.points[target] - cam)

@@ -34,6 +34,7 @@ if TYPE_CHECKING:
     from ._server import AnnotationApp
 
 POINT_SIZE = 0.05  # metres (default of AnnotationApp.point_size); "square": the cheapest shape to draw
+UNLABELLED_POINT_SCALE = 0.6  # unlabelled points are drawn this much smaller than labelled ones
 IMAGE_WIDTH_M = 100.0  # the range image stands in the scene, ahead of and above the scan
 IMAGE_CENTER = np.array([80.0, 0.0, 40.0])
 # image local x -> world -y, local y -> world +z, normal -> world -x (faces the origin)
@@ -117,7 +118,9 @@ class ClientUI:
         # lock, so the status last written is never an older one (self.lock is held through SAM runs)
         self._panel_lock = threading.Lock()
         self._image_wxyz = matrix_quat(IMAGE_ROT)
-        self._cloud = None
+        self._cloud = None  # labelled points
+        self._unlabelled_cloud = None  # unlabelled points, drawn smaller (viser has one size per cloud)
+        self._labelled = np.zeros(0, bool)  # (len(_shown),) which drawn point is in _cloud
         self._mask_cloud = None
         self._mask_idx = np.zeros(0, np.int64)
         self._image = None
@@ -159,7 +162,8 @@ class ClientUI:
     def point_colors(self) -> npt.NDArray[np.uint8]:
         """(N, 3) colours the browser was sent, in file order (no-returns, not shown: 0)."""
         out = np.zeros((len(self.session.scan), 3), np.uint8)
-        out[self._shown] = self._cloud.colors
+        out[self._shown[self._labelled]] = self._cloud.colors[: self._labelled.sum()]
+        out[self._shown[~self._labelled]] = self._unlabelled_cloud.colors[: (~self._labelled).sum()]
         if self._mask_idx.size:
             out[self._mask_idx] = self._mask_cloud.colors[: self._mask_idx.size]
         return out
@@ -182,10 +186,24 @@ class ClientUI:
         self._shown = np.flatnonzero(self.shown_mask())
         self._shown_set = np.zeros(len(s.scan), bool)
         self._shown_set[self._shown] = True
-        self._cloud = self.client.scene.add_point_cloud(
-            "/scan", points=s.scan.points[self._shown].astype(np.float32), colors=self.base_colors(self._shown),
-            point_size=self.app.point_size, point_shape="square", point_shading="flat", precision="float32",
-            visible=self.view == "3d")
+        self._send_clouds()
+
+    def _send_clouds(self) -> None:
+        """Send the drawn points as two clouds: labelled ones, and the unlabelled ones smaller, so that
+        no class looks like them (a point moves between the two when its label changes)."""
+        self._labelled = self._labelled_now()
+        for attr, name, which, size in (("_cloud", "/scan", self._labelled, 1.0),
+                                        ("_unlabelled_cloud", "/scan_unlabelled", ~self._labelled,
+                                         UNLABELLED_POINT_SCALE)):
+            idx = self._shown[which]
+            points = _at_least_two(self.session.scan.points[idx].astype(np.float32))
+            setattr(self, attr, self.client.scene.add_point_cloud(
+                name, points=points, colors=_at_least_two(self.base_colors(idx)),
+                point_size=self.app.point_size * size, point_shape="square", point_shading="flat",
+                precision="float32", visible=self.view == "3d" and len(idx) > 0))
+
+    def _labelled_now(self) -> npt.NDArray[np.bool_]:
+        return semantic_of(self.session.labels[self._shown]) != 0
 
     @_reported
     def load_frame(self, frame: int, *, camera: bool = False) -> None:
@@ -382,7 +400,11 @@ class ClientUI:
 
     def refresh_colors(self, *, image: bool = True) -> None:
         with self.lock:
-            self._cloud.colors = self.base_colors(self._shown)
+            if not np.array_equal(self._labelled_now(), self._labelled):
+                self._send_clouds()  # points were labelled or unlabelled: they change cloud
+            else:
+                self._cloud.colors = _at_least_two(self.base_colors(self._shown[self._labelled]))
+                self._unlabelled_cloud.colors = _at_least_two(self.base_colors(self._shown[~self._labelled]))
             self._draw_mask()
             if image:
                 self._draw_image()
@@ -391,7 +413,8 @@ class ClientUI:
         """Show the 3D scan or the range image, never both: the other is hidden, not in the way."""
         with self.lock:
             self.view = view
-            self._cloud.visible = view == "3d"
+            self._cloud.visible = view == "3d" and bool(self._labelled.any())
+            self._unlabelled_cloud.visible = view == "3d" and not bool(self._labelled.all())
             for handle in self._markers + ([self._mask_cloud] if self._mask_cloud is not None else []):
                 handle.visible = view == "3d"
             self._image.visible = view == "image"
@@ -1045,3 +1068,11 @@ class ClientUI:
 def class_counts(labels: npt.NDArray[np.uint32], valid: npt.NDArray[np.bool_]) -> dict[int, int]:
     ids, counts = np.unique(semantic_of(labels[valid]), return_counts=True)
     return {int(i): int(c) for i, c in zip(ids, counts)}
+
+
+def _at_least_two(rows: np.ndarray) -> np.ndarray:
+    """A point cloud's array with at least two rows: one colour would switch viser to its
+    uniform-colour shader (see ``ClientUI._small_cloud``), none draws nothing (the cloud is hidden)."""
+    if len(rows) >= 2:
+        return rows
+    return np.repeat(rows, 2, axis=0) if len(rows) else np.zeros((2, 3), rows.dtype)
