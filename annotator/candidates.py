@@ -152,18 +152,48 @@ def repair(mask: BoolImage, segments: npt.NDArray[np.int32], solid: npt.NDArray[
     return out
 
 
-def local_edit(kept: BoolImage, mask: BoolImage, click: tuple[int, int], positive: bool, *, reach: int = 2) -> BoolImage:
+def local_edit(kept: BoolImage, mask: BoolImage, click: tuple[int, int], positive: bool, *, reach: int = 2,
+               territory: Optional[BoolImage] = None) -> BoolImage:
     """The kept mask changed by ``mask`` only where the click points: a positive click adds the
     part of ``mask`` outside ``kept`` that is connected (8-neighbours, across the seam) to the
     click's (2 reach + 1)^2 patch, a negative click takes out the part of ``kept`` outside ``mask``
-    connected to it. A click fixes the error region it sits in, and nothing far away changes."""
+    connected to it. A click fixes the error region it sits in, and nothing far away changes.
+
+    ``territory`` (``click_territory``) bounds the change further: a negative click never takes
+    out what lies nearer an earlier positive click than itself, nor a positive one adds what lies
+    nearer a negative click. (Bounding only the changes that reach such a click was tried: worse
+    on RELLIS-3D and SemanticKITTI alike.)"""
     change = mask & ~kept if positive else kept & ~mask
+    if territory is not None:
+        change &= territory
     r, c = click
     near = np.zeros(kept.shape, bool)
     _patch(near, r, c, reach, True)
     parts = mask_components(change | near, connectivity=8)
     part = change & (parts == parts[r, c])
     return kept | part if positive else kept & ~part
+
+
+def click_territory(shape: tuple[int, int], click: tuple[int, int], others: npt.NDArray[np.int64],
+                    *, row_weight: float = 1.0) -> BoolImage:
+    """(H, W) pixels nearer ``click`` than every click in ``others`` ((K, 2) rows, cols), in pixel
+    distance with the columns wrapping round the 360° seam: the part of the image a click speaks for."""
+    h, w = shape
+    out = np.ones(shape, bool)
+    if not len(others):
+        return out
+    rows = np.arange(h, dtype=np.float32)[:, None]
+    cols = np.arange(w, dtype=np.float32)[None, :]
+
+    def dist2(r, c):
+        dc = np.abs(cols - c)
+        dc = np.minimum(dc, w - dc)
+        return (row_weight * (rows - r)) ** 2 + dc ** 2
+
+    own = dist2(*click)
+    for r, c in np.asarray(others).reshape(-1, 2):
+        out &= own < dist2(r, c)
+    return out
 
 
 def rank(candidates: list[Candidate]) -> list[Candidate]:

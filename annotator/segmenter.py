@@ -29,8 +29,8 @@ from calibration import range_image_normals
 from sam_adapter import (EmbeddingCache, EncodeCancel, SamOnnxBackend, SamPredictor, SamView, locate_model, make_key,
                          pick_view, plan_views)
 
-from .candidates import (RANK_WEIGHTS, BoolImage, Candidate, PromptContext, consistency, describe, local_edit, rank,
-                         repair, score, segment_areas, segment_edges, snap)
+from .candidates import (RANK_WEIGHTS, BoolImage, Candidate, PromptContext, click_territory, consistency, describe,
+                         local_edit, rank, repair, score, segment_areas, segment_edges, snap)
 from .core.errors import AnnotatorError
 from .prepared import PreparedScan, check_preset
 from .regions import (depth_links, ground_pixels, mask_components, ratio_links, region_labels, row_elevation_steps,
@@ -80,6 +80,11 @@ class SegmenterConfig:
     # a refining click only adds (positive) or removes (negative) points of the kept mask, and only in the
     # error region it sits in (``annotator.candidates.local_edit``)
     monotone: bool = True
+    # ... and never past the clicks of the other sign: a negative click takes out nothing nearer an earlier
+    # positive click than itself, a positive one adds nothing nearer a negative click
+    # (``annotator.candidates.click_territory``; distances in pixels, a row counting this many columns)
+    territory: bool = True
+    territory_row_weight: float = 1.0
     # Tolerances of the regions grown from the newest click through pixels of like surface (normal, and the
     # reflectivity when the preset shows it: ``annotator.regions.similar_regions``), one candidate each, for a
     # click on the ground and on an object; () for none. Chosen on RELLIS-3D 000104 (first clicks, the best of
@@ -366,11 +371,15 @@ class SamSegmenter:
         # A refining click edits the kept mask in its own direction, in the error region it sits in
         # only (``monotone``): a negative click takes that region out, a positive one adds it.
         direction = next(iter(new))[2] if c.monotone and refining and len(new) == 1 else None
+        territory = None
+        if direction is not None and c.territory:
+            territory = click_territory(segments.shape, newest[:2], neg if direction else pos,
+                                        row_weight=c.territory_row_weight)
 
         def propose(mask, source, *, raw=None, sam_score=0.0, token=-1, low_res=None, window=-1):
             if direction is not None:
                 raw = mask if raw is None else raw
-                mask = local_edit(kept_before, mask, newest[:2], direction)
+                mask = local_edit(kept_before, mask, newest[:2], direction, territory=territory)
             mask = repair(mask | others, segments, solid, pos, neg)
             f = describe(ctx, mask, source=source, raw=raw, sam_score=sam_score, token=token)
             edit = "" if direction is None or source == "previous" else "+" if direction else "-"

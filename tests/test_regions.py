@@ -316,6 +316,26 @@ def test_a_refining_click_edits_only_the_error_region_it_sits_in():
     assert (local_edit(a, a | c, (10, 25), True) == a).all()
 
 
+def test_a_negative_click_never_takes_out_what_is_nearer_a_positive_click():
+    """A candidate that drops the whole kept mask (object and the false positive joined to it):
+    the negative click in the false positive takes out its own side only, the object stays."""
+    from annotator.candidates import click_territory, local_edit
+
+    kept = np.zeros((20, 80), bool)
+    kept[5:15, 10:30] = True  # the object, clicked at (10, 15)
+    kept[5:15, 30:50] = True  # a false positive joined to it, clicked negative at (10, 45)
+    positive, negative = np.array([[10, 15]]), (10, 45)
+    territory = click_territory(kept.shape, negative, positive)
+    assert territory[10, 31] and not territory[10, 29] and territory[10, 60] and not territory[10, 79]
+    out = local_edit(kept, np.zeros_like(kept), negative, False, territory=territory)
+    assert out[5:15, 10:30].all() and not out[5:15, 31:50].any()
+    assert not local_edit(kept, np.zeros_like(kept), negative, False).any()  # unbounded: everything goes
+    # across the seam: a click at column 2 is nearer column 78 than one at column 60
+    seam = click_territory((4, 80), (1, 2), np.array([[1, 60]]))
+    assert seam[1, 78] and not seam[1, 62]
+    assert click_territory((4, 8), (1, 2), np.zeros((0, 2), np.int64)).all()
+
+
 def test_the_rule_prefers_the_object_to_the_whole_scan_and_the_mask_kept_to_a_jump():
     from annotator.candidates import describe, score
 
