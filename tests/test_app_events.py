@@ -381,6 +381,10 @@ def test_hidden_classes_and_the_height_filter_hide_points_from_view_and_clicks(a
     assert not ui._shown_set[vehicle].any() and ui._shown_set[s.scan.valid & ~vehicle].all()
     assert ui._shown.size == int((s.scan.valid & ~vehicle).sum())
     assert len(client.scene.nodes["/scan_unlabelled"].points) == int((s.scan.valid & (s.labels == 0)).sum())
+    proj = s.projection
+    hidden_pix = (proj.owner >= 0) & vehicle[np.maximum(proj.owner, 0)]
+    img = client.scene.nodes["/range_image"].image[::-1]  # as sent (upside down: see _draw_image)
+    assert hidden_pix.any() and not img[hidden_pix].any() and img[proj.filled & ~hidden_pix].any()
     cam = np.asarray(ui.client.camera.position, float)
     target = _inside(ui, vehicle)
     ui.on_click(cam, s.scan.points[target] - cam)

@@ -249,10 +249,14 @@ class ClientUI:
         return IMAGE_WIDTH_M, IMAGE_WIDTH_M * h / w * image_stretch(h, w)
 
     def image_pixels(self) -> npt.NDArray[np.uint8]:
-        """(H, W, 3) the range image as drawn: pseudo-RGB, labels blended in, the mask, click crosses."""
+        """(H, W, 3) the range image as drawn: pseudo-RGB, labels blended in, the mask, click crosses;
+        the pixels of hidden points black, as pixels without a return."""
         s = self.session
         img = colors.image_with_labels(self._image_rgb, s.projection, s.labels, self.app.ontology)
         img = colors.image_with_mask(img, s.projection, self.mask)
+        if self.hidden_classes or self.max_height is not None:  # hidden points look like no return here too
+            owner = s.projection.owner
+            img[(owner >= 0) & ~self._shown_set[np.maximum(owner, 0)]] = 0
         clicks = [(i, POSITIVE_RGB) for i in self.positive] + [(i, NEGATIVE_RGB) for i in self.negative]
         if self.pending is not None:
             clicks.append((self.pending[0], PENDING_RGB))
@@ -744,6 +748,7 @@ class ClientUI:
         self._add_cloud()
         self._draw_mask()
         self._draw_markers()
+        self._draw_image()  # hidden points are hidden there too
 
     # -- pre-labels --------------------------------------------------------------------------
     @_reported
