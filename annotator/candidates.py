@@ -202,11 +202,13 @@ def rank(candidates: list[Candidate]) -> list[Candidate]:
 
 
 # ---------------------------------------------------------------- the ranking rule
+DEPTH_CAP = 20  # pixels: PromptContext.click_depth saturates here
 SOURCES = ("sam", "sam+snap", "segment", "ground", "grow", "previous")
 FEATURES = (("sam_score", "consistency", "clicked_iou", "size_to_clicked", "size_off_clicked", "log_area",
              "area_share", "ground_share", "ground_click_x_ground_share", "previous_iou", "refining_x_sam_score", "positives_in_raw",
              "negatives_in_raw", "boundary_on_segment_edges", "boundary_gradient", "boundary_on_window_edges",
-             "newest_agrees_7", "newest_agrees_21", "token_0", "token_1", "token_2", "token_3")
+             "newest_agrees_7", "newest_agrees_21", "click_depth_x_previous_iou", "click_depth_x_newest_agrees_21",
+             "token_0", "token_1", "token_2", "token_3")
             + tuple(f"source_{s}" for s in SOURCES) + tuple(f"refining_x_source_{s}" for s in SOURCES)
             + tuple(f"ground_click_x_source_{s}" for s in SOURCES))
 
@@ -244,6 +246,25 @@ class PromptContext:
     def ground(self) -> BoolImage:
         """(H, W) bool: pixels of ground patches (computed once per prompt, not per candidate)."""
         return ~self.solid[self.segments] & (self.segments > 0)
+
+    @cached_property
+    def click_depth(self) -> float:
+        """How deep the newest refining click sits in its error region, as far as the kept mask
+        tells: its distance in pixels to the nearest filled pixel on the mask's other side (for a
+        negative click, outside the mask; for a positive one, inside), past its own patch, over
+        ``DEPTH_CAP`` (0..1; 0 on a first click). A deep click asks for a large edit."""
+        if self.kept is None or self.newest is None:
+            return 0.0
+        r, c, positive = self.newest
+        h, w = self.kept.shape
+        rows = np.arange(max(0, r - DEPTH_CAP), min(h, r + DEPTH_CAP + 1))
+        cols = np.arange(c - DEPTH_CAP, c + DEPTH_CAP + 1)
+        other = (self.kept if positive else ~self.kept)[rows][:, cols % w] & (self.segments[rows][:, cols % w] > 0)
+        dr, dc = np.meshgrid(rows - r, cols - c, indexing="ij")
+        other &= (np.abs(dr) > 2) | (np.abs(dc) > 2)  # the click's own patch was flipped by repair
+        if not other.any():
+            return 1.0
+        return float(min(np.sqrt(dr[other] ** 2 + dc[other] ** 2).min(), DEPTH_CAP) / DEPTH_CAP)
 
 
 def _iou(a: BoolImage, b: BoolImage) -> float:
@@ -305,12 +326,14 @@ def describe(ctx: PromptContext, mask: BoolImage, *, source: str, raw: Optional[
     edge = boundary(mask)
     n_edge = max(1, np.count_nonzero(edge))
     kinds = [source == s for s in SOURCES]
+    previous_iou, agrees_21 = _iou(mask, ctx.kept) if refining else 0.0, _agrees_near(ctx, mask, 10)
     out = ([sam_score, consistency(raw, ctx.segments, ctx.areas, ctx.solid) if is_sam else 1.0, clicked_iou, size,
             abs(size), np.log10(area + 1), area / filled, ground_share, ground_share * ctx.ground_click,
-            _iou(mask, ctx.kept) if refining else 0.0, sam_score * refining,
+            previous_iou, sam_score * refining,
             _share_inside(raw, ctx.positive), _share_inside(raw, ctx.negative),
             np.count_nonzero(edge & ctx.segment_edges) / n_edge, float(ctx.gradient[edge].sum()) / n_edge,
-            np.count_nonzero(edge & ctx.window_edges) / n_edge, _agrees_near(ctx, mask, 3), _agrees_near(ctx, mask, 10)]
+            np.count_nonzero(edge & ctx.window_edges) / n_edge, _agrees_near(ctx, mask, 3), agrees_21,
+            ctx.click_depth * previous_iou, ctx.click_depth * agrees_21]
            + [is_sam and token == t for t in range(4)]
            + kinds + [k and refining for k in kinds] + [k and ctx.ground_click for k in kinds])
     return np.asarray(out, np.float64)

@@ -82,7 +82,8 @@ class SegmenterConfig:
     monotone: bool = True
     # ... and never past the clicks of the other sign: a negative click takes out nothing nearer an earlier
     # positive click than itself, a positive one adds nothing nearer a negative click
-    # (``annotator.candidates.click_territory``; distances in pixels, a row counting this many columns)
+    # (``annotator.candidates.click_territory``; distances in pixels, a row counting this many columns:
+    # 2.5, about the angular aspect of an OS1-64 or HDL-64E pixel, was no better on RELLIS-3D 000104)
     territory: bool = True
     territory_row_weight: float = 1.0
     # Tolerances of the regions grown from the newest click through pixels of like surface (normal, and the

@@ -229,6 +229,8 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="any other SegmenterConfig field, e.g. --set snap=false --set overlap=128 "
                          "--set grow_object=0.5,0.7 --set grow_ground=")
+    ap.add_argument("--weights", help="a ranking rule's weights (.json from bench/fit_ranker.py --out) instead of "
+                    "annotator.candidates.RANK_WEIGHTS")
     ap.add_argument("--rellis-sensor", help="sensor profile (name or .json) for the RELLIS scan, e.g. one from "
                                             "'annotator calibrate fit' (default: the packaged os1-64)")
     args = ap.parse_args()
@@ -251,8 +253,15 @@ def main() -> None:
         except ValueError:
             ap.error(f"--set {item}: {text!r} is not a {'comma list of numbers' if kind is tuple else kind.__name__}")
         config = dataclasses.replace(config, **{name: value})
+    if args.weights:
+        try:
+            weights = json.loads(Path(args.weights).read_text())
+        except (OSError, ValueError) as exc:
+            ap.error(f"--weights {args.weights}: {exc}")
+        config = dataclasses.replace(config, rank_weights=tuple((str(k), float(v)) for k, v in weights.items()))
     print(f"view geometry: {args.window} columns, {args.overlap} overlap, {args.view_height} rows; "
-          f"refine {config.refine}; {', '.join(args.set) or 'defaults'}; crop {CROP_COLUMNS} columns", file=sys.stderr)
+          f"refine {config.refine}; {', '.join(args.set) or 'defaults'}; weights {args.weights or 'RANK_WEIGHTS'}; "
+          f"crop {CROP_COLUMNS} columns", file=sys.stderr)
     predictor = None
     if "crop" in methods:
         env = os.environ.get("ANNOTATOR_EMBEDDING_CACHE", "")

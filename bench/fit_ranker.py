@@ -15,13 +15,16 @@ SemanticKITTI 000750 (HDL-64E, rrr: it has no intensity), every object of >= 100
 fitting scans (in-sample).
 
     .venv/bin/python bench/fit_ranker.py [--only rellis,semantickitti] [--presets rin,rrr] [--rounds 2] [--min-points 100]
+        [--out weights.json]   # then: bench/clicks.py --weights weights.json
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -86,6 +89,7 @@ def main() -> None:
     ap.add_argument("--ridge", type=float, default=1.0)
     ap.add_argument("--max-objects", type=int, default=60)
     ap.add_argument("--save", help="also write the recorded prompts (features, IoUs) to this .npz")
+    ap.add_argument("--out", help="also write the fitted weights to this .json (bench/clicks.py --weights)")
     ap.add_argument("--min-points", type=int, default=200, help="smallest object")
     args = ap.parse_args()
     scans = [bs for part in args.only.split(",") for bs in load_scans(0, only=part)]
@@ -111,6 +115,8 @@ def main() -> None:
     if args.save:
         np.savez(args.save, keys=np.array([g[2] for g in groups]), **{f"f{k}": g[0] for k, g in enumerate(groups)},
                  **{f"i{k}": g[1] for k, g in enumerate(groups)})
+    if args.out:
+        Path(args.out).write_text(json.dumps(weights, indent=1))
     print("RANK_WEIGHTS = {")
     for name, v in weights.items():
         print(f'    "{name}": {v},')

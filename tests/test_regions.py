@@ -294,6 +294,26 @@ def test_newest_click_agreement_counts_its_side_of_the_mask():
     assert no_click["newest_agrees_7"] == 0.0
 
 
+def test_click_depth_is_the_distance_to_the_other_side_of_the_kept_mask():
+    from dataclasses import replace
+
+    from annotator.candidates import DEPTH_CAP
+
+    segments = np.ones((40, 100), np.int32)
+    kept = np.zeros(segments.shape, bool)
+    kept[5:35, 20:80] = True
+    ctx = _context(segments, [False, True], kept=kept)
+    assert ctx.click_depth == 0.0  # no newest click
+    deep = replace(ctx, newest=(20, 50, False))  # a negative click 15 pixels inside
+    assert deep.click_depth == pytest.approx(15 / DEPTH_CAP)
+    edge = replace(ctx, newest=(20, 22, False))  # 3 columns inside: the nearest pixel outside is past its patch
+    assert edge.click_depth == pytest.approx(3 / DEPTH_CAP)
+    far = replace(ctx, newest=(20, 5, True))  # a positive click 15 columns left of the mask
+    assert far.click_depth == pytest.approx(15 / DEPTH_CAP)
+    alone = replace(ctx, kept=np.zeros_like(kept), newest=(20, 5, True))  # nothing kept within reach
+    assert alone.click_depth == 1.0
+
+
 def test_a_refining_click_edits_only_the_error_region_it_sits_in():
     from annotator.candidates import local_edit
 
