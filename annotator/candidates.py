@@ -366,6 +366,8 @@ RANK_WEIGHTS: Mapping[str, float] = {
     "boundary_on_window_edges": 0.3429,
     "newest_agrees_7": 0.1979,
     "newest_agrees_21": 0.0075,
+    "click_depth_x_previous_iou": 0.0,
+    "click_depth_x_newest_agrees_21": 0.0,
     "token_0": -0.02,
     "token_1": -0.028,
     "token_2": -0.0429,
