@@ -29,7 +29,7 @@ from calibration import range_image_normals
 from sam_adapter import (EmbeddingCache, EncodeCancel, SamOnnxBackend, SamPredictor, SamView, locate_model, make_key,
                          pick_view, plan_views)
 
-from .candidates import (RANK_WEIGHTS, BoolImage, Candidate, PromptContext, click_territory, consistency, describe,
+from .candidates import (FIRST_CLICK_WEIGHTS, RANK_WEIGHTS, BoolImage, Candidate, PromptContext, click_territory, consistency, describe,
                          local_edit, rank, repair, score, segment_areas, segment_edges, snap)
 from .core.errors import AnnotatorError
 from .prepared import PreparedScan, check_preset
@@ -92,7 +92,10 @@ class SegmenterConfig:
     # the three against the object): ground 0.2 best, objects (foliage) rising up to 0.5-0.7.
     grow_ground: tuple[float, ...] = (0.1, 0.2, 0.3)
     grow_object: tuple[float, ...] = (0.3, 0.5, 0.7)
-    rank_weights: Optional[tuple[tuple[str, float], ...]] = None  # None: annotator.candidates.RANK_WEIGHTS
+    # the ranking rule's weights for refining clicks and for a first click; None: annotator.candidates'
+    # RANK_WEIGHTS and FIRST_CLICK_WEIGHTS
+    rank_weights: Optional[tuple[tuple[str, float], ...]] = None
+    first_click_weights: Optional[tuple[tuple[str, float], ...]] = None
 
 
 @dataclass(frozen=True)
@@ -162,6 +165,8 @@ class SamSegmenter:
         self.cache = cache
         self.predictor = SamPredictor(self.backend, cache=self.cache)
         self.weights = dict(config.rank_weights) if config.rank_weights is not None else RANK_WEIGHTS
+        self.first_click_weights = (dict(config.first_click_weights) if config.first_click_weights is not None
+                                    else FIRST_CLICK_WEIGHTS)
         # The same model with more threads for the encodes a prompt waits for (the cache is shared),
         # loaded beside the first encodes (half a second): until it is there, prompts use ``predictor``.
         self._prompt_predictor: Optional[SamPredictor] = None
@@ -356,7 +361,12 @@ class SamSegmenter:
         refining = state is not None and state.mask is not None
         new = clicks - state.clicks if refining else clicks
         ground_click = bool(new) and all(not solid[segments[r, col]] for r, col, _ in new)
+        # A refining click edits the kept mask in its own direction, in the error region it sits in
+        # only (``monotone``): a negative click takes that region out, a positive one adds it.
+        direction = next(iter(new))[2] if c.monotone and refining and len(new) == 1 else None
         kept_before = repair(state.mask | others, segments, solid, pos, neg) if refining else None
+        if direction is False:  # nor does a mask another window decodes afresh add to a negative click's
+            kept_before &= state.mask
         window_edges = np.zeros(segments.shape, bool)
         if len(win.views) > 1:
             window_edges[:, win.views[active].columns()[[0, -1]]] = True
@@ -368,10 +378,6 @@ class SamSegmenter:
                             prepared.memo("segment_edges", lambda: segment_edges(segments)),
                             self.gradient(prepared, preset), window_edges, newest)
         proposals: list[Candidate] = []
-
-        # A refining click edits the kept mask in its own direction, in the error region it sits in
-        # only (``monotone``): a negative click takes that region out, a positive one adds it.
-        direction = next(iter(new))[2] if c.monotone and refining and len(new) == 1 else None
         territory = None
         if direction is not None and c.territory:
             territory = click_territory(segments.shape, newest[:2], neg if direction else pos,
@@ -382,9 +388,12 @@ class SamSegmenter:
                 raw = mask if raw is None else raw
                 mask = local_edit(kept_before, mask, newest[:2], direction, territory=territory)
             mask = repair(mask | others, segments, solid, pos, neg)
+            if direction is not None:  # the other windows' masks and the repair keep to the direction too
+                mask = mask | kept_before if direction else mask & kept_before
             f = describe(ctx, mask, source=source, raw=raw, sam_score=sam_score, token=token)
             edit = "" if direction is None or source == "previous" else "+" if direction else "-"
-            proposals.append(Candidate(mask, score(f, self.weights), source, token, low_res, window, f, edit))
+            weights = self.weights if refining else self.first_click_weights
+            proposals.append(Candidate(mask, score(f, weights), source, token, low_res, window, f, edit))
 
         for x in sam:
             propose(x.mask, "sam", sam_score=x.score, token=x.token, low_res=x.low_res, window=x.window)

@@ -229,8 +229,8 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="any other SegmenterConfig field, e.g. --set snap=false --set overlap=128 "
                          "--set grow_object=0.5,0.7 --set grow_ground=")
-    ap.add_argument("--weights", help="a ranking rule's weights (.json from bench/fit_ranker.py --out) instead of "
-                    "annotator.candidates.RANK_WEIGHTS")
+    ap.add_argument("--weights", help="the ranking rules' weights (.json from bench/fit_ranker.py --out) instead of "
+                    "annotator.candidates.RANK_WEIGHTS and FIRST_CLICK_WEIGHTS")
     ap.add_argument("--rellis-sensor", help="sensor profile (name or .json) for the RELLIS scan, e.g. one from "
                                             "'annotator calibrate fit' (default: the packaged os1-64)")
     args = ap.parse_args()
@@ -258,7 +258,12 @@ def main() -> None:
             weights = json.loads(Path(args.weights).read_text())
         except (OSError, ValueError) as exc:
             ap.error(f"--weights {args.weights}: {exc}")
-        config = dataclasses.replace(config, rank_weights=tuple((str(k), float(v)) for k, v in weights.items()))
+        as_tuple = lambda w: tuple((str(k), float(v)) for k, v in w.items())  # noqa: E731
+        if "refining" in weights:  # bench/fit_ranker.py --out: both rules
+            config = dataclasses.replace(config, rank_weights=as_tuple(weights["refining"]),
+                                         first_click_weights=as_tuple(weights["first_click"]))
+        else:  # one rule for every click
+            config = dataclasses.replace(config, rank_weights=as_tuple(weights), first_click_weights=as_tuple(weights))
     print(f"view geometry: {args.window} columns, {args.overlap} overlap, {args.view_height} rows; "
           f"refine {config.refine}; {', '.join(args.set) or 'defaults'}; weights {args.weights or 'RANK_WEIGHTS'}; "
           f"crop {CROP_COLUMNS} columns", file=sys.stderr)

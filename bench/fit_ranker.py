@@ -33,14 +33,15 @@ os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", "")
 from _protocol import farthest_from_boundary, load_scans, next_click, objects_of  # noqa: E402
 
 from annotator.backprojection import backproject  # noqa: E402
-from annotator.candidates import FEATURES, RANK_WEIGHTS  # noqa: E402
+from annotator.candidates import FEATURES, FIRST_CLICK_WEIGHTS, RANK_WEIGHTS  # noqa: E402
 from annotator.segmenter import SamSegmenter, SegmenterConfig  # noqa: E402
 
 MAX_CLICKS = 10
 
 
 def rollout(seg: SamSegmenter, bs, preset: str, obj: np.ndarray, policy: str, groups: list, key: str = "") -> list[float]:
-    """One object through the protocol; appends (features, ious) per click to ``groups``; returns the IoUs kept."""
+    """One object through the protocol; appends (features, ious, key, first click?) per click to
+    ``groups``; returns the IoUs kept."""
     proj, ranges, labelled = bs.projection, bs.prepared.ranges, bs.labelled
     obj_pix = proj.image_of(obj, fill=False)
     lab_pix = proj.image_of(labelled, fill=False)
@@ -49,7 +50,7 @@ def rollout(seg: SamSegmenter, bs, preset: str, obj: np.ndarray, policy: str, gr
         s = seg.predict(bs.prepared, preset, np.array(pos).reshape(-1, 2), np.array(neg).reshape(-1, 2), state=state)
         masks = [backproject(c.mask, proj, ranges) for c in s.candidates]
         ious = np.array([((m & obj & labelled).sum() / max(1, ((m | obj) & labelled).sum())) for m in masks])
-        groups.append((np.stack([c.features for c in s.candidates]), ious, key))
+        groups.append((np.stack([c.features for c in s.candidates]), ious, key, state is None))
         choice = int(np.argmax(ious)) if policy == "oracle" else 0
         kept_ious.append(float(ious[choice]))
         state = s.state(choice)
@@ -64,7 +65,7 @@ def rollout(seg: SamSegmenter, bs, preset: str, obj: np.ndarray, policy: str, gr
 def fit(groups: list, ridge: float) -> dict[str, float]:
     """Ridge regression of IoU on features, both centred within each prompt."""
     xs, ys = [], []
-    for f, iou, _ in groups:
+    for f, iou, *_ in groups:
         if len(iou) > 1 and np.ptp(iou) > 0:
             xs.append(f - f.mean(0))
             ys.append(iou - iou.mean())
@@ -78,7 +79,16 @@ def fit(groups: list, ridge: float) -> dict[str, float]:
 def top_choice_iou(groups: list, weights: dict[str, float]) -> float:
     """Mean IoU of the rule's top candidate over the recorded prompts (off-policy)."""
     w = np.array([weights.get(n, 0.0) for n in FEATURES])
-    return float(np.mean([iou[int(np.argmax(f @ w))] for f, iou, _ in groups]))
+    return float(np.mean([iou[int(np.argmax(f @ w))] for f, iou, *_ in groups]))
+
+
+def fit_stages(groups: list, ridge: float) -> dict[str, dict[str, float]]:
+    """One rule for first clicks and one for refining clicks: the refining features (the kept mask,
+    the click's depth) are 0 on a first click, and refining prompts outnumber first ones 9 to 1, so
+    one rule for both fitted the first click worse (RELLIS-3D + SemanticKITTI first-click top IoU
+    0.418 with the rule before, 0.390 with one rule refitted on all prompts)."""
+    return {stage: fit([g for g in groups if g[3] == (stage == "first_click")], ridge)
+            for stage in ("first_click", "refining")}
 
 
 def main() -> None:
@@ -95,10 +105,11 @@ def main() -> None:
     scans = [bs for part in args.only.split(",") for bs in load_scans(0, only=part)]
     if not scans:
         sys.exit(f"no scan matches {args.only!r} (is ../shared/data there?)")
-    weights = dict(RANK_WEIGHTS)
+    weights = {"first_click": dict(FIRST_CLICK_WEIGHTS), "refining": dict(RANK_WEIGHTS)}
     groups: list = []
     for rnd in range(args.rounds):
-        seg = SamSegmenter(SegmenterConfig(rank_weights=tuple(weights.items())))
+        seg = SamSegmenter(SegmenterConfig(rank_weights=tuple(weights["refining"].items()),
+                                           first_click_weights=tuple(weights["first_click"].items())))
         curves = {"oracle": [], "rule": []}
         for bs in scans:
             for preset in args.presets.split(","):
@@ -109,18 +120,23 @@ def main() -> None:
                         curves[policy].append(rollout(seg, bs, preset, obj, policy, groups, f"{bs.name}/{k}"))
         for policy, c in curves.items():
             print(f"round {rnd} {policy:6s} mean IoU per click:", " ".join(f"{v:.3f}" for v in np.mean(c, 0)))
-        weights = fit(groups, args.ridge)
-        print(f"round {rnd}: {len(groups)} prompts; top-choice IoU on them: fitted {top_choice_iou(groups, weights):.3f}, "
-              f"sam_score only {top_choice_iou(groups, {'sam_score': 1.0}):.3f}")
+        weights = fit_stages(groups, args.ridge)
+        for stage, w in weights.items():
+            own = [g for g in groups if g[3] == (stage == "first_click")]
+            print(f"round {rnd}: {len(own)} {stage} prompts; top-choice IoU on them: fitted {top_choice_iou(own, w):.3f}, "
+                  f"sam_score only {top_choice_iou(own, {'sam_score': 1.0}):.3f}, "
+                  f"oracle {np.mean([g[1].max() for g in own]):.3f}")
     if args.save:
-        np.savez(args.save, keys=np.array([g[2] for g in groups]), **{f"f{k}": g[0] for k, g in enumerate(groups)},
+        np.savez(args.save, keys=np.array([g[2] for g in groups]), first=np.array([g[3] for g in groups]),
+                 **{f"f{k}": g[0] for k, g in enumerate(groups)},
                  **{f"i{k}": g[1] for k, g in enumerate(groups)})
     if args.out:
         Path(args.out).write_text(json.dumps(weights, indent=1))
-    print("RANK_WEIGHTS = {")
-    for name, v in weights.items():
-        print(f'    "{name}": {v},')
-    print("}")
+    for stage, name in (("refining", "RANK_WEIGHTS"), ("first_click", "FIRST_CLICK_WEIGHTS")):
+        print(f"{name}: Mapping[str, float] = {{")
+        for feature, v in weights[stage].items():
+            print(f'    "{feature}": {v},')
+        print("}")
 
 
 if __name__ == "__main__":

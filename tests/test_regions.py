@@ -247,9 +247,9 @@ def _context(segments, solid, *, clicked=None, kept=None, positive=((1, 1),), ne
 
 
 def test_rank_weights_name_every_feature_and_nothing_else():
-    from annotator.candidates import FEATURES, RANK_WEIGHTS
+    from annotator.candidates import FEATURES, FIRST_CLICK_WEIGHTS, RANK_WEIGHTS
 
-    assert set(RANK_WEIGHTS) == set(FEATURES) and len(set(FEATURES)) == len(FEATURES)
+    assert set(RANK_WEIGHTS) == set(FEATURES) == set(FIRST_CLICK_WEIGHTS) and len(set(FEATURES)) == len(FEATURES)
 
 
 def test_features_of_whole_and_cut_segments():
@@ -357,7 +357,7 @@ def test_a_negative_click_never_takes_out_what_is_nearer_a_positive_click():
 
 
 def test_the_rule_prefers_the_object_to_the_whole_scan_and_the_mask_kept_to_a_jump():
-    from annotator.candidates import describe, score
+    from annotator.candidates import FIRST_CLICK_WEIGHTS, describe, score
 
     segments = np.zeros((64, 1024), np.int32)  # a scan-sized image: a car-sized object on the ground
     segments[20:40, 100:140] = 1
@@ -365,8 +365,8 @@ def test_the_rule_prefers_the_object_to_the_whole_scan_and_the_mask_kept_to_a_ju
     car = segments == 1
     everything = segments > 0  # SAM taking the whole scan
     ctx = _context(segments, [False, True, False], clicked=car, positive=((30, 110),))
-    assert (score(describe(ctx, car, source="sam+snap", raw=car, sam_score=0.8, token=1))
-            > score(describe(ctx, everything, source="sam", sam_score=0.9, token=3)))
+    assert (score(describe(ctx, car, source="sam+snap", raw=car, sam_score=0.8, token=1), FIRST_CLICK_WEIGHTS)
+            > score(describe(ctx, everything, source="sam", sam_score=0.9, token=3), FIRST_CLICK_WEIGHTS))
     ctx = _context(segments, [False, True, False], clicked=car, kept=car, positive=((30, 110), (35, 130)))
     assert (score(describe(ctx, car, source="previous"))
             > score(describe(ctx, everything, source="sam", sam_score=0.9, token=0)))
