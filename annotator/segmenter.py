@@ -327,11 +327,20 @@ class SamSegmenter:
         others = np.zeros(win.image.shape[:2], dtype=bool)
         sam: list[Candidate] = []
         active_clicks = (xy[:0], labels[:0])
+        # a monotone edit of the kept mask: the other windows' parts are in it already, and a mask one
+        # of them decoded afresh would join every candidate unchecked (on KITTI, a car's edge click
+        # brought a window's background mask of 43,000 points along)
+        editing = (c.monotone and state is not None and state.mask is not None
+                   and len(clicks - state.clicks) == 1)
         for k in sorted(windows):
             view = win.views[k]
             inside = view.contains(xy[:, 0]) if len(xy) else np.zeros(0, bool)
             k_xy, k_lab = xy[inside], labels[inside]
             prev = previous.get(k)
+            if k != active and editing:
+                if prev is not None:
+                    kept[k] = prev
+                continue
             if k != active and prev is not None and len(prev) > 3 and _same_clicks(prev[0], prev[1], k_xy, k_lab):
                 others |= prev[3]  # this window's clicks did not change: its mask stands as it was kept
                 kept[k] = prev

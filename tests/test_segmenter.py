@@ -194,3 +194,24 @@ def test_regions_of_like_surface_are_candidates_and_cross_window_edges(sam_model
 
     surface = np.isin(gt, list(load_ontology("rellis").ground_ids)) | (gt == 0)
     assert surface[s.to_points(widest.mask)].mean() > 0.9  # the ground classes, not what stands on them
+
+
+def test_a_refining_click_near_a_window_edge_brings_no_other_windows_mask(sam_model, kitti_bin):
+    """KITTI 004139, a car at column ~1150, where two SAM windows meet: its first two clicks pick one
+    window, the third the other. The other window's afresh-decoded mask (the background, ~43,000
+    pixels) used to join every candidate of the third click; a refining click edits the kept mask only."""
+    from annotator.prepared import PreparedScan
+    from annotator.segmenter import SamSegmenter
+    from sam_adapter import pick_view
+
+    prepared = PreparedScan(load_scan(kitti_bin, labels=False))
+    seg = SamSegmenter()
+    clicks = np.array([(15, 1159), (30, 1153), (20, 1146)])
+    win = seg.windows(prepared, "rrr")
+    assert pick_view(win.views, 1153.0) != pick_view(win.views, 1146.0), "the clicks no longer straddle two windows"
+    state, sizes = None, []
+    for k in range(3):
+        s = seg.predict(prepared, "rrr", clicks[: k + 1], state=state)
+        sizes.append(int(s.candidates[0].mask.sum()))
+        state = s.state(0)
+    assert sizes[0] > 100 and sizes[2] < 2 * sizes[1], sizes
