@@ -7,7 +7,8 @@ normals, and reflectivity where the preset shows it; they span the whole image, 
 no window seams); a refining click also proposes the mask kept so far, corrected by the click,
 and (the segmenter's ``monotone`` edits) turns every other candidate into an edit of that mask
 in the click's direction and in its error region only (``local_edit``): what the candidate adds
-there for a positive click, what it leaves out there for a negative one. Every candidate is
+there for a positive click, what it leaves out there for a negative one, and never past the
+clicks of the other sign (``click_territory``). Every candidate is
 
 1. *snapped* (optionally, as a second candidate beside SAM's own): a SAM mask becomes the union
    of the depth segments it covers for the most part, so it ends where the surface ends, not at
@@ -17,8 +18,9 @@ there for a positive click, what it leaves out there for a negative one. Every c
    positive click is never outside its mask and a negative never inside;
 3. *described* by a few numbers (``describe``: SAM's predicted IoU, how cleanly it follows the
    depth segments, agreement with the clicked segment and with the previous mask, where its
-   boundary runs, whether it agrees with the newest click around it, its size, its source) and
-   *scored* by one linear rule over them (``score``), fitted on labelled scans by
+   boundary runs, whether it agrees with the newest click around it, how deep the click sits in
+   its error region, its size, its source) and *scored* by a linear rule over them (``score``;
+   one set of weights for first clicks, one for the clicks after), fitted on labelled scans by
    ``bench/fit_ranker.py``.
 
 All masks are (H, W) bool on the range image; ``segments`` is the scan's (H, W) int32 segment
@@ -339,14 +341,19 @@ def describe(ctx: PromptContext, mask: BoolImage, *, source: str, raw: Optional[
     return np.asarray(out, np.float64)
 
 
-# Fitted by ``bench/fit_ranker.py --min-points 100 --rounds 2`` on two sensors: RELLIS-3D 000104
-# (OS1-64, rin and rrr) and SemanticKITTI 000750 (HDL-64E, rrr); the demo and KITTI 004139 only
-# report it (``bench/clicks.py``). A bonus for the kept mask ("previous", +0.1: off-policy on the
-# RELLIS rollouts, picks worse than the kept mask by > 0.01 fell from 7.2 % to 0.5 % of prompts) was
-# tried and dropped: on-policy it cost IoU@5 0.625 -> 0.622 on RELLIS rin, 0.609 -> 0.576 on rrr and
-# 0.495 -> 0.450 on SemanticKITTI, and the mean per-click curves still fell in places. Fitting on KITTI
-# 004139's objects too (five cars and people: more things) was worse on the rest (IoU@5 RELLIS rin
-# 0.618, SemanticKITTI 0.442, demo 0.861 against 0.625 / 0.495 / 0.874), so KITTI stays held out.
+# Two rules: RANK_WEIGHTS for the clicks after the first, FIRST_CLICK_WEIGHTS for a first click.
+# Both were fitted by ``bench/fit_ranker.py --min-points 100 --rounds 2`` on two sensors, RELLIS-3D
+# 000104 (OS1-64, rin and rrr) and SemanticKITTI 000750 (HDL-64E, rrr), as one rule over every
+# prompt; the demo and KITTI 004139 only report them (``bench/clicks.py``). RANK_WEIGHTS is the fit
+# with the click territory and the click-depth features; FIRST_CLICK_WEIGHTS is the fit before
+# them, kept for first clicks because the refit ranked first clicks worse (top IoU on the recorded
+# first prompts 0.418 -> 0.390; on-policy RELLIS rin IoU@1 0.544 -> 0.527, SemanticKITTI 0.337 ->
+# 0.287). fit_ranker now fits the two stages apart; its first two-stage refit was worse on-policy
+# than these (rollout IoU@5 0.552 against 0.573), so these stay. Tried and dropped before: a +0.1
+# bonus for the kept mask ("previous": on-policy IoU@5 RELLIS rrr 0.609 -> 0.576, SemanticKITTI
+# 0.495 -> 0.450), and fitting on KITTI 004139's five cars and people too (worse on the rest:
+# IoU@5 RELLIS rin 0.618, SemanticKITTI 0.442, demo 0.861 against 0.625 / 0.495 / 0.874), so KITTI
+# stays held out.
 RANK_WEIGHTS: Mapping[str, float] = {
     "sam_score": 0.1105,
     "consistency": -0.0031,

@@ -29,8 +29,8 @@ from calibration import range_image_normals
 from sam_adapter import (EmbeddingCache, EncodeCancel, SamOnnxBackend, SamPredictor, SamView, locate_model, make_key,
                          pick_view, plan_views)
 
-from .candidates import (FIRST_CLICK_WEIGHTS, RANK_WEIGHTS, BoolImage, Candidate, PromptContext, click_territory, consistency, describe,
-                         local_edit, rank, repair, score, segment_areas, segment_edges, snap)
+from .candidates import (FIRST_CLICK_WEIGHTS, RANK_WEIGHTS, BoolImage, Candidate, PromptContext, click_territory,
+                         consistency, describe, local_edit, rank, repair, score, segment_areas, segment_edges, snap)
 from .core.errors import AnnotatorError
 from .prepared import PreparedScan, check_preset
 from .regions import (depth_links, ground_pixels, mask_components, ratio_links, region_labels, row_elevation_steps,
@@ -56,6 +56,10 @@ class SegmenterConfig:
     The regions of like surface (``grow_ground``, ``grow_object``), edits local to the click's
     error region and the refitted rule then gave RELLIS rin 0.544 / 0.603 / 0.625, SemanticKITTI
     0.337 / 0.409 / 0.495, and on the held-out demo (rin) 0.740 / 0.800 / 0.812 -> 0.734 / 0.843 / 0.874.
+    The click territory, the click-depth features with the refining rule refitted, and refining
+    clicks that decode their own window only then gave RELLIS rin 0.544 / 0.649 / 0.701,
+    SemanticKITTI 0.337 / 0.520 / 0.593, held out: demo (rin) 0.734 / 0.875 / 0.863 and KITTI
+    004139 (rrr) 0.734 / 0.659 / 0.891 -> 0.734 / 0.884 / 0.976.
     ``join_seams`` stays off: it lowered RELLIS IoU@1 from 0.443 to 0.372 under the old rule (SAM in
     the next window over-extends ground regions); the grown regions span the image instead.
     """
@@ -364,7 +368,8 @@ class SamSegmenter:
         # the clicks' depth segment, the ground patch of a ground click, the regions of like surface
         # grown from the newest click, and, refining, the mask kept so far corrected by the new
         # click; all repaired (positives in, negatives out),
-        # described (``annotator.candidates.describe``) and ranked by one learned rule.
+        # described (``annotator.candidates.describe``) and ranked by a learned rule (one for first clicks,
+        # one for refining clicks).
         ids = np.unique(segments[pos[:, 0], pos[:, 1]]) if len(pos) else np.zeros(0, np.int32)
         clicked = np.isin(segments, ids[solid[ids]]) if solid[ids].any() else None  # the clicks' object segments
         refining = state is not None and state.mask is not None
