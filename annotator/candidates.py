@@ -349,7 +349,9 @@ def describe(ctx: PromptContext, mask: BoolImage, *, source: str, raw: Optional[
 # them, kept for first clicks because the refit ranked first clicks worse (top IoU on the recorded
 # first prompts 0.418 -> 0.390; on-policy RELLIS rin IoU@1 0.544 -> 0.527, SemanticKITTI 0.337 ->
 # 0.287). fit_ranker now fits the two stages apart; its first two-stage refit was worse on-policy
-# than these (rollout IoU@5 0.552 against 0.573), so these stay. Tried and dropped before: a +0.1
+# than these: its refining rule in the rollouts (IoU@5 0.552 against 0.573), its first-click rule
+# in bench/clicks.py: RELLIS rin IoU@1 0.544 -> 0.569 in-sample, but on the held-out demo 0.734 ->
+# 0.697, its vehicle 0.99 -> 0.48 (it preferred large masks), so these stay. Tried and dropped before: a +0.1
 # bonus for the kept mask ("previous": on-policy IoU@5 RELLIS rrr 0.609 -> 0.576, SemanticKITTI
 # 0.495 -> 0.450), and fitting on KITTI 004139's five cars and people too (worse on the rest:
 # IoU@5 RELLIS rin 0.618, SemanticKITTI 0.442, demo 0.861 against 0.625 / 0.495 / 0.874), so KITTI
