@@ -125,12 +125,14 @@ def _patch(out: BoolImage, r: int, c: int, patch: int, value: bool) -> None:
 
 
 def repair(mask: BoolImage, segments: npt.NDArray[np.int32], solid: npt.NDArray[np.bool_],
-           positive: npt.NDArray[np.int64], negative: npt.NDArray[np.int64], *, patch: int = 2) -> BoolImage:
+           positive: npt.NDArray[np.int64], negative: npt.NDArray[np.int64], *, patch: int = 2,
+           keep_cuts: bool = False) -> BoolImage:
     """The mask with every positive click inside and every negative click outside.
 
-    A positive click outside the mask adds its object segment (on the ground: the patch of
-    (2 patch + 1)^2 pixels around it); a negative one takes its object segment out (on the
-    ground, or in a positive click's own segment: the patch around it).
+    A positive click outside the mask adds its object segment (on the ground, or with
+    ``keep_cuts`` when the mask already holds part of that segment, so it was cut there: the
+    patch of (2 patch + 1)^2 pixels around it); a negative one takes its object segment out (on
+    the ground, or in a positive click's own segment: the patch around it).
 
     Args:
         positive, negative: (K, 2) (row, col) click pixels.
@@ -140,8 +142,9 @@ def repair(mask: BoolImage, segments: npt.NDArray[np.int32], solid: npt.NDArray[
     for r, c in positive:
         sid = int(segments[r, c])
         if not out[r, c]:
-            if sid and solid[sid]:
-                out |= segments == sid
+            own = segments == sid if sid and solid[sid] else None
+            if own is not None and not (keep_cuts and (own & mask).any()):
+                out |= own
             else:
                 _patch(out, r, c, patch, True)
     for r, c in negative:

@@ -378,7 +378,11 @@ class SamSegmenter:
         # A refining click edits the kept mask in its own direction, in the error region it sits in
         # only (``monotone``): a negative click takes that region out, a positive one adds it.
         direction = next(iter(new))[2] if c.monotone and refining and len(new) == 1 else None
-        kept_before = repair(state.mask | others, segments, solid, pos, neg) if refining else None
+        # editing, a positive click outside the kept mask does not bring back the rest of a depth segment the
+        # mask cut (RELLIS: a click on a tree's last 18 missed points brought its merged segment, ~560 points of
+        # bush, along); a segment the mask does not touch (a person's leg) still joins whole
+        kept_before = (repair(state.mask | others, segments, solid, pos, neg, keep_cuts=editing)
+                       if refining else None)
         if direction is False:  # nor does a mask another window decodes afresh add to a negative click's
             kept_before &= state.mask
         window_edges = np.zeros(segments.shape, bool)
@@ -401,7 +405,7 @@ class SamSegmenter:
             if direction is not None:
                 raw = mask if raw is None else raw
                 mask = local_edit(kept_before, mask, newest[:2], direction, territory=territory)
-            mask = repair(mask | others, segments, solid, pos, neg)
+            mask = repair(mask | others, segments, solid, pos, neg, keep_cuts=direction is not None)
             if direction is not None:  # the other windows' masks and the repair keep to the direction too
                 mask = mask | kept_before if direction else mask & kept_before
             f = describe(ctx, mask, source=source, raw=raw, sam_score=sam_score, token=token)

@@ -314,6 +314,28 @@ def test_click_depth_is_the_distance_to_the_other_side_of_the_kept_mask():
     assert alone.click_depth == 1.0
 
 
+def test_repair_adds_a_positive_clicks_segment_unless_the_mask_cut_it():
+    from annotator.candidates import repair
+
+    segments = np.zeros((30, 60), np.int32)
+    segments[5:25, 10:40] = 1  # an object segment (say a tree merged with the bush beside it)
+    solid = np.array([False, True])
+    empty, click = np.zeros(segments.shape, bool), np.array([[15, 20]])
+    none = np.zeros((0, 2), np.int64)
+    assert (repair(empty, segments, solid, click, none) == (segments == 1)).all()
+    assert (repair(empty, segments, solid, click, none, keep_cuts=True) == (segments == 1)).all()  # untouched
+    tree = np.zeros(segments.shape, bool)
+    tree[5:25, 30:40] = True  # the kept mask holds the tree's part of the segment: it was cut there
+    assert (repair(tree, segments, solid, click, none) == (segments == 1)).all()
+    cut = repair(tree, segments, solid, click, none, keep_cuts=True)  # the click adds its patch only
+    assert (cut & ~tree).sum() == 25 and cut[13:18, 18:23].all()
+    # a negative click takes its object segment out, unless a positive click is in it: then its patch
+    whole = segments == 1
+    assert not repair(whole, segments, solid, none, click).any()
+    kept = repair(whole, segments, solid, np.array([[6, 11]]), click)
+    assert kept[6, 11] and not kept[13:18, 18:23].any() and kept.sum() == whole.sum() - 25
+
+
 def test_a_refining_click_edits_only_the_error_region_it_sits_in():
     from annotator.candidates import local_edit
 
