@@ -56,10 +56,11 @@ class SegmenterConfig:
     The regions of like surface (``grow_ground``, ``grow_object``), edits local to the click's
     error region and the refitted rule then gave RELLIS rin 0.544 / 0.603 / 0.625, SemanticKITTI
     0.337 / 0.409 / 0.495, and on the held-out demo (rin) 0.740 / 0.800 / 0.812 -> 0.734 / 0.843 / 0.874.
-    The click territory, the click-depth features with the refining rule refitted, and refining
-    clicks that decode their own window only then gave RELLIS rin 0.544 / 0.649 / 0.701,
-    SemanticKITTI 0.337 / 0.520 / 0.593, held out: demo (rin) 0.734 / 0.875 / 0.863 and KITTI
-    004139 (rrr) 0.734 / 0.659 / 0.891 -> 0.734 / 0.884 / 0.976.
+    The click territory, the click-depth features with the refining rule refitted, refining
+    clicks that decode their own window only and do not bring back the segments the mask cut
+    then gave RELLIS rin 0.544 / 0.650 / 0.737, SemanticKITTI 0.337 / 0.515 / 0.592, held out:
+    demo (rin) 0.734 / 0.873 / 0.858 and KITTI 004139 (rin) 0.734 / 0.659 / 0.891 -> 0.734 /
+    0.883 / 0.974.
     ``join_seams`` stays off: it lowered RELLIS IoU@1 from 0.443 to 0.372 under the old rule (SAM in
     the next window over-extends ground regions); the grown regions span the image instead.
     """
