@@ -332,17 +332,21 @@ class SamSegmenter:
         others = np.zeros(win.image.shape[:2], dtype=bool)
         sam: list[Candidate] = []
         active_clicks = (xy[:0], labels[:0])
-        # a monotone edit of the kept mask: the other windows' parts are in it already, and a mask one
-        # of them decoded afresh would join every candidate unchecked (on KITTI, a car's edge click
-        # brought a window's background mask of 43,000 points along)
-        editing = (c.monotone and state is not None and state.mask is not None
-                   and len(clicks - state.clicks) == 1)
+        refining = state is not None and state.mask is not None
+        new = clicks - state.clicks if refining else clicks
+        # A refining click edits the kept mask in its own direction, in the error region it sits in
+        # only (``monotone``): a negative click takes that region out, a positive one adds it.
+        direction = next(iter(new))[2] if c.monotone and refining and len(new) == 1 else None
+        editing = direction is not None
         for k in sorted(windows):
             view = win.views[k]
             inside = view.contains(xy[:, 0]) if len(xy) else np.zeros(0, bool)
             k_xy, k_lab = xy[inside], labels[inside]
             prev = previous.get(k)
             if k != active and editing:
+                # editing: only the click's own window decodes: the other windows' parts are in the kept
+                # mask already, and a mask one of them decoded afresh would join every candidate unchecked
+                # (KITTI 004139: a car's click near a window edge brought a 43,000-pixel background mask along)
                 if prev is not None:
                     kept[k] = prev
                 continue
@@ -373,19 +377,12 @@ class SamSegmenter:
         # one for refining clicks).
         ids = np.unique(segments[pos[:, 0], pos[:, 1]]) if len(pos) else np.zeros(0, np.int32)
         clicked = np.isin(segments, ids[solid[ids]]) if solid[ids].any() else None  # the clicks' object segments
-        refining = state is not None and state.mask is not None
-        new = clicks - state.clicks if refining else clicks
         ground_click = bool(new) and all(not solid[segments[r, col]] for r, col, _ in new)
-        # A refining click edits the kept mask in its own direction, in the error region it sits in
-        # only (``monotone``): a negative click takes that region out, a positive one adds it.
-        direction = next(iter(new))[2] if c.monotone and refining and len(new) == 1 else None
         # editing, a positive click outside the kept mask does not bring back the rest of a depth segment the
         # mask cut (RELLIS: a click on a tree's last 18 missed points brought its merged segment, ~560 points of
         # bush, along); a segment the mask does not touch (a person's leg) still joins whole
         kept_before = (repair(state.mask | others, segments, solid, pos, neg, keep_cuts=editing)
                        if refining else None)
-        if direction is False:  # nor does a mask another window decodes afresh add to a negative click's
-            kept_before &= state.mask
         window_edges = np.zeros(segments.shape, bool)
         if len(win.views) > 1:
             window_edges[:, win.views[active].columns()[[0, -1]]] = True
@@ -398,19 +395,19 @@ class SamSegmenter:
                             self.gradient(prepared, preset), window_edges, newest)
         proposals: list[Candidate] = []
         territory = None
-        if direction is not None and c.territory:
+        if editing and c.territory:
             territory = click_territory(segments.shape, newest[:2], neg if direction else pos,
                                         row_weight=c.territory_row_weight)
 
         def propose(mask, source, *, raw=None, sam_score=0.0, token=-1, low_res=None, window=-1):
-            if direction is not None:
+            if editing:
                 raw = mask if raw is None else raw
                 mask = local_edit(kept_before, mask, newest[:2], direction, territory=territory)
-            mask = repair(mask | others, segments, solid, pos, neg, keep_cuts=direction is not None)
-            if direction is not None:  # the other windows' masks and the repair keep to the direction too
+            mask = repair(mask | others, segments, solid, pos, neg, keep_cuts=editing)
+            if editing:  # the repair keeps to the click's direction too
                 mask = mask | kept_before if direction else mask & kept_before
             f = describe(ctx, mask, source=source, raw=raw, sam_score=sam_score, token=token)
-            edit = "" if direction is None or source == "previous" else "+" if direction else "-"
+            edit = "" if not editing or source == "previous" else "+" if direction else "-"
             weights = self.weights if refining else self.first_click_weights
             proposals.append(Candidate(mask, score(f, weights), source, token, low_res, window, f, edit))
 
