@@ -86,7 +86,9 @@ def fit_stages(groups: list, ridge: float) -> dict[str, dict[str, float]]:
     """One rule for first clicks and one for refining clicks: the refining features (the kept mask,
     the click's depth) are 0 on a first click, and refining prompts outnumber first ones 9 to 1, so
     one rule for both fitted the first click worse (RELLIS-3D + SemanticKITTI first-click top IoU
-    0.418 with the rule before, 0.390 with one rule refitted on all prompts)."""
+    0.418 with the rule before, 0.390 with one rule refitted on all prompts). The first-click rule
+    fitted here alone is not shipped yet: on 130 first prompts it learned to prefer large masks
+    (held-out demo vehicle 0.99 -> 0.48); see the comment above ``annotator.candidates.RANK_WEIGHTS``."""
     return {stage: fit([g for g in groups if g[3] == (stage == "first_click")], ridge)
             for stage in ("first_click", "refining")}
 
