@@ -250,7 +250,7 @@ class PromptContext:
     @cached_property
     def ground(self) -> BoolImage:
         """(H, W) bool: pixels of ground patches (computed once per prompt, not per candidate)."""
-        return ~self.solid[self.segments] & (self.segments > 0)
+        return ground_of(self.segments, self.solid)
 
     @cached_property
     def click_depth(self) -> float:
@@ -270,6 +270,11 @@ class PromptContext:
         if not other.any():
             return 1.0
         return float(min(np.sqrt(dr[other] ** 2 + dc[other] ** 2).min(), DEPTH_CAP) / DEPTH_CAP)
+
+
+def ground_of(segments: npt.NDArray[np.int32], solid: npt.NDArray[np.bool_]) -> BoolImage:
+    """(H, W) bool: the pixels of ground patches (segments that are not ``solid``)."""
+    return ~solid[segments] & (segments > 0)
 
 
 def _iou(a: BoolImage, b: BoolImage) -> float:

@@ -30,7 +30,8 @@ from sam_adapter import (EmbeddingCache, EncodeCancel, SamOnnxBackend, SamPredic
                          pick_view, plan_views)
 
 from .candidates import (FIRST_CLICK_WEIGHTS, RANK_WEIGHTS, BoolImage, Candidate, PromptContext, click_territory,
-                         consistency, describe, local_edit, rank, repair, score, segment_areas, segment_edges, snap)
+                         consistency, describe, ground_of, local_edit, rank, repair, score, segment_areas,
+                         segment_edges, snap)
 from .core.errors import AnnotatorError
 from .prepared import PreparedScan, check_preset
 from .regions import (depth_links, ground_pixels, mask_components, ratio_links, region_labels, row_elevation_steps,
@@ -285,7 +286,7 @@ class SamSegmenter:
             right |= near_right
             down |= near_down
             segments, _, solid = self.segments(prepared)
-            ground = ~solid[segments] & (segments > 0)
+            ground = ground_of(segments, solid)
             right |= ground & np.roll(ground, -1, axis=1)
             down |= ground[:-1] & ground[1:]
             return features, right, down
