@@ -258,12 +258,15 @@ def main() -> None:
             weights = json.loads(Path(args.weights).read_text())
         except (OSError, ValueError) as exc:
             ap.error(f"--weights {args.weights}: {exc}")
-        as_tuple = lambda w: tuple((str(k), float(v)) for k, v in w.items())  # noqa: E731
-        if "refining" in weights:  # bench/fit_ranker.py --out: both rules
-            config = dataclasses.replace(config, rank_weights=as_tuple(weights["refining"]),
-                                         first_click_weights=as_tuple(weights["first_click"]))
-        else:  # one rule for every click
-            config = dataclasses.replace(config, rank_weights=as_tuple(weights), first_click_weights=as_tuple(weights))
+        staged = isinstance(weights, dict) and "refining" in weights  # bench/fit_ranker.py --out: both rules
+        try:
+            as_tuple = lambda w: tuple((str(k), float(v)) for k, v in w.items())  # noqa: E731
+            refining = as_tuple(weights["refining"] if staged else weights)
+            first = as_tuple(weights["first_click"]) if staged else refining  # else one rule for every click
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:
+            ap.error(f"--weights {args.weights}: not {{feature: weight}} or {{'first_click': ..., 'refining': ...}} "
+                     f"({type(exc).__name__}: {exc})")
+        config = dataclasses.replace(config, rank_weights=refining, first_click_weights=first)
     print(f"view geometry: {args.window} columns, {args.overlap} overlap, {args.view_height} rows; "
           f"refine {config.refine}; {', '.join(args.set) or 'defaults'}; weights {args.weights or 'RANK_WEIGHTS'}; "
           f"crop {CROP_COLUMNS} columns", file=sys.stderr)
