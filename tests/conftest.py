@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 import os
 import shutil
 import tempfile
@@ -9,8 +10,11 @@ from pathlib import Path
 
 import pytest
 
-# Tests never write SAM embeddings into the user's cache.
-os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", tempfile.mkdtemp(prefix="annotator-emb-"))
+# Tests never write SAM embeddings into the user's cache; the run's own cache goes when the run ends.
+if "ANNOTATOR_EMBEDDING_CACHE" not in os.environ:
+    _run_cache = tempfile.mkdtemp(prefix="annotator-emb-")
+    os.environ["ANNOTATOR_EMBEDDING_CACHE"] = _run_cache
+    atexit.register(shutil.rmtree, _run_cache, ignore_errors=True)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
