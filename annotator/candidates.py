@@ -208,12 +208,13 @@ def rank(candidates: list[Candidate]) -> list[Candidate]:
 
 # ---------------------------------------------------------------- the ranking rule
 DEPTH_CAP = 20  # pixels: PromptContext.click_depth saturates here
+COMPACT_EXTENT = 10.0  # metres: a clicked depth segment this wide or wider is not a compact thing
 SOURCES = ("sam", "sam+snap", "segment", "ground", "grow", "previous")
 FEATURES = (("sam_score", "consistency", "clicked_iou", "size_to_clicked", "size_off_clicked", "log_area",
              "area_share", "ground_share", "ground_click_x_ground_share", "previous_iou", "refining_x_sam_score", "positives_in_raw",
              "negatives_in_raw", "boundary_on_segment_edges", "boundary_gradient", "boundary_on_window_edges",
              "newest_agrees_7", "newest_agrees_21", "click_depth_x_previous_iou", "click_depth_x_newest_agrees_21",
-             "token_0", "token_1", "token_2", "token_3")
+             "compact_x_clicked_iou", "compact_x_size_off_clicked", "compact_x_sam_score", "token_0", "token_1", "token_2", "token_3")
             + tuple(f"source_{s}" for s in SOURCES) + tuple(f"refining_x_source_{s}" for s in SOURCES)
             + tuple(f"ground_click_x_source_{s}" for s in SOURCES))
 
@@ -232,6 +233,7 @@ class PromptContext:
         gradient: (H, W) float32, the pseudo-RGB image's gradient magnitude, about 0..1.
         window_edges: (H, W) bool, the first and last columns of the window SAM decoded in.
         newest: (row, col, positive) of the click this prompt adds (a first prompt: its last positive).
+        clicked_extent: metres, the 3D bounding-box diagonal of the widest clicked object segment (0: none).
     """
 
     segments: npt.NDArray[np.int32]
@@ -246,6 +248,15 @@ class PromptContext:
     gradient: npt.NDArray[np.float32]
     window_edges: BoolImage
     newest: Optional[tuple[int, int, bool]] = None
+    clicked_extent: float = 0.0
+
+    @property
+    def compactness(self) -> float:
+        """1 for a clicked depth segment of a point's size, falling to 0 at ``COMPACT_EXTENT`` metres
+        (0 without one): how much the segment looks like a whole thing (a car, a person, a pole)."""
+        if self.clicked is None:
+            return 0.0
+        return float(np.clip(1.0 - self.clicked_extent / COMPACT_EXTENT, 0.0, 1.0))
 
     @cached_property
     def ground(self) -> BoolImage:
@@ -343,115 +354,124 @@ def describe(ctx: PromptContext, mask: BoolImage, *, source: str, raw: Optional[
             _share_inside(raw, ctx.positive), _share_inside(raw, ctx.negative),
             np.count_nonzero(edge & ctx.segment_edges) / n_edge, float(ctx.gradient[edge].sum()) / n_edge,
             np.count_nonzero(edge & ctx.window_edges) / n_edge, _agrees_near(ctx, mask, 3), agrees_21,
-            ctx.click_depth * previous_iou, ctx.click_depth * agrees_21]
+            ctx.click_depth * previous_iou, ctx.click_depth * agrees_21,
+            ctx.compactness * clicked_iou, ctx.compactness * abs(size), ctx.compactness * sam_score]
            + [is_sam and token == t for t in range(4)]
            + kinds + [k and refining for k in kinds] + [k and ctx.ground_click for k in kinds])
     return np.asarray(out, np.float64)
 
 
-# Two rules: RANK_WEIGHTS for the clicks after the first, FIRST_CLICK_WEIGHTS for a first click.
-# Both were fitted by ``bench/fit_ranker.py --min-points 100 --rounds 2`` on two sensors, RELLIS-3D
-# 000104 (OS1-64, rin and rrr) and SemanticKITTI 000750 (HDL-64E, rrr), as one rule over every
-# prompt; the demo and KITTI 004139 only report them (``bench/clicks.py``). RANK_WEIGHTS is the fit
-# with the click territory and the click-depth features; FIRST_CLICK_WEIGHTS is the fit before
-# them, kept for first clicks because the refit ranked first clicks worse (top IoU on the recorded
-# first prompts 0.418 -> 0.390; on-policy RELLIS rin IoU@1 0.544 -> 0.527, SemanticKITTI 0.337 ->
-# 0.287). fit_ranker now fits the two stages apart; its first two-stage refit was worse on-policy
-# than these: its refining rule in the rollouts (IoU@5 0.552 against 0.573), its first-click rule
-# in bench/clicks.py: RELLIS rin IoU@1 0.544 -> 0.569 in-sample, but on the held-out demo 0.734 ->
-# 0.697, its vehicle 0.99 -> 0.48 (it preferred large masks), so these stay. Tried and dropped before: a +0.1
-# bonus for the kept mask ("previous": on-policy IoU@5 RELLIS rrr 0.609 -> 0.576, SemanticKITTI
-# 0.495 -> 0.450), and fitting on KITTI 004139's five cars and people too (worse on the rest:
-# IoU@5 RELLIS rin 0.618, SemanticKITTI 0.442, demo 0.861 against 0.625 / 0.495 / 0.874), so KITTI
-# stays held out.
+# Two rules: RANK_WEIGHTS for the clicks after the first, FIRST_CLICK_WEIGHTS for a first click,
+# both fitted by ``bench/fit_ranker.py --min-points 100`` (a listwise loss within each prompt,
+# ``fit_listwise``) on two sensors, RELLIS-3D 000104 (OS1-64, rin and rrr) and SemanticKITTI 000750
+# (HDL-64E, rrr); the demo and KITTI 004139 only report them (``bench/clicks.py``).
+# - FIRST_CLICK_WEIGHTS: on the 65 first prompts, with the compactness features (the clicked depth
+#   segment's 3D extent). A first prompt does not depend on the rule, so this fit is exact
+#   off-policy: IoU@1 RELLIS rin 0.544 -> 0.601, rrr 0.536 -> 0.591, SemanticKITTI 0.337 -> 0.338,
+#   held out: demo rin 0.734 -> 0.759, rrr 0.734 -> 0.730, KITTI 0.734 -> 0.734. The ridge fit
+#   before it (no compactness) preferred large masks (held-out demo vehicle 0.99 -> 0.48).
+# - RANK_WEIGHTS: on the 2,274 refining prompts of two DAgger rounds (``--rounds 2``) started from
+#   this first-click rule and the ridge rule before. A third round, started from these, was worse
+#   on-policy (IoU@5 RELLIS rin 0.735 -> 0.687, SemanticKITTI 0.562 -> 0.513), as was the ridge
+#   fit of the same prompts (0.684 / 0.524), so these stay.
+# Tried and dropped before: a +0.1 bonus for the kept mask ("previous": on-policy IoU@5 RELLIS rrr
+# 0.609 -> 0.576, SemanticKITTI 0.495 -> 0.450); fitting on KITTI 004139's five cars and people too
+# (worse on the rest), so KITTI stays held out; extra first clicks per object at random deep pixels
+# (worse first-click fits on every scan: RELLIS rin 0.601 -> 0.568, demo rin 0.759 -> 0.704).
 RANK_WEIGHTS: Mapping[str, float] = {
-    "sam_score": 0.1105,
-    "consistency": -0.0031,
-    "clicked_iou": 0.1016,
-    "size_to_clicked": -0.0625,
-    "size_off_clicked": 0.0425,
-    "log_area": -0.134,
-    "area_share": 0.0281,
-    "ground_share": 0.0644,
-    "ground_click_x_ground_share": 0.0978,
-    "previous_iou": 0.4483,
-    "refining_x_sam_score": -0.0347,
-    "positives_in_raw": 0.0119,
-    "negatives_in_raw": -0.0129,
-    "boundary_on_segment_edges": -0.0013,
-    "boundary_gradient": 0.1739,
-    "boundary_on_window_edges": 0.1197,
-    "newest_agrees_7": 0.2386,
-    "newest_agrees_21": 0.0268,
-    "click_depth_x_previous_iou": -0.7557,
-    "click_depth_x_newest_agrees_21": -0.214,
-    "token_0": -0.0147,
-    "token_1": -0.0103,
-    "token_2": -0.027,
-    "token_3": -0.0276,
-    "source_sam": -0.0184,
-    "source_sam+snap": -0.0302,
-    "source_segment": 0.0491,
-    "source_ground": 0.0567,
-    "source_grow": 0.0301,
-    "source_previous": 0.0093,
-    "refining_x_source_sam": 0.0076,
-    "refining_x_source_sam+snap": 0.0143,
-    "refining_x_source_segment": -0.0211,
-    "refining_x_source_ground": -0.0236,
-    "refining_x_source_grow": -0.0199,
-    "refining_x_source_previous": 0.0093,
-    "ground_click_x_source_sam": -0.0032,
-    "ground_click_x_source_sam+snap": 0.002,
-    "ground_click_x_source_segment": -0.0206,
-    "ground_click_x_source_ground": -0.0356,
-    "ground_click_x_source_grow": 0.0138,
-    "ground_click_x_source_previous": 0.0074,
+    "sam_score": 0.0562,
+    "consistency": -0.1097,
+    "clicked_iou": -1.1899,
+    "size_to_clicked": -0.6664,
+    "size_off_clicked": 0.0282,
+    "log_area": -0.4645,
+    "area_share": -3.9226,
+    "ground_share": 0.2663,
+    "ground_click_x_ground_share": 1.7743,
+    "previous_iou": 1.7123,
+    "refining_x_sam_score": 0.0562,
+    "positives_in_raw": 0.1227,
+    "negatives_in_raw": -0.199,
+    "boundary_on_segment_edges": 1.8517,
+    "boundary_gradient": -0.0093,
+    "boundary_on_window_edges": 1.1206,
+    "newest_agrees_7": 0.8464,
+    "newest_agrees_21": -1.0243,
+    "click_depth_x_previous_iou": -2.6504,
+    "click_depth_x_newest_agrees_21": 1.081,
+    "compact_x_clicked_iou": 1.0355,
+    "compact_x_size_off_clicked": -0.3137,
+    "compact_x_sam_score": -0.0135,
+    "token_0": -0.0401,
+    "token_1": 0.0359,
+    "token_2": -0.0459,
+    "token_3": -0.0234,
+    "source_sam": -0.0022,
+    "source_sam+snap": -0.0426,
+    "source_segment": 0.0514,
+    "source_ground": 0.0671,
+    "source_grow": 0.027,
+    "source_previous": -0.0018,
+    "refining_x_source_sam": -0.0022,
+    "refining_x_source_sam+snap": -0.0426,
+    "refining_x_source_segment": 0.0514,
+    "refining_x_source_ground": 0.0671,
+    "refining_x_source_grow": 0.027,
+    "refining_x_source_previous": -0.0018,
+    "ground_click_x_source_sam": -0.0785,
+    "ground_click_x_source_sam+snap": 0.0338,
+    "ground_click_x_source_segment": -0.0554,
+    "ground_click_x_source_ground": -0.0162,
+    "ground_click_x_source_grow": 0.0691,
+    "ground_click_x_source_previous": -0.0092,
 }
 
 FIRST_CLICK_WEIGHTS: Mapping[str, float] = {
-    "sam_score": 0.1357,
-    "consistency": -0.0251,
-    "clicked_iou": -0.0235,
-    "size_to_clicked": -0.0607,
-    "size_off_clicked": 0.0116,
-    "log_area": -0.0337,
-    "area_share": -0.2109,
-    "ground_share": 0.0173,
-    "ground_click_x_ground_share": 0.2564,
-    "previous_iou": 0.3727,
-    "refining_x_sam_score": -0.0345,
-    "positives_in_raw": 0.0337,
-    "negatives_in_raw": -0.0513,
-    "boundary_on_segment_edges": 0.0353,
-    "boundary_gradient": 0.2046,
-    "boundary_on_window_edges": 0.3429,
-    "newest_agrees_7": 0.1979,
-    "newest_agrees_21": 0.0075,
+    "sam_score": 0.6386,
+    "consistency": -0.4516,
+    "clicked_iou": -0.8734,
+    "size_to_clicked": -0.0946,
+    "size_off_clicked": 0.0908,
+    "log_area": -1.3849,
+    "area_share": -2.2943,
+    "ground_share": -0.5625,
+    "ground_click_x_ground_share": 3.7794,
+    "previous_iou": 0.0,
+    "refining_x_sam_score": 0.0,
+    "positives_in_raw": 0.1538,
+    "negatives_in_raw": 0.0,
+    "boundary_on_segment_edges": 0.6705,
+    "boundary_gradient": 1.4141,
+    "boundary_on_window_edges": 1.6158,
+    "newest_agrees_7": 4.5133,
+    "newest_agrees_21": 1.6042,
     "click_depth_x_previous_iou": 0.0,
     "click_depth_x_newest_agrees_21": 0.0,
-    "token_0": -0.02,
-    "token_1": -0.028,
-    "token_2": -0.0429,
-    "token_3": -0.0299,
-    "source_sam": -0.0283,
-    "source_sam+snap": -0.0456,
-    "source_segment": 0.0828,
-    "source_ground": 0.0219,
-    "source_grow": 0.0631,
-    "source_previous": -0.0025,
-    "refining_x_source_sam": 0.0174,
-    "refining_x_source_sam+snap": 0.0196,
-    "refining_x_source_segment": -0.0487,
-    "refining_x_source_ground": 0.0234,
-    "refining_x_source_grow": -0.0363,
-    "refining_x_source_previous": -0.0025,
-    "ground_click_x_source_sam": 0.0007,
-    "ground_click_x_source_sam+snap": 0.0143,
-    "ground_click_x_source_segment": 0.0138,
-    "ground_click_x_source_ground": -0.0441,
-    "ground_click_x_source_grow": -0.0095,
-    "ground_click_x_source_previous": 0.0212,
+    "compact_x_clicked_iou": 3.2788,
+    "compact_x_size_off_clicked": -0.0584,
+    "compact_x_sam_score": -0.2616,
+    "token_0": 0.0,
+    "token_1": -0.2635,
+    "token_2": -0.4034,
+    "token_3": 0.3572,
+    "source_sam": 0.1094,
+    "source_sam+snap": -0.3454,
+    "source_segment": 0.2773,
+    "source_ground": 0.1963,
+    "source_grow": 0.1327,
+    "source_previous": 0.0,
+    "refining_x_source_sam": 0.0,
+    "refining_x_source_sam+snap": 0.0,
+    "refining_x_source_segment": 0.0,
+    "refining_x_source_ground": 0.0,
+    "refining_x_source_grow": 0.0,
+    "refining_x_source_previous": 0.0,
+    "ground_click_x_source_sam": -0.181,
+    "ground_click_x_source_sam+snap": 0.283,
+    "ground_click_x_source_segment": 0.0,
+    "ground_click_x_source_ground": 0.1963,
+    "ground_click_x_source_grow": -0.1861,
+    "ground_click_x_source_previous": 0.0,
 }
 
 

@@ -395,6 +395,23 @@ def region_labels(
     return np.where(ground > 0, ground + objects.max(), objects).astype(np.int32)
 
 
+def segment_extents(segments: npt.NDArray[np.int32], projection: RangeProjection,
+                    points: npt.ArrayLike) -> npt.NDArray[np.float32]:
+    """(S + 1,) metres: the diagonal of each segment's 3D bounding box over its filled pixels' points
+    (0 for a segment without one): a car or a person spans a few metres, a wall or a tree line tens."""
+    pts = _check_points(projection, points)
+    filled = projection.filled & (segments > 0)
+    ids = segments[filled]
+    xyz = pts[projection.owner[filled]].astype(np.float64)
+    n = int(segments.max()) + 1
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    np.minimum.at(lo, ids, xyz)
+    np.maximum.at(hi, ids, xyz)
+    diag = np.sqrt(((hi - lo) ** 2).sum(1))
+    return np.where(np.isfinite(diag), diag, 0.0).astype(np.float32)
+
+
 def connected_region(
     projection: RangeProjection,
     points: npt.ArrayLike,

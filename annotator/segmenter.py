@@ -35,7 +35,7 @@ from .candidates import (FIRST_CLICK_WEIGHTS, RANK_WEIGHTS, BoolImage, Candidate
 from .core.errors import AnnotatorError
 from .prepared import PreparedScan, check_preset
 from .regions import (depth_links, ground_pixels, mask_components, ratio_links, region_labels, row_elevation_steps,
-                      similar_regions, surface_features)
+                      segment_extents, similar_regions, surface_features)
 
 
 @dataclass(frozen=True)
@@ -247,6 +247,15 @@ class SamSegmenter:
 
         return prepared.memo("segments", compute)
 
+    def segment_extents(self, prepared: PreparedScan) -> npt.NDArray[np.float32]:
+        """(S + 1,) metres: the diagonal of each depth segment's 3D bounding box, once per scan."""
+
+        def compute():
+            segments = self.segments(prepared)[0]
+            return segment_extents(segments, prepared.projection, prepared.scan.points)
+
+        return prepared.memo("segment_extents", compute)
+
     def gradient(self, prepared: PreparedScan, preset: str) -> npt.NDArray[np.float32]:
         """(H, W) gradient magnitude of the pseudo-RGB image (the largest of its channels), 1 at the 95th percentile."""
 
@@ -297,6 +306,7 @@ class SamSegmenter:
         """Compute the per-scan arrays every prompt reads (depth segments, image gradient, surface
         features and links) ahead of the first click, off the click's path."""
         self.segments(prepared)
+        self.segment_extents(prepared)
         self.gradient(prepared, preset)
         self.surface(prepared, preset)
 
@@ -391,9 +401,10 @@ class SamSegmenter:
         newest = next(iter(new)) if refining and len(new) == 1 else None
         if not refining and len(pos):
             newest = (int(pos[-1, 0]), int(pos[-1, 1]), True)
+        clicked_extent = float(self.segment_extents(prepared)[ids[solid[ids]]].max()) if clicked is not None else 0.0
         ctx = PromptContext(segments, areas, solid, clicked, kept_before, pos, neg, ground_click,
                             prepared.memo("segment_edges", lambda: segment_edges(segments)),
-                            self.gradient(prepared, preset), window_edges, newest)
+                            self.gradient(prepared, preset), window_edges, newest, clicked_extent)
         proposals: list[Candidate] = []
         territory = None
         if editing and c.territory:

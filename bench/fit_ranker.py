@@ -3,9 +3,8 @@
 The standard click protocol of ``bench/clicks.py`` is run on every object of the fitting scans;
 at each click every candidate the segmenter proposes is recorded with its features
 (``annotator.candidates.describe``) and its point IoU with the object. The rule is a linear
-score fitted within prompts: features and IoUs are centred per prompt before a ridge
-regression, so only the order among one prompt's candidates is learned, not how hard an object
-is. States come from two simulated users per round (DAgger): one keeping the best candidate
+score fitted within prompts with a listwise loss (``fit_listwise``), so only the order among one
+prompt's candidates is learned, not how hard an object is. States come from two simulated users per round (DAgger): one keeping the best candidate
 (oracle) and one keeping the rule's top candidate, so the rule also learns to recover from its
 own mistakes; the second round refits on the first round's rule.
 
@@ -62,34 +61,49 @@ def rollout(seg: SamSegmenter, bs, preset: str, obj: np.ndarray, policy: str, gr
     return kept_ious + [kept_ious[-1]] * (MAX_CLICKS - len(kept_ious))
 
 
-def fit(groups: list, ridge: float) -> dict[str, float]:
-    """Ridge regression of IoU on features, both centred within each prompt."""
-    xs, ys = [], []
-    for f, iou, *_ in groups:
-        if len(iou) > 1 and np.ptp(iou) > 0:
-            xs.append(f - f.mean(0))
-            ys.append(iou - iou.mean())
-    x, y = np.concatenate(xs), np.concatenate(ys)
-    scale = x.std(0) + 1e-9  # ridge on standardised features, weights given back in raw units
-    xz = x / scale
-    w = np.linalg.solve(xz.T @ xz + ridge * len(x) * 1e-3 * np.eye(x.shape[1]), xz.T @ y) / scale
-    return {name: round(float(v), 4) for name, v in zip(FEATURES, w)}
-
-
 def top_choice_iou(groups: list, weights: dict[str, float]) -> float:
     """Mean IoU of the rule's top candidate over the recorded prompts (off-policy)."""
     w = np.array([weights.get(n, 0.0) for n in FEATURES])
     return float(np.mean([iou[int(np.argmax(f @ w))] for f, iou, *_ in groups]))
 
 
-def fit_stages(groups: list, ridge: float) -> dict[str, dict[str, float]]:
+def fit_listwise(groups: list, l2: float = 0.01, temperature: float = 0.05) -> dict[str, float]:
+    """Weights whose softmax over each prompt's candidates matches the softmax of their IoUs
+    (``temperature``): a listwise ranking loss, so the top of the list is what is fitted, not every
+    candidate's IoU. L2 on standardised features; weights given back in raw units."""
+    import torch
+
+    gs = [(f - f.mean(0), iou) for f, iou, *_ in groups if len(iou) > 1]
+    scale = np.concatenate([f for f, _ in gs]).std(0) + 1e-9
+    feats = [torch.tensor(f / scale) for f, _ in gs]
+    targets = [torch.softmax(torch.tensor(iou) / temperature, 0) for _, iou in gs]
+    w = torch.zeros(len(FEATURES), dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([w], max_iter=600, line_search_fn="strong_wolfe")
+
+    def loss():
+        opt.zero_grad()
+        value = sum(-(t * torch.log_softmax(f @ w, 0)).sum() for f, t in zip(feats, targets)) / len(feats)
+        value = value + l2 * (w ** 2).sum()
+        value.backward()
+        return value
+
+    opt.step(loss)
+    return {name: round(float(v), 4) for name, v in zip(FEATURES, w.detach().numpy() / scale)}
+
+
+def fit_stages(groups: list) -> dict[str, dict[str, float]]:
     """One rule for first clicks and one for refining clicks: the refining features (the kept mask,
     the click's depth) are 0 on a first click, and refining prompts outnumber first ones 9 to 1, so
     one rule for both fitted the first click worse (RELLIS-3D + SemanticKITTI first-click top IoU
-    0.418 with the rule before, 0.390 with one rule refitted on all prompts). The first-click rule
-    fitted here alone is not shipped yet: on 130 first prompts it learned to prefer large masks
-    (held-out demo vehicle 0.99 -> 0.48); see the comment above ``annotator.candidates.RANK_WEIGHTS``."""
-    return {stage: fit([g for g in groups if g[3] == (stage == "first_click")], ridge)
+    0.418 with the rule before, 0.390 with one rule refitted on all prompts).
+
+    Both are fitted listwise (``fit_listwise``). A ridge regression of IoU on the features,
+    centred per prompt (the fit before), ranked worse: on the 65 first prompts it learned to prefer
+    large masks (held-out demo vehicle 0.99 -> 0.48), and with the compactness features IoU@1 was
+    RELLIS rin 0.569 / 0.592 (ridge 1 / 10) against 0.601 listwise, held-out demo rin 0.747 against
+    0.759; on the refining prompts, on-policy IoU@5 RELLIS rin 0.684 and SemanticKITTI 0.524 against
+    0.735 and 0.562. A first prompt does not depend on the rule, so its fit is exact off-policy."""
+    return {stage: fit_listwise([g for g in groups if g[3] == (stage == "first_click")])
             for stage in ("first_click", "refining")}
 
 
@@ -98,7 +112,6 @@ def main() -> None:
     ap.add_argument("--only", default="rellis,semantickitti", help="comma list of substrings of the fitting scans' names")
     ap.add_argument("--presets", default="rin,rrr")
     ap.add_argument("--rounds", type=int, default=2)
-    ap.add_argument("--ridge", type=float, default=1.0)
     ap.add_argument("--max-objects", type=int, default=60)
     ap.add_argument("--save", help="also write the recorded prompts (features, IoUs) to this .npz")
     ap.add_argument("--out", help="also write the fitted weights to this .json (bench/clicks.py --weights)")
@@ -122,7 +135,7 @@ def main() -> None:
                         curves[policy].append(rollout(seg, bs, preset, obj, policy, groups, f"{bs.name}/{k}"))
         for policy, c in curves.items():
             print(f"round {rnd} {policy:6s} mean IoU per click:", " ".join(f"{v:.3f}" for v in np.mean(c, 0)))
-        weights = fit_stages(groups, args.ridge)
+        weights = fit_stages(groups)
         for stage, w in weights.items():
             own = [g for g in groups if g[3] == (stage == "first_click")]
             print(f"round {rnd}: {len(own)} {stage} prompts; top-choice IoU on them: fitted {top_choice_iou(own, w):.3f}, "

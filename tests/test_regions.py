@@ -9,7 +9,8 @@ from annotator.core.errors import AnnotatorError
 from annotator.io import load_scan
 from annotator.core.projection import RangeProjection, project
 from annotator.regions import (close_holes, connected_region, depth_links, ground_pixels, mask_components,
-                               region_labels, row_elevation_steps, similar_regions, surface_features)
+                               region_labels, row_elevation_steps, segment_extents, similar_regions,
+                               surface_features)
 
 H, W = 32, 512
 SENSOR_HEIGHT = 1.7
@@ -79,6 +80,18 @@ def test_ground_and_box_separate():
     region = connected_region(proj, points, seed, ground)
     assert _iou(region, box) > 0.9
     assert not (region & (which == 0) & ground).any()  # never spills onto the ground
+
+
+def test_segment_extents_tell_a_thing_from_the_ground():
+    proj, points, which = _scene([FRONT])
+    labels = region_labels(proj, points)
+    extents = segment_extents(labels, proj, points)
+    assert extents.shape == (labels.max() + 1,) and extents[0] == 0
+    box = np.bincount(labels[which == 1]).argmax()
+    # the cube's visible faces: 2 m wide, 2 m tall and 2 m deep at most, so a diagonal under 2 sqrt(3) m
+    assert 2.0 < extents[box] <= 2 * np.sqrt(3) + 1e-3
+    ground = np.bincount(labels[which == 0]).argmax()
+    assert extents[ground] > 50  # the ground patch runs out to the 60 m range limit on both sides
 
 
 def test_region_on_ground_is_the_ground_component():
