@@ -40,6 +40,9 @@ class Handle:
     def on_trigger(self, fn):
         return self._register("trigger")(fn)
 
+    def on_drag(self, button="left", *, modifier=None):
+        return self._register(f"drag:{button}:{modifier}")
+
     def fire(self, name: str, **event) -> None:
         for fn in self._callbacks.get(name, []):
             fn(SimpleNamespace(target=self, **event))
@@ -100,6 +103,11 @@ class FakeScene:
 
     def add_point_cloud(self, name, points, colors, **kw) -> Handle:
         h = Handle("points", name=name, points=np.asarray(points), colors=np.asarray(colors), **kw)
+        self.nodes[name] = h
+        return h
+
+    def add_icosphere(self, name, radius, **kw) -> Handle:
+        h = Handle("icosphere", name=name, radius=radius, **kw)
         self.nodes[name] = h
         return h
 

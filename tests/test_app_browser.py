@@ -386,6 +386,37 @@ def test_brush_polygon_hide_class_and_undo_through_the_page(app, demo):
             B.wait_status(page, lambda st: st["revision"] > rev)
         np.testing.assert_array_equal(s.labels, start)
 
+        # a ctrl-drag stroke across the grass: the brush along the path, one edit, the camera still
+        a = B.clickable_point(ui, near, (sem == GRASS), page=page)
+        b = B.clickable_point(ui, near[np.linalg.norm(s.scan.points[near] - s.scan.points[a], axis=1) > 3.0],
+                              (sem == GRASS), page=page)
+        assert a is not None and b is not None, "no visible grass to stroke across"
+        (xa, ya), (xb, yb) = B.screen_of(page, ui, s.scan.points[a]), B.screen_of(page, ui, s.scan.points[b])
+        camera = tuple(ui.client.camera.position)
+        rev = s.revision
+        page.keyboard.down("Control")
+        try:
+            page.mouse.move(xa, ya)
+            page.mouse.down()
+            page.mouse.move(xb, yb, steps=12)
+            page.wait_for_timeout(600)
+            page.screenshot(path=str(ARTIFACTS / "app_stroke.png"))  # the stroke's points shown as it goes
+            page.mouse.up()
+        finally:
+            page.keyboard.up("Control")
+        B.wait_status(page, lambda st: st["revision"] > rev and "brush stroke" in st["message"])
+        assert s.revision == rev + 1, "one stroke, one edit"
+        assert np.allclose(ui.client.camera.position, camera, atol=1e-6), "a stroke never moves the camera"
+        assert len(ui.last_stroke) >= 3
+        expected = np.zeros(len(s.labels), bool)
+        for hit in ui.last_stroke:
+            expected |= ui._shown_set & (np.linalg.norm(s.scan.points - s.scan.points[hit], axis=1) <= 1.0)
+        np.testing.assert_array_equal(s.labels != start, expected & (start == 0))
+        assert ((s.labels[expected & (start == 0)] & 0xFFFF) == GRASS).all()
+        page.keyboard.press("z")
+        B.wait_status(page, lambda st: st["revision"] > rev + 1)
+        np.testing.assert_array_equal(s.labels, start)
+
         # a polygon from four clicked vertices, Enter labels what is inside
         B.choose(page, "Click tool (T)", "polygon", ui._gui_tool)
         box = B.canvas_box(page)

@@ -6,6 +6,8 @@ and that serving computes each scan's calibration and pseudo-RGB image once.
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -335,6 +337,60 @@ def test_brush_and_eraser_paint_within_the_radius_one_undoable_edit_each(app, de
 
 def _iou(a, b) -> float:
     return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def _drag(client, ui, targets) -> None:
+    """A ctrl-drag through the world points ``targets`` (start, updates, end), as viser sends it,
+    handled in order on the tab's stroke worker as in the app."""
+    import asyncio
+
+    catcher = client.scene.nodes["/stroke_catcher"]
+    (callback,) = catcher._callbacks["drag:left:cmd/ctrl"]
+    phases = ["start"] + ["update"] * (len(targets) - 2) + ["end"]
+    for phase, target in zip(phases, targets):
+        asyncio.run(callback(SimpleNamespace(phase=phase, end_position=tuple(target))))
+    ui._stroke_worker.submit(lambda: None).result(timeout=30)  # the stroke is applied
+
+
+def test_a_ctrl_drag_paints_a_stroke_one_undoable_edit_and_erases_with_the_eraser(app, demo):
+    client, ui = connect(app)
+    s = ui.session
+    sem = semantic_of(_truth(demo))
+    ui._gui_class.value = f"{GRASS} grass"
+    ui._gui_radius.value = 1.0
+    cam = np.asarray(ui.client.camera.position, float)
+    ground = np.flatnonzero((sem == GRASS) & s.projection.is_owner)
+    # a stroke through grass points: each drag event's ray from the camera through one of them
+    path = ground[np.argsort(np.linalg.norm(s.scan.points[ground, :2] - [6.0, 0.0], axis=1))][:400:100]
+    targets = [cam + 0.5 * (s.scan.points[i] - cam) for i in path]  # anywhere on the ray (the drag plane)
+    rev = s.revision
+    _drag(client, ui, targets)
+    assert s.revision == rev + 1, "one stroke, one edit"
+    assert len(ui.last_stroke) >= 3
+    expected = np.zeros(len(s.labels), bool)
+    for hit in ui.last_stroke:
+        expected |= ui._shown_set & (np.linalg.norm(s.scan.points - s.scan.points[hit], axis=1) <= 1.0)
+    np.testing.assert_array_equal(semantic_of(s.labels) == GRASS, expected)
+    assert "brush stroke" in ui.message and "/stroke" in client.scene.nodes and client.scene.nodes["/stroke"].removed
+    # the eraser tool: a stroke unlabels
+    ui._gui_tool.value = "eraser"
+    _drag(client, ui, targets[:2])
+    erased = np.zeros(len(s.labels), bool)
+    for hit in ui.last_stroke:
+        erased |= ui._shown_set & (np.linalg.norm(s.scan.points - s.scan.points[hit], axis=1) <= 1.0)
+    assert erased.any() and not s.labels[erased].any()
+    np.testing.assert_array_equal(semantic_of(s.labels) == GRASS, expected & ~erased)
+    client.press("Z")
+    np.testing.assert_array_equal(semantic_of(s.labels) == GRASS, expected)
+    client.press("Z")
+    assert not s.labels.any()
+    # in the range image view a stroke hits pixels: the same brush round each pixel's point
+    client.press("R")
+    ui._gui_tool.value = "brush"
+    rows, cols = s.projection.pixel_row[path], s.projection.pixel_col[path]
+    _drag(client, ui, [ui.pixel_world(r, c) for r, c in zip(rows, cols)])
+    assert ui.last_stroke == [int(i) for i in path]
+    np.testing.assert_array_equal(semantic_of(s.labels) == GRASS, expected)
 
 
 def test_polygon_on_the_range_image_labels_the_points_inside(app, demo):

@@ -11,6 +11,7 @@ letting viser's thread swallow them.
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import functools
 import html
@@ -35,6 +36,7 @@ if TYPE_CHECKING:
 
 POINT_SIZE = 0.05  # metres (default of AnnotationApp.point_size); "square": the cheapest shape to draw
 UNLABELLED_POINT_SCALE = 0.6  # unlabelled points are drawn this much smaller than labelled ones
+STROKE_CATCHER_M = 500.0  # radius of the invisible sphere that takes ctrl-drags: beyond any scan and the range image
 IMAGE_WIDTH_M = 100.0  # the range image stands in the scene, ahead of and above the scan
 IMAGE_CENTER = np.array([80.0, 0.0, 40.0])
 # image local x -> world -y, local y -> world +z, normal -> world -x (faces the origin)
@@ -126,8 +128,13 @@ class ClientUI:
         self._image = None
         self._image_timer: Optional[threading.Timer] = None
         self._markers: list = []
+        self._stroke = None  # a ctrl-drag in progress: (session, (N,) points under it, points hit)
+        self._stroke_cloud = None
+        self._stroke_worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"tab-{client.client_id}-stroke")
+        self.last_stroke: list[int] = []  # the points the last finished stroke hit, in order
         self._closed = threading.Event()
         self._build_gui()
+        self._add_stroke_catcher()
         client.camera.on_update(lambda _camera: self.focus_view())
         self.load_frame(frame, camera=True)
         self._ticker = threading.Thread(target=self._tick, name=f"tab-{client.client_id}-ticker", daemon=True)
@@ -252,7 +259,11 @@ class ClientUI:
         """(H, W, 3) the range image as drawn: pseudo-RGB, labels blended in, the mask, click crosses;
         the pixels of hidden points black, as pixels without a return."""
         s = self.session
-        img = colors.image_with_labels(self._image_rgb, s.projection, s.labels, self.app.ontology)
+        labels = s.labels
+        if self._stroke is not None and self._stroke[0] is s:  # a stroke in progress: as it will label
+            labels = labels.copy()
+            labels[self._stroke[1]] = 0 if self._gui_tool.value == "eraser" else self.current_class()
+        img = colors.image_with_labels(self._image_rgb, s.projection, labels, self.app.ontology)
         img = colors.image_with_mask(img, s.projection, self.mask)
         if self.hidden_classes or self.max_height is not None:  # hidden points look like no return here too
             owner = s.projection.owner
@@ -375,6 +386,7 @@ class ClientUI:
     def close(self) -> None:
         """The tab went away: wait for its background pre-label job, release its prompt handle."""
         self._closed.set()
+        self._stroke_worker.shutdown(wait=False)
         job = self._prelabel_job
         if job is not None and job.is_alive():
             job.join(timeout=120)  # SAM inside it must not be cut off at interpreter exit
@@ -467,27 +479,18 @@ class ClientUI:
         """A click in the scene: on a point in 3D, on a pixel in the range image view; the tool decides."""
         self._t_event = time.perf_counter()
         with self.lock:
-            s, prompt, tool = self.session, self.prompt, self._gui_tool.value
-        if self.view == "image":
-            pixel = self.image_pixel_of_ray(origin, direction)
-            if pixel is None:
-                self.set_message("the click is outside the range image", palette=False)
-                return
-            if tool == "polygon":
+            prompt, tool = self.prompt, self._gui_tool.value
+        if tool == "polygon":
+            if self.view == "image":
+                pixel = self.image_pixel_of_ray(origin, direction)
+                if pixel is None:
+                    self.set_message("the click is outside the range image", palette=False)
+                    return
                 return self.add_polygon_vertex(pixel)
-            idx = self.pixel_point(*pixel)
-            if idx is not None and not self._shown_set[idx]:  # as in 3D: hidden points take no clicks
-                self.set_message("that pixel's point is hidden (Show classes, Hide above z)", palette=False)
-                return
-        else:
-            if tool == "polygon":
-                if screen_pos is None:
-                    raise AnnotatorError("this click has no screen position for a polygon vertex")
-                return self.add_polygon_vertex(tuple(screen_pos), ray=(origin, direction))
-            idx = nearest_to_ray(s.scan.points, self._shown_set, origin, direction,
-                                 tolerance_rad=self.app.click_tolerance_rad)
-            if idx is None:
-                self.set_message("no point under the click", palette=False)
+            if screen_pos is None:
+                raise AnnotatorError("this click has no screen position for a polygon vertex")
+            return self.add_polygon_vertex(tuple(screen_pos), ray=(origin, direction))
+        idx = self.point_of_ray(origin, direction)
         if idx is None:
             return
         self.last_hit = int(idx)
@@ -495,7 +498,28 @@ class ClientUI:
             return self.brush(idx, erase=tool == "eraser")
         self.add_prompt(idx, prompt=prompt)
 
-    def pixel_point(self, row: int, col: int) -> Optional[int]:
+    def point_of_ray(self, origin, direction, *, quiet: bool = False) -> Optional[int]:
+        """The shown point a pointer ray hits: in 3D the point nearest the ray, in the range image view
+        the point of the pixel it hits; None (and, unless ``quiet``, a message why) when there is none."""
+        say = (lambda text: None) if quiet else (lambda text: self.set_message(text, palette=False))
+        s = self.session
+        if self.view == "image":
+            pixel = self.image_pixel_of_ray(origin, direction)
+            if pixel is None:
+                say("the click is outside the range image")
+                return None
+            idx = self.pixel_point(*pixel, quiet=quiet)
+            if idx is not None and not self._shown_set[idx]:  # as in 3D: hidden points take no clicks
+                say("that pixel's point is hidden (Show classes, Hide above z)")
+                return None
+            return idx
+        idx = nearest_to_ray(s.scan.points, self._shown_set, origin, direction,
+                             tolerance_rad=self.app.click_tolerance_rad)
+        if idx is None:
+            say("no point under the click")
+        return idx
+
+    def pixel_point(self, row: int, col: int, *, quiet: bool = False) -> Optional[int]:
         """The point of range image pixel (row, col): its owner, or the nearest owner within 3 columns of the row."""
         proj = self.session.projection
         h, w = proj.shape
@@ -505,7 +529,8 @@ class ClientUI:
         if owners[col] < 0:
             filled = np.flatnonzero(owners >= 0)
             if not filled.size or np.abs(filled - col).min() > 3:
-                self.set_message("empty pixel", palette=False)
+                if not quiet:
+                    self.set_message("empty pixel", palette=False)
                 return None
             col = int(filled[np.argmin(np.abs(filled - col))])
         return int(owners[col])
@@ -645,20 +670,87 @@ class ClientUI:
             s.assign(mask, semantic, instance, protect=self._gui_protect.value, description="box assign",
                      author=self.author)
 
+    def brush_mask(self, idx: int) -> npt.NDArray[np.bool_]:
+        """(N,) the shown points within the brush radius (metres, in 3D) of point ``idx``."""
+        s = self.session
+        d = s.scan.points - s.scan.points[int(idx)]
+        radius = float(self._gui_radius.value)
+        return self._shown_set & (np.einsum("ij,ij->i", d, d) <= radius * radius)
+
     @_reported
     def brush(self, idx: int, *, erase: bool = False) -> None:
         """Paint the current class (or erase to unlabelled) on the drawn points within the brush radius
-        (metres, in 3D) of point ``idx``: one undoable edit per dab."""
+        of point ``idx``: one undoable edit per dab."""
         with self.lock:
             s = self.session
-            radius = float(self._gui_radius.value)
-            d = s.scan.points - s.scan.points[int(idx)]
-            mask = self._shown_set & (np.einsum("ij,ij->i", d, d) <= radius * radius)
+            mask = self.brush_mask(idx)
+        self._apply_brush(s, mask, "brush", erase)
+
+    def _apply_brush(self, s, mask: npt.NDArray[np.bool_], what: str, erase: bool, note: str = "") -> None:
+        radius = float(self._gui_radius.value)
         if erase:
-            self.message = f"erased {int(mask.sum())} points (brush {radius:g} m)"
+            self.message = f"{what}: erased {int(mask.sum())} points ({radius:g} m{note})"
             s.erase(mask, author=self.author)
             return
-        self._assign_chosen(s, mask, "brush", f" ({radius:g} m)")
+        self._assign_chosen(s, mask, what, f" ({radius:g} m{note})")
+
+    @_reported
+    def on_stroke(self, phase: str, origin, target) -> None:
+        """A ctrl-drag in the scene (``phase`` "start", "update" or "end"; the pointer's ray runs from
+        ``origin``, the camera, through ``target``): the brush along the pointer's path, the eraser
+        with the eraser tool; the points it passes are shown as it goes and change on release, as one
+        undoable edit."""
+        with self.lock:
+            s = self.session
+            if phase == "start" or self._stroke is None or self._stroke[0] is not s:
+                self._stroke = (s, np.zeros(len(s.scan), bool), [])  # the session, its points, the hits
+            _, mask, hits = self._stroke
+            idx = self.point_of_ray(origin, np.subtract(target, origin), quiet=True)
+            if idx is not None and (not hits or hits[-1] != idx):
+                hits.append(int(idx))
+                mask |= self.brush_mask(idx)
+            erase = self._gui_tool.value == "eraser"
+            if phase != "end":
+                self._draw_stroke(mask, erase)
+                self.message = f"stroke: {int(mask.sum())} points under the brush"
+                self.refresh_panel(palette=False)
+                return
+            self._stroke = None
+            self.last_stroke = list(hits)
+            self._draw_stroke(None, erase)
+        if mask.any():
+            self._apply_brush(s, mask, "brush stroke", erase, f", {len(hits)} dabs")
+        else:
+            self.set_message("the stroke passed no point", palette=False)
+
+    def _add_stroke_catcher(self) -> None:
+        """An invisible sphere round the scene that takes ctrl-drags (viser's point clouds take no
+        drags): each drag event goes to ``on_stroke`` in order, on one worker thread of this tab."""
+        catcher = self.client.scene.add_icosphere("/stroke_catcher", radius=STROKE_CATCHER_M, color=(0, 0, 0),
+                                                  opacity=0.0, side="double", cast_shadow=False, receive_shadow=False)
+
+        @catcher.on_drag("left", modifier="cmd/ctrl")
+        async def _drag(event) -> None:  # async: viser awaits it on its loop, so the phases stay in order
+            origin = tuple(self.client.camera.position)
+            with contextlib.suppress(RuntimeError):  # the tab closed: its worker takes no more events
+                self._stroke_worker.submit(self.on_stroke, event.phase, origin, tuple(event.end_position))
+
+    def _draw_stroke(self, mask: Optional[npt.NDArray[np.bool_]], erase: bool) -> None:
+        """The points under a stroke in progress, in the class colour (unlabelled colour for the eraser):
+        over the scan in 3D, in the range image (``image_pixels``) in its view."""
+        if self.view == "image":
+            self._draw_image_soon(0.0)
+            return
+        if self._stroke_cloud is not None:
+            self._stroke_cloud.remove()
+            self._stroke_cloud = None
+        if mask is None or not mask.any():
+            return
+        idx = np.flatnonzero(mask)
+        semantic = 0 if erase else self.current_class()
+        rgb = colors.label_colors(np.full(idx.size, semantic, np.uint32), self.app.ontology)
+        self._stroke_cloud = self._small_cloud("/stroke", self.session.scan.points[idx], rgb, self.app.point_size * 1.5,
+                                               "square")
 
     def _assign_chosen(self, s, mask: npt.NDArray[np.bool_], what: str, note: str = "") -> None:
         """Label ``mask`` (N,) of session ``s`` as the chosen class and instance: one undoable edit,
@@ -992,7 +1084,8 @@ class ClientUI:
                 "and blinks; unlabelled points are pale blue-grey. **Enter** accepts the mask as the "
                 "class and instance; **1**-**9**, **0** pick a class (the key column of the class "
                 "table); shift-drag a box to assign/erase. Click tools (**T**): the brush paints the "
-                "class on the points within its radius of the clicked point, the eraser unlabels them, "
+                "class on the points within its radius of the clicked point, the eraser unlabels them; "
+                "**Ctrl**-drag paints a stroke (erases, with the eraser), one undoable edit per stroke; "
                 "the polygon takes a vertex per click (keep the camera still) and **Enter** labels the "
                 "points inside. Protect keeps labelled points. Every edit saves at once and **Z** "
                 "undoes it. W A S D Q E and the arrow keys move the camera.\n\n"
