@@ -377,7 +377,9 @@ def describe(ctx: PromptContext, mask: BoolImage, *, source: str, raw: Optional[
 # Tried and dropped before: a +0.1 bonus for the kept mask ("previous": on-policy IoU@5 RELLIS rrr
 # 0.609 -> 0.576, SemanticKITTI 0.495 -> 0.450); fitting on KITTI 004139's five cars and people too
 # (worse on the rest), so KITTI stays held out; extra first clicks per object at random deep pixels
-# (worse first-click fits on every scan: RELLIS rin 0.601 -> 0.568, demo rin 0.759 -> 0.704).
+# (worse first-click fits on every scan: RELLIS rin 0.601 -> 0.568, demo rin 0.759 -> 0.704); the
+# candidate's own compactness (the extent of the object segments it holds; first-click IoU@1 RELLIS
+# rin 0.601 -> 0.591, demo rin 0.759 -> 0.722: a KITTI car split into depth segments stayed split).
 RANK_WEIGHTS: Mapping[str, float] = {
     "sam_score": 0.0562,
     "consistency": -0.1097,
