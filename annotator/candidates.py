@@ -208,7 +208,7 @@ def rank(candidates: list[Candidate]) -> list[Candidate]:
 
 # ---------------------------------------------------------------- the ranking rule
 DEPTH_CAP = 20  # pixels: PromptContext.click_depth saturates here
-COMPACT_EXTENT = 10.0  # metres: a clicked depth segment this wide or wider is not a compact thing
+COMPACT_EXTENT = 10.0  # metres, set by hand (not tuned): a car spans about 5, a person 2; a wall or a tree line tens
 SOURCES = ("sam", "sam+snap", "segment", "ground", "grow", "previous")
 FEATURES = (("sam_score", "consistency", "clicked_iou", "size_to_clicked", "size_off_clicked", "log_area",
              "area_share", "ground_share", "ground_click_x_ground_share", "previous_iou", "refining_x_sam_score", "positives_in_raw",

@@ -16,10 +16,12 @@ Methods, all fed the same clicks of the same protocol:
             single-mask output), no refinement logic; sam_adapter directly, same model
   geometry  the depth-connected region (annotator.regions) around click 1, whatever follows
 
-Where the defaults were chosen: the view geometry on the demo and RELLIS-3D 000104; the candidate
-ranking rule (``annotator.candidates.RANK_WEIGHTS``) fitted by ``bench/fit_ranker.py`` on RELLIS-3D
-000104 and SemanticKITTI 000750 (so their numbers are in-sample for the rule); the demo and KITTI
-004139 only report it. The ground/segment thresholds were chosen on RELLIS (``bench/regions.py``).
+Where the defaults were chosen: the view geometry on the demo and RELLIS-3D 000104; the two
+candidate ranking rules (``annotator.candidates.FIRST_CLICK_WEIGHTS`` and ``RANK_WEIGHTS``, with
+the compactness scale ``COMPACT_EXTENT`` set by hand) fitted by ``bench/fit_ranker.py`` on RELLIS-3D 000104 and
+SemanticKITTI 000750 (so their numbers are in-sample for the rules); the demo and KITTI 004139 only
+report them. The ground/segment thresholds, the grow tolerances and the click territory were
+chosen on RELLIS (``bench/regions.py``, this bench).
 
 Reported per dataset, preset and method: mean IoU after 1/3/5 clicks, NoC@80/85/90 (10 when
 never reached), drops (mean count per object of clicks that lowered IoU by > 0.05), median
