@@ -738,12 +738,12 @@ class ClientUI:
     def _draw_stroke(self, mask: Optional[npt.NDArray[np.bool_]], erase: bool) -> None:
         """The points under a stroke in progress, in the class colour (unlabelled colour for the eraser):
         over the scan in 3D, in the range image (``image_pixels``) in its view."""
-        if self.view == "image":
-            self._draw_image_soon(0.0)
-            return
         if self._stroke_cloud is not None:
             self._stroke_cloud.remove()
             self._stroke_cloud = None
+        if self.view == "image":
+            self._draw_image_soon(0.0)
+            return
         if mask is None or not mask.any():
             return
         idx = np.flatnonzero(mask)
