@@ -371,9 +371,10 @@ def describe(ctx: PromptContext, mask: BoolImage, *, source: str, raw: Optional[
 #   held out: demo rin 0.734 -> 0.759, rrr 0.734 -> 0.730, KITTI 0.734 -> 0.734. The ridge fit
 #   before it (no compactness) preferred large masks (held-out demo vehicle 0.99 -> 0.48).
 # - RANK_WEIGHTS: on the 2,274 refining prompts of two DAgger rounds (``--rounds 2``) started from
-#   this first-click rule and the ridge rule before. A third round, started from these, was worse
-#   on-policy (IoU@5 RELLIS rin 0.735 -> 0.687, SemanticKITTI 0.562 -> 0.513), as was the ridge
-#   fit of the same prompts (0.684 / 0.524), so these stay.
+#   this first-click rule and the ridge rule before (the second round ran the first's ridge refit).
+#   One more round, started from these, was worse on-policy (IoU@5 RELLIS rin 0.735 -> 0.687,
+#   SemanticKITTI 0.562 -> 0.513), as was the ridge fit of the same prompts (0.684 / 0.524), so
+#   these stay.
 # Tried and dropped before: a +0.1 bonus for the kept mask ("previous": on-policy IoU@5 RELLIS rrr
 # 0.609 -> 0.576, SemanticKITTI 0.495 -> 0.450); fitting on KITTI 004139's five cars and people too
 # (worse on the rest), so KITTI stays held out; extra first clicks per object at random deep pixels
