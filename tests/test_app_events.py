@@ -358,6 +358,11 @@ def test_a_ctrl_drag_paints_a_stroke_one_undoable_edit_and_erases_with_the_erase
     sem = semantic_of(_truth(demo))
     ui._gui_class.value = f"{GRASS} grass"
     ui._gui_radius.value = 1.0
+    catcher = client.scene.nodes["/stroke_catcher"]
+    assert not catcher.visible, "with the SAM click tool the catcher is not drawn (it costs every frame)"
+    ui._gui_tool.value = "brush"
+    ui._gui_tool.fire("update")
+    assert catcher.visible
     cam = np.asarray(ui.client.camera.position, float)
     ground = np.flatnonzero((sem == GRASS) & s.projection.is_owner)
     # a stroke through grass points: each drag event's ray from the camera through one of them
@@ -374,6 +379,7 @@ def test_a_ctrl_drag_paints_a_stroke_one_undoable_edit_and_erases_with_the_erase
     assert "brush stroke" in ui.message and "/stroke" in client.scene.nodes and client.scene.nodes["/stroke"].removed
     # the eraser tool: a stroke unlabels
     ui._gui_tool.value = "eraser"
+    ui._gui_tool.fire("update")
     _drag(client, ui, targets[:2])
     erased = np.zeros(len(s.labels), bool)
     for hit in ui.last_stroke:

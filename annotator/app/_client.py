@@ -696,10 +696,12 @@ class ClientUI:
 
     @_reported
     def on_stroke(self, phase: str, origin, target) -> None:
-        """A ctrl-drag in the scene (``phase`` "start", "update" or "end"; the pointer's ray runs from
-        ``origin``, the camera, through ``target``): the brush along the pointer's path, the eraser
-        with the eraser tool; the points it passes are shown as it goes and change on release, as one
+        """A ctrl-drag in the scene with the brush or eraser tool (``phase`` "start", "update" or
+        "end"; the pointer's ray runs from ``origin``, the camera, through ``target``): the tool along
+        the pointer's path; the points it passes are shown as it goes and change on release, as one
         undoable edit."""
+        if self._gui_tool.value not in ("brush", "eraser") and self._stroke is None:
+            return  # the tool changed as the drag began (the catcher is hidden now)
         with self.lock:
             s = self.session
             if phase == "start" or self._stroke is None or self._stroke[0] is not s:
@@ -725,15 +727,25 @@ class ClientUI:
 
     def _add_stroke_catcher(self) -> None:
         """An invisible sphere round the scene that takes ctrl-drags (viser's point clouds take no
-        drags): each drag event goes to ``on_stroke`` in order, on one worker thread of this tab."""
+        drags): each drag event goes to ``on_stroke`` in order, on one worker thread of this tab.
+        It is there with the brush and eraser tools only (``_sync_stroke_catcher``)."""
         catcher = self.client.scene.add_icosphere("/stroke_catcher", radius=STROKE_CATCHER_M, color=(0, 0, 0),
-                                                  opacity=0.0, side="double", cast_shadow=False, receive_shadow=False)
+                                                  opacity=0.0, side="double", cast_shadow=False, receive_shadow=False,
+                                                  visible=False)
+        self._catcher = catcher
+        self._gui_tool.on_update(lambda _e: self._sync_stroke_catcher())
+        self._sync_stroke_catcher()
 
         @catcher.on_drag("left", modifier="cmd/ctrl")
         async def _drag(event) -> None:  # async: viser awaits it on its loop, so the phases stay in order
             origin = tuple(self.client.camera.position)
             with contextlib.suppress(RuntimeError):  # the tab closed: its worker takes no more events
                 self._stroke_worker.submit(self.on_stroke, event.phase, origin, tuple(event.end_position))
+
+    def _sync_stroke_catcher(self) -> None:
+        # Drawn, even fully transparent, a sphere that fills the screen costs every frame a shading pass:
+        # in headless chromium (software WebGL, 100k points, the camera turning) frames took 2-2.5 times as long.
+        self._catcher.visible = self._gui_tool.value in ("brush", "eraser")
 
     def _draw_stroke(self, mask: Optional[npt.NDArray[np.bool_]], erase: bool) -> None:
         """The points under a stroke in progress, in the class colour (unlabelled colour for the eraser):
@@ -1085,7 +1097,7 @@ class ClientUI:
                 "class and instance; **1**-**9**, **0** pick a class (the key column of the class "
                 "table); shift-drag a box to assign/erase. Click tools (**T**): the brush paints the "
                 "class on the points within its radius of the clicked point, the eraser unlabels them; "
-                "**Ctrl**-drag paints a stroke (erases, with the eraser), one undoable edit per stroke; "
+                "with either, **Ctrl**-drag paints (or erases) a stroke, one undoable edit per stroke; "
                 "the polygon takes a vertex per click (keep the camera still) and **Enter** labels the "
                 "points inside. Protect keeps labelled points. Every edit saves at once and **Z** "
                 "undoes it. W A S D Q E and the arrow keys move the camera.\n\n"
