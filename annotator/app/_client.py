@@ -744,7 +744,7 @@ class ClientUI:
 
     def _sync_stroke_catcher(self) -> None:
         # Drawn, even fully transparent, a sphere that fills the screen costs every frame a shading pass:
-        # in headless chromium (software WebGL, 100k points, the camera turning) frames took 2-2.5 times as long.
+        # in headless chromium (software WebGL, 100k points, the camera turning) frames took 2.4-2.7 times as long.
         self._catcher.visible = self._gui_tool.value in ("brush", "eraser")
 
     def _draw_stroke(self, mask: Optional[npt.NDArray[np.bool_]], erase: bool) -> None:
