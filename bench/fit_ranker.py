@@ -15,6 +15,13 @@ fitting scans (in-sample).
 
     .venv/bin/python bench/fit_ranker.py [--only rellis,semantickitti] [--presets rin,rrr] [--rounds 2] [--min-points 100]
         [--out weights.json]   # then: bench/clicks.py --weights weights.json
+    .venv/bin/python bench/fit_ranker.py --first-clicks --min-points 100   # the first-click rule alone, in seconds
+
+``--first-clicks`` fits the first-click rule only and scores it exactly, without rollouts: a first
+prompt does not depend on the rule, so IoU@1 of any rule follows from each object's recorded first
+prompt. It prints IoU@1 of the shipped rule and of the refit on the fitting scans and on the held-out
+ones (the demo and KITTI 004139), over the objects ``bench/clicks.py`` measures (>= 200 points, the 24
+largest per scan).
 """
 
 from __future__ import annotations
@@ -107,6 +114,43 @@ def fit_stages(groups: list) -> dict[str, dict[str, float]]:
             for stage in ("first_click", "refining")}
 
 
+def record_first_prompts(seg: SamSegmenter, bs, preset: str, objects: list) -> list:
+    """(features, IoUs, object points) of each object's first prompt (the protocol's first click)."""
+    proj, ranges, labelled = bs.projection, bs.prepared.ranges, bs.labelled
+    out = []
+    for _, obj in objects:
+        click = farthest_from_boundary(proj.image_of(obj, fill=False))
+        s = seg.predict(bs.prepared, preset, np.array([click]), np.zeros((0, 2), np.int64))
+        masks = [backproject(c.mask, proj, ranges) for c in s.candidates]
+        ious = np.array([(m & obj & labelled).sum() / max(1, ((m | obj) & labelled).sum()) for m in masks])
+        out.append((np.stack([c.features for c in s.candidates]), ious, int(obj.sum())))
+    return out
+
+
+def first_clicks(args) -> None:
+    """``--first-clicks``: fit the first-click rule on the fitting scans' first prompts; IoU@1 of the
+    shipped rule and of the refit on every scan, held-out ones included."""
+    fitting = [part for part in args.only.split(",")]
+    seg = SamSegmenter(SegmenterConfig())
+    prompts: dict[str, list] = {}
+    for bs in load_scans(1):
+        for preset in args.presets.split(","):
+            if bs.presets is None or preset in bs.presets:
+                prompts[f"{bs.name} {preset}"] = record_first_prompts(seg, bs, preset, objects_of(bs, args.min_points)[:args.max_objects])
+    groups = [(f, iou, key, True) for key, rows in prompts.items() if any(part in key for part in fitting) for f, iou, _ in rows]
+    refit = fit_listwise(groups)
+    print(f"{len(groups)} first prompts fitted ({args.only}); IoU@1 over each scan's >= 200-point objects, the 24 largest:")
+    print(f"{'scan':<28} {'objects':>7} {'shipped':>8} {'refit':>8} {'oracle':>8}")
+    for key, rows in prompts.items():
+        measured = sorted([r for r in rows if r[2] >= 200], key=lambda r: -r[2])[:24]
+        if measured:
+            held = "" if any(part in key for part in fitting) else " (held out)"
+            print(f"{key + held:<28} {len(measured):>7} {top_choice_iou(measured, FIRST_CLICK_WEIGHTS):>8.3f} "
+                  f"{top_choice_iou(measured, refit):>8.3f} {np.mean([r[1].max() for r in measured]):>8.3f}")
+    if args.out:
+        Path(args.out).write_text(json.dumps({"first_click": refit, "refining": dict(RANK_WEIGHTS)}, indent=1))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", default="rellis,semantickitti", help="comma list of substrings of the fitting scans' names")
@@ -116,7 +160,10 @@ def main() -> None:
     ap.add_argument("--save", help="also write the recorded prompts (features, IoUs) to this .npz")
     ap.add_argument("--out", help="also write the fitted weights to this .json (bench/clicks.py --weights)")
     ap.add_argument("--min-points", type=int, default=200, help="smallest object")
+    ap.add_argument("--first-clicks", action="store_true", help="fit and score the first-click rule alone (exact, no rollouts)")
     args = ap.parse_args()
+    if args.first_clicks:
+        return first_clicks(args)
     scans = [bs for part in args.only.split(",") for bs in load_scans(0, only=part)]
     if not scans:
         sys.exit(f"no scan matches {args.only!r} (is ../shared/data there?)")
