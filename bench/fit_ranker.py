@@ -45,17 +45,22 @@ from annotator.segmenter import SamSegmenter, SegmenterConfig  # noqa: E402
 MAX_CLICKS = 10
 
 
+def candidate_points_and_ious(segmentation, bs, obj: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    """Each candidate of one prompt as (N,) points, and its point IoU with the object over non-void points."""
+    masks = [backproject(c.mask, bs.projection, bs.prepared.ranges) for c in segmentation.candidates]
+    return masks, np.array([(m & obj & bs.labelled).sum() / max(1, ((m | obj) & bs.labelled).sum()) for m in masks])
+
+
 def rollout(seg: SamSegmenter, bs, preset: str, obj: np.ndarray, policy: str, groups: list, key: str = "") -> list[float]:
     """One object through the protocol; appends (features, ious, key, first click?) per click to
     ``groups``; returns the IoUs kept."""
-    proj, ranges, labelled = bs.projection, bs.prepared.ranges, bs.labelled
+    proj = bs.projection
     obj_pix = proj.image_of(obj, fill=False)
-    lab_pix = proj.image_of(labelled, fill=False)
+    lab_pix = proj.image_of(bs.labelled, fill=False)
     pos, neg, state, kept_ious = [farthest_from_boundary(obj_pix)], [], None, []
     for _ in range(MAX_CLICKS):
         s = seg.predict(bs.prepared, preset, np.array(pos).reshape(-1, 2), np.array(neg).reshape(-1, 2), state=state)
-        masks = [backproject(c.mask, proj, ranges) for c in s.candidates]
-        ious = np.array([((m & obj & labelled).sum() / max(1, ((m | obj) & labelled).sum())) for m in masks])
+        masks, ious = candidate_points_and_ious(s, bs, obj)
         groups.append((np.stack([c.features for c in s.candidates]), ious, key, state is None))
         choice = int(np.argmax(ious)) if policy == "oracle" else 0
         kept_ious.append(float(ious[choice]))
@@ -116,21 +121,18 @@ def fit_stages(groups: list) -> dict[str, dict[str, float]]:
 
 def record_first_prompts(seg: SamSegmenter, bs, preset: str, objects: list) -> list:
     """(features, IoUs, object points) of each object's first prompt (the protocol's first click)."""
-    proj, ranges, labelled = bs.projection, bs.prepared.ranges, bs.labelled
     out = []
     for _, obj in objects:
-        click = farthest_from_boundary(proj.image_of(obj, fill=False))
+        click = farthest_from_boundary(bs.projection.image_of(obj, fill=False))
         s = seg.predict(bs.prepared, preset, np.array([click]), np.zeros((0, 2), np.int64))
-        masks = [backproject(c.mask, proj, ranges) for c in s.candidates]
-        ious = np.array([(m & obj & labelled).sum() / max(1, ((m | obj) & labelled).sum()) for m in masks])
-        out.append((np.stack([c.features for c in s.candidates]), ious, int(obj.sum())))
+        out.append((np.stack([c.features for c in s.candidates]), candidate_points_and_ious(s, bs, obj)[1], int(obj.sum())))
     return out
 
 
 def first_clicks(args) -> None:
     """``--first-clicks``: fit the first-click rule on the fitting scans' first prompts; IoU@1 of the
     shipped rule and of the refit on every scan, held-out ones included."""
-    fitting = [part for part in args.only.split(",")]
+    fitting = args.only.split(",")
     seg = SamSegmenter(SegmenterConfig())
     prompts: dict[str, list] = {}
     for bs in load_scans(1):
