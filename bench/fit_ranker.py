@@ -140,6 +140,8 @@ def first_clicks(args) -> None:
             if bs.presets is None or preset in bs.presets:
                 prompts[f"{bs.name} {preset}"] = record_first_prompts(seg, bs, preset, objects_of(bs, args.min_points)[:args.max_objects])
     groups = [(f, iou, key, True) for key, rows in prompts.items() if any(part in key for part in fitting) for f, iou, _ in rows]
+    if not groups:
+        sys.exit(f"no first prompts on scans matching {args.only!r} (is ../shared/data there?)")
     refit = fit_listwise(groups)
     print(f"{len(groups)} first prompts fitted ({args.only}); IoU@1 over each scan's >= 200-point objects, the 24 largest:")
     print(f"{'scan':<28} {'objects':>7} {'shipped':>8} {'refit':>8} {'oracle':>8}")
