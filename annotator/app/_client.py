@@ -745,6 +745,8 @@ class ClientUI:
     def _sync_stroke_catcher(self) -> None:
         # Drawn, even fully transparent, a sphere that fills the screen costs every frame a shading pass:
         # in headless chromium (software WebGL, 100k points, the camera turning) frames took 2.4-2.7 times as long.
+        if self._closed.is_set():  # the tab has gone (its tool can still change as it closes)
+            return
         self._catcher.visible = self._gui_tool.value in ("brush", "eraser")
 
     def _draw_stroke(self, mask: Optional[npt.NDArray[np.bool_]], erase: bool) -> None:
