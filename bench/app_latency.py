@@ -7,14 +7,18 @@ embedding cache:
 - cold first click: the page is opened as soon as the server runs and a vehicle is clicked at
   once, while SAM still encodes the scan: pointerdown to the first status that shows the click's
   marker (trees without a pending marker draw it with the mask: then it is the mask time), and
-  to the mask (the first mask of a freshly opened scan);
+  to the mask (the first mask of a freshly opened scan), and how much of the wait to the marker
+  the page's main thread was blocked (stalls of over 25 ms between 5 ms timer ticks: rendering a
+  frame of the scan in software WebGL blocks it, and the marker needs the next frame);
+- idle frames: viser renders a frame every second even when nothing changes; the median stall
+  of the page's main thread per frame, over 5 idle seconds (what any click may have to wait for);
 - warm clicks, once the scan and the next one are encoded (nothing left in the background): the median time from a click on the canvas to the
   mask's status arriving (the status element is sent right after the mask's points on the same
   websocket, so its arrival bounds them).
 
 Usage::
 
-    python bench/app_latency.py [--repo BEFORE_DIR] [--clicks 12] [--sam-threads 1] [--cold-target largest|ahead]
+    python bench/app_latency.py [--repo BEFORE_DIR] [--clicks 12] [--sam-threads 1] [--cold-target largest|ahead|unencoded]
 
 ``--sam-threads 1`` (default) leaves the second core of a 2-core machine to chromium, whose
 software WebGL renders on the CPU. Ratios after/before are printed when ``--repo`` is given.
@@ -36,17 +40,23 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+# In-page stall detector: a 5 ms timer; a gap of over 25 ms between ticks is the main thread blocked.
+STALLS_JS = """() => { window.__stalls = []; let last = performance.now();
+  setInterval(() => { const now = performance.now(); if (now - last > 25) window.__stalls.push([last, now - last]); last = now; }, 5); }"""
 
 
 def measure(data: Path, clicks: int, sam_threads: int, cold_target: str = "largest") -> dict:
     """Cold first click and warm click latencies of the tree on ``sys.path`` (run in a fresh process).
 
-    ``cold_target``: the first click goes to the largest object (``largest``), or to the object
-    most nearly straight ahead of the start view (``ahead``: the smallest |azimuth| of its centre).
+    ``cold_target``: the first click goes to the largest object (``largest``), to the object most
+    nearly straight ahead of the start view (``ahead``: the smallest |azimuth| of its centre), or to
+    the largest object whose SAM window is not encoded yet at the click (``unencoded``: the worst
+    case); each time the first such object the start view shows.
     """
     from annotator.app import AnnotationApp
     from annotator.app import _browser as B
     from annotator.core.labels import read_labels
+    from sam_adapter import pick_view
 
     gt = read_labels(data / "sequences" / "00" / "labels" / "000000.label")
     inst = gt >> 16
@@ -57,18 +67,31 @@ def measure(data: Path, clicks: int, sam_threads: int, cold_target: str = "large
     out: dict = {}
     try:
         with B.browser_page(f"http://127.0.0.1:{port}") as page:
+            page.evaluate(STALLS_JS)
             ui = app.clients[-1]
             B.wait_camera(ui, (-22.0, 0.0, 18.0), timeout=60)
             out["stage_at_first_click"] = app.workspace.preparation(0).stage
             pts = ui.session.scan.points
+            s = ui.session
+            views = s.segmenter.windows(s.prepared, s.preset).views
+            window_of = lambda k: pick_view(views, float(np.median(s.projection.pixel_col[(inst == k) & s.projection.is_owner])))  # noqa: E731
             if cold_target == "ahead":
-                first = min(objects, key=lambda k: abs(np.arctan2(*pts[inst == k].mean(0)[[1, 0]])))
+                ranked = sorted(objects, key=lambda k: abs(np.arctan2(*pts[inst == k].mean(0)[[1, 0]])))
+            elif cold_target == "unencoded":  # the worst case: the click's window still to encode, the largest such object
+                ranked = sorted(objects, key=lambda k: (s.segmenter.is_encoded(s.prepared, s.preset, window_of(k)),
+                                                        -int((inst == k).sum())))
             else:
-                first = max(objects, key=lambda k: int((inst == k).sum()))
-            vehicle = inst == first
+                ranked = sorted(objects, key=lambda k: -int((inst == k).sum()))
+            for first in ranked:  # the first of them the start view shows (a point the click can hit)
+                vehicle = inst == first
+                idx = np.flatnonzero(vehicle & s.projection.is_owner)
+                target = B.clickable_point(ui, idx[:: max(1, len(idx) // 40)], vehicle, page=page)
+                if target is not None:
+                    break
+            else:
+                raise RuntimeError("the start view shows no object to click")
             out["cold_target_azimuth_deg"] = float(np.degrees(np.arctan2(*pts[vehicle].mean(0)[[1, 0]])))
-            idx = np.flatnonzero(vehicle & ui.session.projection.is_owner)
-            target = B.clickable_point(ui, idx[:: max(1, len(idx) // 40)], vehicle, page=page)
+            out["cold_window_encoded"] = bool(s.segmenter.is_encoded(s.prepared, s.preset, window_of(first)))
             x, y = B.screen_of(page, ui, ui.session.scan.points[target])
             page.mouse.click(x, y)
             st = B.wait_status(page, lambda st: st["mask_seq"] > 0, timeout=180)
@@ -83,6 +106,11 @@ def measure(data: Path, clicks: int, sam_threads: int, cold_target: str = "large
                 if (mask === null && s.mask_seq > 0) mask = t - t0;
               }
               return [marker, mask]; }""")
+            out["cold_marker_stalled_ms"] = page.evaluate("""(end) => {
+              const t0 = window.__ann.down[window.__ann.down.length - 1];
+              let ms = 0;
+              for (const [t, d] of window.__stalls) ms += Math.max(0, Math.min(t + d, t0 + end) - Math.max(t, t0));
+              return ms; }""", out["cold_marker_ms"])
             ui.discard()
             t0 = time.time()  # warm: this scan and the next one (prefetched) encoded, nothing in the background
             while any(app.workspace.preparation(k).stage not in ("ready", "failed") for k in (0, 1)) and time.time() - t0 < 300:
@@ -106,6 +134,11 @@ def measure(data: Path, clicks: int, sam_threads: int, cold_target: str = "large
                     prompt_ms.append(B.status(page)["prompt_ms"])
                 ui.discard()
                 time.sleep(0.3)
+            time.sleep(1.0)
+            page.evaluate("() => { window.__stalls = []; }")
+            time.sleep(5.0)
+            stalls = [d for _, d in page.evaluate("() => window.__stalls")]
+            out["idle_frame_stall_ms"] = statistics.median(stalls) if stalls else 0.0
             out.update(warm_median_ms=statistics.median(lat), warm_p90_ms=float(np.percentile(lat, 90)),
                        warm_prompt_ms=statistics.median(prompt_ms), warm_clicks=len(lat), missed=missed)
     finally:
@@ -132,8 +165,9 @@ def main() -> int:
     ap.add_argument("--clicks", type=int, default=12)
     ap.add_argument("--data", type=Path, default=None, help="demo folder (default: generate 2 frames)")
     ap.add_argument("--sam-threads", type=int, default=1, help="onnxruntime threads (0: every core)")
-    ap.add_argument("--cold-target", choices=("largest", "ahead"), default="largest",
-                    help="the cold click's object: the largest, or the one straight ahead of the start view")
+    ap.add_argument("--cold-target", choices=("largest", "ahead", "unencoded"), default="largest",
+                    help="the cold click's object: the largest, the one straight ahead of the start view, "
+                         "or the largest whose SAM window is still to encode (the worst case)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
@@ -154,9 +188,11 @@ def main() -> int:
         shutil.rmtree(tmp, ignore_errors=True)
     for name, r in results.items():
         marker = r.get("cold_server_marker_ms")
-        print(f"{name:6s}: cold first click -> marker {r['cold_marker_ms']:.0f} ms, -> mask {r['cold_mask_ms']:.0f} ms "
+        print(f"{name:6s}: cold first click -> marker {r['cold_marker_ms']:.0f} ms (the page's main thread stalled "
+              f"{r['cold_marker_stalled_ms']:.0f} ms of it; idle, each frame stalls it {r['idle_frame_stall_ms']:.0f} ms), -> mask {r['cold_mask_ms']:.0f} ms "
               f"(server: event -> marker sent {'-' if marker is None else f'{marker:.0f}'} ms, -> mask sent "
-              f"{r['cold_server_mask_ms']:.0f} ms; scan {r['stage_at_first_click']} at the click; target at "
+              f"{r['cold_server_mask_ms']:.0f} ms; scan {r['stage_at_first_click']} at the click, its window "
+              f"{'encoded' if r.get('cold_window_encoded') else 'not encoded yet'}; target at "
               f"{r['cold_target_azimuth_deg']:.0f} deg); warm click -> mask "
               f"median {r['warm_median_ms']:.0f} ms, p90 {r['warm_p90_ms']:.0f} ms over {r['warm_clicks']} clicks "
               f"(Session.prompt median {r['warm_prompt_ms']:.0f} ms; {r['missed']} lost); sam threads {args.sam_threads or 'all'}")
