@@ -71,15 +71,18 @@ def measure(data: Path, clicks: int, sam_threads: int, cold_target: str = "large
             ui = app.clients[-1]
             B.wait_camera(ui, (-22.0, 0.0, 18.0), timeout=60)
             out["stage_at_first_click"] = app.workspace.preparation(0).stage
-            pts = ui.session.scan.points
             s = ui.session
+            pts = s.scan.points
             views = s.segmenter.windows(s.prepared, s.preset).views
             window_of = lambda k: pick_view(views, float(np.median(s.projection.pixel_col[(inst == k) & s.projection.is_owner])))  # noqa: E731
+            is_encoded = getattr(s.segmenter, "is_encoded", None)  # older trees lack it
+            encoded = (lambda k: bool(is_encoded(s.prepared, s.preset, window_of(k)))) if is_encoded else (lambda k: None)  # noqa: E731
             if cold_target == "ahead":
                 ranked = sorted(objects, key=lambda k: abs(np.arctan2(*pts[inst == k].mean(0)[[1, 0]])))
             elif cold_target == "unencoded":  # the worst case: the click's window still to encode, the largest such object
-                ranked = sorted(objects, key=lambda k: (s.segmenter.is_encoded(s.prepared, s.preset, window_of(k)),
-                                                        -int((inst == k).sum())))
+                if is_encoded is None:
+                    raise RuntimeError("--cold-target unencoded: this tree's segmenter cannot say what is encoded")
+                ranked = sorted(objects, key=lambda k: (encoded(k), -int((inst == k).sum())))
             else:
                 ranked = sorted(objects, key=lambda k: -int((inst == k).sum()))
             for first in ranked:  # the first of them the start view shows (a point the click can hit)
@@ -91,8 +94,8 @@ def measure(data: Path, clicks: int, sam_threads: int, cold_target: str = "large
             else:
                 raise RuntimeError("the start view shows no object to click")
             out["cold_target_azimuth_deg"] = float(np.degrees(np.arctan2(*pts[vehicle].mean(0)[[1, 0]])))
-            out["cold_window_encoded"] = bool(s.segmenter.is_encoded(s.prepared, s.preset, window_of(first)))
-            x, y = B.screen_of(page, ui, ui.session.scan.points[target])
+            out["cold_window_encoded"] = encoded(first)
+            x, y = B.screen_of(page, ui, pts[target])
             page.mouse.click(x, y)
             st = B.wait_status(page, lambda st: st["mask_seq"] > 0, timeout=180)
             out["cold_server_marker_ms"] = st.get("marker_ms")  # click event -> marker sent (trees that send one)
@@ -192,7 +195,7 @@ def main() -> int:
               f"{r['cold_marker_stalled_ms']:.0f} ms of it; idle, each frame stalls it {r['idle_frame_stall_ms']:.0f} ms), -> mask {r['cold_mask_ms']:.0f} ms "
               f"(server: event -> marker sent {'-' if marker is None else f'{marker:.0f}'} ms, -> mask sent "
               f"{r['cold_server_mask_ms']:.0f} ms; scan {r['stage_at_first_click']} at the click, its window "
-              f"{'encoded' if r.get('cold_window_encoded') else 'not encoded yet'}; target at "
+              f"{ {True: 'encoded', False: 'not encoded yet'}.get(r.get('cold_window_encoded'), 'unknown')}; target at "
               f"{r['cold_target_azimuth_deg']:.0f} deg); warm click -> mask "
               f"median {r['warm_median_ms']:.0f} ms, p90 {r['warm_p90_ms']:.0f} ms over {r['warm_clicks']} clicks "
               f"(Session.prompt median {r['warm_prompt_ms']:.0f} ms; {r['missed']} lost); sam threads {args.sam_threads or 'all'}")
