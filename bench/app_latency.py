@@ -36,6 +36,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -73,14 +74,20 @@ def measure(data: Path, clicks: int, sam_threads: int, cold_target: str = "large
             out["stage_at_first_click"] = app.workspace.preparation(0).stage
             s = ui.session
             pts = s.scan.points
-            views = s.segmenter.windows(s.prepared, s.preset).views
-            window_of = lambda k: pick_view(views, float(np.median(s.projection.pixel_col[(inst == k) & s.projection.is_owner])))  # noqa: E731
-            is_encoded = getattr(s.segmenter, "is_encoded", None)  # older trees lack it
-            encoded = (lambda k: bool(is_encoded(s.prepared, s.preset, window_of(k)))) if is_encoded else (lambda k: None)  # noqa: E731
+            can_tell = hasattr(s.segmenter, "is_encoded")  # older trees' segmenters cannot say
+
+            def encoded(k) -> Optional[bool]:
+                """Whether object k's SAM window is encoded already (None when the tree cannot say)."""
+                if not can_tell:
+                    return None
+                col = float(np.median(s.projection.pixel_col[(inst == k) & s.projection.is_owner]))
+                view = pick_view(s.segmenter.windows(s.prepared, s.preset).views, col)
+                return bool(s.segmenter.is_encoded(s.prepared, s.preset, view))
+
             if cold_target == "ahead":
                 ranked = sorted(objects, key=lambda k: abs(np.arctan2(*pts[inst == k].mean(0)[[1, 0]])))
             elif cold_target == "unencoded":  # the worst case: the click's window still to encode, the largest such object
-                if is_encoded is None:
+                if not can_tell:
                     raise RuntimeError("--cold-target unencoded: this tree's segmenter cannot say what is encoded")
                 ranked = sorted(objects, key=lambda k: (encoded(k), -int((inst == k).sum())))
             else:
