@@ -64,9 +64,14 @@ def _bench_scan(name, scan, gt, **kw) -> BenchScan:
     return BenchScan(name, PreparedScan(scan), np.asarray(gt, np.uint32), **kw)
 
 
-def load_scans(demo_frames: int = 2, *, only: Optional[str] = None, rellis_sensor: Optional[str] = None) -> list[BenchScan]:
+def load_scans(demo_frames: int = 2, *, only: Optional[str] = None, rellis_sensor: Optional[str] = None,
+               kitti_instances: bool = False) -> list[BenchScan]:
     """The benchmark scans: generated demo frames, RELLIS-3D 000104, SemanticKITTI 000750 and
-    KITTI 004139 (objects only, everything else void) when ../shared/data holds them."""
+    KITTI 004139 (objects only, everything else void) when ../shared/data holds them.
+
+    ``kitti_instances``: KITTI 004139's ground truth keeps its box instances (as
+    ``kitti-instances/004139``), so touching boxes of one class (a group of pedestrians) are
+    separate objects, not one as the standard protocol's class components make them."""
     out: list[BenchScan] = []
     want = lambda name: only is None or only in name  # noqa: E731
     if demo_frames and want("demo"):
@@ -91,8 +96,11 @@ def load_scans(demo_frames: int = 2, *, only: Optional[str] = None, rellis_senso
     kitti = SHARED / "kitti" / "004139.bin"
     if kitti.exists() and want("kitti/004139"):
         scan = load_scan(kitti, labels=False)
-        objects = semantic_of(np.fromfile(SHARED / "kitti" / "004139_objects.label", dtype=np.uint32))
-        out.append(_bench_scan("kitti/004139", scan, objects))
+        labels = np.fromfile(SHARED / "kitti" / "004139_objects.label", dtype=np.uint32)
+        if kitti_instances:  # semantic | instance << 16: every box its own "class"
+            out.append(_bench_scan("kitti-instances/004139", scan, labels))
+        else:
+            out.append(_bench_scan("kitti/004139", scan, semantic_of(labels)))
     return out
 
 

@@ -27,8 +27,13 @@ Reported per dataset, preset and method: mean IoU after 1/3/5 clicks, NoC@80/85/
 never reached), drops (mean count per object of clicks that lowered IoU by > 0.05), median
 click latency; then the mean IoU at every click index.
 
+KITTI 004139's ground truth is its 3D boxes. Its largest class component (386 points) holds
+five pedestrians standing side by side at 17-20 m, each its own depth segment, so the
+protocol asks for the group from a click on one of them; ``--kitti-instances`` takes each box
+as an object instead (what a person labelling instances wants from a click).
+
     .venv/bin/python bench/clicks.py [--only rellis] [--presets rin,rrr] [--methods ours,crop,geometry]
-                                     [--max-objects 25] [--json out.json]
+                                     [--max-objects 25] [--kitti-instances] [--json out.json]
 """
 
 from __future__ import annotations
@@ -235,6 +240,8 @@ def main() -> None:
                     "annotator.candidates.RANK_WEIGHTS and FIRST_CLICK_WEIGHTS")
     ap.add_argument("--rellis-sensor", help="sensor profile (name or .json) for the RELLIS scan, e.g. one from "
                                             "'annotator calibrate fit' (default: the packaged os1-64)")
+    ap.add_argument("--kitti-instances", action="store_true",
+                    help="KITTI 004139's objects are its boxes (touching pedestrians apart), not class components")
     args = ap.parse_args()
     methods = args.methods.split(",")
     unknown = set(methods) - {"ours", "crop", "geometry"}
@@ -285,13 +292,14 @@ def main() -> None:
         if enc is not None:
             entry["encode_s"].append(enc)
 
-    for bs in load_scans(args.demo_frames, only=args.only, rellis_sensor=args.rellis_sensor):
+    for bs in load_scans(args.demo_frames, only=args.only, rellis_sensor=args.rellis_sensor,
+                         kitti_instances=args.kitti_instances):
         objs = pick_objects(objects_of(bs, args.min_points), args.max_objects, args.pick)
         if not objs:
             print(f"  {bs.name}: no object with >= {args.min_points} points", file=sys.stderr)
             continue
         group = bs.name.split("/")[0]
-        run = lambda segment: [ObjectResult(bs.name, c, int(o.sum()), *run_object(bs, o, segment)) for c, o in objs]  # noqa: E731
+        run = lambda segment: [ObjectResult(bs.name, c & 0xFFFF, int(o.sum()), *run_object(bs, o, segment)) for c, o in objs]  # noqa: E731
         if "geometry" in methods:
             record(group, "-", "geometry", run(geometry_segment(bs)))
         for preset in args.presets.split(","):
