@@ -24,7 +24,7 @@ from typing import Callable, Optional, TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from calibration import Calibration, calibrate
+from calibration import Calibration, calibrate, estimate_normals
 from sam_adapter import CHANNEL_FOR_LETTER, build_pseudo_rgb
 
 from .core.errors import AnnotatorError
@@ -91,6 +91,21 @@ class PreparedScan:
             AnnotatorError: the scan cannot be calibrated (no intensity field, no valid point).
         """
         return self.memo("calibration", lambda: calibrate(self.scan, self.profile, projection=self.projection))
+
+    @property
+    def normals(self) -> npt.NDArray[np.float32]:
+        """(N, 3) unit normals: the calibration's, or, for a scan without intensity (which cannot
+        be calibrated), ``calibration.estimate_normals`` on the same grid: normals are geometry only."""
+
+        def compute() -> npt.NDArray[np.float32]:
+            try:
+                return self.calibration.normals
+            except AnnotatorError:
+                if self.scan.num_valid == 0:
+                    raise
+                return estimate_normals(self.scan, self.profile, projection=self.projection).normals
+
+        return self.memo("normals", compute)
 
     @property
     def ranges(self) -> npt.NDArray[np.float32]:
@@ -165,9 +180,9 @@ class PreparedScan:
             return np.where(scan.valid, scan.intensity * np.float32(self.profile.intensity_scale), 0).astype(np.float32)
         if channel == "height":
             return np.where(scan.valid, scan.points[:, 2], 0).astype(np.float32)
-        cal = self.calibration
         if channel.startswith("normal_"):
-            return np.ascontiguousarray(cal.normals[:, "xyz".index(channel[-1])])
+            return np.ascontiguousarray(self.normals[:, "xyz".index(channel[-1])])
+        cal = self.calibration
         values = getattr(cal, channel)
         # Points calibration drops (too close) carry no value: NaN, so scaling and colours skip them.
         return np.where(cal.valid, values, np.nan).astype(np.float32)

@@ -26,6 +26,10 @@ from annotator.io import load_scan
 from annotator.prepared import PreparedScan
 from annotator.regions import mask_components
 
+# Presets of channels that need no intensity (range, height, normals), for scans without it.
+GEOMETRY_PRESETS = {a + b + c for a in "rhxyz" for b in "rhxyz" for c in "rhxyz"}
+
+
 @dataclass
 class BenchScan:
     """One benchmark scan with its ground truth.
@@ -92,7 +96,8 @@ def load_scans(demo_frames: int = 2, *, only: Optional[str] = None, rellis_senso
         scan = load_scan(sk)
         train = np.load(SHARED / "semantickitti-o3dml" / "000750_labels.npy").reshape(-1)
         raw = load_ontology("semantic-kitti").to_raw(train)
-        out.append(_bench_scan("semantickitti/000750", scan, raw, presets={"rrr", "hhh"}, ontology="semantic-kitti"))
+        out.append(_bench_scan("semantickitti/000750", scan, raw, presets=GEOMETRY_PRESETS,
+                               ontology="semantic-kitti"))
     kitti = SHARED / "kitti" / "004139.bin"
     if kitti.exists() and want("kitti/004139"):
         scan = load_scan(kitti, labels=False)

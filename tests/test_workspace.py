@@ -314,3 +314,23 @@ def test_close_while_a_prefetch_is_starting_its_thread(tmp_path, monkeypatch):
     ws.prefetch(0)
     closer.join(30)
     assert not closer.is_alive() and closer_errors == []
+
+
+def test_normal_presets_work_on_a_scan_without_intensity(tmp_path):
+    """Normals are geometry: an x,y,z-only scan cannot be calibrated, but it has normals, and the
+    normals it gets are the ones calibration gives the same points with an intensity field."""
+    from annotator.core.errors import AnnotatorError
+    from annotator.io import load_scan
+
+    folder = _scans(tmp_path / "scans", n=1, points=20000)
+    with_intensity = np.fromfile(folder / "000000.bin", np.float32).reshape(-1, 4)
+    np.save(tmp_path / "xyz.npy", with_intensity[:, :3])
+    xyz = PreparedScan(load_scan(tmp_path / "xyz.npy"))
+    with pytest.raises(AnnotatorError, match="intensity"):
+        xyz.calibration
+    image = xyz.pseudo_rgb("xyz")
+    assert image.shape[:2] == xyz.projection.shape and image[xyz.projection.filled].any()
+    calibrated = PreparedScan(load_scan(folder / "000000.bin"))
+    assert xyz.projection.shape == calibrated.projection.shape
+    np.testing.assert_allclose(xyz.values("normal_z"), calibrated.values("normal_z"), atol=1e-5)
+    assert xyz.computed["normals"] == 1
