@@ -49,7 +49,7 @@ from .core.errors import AnnotatorError
 from .core.labels import instance_of, pack_labels, read_labels, semantic_of, write_labels
 from .core.ontology import load_ontology
 from .io import Dataset, Frame, format_poses, open_dataset, read_poses
-from .prepared import PreparedScan, check_preset
+from .prepared import PreparedScan, check_preset, default_preset
 from .propagation import PropagationConfig, propagate, to_world
 
 SOURCE_NONE, SOURCE_PERSON, SOURCE_PROPAGATED, SOURCE_MODEL, SOURCE_PROPOSAL = 0, 1, 2, 3, 4
@@ -68,7 +68,7 @@ class AutolabelConfig:
         propagate: keyframe spacing K; 0 labels every frame on its own.
         propagation: how labels are carried (``annotator.propagation.PropagationConfig``).
         ontology: class ids of the ground guess and of the summary's class names.
-        preset: pseudo-RGB channels SAM sees.
+        preset: pseudo-RGB channels SAM sees; None: each scan's ``annotator.prepared.default_preset``.
         threads: onnxruntime / torch threads per worker.
     """
 
@@ -78,7 +78,7 @@ class AutolabelConfig:
     propagate: int = 0
     propagation: PropagationConfig = PropagationConfig()
     ontology: str = "rellis"
-    preset: str = "rin"
+    preset: Optional[str] = None
     threads: int = 1
 
     def __post_init__(self) -> None:
@@ -89,7 +89,8 @@ class AutolabelConfig:
             raise AnnotatorError("propagation gates must be >= 0, the consensus gate >= 1 and k >= 1")
         if self.threads < 1:
             raise AnnotatorError(f"threads {self.threads}: must be at least 1")
-        check_preset(self.preset)
+        if self.preset is not None:
+            check_preset(self.preset)
         if not (self.proposals or self.model or self.propagate):
             raise AnnotatorError("nothing to do: enable proposals, give a model or propagate labels")
 
@@ -211,7 +212,7 @@ class Labeler:
         from .proposals import ProposalConfig, propose
 
         segmenter = self.segmenter if self.config.sam else None
-        proposals = propose(prepared, segmenter, ProposalConfig(preset=self.config.preset), ontology=self.ontology)
+        proposals = propose(prepared, segmenter, ProposalConfig(preset=self.config.preset or default_preset(prepared.scan)), ontology=self.ontology)
         instance = first_instance
         for p in proposals:
             idx = p.indices

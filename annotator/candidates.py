@@ -57,6 +57,7 @@ class Candidate:
         token: SAM's mask token (0-3), -1 for geometry.
         low_res: (256, 256) float32 SAM logits to refine from on the next click, or None.
         window: the SAM window it was decoded in, -1 for geometry.
+        image: for SAM's masks of a prompt's second image (``SamSegmenter.second_image``), that image's preset.
     """
 
     mask: BoolImage
@@ -67,6 +68,7 @@ class Candidate:
     window: int = -1
     features: Optional[npt.NDArray[np.float64]] = field(default=None, repr=False)  # ``describe``, for the ranking
     edit: str = ""  # "+" / "-": the mask kept so far with this candidate added / only its part inside kept
+    image: str = ""
 
     @property
     def label(self) -> str:
@@ -80,7 +82,8 @@ class Candidate:
         elif self.source == "grow":
             what = "like surface"
         else:
-            what = f"SAM mask {self.token}" + (" (snapped)" if self.source == "sam+snap" else "")
+            what = (f"SAM mask {self.token}" + (f" of the {self.image} image" if self.image else "")
+                    + (" (snapped)" if self.source == "sam+snap" else ""))
         if self.edit == "+":
             return f"previous mask + {what}"
         if self.edit == "-":

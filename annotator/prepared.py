@@ -54,6 +54,13 @@ def check_preset(preset: str) -> str:
     return p
 
 
+def default_preset(scan: Scan) -> str:
+    """``"rin"`` (range, intensity, near-range reflectivity), or ``"rrr"`` for a scan without an
+    intensity field (x, y, z only), whose prompts also ask SAM on its height image
+    (``annotator.segmenter.SegmenterConfig.second_image``)."""
+    return "rrr" if "no_intensity" in scan.extra else "rin"
+
+
 class PreparedScan:
     """One scan with a profile, and the derived arrays every consumer shares.
 

@@ -255,7 +255,7 @@ def _sam_mask(prepared: PreparedScan, segmenter: "SamSegmenter", preset: str, cl
     box = [x0, view.to_view([[0.0, float(max(rows[0] - m, 0))]])[0, 1],
            x0 + span_w, view.to_view([[0.0, float(min(rows[-1] + m, h - 1))]])[0, 1]]
     pred = segmenter.predictor.predict(click, [1.0], box=box, multimask=True,
-                                       embedding=segmenter.encode_view(prepared, preset, k))
+                                       embedding=segmenter.encode_view(prepared, preset, k, second=False))
     masks = [view.to_source(mk, fill=False) for mk in pred.masks]
     return max(masks, key=lambda mk: _iou(mk, cluster))
 

@@ -81,6 +81,15 @@ class SegmenterConfig:
     snap: bool = True  # also propose each SAM mask snapped to the depth segments it covers
     snap_share: float = 0.5  # a segment joins a snapped mask when the mask covers this share of it
     geometry: bool = True  # propose the depth segment of the clicks (and the ground patch of a ground click)
+    # A preset of geometry channels only (``r h x y z``: a scan without intensity) also asks SAM on this
+    # preset's image ("" for none), whose masks join the candidates. Chosen on SemanticKITTI 000750, where
+    # hhh alone was the best of rrr, hhh, rhh, rrh, hhz and xyz (IoU@5 0.610 against rrr's 0.562), and
+    # rrr with hhh's masks beside its own gave 0.338 / 0.489 / 0.562 -> 0.377 / 0.524 / 0.596 (IoU@1/3/5);
+    # held out: RELLIS-3D 000104 rrr 0.591 / 0.675 / 0.715 -> 0.591 / 0.675 / 0.725 (hhh alone 0.667 at 5),
+    # KITTI 004139 unchanged, the demo (rrr) 0.730 / 0.818 / 0.834 -> 0.734 / 0.817 / 0.836. On rin (RELLIS) it
+    # gave nothing (0.735 -> 0.733 at 5), so presets that show intensity do not get it. It costs one more
+    # decode per click and one more encode per window.
+    second_image: str = "hhh"
     join_seams: bool = False  # continue the best mask into the next window when it runs into a window edge
     refine_candidates: bool = True  # refining decodes give all SAM candidates too (else SAM's own pick)
     # a refining click only adds (positive) or removes (negative) points of the kept mask, and only in the
@@ -204,21 +213,37 @@ class SamSegmenter:
 
         return prepared.memo(f"sam_windows:{preset}:{c.window_width}:{c.overlap}:{c.view_height}", plan)
 
+    def second_image(self, preset: str) -> Optional[str]:
+        """The preset of the other image a prompt on ``preset`` asks SAM on (``config.second_image``), or None."""
+        second = self.config.second_image
+        preset = check_preset(preset)
+        if not second or second == preset or any(letter not in "rhxyz" for letter in preset):
+            return None
+        return check_preset(second)
+
     def encode_view(self, prepared: PreparedScan, preset: str, k: int, *, cancel: Optional[EncodeCancel] = None,
-                    prompt: bool = False):
-        """Embedding of view ``k`` (from the cache when known).
+                    prompt: bool = False, second: bool = True):
+        """Embedding of view ``k`` (from the cache when known); with ``second``, view ``k`` of the
+        preset's second image (``second_image``) is encoded too, as its prompts decode there.
 
         ``cancel``: another thread may stop the encode (``sam_adapter.EncodeCancelled``; nothing is
         cached). ``prompt``: a prompt waits for it, so it runs with ``config.prompt_threads``.
         """
+        embedding = self._encode(prepared, preset, k, cancel, prompt)
+        other = self.second_image(preset) if second else None
+        if other is not None:
+            self._encode(prepared, other, k, cancel, prompt)
+        return embedding
+
+    def _encode(self, prepared: PreparedScan, preset: str, k: int, cancel: Optional[EncodeCancel], prompt: bool):
         win = self.windows(prepared, preset)
         predictor = self.prompt_predictor if prompt else self.predictor
         return predictor.encode(win.views[k].crop(win.image), key=self._key(win, k), cancel=cancel)
 
     def is_encoded(self, prepared: PreparedScan, preset: str, k: int) -> bool:
-        """Whether view ``k``'s embedding is cached (in memory or on disk)."""
-        win = self.windows(prepared, preset)
-        return self._key(win, k) in self.cache
+        """Whether view ``k``'s embeddings (its second image's too) are cached (in memory or on disk)."""
+        presets = [preset] + [p for p in [self.second_image(preset)] if p]
+        return all(self._key(self.windows(prepared, p), k) in self.cache for p in presets)
 
     def _key(self, win: ScanWindows, k: int) -> str:
         v = win.views[k]
@@ -316,7 +341,8 @@ class SamSegmenter:
                 ) -> "Segmentation":
         """Ranked candidate masks from (row, col) pixel prompts, and how to refine each.
 
-        The window of the last positive click (or of the box centre) gives SAM's candidates;
+        The window of the last positive click (or of the box centre) gives SAM's candidates (on a
+        preset of geometry channels only, from the second image too: ``second_image``);
         every other window that holds a positive click adds its best mask to all of them, so
         a wide object is covered by clicking along it. Within a window, a click added to the
         previous prompt refines the previous mask (``state``: SAM's low-res logits fed back).
@@ -325,6 +351,7 @@ class SamSegmenter:
         """
         c = self.config
         win = self.windows(prepared, preset)
+        second = self.second_image(preset)
         segments, areas, solid = self.segments(prepared)
         pos = np.asarray(positive, np.int64).reshape(-1, 2)
         neg = np.asarray(negative, np.int64).reshape(-1, 2)
@@ -373,6 +400,12 @@ class SamSegmenter:
                 embedding=self.encode_view(prepared, preset, k, prompt=True))
             found = [Candidate(view.to_source(pred.masks[m], fill=False), float(pred.scores[m]), "sam",
                                int(pred.tokens[m]), pred.low_res[m], k) for m in range(len(pred.scores))]
+            if k == active and second is not None and len(k_xy):
+                # the same clicks on the second image, decoded afresh (its masks are no prior for this image's)
+                other = self.predictor.predict(view.to_view(k_xy), k_lab, multimask=True,
+                                               embedding=self._encode(prepared, second, k, None, True))
+                found += [Candidate(view.to_source(other.masks[m], fill=False), float(other.scores[m]), "sam",
+                                    int(other.tokens[m]), None, k, image=second) for m in range(len(other.scores))]
             if k == active:
                 sam, active_clicks = found, (k_xy, k_lab)
             else:  # another window of a wide object: its best mask joins every candidate
@@ -411,7 +444,7 @@ class SamSegmenter:
             territory = click_territory(segments.shape, newest[:2], neg if direction else pos,
                                         row_weight=c.territory_row_weight)
 
-        def propose(mask, source, *, raw=None, sam_score=0.0, token=-1, low_res=None, window=-1):
+        def propose(mask, source, *, raw=None, sam_score=0.0, token=-1, low_res=None, window=-1, image=""):
             if editing:
                 raw = mask if raw is None else raw
                 mask = local_edit(kept_before, mask, newest[:2], direction, territory=territory)
@@ -421,13 +454,13 @@ class SamSegmenter:
             f = describe(ctx, mask, source=source, raw=raw, sam_score=sam_score, token=token)
             edit = "" if not editing or source == "previous" else "+" if direction else "-"
             weights = self.weights if refining else self.first_click_weights
-            proposals.append(Candidate(mask, score(f, weights), source, token, low_res, window, f, edit))
+            proposals.append(Candidate(mask, score(f, weights), source, token, low_res, window, f, edit, image))
 
         for x in sam:
-            propose(x.mask, "sam", sam_score=x.score, token=x.token, low_res=x.low_res, window=x.window)
+            propose(x.mask, "sam", sam_score=x.score, token=x.token, low_res=x.low_res, window=x.window, image=x.image)
             if c.snap:
                 propose(snap(x.mask, segments, areas, solid, min_share=c.snap_share), "sam+snap", raw=x.mask,
-                        sam_score=x.score, token=x.token, low_res=x.low_res, window=x.window)
+                        sam_score=x.score, token=x.token, low_res=x.low_res, window=x.window, image=x.image)
         if c.geometry and clicked is not None:
             propose(clicked, "segment")
         if c.geometry and (~solid[ids[ids > 0]]).any():  # a click on the ground: its ground patch

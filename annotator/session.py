@@ -33,7 +33,7 @@ from .core.errors import AnnotatorError, SaveError
 from .core.labels import instance_of, pack_labels, semantic_of, write_labels
 from .core.scan import Scan
 from .io import default_label_path, load_scan
-from .prepared import PreparedScan, check_preset
+from .prepared import PreparedScan, check_preset, default_preset
 
 if TYPE_CHECKING:
     from .segmenter import Segmentation
@@ -181,7 +181,8 @@ class Session:
         label_path: where labels are saved (default: the scan's label file or beside it).
         segmenter: the 2D segmenter of prompts; or ``segmenter_factory`` makes it on the first
             click (default: a new SAM segmenter).
-        preset: pseudo-RGB channels SAM sees (``"rin"``: range, intensity, near-range reflectivity).
+        preset: pseudo-RGB channels SAM sees (default ``annotator.prepared.default_preset``: ``"rin"``,
+            range, intensity, near-range reflectivity; ``"rrr"`` for a scan without intensity).
         autosave: write the labels (atomically) after every edit, so none is ever lost.
         journal: keep the undo history in a journal beside the labels (``annotator._journal``),
             so undo works across restarts and after a workspace closed the session; read back here.
@@ -190,11 +191,11 @@ class Session:
 
     def __init__(self, prepared: PreparedScan, *, label_path: Optional[Path] = None,
                  segmenter: Optional[Segmenter] = None, segmenter_factory: Optional[Callable[[], Segmenter]] = None,
-                 preset: str = "rin", autosave: bool = False,
+                 preset: Optional[str] = None, autosave: bool = False,
                  journal: bool = False, classes: Optional[frozenset[int]] = None) -> None:
         scan = prepared.scan
         self.prepared = prepared
-        self.preset = check_preset(preset)
+        self.preset = check_preset(preset) if preset else default_preset(scan)
         if label_path is None and scan.path is None:
             raise AnnotatorError("scan has no path: pass label_path to save its labels")
         self.label_path = Path(label_path) if label_path else (scan.label_path or default_label_path(scan.path))
@@ -219,7 +220,7 @@ class Session:
         self._retired = False
 
     @classmethod
-    def open(cls, path: str | Path, *, preset: str = "rin", sensor=None, labels: "str | Path | None" = None,
+    def open(cls, path: str | Path, *, preset: Optional[str] = None, sensor=None, labels: "str | Path | None" = None,
              segmenter: Optional[Segmenter] = None, recording_frame: int = 0, **kwargs) -> "Session":
         """Load a scan (sensor auto-detected) with its labels when a label file exists.
 

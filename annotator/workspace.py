@@ -63,7 +63,7 @@ class Workspace:
         path: a scan file, a folder of scans, or a SemanticKITTI / RELLIS-3D layout.
         profile: sensor profile name or object (``--sensor``); default detected per scan.
         labels_dir: where labels are read and written (default: beside the scans).
-        preset: pseudo-RGB channels SAM sees.
+        preset: pseudo-RGB channels SAM sees; None: each scan's ``annotator.prepared.default_preset``.
         segmenter: the 2D segmenter every session shares; default SAM with ``segmenter_config``,
             made on first use (loading the model takes about a second).
         keep: sessions kept open beyond those that cannot be evicted.
@@ -79,7 +79,7 @@ class Workspace:
     """
 
     def __init__(self, path: str | Path, *, profile=None, labels_dir: "str | Path | None" = None,
-                 preset: str = "rin", segmenter: Optional[Segmenter] = None, segmenter_config=None,
+                 preset: Optional[str] = None, segmenter: Optional[Segmenter] = None, segmenter_config=None,
                  keep: int = 4, autosave: bool = True, ontology: Optional[Ontology] = None,
                  import_labels: bool = False) -> None:
         if labels_dir is not None and Path(labels_dir).exists() and not Path(labels_dir).is_dir():
@@ -89,7 +89,7 @@ class Workspace:
         for folder in {Path(f.label_path).parent for f in self.dataset.frames}:
             remove_stale_temps(folder)
         self.profile = profile
-        self.preset = check_preset(preset)
+        self.preset = check_preset(preset) if preset else None
         self.keep = keep
         self.autosave = autosave
         self._segmenter = segmenter

@@ -21,7 +21,9 @@ candidate ranking rules (``annotator.candidates.FIRST_CLICK_WEIGHTS`` and ``RANK
 the compactness scale ``COMPACT_EXTENT`` set by hand) fitted by ``bench/fit_ranker.py`` on RELLIS-3D 000104 and
 SemanticKITTI 000750 (so their numbers are in-sample for the rules); the demo and KITTI 004139 only
 report them. The ground/segment thresholds, the grow tolerances and the click territory were
-chosen on RELLIS (``bench/regions.py``, this bench).
+chosen on RELLIS (``bench/regions.py``, this bench). The second image of range-only presets
+(``SegmenterConfig.second_image``, hhh) was chosen on SemanticKITTI 000750 (``--presets hhh``,
+``--set second_image=`` to switch it off) and is reported on RELLIS rrr, KITTI and the demo.
 
 Reported per dataset, preset and method: mean IoU after 1/3/5 clicks, NoC@80/85/90 (10 when
 never reached), drops (mean count per object of clicks that lowered IoU by > 0.05), median
@@ -252,8 +254,8 @@ def main() -> None:
     for item in args.set:
         name, _, text = item.partition("=")
         kind = type(getattr(SegmenterConfig, name, None))
-        if kind not in (bool, int, float, tuple):
-            ap.error(f"--set {item}: {name!r} is not a number, flag or tuple field of SegmenterConfig")
+        if kind not in (bool, int, float, tuple, str):
+            ap.error(f"--set {item}: {name!r} is not a number, flag, text or tuple field of SegmenterConfig")
         try:
             if kind is tuple:  # a comma list of numbers, "" for none
                 value = tuple(float(v) for v in text.split(",") if v.strip())

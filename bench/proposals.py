@@ -199,7 +199,7 @@ def main() -> None:
         if segmenter is not None:
             t = time.perf_counter()
             for k in segmenter.encode_order(bs.prepared, preset):
-                segmenter.encode_view(bs.prepared, preset, k)
+                segmenter.encode_view(bs.prepared, preset, k, second=False)
             enc = time.perf_counter() - t
             t = time.perf_counter()
             refined = propose(bs.prepared, segmenter, config, ontology=ontology)

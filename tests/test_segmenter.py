@@ -175,6 +175,28 @@ def test_candidates_are_ranked_and_cycle(sam_model, demo_scan):
     assert np.array_equal(p.cycle(), s.to_points(p.candidates[1].mask)) and p.shown == 1
 
 
+def test_a_range_only_preset_asks_sam_on_the_height_image_too(sam_model, demo_scan):
+    """rrr (what a scan without intensity has) also decodes its clicks on the hhh image: both
+    windows are encoded, and hhh's masks are candidates, named so in the panel; rin does not."""
+    s = Session.open(demo_scan, preset="rrr")
+    seg = s.segmenter
+    vehicle = semantic_of(s.labels) == 8
+    click = _click_inside(s, vehicle)
+    p = s.prompt()
+    p.click(click)
+    k = p._segmentation.active
+    assert seg.is_encoded(s.prepared, "rrr", k) and seg.is_encoded(s.prepared, "hhh", k)
+    second = [c for c in p.candidates if c.image == "hhh"]
+    assert len(second) >= 6 and {c.source for c in second} == {"sam", "sam+snap"}  # raw and snapped
+    assert all("of the hhh image" in c.label and c.low_res is None for c in second)
+    assert sum(c.image == "" and c.source.startswith("sam") for c in p.candidates) >= 6  # rrr's own masks too
+    assert seg.second_image("rrr") == "hhh" and seg.second_image("xyz") == "hhh"
+    assert seg.second_image("rin") is None and seg.second_image("hhh") is None
+    q = Session.open(demo_scan, preset="rin", segmenter=seg).prompt()
+    q.click(click)
+    assert not any(c.image for c in q.candidates)
+
+
 def test_regions_of_like_surface_are_candidates_and_cross_window_edges(sam_model, demo_scan):
     """A click on the demo's ground proposes regions grown over the whole image: they stay on the
     ground and run past the edges of the SAM window the click was decoded in (no seams)."""

@@ -334,3 +334,18 @@ def test_normal_presets_work_on_a_scan_without_intensity(tmp_path):
     assert xyz.projection.shape == calibrated.projection.shape
     np.testing.assert_allclose(xyz.values("normal_z"), calibrated.values("normal_z"), atol=1e-5)
     assert xyz.computed["normals"] == 1
+
+
+def test_a_scan_without_intensity_opens_with_the_range_preset(tmp_path):
+    """rin needs intensity: an x,y,z-only scan defaults to rrr (an explicit preset stays as asked)."""
+    folder = _scans(tmp_path / "scans", n=1, points=5000)
+    xyz = tmp_path / "xyz" / "000000.npy"
+    xyz.parent.mkdir()
+    np.save(xyz, np.fromfile(folder / "000000.bin", np.float32).reshape(-1, 4)[:, :3])
+    assert Session.open(folder / "000000.bin").preset == "rin"
+    s = Session.open(xyz)
+    assert s.preset == "rrr" and s.prepared.pseudo_rgb(s.preset).any()
+    assert Session.open(xyz, preset="hhh").preset == "hhh"
+    ws = Workspace(xyz.parent, labels_dir=tmp_path / "labels", segmenter=DiskSegmenter())
+    assert ws.prepare(0).stage == "ready" and ws.session(0).preset == "rrr"
+    assert Workspace(folder, labels_dir=tmp_path / "labels2", segmenter=DiskSegmenter()).session(0).preset == "rin"

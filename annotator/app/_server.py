@@ -45,7 +45,7 @@ class AnnotationApp:
         ontology: ``"rellis"``, ``"semantic-kitti"`` or an ontology file.
         sensor: sensor profile name or file (default: detected).
         preset: pseudo-RGB channels of SAM and the range image (default ``"rin"``: range,
-            intensity, near-range reflectivity).
+            intensity, near-range reflectivity; ``"rrr"`` for a scan without intensity).
         segmenter: the 2D segmenter (default: SAM with ``sam_threads`` onnxruntime threads;
             1 leaves a core to the browser when both run on one small machine).
         point_size: drawn point size in metres; every frame's cost grows with it on software WebGL.
@@ -59,7 +59,7 @@ class AnnotationApp:
     """
 
     def __init__(self, path: str | Path, *, labels_dir: "str | Path | None" = None, ontology: str = "rellis",
-                 sensor: Optional[str] = None, preset: str = "rin", segmenter=None,
+                 sensor: Optional[str] = None, preset: Optional[str] = None, segmenter=None,
                  click_tolerance_deg: float = 0.6, sam_threads: Optional[int] = None,
                  point_size: float = POINT_SIZE, model: "str | Path | None" = None, learn: bool = False,
                  blink: bool = True, import_labels: bool = True) -> None:

@@ -30,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=1, metavar="T", help="model threads per worker (default 1)")
     p.add_argument("--ontology", default="rellis", help="rellis, semantic-kitti or an ontology file")
     p.add_argument("--sensor", default=None, metavar="NAME|JSON", help="sensor profile (default: detected)")
-    p.add_argument("--preset", default="rin", help="SAM's pseudo-RGB channels (default rin)")
+    p.add_argument("--preset", default=None, help="SAM's pseudo-RGB channels (default rin; rrr for a scan without intensity)")
     group = p.add_mutually_exclusive_group()
     group.add_argument("--resume", action="store_true", default=True,
                        help="skip frames already labelled in OUT (the default)")

@@ -26,9 +26,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--ontology", default="rellis", help="rellis, semantic-kitti or an ontology file (default rellis)")
     p.add_argument("--sensor", default=None, metavar="NAME|JSON",
                    help="sensor profile name or .json, e.g. one from 'annotator calibrate fit' (default: detected)")
-    p.add_argument("--preset", default="rin",
+    p.add_argument("--preset", default=None,
                    help="three channel letters of the pseudo-RGB image SAM and the range image show "
-                        "(default rin: range, intensity, near-range reflectivity; also rrr, iii, nnn, hhh, xyz, ...)")
+                        "(default rin: range, intensity, near-range reflectivity, and rrr for a scan without "
+                        "intensity; also iii, nnn, hhh, xyz, ...)")
     p.add_argument("--sam-threads", type=int, default=None, metavar="N",
                    help="onnxruntime threads for SAM (default: every core; 1 leaves a core to a browser on the same machine)")
     p.add_argument("--point-size", type=float, default=0.05, metavar="M",
