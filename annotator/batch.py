@@ -212,7 +212,8 @@ class Labeler:
         from .proposals import ProposalConfig, propose
 
         segmenter = self.segmenter if self.config.sam else None
-        proposals = propose(prepared, segmenter, ProposalConfig(preset=self.config.preset or default_preset(prepared.scan)), ontology=self.ontology)
+        preset = self.config.preset or default_preset(prepared.scan)
+        proposals = propose(prepared, segmenter, ProposalConfig(preset=preset), ontology=self.ontology)
         instance = first_instance
         for p in proposals:
             idx = p.indices
