@@ -64,7 +64,9 @@ def run(args: argparse.Namespace) -> int:
     app.check_first_frame()
     from ..core.sensors import unfitted_warning
 
-    unfitted = unfitted_warning(app.workspace.session(0).prepared.profile)
+    first = app.workspace.session(0)
+    shows_reflectivity = bool(set(first.preset) & set("ne"))  # the warning is about what reflectivity shows
+    unfitted = unfitted_warning(first.prepared.profile) if shows_reflectivity else None
     if unfitted:
         print(f"annotator: warning: {unfitted}", file=sys.stderr)
     signal.signal(signal.SIGTERM, _interrupt)  # `kill` saves like Ctrl-C does
