@@ -229,21 +229,18 @@ class SamSegmenter:
         ``cancel``: another thread may stop the encode (``sam_adapter.EncodeCancelled``; nothing is
         cached). ``prompt``: a prompt waits for it, so it runs with ``config.prompt_threads``.
         """
-        embedding = self._encode(prepared, preset, k, cancel, prompt)
-        other = self.second_image(preset) if second else None
-        if other is not None:
-            self._encode(prepared, other, k, cancel, prompt)
-        return embedding
-
-    def _encode(self, prepared: PreparedScan, preset: str, k: int, cancel: Optional[EncodeCancel], prompt: bool):
         win = self.windows(prepared, preset)
         predictor = self.prompt_predictor if prompt else self.predictor
-        return predictor.encode(win.views[k].crop(win.image), key=self._key(win, k), cancel=cancel)
+        embedding = predictor.encode(win.views[k].crop(win.image), key=self._key(win, k), cancel=cancel)
+        other = self.second_image(preset) if second else None
+        if other is not None:
+            self.encode_view(prepared, other, k, cancel=cancel, prompt=prompt, second=False)
+        return embedding
 
     def is_encoded(self, prepared: PreparedScan, preset: str, k: int) -> bool:
         """Whether view ``k``'s embeddings (its second image's too) are cached (in memory or on disk)."""
-        presets = [preset] + [p for p in [self.second_image(preset)] if p]
-        return all(self._key(self.windows(prepared, p), k) in self.cache for p in presets)
+        presets = (preset, self.second_image(preset))
+        return all(self._key(self.windows(prepared, p), k) in self.cache for p in presets if p)
 
     def _key(self, win: ScanWindows, k: int) -> str:
         v = win.views[k]
@@ -397,13 +394,13 @@ class SamSegmenter:
                 view.to_view(k_xy) if len(k_xy) else None, k_lab if len(k_xy) else None,
                 box=view.box_to_view([box[1], box[0], box[3], box[2]]) if box is not None and k == active else None,
                 mask_input=prev[2] if refine else None, multimask=c.refine_candidates or not refine,
-                embedding=self.encode_view(prepared, preset, k, prompt=True))
+                embedding=self.encode_view(prepared, preset, k, prompt=True, second=False))
             found = [Candidate(view.to_source(pred.masks[m], fill=False), float(pred.scores[m]), "sam",
                                int(pred.tokens[m]), pred.low_res[m], k) for m in range(len(pred.scores))]
             if k == active and second is not None and len(k_xy):
                 # the same clicks on the second image, decoded afresh (its masks are no prior for this image's)
                 other = self.predictor.predict(view.to_view(k_xy), k_lab, multimask=True,
-                                               embedding=self._encode(prepared, second, k, None, True))
+                                               embedding=self.encode_view(prepared, second, k, prompt=True, second=False))
                 found += [Candidate(view.to_source(other.masks[m], fill=False), float(other.scores[m]), "sam",
                                     int(other.tokens[m]), None, k, image=second) for m in range(len(other.scores))]
             if k == active:

@@ -606,7 +606,7 @@ def test_a_click_during_a_background_encode_cancels_it_and_gets_its_window_first
     log, started, lock = [], threading.Event(), threading.Lock()
     real = seg.encode_view
 
-    def encode_view(prepared, preset, k, *, cancel=None, prompt=False):  # the real encoder, calls logged
+    def encode_view(prepared, preset, k, *, cancel=None, prompt=False, **kw):  # the real encoder, calls logged
         with lock:
             log.append(("start", k, prompt))
         if cancel is not None and not started.is_set():
@@ -616,7 +616,7 @@ def test_a_click_during_a_background_encode_cancels_it_and_gets_its_window_first
                     break
                 time.sleep(0.1)
         try:
-            out = real(prepared, preset, k, cancel=cancel, prompt=prompt)
+            out = real(prepared, preset, k, cancel=cancel, prompt=prompt, **kw)
         except EncodeCancelled:
             with lock:
                 log.append(("cancelled", k, prompt))
@@ -667,11 +667,11 @@ def test_a_click_on_the_window_being_encoded_waits_for_that_encode(app):
     log, started, lock = [], threading.Event(), threading.Lock()
     real = seg.encode_view
 
-    def encode_view(prepared, preset, k, *, cancel=None, prompt=False):
+    def encode_view(prepared, preset, k, *, cancel=None, prompt=False, **kw):
         if cancel is not None:
             started.set()
         try:
-            out = real(prepared, preset, k, cancel=cancel, prompt=prompt)
+            out = real(prepared, preset, k, cancel=cancel, prompt=prompt, **kw)
         except Exception as exc:
             with lock:
                 log.append((type(exc).__name__, k, prompt))
