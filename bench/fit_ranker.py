@@ -176,16 +176,20 @@ def main() -> None:
     for rnd in range(args.rounds):
         seg = SamSegmenter(SegmenterConfig(rank_weights=tuple(weights["refining"].items()),
                                            first_click_weights=tuple(weights["first_click"].items())))
-        curves = {"oracle": [], "rule": []}
+        curves: dict[str, dict[str, list]] = {"oracle": {}, "rule": {}}  # policy -> run -> per-object IoUs
         for bs in scans:
             for preset in args.presets.split(","):
                 if bs.presets is not None and preset not in bs.presets:
                     continue
                 for k, (_, obj) in enumerate(objects_of(bs, args.min_points)[:args.max_objects]):
-                    for policy in curves:
-                        curves[policy].append(rollout(seg, bs, preset, obj, policy, groups, f"{bs.name}/{k}"))
-        for policy, c in curves.items():
-            print(f"round {rnd} {policy:6s} mean IoU per click:", " ".join(f"{v:.3f}" for v in np.mean(c, 0)))
+                    for policy, runs in curves.items():
+                        runs.setdefault(f"{bs.name} {preset}", []).append(
+                            rollout(seg, bs, preset, obj, policy, groups, f"{bs.name}/{k}"))
+        for policy, runs in curves.items():
+            every = [c for run in runs.values() for c in run]
+            print(f"round {rnd} {policy:6s} mean IoU per click:", " ".join(f"{v:.3f}" for v in np.mean(every, 0)))
+            for run, c in runs.items():  # the oracle per run: how far the best candidate at every click gets
+                print(f"    {run:<26} {len(c):>3} objects:", " ".join(f"{v:.3f}" for v in np.mean(c, 0)))
         weights = fit_stages(groups)
         for stage, w in weights.items():
             own = [g for g in groups if g[3] == (stage == "first_click")]
