@@ -39,13 +39,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..batch import Autolabel, AutolabelConfig
+    from ..batch import Autolabel, AutolabelConfig, output_paths
+    from ..core.lock import folder_lock, writer_lock
 
     config = AutolabelConfig(proposals=args.proposals, sam=args.sam, model=args.model, propagate=args.propagate,
                              ontology=args.ontology, preset=args.preset, threads=args.threads)
     job = Autolabel(args.dataset, args.out, config, labels_dir=args.labels_dir, sensor=args.sensor,
                     resume=not args.force)
-    summary = job.run(engine=args.engine, workers=args.workers)
+    frames = job.labeler.dataset.frames
+    written = {folder_lock(job.out)} | {folder_lock(output_paths(job.out, f)[0].parent) for f in frames}
+    with writer_lock(written, "autolabel"):
+        summary = job.run(engine=args.engine, workers=args.workers)
     print(json.dumps({k: summary[k] for k in ("scans", "labelled", "already_done", "seconds", "scans_per_minute")}))
     for name, reason in summary["skipped"].items():
         print(f"annotator: skipped {name}: {reason}")

@@ -36,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ..core.errors import AnnotatorError
     from ..core.labels import read_labels
+    from ..core.lock import folder_lock, writer_lock
     from ..core.ontology import load_ontology
     from ..export import export, parse_split
     from ..io import open_dataset
@@ -50,8 +51,10 @@ def run(args: argparse.Namespace) -> int:
         path = dataset.frames[i].label_path
         return read_labels(path) if path.exists() else None
 
-    summary = export(dataset, labels_of, ontology, out, split=parse_split(args.split, dataset.sequences),
-                     submission=args.submission, as_zip=args.zip, stats=not args.no_stats,
-                     mmdet3d=args.format == "mmdet3d")
+    written = () if args.zip else {folder_lock(out)} | {folder_lock((out / f.export_path).parent) for f in dataset.frames}
+    with writer_lock(written, "export"):
+        summary = export(dataset, labels_of, ontology, out, split=parse_split(args.split, dataset.sequences),
+                         submission=args.submission, as_zip=args.zip, stats=not args.no_stats,
+                         mmdet3d=args.format == "mmdet3d")
     print(json.dumps(summary))
     return 0

@@ -39,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
     # Passive OpenMP waiting keeps a background run from starving other work (set before torch starts its pool).
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from ..core.errors import AnnotatorError
+    from ..core.lock import file_lock, writer_lock
     from ..prelabel import TrainConfig, train_dataset
 
     if args.epochs is None and args.minutes is None:
@@ -50,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(config=args.config, width=args.width, epochs=args.epochs, minutes=args.minutes,
                       batch_size=args.batch_size, lr=args.lr, log_signal=not args.linear_signal, seed=args.seed,
                       threads=args.threads, device=args.device)
-    train_dataset(args.dataset, cfg, args.out, resume=args.resume, labels_dir=args.labels_dir,
-                  ontology=args.ontology, val_frames=args.val_frames, sensor=args.sensor,
-                  log=lambda line: print(line, flush=True))
+    with writer_lock([file_lock(args.out)], "train"):
+        train_dataset(args.dataset, cfg, args.out, resume=args.resume, labels_dir=args.labels_dir,
+                      ontology=args.ontology, val_frames=args.val_frames, sensor=args.sensor,
+                      log=lambda line: print(line, flush=True))
     return 0
