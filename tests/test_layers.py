@@ -22,6 +22,7 @@ LAYERS = [
               "annotator.propagation")),
     ("prepared", ("annotator.prepared",)),
     ("segmenter+session", ("annotator.segmenter", "annotator.candidates", "annotator.session", "annotator._journal",
+                           "annotator._recovery",
                            "annotator.evaluation", "annotator.demo", "annotator.proposals", "annotator.prelabel",
                            "annotator.odometry")),
     ("workspace", ("annotator.workspace", "annotator.batch", "annotator.export", "annotator.learning")),
