@@ -17,9 +17,11 @@ on the same scan never see each other's clicks.
 from __future__ import annotations
 
 import functools
+import os
 import threading
 import traceback
 import weakref
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Collection, Optional, Protocol
@@ -27,16 +29,49 @@ from typing import TYPE_CHECKING, Callable, Collection, Optional, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from ._journal import EDIT, REDO, UNDO, Journal
+from ._journal import EDIT, REDO, UNDO, Journal, labels_crc
 from .backprojection import backproject
 from .core.errors import AnnotatorError, SaveError
-from .core.labels import instance_of, pack_labels, semantic_of, write_labels
+from .core.labels import instance_of, pack_labels, read_labels, semantic_of, write_labels
 from .core.scan import Scan
 from .io import default_label_path, load_scan
 from .prepared import PreparedScan, check_preset, default_preset
 
 if TYPE_CHECKING:
     from .segmenter import Segmentation
+
+
+@dataclass(frozen=True)
+class DiskStamp:
+    """What a file was: size, mtime and inode (``exists`` False: no file), and the checksum of its labels when known."""
+
+    size: int
+    mtime_ns: int
+    inode: int
+    crc: Optional[int] = None
+
+    @classmethod
+    def of(cls, path: Path, crc: Optional[int]) -> "DiskStamp":
+        try:
+            st = os.stat(path)
+        except OSError:
+            return cls(-1, 0, 0, crc)
+        return cls(st.st_size, st.st_mtime_ns, st.st_ino, crc)
+
+    @property
+    def exists(self) -> bool:
+        return self.size >= 0
+
+    def same_file(self, other: "DiskStamp") -> bool:
+        return (self.size, self.mtime_ns, self.inode) == (other.size, other.mtime_ns, other.inode)
+
+
+def _file_crc(path: Path) -> Optional[int]:
+    """The labels checksum of a label file's bytes, None when it cannot be read."""
+    try:
+        return zlib.crc32(Path(path).read_bytes())
+    except OSError:
+        return None
 
 
 class Segmenter(Protocol):
@@ -154,6 +189,8 @@ def _edit(method):
             if self._retired:
                 raise AnnotatorError(f"{self.label_path.name}: this session was closed to free memory; "
                                      "open the frame again to edit it")
+            if self.read_only:
+                raise AnnotatorError(f"{self.label_path.name}: opened read-only; edits are not possible")
             before = self.revision
             try:
                 result = method(self, *args, **kwargs)
@@ -187,12 +224,20 @@ class Session:
         journal: keep the undo history in a journal beside the labels (``annotator._journal``),
             so undo works across restarts and after a workspace closed the session; read back here.
         classes: the semantic ids ``assign`` accepts (an ontology's); None: any 16-bit id.
+        read_only: every edit is refused and nothing is written (not even the journal's compaction).
+
+    Saving never writes blindly over a change made behind the session's back: before each write
+    the label file is compared with what the session last read or wrote (size, mtime, inode,
+    then checksum) and the scan file with what it opened (``disk_conflict``). A change makes the
+    save fail with the reason in ``conflict`` (the edits stay in memory) until
+    ``resolve_conflict`` reloads the file or keeps these labels.
     """
 
     def __init__(self, prepared: PreparedScan, *, label_path: Optional[Path] = None,
                  segmenter: Optional[Segmenter] = None, segmenter_factory: Optional[Callable[[], Segmenter]] = None,
                  preset: Optional[str] = None, autosave: bool = False,
-                 journal: bool = False, classes: Optional[frozenset[int]] = None) -> None:
+                 journal: bool = False, classes: Optional[frozenset[int]] = None,
+                 read_only: bool = False) -> None:
         scan = prepared.scan
         self.prepared = prepared
         self.preset = check_preset(preset) if preset else default_preset(scan)
@@ -205,8 +250,15 @@ class Session:
         self.history = History()
         self.journal = Journal(self.label_path) if journal else None
         self.classes = classes
+        self.read_only = read_only
+        # what the label and scan files were when read: a save compares the disk with these first
+        self._disk: Optional[DiskStamp] = DiskStamp.of(self.label_path, labels_crc(self.labels)) \
+            if scan.labels is not None else DiskStamp.of(self.label_path, None)
+        self._scan_stamp = DiskStamp.of(scan.path, None) if scan.path is not None else None
+        self.conflict: Optional[str] = None  # why the disk holds something else than the session expects
+        self._conflict_seen: Optional[DiskStamp] = None
         if self.journal is not None:
-            self.journal.load(self.labels, self.history)
+            self.journal.load(self.labels, self.history, write=not read_only)
         self.revision = 0  # bumped on every change; clients compare it to know they are stale
         self.saved_revision = 0
         self.save_error: Optional[str] = None  # why the last save of the labels failed; None once saved
@@ -419,6 +471,13 @@ class Session:
         with self._lock:
             own = path is None or Path(path) == self.label_path
             target = Path(path) if path else self.label_path
+            if own:
+                if self.read_only:
+                    raise SaveError(f"{target}: opened read-only; labels not saved")
+                conflict = self.disk_conflict()
+                if conflict is not None:
+                    self.save_error = conflict
+                    raise SaveError(conflict + "; the edits are kept in memory")
             try:
                 out = write_labels(target, self.labels)
             except OSError as exc:
@@ -428,6 +487,7 @@ class Session:
                 self.save_error = reason
                 raise SaveError(reason + "; the edits are kept in memory and saving is retried") from None
             if own:
+                self._disk = DiskStamp.of(target, labels_crc(self.labels))
                 self.saved_revision = self.revision
                 self.save_error = None
                 if self._journal_stale and self.journal is not None:  # written again now that the disk takes writes
@@ -437,6 +497,66 @@ class Session:
                     except OSError:
                         pass
             return out
+
+    def disk_conflict(self) -> Optional[str]:
+        """Why writing the label file now would overwrite something this session never saw, or None.
+
+        The scan file changed since it was opened (its labels would not fit it), or the label file
+        changed since it was read or written (another server, ``autolabel``, a script): a changed
+        size, mtime or inode, and then a changed checksum (a file touched but not changed is fine).
+        Sets ``conflict``; a change is read once, not on every retry.
+        """
+        with self._lock:
+            if self._scan_stamp is not None and DiskStamp.of(self.scan.path, None) != self._scan_stamp:
+                self.conflict = (f"{self.scan.path}: the scan changed on disk since it was opened; its labels are "
+                                 "not written over it (unsaved edits go to the recovery file at shutdown)")
+                return self.conflict
+            now = DiskStamp.of(self.label_path, None)
+            if not now.exists and not self.label_path.parent.is_dir():
+                self.conflict = None  # the folder is gone, not the file: the write says why it fails
+                return None
+            if self._disk is not None and now.same_file(self._disk):
+                self.conflict = None
+                return None
+            if self._conflict_seen is not None and now.same_file(self._conflict_seen):
+                return self.conflict
+            crc = _file_crc(self.label_path) if now.exists else None
+            if now.exists and crc is not None and self._disk is not None and crc == self._disk.crc:
+                self._disk = DiskStamp(now.size, now.mtime_ns, now.inode, crc)  # touched, not changed
+                self.conflict = None
+                return None
+            self._conflict_seen = now
+            what = "was deleted" if not now.exists else "changed on disk"
+            self.conflict = (f"{self.label_path}: {what} since this server read it (another server, autolabel or a "
+                             "script?); not overwritten: reload it, or keep these labels")
+            return self.conflict
+
+    @_edit
+    def resolve_conflict(self, *, keep_mine: bool, author: str = "") -> str:
+        """End a label file ``conflict``: ``keep_mine`` writes these labels over the file (the file's
+        contents are kept beside it first, ``.NAME.label.replaced``); else the file's labels become
+        the session's, as one undoable edit (undo brings these back). Returns what was done."""
+        with self._lock:
+            if self.disk_conflict() is None:
+                return "no conflict: the label file is as this server last saw it"
+            if self._scan_stamp is not None and DiskStamp.of(self.scan.path, None) != self._scan_stamp:
+                raise AnnotatorError(self.conflict)
+            exists = os.path.lexists(self.label_path)
+            disk = read_labels(self.label_path, len(self.labels)) if exists else np.zeros_like(self.labels)
+            self._disk = DiskStamp.of(self.label_path, labels_crc(disk))
+            self.conflict, self._conflict_seen = None, None
+            if keep_mine:
+                kept = ""
+                if exists:
+                    backup = self.label_path.with_name(f".{self.label_path.name}.replaced")
+                    write_labels(backup, disk)
+                    kept = f"; the file's labels are kept in {backup}"
+                self.saved_revision = self.revision - 1  # marks the labels unsaved: written now, or by the next retry
+                if self.autosave:
+                    self.save()
+                return f"kept these labels, written over the file{kept}"
+            edit = self._apply(np.arange(len(disk)), disk, "reload the label file from disk", author)
+            return f"reloaded the label file from disk ({edit.size} points changed; Z undoes)"
 
     def labels_copy(self) -> npt.NDArray[np.uint32]:
         """(N,) a consistent copy of the labels (taken under the lock)."""
@@ -479,6 +599,8 @@ class Session:
             # before the labels: a crash in between cuts the history, never corrupts it
             try:
                 self.journal.append(kind, edit, self.labels, back)
+                if self.journal.outgrown(self.history):  # old edits dropped off the history: not kept for ever
+                    self.journal.rewrite(self.history, self.labels)
             except OSError:  # a partial journal must not be replayed; the next good save rewrites it
                 self.journal.discard()
                 self._journal_stale = True

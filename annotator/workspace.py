@@ -17,6 +17,7 @@ their labels, so it comes back when a frame is reopened, after eviction or a res
 
 from __future__ import annotations
 
+import os
 import threading
 import traceback
 from collections import OrderedDict
@@ -25,8 +26,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Literal, Optional
 
+import numpy as np
 from sam_adapter import EncodeCancel, EncodeCancelled
 
+from . import _recovery
 from .core.atomic import remove_stale_temps
 from .core.errors import AnnotatorError, SaveError
 from .core.ontology import Ontology
@@ -75,19 +78,28 @@ class Workspace:
             sequence (``demo_truth.json``) is not imported: its labels are the ground truth to
             check against, and the demo is labelled from scratch.
 
-    Temp files that killed writes left in the label folders are removed on opening.
+        read_only: sessions refuse every edit and nothing is written (another process holds
+            the labels: ``serve --read-only``).
+
+    Temp files that killed writes left in the label folders are removed on opening. A frame
+    that fails to open is remembered (``preparation`` says why) and not opened again until its
+    scan or label file changes. Labels that cannot be saved (a read-only or full disk, a label
+    file changed behind the session's back) are kept in a recovery file (``annotator._recovery``)
+    while saves fail and at ``close``.
     """
 
     def __init__(self, path: str | Path, *, profile=None, labels_dir: "str | Path | None" = None,
                  preset: Optional[str] = None, segmenter: Optional[Segmenter] = None, segmenter_config=None,
                  keep: int = 4, autosave: bool = True, ontology: Optional[Ontology] = None,
-                 import_labels: bool = False) -> None:
+                 import_labels: bool = False, read_only: bool = False) -> None:
         if labels_dir is not None and Path(labels_dir).exists() and not Path(labels_dir).is_dir():
             raise AnnotatorError(f"{labels_dir}: --labels-dir is a file, not a folder")
         self.dataset = open_dataset(path, profile, labels_dir=labels_dir)
         self.ontology = ontology
-        for folder in {Path(f.label_path).parent for f in self.dataset.frames}:
-            remove_stale_temps(folder)
+        self.read_only = read_only
+        if not read_only:
+            for folder in {Path(f.label_path).parent for f in self.dataset.frames}:
+                remove_stale_temps(folder)
         self.profile = profile
         self.preset = check_preset(preset) if preset else None
         self.keep = keep
@@ -105,10 +117,13 @@ class Workspace:
         self._threads: dict[int, threading.Thread] = {}
         self._closing = threading.Event()
         self._lock = threading.RLock()
+        self._failed: dict[int, tuple[tuple, AnnotatorError]] = {}  # frame -> (its files' stamps, why it failed)
+        self._recovery_name = _recovery.new_path()
+        self.recovery_path: Optional[Path] = None  # this run's recovery file while it holds unsaved labels
         # where the dataset itself keeps each frame's labels (None: no import)
         self._own_labels: Optional[list[Path]] = None
         self.imported: dict[int, str] = {}  # frame -> what the import did ("imported ... from ...", or why not)
-        if labels_dir is not None and import_labels:
+        if labels_dir is not None and import_labels and not read_only:
             own = open_dataset(path, profile).frames
             if len(own) == len(self.dataset.frames):
                 self._own_labels = [Path(f.label_path) for f in own]
@@ -150,12 +165,19 @@ class Workspace:
             with self._lock:
                 if i in self._sessions:
                     return self._sessions[i]
+                failed = self._failed.get(i)
+                if failed is not None and failed[0] == self._stamps(i):
+                    raise failed[1]  # the same files fail the same way: not opened (and reported) again
                 self._set_stage(i, "opening")
             try:
                 session = self._open(i)
             except Exception as exc:
-                self._fail(i, exc)
-                raise
+                error = self._fail(i, exc)
+                with self._lock:
+                    self._failed[i] = (self._stamps(i), error)
+                raise error from None if isinstance(exc, AnnotatorError) else exc
+            with self._lock:
+                self._failed.pop(i, None)
             with self._lock:
                 self._sessions[i] = session
                 self._evict(keep_frame=i)
@@ -166,12 +188,25 @@ class Workspace:
         with self._lock:
             return list(self._sessions)
 
+    def _stamps(self, i: int) -> tuple:
+        """(size, mtime) of frame ``i``'s scan and label files: a failed frame is tried again when they change."""
+        frame = self.dataset.frames[i]
+        out = []
+        for path in (frame.scan_path, frame.label_path):
+            try:
+                st = path.stat()
+                out.append((st.st_size, st.st_mtime_ns, st.st_ino))
+            except OSError:
+                out.append(None)
+        return tuple(out)
+
     def _open(self, i: int) -> Session:
         frame = self.dataset.frames[i]
         scan = self.dataset.load(i)
         session = Session(PreparedScan(scan), label_path=frame.label_path, segmenter_factory=lambda: self.segmenter,
                           preset=self.preset, autosave=self.autosave, journal=True,
-                          classes=frozenset(self.ontology.labels) if self.ontology is not None else None)
+                          classes=frozenset(self.ontology.labels) if self.ontology is not None else None,
+                          read_only=self.read_only)
         self._import_labels(i, session)
         session.subscribe(lambda revision, i=i: self._notify(i, revision))
         return session
@@ -337,10 +372,16 @@ class Workspace:
         with self._lock:
             self._preparation[i] = Preparation(stage, encoded, windows)
 
-    def _fail(self, i: int, exc: Exception) -> None:
-        text = str(exc) if isinstance(exc, AnnotatorError) else f"{type(exc).__name__}: {exc}"
+    def _fail(self, i: int, exc: Exception) -> AnnotatorError:
+        """Keep frame ``i``'s failure as its preparation; returns it as a one-line ``AnnotatorError``."""
+        if isinstance(exc, AnnotatorError):
+            error = exc
+        else:  # a bug, or a file the loaders did not foresee: in the server log once, one line in the tab
+            traceback.print_exception(exc)
+            error = AnnotatorError(f"{self.name(i)}: cannot open ({type(exc).__name__}: {exc})")
         with self._lock:
-            self._preparation[i] = Preparation("failed", error=text)
+            self._preparation[i] = Preparation("failed", error=str(error))
+        return error
 
     # -- changes ----------------------------------------------------------------------
     def on_change(self, listener: ChangeListener) -> None:
@@ -391,23 +432,85 @@ class Workspace:
             return [i for i, s in self._sessions.items() if s.dirty]
 
     def save_all(self) -> list[str]:
-        """Save every session with unsaved edits (each one, even when another fails); returns the failures."""
+        """Save every session with unsaved edits (each one, even when another fails); returns the failures.
+
+        While some fail, their labels are kept in this run's recovery file (written anew each
+        time, ``recovery_path``); once all are saved it is removed. A failure to write the
+        recovery file too is among the failures returned.
+        """
         with self._lock:
             sessions = [(i, s) for i, s in self._sessions.items() if s.dirty]
-        errors = []
+        errors, failed = [], []
         for i, session in sessions:
             try:
                 session.save()
             except AnnotatorError as exc:
                 errors.append(str(exc))
+                failed.append(session)
             else:
                 self._notify(i, session.revision)  # tabs drop their unsaved warning
+        try:
+            self._keep_for_recovery(failed)
+        except SaveError as exc:
+            errors.append(str(exc))
         return errors
+
+    def _keep_for_recovery(self, failed: list[Session]) -> None:
+        """Write the labels of ``failed`` sessions to the recovery file (remove it when there are none)."""
+        if not failed:
+            _recovery.remove(self.recovery_path)
+            self.recovery_path = None
+            return
+        frames = [(s.label_path, s.scan.path or s.label_path, s.labels_copy()) for s in failed]
+        self.recovery_path = _recovery.write(self._recovery_name, frames, self.recovery_path)
+
+    def recoveries(self) -> list[tuple[Path, list[tuple[int, "_recovery.Entry", np.ndarray]]]]:
+        """Recovery files of earlier runs holding labels of this workspace's frames: (file, [(frame,
+        entry, labels)]), oldest first; entries whose point count no longer fits the scan are left out."""
+        by_path = {os.path.abspath(f.label_path): f.index for f in self.frames}
+        out = []
+        for path in _recovery.find(by_path):
+            if path == self.recovery_path:
+                continue
+            hits = [(by_path[e.label_path], e, labels) for e, labels in _recovery.read(path)
+                    if e.label_path in by_path and len(labels) == e.points]
+            if hits:
+                out.append((path, hits))
+        return out
+
+    def restore(self) -> list[str]:
+        """Put back the labels of every recovery file of this workspace (``recoveries``), each frame as
+        one undoable edit, saved; a file all of whose frames were restored is removed. Returns one line
+        per frame, what was done or why not."""
+        lines = []
+        for path, hits in self.recoveries():
+            done = 0
+            for i, entry, labels in hits:
+                try:
+                    session = self.session(i)
+                    if len(labels) != len(session.labels):
+                        raise AnnotatorError(f"has {len(labels)} labels, the scan now {len(session.labels)} points")
+                    edit = session.set_labels(labels, f"restore unsaved labels from {path.name}", author="recovery")
+                except AnnotatorError as exc:
+                    lines.append(f"{self.name(i)}: not restored from {path}: {exc}")
+                    continue
+                done += 1
+                lines.append(f"{self.name(i)}: restored {edit.size} changed points from {path} (Z undoes)")
+            if done == len(hits):
+                _recovery.remove(path)
+        return lines
+
+    def check_disk(self) -> list[int]:
+        """Frames whose open sessions find their label or scan file changed behind their back (``Session.disk_conflict``)."""
+        with self._lock:
+            sessions = list(self._sessions.items())
+        return [i for i, s in sessions if s.disk_conflict() is not None]
 
     def close(self) -> None:
         """Stop background preparation (the window being encoded is cancelled) and save every dirty session.
 
-        Raises ``SaveError`` naming every frame whose edits could not be written.
+        Raises ``SaveError`` naming every frame whose edits could not be written, and the
+        recovery file that holds them (``recovery_path``).
         """
         self._closing.set()
         with self._lock:
@@ -418,4 +521,6 @@ class Workspace:
             t.join(timeout=30)
         errors = self.save_all()
         if errors:
-            raise SaveError(f"{len(errors)} frame(s) have edits that are not on disk: " + "; ".join(errors))
+            kept = (f"; their labels are kept in {self.recovery_path} (the next start offers them back: "
+                    "serve --restore)") if self.recovery_path is not None else ""
+            raise SaveError(f"{len(errors)} frame(s) have edits that are not on disk: " + "; ".join(errors) + kept)

@@ -10,11 +10,16 @@ from pathlib import Path
 
 import pytest
 
-# Tests never write SAM embeddings into the user's cache; the run's own cache goes when the run ends.
+# Tests never write SAM embeddings into the user's cache; the run's own cache goes when the run ends ...
 if "ANNOTATOR_EMBEDDING_CACHE" not in os.environ:
     _run_cache = tempfile.mkdtemp(prefix="annotator-emb-")
     os.environ["ANNOTATOR_EMBEDDING_CACHE"] = _run_cache
     atexit.register(shutil.rmtree, _run_cache, ignore_errors=True)
+# ... nor recovery files into the user's state folder
+if "ANNOTATOR_RECOVERY_DIR" not in os.environ:
+    _run_recovery = tempfile.mkdtemp(prefix="annotator-recovery-")
+    os.environ["ANNOTATOR_RECOVERY_DIR"] = _run_recovery
+    atexit.register(shutil.rmtree, _run_recovery, ignore_errors=True)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
