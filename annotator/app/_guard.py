@@ -8,7 +8,8 @@ and export labels. So every HTTP request and websocket handshake is refused (403
   given with ``allow_hosts`` (a reverse proxy's); and
 - its ``Origin``, when a browser sends one, is the page's own origin (same host and port as
   ``Host``): only pages this server served may connect; and
-- when the server is reachable beyond loopback, it carries the server's secret token: in the
+- when the server is reachable beyond loopback (or was started with ``--token``: on a shared
+  machine every local user reaches loopback), it carries the server's secret token: in the
   printed URL's ``?token=`` or in the cookie the first such request sets.
 
 viser has no hook for this, so ``guarded_start`` wraps the ``process_request`` of the
@@ -81,15 +82,16 @@ class AccessGuard:
     token: Optional[str] = None
 
     @classmethod
-    def for_bind(cls, host: str, allow_hosts: Iterable[str] = ()) -> "AccessGuard":
-        """The guard of a server bound to ``host``: a token exactly when it is reachable from elsewhere."""
+    def for_bind(cls, host: str, allow_hosts: Iterable[str] = (), *, token: bool = False) -> "AccessGuard":
+        """The guard of a server bound to ``host``: a token when it is reachable from elsewhere, or
+        when ``token`` asks for one on loopback too (other users of a shared machine reach loopback)."""
         hosts = set(_LOOPBACK_NAMES) | {h.strip().lower() for h in allow_hosts if h.strip()}
         if host in WILDCARD_HOSTS:
             hosts |= machine_names()
         else:
             hosts.add(host.strip("[]").lower())
-        token = None if is_loopback(host) else secrets.token_urlsafe(18)
-        return cls(frozenset(hosts), token)
+        secret = secrets.token_urlsafe(18) if token or not is_loopback(host) else None
+        return cls(frozenset(hosts), secret)
 
     def cookie_name(self, port: int) -> str:
         return f"annotator-token-{port}"  # per port: two servers on one machine keep their own

@@ -30,7 +30,7 @@ from ..core.errors import AnnotatorError
 from ..core.ontology import load_ontology
 from ..workspace import Workspace
 from ._client import CLASS_KEYS, POINT_SIZE, ClientUI, class_counts
-from ._guard import WILDCARD_HOSTS, AccessGuard, guarded_start, is_loopback
+from ._guard import WILDCARD_HOSTS, AccessGuard, guarded_start
 
 
 SAVE_RETRY_S = 3.0  # how often labels whose save failed are written again
@@ -56,13 +56,14 @@ class AnnotationApp:
         blink: the mask preview blinks (off: it stays, e.g. for screenshots).
         import_labels: with ``labels_dir``, a scan with no labels there yet starts from the
             dataset's own labels beside it (``Workspace``; never over existing labels, not for the demo).
+        read_only: look without editing: every edit is refused and nothing is written.
     """
 
     def __init__(self, path: str | Path, *, labels_dir: "str | Path | None" = None, ontology: str = "rellis",
                  sensor: Optional[str] = None, preset: Optional[str] = None, segmenter=None,
                  click_tolerance_deg: float = 0.6, sam_threads: Optional[int] = None,
                  point_size: float = POINT_SIZE, model: "str | Path | None" = None, learn: bool = False,
-                 blink: bool = True, import_labels: bool = True) -> None:
+                 blink: bool = True, import_labels: bool = True, read_only: bool = False) -> None:
         config = None
         if segmenter is None:
             from ..segmenter import SegmenterConfig, disk_cache_mb_from_env
@@ -74,7 +75,8 @@ class AnnotationApp:
                                      disk_cache_mb=disk_cache_mb_from_env())
         self.ontology = load_ontology(ontology)
         self.workspace = Workspace(path, profile=sensor, labels_dir=labels_dir, preset=preset, segmenter=segmenter,
-                                   segmenter_config=config, ontology=self.ontology, import_labels=import_labels)
+                                   segmenter_config=config, ontology=self.ontology, import_labels=import_labels,
+                                   read_only=read_only)
         self.workspace.on_change(self._labels_changed)
         self.click_tolerance_rad = float(np.deg2rad(click_tolerance_deg))
         self.point_size = float(point_size)
@@ -106,6 +108,8 @@ class AnnotationApp:
             raise AnnotatorError("no scans to serve")
         session = self.workspace.session(0)
         session.prepared.pseudo_rgb(session.preset)
+        if self.workspace.read_only:
+            return
         folder = session.label_path.parent
         try:
             folder.mkdir(parents=True, exist_ok=True)
@@ -115,17 +119,19 @@ class AnnotationApp:
             raise AnnotatorError(f"{folder}: labels cannot be written there ({exc.strerror or exc}); "
                                  "give a writable folder with --labels-dir") from None
 
-    def start(self, *, host: str = "127.0.0.1", port: int = 8080, allow_hosts: Iterable[str] = ()) -> int:
+    def start(self, *, host: str = "127.0.0.1", port: int = 8080, allow_hosts: Iterable[str] = (),
+              token: bool = False) -> int:
         """Start serving (non-blocking); returns the bound port (``port=0`` picks a free one).
 
-        Every request is checked (``_guard``): beyond loopback it needs the token of ``url``.
+        Every request is checked (``_guard``): beyond loopback, or with ``token`` on loopback too
+        (a machine other people log in to), it needs the token of ``url``.
         ``allow_hosts`` adds host names a browser may use (a reverse proxy's). A host that
         cannot be bound or a port outside 0..65535 raises ``AnnotatorError`` at once.
         """
         import viser
 
         check_bind(host, port)
-        self.guard = AccessGuard.for_bind(host, allow_hosts)
+        self.guard = AccessGuard.for_bind(host, allow_hosts, token=token)
         self.host = host
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner shows the URL without the token
             self.server = guarded_start(lambda: viser.ViserServer(host=host, port=port, verbose=False), self.guard)
@@ -147,8 +153,8 @@ class AnnotationApp:
         """The address to open in a browser (with the token when the server needs one)."""
         if self.host in WILDCARD_HOSTS:
             host = socket.gethostname()
-        else:
-            host = "localhost" if is_loopback(self.host) else self.host
+        else:  # "localhost" reaches 127.0.0.1 only: another loopback address (127.0.0.2) is printed as it is
+            host = "localhost" if self.host.lower() in ("localhost", "127.0.0.1") else self.host.strip("[]")
         if ":" in host:
             host = f"[{host}]"
         query = f"/?token={self.guard.token}" if self.guard.token else ""
@@ -177,10 +183,20 @@ class AnnotationApp:
                 self.learner.resume()
 
     def _retry_saves(self) -> None:
-        """Every few seconds, write again the labels whose save failed (the tab shows them unsaved meanwhile)."""
+        """Every few seconds, write again the labels whose save failed (the tab shows them unsaved
+        meanwhile), and look for label files changed behind the server's back: their tabs are told."""
+        conflicts: set[int] = set()
         while not self._stopping.wait(SAVE_RETRY_S):
             if self.workspace.unsaved():
                 self.workspace.save_all()
+            now = set(self.workspace.check_disk())
+            for ui in self.clients:
+                if ui.frame in now ^ conflicts:  # a conflict found, or resolved
+                    try:
+                        ui.refresh_panel(palette=False)
+                    except Exception:  # the tab may be closing
+                        traceback.print_exc()
+            conflicts = now
 
     @property
     def clients(self) -> list[ClientUI]:

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import signal
-from pathlib import Path
 import sys
+import threading
 import time
+from pathlib import Path
 
 from ..core.errors import AnnotatorError
 
@@ -19,6 +20,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("path", metavar="PATH", help="scan file, folder of scans, or SemanticKITTI/RELLIS-3D dataset")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1: this machine only; any other needs the printed URL's token)")
+    p.add_argument("--token", action="store_true",
+                   help="ask for the printed URL's secret token on loopback too (a machine shared with other users)")
+    p.add_argument("--read-only", action="store_true",
+                   help="look without editing: no lock is taken, nothing is written (another process may be writing the labels)")
+    p.add_argument("--restore", action="store_true",
+                   help="put back the labels an earlier run could not save (its recovery file), as undoable edits")
     p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
                    help="another host name browsers use to reach the server, e.g. a reverse proxy's (repeatable)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 picks a free one)")
@@ -44,9 +51,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Serve until SIGINT or SIGTERM: either, at any moment, ends in a clean stop that saves every edit
+    (exit 0), or names the edits it could not save and the recovery file that holds them (exit 2)."""
+    with StopSignals() as stop:
+        return _serve(args, stop)
+
+
+def _serve(args: argparse.Namespace, stop: "StopSignals") -> int:
     from ..app import AnnotationApp
     from ..app._guard import is_loopback
     from ..app._server import check_bind
+    from ..core.lock import file_lock, folder_lock, writer_lock
 
     # Everything a user can get wrong fails here, in one line, before the URL is printed.
     check_bind(args.host, args.port)
@@ -54,14 +69,40 @@ def run(args: argparse.Namespace) -> int:
         raise AnnotatorError(f"--sam-threads {args.sam_threads}: must be at least 1")
     if not args.point_size > 0 or args.point_size == float("inf"):
         raise AnnotatorError(f"--point-size {args.point_size}: must be a positive number of metres")
+    if args.read_only and (args.restore or args.learn):
+        raise AnnotatorError("--read-only writes nothing: it cannot --restore or --learn")
     app = AnnotationApp(args.path, labels_dir=args.labels_dir, ontology=args.ontology, sensor=args.sensor,
                         preset=args.preset, sam_threads=args.sam_threads,
-                        point_size=args.point_size, model=args.model, learn=args.learn)
-    if args.model and not args.learn:
-        if not Path(args.model).is_file():
-            raise AnnotatorError(f"{args.model}: no such model file (train one with annotator train, or add --learn)")
-        app.prelabeler()  # a bad model file fails here, in one line
-    app.check_first_frame()
+                        point_size=args.point_size, model=args.model, learn=args.learn, read_only=args.read_only)
+    # the folder named, and every folder a label file is written in (the same files reached another way)
+    written = [folder_lock(f.label_path.parent) for f in app.workspace.frames] + \
+        ([folder_lock(args.labels_dir)] if args.labels_dir else []) + ([file_lock(args.model)] if args.learn else [])
+    written = [] if args.read_only else written
+    with writer_lock(written, "serve", hint="or add --read-only to look without editing"):
+        if args.model and not args.learn:
+            if not Path(args.model).is_file():
+                raise AnnotatorError(f"{args.model}: no such model file (train one with annotator train, or add --learn)")
+            app.prelabeler()  # a bad model file fails here, in one line
+        app.check_first_frame()
+        _warn_unfitted(app)
+        _offer_recovery(app, restore=args.restore)
+        if stop.requested:
+            app.stop()
+            return 0
+        app.start(host=args.host, port=args.port, allow_hosts=args.allow_host, token=args.token)
+        try:
+            if not is_loopback(args.host):
+                print(f"annotator: warning: serving beyond this machine on {args.host or 'every interface'} without "
+                      "encryption; anyone with the URL (it holds the access token) can edit the labels", file=sys.stderr)
+            mode = " read-only" if args.read_only else ""
+            print(f"annotator: serving {len(app.workspace)} scan(s){mode} from {args.path} at {app.url}", flush=True)
+            stop.wait()
+        finally:
+            app.stop()  # a SaveError here (edits not on disk) exits 2 with the frames and the recovery file named
+    return 0
+
+
+def _warn_unfitted(app) -> None:
     from ..core.sensors import unfitted_warning
 
     first = app.workspace.session(0)
@@ -69,21 +110,52 @@ def run(args: argparse.Namespace) -> int:
     unfitted = unfitted_warning(first.prepared.profile) if shows_reflectivity else None
     if unfitted:
         print(f"annotator: warning: {unfitted}", file=sys.stderr)
-    signal.signal(signal.SIGTERM, _interrupt)  # `kill` saves like Ctrl-C does
-    app.start(host=args.host, port=args.port, allow_hosts=args.allow_host)
-    if not is_loopback(args.host):
-        print(f"annotator: warning: serving beyond this machine on {args.host or 'every interface'} without "
-              "encryption; anyone with the URL (it holds the access token) can edit the labels", file=sys.stderr)
-    print(f"annotator: serving {len(app.workspace)} scan(s) from {args.path} at {app.url}", flush=True)
-    try:
-        while True:
-            time.sleep(3600)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        app.stop()  # a SaveError here (edits not on disk) exits 2 with the frames named
-    return 0
 
 
-def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
+def _offer_recovery(app, *, restore: bool) -> None:
+    """Restore, or name, the labels earlier runs could not save (``Workspace.recoveries``)."""
+    ws = app.workspace
+    if restore:
+        lines = ws.restore()
+        for line in lines:
+            print(f"annotator: {line}", file=sys.stderr)
+        if not lines:
+            print("annotator: --restore: no recovery file holds labels of these scans", file=sys.stderr)
+        return
+    for path, hits in ws.recoveries():
+        names = ", ".join(ws.name(i) for i, _, _ in hits[:5]) + (", ..." if len(hits) > 5 else "")
+        when = time.strftime("%Y-%m-%d %H:%M", time.localtime(max(e.written for _, e, _ in hits)))
+        print(f"annotator: note: {path} holds labels of {len(hits)} frame(s) ({names}) that a run on {when} could "
+              "not save; start with --restore to put them back (undoable), or delete the file", file=sys.stderr)
+
+
+class StopSignals:
+    """SIGINT and SIGTERM, while the block runs, only ask for a stop (``requested``, ``wait``): no
+    KeyboardInterrupt lands in the middle of a save, an encode or a thread's start. The first asks;
+    later ones are noted (the stop that saves the labels is under way)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+
+    def __enter__(self) -> "StopSignals":
+        for sig in self.SIGNALS:
+            signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass  # left in place: a signal while the interpreter exits must not turn a clean stop into a traceback
+
+    def _handle(self, signum, frame) -> None:
+        if self._event.is_set():
+            print("annotator: stopping: saving the labels first", file=sys.stderr, flush=True)
+        self._event.set()
+
+    @property
+    def requested(self) -> bool:
+        return self._event.is_set()
+
+    def wait(self) -> None:
+        while not self._event.wait(0.5):  # a timed wait: the main thread runs the handlers meanwhile
+            pass

@@ -1,0 +1,247 @@
+"""No label lost across processes, frames and disks: real ``annotator`` processes, real signals, a real
+read-only disk.
+
+- one writer per labels folder: a second ``serve`` (or ``autolabel``, ``export``, ``train``) is
+  refused in one line naming the holder, ``--read-only`` still opens, a killed holder's lock is
+  taken over;
+- a label file changed behind the server's back is never overwritten blindly, nor labels written
+  over a scan replaced on disk;
+- edits a read-only disk refuses at shutdown go to a recovery file, named on stderr, and the next
+  start offers them back (``--restore``);
+- SIGINT at any moment (cold start, mid-encode, mid-click) exits 0 or 2, never an abort;
+- journal records with a valid CRC and bad contents end the replay, never the start.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from urllib.parse import urlsplit
+
+import numpy as np
+import pytest
+
+from annotator.core.labels import read_labels, semantic_of, write_labels
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """A 2-frame synthetic dataset (real sensor geometry, 131,072 points a frame)."""
+    from annotator.demo import DemoConfig, generate_demo
+
+    root = tmp_path_factory.mktemp("demo")
+    generate_demo(root / "data", DemoConfig(frames=2, seed=0))
+    return root / "data"
+
+
+class Server:
+    """``annotator serve`` as its own process; ``port`` from the URL it prints."""
+
+    def __init__(self, *args: str, env: dict | None = None, timeout_s: float = 120.0) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "annotator", "serve", *args, "--port", "0"],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+                                     env={**os.environ, **(env or {})})
+        self.line = self.proc.stdout.readline()
+        found = re.search(r"serving .* at (http://\S+)", self.line)
+        if not found:
+            out, err = self.proc.communicate(timeout=timeout_s)
+            raise AssertionError(f"serve did not start (exit {self.proc.returncode}): {self.line}{out}{err}")
+        self.url = found.group(1)
+        self.port = urlsplit(self.url).port
+
+    def stop(self, sig: int = signal.SIGINT, timeout_s: float = 120.0) -> tuple[int, str]:
+        """Send ``sig``; (exit code, stderr)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        _, err = self.proc.communicate(timeout=timeout_s)
+        return self.proc.returncode, err
+
+
+def _cli(*args: str, timeout_s: float = 300.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "annotator", *args], capture_output=True, text=True, cwd=REPO,
+                          timeout=timeout_s)
+
+
+def _one_error_line(result) -> str:
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and len(lines) == 1 and lines[0].startswith("annotator: error: "), result.stderr
+    return lines[0]
+
+
+# -- one writer per labels folder ---------------------------------------------------------------
+def test_one_writer_per_labels_folder(demo, tmp_path):
+    labels = tmp_path / "labels"
+    first = Server(str(demo), "--labels-dir", str(labels))
+    try:
+        second = _cli("serve", str(demo), "--labels-dir", str(labels), "--port", "0")
+        line = _one_error_line(second)
+        assert f"pid {first.proc.pid}" in line and "'annotator serve'" in line and "--read-only" in line
+        assert "serving" not in second.stdout
+        # the same files reached another way: the dataset's sequence folder instead of its root
+        assert f"pid {first.proc.pid}" in _one_error_line(
+            _cli("serve", str(demo / "sequences" / "00"), "--labels-dir", str(labels), "--port", "0"))
+        # other writers of the same folder: autolabel into it, export into it
+        assert f"pid {first.proc.pid}" in _one_error_line(
+            _cli("autolabel", str(demo), "--out", str(labels), "--no-sam"))
+        exported = _cli("export", str(demo), "--labels-dir", str(labels), "--out", str(labels), "--no-stats")
+        assert f"pid {first.proc.pid}" in _one_error_line(exported)
+        # looking is allowed
+        viewer = Server(str(demo), "--labels-dir", str(labels), "--read-only")
+        assert "read-only" in viewer.line
+        assert viewer.stop()[0] == 0
+    finally:
+        code, err = first.stop()
+    assert code == 0, err
+    assert not list(labels.rglob(".annotator.lock")), "a stopped holder leaves no lock behind"
+
+
+def test_a_killed_holders_lock_is_stale_and_taken_over(demo, tmp_path):
+    labels = tmp_path / "labels"
+    first = Server(str(demo), "--labels-dir", str(labels))
+    first.proc.kill()  # SIGKILL: no chance to remove its lock file
+    first.proc.communicate()
+    assert list(labels.rglob(".annotator.lock")), "the killed server's lock file is still there"
+    second = Server(str(demo), "--labels-dir", str(labels))
+    code, err = second.stop()
+    assert code == 0 and f"stale writer lock of 'annotator serve' (pid {first.proc.pid}" in err, err
+
+
+def test_train_on_one_checkpoint_is_one_writer(tmp_path):
+    from annotator.core.lock import file_lock, writer_lock
+
+    out = tmp_path / "model.pt"
+    with writer_lock([file_lock(out)], "serve"):  # e.g. serve --learn writes this model
+        result = _cli("train", str(tmp_path), "--out", str(out), "--epochs", "1", "--resume")
+    assert "'annotator serve'" in _one_error_line(result) and f"pid {os.getpid()}" in result.stderr
+
+
+# -- the journal ----------------------------------------------------------------------------------
+def _journal_body(kind: int, n: int, crc: int, back: int, arrays: bytes, text: bytes = b"\x01\x00x\x00\x00") -> bytes:
+    import struct
+    import zlib
+
+    body = struct.pack("<BIII", kind, n, crc, back) + text + arrays
+    return struct.pack("<II", len(body), zlib.crc32(body)) + body
+
+
+def _edited(tmp_path, n_edits: int = 3):
+    """A workspace of one small scan with ``n_edits`` saved edits; (scans, labels folder, session)."""
+    from test_workspace import DiskSegmenter, _scans
+
+    from annotator.workspace import Workspace
+
+    scans, labels = _scans(tmp_path / "scans", n=1), tmp_path / "labels"
+    s = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+    for k in range(n_edits):
+        s.assign(np.arange(100 * k, 100 * k + 150), semantic=[3, 17, 4, 19][k % 4], instance=0)
+    return scans, labels, s
+
+
+@pytest.mark.parametrize("bad", ["index 10^9", "n 10^8", "kind 9", "undo of nothing", "indices decreasing",
+                                 "text past the end", "undo of points it lacks"])
+def test_a_journal_record_with_a_valid_crc_and_bad_contents_ends_the_replay_there(tmp_path, bad):
+    from test_workspace import DiskSegmenter
+
+    from annotator._journal import EDIT, UNDO, journal_path, labels_crc
+    from annotator.workspace import Workspace
+
+    scans, labels, s = _edited(tmp_path)
+    good = s.labels.copy()
+    crc = labels_crc(good)
+    u4 = lambda *v: np.array(v, "<u4").tobytes()  # noqa: E731
+    record = {
+        "index 10^9": _journal_body(EDIT, 1, crc, 0, u4(10**9, 0, 3)),
+        "n 10^8": _journal_body(EDIT, 10**8, crc, 0, u4(1, 0, 3)),
+        "kind 9": _journal_body(9, 1, crc, 0, u4(1, 0, 3)),
+        "undo of nothing": _journal_body(UNDO, 1, crc, 50, u4(1, 3, 0)),
+        "indices decreasing": _journal_body(EDIT, 2, crc, 0, u4(5, 4, 0, 0, 3, 3)),
+        "text past the end": _journal_body(EDIT, 1, crc, 0, u4(1, 0, 3), text=b"\xff\x00x"),
+        "undo of points it lacks": _journal_body(UNDO, 1, crc, 0, u4(2999, 0, 0)),
+    }[bad]
+    path = journal_path(s.label_path)
+    with open(path, "ab") as f:  # then one more good edit's record after it: never replayed
+        f.write(record)
+    again = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+    np.testing.assert_array_equal(again.labels, good)
+    assert [e.description for e in again.history.done] == [e.description for e in s.history.done]
+    while again.undo() is not None:
+        pass
+    assert not again.labels.any(), "the history before the bad record undoes exactly"
+
+
+def test_a_bad_journal_record_does_not_stop_serve(demo, tmp_path):
+    from annotator._journal import EDIT, journal_path
+
+    labels = tmp_path / "labels" / "00"
+    labels.mkdir(parents=True)
+    journal_path(labels / "000000.label").write_bytes(
+        b"LAJ2" + _journal_body(EDIT, 1, 0, 0, np.array([10**9, 0, 3], "<u4").tobytes())
+        + _journal_body(EDIT, 10**8, 0, 0, np.array([1, 0, 3], "<u4").tobytes()))
+    code, err = Server(str(demo), "--labels-dir", str(tmp_path / "labels")).stop()
+    assert code == 0 and "Traceback" not in err, err
+
+
+def test_a_truncated_journal_keeps_the_history_up_to_the_tear(tmp_path):
+    from test_workspace import DiskSegmenter
+
+    from annotator._journal import journal_path
+    from annotator.workspace import Workspace
+
+    scans, labels, s = _edited(tmp_path, n_edits=6)
+    path = journal_path(s.label_path)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])  # a copy cut short: the last three records lost, the labels on disk whole
+    again = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+    np.testing.assert_array_equal(again.labels, s.labels)
+    kept = [e.description for e in again.history.done]
+    assert kept[:2] == [e.description for e in s.history.done[:2]] and len(kept) >= 3, kept
+    assert kept[-1] == "changes whose journal records were lost"
+    assert again.undo().description == "changes whose journal records were lost"
+    while again.undo() is not None:
+        pass
+    reach = 100 * (len(kept) - 2) + 150  # the points of the kept edits (edit k labels 100k .. 100k + 149)
+    assert not again.labels[:reach].any(), "the kept edits undo exactly once the lost ones are bridged"
+    assert again.labels[reach:650].all(), "the points only lost records touched keep their labels"
+
+
+def test_a_journal_path_that_is_a_folder_is_refused_at_start(demo, tmp_path):
+    from annotator._journal import journal_path
+
+    labels = tmp_path / "labels" / "00"
+    journal_path(labels / "000000.label").mkdir(parents=True)
+    result = _cli("serve", str(demo), "--labels-dir", str(tmp_path / "labels"), "--port", "0", timeout_s=120)
+    assert "journal" in _one_error_line(result) and ".000000.history" in result.stderr
+
+
+def test_the_journal_is_compacted_when_it_outgrows_the_history(tmp_path):
+    from test_workspace import DiskSegmenter
+
+    from annotator._journal import COMPACT_FACTOR, COMPACT_SLACK, journal_path
+    from annotator.workspace import Workspace
+
+    scans, labels, s = _edited(tmp_path, n_edits=1)
+    s.history.limit = 20
+    path = journal_path(s.label_path)
+    rng = np.random.default_rng(0)
+    sizes = []
+    for k in range(150):  # edits beyond the history's limit, and undo/redo pairs: 5.4 MB of records
+        if k % 3 == 2:
+            s.undo()
+            s.redo()
+        else:
+            s.assign(np.arange(3000), semantic=int(rng.choice([3, 4, 17, 19])), instance=0)
+        sizes.append(path.stat().st_size)
+    need = sum(12 * e.size + 64 for e in s.history.done + s.history.undone)
+    assert max(sizes) <= COMPACT_FACTOR * need + COMPACT_SLACK + 40_000, (max(sizes), need)
+    assert min(sizes[50:]) < max(sizes[50:]), "it was rewritten"
+    again = Workspace(scans, labels_dir=labels, segmenter=DiskSegmenter()).session(0)
+    np.testing.assert_array_equal(again.labels, s.labels)
+    mine = [(e.description, e.indices.tolist()) for e in s.history.done]  # the reopened one keeps 500, so maybe more
+    assert [(e.description, e.indices.tolist()) for e in again.history.done][-len(mine):] == mine
