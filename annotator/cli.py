@@ -14,6 +14,7 @@ import sys
 from typing import Sequence
 
 from . import commands
+from ._stop import STOP
 from .core.errors import AnnotatorError
 
 
@@ -32,13 +33,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point: run one sub-command; user errors print one line and exit with code 2."""
+    """Entry point: run one sub-command; user errors print one line and exit with code 2.
+
+    ``serve`` takes SIGINT and SIGTERM as a stop request (``annotator._stop``); the other
+    commands see them as ``KeyboardInterrupt`` (exit 130).
+    """
+    STOP.install()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
     try:
+        if args.command != "serve":
+            STOP.to_default()
         return int(args.func(args) or 0)
     except AnnotatorError as exc:
         print(f"annotator: error: {exc}", file=sys.stderr)

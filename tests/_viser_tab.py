@@ -46,6 +46,7 @@ class ViserTab:
         self.commands: dict[str, str] = {}  # hotkey -> uuid
         self.notes: list[str] = []  # html contents other than the status (warnings, the conflict offer)
         self.closed: Optional[str] = None
+        self.clickable = False
         self._changed = threading.Condition()
         self.ws = connect(f"ws://{host}:{port}{path}", subprotocols=[f"viser-v{viser.__version__}"],
                           origin=f"http://{host}:{port}", max_size=None, open_timeout=timeout_s,
@@ -94,6 +95,10 @@ class ViserTab:
             content = m["props"]["content"]
         elif kind == "GuiUpdateMessage" and isinstance(m["updates"].get("content"), str):
             content = m["updates"]["content"]
+        elif kind == "ScenePointerEnableMessage" and m["event_type"] == "click" and m["modifiers"]:
+            with self._changed:
+                self.clickable = True  # the app registers its click handler once the tab's UI is built
+                self._changed.notify_all()
         elif kind == "RegisterCommandMessage":
             self.commands[m["props"]["hotkey"]] = m["uuid"]
         elif kind.startswith("Gui") and kind.endswith("Message") and isinstance(m.get("props"), dict) \
@@ -112,11 +117,11 @@ class ViserTab:
             self._changed.notify_all()
 
     def wait(self, pred: Callable[[dict], bool] = lambda s: True, timeout_s: float = 60.0) -> dict:
-        """The first status (the newest one first) for which ``pred`` holds; AssertionError after the timeout."""
+        """The newest status once ``pred`` holds for it and the tab takes clicks; AssertionError after the timeout."""
         end = time.monotonic() + timeout_s
         with self._changed:
             while True:
-                if self.status is not None and pred(self.status):
+                if self.status is not None and self.clickable and pred(self.status):
                     return self.status
                 left = end - time.monotonic()
                 if left <= 0 or self.closed:

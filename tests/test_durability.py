@@ -245,3 +245,47 @@ def test_the_journal_is_compacted_when_it_outgrows_the_history(tmp_path):
     np.testing.assert_array_equal(again.labels, s.labels)
     mine = [(e.description, e.indices.tolist()) for e in s.history.done]  # the reopened one keeps 500, so maybe more
     assert [(e.description, e.indices.tolist()) for e in again.history.done][-len(mine):] == mine
+
+
+# -- clean shutdown ------------------------------------------------------------------------------
+def test_sigint_at_any_moment_exits_cleanly(demo, tmp_path):
+    """20 SIGINTs (some SIGTERMs) at random moments: during start-up, while the cold first frame's SAM
+    windows encode, while a tab's click waits for SAM; twice in a row now and then. Every run exits 0
+    (or 2 with the unsaved frames named), never aborts, never shows a traceback."""
+    from _viser_tab import ViserTab, visible_points
+
+    targets = visible_points(demo)
+    rng = np.random.default_rng(27)
+    seen = {"start-up": 0, "encoding": 0, "click": 0}
+    for run in range(20):
+        moment = ("start-up", "encoding", "click")[run % 3]
+        env = {**os.environ, "ANNOTATOR_EMBEDDING_CACHE": str(tmp_path / f"emb{run}")}  # cold: SAM encodes
+        proc = subprocess.Popen([sys.executable, "-m", "annotator", "serve", str(demo), "--port", "0",
+                                 "--labels-dir", str(tmp_path / "labels")], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
+        sig = signal.SIGTERM if run % 4 == 3 else signal.SIGINT
+        tab = None
+        if moment == "start-up":
+            time.sleep(float(rng.uniform(0.05, 2.0)))
+        else:
+            line = proc.stdout.readline()
+            assert "serving" in line, proc.communicate()
+            if moment == "click":
+                tab = ViserTab(urlsplit(re.search(r"(http://\S+)", line).group(1)).port)
+                tab.wait(lambda s: True, 60)
+                tab.click_point(targets[rng.integers(len(targets))])
+                tab.wait(lambda s: s["busy"].startswith("segmenting") or s["mask_seq"] > 0, 60)  # SAM has the click
+            time.sleep(float(rng.uniform(0.0, 1.5)))
+        seen[moment] += 1
+        proc.send_signal(sig)
+        if rng.random() < 0.3:  # impatient: again while it stops
+            time.sleep(float(rng.uniform(0.0, 0.3)))
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+        if tab is not None:
+            tab.close()
+        assert proc.returncode in (0, 2), f"run {run} ({moment}): exit {proc.returncode}\n{err}"
+        for bad in ("Traceback", "terminate called", "Fatal Python error", "bad_alloc"):
+            assert bad not in err, f"run {run} ({moment}): {bad}\n{err}"
+    assert min(seen.values()) >= 6

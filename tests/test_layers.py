@@ -26,7 +26,7 @@ LAYERS = [
                            "annotator.evaluation", "annotator.demo", "annotator.proposals", "annotator.prelabel",
                            "annotator.odometry")),
     ("workspace", ("annotator.workspace", "annotator.batch", "annotator.export", "annotator.learning")),
-    ("top", ("annotator.app", "annotator.commands", "annotator.cli", "annotator.__main__")),
+    ("top", ("annotator.app", "annotator.commands", "annotator.cli", "annotator.__main__", "annotator._stop")),
 ]
 # What each layer may import besides itself and the layers below it: nothing extra, except
 # that the pure layer's members do not see each other (calibration and sam_adapter see only

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -53,11 +51,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Serve until SIGINT or SIGTERM: either, at any moment, ends in a clean stop that saves every edit
     (exit 0), or names the edits it could not save and the recovery file that holds them (exit 2)."""
-    with StopSignals() as stop:
-        return _serve(args, stop)
+    from .._stop import STOP
+
+    try:
+        return _serve(args, STOP.install())
+    finally:
+        STOP.ignore()  # stopped: a late Ctrl-C while the interpreter exits must not kill it (exit -2)
 
 
-def _serve(args: argparse.Namespace, stop: "StopSignals") -> int:
+def _serve(args: argparse.Namespace, stop) -> int:
     from ..app import AnnotationApp
     from ..app._guard import is_loopback
     from ..app._server import check_bind
@@ -127,35 +129,3 @@ def _offer_recovery(app, *, restore: bool) -> None:
         when = time.strftime("%Y-%m-%d %H:%M", time.localtime(max(e.written for _, e, _ in hits)))
         print(f"annotator: note: {path} holds labels of {len(hits)} frame(s) ({names}) that a run on {when} could "
               "not save; start with --restore to put them back (undoable), or delete the file", file=sys.stderr)
-
-
-class StopSignals:
-    """SIGINT and SIGTERM, while the block runs, only ask for a stop (``requested``, ``wait``): no
-    KeyboardInterrupt lands in the middle of a save, an encode or a thread's start. The first asks;
-    later ones are noted (the stop that saves the labels is under way)."""
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-    def __init__(self) -> None:
-        self._event = threading.Event()
-
-    def __enter__(self) -> "StopSignals":
-        for sig in self.SIGNALS:
-            signal.signal(sig, self._handle)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        pass  # left in place: a signal while the interpreter exits must not turn a clean stop into a traceback
-
-    def _handle(self, signum, frame) -> None:
-        if self._event.is_set():
-            print("annotator: stopping: saving the labels first", file=sys.stderr, flush=True)
-        self._event.set()
-
-    @property
-    def requested(self) -> bool:
-        return self._event.is_set()
-
-    def wait(self) -> None:
-        while not self._event.wait(0.5):  # a timed wait: the main thread runs the handlers meanwhile
-            pass
