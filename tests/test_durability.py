@@ -289,3 +289,62 @@ def test_sigint_at_any_moment_exits_cleanly(demo, tmp_path):
         for bad in ("Traceback", "terminate called", "Fatal Python error", "bad_alloc"):
             assert bad not in err, f"run {run} ({moment}): {bad}\n{err}"
     assert min(seen.values()) >= 6
+
+
+# -- a disk that refuses writes at shutdown ----------------------------------------------------------
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 4 MiB tmpfs (needs root, as in CI): a real disk that can be made read-only under a running server."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mount)], capture_output=True,
+                          check=False)
+    if made.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (not root?): {made.stderr.decode().strip()}")
+    yield mount
+    subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def _brush(tab: "ViserTab", xyz) -> int:
+    """One brush dab at ``xyz`` through the tab; the revision it gave."""
+    rev = tab.wait()["revision"]
+    tab.click_point(xyz)
+    return tab.wait(lambda s: s["revision"] > rev, 60)["revision"]
+
+
+def test_edits_a_read_only_disk_refuses_at_shutdown_are_recovered(demo, tmp_path, small_disk, monkeypatch):
+    from _viser_tab import ViserTab, visible_points
+
+    from annotator import _recovery
+
+    monkeypatch.setenv("ANNOTATOR_RECOVERY_DIR", str(tmp_path / "recovery"))
+    labels = small_disk / "labels"
+    targets = visible_points(demo)
+    server = Server(str(demo), "--labels-dir", str(labels))
+    with ViserTab(server.port) as tab:
+        tab.wait()
+        tab.set("Click tool (T)", "brush")
+        tab.wait(lambda s: s["tool"] == "brush")
+        _brush(tab, targets[100])
+        saved = read_labels(labels / "00" / "000000.label")
+        subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
+        _brush(tab, targets[len(targets) // 2])  # accepted in memory; the disk refuses it
+        assert tab.wait(lambda s: s["unsaved"])["save_error"]
+    code, err = server.stop()
+    assert code == 2, err
+    line = next(line for line in err.splitlines() if line.startswith("annotator: error:"))
+    found = re.search(r"kept in (\S+\.npz)", line)
+    assert found and "Read-only" in line, err
+    recovery = Path(found.group(1))
+    [(entry, kept)] = _recovery.read(recovery)
+    assert entry.label_path == str(labels / "00" / "000000.label")
+    assert (kept != 0).sum() > (saved != 0).sum() and (kept[saved != 0] == saved[saved != 0]).all()
+    np.testing.assert_array_equal(read_labels(labels / "00" / "000000.label"), saved)  # the disk as it was
+
+    subprocess.run(["mount", "-o", "remount,rw", str(small_disk)], check=True)
+    code, err = Server(str(demo), "--labels-dir", str(labels)).stop()
+    assert code == 0 and f"{recovery} holds labels of 1 frame(s) (000000)" in err and "--restore" in err, err
+    code, err = Server(str(demo), "--labels-dir", str(labels), "--restore").stop()
+    assert code == 0 and "000000: restored" in err, err
+    np.testing.assert_array_equal(read_labels(labels / "00" / "000000.label"), kept)
+    assert not recovery.exists(), "a recovery file fully restored is removed"

@@ -152,7 +152,8 @@ class WriterLock:
         self._make_folder(path.parent)
         while True:
             try:
-                fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+                # read-only: a file held open for writing would stop the disk from being remounted read-only
+                fd = os.open(path, os.O_RDONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
             except OSError as exc:
                 raise AnnotatorError(f"{path.parent}: cannot take the writer lock there "
                                      f"({exc.strerror or exc}); give a writable folder") from None
@@ -179,11 +180,23 @@ class WriterLock:
             if previous is not None and (previous.pid, previous.host) != (self.me.pid, self.me.host):
                 self.log(f"annotator: note: {path.parent}: took over a stale writer lock of {previous.describe()}, "
                          "which no longer runs")
-            data = json.dumps(asdict(self.me)).encode("utf-8")
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, data, 0)
-            os.fsync(fd)
+            try:
+                self._write_holder(path)
+            except OSError as exc:
+                os.close(fd)
+                raise AnnotatorError(f"{path.parent}: cannot take the writer lock there "
+                                     f"({exc.strerror or exc}); give a writable folder") from None
             return fd
+
+    def _write_holder(self, path: Path) -> None:
+        """Name this process in the lock file (through its own descriptor: closing it keeps the flock)."""
+        fd = os.open(path, os.O_WRONLY | getattr(os, "O_CLOEXEC", 0))
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps(asdict(self.me)).encode("utf-8"), 0)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
     def _refuse(self, path: Path, holder: Optional[Holder]) -> None:
         who = holder.describe() if holder is not None else "another process"
