@@ -240,6 +240,22 @@ class Builder:
         shutil.copy(self.gt_label, locked / "000000.label")
         locked.chmod(0)
         self.add("label", "label-eval-unreadable-folder", [["eval", locked, locked]], locked, unreadable=True)
+        # a self-linked label file one folder down, beside good ones
+        d = self.path("nested")
+        (d / "p" / "00").mkdir(parents=True)
+        (d / "g" / "00").mkdir(parents=True)
+        shutil.copy(self.good_label, d / "p" / "00" / "000000.label")
+        shutil.copy(self.gt_label, d / "g" / "00" / "000000.label")
+        shutil.copy(self.gt_label, d / "g" / "00" / "000001.label")
+        (d / "p" / "00" / "000001.label").symlink_to("000001.label")
+        self.add("label", "label-eval-nested-self-link", [["eval", d / "p", d / "g"]], d / "p" / "00" / "000001.label")
+        # a scan inside a folder that may not be searched: the file itself is named
+        folder = self.path("closed")
+        folder.mkdir()
+        shutil.copy(self.good_bin, folder / "scan.bin")
+        folder.chmod(0)
+        self.add("bin", "bin-in-unsearchable-folder", [["info", folder / "scan.bin"]], folder / "scan.bin",
+                 unreadable=True)
 
     def npys(self) -> None:
         import io
@@ -410,6 +426,15 @@ class Builder:
                 self.add("pcap", f"pcap-real-frame-{frame}", [["info", link, "--frame", frame]], link,
                          names=("--frame", "frame"))
             self.add("pcap", "pcap-real-frame-0-control", [["info", link, "--frame", "0"]], link, accept=True)
+            meta = json.loads(real.with_suffix(".json").read_text())
+            for key in ("columns_per_frame", "pixels_per_column"):  # the sensor's own pcap, metadata of no size
+                zero = self.path(real.name)
+                zero.symlink_to(real)
+                bad = json.loads(json.dumps(meta))
+                bad["data_format"][key] = 0
+                zero.with_suffix(".json").write_text(json.dumps(bad))
+                self.add("pcap", f"pcap-real-json-zero-{key}", [["info", zero]], zero.with_suffix(".json"),
+                         names=(str(zero), zero.name, zero.stem))
         fifo = self.path("fifo.pcap")
         os.mkfifo(fifo)
         self.add("pcap", "pcap-fifo", [["info", fifo]], fifo)

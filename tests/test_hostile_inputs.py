@@ -36,6 +36,7 @@ from annotator.evaluation import Confusion
 from annotator.io import load_scan, open_dataset, read_poses
 
 REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
 FAST = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
@@ -450,6 +451,7 @@ def test_unreadable_file_and_folders(tmp_path):
     try:
         _assert_clean(_cli("info", scan, prefix=prefix), scan)
         _assert_clean(_cli("info", tmp_path / "ds", prefix=prefix), seq)
+        _assert_clean(_cli("info", seq / "000000.bin", prefix=prefix), seq / "000000.bin")  # in a closed folder
         good = tmp_path / "good.bin"
         good.write_bytes(PTS.tobytes())
         _assert_clean(_cli("calibrate", "apply", good, "--out", out_dir / "o.npy", prefix=prefix), out_dir)
@@ -724,3 +726,28 @@ def test_pcd_header_line_without_its_value(tmp_path, key):
         return
     with pytest.raises(AnnotatorError, match=f"empty {key}"):
         load_scan(path)
+
+
+def test_eval_of_a_folder_with_a_self_linked_label_file(tmp_path):
+    pred, gt = tmp_path / "pred" / "00", tmp_path / "gt" / "00"
+    pred.mkdir(parents=True)
+    gt.mkdir(parents=True)
+    for k in range(2):
+        (gt / f"00000{k}.label").write_bytes(np.zeros(10, np.uint32).tobytes())
+    (pred / "000000.label").write_bytes(np.zeros(10, np.uint32).tobytes())
+    (pred / "000001.label").symlink_to("000001.label")
+    _assert_clean(_cli("eval", tmp_path / "pred", tmp_path / "gt"), pred / "000001.label")
+
+
+def test_ouster_metadata_with_zero_columns(tmp_path):
+    real = SHARED / "ouster" / "OS-1-32-G_v2.1.1_1024x10.pcap"
+    if not real.exists():
+        pytest.skip(f"real test data not found: {real}")
+    for key in ("columns_per_frame", "pixels_per_column"):
+        pcap = tmp_path / key / real.name
+        pcap.parent.mkdir()
+        pcap.symlink_to(real)
+        meta = json.loads(real.with_suffix(".json").read_text())
+        meta["data_format"][key] = 0
+        pcap.with_suffix(".json").write_text(json.dumps(meta))
+        _assert_clean(_cli("info", pcap), pcap.with_suffix(""))  # the .pcap or its .json named

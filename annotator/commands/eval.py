@@ -70,7 +70,7 @@ def frame_key(path: Path, root: Path) -> tuple[str | None, str]:
     """(sequence, frame) of a label file: the folder after ``sequences/`` (``labels/`` or
     ``predictions/`` below it alike), else the first folder of its path under ``root``, else None."""
     parts = path.relative_to(root).parts[:-1]
-    full = path.resolve().parts
+    full = Path(os.path.realpath(path)).parts  # not resolve(): a symlink loop raises there (it is refused when read)
     if "sequences" in full:
         k = len(full) - 1 - full[::-1].index("sequences")
         if k + 1 < len(full) - 1:

@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from ..core.errors import AnnotatorError, file_error
+from ..core.errors import AnnotatorError, FileAccessError, file_error, os_problem
 from ..core.scan import Scan
 from ..io import FORMATS, load_scan, open_dataset
 from ..core.labels import semantic_of
@@ -87,7 +87,11 @@ def run(args: argparse.Namespace) -> int:
     frame = 0 if args.frame is None else args.frame
     if frame < 0:
         raise AnnotatorError(f"--frame {frame}: frames are numbered from 0")
-    if path.is_file() and path.suffix.lower() not in (".pcap", ".osf"):
+    try:
+        is_file = path.is_file()
+    except OSError as exc:  # a folder on the way that may not be searched
+        raise FileAccessError(path, os_problem(exc, "scan"), exc.errno) from None
+    if is_file and path.suffix.lower() not in (".pcap", ".osf"):
         if frame != 0:
             raise AnnotatorError(f"{path}: --frame {frame} given, but a single scan has only frame 0 "
                                  "(--frame picks a frame of a recording or a dataset)")

@@ -79,13 +79,17 @@ def _iter_frames(path: Path, meta: Optional[Path]):
         # the sdk's messages span several lines: one line for the CLI
         raise file_error(path, f"ouster-sdk cannot open it: {' '.join(str(exc).split())[:300]}") from None
     info = source.sensor_info[0]
+    rows, cols = int(info.format.pixels_per_column), int(info.format.columns_per_frame)
+    if rows <= 0 or cols <= 0:  # the sdk would raise a ValueError on the first frame
+        raise file_error(meta or path, f"sensor metadata gives {rows} rows x {cols} columns per frame: "
+                                       f"not a sensor's ({path.name} cannot be decoded with it)")
     frames_of = iter(source)
     while True:
         try:
             frames = next(frames_of)
         except StopIteration:
             return
-        except RuntimeError as exc:  # corrupt packets part way through
+        except (RuntimeError, ValueError) as exc:  # corrupt packets part way through, or metadata that do not fit
             raise file_error(path, f"ouster-sdk cannot decode it: {' '.join(str(exc).split())[:300]}") from None
         # ouster-sdk >= 0.14 yields one FrameSet (a list of per-sensor frames) per sweep.
         frame = frames if type(frames).__name__ == "LidarFrame" else frames[0]
