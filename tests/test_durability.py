@@ -348,3 +348,83 @@ def test_edits_a_read_only_disk_refuses_at_shutdown_are_recovered(demo, tmp_path
     assert code == 0 and "000000: restored" in err, err
     np.testing.assert_array_equal(read_labels(labels / "00" / "000000.label"), kept)
     assert not recovery.exists(), "a recovery file fully restored is removed"
+
+
+# -- files changed behind the server's back --------------------------------------------------------
+def test_a_label_file_changed_behind_the_session_is_never_overwritten_blindly(tmp_path):
+    from test_workspace import DiskSegmenter, _scans
+
+    from annotator.core.errors import SaveError
+    from annotator.workspace import Workspace
+
+    ws = Workspace(_scans(tmp_path / "scans", n=1), labels_dir=tmp_path / "labels", segmenter=DiskSegmenter())
+    s = ws.session(0)
+    s.assign(np.arange(100), semantic=3, instance=0)
+    os.utime(s.label_path)  # touched, not changed: no conflict
+    s.assign(np.arange(100, 150), semantic=4, instance=0)
+    mine = s.labels.copy()
+    theirs = np.full(len(mine), 17, np.uint32)
+    write_labels(s.label_path, theirs)  # a script, another autolabel...
+    assert ws.check_disk() == [0] and "changed on disk" in s.conflict
+    with pytest.raises(SaveError, match="changed on disk"):
+        s.assign(np.arange(200, 250), semantic=19, instance=0)
+    mine[200:250] = 19
+    np.testing.assert_array_equal(read_labels(s.label_path), theirs)  # not overwritten
+    assert ws.save_all() and s.dirty, "the retry does not overwrite either"
+
+    assert "reloaded" in s.resolve_conflict(keep_mine=False)
+    np.testing.assert_array_equal(s.labels, theirs)
+    np.testing.assert_array_equal(read_labels(s.label_path), theirs)
+    assert not s.dirty and s.conflict is None and ws.check_disk() == []
+    s.undo()  # the reload was an edit: mine come back, and are saved
+    np.testing.assert_array_equal(read_labels(s.label_path), mine)
+
+    write_labels(s.label_path, theirs)
+    assert "written over the file" in s.resolve_conflict(keep_mine=True)
+    np.testing.assert_array_equal(read_labels(s.label_path), mine)
+    np.testing.assert_array_equal(read_labels(s.label_path.with_name(".000000.label.replaced")), theirs)
+    s.label_path.unlink()  # deleted: a change too
+    with pytest.raises(SaveError, match="was deleted"):
+        s.assign(np.arange(300, 310), semantic=3, instance=0)
+
+
+def test_no_labels_are_written_over_a_scan_replaced_on_disk(tmp_path):
+    from test_workspace import DiskSegmenter, _scans
+
+    from annotator.core.errors import SaveError
+    from annotator.workspace import Workspace
+
+    scans = _scans(tmp_path / "scans", n=2)
+    ws = Workspace(scans, labels_dir=tmp_path / "labels", segmenter=DiskSegmenter())
+    s = ws.session(0)
+    s.assign(np.arange(100), semantic=3, instance=0)
+    np.zeros((1000, 4), np.float32).tofile(scans / "000000.bin")  # another scan under the same name
+    with pytest.raises(SaveError, match="scan changed on disk"):
+        s.assign(np.arange(100, 200), semantic=4, instance=0)
+    assert len(read_labels(s.label_path)) == 3000, "nothing written for the new scan"
+    with pytest.raises(SaveError, match="recovery"):
+        ws.close()
+    again = Workspace(scans, labels_dir=tmp_path / "labels", segmenter=DiskSegmenter())
+    assert again.session(1) is not None, "the other frames still open"
+
+
+def test_a_frame_that_fails_to_open_is_remembered_until_its_files_change(tmp_path, monkeypatch):
+    from test_workspace import DiskSegmenter, _scans
+
+    from annotator.core.errors import AnnotatorError
+    from annotator.workspace import Workspace
+
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    np.full(131076, 3, "<u4").tofile(labels / "000001.label")  # the wrong-length label
+    ws = Workspace(_scans(tmp_path / "scans", n=2), labels_dir=labels, segmenter=DiskSegmenter())
+    loads = []
+    real_load = ws.dataset.load
+    monkeypatch.setattr(ws.dataset, "load", lambda i, **kw: loads.append(i) or real_load(i, **kw))
+    for _ in range(3):
+        with pytest.raises(AnnotatorError, match="has 131076 labels but its scan has 3000 points"):
+            ws.session(1)
+    assert loads == [1] and ws.preparation(1).stage == "failed"
+    assert "131076" in ws.prepare(1).error
+    np.full(3000, 3, "<u4").tofile(labels / "000001.label")  # fixed: opened again
+    assert (semantic_of(ws.session(1).labels) == 3).all() and loads == [1, 1]

@@ -173,3 +173,42 @@ def test_serve_refuses_bad_start_in_one_line(demo, tmp_path, make_args, busy_por
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("annotator: error: "), result.stderr
     assert "serving" not in result.stdout
+
+
+def test_token_on_loopback_for_a_shared_machine(demo, tmp_path):
+    from annotator.app import AnnotationApp
+
+    app = AnnotationApp(demo / "data", labels_dir=tmp_path / "labels", segmenter=_NoSegmenter())
+    port = app.start(host="127.0.0.1", port=0, token=True)
+    try:
+        token = app.guard.token
+        assert token and app.url == f"http://localhost:{port}/?token={token}"
+        assert _get(port)[0] == 403, "another local user without the URL is refused"
+        status, cookie, _ = _get(port, f"/?token={token}")
+        assert status == 200 and cookie
+        assert not _websocket(port, origin=f"http://127.0.0.1:{port}")
+        assert _websocket(port, path=f"/?token={token}")
+    finally:
+        app.stop()
+
+
+def test_the_printed_url_reaches_the_server_on_another_loopback_address(demo, tmp_path):
+    """``--host 127.0.0.2`` printed http://localhost:PORT, which reaches 127.0.0.1 only."""
+    proc = subprocess.Popen([sys.executable, "-m", "annotator", "serve", str(demo / "data"), "--host", "127.0.0.2",
+                             "--port", "0", "--labels-dir", str(tmp_path / "labels"), "--token"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        line = proc.stdout.readline()
+        url = line.rsplit(" at ", 1)[1].strip()
+        assert url.startswith("http://127.0.0.2:") and "?token=" in url, line
+        from urllib.parse import urlsplit
+
+        parts = urlsplit(url)
+        conn = http.client.HTTPConnection(parts.hostname, parts.port, timeout=10)
+        conn.request("GET", f"{parts.path}?{parts.query}")
+        assert conn.getresponse().status == 200, "the printed URL, as printed, gets the page"
+        conn.close()
+    finally:
+        proc.send_signal(2)
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
