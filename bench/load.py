@@ -21,6 +21,17 @@ Measured per tab, from the ``#ann-status`` element the app sends (its ``mask_seq
   CPU            seconds the server and the simulated tabs used (the machine's load is printed:
                  other work on the same cores stretches every latency)
 
+Two more phases (``--flood``, ``--churn``):
+  flood          one tab sends --flood-clicks clicks as fast as it can, without waiting for any
+                 answer, while --observers other tabs click at the usual pace and a new tab
+                 connects every 2 s: the observers' click latency and each new tab's delay to its
+                 first status say whether one tab can starve the others
+  churn          --churn-rounds rounds of --churn-tabs tabs that connect, wait for their first
+                 status and leave: the server's RSS after each round, idle, must not creep up
+
+``--repo A --repo B`` runs every phase against a server of each checkout in turn, in one run
+(e.g. the commit before a change, as a ``git worktree``, and this one), and prints B/A ratios.
+
 Every accept labels the mask as a thing class with a new instance and "Protect labelled points"
 off, so each accept changes every masked point and lands in the undo history (the worst case
 for its size). A baseline of 1 tab for 10 s runs first in the same server; the ratios
@@ -28,6 +39,7 @@ loaded/baseline of p50 and p95 are printed. Usage::
 
     python bench/load.py [--clients 10] [--rate 5] [--seconds 60] [--data SCAN_OR_DATASET]
                          [--points 2100000] [--rounds 3] [--timeout 30]
+                         [--flood] [--churn] [--repo BEFORE --repo AFTER]
 
 ``--points N`` serves a synthetic unorganised N-point scan built from the data's first frame
 (../shared/data has no multi-million-point scan); ``--rounds R`` runs the load R times with new
@@ -321,6 +333,99 @@ async def wait_ready(port: int, timeout_s: float) -> dict:
     raise RuntimeError(f"first frame not ready after {timeout_s:g} s")
 
 
+# -- one tab floods, the others measure ---------------------------------------------------------------
+@dataclass
+class FloodStats:
+    """What the flood phase measured."""
+
+    sent: int = 0  # the flooder's clicks
+    flood_s: float = 0.0  # how long sending them took
+    drained_s: float = float("nan")  # from the last click sent to the flooder's status going quiet
+    observers: Stats = field(default_factory=Stats)  # the other tabs' clicks meanwhile
+    first_status_ms: list[float] = field(default_factory=list)  # tabs that connected meanwhile
+    errors: list[str] = field(default_factory=list)
+
+
+async def flood_clicks(tab: Tab, targets: np.ndarray, n: int, seed: int) -> float:
+    """Send ``n`` clicks as fast as the socket takes them, waiting for nothing; seconds it took."""
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        d = targets[rng.integers(len(targets))] - CLICK_ORIGIN
+        await tab.ws.send(encode(vm.ScenePointerMessage(
+            event_type="click", ray_origin=tuple(float(v) for v in CLICK_ORIGIN),
+            ray_direction=tuple(float(v) for v in d / np.linalg.norm(d)), screen_pos=((0.5, 0.5),), modifier=None)))
+    return time.perf_counter() - t0
+
+
+async def run_flood(port: int, observers: int, clicks: int, rate: float, seconds: float, targets: np.ndarray,
+                    thing_class: str, timeout_s: float, seed: int) -> FloodStats:
+    """One tab floods while ``observers`` tabs click at ``rate`` for ``seconds`` and a tab connects every 2 s."""
+    out = FloodStats()
+    flooder = Tab("flooder", port, Stats(), timeout_s)
+    tabs = [Tab(f"observer{k}", port, out.observers, timeout_s) for k in range(observers)]
+    newcomers: list[Tab] = []
+
+    async def newcomer(k: int) -> None:
+        tab = Tab(f"new{k}", port, Stats(), timeout_s)
+        newcomers.append(tab)
+        t0 = time.perf_counter()
+        await tab.connect()
+        st = await tab.wait_for(lambda s: True, timeout_s)
+        if st is None:
+            out.errors.append(f"new{k}: no first status in {timeout_s:g} s")
+            out.first_status_ms.append(timeout_s * 1000)
+        else:
+            out.first_status_ms.append((st["t"] - t0) * 1000)
+
+    async def arrivals() -> None:
+        jobs = []
+        for k in range(int(seconds // 2)):
+            await asyncio.sleep(2.0)
+            jobs.append(asyncio.create_task(newcomer(k)))
+        await asyncio.gather(*jobs)
+
+    try:
+        await asyncio.gather(*(t.connect() for t in [flooder, *tabs]))
+        await asyncio.gather(*(t.setup(thing_class) for t in [flooder, *tabs]))
+        await asyncio.sleep(1.0)
+        out.observers.t_drive = time.perf_counter()
+        out.sent = clicks
+        flood = asyncio.create_task(flood_clicks(flooder, targets, clicks, seed))
+        await asyncio.gather(arrivals(), *(drive(t, targets, rate, seconds, seed + k + 1, k / (max(1, observers) * rate))
+                                           for k, t in enumerate(tabs)))
+        out.flood_s = await flood
+        t_last = time.perf_counter()
+        quiet_since = time.perf_counter()  # the flooder's status stops changing: its queue is drained
+        last = flooder.status
+        while time.perf_counter() - quiet_since < 5.0 and time.perf_counter() - t_last < 600:
+            await asyncio.sleep(0.25)
+            if flooder.status is not last:
+                last, quiet_since = flooder.status, time.perf_counter()
+        out.drained_s = quiet_since - t_last
+    finally:
+        await asyncio.gather(*(t.close() for t in [flooder, *tabs, *newcomers]), return_exceptions=True)
+    out.errors += out.observers.errors
+    return out
+
+
+async def run_churn(port: int, rounds: int, per_round: int, timeout_s: float, pid: int) -> list[int]:
+    """``rounds`` of ``per_round`` tabs that connect, get their first status and leave; RSS (MiB) after each, idle."""
+    rss = []
+    for r in range(rounds):
+        tabs = [Tab(f"churn{r}.{k}", port, Stats(), timeout_s) for k in range(per_round)]
+        try:
+            await asyncio.gather(*(t.connect() for t in tabs))
+            got = await asyncio.gather(*(t.wait_for(lambda s: True, timeout_s) for t in tabs))
+            if any(g is None for g in got):
+                raise RuntimeError(f"churn round {r}: {sum(g is None for g in got)} tab(s) got no status")
+        finally:
+            await asyncio.gather(*(t.close() for t in tabs), return_exceptions=True)
+        await asyncio.to_thread(wait_idle, pid, limit_s=60)
+        rss.append(proc_status(pid)["VmRSS"])
+    return rss
+
+
 # -- the server process ---------------------------------------------------------------------------
 def proc_status(pid: int) -> dict[str, int]:
     """VmRSS and VmHWM of a process, in MiB."""
@@ -380,14 +485,14 @@ def wait_idle(pid: int, *, busy_below: float = 0.15, limit_s: float = 180.0) -> 
             return
 
 
-def start_server(data: Path, labels: Path, log) -> tuple[subprocess.Popen, int]:
-    """``annotator serve DATA --port 0`` of this checkout, as its own process; (process, port from its URL)."""
+def start_server(data: Path, labels: Path, log, repo: Path = REPO) -> tuple[subprocess.Popen, int]:
+    """``annotator serve DATA --port 0`` of checkout ``repo``, as its own process; (process, port from its URL)."""
     env = dict(os.environ)
     env.setdefault("ANNOTATOR_EMBEDDING_CACHE", "/tmp/load-emb")
-    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env["PYTHONPATH"] = str(repo)  # that checkout only
     proc = subprocess.Popen([sys.executable, "-m", "annotator", "serve", str(data), "--port", "0",
                              "--labels-dir", str(labels)], stdout=subprocess.PIPE, stderr=log, text=True, env=env,
-                            cwd=REPO)
+                            cwd=repo)
     line = proc.stdout.readline()
     found = re.search(r"serving .* at http://[^:/]+:(\d+)", line)
     if not found:
@@ -473,46 +578,38 @@ def report(name: str, s: Stats, clients: int, seconds: float, mem: dict, sampler
           f"{'/'.join(str(m) for m in marks[1:])} MiB; sampled max {max(m for _, m in sampler.samples)} MiB")
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--clients", type=int, default=10)
-    ap.add_argument("--rate", type=float, default=5.0, help="actions per second per tab")
-    ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--baseline-seconds", type=float, default=10.0, help="the 1-tab baseline (0: none)")
-    ap.add_argument("--data", type=Path, default=None, help="scan, folder or dataset (default: the 2-frame demo)")
-    ap.add_argument("--points", type=int, default=0,
-                    help="serve instead a synthetic unorganised scan of this many points made from the data's first frame")
-    ap.add_argument("--timeout", type=float, default=30.0, help="seconds an answer may take before it is an error")
-    ap.add_argument("--rounds", type=int, default=1,
-                    help="load phases one after another, new tabs each (memory must not grow round on round)")
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args()
+def report_flood(f: FloodStats, observers: int) -> None:
+    o = f.observers
+    print(f"\nflood: one tab sent {f.sent} clicks in {f.flood_s:.1f} s without waiting; its last answer came "
+          f"{f.drained_s:.1f} s after its last click")
+    print(f"  {observers} other tab(s) meanwhile: clicks answered {o.answered} of {o.clicks}, latency p50 "
+          f"{pct(o.click_ms, 50):.0f} ms, p95 {pct(o.click_ms, 95):.0f} ms (max {max(o.click_ms, default=float('nan')):.0f})")
+    print(f"  tabs connecting meanwhile: {len(f.first_status_ms)}, first status after p50 {pct(f.first_status_ms, 50):.0f} ms, "
+          f"max {max(f.first_status_ms, default=float('nan')):.0f} ms")
+    print(f"  errors {len(f.errors)}")
+    for e in f.errors[:10]:
+        print(f"    {e}")
 
-    tmp = Path(tempfile.mkdtemp(prefix="load-bench-"))
-    data = args.data
-    if data is None:
-        data = Path(tempfile.gettempdir()) / "load_demo_2"
-        if not (data / "sequences" / "00" / "velodyne" / "000001.bin").exists():
-            subprocess.run([sys.executable, "-m", "annotator", "demo-data", str(data), "--frames", "2"], check=True,
-                           env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL)
-    if args.points:
-        data = big_scan(data, args.points, tmp / f"big{args.points}.bin")
-    log = open(tmp / "server.log", "w")
-    targets = click_targets(data)
+
+def bench_checkout(repo: Path, data: Path, args, tmp: Path, targets: np.ndarray) -> dict:
+    """Every phase against a server of checkout ``repo``; what they measured, and whether all went well."""
+    print(f"\n=== {repo} (git {_head(repo)}) ===")
+    log = open(tmp / f"server-{repo.name}.log", "w")
     t0 = time.perf_counter()
-    proc, port = start_server(data, tmp / "labels", log)
-    ok = False
+    proc, port = start_server(data, tmp / f"labels-{repo.name}", log, repo)
+    out: dict = {"ok": False}
     try:
         st = asyncio.run(wait_ready(port, 600))
         wait_idle(proc.pid)
         print(f"server pid {proc.pid} port {port}: {st['name']} ready after {time.perf_counter() - t0:.1f} s; "
               f"{len(targets)} click targets; log {log.name}")
         thing = thing_option(asyncio.run(class_options(port)))
+        out["rss_start"] = proc_status(proc.pid)["VmRSS"]
         phases = []
         if args.baseline_seconds > 0:
             phases.append(("baseline", 1, args.baseline_seconds))
         phases += [("load" if r == 0 else f"load round {r + 1}", args.clients, args.seconds) for r in range(args.rounds)]
-        results = {}
+        results, errors = {}, []
         for k, (name, clients, seconds) in enumerate(phases):
             before, cpu0, own0 = proc_status(proc.pid), cpu_seconds(proc.pid), time.process_time()
             load0 = os.getloadavg()[0]
@@ -528,19 +625,35 @@ def main() -> int:
                       f"{time.process_time() - own0:.1f} s; machine load average {load0:.1f} -> "
                       f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
             results[name] = stats
+            errors += stats.errors
+            out[f"{name}_rss_max"] = max((m for _, m in sampler.samples), default=0)
+            out[f"{name}_hwm"] = mem["after"]["VmHWM"]
             wait_idle(proc.pid, limit_s=60)
             if proc.poll() is None:
-                print(f"  server RSS once the tabs had left and it was idle: {proc_status(proc.pid)['VmRSS']} MiB")
+                out[f"{name}_rss_idle"] = proc_status(proc.pid)["VmRSS"]
+                print(f"  server RSS once the tabs had left and it was idle: {out[f'{name}_rss_idle']} MiB")
+        out["phases"] = results
         if "baseline" in results:
             b, lo = results["baseline"], results["load"]
             print(f"\nratios {args.clients} tabs / 1 tab: click p50 {pct(lo.click_ms, 50) / pct(b.click_ms, 50):.2f}x, "
                   f"p95 {pct(lo.click_ms, 95) / pct(b.click_ms, 95):.2f}x; ack p50 "
                   f"{pct(lo.ack_ms, 50) / pct(b.ack_ms, 50):.2f}x, p95 {pct(lo.ack_ms, 95) / pct(b.ack_ms, 95):.2f}x")
+        if args.flood:
+            out["flood"] = asyncio.run(run_flood(port, args.observers, args.flood_clicks, args.rate / 2,
+                                                 args.flood_seconds, targets, thing, args.timeout, args.seed + 7))
+            report_flood(out["flood"], args.observers)
+            errors += out["flood"].errors
+            wait_idle(proc.pid, limit_s=120)
+        if args.churn:
+            out["churn"] = asyncio.run(run_churn(port, args.churn_rounds, args.churn_tabs, args.timeout, proc.pid))
+            print(f"\nchurn: {args.churn_rounds} rounds of {args.churn_tabs} tabs connecting and leaving; server RSS "
+                  f"after each, idle: {' '.join(str(m) for m in out['churn'])} MiB")
         print(f"accepted class {thing!r}, protect off; thing class: every accept a new instance")
         log.flush()
-        tracebacks = (tmp / "server.log").read_text(errors="replace").count("Traceback (most recent call last)")
-        print(f"server log: {tracebacks} tracebacks")
-        ok = not tracebacks and not any(r.errors for r in results.values())
+        out["tracebacks"] = (tmp / log.name).read_text(errors="replace").count("Traceback (most recent call last)")
+        print(f"server log: {out['tracebacks']} tracebacks")
+        out["errors"] = errors
+        out["ok"] = not out["tracebacks"] and not errors
     finally:
         proc.terminate()
         try:
@@ -550,10 +663,101 @@ def main() -> int:
             rc = proc.wait()
         log.close()
         print(f"server stopped, exit code {rc}")
-    if ok and rc == 0:
+        out["ok"] = out["ok"] and rc == 0
+    return out
+
+
+def warm_up(repo: Path, data: Path, tmp: Path) -> None:
+    """Serve once, until every frame a tab prefetches is encoded, and stop: each measured server then
+    starts with the same warm SAM embedding cache (the first one would otherwise encode, and hold
+    onnxruntime's encoder memory, the others not)."""
+    with open(tmp / "warm-up.log", "w") as log:
+        proc, port = start_server(data, tmp / "labels-warm-up", log, repo)
+        try:
+            asyncio.run(wait_ready(port, 600))
+            wait_idle(proc.pid, limit_s=300)
+        finally:
+            proc.terminate()
+            proc.wait(60)
+
+
+def _head(repo: Path) -> str:
+    found = subprocess.run(["git", "-C", str(repo), "log", "-1", "--format=%h"], capture_output=True, text=True)
+    return found.stdout.strip() or "?"
+
+
+def compare(repos: list[Path], outs: list[dict], args) -> None:
+    """Side by side: each later checkout against the first, as ratios (later / first)."""
+    def row(name: str, values: list[float], unit: str) -> None:
+        cells = "  ".join(f"{v:10.0f}" for v in values)
+        ratios = "  ".join(f"{v / values[0]:6.2f}x" if values[0] else "     -" for v in values[1:])
+        print(f"  {name:42s} {cells} {unit:4s}  {ratios}")
+
+    print(f"\n=== before/after ({' vs '.join(f'{r.name} {_head(r)}' for r in repos)}; ratio = later / first) ===")
+    load = [o["phases"]["load"] for o in outs]
+    row(f"load {args.clients} tabs: click p50", [pct(s.click_ms, 50) for s in load], "ms")
+    row("load: click p95", [pct(s.click_ms, 95) for s in load], "ms")
+    row("load: accept ack p50", [pct(s.ack_ms, 50) for s in load], "ms")
+    row("load: accept ack p95", [pct(s.ack_ms, 95) for s in load], "ms")
+    row("load: clicks answered", [s.answered for s in load], "")
+    row("load: server RSS sampled max", [o["load_rss_max"] for o in outs], "MiB")
+    row("load: server RSS idle after", [o["load_rss_idle"] for o in outs], "MiB")
+    if args.flood:
+        floods = [o["flood"] for o in outs]
+        row("flood: other tabs' click p50", [pct(f.observers.click_ms, 50) for f in floods], "ms")
+        row("flood: other tabs' click p95", [pct(f.observers.click_ms, 95) for f in floods], "ms")
+        row("flood: new tab's first status, max", [max(f.first_status_ms, default=float("nan")) for f in floods], "ms")
+        row("flood: flooder drained after", [f.drained_s * 1000 for f in floods], "ms")
+    if args.churn:
+        row("churn: RSS after the first round", [o["churn"][0] for o in outs], "MiB")
+        row("churn: RSS after the last round", [o["churn"][-1] for o in outs], "MiB")
+        row("churn: growth first -> last round", [o["churn"][-1] - o["churn"][0] for o in outs], "MiB")
+    row("server log tracebacks", [o["tracebacks"] for o in outs], "")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--clients", type=int, default=10)
+    ap.add_argument("--rate", type=float, default=5.0, help="actions per second per tab")
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--baseline-seconds", type=float, default=10.0, help="the 1-tab baseline (0: none)")
+    ap.add_argument("--data", type=Path, default=None, help="scan, folder or dataset (default: the 2-frame demo)")
+    ap.add_argument("--points", type=int, default=0,
+                    help="serve instead a synthetic unorganised scan of this many points made from the data's first frame")
+    ap.add_argument("--timeout", type=float, default=30.0, help="seconds an answer may take before it is an error")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="load phases one after another, new tabs each (memory must not grow round on round)")
+    ap.add_argument("--flood", action="store_true", help="the flood phase (one tab clicks without waiting)")
+    ap.add_argument("--flood-clicks", type=int, default=300)
+    ap.add_argument("--flood-seconds", type=float, default=40.0, help="how long the other tabs measure meanwhile")
+    ap.add_argument("--observers", type=int, default=3, help="tabs that click at the usual pace during the flood")
+    ap.add_argument("--churn", action="store_true", help="the churn phase (tabs connect and leave)")
+    ap.add_argument("--churn-rounds", type=int, default=6)
+    ap.add_argument("--churn-tabs", type=int, default=10)
+    ap.add_argument("--repo", type=Path, action="append", default=[],
+                    help="a checkout to serve (repeat: every phase runs against each, ratios to the first)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    tmp = Path(tempfile.mkdtemp(prefix="load-bench-"))
+    data = args.data
+    if data is None:
+        data = Path(tempfile.gettempdir()) / "load_demo_2"
+        if not (data / "sequences" / "00" / "velodyne" / "000001.bin").exists():
+            subprocess.run([sys.executable, "-m", "annotator", "demo-data", str(data), "--frames", "2"], check=True,
+                           env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL)
+    if args.points:
+        data = big_scan(data, args.points, tmp / f"big{args.points}.bin")
+    targets = click_targets(data)
+    repos = [r.resolve() for r in args.repo] or [REPO]
+    warm_up(repos[0], data, tmp)
+    outs = [bench_checkout(repo, data, args, tmp, targets) for repo in repos]
+    if len(repos) > 1 and all("phases" in o for o in outs):
+        compare(repos, outs, args)
+    if all(o["ok"] for o in outs):
         shutil.rmtree(tmp, ignore_errors=True)
         return 0
-    print(f"errors: server log and labels kept in {tmp}")
+    print(f"errors: server logs and labels kept in {tmp}")
     return 1
 
 
