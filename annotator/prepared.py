@@ -13,14 +13,20 @@ Each item is computed on first use, under its own lock (a second thread asking f
 for the first instead of computing it again; different items compute side by side). A user
 error (``AnnotatorError``: no intensity to calibrate, ...) is remembered and raised again, not
 retried on every call; other exceptions are not remembered.
+
+Higher layers keep their own per-scan items here through ``derived(key, compute)``, the key
+being the function (or class) that computes the item and its parameters, never a name shared
+by convention: ``annotator.scan_geometry.ScanGeometry.of(prepared)`` holds the ground, the depth
+segments and the surface features every prompt reads.
 """
 
 from __future__ import annotations
 
 import threading
 from collections import Counter
-from typing import Callable, Optional, TypeVar
+from typing import Callable, Hashable, Optional, TypeVar
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
@@ -67,19 +73,25 @@ class PreparedScan:
     Args:
         scan: the loaded scan (file order, no-returns kept).
         profile: the sensor profile to project and calibrate with; default the scan's own.
+        projection: the scan's grid when already computed (with this profile); else computed on first use.
 
     Attributes:
         computed: how often each item was computed (``"projection"``, ``"calibration"``,
             ``"pseudo_rgb:rin"``, ...); every count stays at 1 (tests check it).
     """
 
-    def __init__(self, scan: Scan, profile: Optional[SensorProfile] = None) -> None:
+    def __init__(self, scan: Scan, profile: Optional[SensorProfile] = None, *,
+                 projection: Optional[RangeProjection] = None) -> None:
         self.scan = scan
         self.profile = profile or scan.sensor
         self.computed: Counter[str] = Counter()
-        self._items: dict[str, object] = {}
-        self._locks: dict[str, threading.Lock] = {}
+        self._items: dict[Hashable, object] = {}
+        self._locks: dict[Hashable, threading.Lock] = {}
         self._guard = threading.Lock()
+        if projection is not None:  # a grid computed before (of this scan with this profile)
+            if projection.pixel_row.shape != (len(scan),):
+                raise AnnotatorError(f"the projection maps {len(projection.pixel_row)} points, the scan has {len(scan)}")
+            self._items["projection"] = projection
 
     def __len__(self) -> int:
         return len(self.scan)
@@ -88,7 +100,7 @@ class PreparedScan:
     @property
     def projection(self) -> RangeProjection:
         """The range image and point <-> pixel maps (the only grid)."""
-        return self.memo("projection", lambda: project(self.scan, self.profile))
+        return self._memo("projection", lambda: project(self.scan, self.profile))
 
     @property
     def calibration(self) -> Calibration:
@@ -97,7 +109,7 @@ class PreparedScan:
         Raises:
             AnnotatorError: the scan cannot be calibrated (no intensity field, no valid point).
         """
-        return self.memo("calibration", lambda: calibrate(self.scan, self.profile, projection=self.projection))
+        return self._memo("calibration", lambda: calibrate(self.scan, self.profile, projection=self.projection))
 
     @property
     def normals(self) -> npt.NDArray[np.float32]:
@@ -112,22 +124,22 @@ class PreparedScan:
                     raise
                 return estimate_normals(self.scan, self.profile, projection=self.projection).normals
 
-        return self.memo("normals", compute)
+        return self._memo("normals", compute)
 
     @property
     def ranges(self) -> npt.NDArray[np.float32]:
         """(N,) metres, 0 for invalid points."""
-        return self.memo("ranges", lambda: self.scan.range)
+        return self._memo("ranges", lambda: self.scan.range)
 
     def values(self, channel: str) -> npt.NDArray[np.float32]:
         """(N,) float32 per-point values of a channel key (see ``CHANNELS``)."""
         if channel not in CHANNELS:
             raise AnnotatorError(f"unknown channel {channel!r}; choose from {', '.join(CHANNELS)}")
-        return self.memo(f"values:{channel}", lambda: self._compute_values(channel))
+        return self._memo(f"values:{channel}", lambda: self._compute_values(channel))
 
     def image(self, channel: str) -> npt.NDArray[np.float32]:
         """(H, W) float32 image of a channel, each pixel its owner's value (0 where empty)."""
-        return self.memo(f"image:{channel}", lambda: self.projection.image_of(self.values(channel)))
+        return self._memo(f"image:{channel}", lambda: self.projection.image_of(self.values(channel)))
 
     def pseudo_rgb(self, preset: str) -> npt.NDArray[np.uint8]:
         """(H, W, 3) uint8 image of three channels (``preset`` letters), the one SAM encodes and the app shows."""
@@ -139,7 +151,7 @@ class PreparedScan:
             image.flags.writeable = False  # shared by the app and SAM
             return image
 
-        return self.memo(f"pseudo_rgb:{letters}", build)
+        return self._memo(f"pseudo_rgb:{letters}", build)
 
     def stored_intensity(self) -> npt.NDArray[np.float32]:
         """(N,) intensity as a file of this sensor stores it; with a cross-sensor map, the mapped
@@ -147,14 +159,43 @@ class PreparedScan:
         cmap = self.profile.cross_sensor
         if cmap is None:
             return self.scan.intensity
-        return self.memo("stored_intensity", lambda: cmap.stored(self.values("intensity")))
+        return self._memo("stored_intensity", lambda: cmap.stored(self.values("intensity")))
+
+    @property
+    def column_azimuths(self) -> npt.NDArray[np.float64]:
+        """(W,) radians: the direction each range image column looks (``RangeProjection.column_azimuths``)."""
+        return self._memo("column_azimuths", lambda: self.projection.column_azimuths(self.scan.points))
+
+    def image_gradient(self, preset: str) -> npt.NDArray[np.float32]:
+        """(H, W) gradient magnitude of ``pseudo_rgb(preset)`` (the largest of its channels'), 1 at the
+        95th percentile, capped at 2."""
+
+        def compute() -> npt.NDArray[np.float32]:
+            image = self.pseudo_rgb(preset).astype(np.float32)
+            mag = np.zeros(image.shape[:2], np.float32)
+            for ch in range(image.shape[2]):
+                mag = np.maximum(mag, np.hypot(cv2.Sobel(image[..., ch], cv2.CV_32F, 1, 0, ksize=3),
+                                               cv2.Sobel(image[..., ch], cv2.CV_32F, 0, 1, ksize=3)))
+            scale = float(np.percentile(mag, 95)) or 1.0
+            return np.minimum(mag / scale, 2.0)
+
+        return self._memo(f"image_gradient:{check_preset(preset)}", compute)
+
+    # -- items of higher layers -------------------------------------------------------------
+    def derived(self, key: tuple[Hashable, ...], compute: Callable[[], T]) -> T:
+        """``compute()`` once per ``key`` for this scan (thread-safe, as the items above).
+
+        ``key`` is ``(what computes it, *its parameters)``: the function or class of the item
+        first, so two modules can only share an item by naming the same function, and an item
+        computed with other parameters is another item.
+        """
+        if not key or not callable(key[0]):
+            raise TypeError(f"derived() keys start with the function or class that computes the item, not {key!r}")
+        return self._memo(key, compute)
 
     # -- memo -----------------------------------------------------------------------------
-    def memo(self, name: str, compute: Callable[[], T]) -> T:
-        """``compute()`` once per ``name`` for this scan (thread-safe); later calls return the result.
-
-        Higher layers keep their own per-scan items here too (e.g. SAM's window plan).
-        """
+    def _memo(self, name: Hashable, compute: Callable[[], T]) -> T:
+        """``compute()`` once per ``name`` for this scan (thread-safe); later calls return the result."""
         if name in self._items:
             return self._result(name)
         with self._guard:
@@ -165,7 +206,7 @@ class PreparedScan:
                     value: object = compute()
                 except AnnotatorError as exc:
                     value = _Failed(exc)
-                self.computed[name] += 1
+                self.computed[_count_name(name)] += 1
                 self._items[name] = value
         return self._result(name)
 
@@ -193,6 +234,15 @@ class PreparedScan:
         values = getattr(cal, channel)
         # Points calibration drops (too close) carry no value: NaN, so scaling and colours skip them.
         return np.where(cal.valid, values, np.nan).astype(np.float32)
+
+
+def _count_name(key: Hashable) -> str:
+    """The name ``computed`` counts an item under: its own for this module's items, else the
+    ``derived`` key with its function's qualified name (``"ScanGeometry.ground"``)."""
+    if isinstance(key, tuple):
+        head = getattr(key[0], "__qualname__", repr(key[0]))
+        return head + (repr(key[1:]) if len(key) > 1 else "")
+    return str(key)
 
 
 class _Failed:

@@ -39,7 +39,8 @@ from .core.errors import AnnotatorError
 from .core.labels import instance_of, pack_labels
 from .core.ontology import Ontology
 from .prepared import PreparedScan, check_preset
-from .regions import ground_pixels, region_labels
+from .regions import mask_iou
+from .scan_geometry import ScanGeometry
 
 if TYPE_CHECKING:
     from .segmenter import SamSegmenter
@@ -137,15 +138,15 @@ def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
     points = prepared.scan.points
     ranges = prepared.ranges
     filled = proj.filled
-    # the same memo key as the segmenter's: one ground per scan whoever asks first
-    ground = prepared.memo("ground", lambda: ground_pixels(proj, points))
+    geometry = ScanGeometry.of(prepared)
+    ground = geometry.ground  # the segmenter's ground too
     out: list[Proposal] = []
     ground_idx = np.flatnonzero(proj.points_in(ground & filled))
     if len(ground_idx):
         semantic = config.ground_class if config.ground_class is not None else ground_class_guess(ontology)
         out.append(Proposal(ground_idx, "ground", int(semantic), config.geometry_score))
 
-    clusters = _clusters(prepared, ground, config)
+    clusters = _clusters(prepared, geometry, config)
     if clusters is None:
         return out
     seg, ids = clusters
@@ -168,7 +169,7 @@ def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
             cluster = seg == sid
             sam = _sam_mask(prepared, segmenter, preset, cluster, (start, width), config)
             if sam is not None:
-                score = _iou(sam, cluster)
+                score = mask_iou(sam, cluster)
                 if score >= config.min_agreement:
                     # SAM trims the cluster; what it adds beyond stays out (on RELLIS the added
                     # pixels cut the refined proposals' purity from 0.963 to 0.933)
@@ -187,17 +188,17 @@ def refine_region(prepared: PreparedScan, segmenter: "SamSegmenter", region: Boo
         return None
     span = _column_spans(region.astype(np.int32), np.array([1]))[0]
     mask = _sam_mask(prepared, segmenter, check_preset(config.preset), region, span, config)
-    if mask is None or _iou(mask, region) < config.min_agreement:
+    if mask is None or mask_iou(mask, region) < config.min_agreement:
         return None
     return mask
 
 
-def _clusters(prepared: PreparedScan, ground: BoolImage, config: ProposalConfig
+def _clusters(prepared: PreparedScan, geometry: ScanGeometry, config: ProposalConfig
               ) -> Optional[tuple[npt.NDArray[np.int32], npt.NDArray[np.int64]]]:
     """(H, W) segment map and the ids of the non-ground segments with >= ``min_points`` points."""
     proj = prepared.projection
-    seg = prepared.memo(f"proposal_segments:{config.angle_deg}:{config.max_hole}", lambda: region_labels(
-        proj, prepared.scan.points, ground, angle_deg=config.angle_deg, max_hole=config.max_hole))
+    ground = geometry.ground
+    seg = geometry.clusters(config.angle_deg, config.max_hole)
     seg = np.where(proj.filled, seg, 0)  # bridged holes own no point
     is_ground = np.zeros(int(seg.max()) + 1, bool)
     is_ground[np.unique(seg[ground & proj.filled])] = True
@@ -257,12 +258,7 @@ def _sam_mask(prepared: PreparedScan, segmenter: "SamSegmenter", preset: str, cl
     pred = segmenter.predictor.predict(click, [1.0], box=box, multimask=True,
                                        embedding=segmenter.encode_view(prepared, preset, k, second=False))
     masks = [view.to_source(mk, fill=False) for mk in pred.masks]
-    return max(masks, key=lambda mk: _iou(mk, cluster))
-
-
-def _iou(a: BoolImage, b: BoolImage) -> float:
-    union = np.count_nonzero(a | b)
-    return np.count_nonzero(a & b) / union if union else 0.0
+    return max(masks, key=lambda mk: mask_iou(mk, cluster))
 
 
 def proposal_index(proposals: list[Proposal], num_points: int) -> npt.NDArray[np.int32]:

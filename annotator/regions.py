@@ -502,3 +502,23 @@ def similar_regions(features: npt.NDArray[np.float32], seed: tuple[int, int], to
         out.append(region | (filled & allowed))
     return out
 
+
+
+def segment_areas(segments: npt.NDArray[np.int32]) -> npt.NDArray[np.int64]:
+    """(S + 1,) pixel count of every segment id."""
+    return np.bincount(segments.ravel(), minlength=int(segments.max()) + 1)
+
+
+def segment_edges(segments: npt.NDArray[np.int32]) -> BoolImage:
+    """(H, W) bool: pixels with a 4-neighbour in another segment (empty pixels count as a segment)."""
+    out = np.zeros(segments.shape, bool)
+    out[1:] |= segments[1:] != segments[:-1]
+    out[:-1] |= segments[:-1] != segments[1:]
+    out |= (segments != np.roll(segments, 1, axis=1)) | (segments != np.roll(segments, -1, axis=1))
+    return out
+
+
+def mask_iou(a: npt.NDArray[np.bool_], b: npt.NDArray[np.bool_]) -> float:
+    """Intersection over union of two bool masks of one shape (0 when both are empty)."""
+    union = np.count_nonzero(a | b)
+    return np.count_nonzero(a & b) / union if union else 0.0

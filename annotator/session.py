@@ -29,6 +29,7 @@ import numpy.typing as npt
 
 from ._journal import EDIT, REDO, UNDO, Journal
 from .backprojection import backproject
+from .candidates import Click
 from .core.errors import AnnotatorError, SaveError
 from .core.labels import instance_of, pack_labels, semantic_of, write_labels
 from .core.scan import Scan
@@ -43,8 +44,10 @@ class Segmenter(Protocol):
     """What a prompt needs from an interactive 2D segmenter (``annotator.segmenter.SamSegmenter``)."""
 
     def predict(self, prepared: PreparedScan, preset: str, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
-                box: Optional[tuple[int, int, int, int]] = None, state=None) -> "Segmentation":
-        """Ranked (H, W) candidate masks from (K, 2) (row, col) pixel prompts (``Segmentation``)."""
+                new: Optional[Click] = None, box: Optional[tuple[int, int, int, int]] = None,
+                state=None) -> "Segmentation":
+        """Ranked (H, W) candidate masks from (K, 2) (row, col) pixel prompts (``Segmentation``);
+        with ``state`` (the previous prompt's), ``new`` is the click this prompt adds to it."""
 
 
 @dataclass(frozen=True)
@@ -302,10 +305,13 @@ class Session:
             raise AnnotatorError(f"point(s) {idx[rows < 0].tolist()} are no-returns and cannot be prompted")
         return np.stack([rows, cols], axis=1).astype(np.int64)
 
-    def segment(self, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
+    def segment(self, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *, new: Optional[Click] = None,
                 box: Optional[tuple[int, int, int, int]] = None, state=None) -> "Segmentation":
-        """Ranked candidates of (K, 2) (row, col) pixel prompts; ``to_points`` makes one a 3D mask."""
-        return self.segmenter.predict(self.prepared, self.preset, positive, negative, box=box, state=state)
+        """Ranked candidates of (K, 2) (row, col) pixel prompts; ``to_points`` makes one a 3D mask.
+
+        ``state``: the refinement state of the previous prompt (``Segmentation.state``), which
+        this one extends by the click ``new``."""
+        return self.segmenter.predict(self.prepared, self.preset, positive, negative, new=new, box=box, state=state)
 
     def to_points(self, mask2d: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
         """(N,) points of an (H, W) range-image mask, occlusion-aware (``backproject``)."""
@@ -574,7 +580,13 @@ class Prompt:
             raise AnnotatorError("a prompt needs at least one positive click")
         s = self.session
         previous = self._segmentation.state(self.shown) if self._segmentation is not None else None
-        self._segmentation = s.segment(s.pixels_of(self.positive), s.pixels_of(self.negative), state=previous)
+        new = None
+        if previous is not None:  # the click this prompt adds to the previous one
+            point, positive = self.clicks[-1]
+            (row, col), = s.pixels_of([point])
+            new = Click(int(row), int(col), positive)
+        self._segmentation = s.segment(s.pixels_of(self.positive), s.pixels_of(self.negative), new=new,
+                                       state=previous)
         self.candidates = self._segmentation.candidates
         self._show(0)
         return self.mask

@@ -39,7 +39,8 @@ os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", "")
 from _protocol import farthest_from_boundary, load_scans, next_click, objects_of  # noqa: E402
 
 from annotator.backprojection import backproject  # noqa: E402
-from annotator.candidates import FEATURES, FIRST_CLICK_WEIGHTS, RANK_WEIGHTS  # noqa: E402
+from annotator.candidates import Click  # noqa: E402
+from annotator.ranking import FEATURES, FIRST_CLICK_WEIGHTS, RANK_WEIGHTS  # noqa: E402
 from annotator.segmenter import SamSegmenter, SegmenterConfig  # noqa: E402
 
 MAX_CLICKS = 10
@@ -57,9 +58,10 @@ def rollout(seg: SamSegmenter, bs, preset: str, obj: np.ndarray, policy: str, gr
     proj = bs.projection
     obj_pix = proj.image_of(obj, fill=False)
     lab_pix = proj.image_of(bs.labelled, fill=False)
-    pos, neg, state, kept_ious = [farthest_from_boundary(obj_pix)], [], None, []
+    pos, neg, state, new, kept_ious = [farthest_from_boundary(obj_pix)], [], None, None, []
     for _ in range(MAX_CLICKS):
-        s = seg.predict(bs.prepared, preset, np.array(pos).reshape(-1, 2), np.array(neg).reshape(-1, 2), state=state)
+        s = seg.predict(bs.prepared, preset, np.array(pos).reshape(-1, 2), np.array(neg).reshape(-1, 2), new=new,
+                        state=state)
         masks, ious = candidate_points_and_ious(s, bs, obj)
         groups.append((np.stack([c.features for c in s.candidates]), ious, key, state is None))
         choice = int(np.argmax(ious)) if policy == "oracle" else 0
@@ -70,6 +72,7 @@ def rollout(seg: SamSegmenter, bs, preset: str, obj: np.ndarray, policy: str, gr
         if click is None:
             break
         (pos if click[1] else neg).append(click[0])
+        new = Click(int(click[0][0]), int(click[0][1]), bool(click[1]))
     return kept_ious + [kept_ious[-1]] * (MAX_CLICKS - len(kept_ious))
 
 

@@ -123,9 +123,7 @@ def _ground_of(proposals: list[Proposal], n: int) -> np.ndarray:
 
 def _fresh(bs: BenchScan) -> PreparedScan:
     """A new prepared scan that has only its projection (so ground and clusters are timed, not memoised)."""
-    prepared = PreparedScan(bs.scan, bs.prepared.profile)
-    prepared.memo("projection", lambda: bs.projection)
-    return prepared
+    return PreparedScan(bs.scan, bs.prepared.profile, projection=bs.projection)
 
 
 def _ms(fn, repeat: int = 5):

@@ -33,7 +33,7 @@ os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", "")
 from _protocol import load_scans, objects_of  # noqa: E402
 from clicks import MAX_CLICKS, ours_segment, pick_objects, run_object  # noqa: E402
 
-from annotator.candidates import FIRST_CLICK_WEIGHTS, RANK_WEIGHTS  # noqa: E402
+from annotator.ranking import FIRST_CLICK_WEIGHTS, RANK_WEIGHTS  # noqa: E402
 from annotator.segmenter import SamSegmenter, SegmenterConfig  # noqa: E402
 
 FIT = (("rellis/000104", "rin,rrr"), ("semantickitti/000750", "rrr"))

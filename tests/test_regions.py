@@ -251,22 +251,24 @@ def test_rellis_ground_and_person(rellis_bin):
 
 # ---------------------------------------------------------------- candidate features and the ranking rule
 def _context(segments, solid, *, clicked=None, kept=None, positive=((1, 1),), negative=()):
-    from annotator.candidates import PromptContext, segment_areas, segment_edges
+    from annotator.candidates import PromptContext
+    from annotator.regions import segment_areas
+    from annotator.scan_geometry import DepthSegments
 
     pos = np.array(positive, np.int64).reshape(-1, 2)
-    return PromptContext(segments, segment_areas(segments), np.asarray(solid), clicked, kept, pos,
-                         np.array(negative, np.int64).reshape(-1, 2), False, segment_edges(segments),
+    depth = DepthSegments(segments, segment_areas(segments), np.asarray(solid))
+    return PromptContext(depth, pos, np.array(negative, np.int64).reshape(-1, 2), clicked, kept, None, False,
                          np.zeros(segments.shape, np.float32), np.zeros(segments.shape, bool))
 
 
 def test_rank_weights_name_every_feature_and_nothing_else():
-    from annotator.candidates import FEATURES, FIRST_CLICK_WEIGHTS, RANK_WEIGHTS
+    from annotator.ranking import FEATURES, FIRST_CLICK_WEIGHTS, RANK_WEIGHTS
 
     assert set(RANK_WEIGHTS) == set(FEATURES) == set(FIRST_CLICK_WEIGHTS) and len(set(FEATURES)) == len(FEATURES)
 
 
 def test_features_of_whole_and_cut_segments():
-    from annotator.candidates import FEATURES, describe
+    from annotator.ranking import FEATURES, describe
 
     segments = np.zeros((6, 12), np.int32)
     segments[1:4, 1:5] = 1  # an object
@@ -290,11 +292,12 @@ def test_features_of_whole_and_cut_segments():
 def test_newest_click_agreement_counts_its_side_of_the_mask():
     from dataclasses import replace
 
-    from annotator.candidates import FEATURES, describe
+    from annotator.candidates import Click
+    from annotator.ranking import FEATURES, describe
 
     segments = np.ones((30, 40), np.int32)
     segments[:, 30:] = 0  # empty columns do not count
-    ctx = replace(_context(segments, [False, True]), newest=(15, 27, False))  # a negative click
+    ctx = replace(_context(segments, [False, True]), newest=Click(15, 27, False))  # a negative click
     mask = np.zeros(segments.shape, bool)
     mask[:, :10] = True  # far from the click: its whole neighbourhood outside
     f = dict(zip(FEATURES, describe(ctx, mask, source="sam")))
@@ -310,20 +313,20 @@ def test_newest_click_agreement_counts_its_side_of_the_mask():
 def test_click_depth_is_the_distance_to_the_other_side_of_the_kept_mask():
     from dataclasses import replace
 
-    from annotator.candidates import DEPTH_CAP
+    from annotator.candidates import DEPTH_CAP, Click
 
     segments = np.ones((40, 100), np.int32)
     kept = np.zeros(segments.shape, bool)
     kept[5:35, 20:80] = True
     ctx = _context(segments, [False, True], kept=kept)
     assert ctx.click_depth == 0.0  # no newest click
-    deep = replace(ctx, newest=(20, 50, False))  # a negative click 15 pixels inside
+    deep = replace(ctx, newest=Click(20, 50, False))  # a negative click 15 pixels inside
     assert deep.click_depth == pytest.approx(15 / DEPTH_CAP)
-    edge = replace(ctx, newest=(20, 22, False))  # 3 columns inside: the nearest pixel outside is past its patch
+    edge = replace(ctx, newest=Click(20, 22, False))  # 3 columns inside: the nearest pixel outside is past its patch
     assert edge.click_depth == pytest.approx(3 / DEPTH_CAP)
-    far = replace(ctx, newest=(20, 5, True))  # a positive click 15 columns left of the mask
+    far = replace(ctx, newest=Click(20, 5, True))  # a positive click 15 columns left of the mask
     assert far.click_depth == pytest.approx(15 / DEPTH_CAP)
-    alone = replace(ctx, kept=np.zeros_like(kept), newest=(20, 5, True))  # nothing kept within reach
+    alone = replace(ctx, kept=np.zeros_like(kept), newest=Click(20, 5, True))  # nothing kept within reach
     assert alone.click_depth == 1.0
 
 
@@ -392,7 +395,7 @@ def test_a_negative_click_never_takes_out_what_is_nearer_a_positive_click():
 
 
 def test_the_rule_prefers_the_object_to_the_whole_scan_and_the_mask_kept_to_a_jump():
-    from annotator.candidates import FIRST_CLICK_WEIGHTS, describe, score
+    from annotator.ranking import FIRST_CLICK_WEIGHTS, describe, score
 
     segments = np.zeros((64, 1024), np.int32)  # a scan-sized image: a car-sized object on the ground
     segments[20:40, 100:140] = 1

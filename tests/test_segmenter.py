@@ -83,18 +83,19 @@ def test_vehicle_in_demo_scan_and_refinement(sam_model, demo_scan):
 
 
 def test_refinement_follows_clicks_whatever_their_order():
-    from annotator.segmenter import _one_click_added
+    from annotator.segmenter import WindowState
 
-    xy = np.array([[10.0, 5.0], [40.0, 7.0]], np.float32)
-    lab = np.array([1.0, 0.0], np.float32)
+    state = WindowState(np.array([[10.0, 5.0], [40.0, 7.0]], np.float32), np.array([1.0, 0.0], np.float32))
     # a new positive sits before the negatives in the list: still one click added
-    assert _one_click_added(xy, lab, np.array([[10, 5], [20, 6], [40, 7]], np.float32), np.array([1, 1, 0], np.float32))
-    assert _one_click_added(xy, lab, np.array([[10, 5], [40, 7], [50, 8]], np.float32), np.array([1, 0, 0], np.float32))
+    assert state.one_behind(np.array([[10, 5], [20, 6], [40, 7]], np.float32), np.array([1, 1, 0], np.float32))
+    assert state.one_behind(np.array([[10, 5], [40, 7], [50, 8]], np.float32), np.array([1, 0, 0], np.float32))
     # a click taken back, two added, a label flipped, or the same click twice: decode afresh
-    assert not _one_click_added(xy, lab, xy[:1], lab[:1])
-    assert not _one_click_added(xy[:1], lab[:1], np.array([[10, 5], [20, 6], [40, 7]], np.float32), np.ones(3, np.float32))
-    assert not _one_click_added(xy, lab, np.array([[10, 5], [40, 7], [50, 8]], np.float32), np.array([1, 1, 0], np.float32))
-    assert not _one_click_added(xy, lab, np.array([[10, 5], [10, 5], [40, 7]], np.float32), np.array([1, 1, 0], np.float32))
+    one = WindowState(state.xy[:1], state.labels[:1])
+    assert not state.one_behind(state.xy[:1], state.labels[:1])
+    assert not one.one_behind(np.array([[10, 5], [20, 6], [40, 7]], np.float32), np.ones(3, np.float32))
+    assert not state.one_behind(np.array([[10, 5], [40, 7], [50, 8]], np.float32), np.array([1, 1, 0], np.float32))
+    assert not state.one_behind(np.array([[10, 5], [10, 5], [40, 7]], np.float32), np.array([1, 1, 0], np.float32))
+    assert state.saw(state.xy[::-1], state.labels[::-1]) and not state.saw(state.xy[:1], state.labels[:1])
 
 
 def test_embeddings_are_cached(sam_model, demo_scan):
@@ -222,6 +223,7 @@ def test_a_refining_click_near_a_window_edge_brings_no_other_windows_mask(sam_mo
     """KITTI 004139, a car at column ~1150, where two SAM windows meet: its first two clicks pick one
     window, the third the other. The other window's afresh-decoded mask (the background, ~43,000
     pixels) used to join every candidate of the third click; a refining click edits the kept mask only."""
+    from annotator.candidates import Click
     from annotator.prepared import PreparedScan
     from annotator.segmenter import SamSegmenter
     from sam_adapter import pick_view
@@ -233,7 +235,7 @@ def test_a_refining_click_near_a_window_edge_brings_no_other_windows_mask(sam_mo
     assert pick_view(win.views, 1153.0) != pick_view(win.views, 1146.0), "the clicks no longer straddle two windows"
     state, sizes = None, []
     for k in range(3):
-        s = seg.predict(prepared, "rrr", clicks[: k + 1], state=state)
+        s = seg.predict(prepared, "rrr", clicks[: k + 1], new=Click(*clicks[k]) if k else None, state=state)
         sizes.append(int(s.candidates[0].mask.sum()))
         state = s.state(0)
     assert sizes[0] > 100 and sizes[2] < 2 * sizes[1], sizes

@@ -459,7 +459,7 @@ class ClientUI:
             return
         frame = self.frame
         s = self.session
-        azimuths = s.prepared.memo("column_azimuths", lambda: s.projection.column_azimuths(s.scan.points))
+        azimuths = s.prepared.column_azimuths
         off = np.abs(np.angle(np.exp(1j * (azimuths - np.arctan2(toward[1], toward[0])))))
         if np.isfinite(off).any():
             self.app.workspace.focus(frame, float(np.nanargmin(off)))

@@ -93,7 +93,7 @@ def scalar_legend(prepared: PreparedScan, mode: str) -> tuple[float, float, str]
             unit = f"unscaled, sensor units x m^2: {prepared.calibration.profile.name} has no reflectivity_scale"
         return float(lo), float(hi), unit
 
-    return prepared.memo(f"legend:{mode}", compute)
+    return prepared.derived((scalar_legend, mode), compute)
 
 
 def scalar_colors(prepared: PreparedScan, mode: str) -> npt.NDArray[np.uint8]:
@@ -114,7 +114,7 @@ def scalar_colors(prepared: PreparedScan, mode: str) -> npt.NDArray[np.uint8]:
         out.flags.writeable = False
         return out
 
-    return prepared.memo(f"colors:{mode}", compute)
+    return prepared.derived((scalar_colors, mode), compute)
 
 
 def legend_html(prepared: PreparedScan, mode: str) -> str:
