@@ -29,7 +29,9 @@ from ..core.atomic import atomic_write_bytes
 from ..core.errors import AnnotatorError
 from ..core.ontology import load_ontology
 from ..workspace import Workspace
-from ._client import CLASS_KEYS, POINT_SIZE, ClientUI, class_counts
+from ._client import ClientUI
+from ._panel import CLASS_KEYS, class_counts
+from ._view import POINT_SIZE
 from ._guard import WILDCARD_HOSTS, AccessGuard, guarded_start, is_loopback
 
 

@@ -1,0 +1,342 @@
+"""What a click in the scene does, per tool: SAM prompts, brush and stroke, polygon, box.
+
+``TabTools.on_click`` sends a click to the chosen tool (``TOOLS``): a SAM click prompts the
+tab's prompt handle and previews its mask; the brush and eraser label or unlabel the points
+within a radius (a ctrl-drag paints a stroke, one undoable edit); the polygon collects
+vertices and labels the points inside; a shift-drag box assigns, erases or adds to the mask.
+Edits go to the frame's ``Session`` outside the tab's lock: it tells every tab, and each
+redraw takes its own tab's lock.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import contextlib
+import time
+from typing import Optional
+
+import numpy as np
+import numpy.typing as npt
+
+from ..core.errors import AnnotatorError
+from . import _colors as colors
+from ._base import TabState, reported
+from ._picking import nearest_to_ray, points_in_polygon, points_in_rect, project_to_screen
+
+TOOLS = ("SAM click", "brush", "eraser", "polygon")
+STROKE_CATCHER_M = 500.0  # radius of the invisible sphere that takes ctrl-drags: beyond any scan and the range image
+
+
+class TabTools(TabState):
+    """The click tools of one tab."""
+
+    def _init_tools(self) -> None:
+        """No stroke under way yet; one worker thread takes this tab's ctrl-drag events in order."""
+        self._polygon_world: list = []  # in 3D: where each vertex's marker stands (the point hit, or 15 m out)
+        self._stroke = None  # a ctrl-drag in progress: (session, (N,) points under it, points hit)
+        self._stroke_cloud = None
+        self._stroke_worker = concurrent.futures.ThreadPoolExecutor(
+            1, thread_name_prefix=f"tab-{self.client.client_id}-stroke")
+        self.last_stroke: list[int] = []  # the points the last finished stroke hit, in order
+
+    @reported
+    def on_click(self, origin, direction, screen_pos: Optional[tuple[float, float]] = None) -> None:
+        """A click in the scene: on a point in 3D, on a pixel in the range image view; the tool decides."""
+        self._t_event = time.perf_counter()
+        with self.lock:
+            prompt, tool = self.prompt, self._gui_tool.value
+        if tool == "polygon":
+            if self.view == "image":
+                pixel = self.image_pixel_of_ray(origin, direction)
+                if pixel is None:
+                    self.set_message("the click is outside the range image", palette=False)
+                    return
+                return self.add_polygon_vertex(pixel)
+            if screen_pos is None:
+                raise AnnotatorError("this click has no screen position for a polygon vertex")
+            return self.add_polygon_vertex(tuple(screen_pos), ray=(origin, direction))
+        idx = self.point_of_ray(origin, direction)
+        if idx is None:
+            return
+        self.last_hit = int(idx)
+        if tool in ("brush", "eraser"):
+            return self.brush(idx, erase=tool == "eraser")
+        self.add_prompt(idx, prompt=prompt)
+
+    # -- SAM click: prompts and the mask preview ----------------------------------------
+    @reported
+    def add_prompt(self, idx: int, *, negative: Optional[bool] = None, prompt=None) -> None:
+        """A click on point ``idx``: the tab's prompt handle segments, the preview shows the mask.
+
+        While the scan's SAM windows still encode (a wait of seconds), a yellow marker shows the
+        click at once; then the mask and the click's own marker (warm, they come together). ``prompt``: the handle the click
+        was aimed at; when the tab has moved to another scan since, the click is dropped.
+        """
+        negative = self._gui_negative.value if negative is None else negative
+        t0 = time.perf_counter()
+        t_event, self._t_event = (self._t_event or t0), None
+        with self.lock:
+            if prompt is not None and prompt is not self.prompt:
+                return
+            s = self.session
+            prep = self.app.workspace.preparation(self.frame)
+            waiting = prep.stage in ("opening", "encoding")
+            self.pending = (int(idx), not negative)
+            self.busy = "segmenting the click (the scan's SAM windows are still encoding)" if waiting else "segmenting the click"
+            if waiting:  # a long wait: the marker now, before SAM runs (warm, it comes with the mask)
+                self._draw_markers()
+                if self.view == "image":
+                    self._draw_image()
+                self.refresh_panel(palette=False)
+                self.client.flush()
+                self.last_marker_ms = (time.perf_counter() - t_event) * 1000
+            # while the scan encodes: this click's window first, with the cores (Workspace.prompt_waiting)
+            waits = (self.app.workspace.prompt_waiting(self.frame, float(s.projection.pixel_col[int(idx)]))
+                     if waiting else contextlib.nullcontext())
+            try:
+                with waits:
+                    self.mask = self.prompt.click(int(idx), positive=not negative)
+            except ImportError as exc:
+                raise AnnotatorError(f"SAM is not available ({exc}); use the box tools") from None
+            finally:
+                self.pending, self.busy = None, ""
+            self.last_prompt_ms = (time.perf_counter() - t0) * 1000
+            self.mask_seq += 1
+            self._draw_mask()  # the mask's points first: what the user waits for
+            self._draw_markers()
+            self.last_server_ms = (time.perf_counter() - t_event) * 1000  # click event -> mask queued
+            self.set_message(self._mask_message(), palette=False)
+            self.client.flush()  # send the mask now, in its own message window
+            self._draw_image_soon()  # the range image (PNG) a moment later, in a later window
+
+    @reported
+    def undo_click(self) -> None:
+        """Take the last click back: the mask of the clicks before it is shown again (not discarded)."""
+        with self.lock:
+            if self.prompt is None or not self.prompt.clicks:
+                self.set_message("no click to take back", palette=False)
+                return
+            self.mask = self.prompt.undo_click()
+            self.mask_seq += 1
+            self._draw_mask()
+            self._draw_markers()
+            self.set_message(f"took back the last click; {len(self.prompt.clicks)} left", palette=False)
+            self._draw_image_soon()
+
+    def _mask_message(self) -> str:
+        p = self.prompt
+        if p is not None and len(p.candidates) > 1:  # the point count is in the status line already
+            return f"candidate {p.shown + 1}/{len(p.candidates)}: {p.candidates[p.shown].label} (M: next)"
+        return "mask ready"
+
+    @reported
+    def next_candidate(self) -> None:
+        """Show the last click's next candidate mask (SAM's others, the depth segment, ...)."""
+        with self.lock:
+            mask = self.prompt.cycle() if self.prompt is not None else None
+            if mask is None:
+                self.set_message("no candidates: click an object first")
+                return
+            self.mask = mask
+            self.mask_seq += 1
+            self._draw_mask()
+            self.set_message(self._mask_message(), palette=False)
+            self._draw_image_soon()
+
+    # -- brush, eraser and strokes ------------------------------------------------------
+    def brush_mask(self, idx: int) -> npt.NDArray[np.bool_]:
+        """(N,) the shown points within the brush radius (metres, in 3D) of point ``idx``."""
+        s = self.session
+        d = s.scan.points - s.scan.points[int(idx)]
+        radius = float(self._gui_radius.value)
+        return self._shown_set & (np.einsum("ij,ij->i", d, d) <= radius * radius)
+
+    @reported
+    def brush(self, idx: int, *, erase: bool = False) -> None:
+        """Paint the current class (or erase to unlabelled) on the drawn points within the brush radius
+        of point ``idx``: one undoable edit per dab."""
+        with self.lock:
+            s = self.session
+            mask = self.brush_mask(idx)
+        self._apply_brush(s, mask, "brush", erase)
+
+    def _apply_brush(self, s, mask: npt.NDArray[np.bool_], what: str, erase: bool, note: str = "") -> None:
+        radius = float(self._gui_radius.value)
+        if erase:
+            self.message = f"{what}: erased {int(mask.sum())} points ({radius:g} m{note})"
+            s.erase(mask, author=self.author)
+            return
+        self._assign_chosen(s, mask, what, f" ({radius:g} m{note})")
+
+    @reported
+    def on_stroke(self, phase: str, origin, target) -> None:
+        """A ctrl-drag in the scene with the brush or eraser tool (``phase`` "start", "update" or
+        "end"; the pointer's ray runs from ``origin``, the camera, through ``target``): the tool along
+        the pointer's path; the points it passes are shown as it goes and change on release, as one
+        undoable edit."""
+        if self._gui_tool.value not in ("brush", "eraser") and self._stroke is None:
+            return  # the tool changed as the drag began (the catcher is hidden now)
+        with self.lock:
+            s = self.session
+            if phase == "start" or self._stroke is None or self._stroke[0] is not s:
+                self._stroke = (s, np.zeros(len(s.scan), bool), [])  # the session, its points, the hits
+            _, mask, hits = self._stroke
+            idx = self.point_of_ray(origin, np.subtract(target, origin), quiet=True)
+            if idx is not None and (not hits or hits[-1] != idx):
+                hits.append(int(idx))
+                mask |= self.brush_mask(idx)
+            erase = self._gui_tool.value == "eraser"
+            if phase != "end":
+                self._draw_stroke(mask, erase)
+                self.message = f"stroke: {int(mask.sum())} points under the brush"
+                self.refresh_panel(palette=False)
+                return
+            self._stroke = None
+            self.last_stroke = list(hits)
+            self._draw_stroke(None, erase)
+        if mask.any():
+            self._apply_brush(s, mask, "brush stroke", erase, f", {len(hits)} dabs")
+        else:
+            self.set_message("the stroke passed no point", palette=False)
+
+    def _add_stroke_catcher(self) -> None:
+        """An invisible sphere round the scene that takes ctrl-drags (viser's point clouds take no
+        drags): each drag event goes to ``on_stroke`` in order, on one worker thread of this tab.
+        It is there with the brush and eraser tools only (``_sync_stroke_catcher``)."""
+        catcher = self.client.scene.add_icosphere("/stroke_catcher", radius=STROKE_CATCHER_M, color=(0, 0, 0),
+                                                  opacity=0.0, side="double", cast_shadow=False, receive_shadow=False,
+                                                  visible=False)
+        self._catcher = catcher
+        self._gui_tool.on_update(lambda _e: self._sync_stroke_catcher())
+        self._sync_stroke_catcher()
+
+        @catcher.on_drag("left", modifier="cmd/ctrl")
+        async def _drag(event) -> None:  # async: viser awaits it on its loop, so the phases stay in order
+            origin = tuple(self.client.camera.position)
+            with contextlib.suppress(RuntimeError):  # the tab closed: its worker takes no more events
+                self._stroke_worker.submit(self.on_stroke, event.phase, origin, tuple(event.end_position))
+
+    def _sync_stroke_catcher(self) -> None:
+        # Drawn, even fully transparent, a sphere that fills the screen costs every frame a shading pass:
+        # in headless chromium (software WebGL, 100k points, the camera turning) frames took 2.4-2.7 times as long.
+        if self._closed.is_set():  # the tab has gone (its tool can still change as it closes)
+            return
+        self._catcher.visible = self._gui_tool.value in ("brush", "eraser")
+
+    def _draw_stroke(self, mask: Optional[npt.NDArray[np.bool_]], erase: bool) -> None:
+        """The points under a stroke in progress, in the class colour (unlabelled colour for the eraser):
+        over the scan in 3D, in the range image (``image_pixels``) in its view."""
+        if self._stroke_cloud is not None:
+            self._stroke_cloud.remove()
+            self._stroke_cloud = None
+        if self.view == "image":
+            self._draw_image_soon(0.0)
+            return
+        if mask is None or not mask.any():
+            return
+        idx = np.flatnonzero(mask)
+        semantic = 0 if erase else self.current_class()
+        rgb = colors.label_colors(np.full(idx.size, semantic, np.uint32), self.app.ontology)
+        self._stroke_cloud = self._small_cloud("/stroke", self.session.scan.points[idx], rgb, self.app.point_size * 1.5,
+                                               "square")
+
+    def _assign_chosen(self, s, mask: npt.NDArray[np.bool_], what: str, note: str = "") -> None:
+        """Label ``mask`` (N,) of session ``s`` as the chosen class and instance: one undoable edit,
+        "``what`` CLASS"; outside the tab's lock (the session tells every tab, each redraw takes its lock)."""
+        semantic = self.current_class()
+        instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
+        name = self.app.ontology.labels.get(semantic, semantic)
+        self.message = f"{what}: {int(mask.sum())} points as {name}{note}"
+        s.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"{what} {name}",
+                 author=self.author)
+
+    # -- polygon ------------------------------------------------------------------------
+    @reported
+    def add_polygon_vertex(self, vertex: tuple[float, float], *, ray=None) -> None:
+        """A polygon tool vertex: screen (u, v) in the 3D view, (row, col) in the range image view."""
+        with self.lock:
+            self.polygon.append((float(vertex[0]), float(vertex[1])))
+            if self.view == "3d":
+                o, d = np.asarray(ray[0], float), np.asarray(ray[1], float)
+                hit = nearest_to_ray(self.session.scan.points, self._shown_set, o, d,
+                                     tolerance_rad=self.app.click_tolerance_rad)
+                at = self.session.scan.points[hit] if hit is not None else o + 15.0 * d / np.linalg.norm(d)
+                self._polygon_world = self._polygon_world[: len(self.polygon) - 1] + [at]
+                self._draw_markers()
+            else:
+                self._draw_image()
+            n = len(self.polygon)
+            self.set_message(f"polygon: {n} vertices" + ("; Enter labels the points inside, Escape drops it" if n >= 3 else ""),
+                             palette=False)
+
+    @reported
+    def close_polygon(self) -> None:
+        """Label the drawn points inside the polygon with the current class (one undoable edit)."""
+        with self.lock:
+            if len(self.polygon) < 3:
+                self.set_message("a polygon needs 3 vertices or more", palette=False)
+                return
+            s, poly = self.session, np.asarray(self.polygon)
+            if self.view == "3d":  # the camera of now: keep it still while placing vertices
+                cam = self.client.camera
+                uv, front = project_to_screen(s.scan.points, cam.position, cam.wxyz, cam.fov, cam.aspect)
+                mask = front & points_in_polygon(uv, poly)
+            else:
+                proj = s.projection
+                rc = np.stack([proj.pixel_row, proj.pixel_col], axis=1).astype(np.float64) + 0.5
+                mask = (proj.pixel_row >= 0) & points_in_polygon(rc, poly)
+            mask &= self._shown_set
+            self.polygon = []
+            self._draw_markers()
+        self._assign_chosen(s, mask, "polygon")
+        if self.view == "image":
+            self._draw_image_soon()
+
+    def _enter(self) -> None:
+        (self.close_polygon if self._gui_tool.value == "polygon" and self.polygon else self.accept)()
+
+    def _escape(self) -> None:
+        if self.polygon:
+            with self.lock:
+                self.polygon = []
+                self._draw_markers()
+                self._draw_image_soon()
+            self.set_message("polygon dropped", palette=False)
+        else:
+            self.discard()
+
+    # -- box ----------------------------------------------------------------------------
+    @reported
+    def on_rect(self, event) -> None:
+        cam = self.client.camera
+        with self.lock:
+            s = self.session
+        mask = points_in_rect(s.scan.points, s.projection.projected, cam.position, cam.wxyz, cam.fov, cam.aspect,
+                              event.screen_min, event.screen_max)
+        if mask.any():
+            self.assign_box(mask, s)
+        else:
+            self.set_message("no points in the box")
+
+    def assign_box(self, mask: npt.NDArray[np.bool_], session=None) -> None:
+        """Apply the box action to ``mask`` (N,) of ``session`` (default: the tab's current scan)."""
+        action = self._gui_box.value
+        if action == "add to mask":
+            with self.lock:
+                if session is not None and session is not self.session:
+                    return  # the tab moved to another scan meanwhile
+                self.mask = mask if self.mask is None else (self.mask | mask)
+                self.mask_seq += 1
+                self._draw_mask()
+                self.set_message(f"mask: {int(self.mask.sum())} points", palette=False)
+                self._draw_image()
+            return
+        s = session or self.session
+        self.message = f"{action}: {int(mask.sum())} points in the box"
+        if action == "erase":
+            s.erase(mask, author=self.author)
+        else:
+            semantic = self.current_class()
+            instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
+            s.assign(mask, semantic, instance, protect=self._gui_protect.value, description="box assign",
+                     author=self.author)
