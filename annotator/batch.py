@@ -50,7 +50,7 @@ from .core.labels import instance_of, pack_labels, read_labels, semantic_of, wri
 from .core.ontology import load_ontology
 from .io import Dataset, Frame, format_poses, open_dataset, read_poses
 from .prepared import PreparedScan, check_preset, default_preset
-from .propagation import PropagationConfig, propagate, to_world
+from .propagation import PropagationConfig, keyframe_points, propagate_scan
 
 SOURCE_NONE, SOURCE_PERSON, SOURCE_PROPAGATED, SOURCE_MODEL, SOURCE_PROPOSAL = 0, 1, 2, 3, 4
 SOURCE_NAMES = {SOURCE_NONE: "none", SOURCE_PERSON: "person", SOURCE_PROPAGATED: "propagated",
@@ -245,12 +245,9 @@ class Labeler:
         if scan.pose is None:
             raise AnnotatorError(f"{frame.scan_path}: no pose for this frame (poses.txt or KISS-ICP's)")
         keys = [key for key in map(self._keyframe_points, self._nearest_keyframes(frame)) if key is not None]
-        labels = np.zeros(n, np.uint32)
-        confidence = np.zeros(n, np.float16)
+        labels, conf = propagate_scan(keys, scan.points, scan.valid, scan.pose, self.config.propagation)
+        confidence = conf.astype(np.float16)
         valid = scan.valid
-        got, conf = propagate(keys, to_world(scan.points[valid], scan.pose),
-                              np.linalg.norm(scan.points[valid], axis=1), self.config.propagation)
-        labels[valid], confidence[valid] = got, conf
         source = np.where(labels != 0, SOURCE_PROPAGATED, SOURCE_NONE).astype(np.uint8)
         todo = valid & (labels == 0)
         if self.config.model and todo.any():  # what no keyframe reaches: the model's guess
@@ -272,8 +269,7 @@ class Labeler:
             entry = None
             if pose is not None:
                 labels = read_labels(output_paths(self.out, self.dataset.frames[k])[0], len(scan))
-                keep = scan.valid & (semantic_of(labels) != 0)
-                entry = (to_world(scan.points[keep], pose), labels[keep])
+                entry = keyframe_points(scan.points, scan.valid, labels, pose)
             self._key_points[k] = entry
             while len(self._key_points) > 3:
                 self._key_points.popitem(last=False)

@@ -1,8 +1,10 @@
 """Carrying labels from keyframes to another scan of the sequence, in world coordinates.
 
-Pure functions of arrays (poses applied by ``to_world``), shared by the batch runner and the app::
+Pure functions of arrays (poses applied by ``to_world``), shared by the batch runner and
+``Workspace.propagate_next`` (the app's Propagate button)::
 
-    labels, confidence = propagate([(key_world, key_labels), ...], frame_world, ranges)
+    key = keyframe_points(points, valid, labels, pose)           # a keyframe's labelled returns, world frame
+    labels, confidence = propagate_scan([key, ...], points2, valid2, pose2)   # onto another scan
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .core.geometry import transform_points
+from .core.labels import semantic_of
 
 
 def carry_labels(source: npt.NDArray[np.floating], query: npt.NDArray[np.floating],
@@ -128,3 +131,28 @@ def propagate(keys: list[tuple[npt.NDArray[np.floating], npt.NDArray[np.uint32]]
 def to_world(points: npt.NDArray[np.floating], pose: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """(N, 3) sensor-frame points in world coordinates through a (4, 4) sensor-to-world pose."""
     return transform_points(points, pose)
+
+
+def keyframe_points(points: npt.NDArray[np.floating], valid: npt.NDArray[np.bool_], labels: npt.NDArray[np.uint32],
+                    pose: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32]]:
+    """A keyframe as ``propagate`` takes it: its labelled returns, (K, 3) in world coordinates, and their (K,) labels.
+
+    Args:
+        points: (N, 3) sensor-frame points; valid: (N,) True for returns; labels: (N,) packed labels.
+        pose: (4, 4) sensor-to-world.
+    """
+    keep = valid & (semantic_of(labels) != 0)
+    return to_world(points[keep], pose), labels[keep]
+
+
+def propagate_scan(keys: list[tuple[npt.NDArray[np.floating], npt.NDArray[np.uint32]]],
+                   points: npt.NDArray[np.floating], valid: npt.NDArray[np.bool_], pose: npt.NDArray[np.float64],
+                   config: PropagationConfig = PropagationConfig()
+                   ) -> tuple[npt.NDArray[np.uint32], npt.NDArray[np.float32]]:
+    """``propagate`` onto one scan: its (N, 3) sensor-frame ``points`` where ``valid``, through its (4, 4)
+    ``pose``, gated by their range from the sensor. Returns (N,) labels and confidences, 0 at no-returns."""
+    labels = np.zeros(len(points), np.uint32)
+    confidence = np.zeros(len(points), np.float32)
+    got, conf = propagate(keys, to_world(points[valid], pose), np.linalg.norm(points[valid], axis=1), config)
+    labels[valid], confidence[valid] = got, conf
+    return labels, confidence

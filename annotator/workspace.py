@@ -8,6 +8,8 @@ frame's labels change::
     s = ws.session(0)                 # opened on first use; edits are saved at once
     ws.prefetch(1)                    # open and encode frame 1 in the background
     ws.on_change(lambda frame, revision: ...)
+    ws.prelabel(0)                    # a model's or zero-shot pre-labels into frame 0's unlabelled points
+    ws.propagate_next(0)              # frame 0's labels carried to frame 1 (poses needed)
     data = ws.export_zip()            # SemanticKITTI layout, names as on disk
 
 Eviction never drops work: a session with unsaved edits or an open prompt handle stays, and
@@ -23,17 +25,25 @@ from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Literal, Optional
+from typing import TYPE_CHECKING, Callable, Iterator, Literal, Optional
+
+import numpy as np
+import numpy.typing as npt
 
 from sam_adapter import EncodeCancel, EncodeCancelled
 
+from . import assist
 from .core.atomic import remove_stale_temps
 from .core.errors import AnnotatorError, SaveError
 from .core.ontology import Ontology
 from .core.labels import read_labels
 from .io import Frame, open_dataset
 from .prepared import PreparedScan, check_preset
-from .session import Segmenter, Session
+from .propagation import keyframe_points, propagate_scan
+from .session import Edit, Segmenter, Session
+
+if TYPE_CHECKING:
+    from .prelabel import Prelabeler
 
 ChangeListener = Callable[[int, int], None]
 Stage = Literal["closed", "opening", "encoding", "ready", "failed"]
@@ -56,6 +66,25 @@ class Preparation:
     error: str = ""
 
 
+@dataclass(frozen=True)
+class Prelabelled:
+    """What ``Workspace.prelabel`` did: the edit (unlabelled points only), the proposals of unknown
+    class left for a person to name (point indices each), where the pre-labels came from."""
+
+    edit: Edit
+    to_name: list[npt.NDArray[np.int64]]
+    source: str
+
+
+@dataclass(frozen=True)
+class Propagated:
+    """What ``Workspace.propagate_next`` did: the pre-label edit on the next frame and the (N,)
+    packed labels carried there (0 where no labelled point was near)."""
+
+    edit: Edit
+    carried: npt.NDArray[np.uint32]
+
+
 class Workspace:
     """Lazily opened, cached sessions of every frame of a dataset.
 
@@ -74,6 +103,8 @@ class Workspace:
             edit saved to ``labels_dir``; never over labels already in ``labels_dir``. A demo
             sequence (``demo_truth.json``) is not imported: its labels are the ground truth to
             check against, and the demo is labelled from scratch.
+        prelabel_model: a pre-label model file (``annotator train``) for ``prelabel``; without
+            one (or while the file does not exist yet) ``prelabel`` makes zero-shot proposals.
 
     Temp files that killed writes left in the label folders are removed on opening.
     """
@@ -81,7 +112,7 @@ class Workspace:
     def __init__(self, path: str | Path, *, profile=None, labels_dir: "str | Path | None" = None,
                  preset: Optional[str] = None, segmenter: Optional[Segmenter] = None, segmenter_config=None,
                  keep: int = 4, autosave: bool = True, ontology: Optional[Ontology] = None,
-                 import_labels: bool = False) -> None:
+                 import_labels: bool = False, prelabel_model: "str | Path | None" = None) -> None:
         if labels_dir is not None and Path(labels_dir).exists() and not Path(labels_dir).is_dir():
             raise AnnotatorError(f"{labels_dir}: --labels-dir is a file, not a folder")
         self.dataset = open_dataset(path, profile, labels_dir=labels_dir)
@@ -100,6 +131,10 @@ class Workspace:
         self._in_flight: dict[tuple[int, int], EncodeCancel] = {}  # (frame, window) of a background encode under way
         self._prompts_waiting = 0  # clicks waiting for SAM: background encodes hold off meanwhile
         self._segmenter_lock = threading.Lock()
+        self.prelabel_model = Path(prelabel_model) if prelabel_model else None
+        self._prelabeler: Optional["Prelabeler"] = None
+        self._prelabeler_mtime: Optional[int] = None
+        self._prelabeler_lock = threading.Lock()
         self._opening: dict[int, threading.Lock] = {}
         self._listeners: list[ChangeListener] = []
         self._threads: dict[int, threading.Thread] = {}
@@ -341,6 +376,50 @@ class Workspace:
         text = str(exc) if isinstance(exc, AnnotatorError) else f"{type(exc).__name__}: {exc}"
         with self._lock:
             self._preparation[i] = Preparation("failed", error=text)
+
+    # -- pre-labels and propagation ---------------------------------------------------
+    def prelabeler(self) -> Optional["Prelabeler"]:
+        """The pre-label model, loaded again whenever its file changed (background training); None without one."""
+        if self.prelabel_model is None or not self.prelabel_model.exists():
+            return None
+        mtime = self.prelabel_model.stat().st_mtime_ns
+        with self._prelabeler_lock:
+            if self._prelabeler is None or mtime != self._prelabeler_mtime:
+                from .prelabel import Prelabeler
+
+                self._prelabeler, self._prelabeler_mtime = Prelabeler(self.prelabel_model, threads=1), mtime
+            return self._prelabeler
+
+    def prelabel(self, i: int, *, author: str = "") -> Prelabelled:
+        """Pre-label frame ``i`` (``assist.prelabels``: the model's labels, else zero-shot proposals)
+        as one undoable edit into its unlabelled points; proposals of unknown class are returned to name."""
+        session, model = self.session(i), self.prelabeler()
+        found = assist.prelabels(session, ontology=self.ontology, model=model,
+                          model_name=self.prelabel_model.name if model is not None else "")
+        edit = session.prelabel(found.labels, description=f"pre-label ({found.source})", author=author)
+        return Prelabelled(edit, found.to_name, found.source)
+
+    def propagate_next(self, i: int, *, author: str = "") -> Propagated:
+        """Carry frame ``i``'s labels to the next frame of its sequence through their poses
+        (``annotator.propagation``), as one pre-label edit there (its unlabelled points only)."""
+        there = i + 1
+        if there >= len(self) or self.frames[there].sequence != self.frames[i].sequence:
+            raise AnnotatorError("this is the last scan of its sequence: nothing to propagate to")
+        pose_here, pose_there = self.dataset.pose(i), self.dataset.pose(there)
+        if pose_here is None or pose_there is None:
+            raise AnnotatorError("the sequence has no poses.txt: labels cannot be carried between scans")
+        source, target = self.session(i), self.session(there)
+        key = keyframe_points(source.scan.points, source.scan.valid, source.labels_copy(), pose_here)
+        if not len(key[1]):
+            raise AnnotatorError("this scan has no labels to propagate yet")
+        carried, _ = propagate_scan([key], target.scan.points, target.scan.valid, pose_there)
+        edit = target.prelabel(carried, description=f"propagated from {self.name(i)}", author=author)
+        return Propagated(edit, carried)
+
+    def carried_objects(self, i: int, carried: npt.NDArray[np.uint32]) -> list[assist.Offer]:
+        """The things of ``carried`` (``Propagated.carried``) found again by SAM on frame ``i``
+        (``assist.carried_objects``): each offered with its class and instance, for a person to accept."""
+        return assist.carried_objects(self.session(i), carried, ontology=self.ontology)
 
     # -- changes ----------------------------------------------------------------------
     def on_change(self, listener: ChangeListener) -> None:

@@ -23,7 +23,6 @@ from typing import TYPE_CHECKING, Optional
 import numpy as np
 import numpy.typing as npt
 
-from ..core.errors import AnnotatorError
 from ..core.labels import semantic_of
 from . import _colors as colors
 from ._base import AppHost, reported
@@ -177,14 +176,13 @@ class ClientUI(TabView, TabTools, TabPanel):
     # -- pre-labels, propagation and proposals ------------------------------------------
     @reported
     def prelabel_scan(self, *, wait: bool = False) -> None:
-        """Pre-label the scan in the background (``AnnotationApp.prelabels``): one undoable edit
-        into unlabelled points; proposals of unknown class wait for **P**. ``wait``: block (tests)."""
+        """Pre-label the scan in the background (``Workspace.prelabel``): one undoable edit into
+        unlabelled points; proposals of unknown class wait for **P**. ``wait``: block (tests)."""
         with self.lock:
             if self._prelabel_job is not None and self._prelabel_job.is_alive():
                 self.set_message("pre-labelling is under way", palette=False)
                 return
-            session = self.session
-            job = threading.Thread(target=self._prelabel, args=(session,), name="prelabel", daemon=True)
+            job = threading.Thread(target=self._prelabel, args=(self.frame,), name="prelabel", daemon=True)
             self.set_message("pre-labelling the scan ...", palette=False)
             job.start()  # under the lock: nobody sees a job that is not yet started
             self._prelabel_job = job
@@ -192,75 +190,36 @@ class ClientUI(TabView, TabTools, TabPanel):
             job.join()
 
     @reported
-    def _prelabel(self, session) -> None:
-        labels, to_name, source = self.app.prelabels(session)
-        edit = session.prelabel(labels, description=f"pre-label ({source})", author=self.author)
+    def _prelabel(self, frame: int) -> None:
+        done = self.app.workspace.prelabel(frame, author=self.author)
         with self.lock:
-            if session is self.session:
-                self.proposals = [(idx, None, None) for idx in to_name]
-        hint = f"; {len(to_name)} proposals to name: press P" if to_name else ""
-        self.set_message(f"pre-labelled {edit.size} points ({source}){hint}")
+            if frame == self.frame:
+                self.proposals = [(idx, None, None) for idx in done.to_name]
+        hint = f"; {len(done.to_name)} proposals to name: press P" if done.to_name else ""
+        self.set_message(f"pre-labelled {done.edit.size} points ({done.source}){hint}")
 
     @reported
     def propagate_next(self) -> None:
-        """Carry this scan's labels to the next one (poses needed) as a pre-label edit there, and go to it."""
-        from ..propagation import propagate, to_world
-
+        """Carry this scan's labels to the next one (``Workspace.propagate_next``; poses needed) as a
+        pre-label edit there, and go to it; SAM then finds the carried objects there in the background."""
         ws = self.app.workspace
-        here, there = self.frame, self.frame + 1
-        if there >= len(ws) or ws.frames[there].sequence != ws.frames[here].sequence:
-            raise AnnotatorError("this is the last scan of its sequence: nothing to propagate to")
-        pose_here, pose_there = ws.dataset.pose(here), ws.dataset.pose(there)
-        if pose_here is None or pose_there is None:
-            raise AnnotatorError("the sequence has no poses.txt: labels cannot be carried between scans")
-        source, target = ws.session(here), ws.session(there)
-        labels = source.labels_copy()
-        keep = source.scan.valid & (semantic_of(labels) != 0)
-        if not keep.any():
-            raise AnnotatorError("this scan has no labels to propagate yet")
-        valid = target.scan.valid
-        got, _ = propagate([(to_world(source.scan.points[keep], pose_here), labels[keep])],
-                           to_world(target.scan.points[valid], pose_there), np.linalg.norm(target.scan.points[valid], axis=1))
-        carried = np.zeros(len(target.scan), np.uint32)
-        carried[valid] = got
-        edit = target.prelabel(carried, description=f"propagated from {ws.name(here)}", author=self.author)
-        self.load_frame(there)
-        self.set_message(f"propagated {edit.size} points from {ws.name(here)} (unlabelled points only); Z undoes; "
+        here = self.frame
+        done = ws.propagate_next(here, author=self.author)
+        self.load_frame(here + 1)
+        self.set_message(f"propagated {done.edit.size} points from {ws.name(here)} (unlabelled points only); Z undoes; "
                          "prompting SAM with the carried objects ...")
         with self.lock:  # one background job per tab, as Pre-label scan
-            job = threading.Thread(target=self._offer_carried_objects, args=(target, carried),
+            job = threading.Thread(target=self._offer_carried_objects, args=(here + 1, done.carried),
                                    name="carried-objects", daemon=True)
             job.start()
             self._prelabel_job = job
 
     @reported
-    def _offer_carried_objects(self, session, carried: npt.NDArray[np.uint32]) -> None:
-        """Each carried thing (an instance of a non-stuff class) prompts SAM with click + box on the new
-        scan; its mask, less points labelled otherwise, is offered with its class and instance (P, then A)."""
-        from ..backprojection import backproject
-        from ..proposals import ProposalConfig, refine_region
-
-        segmenter = self.app.workspace.segmenter
-        sam = segmenter if hasattr(segmenter, "encode_view") else None
-        proj = session.projection
-        owner = proj.is_owner
-        offers = []
-        labels = session.labels_copy()  # the carried pre-labels are in; one copy for every object
-        for label in np.unique(carried[carried >> 16 != 0]):
-            semantic, instance = int(label & 0xFFFF), int(label >> 16)
-            if self.app.ontology.is_stuff(semantic):
-                continue
-            points = np.flatnonzero(carried == label)
-            region = np.zeros(proj.shape, bool)
-            own = points[owner[points]]
-            region[proj.pixel_row[own], proj.pixel_col[own]] = True
-            mask = refine_region(session.prepared, sam, region, ProposalConfig(preset=session.preset)) if sam else None
-            grown = backproject(mask, proj, session.prepared.ranges) if mask is not None else np.zeros(len(carried), bool)
-            take = (grown & (labels == 0)) | (labels == label)  # SAM's extra points, and the carried ones still there
-            if take.any():
-                offers.append((np.flatnonzero(take), semantic, instance))
+    def _offer_carried_objects(self, frame: int, carried: npt.NDArray[np.uint32]) -> None:
+        """The carried objects SAM found again (``Workspace.carried_objects``) wait for P, each with its class and instance."""
+        offers = self.app.workspace.carried_objects(frame, carried)
         with self.lock:
-            if session is self.session:
+            if frame == self.frame:
                 self.proposals = offers
         self.set_message(f"{len(offers)} carried objects to confirm: P shows each with its class and instance, A accepts")
 

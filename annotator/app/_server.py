@@ -76,7 +76,8 @@ class AnnotationApp:
                                      disk_cache_mb=disk_cache_mb_from_env())
         self.ontology = load_ontology(ontology)
         self.workspace = Workspace(path, profile=sensor, labels_dir=labels_dir, preset=preset, segmenter=segmenter,
-                                   segmenter_config=config, ontology=self.ontology, import_labels=import_labels)
+                                   segmenter_config=config, ontology=self.ontology, import_labels=import_labels,
+                                   prelabel_model=model)
         self.workspace.on_change(self._labels_changed)
         self.click_tolerance_rad = float(np.deg2rad(click_tolerance_deg))
         self.point_size = float(point_size)
@@ -88,8 +89,6 @@ class AnnotationApp:
         self._lock = threading.RLock()  # guards _clients
         self._stopping = threading.Event()
         self.model_path = Path(model) if model else None
-        self._prelabeler = None
-        self._prelabeler_mtime = None
         self.learner = None
         if learn:
             from ..learning import BackgroundLearner, LearnerConfig
@@ -209,38 +208,6 @@ class AnnotationApp:
         if ui is not None:
             ui.close()
         release_free_memory()
-
-    # -- pre-labels --------------------------------------------------------------------------
-    def prelabels(self, session) -> tuple[np.ndarray, list[np.ndarray], str]:
-        """Pre-labels of a session's scan: (N,) labels, the proposals a person must name, their source.
-
-        The pre-label model when one is configured and trained (``annotator.prelabel``), else
-        zero-shot proposals (``annotator.proposals``): the ground with the ontology's ground
-        class, the rest as clusters (SAM-trimmed when the segmenter is SAM) left to name with P.
-        """
-        model = self.prelabeler()
-        if model is not None:
-            return model.predict(session.prepared), [], f"model {self.model_path.name}"
-        from ..proposals import ProposalConfig, propose, prelabels
-
-        segmenter = self.workspace.segmenter
-        sam = segmenter if hasattr(segmenter, "encode_view") else None  # a stand-in segmenter: geometry only
-        proposals = propose(session.prepared, sam, ProposalConfig(preset=session.preset), ontology=self.ontology)
-        known = [p for p in proposals if p.semantic]
-        unknown = [p.indices for p in proposals if not p.semantic]
-        return prelabels(known, session.labels_copy()), unknown, "zero-shot proposals"
-
-    def prelabeler(self):
-        """The pre-label model, loaded again whenever its file changed (background training); None without one."""
-        if self.model_path is None or not self.model_path.exists():
-            return None
-        mtime = self.model_path.stat().st_mtime_ns
-        with self._lock:
-            if self._prelabeler is None or mtime != self._prelabeler_mtime:
-                from ..prelabel import Prelabeler
-
-                self._prelabeler, self._prelabeler_mtime = Prelabeler(self.model_path, threads=1), mtime
-            return self._prelabeler
 
     # -- shared per-frame views -------------------------------------------------------------
     def palette_html(self, frame: int) -> str:

@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     if args.model and not args.learn:
         if not Path(args.model).is_file():
             raise AnnotatorError(f"{args.model}: no such model file (train one with annotator train, or add --learn)")
-        app.prelabeler()  # a bad model file fails here, in one line
+        app.workspace.prelabeler()  # a bad model file fails here, in one line
     app.check_first_frame()
     from ..core.sensors import unfitted_warning
 

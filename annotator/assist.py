@@ -1,0 +1,99 @@
+"""Labels the machine offers on one scan, for a person to keep or to name.
+
+- ``prelabels``: a trained pre-label model's labels (``annotator.prelabel``), else zero-shot
+  proposals (``annotator.proposals``): the ground with the ontology's ground class, the rest
+  as clusters (SAM-trimmed when the segmenter is SAM) left for a person to name;
+- ``carried_objects``: after labels were carried onto a scan (``Workspace.propagate_next``),
+  each carried thing prompts SAM (click + box) on that scan, so it comes back as the whole
+  object with its class and instance, for a person to accept.
+
+UI-free: ``Workspace.prelabel`` and ``Workspace.carried_objects`` call these for the app's
+Pre-label and Propagate buttons.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple, Optional
+
+import numpy as np
+import numpy.typing as npt
+
+from .backprojection import backproject
+from .core.ontology import Ontology
+from .session import Session
+
+
+@dataclass(frozen=True)
+class Prelabels:
+    """Pre-labels of one scan.
+
+    Attributes:
+        labels: (N,) packed labels, the scan's accepted labels kept.
+        to_name: point indices of each proposal of unknown class, for a person to name.
+        source: where they come from ("model NAME" or "zero-shot proposals").
+    """
+
+    labels: npt.NDArray[np.uint32]
+    to_name: list[npt.NDArray[np.int64]]
+    source: str
+
+
+class Offer(NamedTuple):
+    """Points offered as one object: their indices and, when known, its class and instance."""
+
+    indices: npt.NDArray[np.int64]
+    semantic: Optional[int]
+    instance: Optional[int]
+
+
+def _sam_of(session: Session):
+    """The session's segmenter when it is SAM (it encodes windows); None for a stand-in: geometry only."""
+    segmenter = session.segmenter
+    return segmenter if hasattr(segmenter, "encode_view") else None
+
+
+def prelabels(session: Session, *, ontology: Optional[Ontology] = None, model=None, model_name: str = "") -> Prelabels:
+    """Pre-labels of a session's scan: ``model``'s (a ``Prelabeler``) when given, else zero-shot proposals.
+
+    The session's labels are not changed (``Session.prelabel`` writes the result into its
+    unlabelled points).
+    """
+    if model is not None:
+        return Prelabels(model.predict(session.prepared), [], f"model {model_name}")
+    from .proposals import ProposalConfig, prelabels as proposal_labels, propose
+
+    proposals = propose(session.prepared, _sam_of(session), ProposalConfig(preset=session.preset), ontology=ontology)
+    known = [p for p in proposals if p.semantic]
+    unknown = [p.indices for p in proposals if not p.semantic]
+    return Prelabels(proposal_labels(known, session.labels_copy()), unknown, "zero-shot proposals")
+
+
+def carried_objects(session: Session, carried: npt.NDArray[np.uint32], *,
+                    ontology: Optional[Ontology] = None) -> list[Offer]:
+    """Each thing in ``carried`` (N,) (an instance of a class that is not stuff) prompts SAM with click +
+    box on the session's scan; its mask, less points labelled otherwise, is offered with its class and instance.
+
+    Without SAM (a stand-in segmenter) each thing is offered as its carried points still there.
+    """
+    from .proposals import ProposalConfig, refine_region
+
+    sam = _sam_of(session)
+    proj = session.projection
+    owner = proj.is_owner
+    offers = []
+    labels = session.labels_copy()  # the carried pre-labels are in; one copy for every object
+    for label in np.unique(carried[carried >> 16 != 0]):
+        semantic, instance = int(label & 0xFFFF), int(label >> 16)
+        if ontology is not None and ontology.is_stuff(semantic):
+            continue
+        points = np.flatnonzero(carried == label)
+        region = np.zeros(proj.shape, bool)
+        own = points[owner[points]]
+        region[proj.pixel_row[own], proj.pixel_col[own]] = True
+        mask = refine_region(session.prepared, sam, region, ProposalConfig(preset=session.preset)) if sam else None
+        grown = backproject(mask, proj, session.prepared.ranges) if mask is not None else np.zeros(len(carried), bool)
+        take = (grown & (labels == 0)) | (labels == label)  # SAM's extra points, and the carried ones still there
+        if take.any():
+            offers.append(Offer(np.flatnonzero(take), semantic, instance))
+    return offers
