@@ -84,7 +84,7 @@ def _serve(args: argparse.Namespace, stop) -> int:
         if args.model and not args.learn:
             if not Path(args.model).is_file():
                 raise AnnotatorError(f"{args.model}: no such model file (train one with annotator train, or add --learn)")
-            app.prelabeler()  # a bad model file fails here, in one line
+            app.workspace.prelabeler()  # a bad model file fails here, in one line
         app.check_first_frame()
         _warn_unfitted(app)
         _offer_recovery(app, restore=args.restore)
