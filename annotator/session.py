@@ -259,6 +259,7 @@ class Session:
             if scan.labels is not None else DiskStamp.of(self.label_path, None)
         self._scan_stamp = DiskStamp.of(scan.path, None) if scan.path is not None else None
         self.conflict: Optional[str] = None  # why the disk holds something else than the session expects
+        self.conflicts_found = 0  # counts the changes found behind the session's back (each one is told once)
         self._conflict_seen: Optional[DiskStamp] = None
         if self.journal is not None:
             self.journal.load(self.labels, self.history, write=not read_only)
@@ -532,6 +533,7 @@ class Session:
                 self.conflict = None
                 return None
             self._conflict_seen = now
+            self.conflicts_found += 1
             what = "was deleted" if not now.exists else "changed on disk"
             self.conflict = (f"{self.label_path}: {what} since this server read it (another server, autolabel or a "
                              "script?); not overwritten: reload it, or keep these labels")

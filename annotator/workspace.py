@@ -577,11 +577,12 @@ class Workspace:
                 _recovery.remove(path)
         return lines
 
-    def check_disk(self) -> list[int]:
-        """Frames whose open sessions find their label or scan file changed behind their back (``Session.disk_conflict``)."""
+    def check_disk(self) -> dict[int, int]:
+        """Frames whose open sessions find their label or scan file changed behind their back
+        (``Session.disk_conflict``), each with its count of such changes (a new change, a new count)."""
         with self._lock:
             sessions = list(self._sessions.items())
-        return [i for i, s in sessions if s.disk_conflict() is not None]
+        return {i: s.conflicts_found for i, s in sessions if s.disk_conflict() is not None}
 
     def close(self) -> None:
         """Stop background preparation (the window being encoded is cancelled) and save every dirty session.

@@ -82,7 +82,7 @@ class FakeGui:
     def add_button(self, label, **kw) -> Handle:
         return self._add("button", label, **kw)
 
-    def add_button_group(self, label, options) -> Handle:
+    def add_button_group(self, label, options, **kw) -> Handle:
         return self._add("button_group", label, options=tuple(options), value=options[0])
 
     @contextmanager

@@ -365,7 +365,7 @@ def test_a_label_file_changed_behind_the_session_is_never_overwritten_blindly(tm
     mine = s.labels.copy()
     theirs = np.full(len(mine), 17, np.uint32)
     write_labels(s.label_path, theirs)  # a script, another autolabel...
-    assert ws.check_disk() == [0] and "changed on disk" in s.conflict
+    assert list(ws.check_disk()) == [0] and "changed on disk" in s.conflict
     with pytest.raises(SaveError, match="changed on disk"):
         s.assign(np.arange(200, 250), semantic=19, instance=0)
     mine[200:250] = 19
@@ -375,7 +375,7 @@ def test_a_label_file_changed_behind_the_session_is_never_overwritten_blindly(tm
     assert "reloaded" in s.resolve_conflict(keep_mine=False)
     np.testing.assert_array_equal(s.labels, theirs)
     np.testing.assert_array_equal(read_labels(s.label_path), theirs)
-    assert not s.dirty and s.conflict is None and ws.check_disk() == []
+    assert not s.dirty and s.conflict is None and ws.check_disk() == {}
     s.undo()  # the reload was an edit: mine come back, and are saved
     np.testing.assert_array_equal(read_labels(s.label_path), mine)
 
@@ -428,3 +428,111 @@ def test_a_frame_that_fails_to_open_is_remembered_until_its_files_change(tmp_pat
     assert "131076" in ws.prepare(1).error
     np.full(3000, 3, "<u4").tofile(labels / "000001.label")  # fixed: opened again
     assert (semantic_of(ws.session(1).labels) == 3).all() and loads == [1, 1]
+
+
+# -- the app through a real server: bad frames, conflicts, fairness ----------------------------------
+def test_next_onto_a_frame_that_fails_keeps_the_tab_usable(demo, tmp_path):
+    from _viser_tab import ViserTab, visible_points
+
+    labels = tmp_path / "labels"
+    (labels / "00").mkdir(parents=True)
+    np.full(131076, 3, "<u4").tofile(labels / "00" / "000001.label")  # wrong length for frame 1
+    targets = visible_points(demo)
+    server = Server(str(demo), "--labels-dir", str(labels))
+    try:
+        with ViserTab(server.port) as tab, ViserTab(server.port) as other:
+            tab.wait(lambda s: s["stage"] == "ready", 120)
+            other.wait()
+            tab.button("Go", "Next")
+            st = tab.wait(lambda s: s["message"].startswith("error: frame 000001"), 60)
+            assert st["frame"] == 0 and "131076 labels" in st["message"] and st["stage"] == "ready"
+            tab.set("Click tool (T)", "brush")
+            tab.wait(lambda s: s["tool"] == "brush")
+            assert _brush(tab, targets[10]) == 1, "the tab still edits its frame"
+            assert other.wait(lambda s: s["revision"] == 1, 30)["frame"] == 0, "the other tab sees it"
+            tab.command("pagedown")  # the same bad frame again: the same message, not a wedge
+            tab.wait(lambda s: s["message"].startswith("error: frame 000001") and s["revision"] == 1, 30)
+            t0 = time.monotonic()
+            with ViserTab(server.port) as late:
+                assert late.wait(timeout_s=30)["frame"] == 0
+            assert time.monotonic() - t0 < 30
+    finally:
+        code, err = server.stop()
+    assert code == 0 and "Traceback" not in err, err
+
+
+def test_the_tab_is_told_of_a_label_file_changed_behind_the_server(demo, tmp_path):
+    from _viser_tab import ViserTab, visible_points
+
+    labels = tmp_path / "labels"
+    targets = visible_points(demo)
+    server = Server(str(demo), "--labels-dir", str(labels))
+    path = labels / "00" / "000000.label"
+    try:
+        with ViserTab(server.port) as tab:
+            tab.wait()
+            tab.set("Click tool (T)", "brush")
+            tab.wait(lambda s: s["tool"] == "brush")
+            _brush(tab, targets[10])
+            mine = read_labels(path)
+            theirs = np.full(len(mine), 17, np.uint32)
+            write_labels(path, theirs)  # a script writes the file while the server runs
+            st = tab.wait(lambda s: "changed on disk" in s["conflict"], 30)  # told without editing
+            assert not st["unsaved"]
+            tab.click_point(targets[2000])  # an edit now: kept in memory, the file is not overwritten
+            tab.wait(lambda s: s["revision"] == 2 and s["unsaved"], 30)
+            np.testing.assert_array_equal(read_labels(path), theirs)
+            tab.button("Label file changed on disk", "Keep mine")
+            tab.wait(lambda s: not s["conflict"] and not s["unsaved"], 30)
+            kept = read_labels(path)
+            assert (kept[mine != 0] == mine[mine != 0]).all() and (kept != 0).sum() > (mine != 0).sum()
+            np.testing.assert_array_equal(read_labels(path.with_name(".000000.label.replaced")), theirs)
+            write_labels(path, theirs)
+            tab.wait(lambda s: s["conflict"], 30)
+            tab.button("Label file changed on disk", "Reload from disk")
+            tab.wait(lambda s: not s["conflict"] and s["message"].startswith("reloaded"), 30)
+            np.testing.assert_array_equal(read_labels(path), theirs)
+            tab.click_point(targets[10])  # the same dab on the same points again: nothing changes
+            assert "nothing changed" in tab.wait(lambda s: s["message"].startswith("nothing"), 30)["message"]
+    finally:
+        code, err = server.stop()
+    assert code == 0 and "Traceback" not in err, err
+
+
+def test_one_flooding_tab_does_not_starve_the_others(demo, tmp_path, sam_model):
+    """300 clicks sent at once from one tab: its SAM clicks coalesce (the newest wins), another tab's
+    click still gets its mask, and a tab that connects meanwhile gets its status (before: 113 s)."""
+    from _viser_tab import ViserTab, visible_points
+
+    targets = visible_points(demo)
+    server = Server(str(demo), "--labels-dir", str(tmp_path / "labels"))
+    try:
+        with ViserTab(server.port) as flood, ViserTab(server.port) as other:
+            flood.wait(lambda s: s["stage"] == "ready", 180)
+            other.wait()
+            rng = np.random.default_rng(0)
+            for _ in range(300):
+                flood.click_point(targets[rng.integers(len(targets))])
+            other.click_point(targets[500])
+            t0 = time.monotonic()
+            with ViserTab(server.port) as late:
+                late.wait(timeout_s=60)
+                arrived = time.monotonic() - t0
+            other.wait(lambda s: s["mask_seq"] >= 1, 60)
+            final = flood.wait(lambda s: s["mask_seq"] >= 1 and s["queued"] == 0 and not s["busy"].startswith("seg"), 120)
+            print(f"flood: {final['mask_seq']} masks for 300 clicks; a new tab waited {arrived:.1f} s")
+            assert final["mask_seq"] < 100, f"{final['mask_seq']} SAM runs for 300 clicks: they did not coalesce"
+            assert final["positive"] >= 1
+        assert arrived < 20, f"a new tab's first status took {arrived:.1f} s during the flood"
+        many = [ViserTab(server.port) for _ in range(10)]  # ten tabs with blinking masks leave at once
+        for tab in many:
+            tab.wait()
+            tab.click_point(targets[rng.integers(len(targets))])
+        for tab in many:
+            tab.wait(lambda s: s["mask_seq"] >= 1, 120)
+        for tab in many:
+            tab.ws.close()
+        time.sleep(2.0)  # their tickers and queued events meet removed handles now
+    finally:
+        code, err = server.stop()
+    assert code == 0 and "Traceback" not in err, err

@@ -34,6 +34,7 @@ if TYPE_CHECKING:
     from ..core.ontology import Ontology
     from ..session import Prompt, Session
     from ..workspace import Workspace
+    from ._events import TabEvents
 
 
 class AppHost(Protocol):
@@ -59,14 +60,24 @@ def reported(method: Callable) -> Callable:
     def wrapper(self: "TabState", *args, **kwargs):
         try:
             return method(self, *args, **kwargs)
-        except AnnotatorError as exc:
-            self.set_message(f"error: {exc}")
-        except Exception as exc:  # a bug: say so in the tab, keep the traceback in the server log
-            traceback.print_exc()
-            self.set_message(f"internal error ({type(exc).__name__}: {exc}); see the server log")
+        except Exception as exc:
+            if self.gone():  # the tab left mid-event: its handles are removed, and nobody is there to tell
+                return None
+            if isinstance(exc, AnnotatorError):
+                self.set_message(f"error: {exc}")
+            else:  # a bug: say so in the tab, keep the traceback in the server log
+                traceback.print_exc()
+                self.set_message(f"internal error ({type(exc).__name__}: {exc}); see the server log")
         return None
 
     return wrapper
+
+
+def unchanged_message(points: int, name: str, protect: bool) -> str:
+    """What an accept (or a box, brush, polygon) that changed no label says (no listener is told of it)."""
+    why = "have that label already, or are labelled and protected (Protect labelled points)" if protect \
+        else "have that label already"
+    return f"nothing changed: the {points} points {why}"
 
 
 class TabState:
@@ -109,6 +120,8 @@ class TabState:
     _gui_negative: "viser.GuiCheckboxHandle"
     _gui_protect: "viser.GuiCheckboxHandle"
     _gui_box: "viser.GuiDropdownHandle"
+    _gui_status: "viser.GuiHtmlHandle"
+    _gui_conflict: "viser.GuiButtonGroupHandle"  # reload / keep mine, shown while the label file is in conflict
     # -- what the panel says (``_panel``)
     message: str
     busy: str  # what this tab waits for now ("segmenting the click ..."), "" when idle
@@ -116,6 +129,26 @@ class TabState:
     marker_seq: int  # bumps whenever the click markers change
     last_hit: Optional[int]  # the point the last scene click hit (any tool)
     _closed: threading.Event
+    events: "TabEvents"  # this tab's browser events, one at a time (``_events``)
+
+    def gone(self) -> bool:
+        """Whether the browser tab has left (viser removes its handles before it tells the app, which
+        then closes the tab)."""
+        closed = getattr(self, "_closed", None)
+        status = getattr(self, "_gui_status", None)
+        return (closed is not None and closed.is_set()) or bool(getattr(getattr(status, "_impl", None), "removed", False))
+
+    def _on(self, handler: Callable, *, key=None) -> Callable:
+        """A viser callback running ``handler(event)`` in the tab's event queue when a browser sent the
+        event, and at once when the server set the value itself (viser then calls it synchronously)."""
+
+        def callback(event) -> None:
+            if getattr(event, "client_id", None) is None:
+                handler(event)
+            else:
+                self.events.submit(handler, event, key=key)
+
+        return callback
 
     @property
     def session(self) -> "Session":

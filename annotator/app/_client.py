@@ -15,6 +15,7 @@ letting viser's thread swallow them.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 import traceback
@@ -23,9 +24,11 @@ from typing import TYPE_CHECKING, Optional
 import numpy as np
 import numpy.typing as npt
 
+from ..core.errors import AnnotatorError
 from ..core.labels import semantic_of
 from . import _colors as colors
-from ._base import AppHost, reported
+from ._base import AppHost, reported, unchanged_message
+from ._events import LIMIT as EVENTS_LIMIT, TabEvents
 from ._panel import TabPanel
 from ._tools import TabTools
 from ._view import HEIGHT_OFF, TabView
@@ -71,6 +74,8 @@ class ClientUI(TabView, TabTools, TabPanel):
         self._init_view()
         self._init_tools()
         self._closed = threading.Event()
+        self.events = TabEvents(dropped=lambda n: self.set_message(
+            f"busy: {n} event(s) dropped, more than {EVENTS_LIMIT} were waiting", palette=False), gone=self.gone)
         self._build_gui()
         self._add_stroke_catcher()
         client.camera.on_update(lambda _camera: self.focus_view())
@@ -81,14 +86,26 @@ class ClientUI(TabView, TabTools, TabPanel):
     # -- frames -------------------------------------------------------------------------
     @reported
     def load_frame(self, frame: int, *, camera: bool = False) -> None:
+        """Show frame ``frame``. One that fails to open (a label file of the wrong length, a corrupt
+        scan) is a message: the tab stays on the frame it shows, and stays usable."""
+        ws = self.app.workspace
+        target = int(np.clip(frame, 0, len(ws) - 1))
+        try:
+            s = ws.session(target)  # first: the tab moves only onto a frame that opens
+        except AnnotatorError as exc:
+            if target == self.frame and self.prompt is None:  # the tab's first frame: nothing to stay on
+                raise
+            if self._gui_frame.value != self.frame:
+                self._gui_frame.value = self.frame
+            self.set_message(f"error: frame {ws.name(target)} cannot be opened ({exc}); staying on {ws.name(self.frame)}")
+            return
         with self.lock:
             if self.prompt is not None:
                 self.prompt.close()  # the old frame may be evicted now
-            self.frame = int(np.clip(frame, 0, len(self.app.workspace) - 1))
+            self.frame = target
             self.mask = None
             self.proposals = []  # they were the old frame's
             self.polygon = []
-            s = self.session
             self.message = self.app.workspace.imported.get(self.frame, "")  # "" clears the last scan's message
             self.prompt = s.prompt()
             self.max_height = None if self._gui_height.value >= HEIGHT_OFF else float(self._gui_height.value)
@@ -143,8 +160,12 @@ class ClientUI(TabView, TabTools, TabPanel):
             self._draw_markers()
             self.message = f"labelled {int(mask.sum())} points as {name}"
         # outside the tab's lock: the session tells every tab, and each redraw takes its tab's lock
-        s.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"accept {name}",
-                 author=self.author)
+        protect = self._gui_protect.value
+        edit = s.assign(mask, semantic, instance, protect=protect, description=f"accept {name}", author=self.author)
+        if not edit.size:  # no listener is told: this tab says so itself
+            with self.lock:
+                self._draw_mask()
+            self.set_message(unchanged_message(int(mask.sum()), name, protect))
 
     @reported
     def undo(self) -> None:
@@ -257,6 +278,11 @@ class ClientUI(TabView, TabTools, TabPanel):
                 f"{self.app.ontology.labels.get(semantic, semantic)} instance {instance}: press A"
             self.set_message(f"proposal: {idx.size} points, {len(self.proposals)} more; {what}", palette=False)
 
+    @reported
+    def resolve_conflict(self, *, keep_mine: bool) -> None:
+        """The label file changed on disk behind the server: reload it (undoable) or write these labels over it."""
+        self.set_message(self.session.resolve_conflict(keep_mine=keep_mine, author=self.author))
+
     # -- the tab's life: the ticker, closing --------------------------------------------
     def _tick(self) -> None:
         """Blink the mask preview, and keep the busy indicator current while the scan prepares."""
@@ -266,14 +292,15 @@ class ClientUI(TabView, TabTools, TabPanel):
             shown = not shown if cloud is not None and self.app.blink else True
             try:
                 if cloud is not None:
-                    cloud.visible = shown and self.view == "3d"
+                    with contextlib.suppress(RuntimeError):  # replaced by a newer preview meanwhile, or the tab left
+                        cloud.visible = shown and self.view == "3d"
                 prep = self.app.workspace.preparation(self.frame)
                 now = (self.frame, prep.stage, prep.encoded, self.busy)
                 if now != last:
                     last = now
                     self.refresh_panel(palette=False)
             except Exception as exc:
-                if self._closed.is_set():
+                if self.gone():
                     break  # the tab is closing; its handles may be gone
                 if repr(exc) != failed:  # a bug: in the server log once, and the ticker goes on
                     failed = repr(exc)
@@ -282,6 +309,7 @@ class ClientUI(TabView, TabTools, TabPanel):
     def close(self) -> None:
         """The tab went away: wait for its background pre-label job, release its prompt handle."""
         self._closed.set()
+        self.events.close()
         self._stroke_worker.shutdown(wait=False)
         job = self._prelabel_job
         if job is not None and job.is_alive():

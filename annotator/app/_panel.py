@@ -56,8 +56,8 @@ class TabPanel(TabState):
         self.refresh_panel(palette=palette)
 
     def status(self) -> dict:
-        s = self.session
         ws = self.app.workspace
+        s = self.session
         prep = ws.preparation(self.frame)
         return {"frame": self.frame, "name": ws.name(self.frame), "frames": len(ws),
                 "revision": s.revision, "mask_seq": self.mask_seq,
@@ -69,7 +69,8 @@ class TabPanel(TabState):
                 "marker_ms": round(self.last_marker_ms, 1),
                 "prepared": prep.stage == "ready", "stage": prep.stage, "encoded": prep.encoded,
                 "windows": prep.windows, "preparation_error": prep.error,
-                "unsaved": s.dirty, "save_error": s.save_error or "",
+                "unsaved": s.dirty, "save_error": s.save_error or "", "conflict": s.conflict or "",
+                "read_only": s.read_only, "queued": self.events.pending,
                 "busy": self.busy_text(prep), "markers": len(self.positive) + len(self.negative) + (self.pending is not None),
                 "marker_seq": self.marker_seq, "hit": self.last_hit, "view": self.view, "tool": self._gui_tool.value,
                 "polygon": len(self.polygon), "hidden": sorted(self.hidden_classes), "shown_points": int(self._shown.size),
@@ -87,6 +88,8 @@ class TabPanel(TabState):
             work = ""
         if self.busy:
             return f"{self.busy}; {work}" if work else self.busy
+        if not work and self.app.workspace.read_only:
+            return "ready (read-only: edits are refused)"
         return work or "ready"
 
     def refresh_panel(self, *, palette: bool = True) -> None:
@@ -97,13 +100,19 @@ class TabPanel(TabState):
     def _refresh_panel(self, palette: bool) -> None:
         st = self.status()
         warning = ""
-        if st["save_error"]:  # stays until a save succeeds, whatever the status line says meanwhile
+        if st["conflict"]:  # the label file changed behind the server: the person chooses (the buttons below)
+            warning = (f'<div id="ann-conflict" style="background:#c62828;color:white;padding:0.3em;font-weight:bold">'
+                       f'LABELS CHANGED ON DISK: {html.escape(st["conflict"])}. "Reload from disk" takes the file\'s '
+                       f'labels (Z brings these back); "Keep mine" writes these over it (the file\'s are kept '
+                       f'beside it).</div>')
+        elif st["save_error"]:  # stays until a save succeeds, whatever the status line says meanwhile
             warning = (f'<div id="ann-unsaved" style="background:#c62828;color:white;padding:0.3em;font-weight:bold">'
                        f'NOT SAVED: {html.escape(st["save_error"])}. Edits are kept and saving is retried; '
                        f'do not close the server until this goes away.</div>')
+        self._gui_conflict.visible = bool(st["conflict"])
         busy = st["busy"]
-        tone = "#c62828" if busy.startswith("error") else ("#2e7d32" if busy == "ready" else "#ef6c00")
-        spin = "" if busy == "ready" or busy.startswith("error") else "&#9679; "
+        tone = "#c62828" if busy.startswith("error") else ("#2e7d32" if busy.startswith("ready") else "#ef6c00")
+        spin = "" if busy.startswith(("ready", "error")) else "&#9679; "
         self._gui_status.content = (
             f'{warning}<div id="ann-busy" data-busy="{html.escape(busy)}" style="background:{tone};color:white;'
             f'padding:0.15em 0.4em;font-size:0.85em;font-weight:bold">{spin}{html.escape(busy)}</div>'
@@ -118,6 +127,9 @@ class TabPanel(TabState):
         """The panel's folders, top to bottom, each widget bound to its handler; then the hotkeys."""
         gui = self.client.gui
         self._gui_status = gui.add_html("")
+        self._gui_conflict = gui.add_button_group("Label file changed on disk", ("Reload from disk", "Keep mine"),
+                                                  visible=False)
+        self._gui_conflict.on_click(self._on(lambda e: self.resolve_conflict(keep_mine=e.target.value == "Keep mine")))
         with gui.add_folder("Scan"):
             self._build_scan_folder()
         with gui.add_folder("Label"):
@@ -130,7 +142,7 @@ class TabPanel(TabState):
             self._build_show_folder()
         with gui.add_folder("Help", expand_by_default=False):
             gui.add_markdown(HELP)
-        export.on_click(lambda _: self.export())
+        export.on_click(self._on(lambda _: self.export()))
         self._bind_hotkeys(names)
 
     def _build_scan_folder(self) -> None:
@@ -144,12 +156,13 @@ class TabPanel(TabState):
         self._gui_legend = gui.add_html("")
         self._gui_height = gui.add_slider("Hide above z (m)", min=-5.0, max=HEIGHT_OFF, step=0.25,
                                           initial_value=HEIGHT_OFF)
-        self._gui_frame.on_update(lambda _: self._gui_frame.value != self.frame and self.load_frame(int(self._gui_frame.value)))
-        go.on_click(lambda e: self.load_frame(self.frame + (1 if e.target.value == "Next" else -1)))
-        self._gui_mode.on_update(lambda _: self._set_mode(self._gui_mode.value))
-        self._gui_overlay.on_update(lambda _: self.refresh_colors(image=False))
-        self._gui_height.on_update(lambda _: self.set_max_height(float(self._gui_height.value)))
-        view.on_click(lambda e: self.view_3d() if e.target.value == "3D" else self.view_image())
+        self._gui_frame.on_update(self._on(
+            lambda _: self._gui_frame.value != self.frame and self.load_frame(int(self._gui_frame.value))))
+        go.on_click(self._on(lambda e: self.load_frame(self.frame + (1 if e.target.value == "Next" else -1))))
+        self._gui_mode.on_update(self._on(lambda _: self._set_mode(self._gui_mode.value)))
+        self._gui_overlay.on_update(self._on(lambda _: self.refresh_colors(image=False)))
+        self._gui_height.on_update(self._on(lambda _: self.set_max_height(float(self._gui_height.value))))
+        view.on_click(self._on(lambda e: self.view_3d() if e.target.value == "3D" else self.view_image()))
 
     def _build_label_folder(self) -> list[str]:
         """Class, tool and their options, the mask's and the history's buttons; returns the class dropdown's entries."""
@@ -165,11 +178,11 @@ class TabPanel(TabState):
         history = gui.add_button_group("Edit", ("Undo (Z)", "Redo (Y)"))
         prelabel = gui.add_button("Pre-label scan")
         carry = gui.add_button("Propagate to next scan")
-        actions.on_click(lambda e: {"Accept (Enter)": self.accept, "Discard": self.discard,
-                                    "New instance": self.new_instance}.get(e.target.value, lambda: None)())
-        history.on_click(lambda e: self.undo() if e.target.value.startswith("Undo") else self.redo())
-        prelabel.on_click(lambda _: self.prelabel_scan())
-        carry.on_click(lambda _: self.propagate_next())
+        actions.on_click(self._on(lambda e: {"Accept (Enter)": self.accept, "Discard": self.discard,
+                                              "New instance": self.new_instance}.get(e.target.value, lambda: None)()))
+        history.on_click(self._on(lambda e: self.undo() if e.target.value.startswith("Undo") else self.redo()))
+        prelabel.on_click(self._on(lambda _: self.prelabel_scan()))
+        carry.on_click(self._on(lambda _: self.propagate_next()))
         return names
 
     def _build_show_folder(self) -> None:
@@ -178,7 +191,7 @@ class TabPanel(TabState):
         shows = [(0, gui.add_checkbox("Show unlabelled", True))]
         shows += [(k, gui.add_checkbox(f"Show {k} {v}", True)) for k, v in sorted(self.app.ontology.labels.items()) if k != 0]
         for semantic, box in shows:
-            box.on_update(lambda _e, k=semantic, b=box: self.set_class_shown(k, bool(b.value)))
+            box.on_update(self._on(lambda _e, k=semantic, b=box: self.set_class_shown(k, bool(b.value))))
 
     def _bind_hotkeys(self, names: list[str]) -> None:
         """The commands of ``HOTKEYS``, then a number key for each of the first ten classes."""
@@ -193,10 +206,10 @@ class TabPanel(TabState):
         }
         for key, desc in HOTKEYS:
             cmd = gui.add_command(desc[0].upper() + desc[1:], hotkey=key)
-            cmd.on_trigger(lambda _e, f=cmds[key]: f())
+            cmd.on_trigger(self._on(lambda _e, f=cmds[key]: f()))
         for key, option in zip(CLASS_KEYS, names):
             cmd = gui.add_command(f"Class {option}", hotkey=key)
-            cmd.on_trigger(lambda _e, o=option: self.choose_class(o))
+            cmd.on_trigger(self._on(lambda _e, o=option: self.choose_class(o)))
 
     # -- the panel's own actions --------------------------------------------------------
     def current_class(self) -> int:

@@ -185,13 +185,13 @@ class AnnotationApp:
     def _retry_saves(self) -> None:
         """Every few seconds, write again the labels whose save failed (the tab shows them unsaved
         meanwhile), and look for label files changed behind the server's back: their tabs are told."""
-        conflicts: set[int] = set()
+        conflicts: dict[int, int] = {}
         while not self._stopping.wait(SAVE_RETRY_S):
             if self.workspace.unsaved():
                 self.workspace.save_all()
-            now = set(self.workspace.check_disk())
+            now = self.workspace.check_disk()
             for ui in self.clients:
-                if ui.frame in now ^ conflicts:  # a conflict found, or resolved
+                if now.get(ui.frame) != conflicts.get(ui.frame):  # a change found, or a conflict resolved
                     try:
                         ui.refresh_panel(palette=False)
                     except Exception:  # the tab may be closing
@@ -214,8 +214,10 @@ class AnnotationApp:
         ui = ClientUI(self, client, others[0].frame if others else 0)
         with self._lock:
             self._clients[client.client_id] = ui
-        client.scene.on_click()(lambda e: ui.on_click(e.ray_origin, e.ray_direction, getattr(e, "screen_pos", None)))
-        client.scene.on_rect_select(modifier="shift")(ui.on_rect)
+        # through the tab's queue (``_events``): its SAM clicks coalesce, the newest wins
+        client.scene.on_click()(lambda e: ui.events.submit(ui.on_click, e.ray_origin, e.ray_direction,
+                                                           getattr(e, "screen_pos", None), key=ui.click_key()))
+        client.scene.on_rect_select(modifier="shift")(lambda e: ui.events.submit(ui.on_rect, e))
 
     def _disconnect(self, client) -> None:
         with self._lock:

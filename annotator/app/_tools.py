@@ -20,7 +20,7 @@ import numpy.typing as npt
 
 from ..core.errors import AnnotatorError
 from . import _colors as colors
-from ._base import TabState, reported
+from ._base import TabState, reported, unchanged_message
 from ._picking import nearest_to_ray, points_in_polygon, points_in_rect, project_to_screen
 
 TOOLS = ("SAM click", "brush", "eraser", "polygon")
@@ -38,6 +38,11 @@ class TabTools(TabState):
         self._stroke_worker = concurrent.futures.ThreadPoolExecutor(
             1, thread_name_prefix=f"tab-{self.client.client_id}-stroke")
         self.last_stroke: list[int] = []  # the points the last finished stroke hit, in order
+
+    def click_key(self) -> Optional[str]:
+        """How a scene click queues (``_events``): a SAM click replaces one still waiting; a brush dab
+        or a polygon vertex never does (each one counts)."""
+        return "sam click" if self._gui_tool.value == "SAM click" else None
 
     @reported
     def on_click(self, origin, direction, screen_pos: Optional[tuple[float, float]] = None) -> None:
@@ -207,7 +212,7 @@ class TabTools(TabState):
                                                   opacity=0.0, side="double", cast_shadow=False, receive_shadow=False,
                                                   visible=False)
         self._catcher = catcher
-        self._gui_tool.on_update(lambda _e: self._sync_stroke_catcher())
+        self._gui_tool.on_update(lambda _e: self._tool_changed())
         self._sync_stroke_catcher()
 
         @catcher.on_drag("left", modifier="cmd/ctrl")
@@ -215,6 +220,11 @@ class TabTools(TabState):
             origin = tuple(self.client.camera.position)
             with contextlib.suppress(RuntimeError):  # the tab closed: its worker takes no more events
                 self._stroke_worker.submit(self.on_stroke, event.phase, origin, tuple(event.end_position))
+
+    def _tool_changed(self) -> None:
+        self._sync_stroke_catcher()
+        if not self._closed.is_set():
+            self.refresh_panel(palette=False)  # the status names the tool
 
     def _sync_stroke_catcher(self) -> None:
         # Drawn, even fully transparent, a sphere that fills the screen costs every frame a shading pass:
@@ -247,8 +257,10 @@ class TabTools(TabState):
         instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
         name = self.app.ontology.labels.get(semantic, semantic)
         self.message = f"{what}: {int(mask.sum())} points as {name}{note}"
-        s.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"{what} {name}",
-                 author=self.author)
+        protect = self._gui_protect.value
+        edit = s.assign(mask, semantic, instance, protect=protect, description=f"{what} {name}", author=self.author)
+        if not edit.size:  # no listener is told: the tab says so itself
+            self.set_message(unchanged_message(int(mask.sum()), name, protect))
 
     # -- polygon ------------------------------------------------------------------------
     @reported
