@@ -93,8 +93,12 @@ class ClientUI(TabView, TabTools, TabPanel):
         try:
             s = ws.session(target)  # first: the tab moves only onto a frame that opens
         except AnnotatorError as exc:
-            if target == self.frame and self.prompt is None:  # the tab's first frame: nothing to stay on
-                raise
+            if self.prompt is None:  # the tab's first frame: nothing to stay on but a frame open already
+                fallback = next((i for i in reversed(ws.open_sessions()) if i != target), None)
+                if fallback is None:
+                    raise
+                self.frame = fallback
+                self.load_frame(fallback, camera=camera)
             if self._gui_frame.value != self.frame:
                 self._gui_frame.value = self.frame
             self.set_message(f"error: frame {ws.name(target)} cannot be opened ({exc}); staying on {ws.name(self.frame)}")
@@ -316,3 +320,6 @@ class ClientUI(TabView, TabTools, TabPanel):
             job.join(timeout=120)  # SAM inside it must not be cut off at interpreter exit
         if self.prompt is not None:
             self.prompt.close()
+        # the arrays go at once, whenever the collector frees the tab itself (it and its handles form cycles)
+        self.mask = self._shown = self._shown_set = self._labelled = self._mask_idx = None
+        self.proposals = []

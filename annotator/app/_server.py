@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import gc
 import html
 import io
 import socket
@@ -89,6 +90,7 @@ class AnnotationApp:
         self._clients: dict[int, ClientUI] = {}
         self._lock = threading.RLock()  # guards _clients
         self._stopping = threading.Event()
+        self._collector: Optional[threading.Timer] = None  # the collection after tabs left (``_collect_soon``)
         self.model_path = Path(model) if model else None
         self.learner = None
         if learn:
@@ -224,7 +226,18 @@ class AnnotationApp:
             ui = self._clients.pop(client.client_id, None)
         if ui is not None:
             ui.close()
-        release_free_memory()
+        self._collect_soon()
+
+    def _collect_soon(self, delay_s: float = 0.5) -> None:
+        """Give a tab's memory back once it left: a tab and its viser handles hold each other (callbacks),
+        a cycle only Python's cyclic collector frees, and it runs rarely (RSS crept ~3 MB per tab that
+        left in ``bench/load.py --churn``). One collection for several tabs leaving together."""
+        with self._lock:
+            if self._collector is not None:
+                self._collector.cancel()
+            self._collector = threading.Timer(delay_s, _collect)
+            self._collector.daemon = True
+            self._collector.start()
 
     # -- shared per-frame views -------------------------------------------------------------
     def palette_html(self, frame: int) -> str:
@@ -254,6 +267,11 @@ class AnnotationApp:
                     ui.labels_changed()
                 except Exception:  # one tab's failed redraw (it may be closing) must not keep the others stale
                     traceback.print_exc()
+
+
+def _collect() -> None:
+    gc.collect()
+    release_free_memory()
 
 
 def release_free_memory() -> None:
