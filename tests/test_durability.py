@@ -536,3 +536,58 @@ def test_one_flooding_tab_does_not_starve_the_others(demo, tmp_path, sam_model):
     finally:
         code, err = server.stop()
     assert code == 0 and "Traceback" not in err, err
+
+
+def test_a_tabs_events_run_one_at_a_time_in_order_and_sam_clicks_coalesce():
+    import threading
+
+    from annotator.app._events import LIMIT, TabEvents
+
+    ran, release, started = [], threading.Event(), threading.Event()
+    dropped = []
+    events = TabEvents(dropped=dropped.append)
+
+    def slow(name):
+        started.set()
+        release.wait(10)
+        ran.append(name)
+
+    first = threading.Thread(target=events.submit, args=(slow, "click 1"), kwargs={"key": "sam click"})
+    first.start()
+    assert started.wait(10)
+    events.submit(ran.append, "click 2", key="sam click")  # returns at once: queued
+    events.submit(ran.append, "click 3", key="sam click")  # replaces click 2
+    events.submit(ran.append, "accept")
+    events.submit(ran.append, "click 4", key="sam click")  # after the accept: kept
+    events.submit(ran.append, "dab 1")
+    events.submit(ran.append, "dab 2")  # no key: each one counts
+    for k in range(LIMIT):
+        events.submit(ran.append, f"key {k}")
+    assert dropped, "beyond the limit events are dropped, and the tab told"
+    release.set()
+    first.join(10)
+    assert ran[:6] == ["click 1", "click 3", "accept", "click 4", "dab 1", "dab 2"]
+    assert events.pending == 0 and events.coalesced == 1
+    events.close()
+    events.submit(ran.append, "after close")
+    assert ran[-1] != "after close"
+
+
+def test_an_accept_that_changes_nothing_says_so(tmp_path):
+    from _fake_viser import connect
+    from test_workspace import DiskSegmenter, _scans
+
+    from annotator.app import AnnotationApp
+
+    app = AnnotationApp(_scans(tmp_path / "scans", n=1), labels_dir=tmp_path / "labels", segmenter=DiskSegmenter())
+    client, ui = connect(app)
+    point = int(np.flatnonzero(ui.session.projection.is_owner)[100])
+    ui.add_prompt(point)
+    client.press("enter")
+    assert ui.status()["message"].startswith("labelled") and ui.status()["revision"] == 1
+    ui.add_prompt(point)  # the same object again, protect on: every point is labelled already
+    client.press("enter")
+    st = ui.status()
+    assert st["revision"] == 1 and st["message"].startswith("nothing changed") and "protected" in st["message"]
+    assert ui._mask_cloud is None and st["mask_points"] == 0, "the preview goes, as after any accept"
+    app.workspace.close()
