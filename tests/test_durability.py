@@ -591,3 +591,41 @@ def test_an_accept_that_changes_nothing_says_so(tmp_path):
     assert st["revision"] == 1 and st["message"].startswith("nothing changed") and "protected" in st["message"]
     assert ui._mask_cloud is None and st["mask_points"] == 0, "the preview goes, as after any accept"
     app.workspace.close()
+
+
+def test_a_lock_of_another_host_counts_while_its_heartbeat_is_fresh(tmp_path):
+    """flock need not reach across a network file system: a lock file naming another host is held
+    while it is younger than STALE_S, stale after; one naming a live annotator here is held too."""
+    import json
+
+    from annotator.core.errors import AnnotatorError
+    from annotator.core.lock import STALE_S, folder_lock, writer_lock
+
+    lock = folder_lock(tmp_path)
+    lock.write_text(json.dumps({"command": "serve", "user": "ann", "host": "elsewhere", "pid": 4242,
+                                "started": time.time()}))
+    with pytest.raises(AnnotatorError, match="pid 4242, user ann, host elsewhere"):
+        with writer_lock([lock], "autolabel"):
+            pass
+    old = time.time() - STALE_S - 10
+    os.utime(lock, (old, old))
+    notes = []
+    from annotator.core.lock import WriterLock
+
+    with WriterLock([lock], "autolabel", log=notes.append):
+        assert json.loads(lock.read_text())["pid"] == os.getpid()
+    assert notes and "stale" in notes[0] and not lock.exists()
+    here = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "annotator"])  # a live 'annotator'
+    try:
+        while b"annotator" not in Path(f"/proc/{here.pid}/cmdline").read_bytes():  # exec'd
+            time.sleep(0.05)
+        lock.write_text(json.dumps({"command": "serve", "user": "ann", "host": os.uname().nodename, "pid": here.pid,
+                                    "started": time.time()}))
+        with pytest.raises(AnnotatorError, match=f"pid {here.pid}"):
+            with writer_lock([lock], "serve"):
+                pass
+    finally:
+        here.kill()
+        here.wait()
+    with writer_lock([lock], "serve"):  # gone now: stale
+        pass
