@@ -262,11 +262,12 @@ class AnnotationApp:
     def _labels_changed(self, frame: int, revision: int) -> None:
         """A frame's labels changed (saved already): every tab on it redraws its colours."""
         for ui in self.clients:
-            if ui.frame == frame:
+            if ui.frame == frame and not ui.gone():
                 try:
                     ui.labels_changed()
-                except Exception:  # one tab's failed redraw (it may be closing) must not keep the others stale
-                    traceback.print_exc()
+                except Exception:  # one tab's failed redraw must not keep the others stale
+                    if not ui.gone():  # (a tab that left meanwhile has nothing to redraw)
+                        traceback.print_exc()
 
 
 def _collect() -> None:
