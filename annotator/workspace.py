@@ -108,6 +108,7 @@ class Workspace:
 
         read_only: sessions refuse every edit and nothing is written (another process holds
             the labels: ``serve --read-only``).
+        prompt_slots: how many prompts segment at once (``prompt_slot``; default: one per core).
 
     Temp files that killed writes left in the label folders are removed on opening. A frame
     that fails to open is remembered (``preparation`` says why) and not opened again until its
@@ -120,7 +121,7 @@ class Workspace:
                  preset: Optional[str] = None, segmenter: Optional[Segmenter] = None, segmenter_config=None,
                  keep: int = 4, autosave: bool = True, ontology: Optional[Ontology] = None,
                  import_labels: bool = False, prelabel_model: "str | Path | None" = None,
-                 read_only: bool = False) -> None:
+                 read_only: bool = False, prompt_slots: Optional[int] = None) -> None:
         if labels_dir is not None and Path(labels_dir).exists() and not Path(labels_dir).is_dir():
             raise AnnotatorError(f"{labels_dir}: --labels-dir is a file, not a folder")
         self.dataset = open_dataset(path, profile, labels_dir=labels_dir)
@@ -140,6 +141,7 @@ class Workspace:
         self._focus: dict[int, float] = {}  # frame -> range image column to encode first (a click)
         self._in_flight: dict[tuple[int, int], EncodeCancel] = {}  # (frame, window) of a background encode under way
         self._prompts_waiting = 0  # clicks waiting for SAM: background encodes hold off meanwhile
+        self._prompt_slots = threading.Semaphore(prompt_slots or max(1, os.cpu_count() or 1))
         self._segmenter_lock = threading.Lock()
         self.prelabel_model = Path(prelabel_model) if prelabel_model else None
         self._prelabeler: Optional["Prelabeler"] = None
@@ -331,6 +333,14 @@ class Workspace:
         """Encode next the SAM window of frame ``i`` holding range image ``column`` (where a person clicked)."""
         with self._lock:
             self._focus[i] = float(column)
+
+    @contextmanager
+    def prompt_slot(self) -> Iterator[None]:
+        """Hold one of the ``prompt_slots`` places of the prompts that segment at once (first come,
+        first served). Ten tabs clicking at once on two cores made ten SAM runs share them (each one
+        slower) and hold ten clicks' temporaries at once (RSS +480 MB in ``bench/load.py``)."""
+        with self._prompt_slots:
+            yield
 
     @contextmanager
     def prompt_waiting(self, i: int, column: float) -> Iterator[None]:

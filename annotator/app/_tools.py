@@ -99,7 +99,7 @@ class TabTools(TabState):
             waits = (self.app.workspace.prompt_waiting(self.frame, float(s.projection.pixel_col[int(idx)]))
                      if waiting else contextlib.nullcontext())
             try:
-                with waits:
+                with waits, self.app.workspace.prompt_slot():
                     self.mask = self.prompt.click(int(idx), positive=not negative)
             except ImportError as exc:
                 raise AnnotatorError(f"SAM is not available ({exc}); use the box tools") from None
@@ -121,7 +121,8 @@ class TabTools(TabState):
             if self.prompt is None or not self.prompt.clicks:
                 self.set_message("no click to take back", palette=False)
                 return
-            self.mask = self.prompt.undo_click()
+            with self.app.workspace.prompt_slot():
+                self.mask = self.prompt.undo_click()
             self.mask_seq += 1
             self._draw_mask()
             self._draw_markers()

@@ -62,9 +62,10 @@ def run(args: argparse.Namespace) -> int:
 def _serve(args: argparse.Namespace, stop) -> int:
     from ..app import AnnotationApp
     from ..app._guard import is_loopback
-    from ..app._server import check_bind
+    from ..app._server import check_bind, limit_malloc_arenas
     from ..core.lock import file_lock, folder_lock, writer_lock
 
+    limit_malloc_arenas()
     # Everything a user can get wrong fails here, in one line, before the URL is printed.
     check_bind(args.host, args.port)
     if args.sam_threads is not None and args.sam_threads < 1:
