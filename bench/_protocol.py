@@ -8,6 +8,7 @@ bottom image rows count as boundary, the seam does not).
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,7 +66,8 @@ class BenchScan:
 
 
 def _bench_scan(name, scan, gt, **kw) -> BenchScan:
-    return BenchScan(name, PreparedScan(scan), np.asarray(gt, np.uint32), **kw)
+    """The scan without its labels (a session on it starts unlabelled), the labels as ground truth."""
+    return BenchScan(name, PreparedScan(dataclasses.replace(scan, labels=None)), np.asarray(gt, np.uint32), **kw)
 
 
 def load_scans(demo_frames: int = 2, *, only: Optional[str] = None, rellis_sensor: Optional[str] = None,

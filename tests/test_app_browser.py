@@ -342,7 +342,8 @@ def test_rellis_person_click_accept(tmp_path):
 
 def test_brush_polygon_hide_class_and_undo_through_the_page(app, demo):
     from annotator.app import _browser as B
-    from annotator.app._picking import points_in_polygon, project_to_screen
+    from annotator.app._picking import project_to_screen
+    from annotator.core.geometry import points_in_polygon
     from annotator.core.labels import read_labels
 
     ARTIFACTS.mkdir(exist_ok=True)

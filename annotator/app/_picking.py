@@ -105,17 +105,3 @@ def matrix_quat(m: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
     q = np.asarray(q)
     return q / np.linalg.norm(q)
-
-
-def points_in_polygon(xy: npt.ArrayLike, polygon: npt.ArrayLike) -> npt.NDArray[np.bool_]:
-    """(N,) True for the (N, 2) points inside the (K, 2) polygon (even-odd rule; any consistent 2D frame)."""
-    p = np.asarray(xy, dtype=np.float64)
-    poly = np.asarray(polygon, dtype=np.float64)
-    x, y = p[:, 0], p[:, 1]
-    inside = np.zeros(len(p), bool)
-    for (x0, y0), (x1, y1) in zip(poly, np.roll(poly, -1, axis=0)):  # K edges, each vectorised over the points
-        if y0 == y1:
-            continue  # a horizontal edge crosses no horizontal ray
-        crosses = ((y0 > y) != (y1 > y)) & (x < x0 + (x1 - x0) * (y - y0) / (y1 - y0))
-        inside ^= crosses
-    return inside

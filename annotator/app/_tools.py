@@ -19,9 +19,10 @@ import numpy as np
 import numpy.typing as npt
 
 from ..core.errors import AnnotatorError
+from ..core.geometry import points_in_polygon
 from . import _colors as colors
 from ._base import TabState, reported
-from ._picking import nearest_to_ray, points_in_polygon, points_in_rect, project_to_screen
+from ._picking import nearest_to_ray, points_in_rect, project_to_screen
 
 TOOLS = ("SAM click", "brush", "eraser", "polygon")
 STROKE_CATCHER_M = 500.0  # radius of the invisible sphere that takes ctrl-drags: beyond any scan and the range image

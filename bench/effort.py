@@ -1,0 +1,370 @@
+"""Whole-scan effort: how many actions a simulated labeller needs to label a scan, against polygons.
+
+The labeller works through ``Session`` and its prompt handles, as the app does. Accuracy is the
+share of the ground-truth non-void points whose semantic label is right. Until the target or
+the budget (120 actions) it repeats:
+
+1. take the largest connected error region (range image, one ground-truth class, 8-connected,
+   across the seam; its size counts the points of that class it holds that are wrong);
+2. ``clicks``: click the region's pixel farthest from its boundary, then up to 2 more clicks by
+   the standard NoC rule against the ground-truth object holding the first click (stop at IoU
+   0.85); accept as the region's class, with "protect labelled points" on or off, whichever the
+   preview shows better; when the accept gained less than half the region: undo it and draw a
+   polygon (below) instead;
+   ``polygons``: the polygon only: at most 10 vertices round the region on the range image, the
+   points inside labelled, protection on or off, whichever is better; when that gains less than
+   half the region (a winding path that 10 vertices cannot follow), the polygon is undone and the
+   region is drawn as two halves (its columns split at the median), each halved once more when
+   needed; a region that gains nothing twice is left alone (a person moves on);
+3. ``clicks+suggest``: as ``clicks``, and after every accept, when the suggestions preview
+   (``Session.suggest()``, the points at confidence >= 0.5) is right on at least 80 % of the
+   points it would fill, accept them (the app's one key).
+
+Costs: click 1, accept 1, undo 1, polygon vertex 1, polygon close 1, class change 1, protection
+toggle 1, suggestions accept 1. Reported per scan and workflow: actions to 80/90/95 %, accuracy
+after 10/30/60 actions, mIoU at the end, and per-class IoU after 30 actions. Scans and their
+roles (fit / report) come from ``bench/splits.py``.
+
+    .venv/bin/python bench/effort.py [--only rellis] [--workflows polygons,clicks,clicks+suggest]
+                                     [--budget 120] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import cv2
+import numpy as np
+
+os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", str(Path(tempfile.gettempdir()) / "bench-embeddings"))
+
+from _protocol import BenchScan, farthest_from_boundary, load_scans, next_click  # noqa: E402
+from splits import role  # noqa: E402
+
+from annotator.core.geometry import points_in_polygon  # noqa: E402
+from annotator.core.labels import semantic_of  # noqa: E402
+from annotator.regions import mask_components  # noqa: E402
+from annotator.segmenter import SamSegmenter, SegmenterConfig  # noqa: E402
+from annotator.prepared import default_preset  # noqa: E402
+from annotator.session import Session  # noqa: E402
+
+WORKFLOWS = ("polygons", "clicks", "clicks+suggest")
+TARGETS = (0.80, 0.90, 0.95)
+CHECKPOINTS = (10, 30, 60)
+MAX_REFINE = 2
+STOP_IOU = 0.85
+MAX_VERTICES = 10
+SUGGEST_CONFIDENCE = 0.5
+SUGGEST_PRECISION = 0.8
+
+
+@dataclass
+class Run:
+    """One simulated labeller on one scan: its actions, accuracy curve and what each step did."""
+
+    scan: str
+    workflow: str
+    curve: list[tuple[int, float]] = field(default_factory=list)
+    steps: list[str] = field(default_factory=list)
+    per_class_30: dict[int, float] = field(default_factory=dict)
+    miou: float = 0.0
+    suggest_s: list[float] = field(default_factory=list)
+
+    def actions_to(self, target: float) -> Optional[int]:
+        return next((a for a, acc in self.curve if acc >= target), None)
+
+    def accuracy_after(self, actions: int) -> float:
+        return max([acc for a, acc in self.curve if a <= actions], default=0.0)
+
+
+class Labeller:
+    """A simulated person labelling one scan through a ``Session`` (see the module docstring)."""
+
+    def __init__(self, bs: BenchScan, session: Session, workflow: str, budget: int) -> None:
+        self.bs, self.session, self.workflow, self.budget = bs, session, workflow, budget
+        proj = bs.projection
+        self.proj = proj
+        self.counted = bs.labelled
+        self.gt = np.where(self.counted, bs.gt & 0xFFFF, 0).astype(np.int64)
+        self.gt_pix = np.where(proj.filled, self.gt[np.where(proj.filled, proj.owner, 0)], 0)
+        self.counted_pix = proj.image_of(self.counted, fill=False)
+        self.actions, self.current_class, self.protect = 0, None, False
+        self.given_up = np.zeros(proj.shape, bool)  # pixels of regions that gained nothing twice
+        self.failures: dict[tuple, int] = {}
+        self.run = Run(bs.name, workflow)
+        self.run.curve.append((0, self.accuracy()))
+
+    # -- scoring ------------------------------------------------------------------------
+    def right(self, labels: Optional[np.ndarray] = None) -> np.ndarray:
+        labels = self.session.labels if labels is None else labels
+        return self.counted & (semantic_of(labels).astype(np.int64) == self.gt)
+
+    def accuracy(self) -> float:
+        return float(self.right().sum() / max(1, self.counted.sum()))
+
+    def class_ious(self) -> dict[int, float]:
+        pred = semantic_of(self.session.labels).astype(np.int64)
+        out = {}
+        for c in np.unique(self.gt[self.counted]):
+            tp = np.sum(self.counted & (pred == c) & (self.gt == c))
+            union = np.sum(self.counted & ((pred == c) | (self.gt == c)))
+            out[int(c)] = float(tp / union) if union else 0.0
+        return out
+
+    def spend(self, n: int, what: str) -> None:
+        before = self.actions
+        self.actions += n
+        if before < 30 <= self.actions and not self.run.per_class_30:
+            self.run.per_class_30 = self.class_ious()
+        self.run.steps.append(f"{self.actions:>3} {what}")
+
+    def record(self) -> None:
+        self.run.curve.append((self.actions, self.accuracy()))
+        if self.actions >= 30 and not self.run.per_class_30:
+            self.run.per_class_30 = self.class_ious()
+
+    # -- the loop -----------------------------------------------------------------------
+    def label(self, target: float) -> Run:
+        while self.actions < self.budget and self.accuracy() < target:
+            region = self.largest_error_region()
+            if region is None:
+                break
+            pix, cls, size = region
+            before = int(self.right().sum())
+            if self.workflow == "polygons":
+                self.polygons(pix, cls, size)
+            else:
+                self.clicks(pix, cls, size)
+                if self.workflow == "clicks+suggest":
+                    self.maybe_accept_suggestions()
+            if int(self.right().sum()) <= before:
+                key = (cls, int(pix.sum()), tuple(np.argwhere(pix)[0]))
+                self.failures[key] = self.failures.get(key, 0) + 1
+                if self.failures[key] >= 2:
+                    self.given_up |= pix
+            self.record()
+        self.run.miou = float(np.mean(list(self.class_ious().values())))
+        if not self.run.per_class_30:
+            self.run.per_class_30 = self.class_ious()
+        return self.run
+
+    def largest_error_region(self) -> Optional[tuple[np.ndarray, int, int]]:
+        """(H, W) pixels, class and wrong-point count of the largest error region."""
+        proj = self.proj
+        wrong = self.counted & ~self.right()
+        wrong_pix = proj.image_of(wrong, fill=False) & self.counted_pix & ~self.given_up
+        best = None
+        for cls in np.unique(self.gt_pix[wrong_pix]):
+            comp = mask_components(wrong_pix & (self.gt_pix == cls), connectivity=8)
+            idx = np.flatnonzero(wrong & (self.gt == cls) & proj.projected)
+            sizes = np.bincount(comp[proj.pixel_row[idx], proj.pixel_col[idx]], minlength=comp.max() + 1)
+            sizes[0] = 0
+            k = int(np.argmax(sizes))
+            if sizes[k] and (best is None or sizes[k] > best[2]):
+                best = (comp == k, int(cls), int(sizes[k]))
+        return best
+
+    # -- one region -----------------------------------------------------------------------
+    def clicks(self, pix: np.ndarray, cls: int, size: int) -> None:
+        proj, session = self.proj, self.session
+        r, c = farthest_from_boundary(pix)
+        obj_comp = mask_components(self.gt_pix == cls, connectivity=8)
+        obj = proj.points_in(obj_comp == obj_comp[r, c]) & (self.gt == cls)
+        obj_pix = proj.image_of(obj, fill=False)
+        prompt = session.prompt()
+        try:
+            mask = prompt.click(int(proj.owner[r, c]))
+            self.spend(1, f"click class {cls} at ({r}, {c})")
+            for _ in range(MAX_REFINE):
+                if _iou(mask, obj, self.counted) >= STOP_IOU:
+                    break
+                nxt = next_click(obj_pix, proj.image_of(mask, fill=False), self.counted_pix)
+                if nxt is None:
+                    break
+                (rr, cc), positive = nxt
+                mask = prompt.click(int(proj.owner[rr, cc]), positive=positive)
+                self.spend(1, f"{'positive' if positive else 'negative'} click")
+            before = int(self.right().sum())
+            self.assign(mask, cls, "accept")
+            gained = int(self.right().sum()) - before
+            if gained < 0.5 * size:
+                session.undo()
+                self.spend(1, f"undo (gained {gained} of {size})")
+                self.polygons(pix, cls, size)
+        finally:
+            prompt.close()
+
+    def assign(self, mask: np.ndarray, cls: int, what: str) -> None:
+        """Label ``mask`` as ``cls`` with protection on or off, whichever leaves more points right."""
+        labels = self.session.labels
+        score = {}
+        for protect in (False, True):
+            trial = labels.copy()
+            take = mask & ((semantic_of(labels) == 0) if protect else True)
+            trial[take] = cls
+            score[protect] = int(self.right(trial).sum())
+        protect = score[True] > score[False] if score[True] != score[False] else self.protect
+        if self.current_class != cls:
+            self.current_class = cls
+            self.spend(1, f"class {cls}")
+        if protect != self.protect:
+            self.protect = protect
+            self.spend(1, f"protection {'on' if protect else 'off'}")
+        self.session.assign(mask, cls, 0, protect=protect)
+        self.spend(1, f"{what} {int(mask.sum())} points")
+
+    def polygons(self, pix: np.ndarray, cls: int, size: int, depth: int = 0) -> None:
+        """A polygon round the region; when it gains less than half the region, undone and the
+        region drawn as two halves (twice at most)."""
+        before = int(self.right().sum())
+        self.polygon(pix, cls)
+        gained = int(self.right().sum()) - before
+        if gained >= 0.5 * size or depth >= 2 or pix.sum() < 8:
+            return
+        self.session.undo()
+        self.spend(1, f"undo polygon (gained {gained} of {size})")
+        for half in split_columns(pix):
+            wrong = self.counted & ~self.right() & (self.gt == cls) & self.proj.points_in(half)
+            if wrong.any():
+                self.polygons(half, cls, int(wrong.sum()), depth + 1)
+
+    def polygon(self, pix: np.ndarray, cls: int) -> None:
+        """At most 10 vertices round the region on the range image; the points inside get ``cls``."""
+        vertices = polygon_around(pix)
+        self.spend(len(vertices), f"{len(vertices)} polygon vertices")
+        proj = self.proj
+        rc = np.stack([proj.pixel_row, proj.pixel_col], axis=1).astype(np.float64) + 0.5
+        mask = (proj.pixel_row >= 0) & points_in_polygon(rc, vertices)
+        self.assign(mask, cls, "polygon close,")
+
+    def maybe_accept_suggestions(self) -> None:
+        t = time.perf_counter()
+        labels, confidence = self.session.suggest()
+        self.run.suggest_s.append(time.perf_counter() - t)
+        fill = (semantic_of(self.session.labels) == 0) & (labels != 0) & (confidence >= SUGGEST_CONFIDENCE)
+        judged = fill & self.counted
+        if judged.sum() < 0.01 * self.counted.sum():
+            return
+        precision = float(np.mean(semantic_of(labels[judged]).astype(np.int64) == self.gt[judged]))
+        if precision >= SUGGEST_PRECISION:
+            self.session.prelabel(np.where(fill, labels, 0).astype(np.uint32), description="suggestions")
+            self.spend(1, f"accept {int(fill.sum())} suggestions ({precision:.2f} right)")
+
+
+def _unseamed(pix: np.ndarray) -> int:
+    """Column shift that puts an empty column at the left edge (nothing then crosses the seam)."""
+    cols = np.flatnonzero(~pix.any(axis=0))
+    return 0 if not len(cols) else -int(cols[0])
+
+
+def split_columns(pix: np.ndarray) -> list[np.ndarray]:
+    """The region's two halves, split at the median column of its pixels (seam-aware)."""
+    shift = _unseamed(pix)
+    rolled = np.roll(pix, shift, axis=1)
+    cut = int(np.median(np.nonzero(rolled)[1]))
+    left = rolled.copy()
+    left[:, cut:] = False
+    return [np.roll(part, -shift, axis=1) for part in (left, rolled & ~left)]
+
+
+def polygon_around(pix: np.ndarray) -> np.ndarray:
+    """(K <= 10, 2) (row, col) vertices of a polygon round the largest part of a pixel region, as a
+    person would draw it on the range image (a pixel outside the region, rolled off the seam)."""
+    h, w = pix.shape
+    shift = _unseamed(pix)
+    rolled = np.roll(pix, shift, axis=1).astype(np.uint8)
+    grown = cv2.dilate(rolled, np.ones((3, 3), np.uint8))
+    contours, _ = cv2.findContours(grown, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    contour = max(contours, key=cv2.contourArea)
+    eps, poly = 0.5, contour
+    while len(poly) > MAX_VERTICES:
+        poly = cv2.approxPolyDP(contour, eps, True)
+        eps *= 1.3
+    xy = poly.reshape(-1, 2).astype(np.float64)
+    rows, cols_ = xy[:, 1] + 0.5, (xy[:, 0] - shift) % w + 0.5
+    if len(xy) < 3:  # a one-pixel region: a small triangle round it
+        r, c = rows[0], cols_[0]
+        return np.array([[r - 1, c - 1], [r - 1, c + 1], [r + 1, c]])
+    return np.stack([rows, cols_], axis=1)
+
+
+def _iou(mask: np.ndarray, obj: np.ndarray, counted: np.ndarray) -> float:
+    union = ((mask | obj) & counted).sum()
+    return float((mask & obj & counted).sum() / union) if union else 0.0
+
+
+# ---------------------------------------------------------------- reporting
+def table(runs: list[Run]) -> str:
+    head = ("| scan | split | workflow | to 80 % | to 90 % | to 95 % | after 10 | after 30 | after 60 | mIoU at end |\n"
+            "|---|---|---|---|---|---|---|---|---|---|")
+    rows = []
+    for r in runs:
+        to = [r.actions_to(t) for t in TARGETS]
+        rows.append(f"| {r.scan} | {role(r.scan)} | {r.workflow} | " + " | ".join(str(a) if a is not None else "-" for a in to)
+                    + " | " + " | ".join(f"{r.accuracy_after(a):.3f}" for a in CHECKPOINTS) + f" | {r.miou:.3f} |")
+    return "\n".join([head] + rows)
+
+
+def class_table(runs: list[Run], names: dict[str, dict[int, str]]) -> str:
+    out = []
+    for r in runs:
+        cells = ", ".join(f"{names.get(r.scan, {}).get(c, c)} {v:.2f}" for c, v in sorted(r.per_class_30.items(), key=lambda kv: -kv[1]))
+        out.append(f"- {r.scan} ({role(r.scan)}) {r.workflow}: {cells}")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--only", help="substring of the scan names to run")
+    ap.add_argument("--workflows", default=",".join(WORKFLOWS))
+    ap.add_argument("--budget", type=int, default=120)
+    ap.add_argument("--target", type=float, default=0.95, help="stop when the accuracy reaches this")
+    ap.add_argument("--demo-frames", type=int, default=2)
+    ap.add_argument("--json", help="write every run (curves and steps) here")
+    ap.add_argument("--steps", action="store_true", help="print each run's steps")
+    args = ap.parse_args()
+    workflows = args.workflows.split(",")
+    unknown = set(workflows) - set(WORKFLOWS)
+    if unknown:
+        ap.error(f"unknown workflow(s) {', '.join(sorted(unknown))}: choose from {', '.join(WORKFLOWS)}")
+    segmenter = SamSegmenter(SegmenterConfig())
+    runs: list[Run] = []
+    from annotator.core.ontology import load_ontology
+
+    names: dict[str, dict[int, str]] = {}
+    for bs in load_scans(args.demo_frames, only=args.only):
+        if bs.name.startswith("kitti"):
+            continue  # boxes only: no whole-scan labels to reach
+        names[bs.name] = load_ontology(bs.ontology).labels if bs.ontology else {}
+        preset = default_preset(bs.scan)
+        for workflow in workflows:
+            session = Session(bs.prepared, label_path=Path(tempfile.gettempdir()) / "effort.label",
+                              segmenter=segmenter, preset=preset)
+            if workflow != "polygons":
+                for k in segmenter.encode_order(bs.prepared, preset):
+                    segmenter.encode_view(bs.prepared, preset, k)
+                segmenter.prepare_geometry(bs.prepared, preset)
+            t = time.perf_counter()
+            run = Labeller(bs, session, workflow, args.budget).label(args.target)
+            runs.append(run)
+            print(f"  {bs.name:<22} {workflow:<15} {run.curve[-1][0]:>3} actions, accuracy {run.curve[-1][1]:.3f} "
+                  f"({time.perf_counter() - t:.0f} s)", file=sys.stderr)
+            if args.steps:
+                print("\n".join("      " + s for s in run.steps), file=sys.stderr)
+    print(table(runs))
+    print("\nper-class IoU after 30 actions:")
+    print(class_table(runs, names))
+    if args.json:
+        Path(args.json).write_text(json.dumps([r.__dict__ for r in runs], indent=1))
+
+
+if __name__ == "__main__":
+    main()

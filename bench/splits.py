@@ -1,0 +1,74 @@
+"""Which scan chooses defaults and which only reports them: the one list every bench reads.
+
+A *fit* scan was used to choose something (a threshold, a weight, a feature, a tolerance); its
+numbers are in-sample and every bench prints them as ``fit``. A *report* scan was never used to
+choose anything shipped; only its numbers say how the tool does on data nobody tuned on.
+``CHOSEN_ON`` names, for each fitted default, the scans that chose it (all of them fit scans:
+``tests/test_bench_splits.py`` checks, and checks that ``bench/RESULTS.md`` never calls a fit
+scan's number held out).
+
+The demo scans are generated (``annotator demo-data``): seed 0 frames for fitting, seed 3 (a
+different scene and path) for reporting.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+Role = Literal["fit", "report"]
+
+
+@dataclass(frozen=True)
+class BenchSplit:
+    """One scan's role and what it is."""
+
+    role: Role
+    what: str
+
+
+SPLITS: dict[str, BenchSplit] = {
+    "rellis/000104": BenchSplit("fit", "RELLIS-3D 00000 frame 104, Ouster OS1-64, off-road, full labels"),
+    "demo/000000": BenchSplit("fit", "synthetic off-road demo, seed 0, frame 0 (RELLIS classes)"),
+    "demo/000001": BenchSplit("fit", "synthetic off-road demo, seed 0, frame 1"),
+    # fit until the ranking rule is refitted without it: the shipped weights and the second image were chosen on it
+    "semantickitti/000750": BenchSplit("fit", "SemanticKITTI 08 frame 750 (Open3D-ML's cut), HDL-64E, x,y,z only, city"),
+    "kitti/004139": BenchSplit("report", "KITTI object 004139, HDL-64E, boxes only (22 objects; the rest unlabelled)"),
+    "kitti-instances/004139": BenchSplit("report", "KITTI 004139, each box its own object"),
+    "demo-seq3": BenchSplit("report", "synthetic off-road demo, seed 3: another scene and path (sequences)"),
+}
+
+# Every fitted default and the scans that chose it (bench that re-measures it in brackets).
+CHOSEN_ON: dict[str, tuple[str, ...]] = {
+    # SegmenterConfig window geometry (bench/clicks.py --window --view-height)
+    "segmenter.window": ("demo/000000", "demo/000001", "rellis/000104"),
+    # candidates: grow tolerances, click territory, snap share, depth-segment angle (bench/clicks.py, bench/regions.py)
+    "segmenter.candidates": ("rellis/000104",),
+    # the ranking rules' weights (bench/fit_ranker.py)
+    "ranking.weights": ("rellis/000104", "semantickitti/000750"),
+    # the second image of range-only presets (bench/clicks.py --presets rrr --set second_image=)
+    "segmenter.second_image": ("semantickitti/000750",),
+    # zero-shot proposal thresholds (bench/proposals.py)
+    "proposals": ("rellis/000104",),
+    # the stuff partition and the suggestion model (bench/effort.py, bench/suggest.py)
+    "stuff": ("rellis/000104", "demo/000000", "demo/000001"),
+    "suggest": ("rellis/000104", "demo/000000", "demo/000001"),
+    # propagation gates (bench/autolabel.py runs on demo seed 3 only to report)
+    "propagation": ("demo/000000",),
+}
+
+
+def role(name: str) -> Role:
+    """``"fit"`` or ``"report"`` for a bench scan name (``group/frame``); unknown scans are refused."""
+    try:
+        return SPLITS[name].role
+    except KeyError:
+        raise KeyError(f"{name!r} is not in bench/splits.py: add it there (fit or report) before benchmarking it") from None
+
+
+def fit_scans() -> list[str]:
+    return [name for name, split in SPLITS.items() if split.role == "fit"]
+
+
+def report_scans() -> list[str]:
+    return [name for name, split in SPLITS.items() if split.role == "report"]
