@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
@@ -116,6 +117,21 @@ class ScanGeometry:
         return self.prepared.derived((surface_links, bool(reflectivity)),
                                      lambda: surface_links(self.prepared, self.segments, bool(reflectivity)))
 
+    @property
+    def surface_images(self) -> dict[str, np.ndarray]:
+        """(H, W) texture and reflectivity images of the surface (``surface_images``)."""
+        return self.prepared.derived((surface_images,), lambda: surface_images(self.prepared))
+
+    @property
+    def affinity(self) -> npt.NDArray[np.float32]:
+        """(4, H, W) likeness of each pixel to its neighbour below, above, right, left (``pixel_affinity``)."""
+        return self.prepared.derived((pixel_affinity,), lambda: pixel_affinity(self.prepared, self.surface_images))
+
+    @property
+    def point_features(self) -> "PointFeatures":
+        """Per-point features in physical units (``point_features``), for models of the scan's labels."""
+        return self.prepared.derived((point_features,), lambda: point_features(self.prepared))
+
     def prepare(self, *, reflectivity: bool) -> None:
         """Compute what every prompt reads (segments, extents, surface), ahead of the first click."""
         self.segments.edges  # noqa: B018 - computed now, off the click's path
@@ -157,3 +173,197 @@ def surface_links(prepared: PreparedScan, segments: DepthSegments, reflectivity:
     right |= ground & np.roll(ground, -1, axis=1)
     down |= ground[:-1] & ground[1:]
     return SurfaceLinks(features, right, down)
+
+
+# ---------------------------------------------------------------- per-point features
+@dataclass(frozen=True)
+class PointFeatures:
+    """Per-point descriptors of a scan in physical units, for models of its labels (``annotator.suggest``).
+
+    Attributes:
+        values: (N, F) float32, 0 for invalid points.
+        names: the F feature names (see ``point_features``).
+    """
+
+    values: npt.NDArray[np.float32]
+    names: tuple[str, ...]
+
+
+NEIGHBOURS = 16  # points of the local-shape neighbourhood
+
+
+def point_features(prepared: PreparedScan) -> PointFeatures:
+    """Per-point features, all in metres, ratios or log reflectivity (no pixel units):
+
+    - ``linearity``, ``planarity``, ``scattering``: eigenvalue ratios of the 3D covariance of the
+      point's ``NEIGHBOURS`` nearest neighbours; ``verticality``: |z| of its normal there;
+      ``roughness``: sqrt of the smallest eigenvalue over the neighbourhood's radius;
+      ``z_range``: metres of height the neighbourhood spans;
+    - ``height_3m``, ``height_10m``: metres above the lowest return within about 3 m and 10 m
+      (a 2D grid minimum): sidewalks and terrain stand above the road, canopies far above all;
+    - ``log_range``;
+    - on the range image (the 5 x 5 pixels round the point's pixel): ``texture``, the mean
+      distance of the neighbours to the point's tangent plane per metre of range, and
+      ``smooth_vertical``, the mean |normal z|;
+    - with intensity: ``log_reflectivity`` (near-range calibrated) averaged over the 5 x 5
+      pixels and its spread there, ``reflectivity_texture``.
+    """
+    scan = prepared.scan
+    valid_idx = np.flatnonzero(scan.valid)
+    cols: dict[str, np.ndarray] = {}
+    if len(valid_idx) > NEIGHBOURS:
+        cols.update(_local_shape(scan.points[valid_idx].astype(np.float64)))
+    else:
+        for name in ("linearity", "planarity", "scattering", "verticality", "roughness", "z_range",
+                     "height_3m", "height_10m", "log_range"):
+            cols[name] = np.zeros(len(valid_idx))
+    cols.update(_image_texture(prepared, valid_idx))
+    values = np.zeros((len(scan), len(cols)), np.float32)
+    values[valid_idx] = np.stack([np.asarray(v, np.float32) for v in cols.values()], axis=1)
+    values[~np.isfinite(values)] = 0
+    return PointFeatures(values, tuple(cols))
+
+
+def _local_shape(points: npt.NDArray[np.float64]) -> dict[str, np.ndarray]:
+    import open3d.core as o3c  # open3d's C++ k-d tree
+
+    origin = points.mean(axis=0)
+    local = (points - origin).astype(np.float32)
+    nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(local))
+    nns.knn_index()
+    idx, d2 = nns.knn_search(o3c.Tensor(local), NEIGHBOURS)
+    idx, d2 = idx.numpy().astype(np.int64), d2.numpy()
+    near = points[idx]  # (M, k, 3)
+    centred = near - near.mean(axis=1, keepdims=True)
+    cov = np.einsum("mki,mkj->mij", centred, centred) / NEIGHBOURS
+    eigval, eigvec = np.linalg.eigh(cov)  # ascending
+    eigval = np.maximum(eigval, 1e-12)
+    l1, l2, l3 = eigval[:, 2], eigval[:, 1], eigval[:, 0]
+    radius = np.sqrt(np.maximum(d2[:, -1], 1e-12))
+    return {
+        "linearity": (l1 - l2) / l1, "planarity": (l2 - l3) / l1, "scattering": l3 / l1,
+        "verticality": np.abs(eigvec[:, 2, 0]), "roughness": np.sqrt(l3) / radius,
+        "z_range": near[:, :, 2].max(axis=1) - near[:, :, 2].min(axis=1),
+        "height_3m": points[:, 2] - _grid_minimum(points, 0.5, 3),
+        "height_10m": points[:, 2] - _grid_minimum(points, 1.0, 10),
+        "log_range": np.log1p(np.linalg.norm(points, axis=1)),
+    }
+
+
+def _grid_minimum(points: npt.NDArray[np.float64], cell_m: float, radius_cells: int) -> npt.NDArray[np.float64]:
+    """The lowest z within ``radius_cells`` grid cells of ``cell_m`` metres round each point (x, y)."""
+    ij = np.floor((points[:, :2] - points[:, :2].min(axis=0)) / cell_m).astype(np.int64)
+    h, w = ij.max(axis=0) + 1
+    grid = np.full((h, w), 1e6, np.float32)
+    np.minimum.at(grid, (ij[:, 0], ij[:, 1]), points[:, 2].astype(np.float32))
+    k = 2 * radius_cells + 1
+    low = cv2.erode(grid, np.ones((k, k), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=1e6)
+    return low[ij[:, 0], ij[:, 1]].astype(np.float64)
+
+
+def _box_mean(image: np.ndarray, have: BoolImage, size: int = 5) -> np.ndarray:
+    """Mean of ``image`` over the ``have`` pixels of each size x size window (columns wrap)."""
+    pad = size // 2
+    padded = lambda a: cv2.copyMakeBorder(a, pad, pad, pad, pad, cv2.BORDER_WRAP)  # noqa: E731
+    weight = cv2.boxFilter(padded(have.astype(np.float32)), -1, (size, size), normalize=False)
+    total = cv2.boxFilter(padded(np.where(have, image, 0).astype(np.float32)), -1, (size, size), normalize=False)
+    return (total / np.maximum(weight, 1e-6))[pad:-pad, pad:-pad]
+
+
+def surface_images(prepared: PreparedScan) -> dict[str, np.ndarray]:
+    """(H, W) float32 images of local surface texture on the range image (5 x 5 pixels round each):
+    ``texture`` (mean distance of the neighbours within 1 m to the pixel's tangent plane, per metre
+    of range), ``smooth_vertical`` (mean |normal z|), and with intensity ``log_reflectivity``
+    (mean log near-range reflectivity) and ``reflectivity_texture`` (its spread)."""
+    proj = prepared.projection
+    filled = proj.filled
+    owner = np.where(filled, proj.owner, 0)
+    xyz = np.where(filled[..., None], prepared.scan.points[owner], 0).astype(np.float32)
+    normal = np.where(filled[..., None], prepared.normals[owner], 0).astype(np.float32)
+    ranges = np.linalg.norm(xyz, axis=2)
+    residual = np.zeros(filled.shape, np.float32)
+    count = np.zeros(filled.shape, np.float32)
+    for dr in range(-2, 3):  # 25 shifts of the whole image, each vectorised
+        for dc in range(-2, 3):
+            step = _shifted(xyz, dr, dc) - xyz
+            ok = filled & _shifted(filled, dr, dc) & (np.einsum("hwc,hwc->hw", step, step) < 1.0)
+            residual += np.where(ok, np.abs(np.einsum("hwc,hwc->hw", step, normal)), 0)
+            count += ok
+    images = {"texture": residual / np.maximum(count, 1) / np.maximum(ranges, 1.0),
+              "smooth_vertical": _box_mean(np.abs(normal[..., 2]), filled)}
+    try:
+        reflectivity = prepared.values("near_range_reflectivity")[owner]
+    except AnnotatorError:  # no intensity: geometry only
+        reflectivity = None
+    if reflectivity is not None:
+        have = filled & np.isfinite(reflectivity) & (reflectivity > 0)
+        log = np.log(np.where(have, reflectivity, 1.0))
+        mean = _box_mean(log, have)
+        images["log_reflectivity"] = mean
+        images["reflectivity_texture"] = np.sqrt(np.maximum(_box_mean(log * log, have) - mean ** 2, 0))
+    for image in images.values():
+        image[~filled] = 0
+        image.flags.writeable = False
+    return {name: image.astype(np.float32) for name, image in images.items()}
+
+
+def _image_texture(prepared: PreparedScan, valid_idx: np.ndarray) -> dict[str, np.ndarray]:
+    """``surface_images`` at each valid point's pixel."""
+    proj = prepared.projection
+    images = ScanGeometry.of(prepared).surface_images
+    rows, cols = proj.pixel_row[valid_idx], proj.pixel_col[valid_idx]
+    seen = rows >= 0
+    out = {}
+    for name, image in images.items():
+        values = np.zeros(len(valid_idx), np.float32)
+        values[seen] = image[rows[seen], cols[seen]]
+        out[name] = values
+    return out
+
+
+def pixel_affinity(prepared: PreparedScan, images: dict[str, np.ndarray], *, step_m: float = 0.05,
+                   max_slope_deg: float = 10.0) -> npt.NDArray[np.float32]:
+    """(4, H, W) float32 in [0, 1]: how alike each pixel is to its neighbour below, above, right
+    and left (columns wrap): 0 across depth jumps (range differing by more than 0.3 m and 10 %)
+    and empty pixels; else exp(-d^2 / 2), d^2 summing each ``surface_images`` channel's difference
+    over its robust spread and the height step beyond ``max_slope_deg`` in units of ``step_m``
+    (a 5 cm curb between road and sidewalk counts 1)."""
+    proj = prepared.projection
+    filled = proj.filled
+    owner = np.where(filled, proj.owner, 0)
+    xyz = np.where(filled[..., None], prepared.scan.points[owner], 0).astype(np.float32)
+    channels = []
+    for image in images.values():
+        v = image[filled]
+        med = float(np.median(v)) if v.size else 0.0
+        mad = float(np.median(np.abs(v - med))) * 1.4826 if v.size else 1.0
+        channels.append((image - med) / (mad or 1.0))
+    scaled = np.stack(channels, axis=-1).astype(np.float32) if channels else np.zeros(filled.shape + (0,), np.float32)
+    slope = np.tan(np.radians(max_slope_deg))
+    out = np.zeros((4,) + filled.shape, np.float32)
+    for k, (dr, dc) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1))):  # neighbour below, above, right, left
+        other = _shifted(xyz, dr, dc)
+        step = other - xyz
+        rise = np.abs(step[..., 2])
+        run = np.hypot(step[..., 0], step[..., 1])
+        d2 = np.einsum("hwc,hwc->hw", _shifted(scaled, dr, dc) - scaled, _shifted(scaled, dr, dc) - scaled)
+        d2 += (np.maximum(rise - slope * run, 0) / step_m) ** 2
+        r0, r1 = proj.range_image, _shifted(proj.range_image, dr, dc)
+        continuous = np.abs(r1 - r0) <= np.maximum(0.3, 0.1 * r0)
+        w = np.exp(-0.5 * d2) * (filled & _shifted(filled, dr, dc) & continuous)
+        if dr == -1:
+            w[-1] = 0  # no row below the last
+        elif dr == 1:
+            w[0] = 0
+        out[k] = w
+    return out
+
+
+def _shifted(image: np.ndarray, dr: int, dc: int) -> np.ndarray:
+    """``image`` moved by (dr, dc) pixels: columns wrap round the seam, rows repeat the edge."""
+    out = np.roll(image, dc, axis=1)
+    if dr > 0:
+        out = np.concatenate([np.repeat(out[:1], dr, axis=0), out[:-dr]], axis=0)
+    elif dr < 0:
+        out = np.concatenate([out[-dr:], np.repeat(out[-1:], -dr, axis=0)], axis=0)
+    return out

@@ -221,6 +221,7 @@ class Session:
         self._listeners: list[Callable[[int], None]] = []
         self._prompts: "weakref.WeakSet[Prompt]" = weakref.WeakSet()
         self._retired = False
+        self._suggestions = None  # (revision, annotator.suggest.Suggestions) of the last suggest()
 
     @classmethod
     def open(cls, path: str | Path, *, preset: Optional[str] = None, sensor=None, labels: "str | Path | None" = None,
@@ -455,6 +456,45 @@ class Session:
             sem = semantic_of(self.labels[self.scan.valid])
         ids, counts = np.unique(sem, return_counts=True)
         return {int(i): int(c) for i, c in zip(ids, counts)}
+
+    # -- suggestions --------------------------------------------------------------------
+    def suggest(self, *, extra: tuple = ()) -> tuple[npt.NDArray[np.uint32], npt.NDArray[np.float32]]:
+        """(N,) uint32 suggested semantic ids and (N,) float32 confidences for the unlabelled points,
+        from a model of this scan's labels (and ``extra`` ``annotator.suggest.TrainingSamples`` of
+        other scans); 0 where there is none. Changes nothing; the model is trained outside the
+        lock and kept until the labels change."""
+        from .suggest import suggest
+
+        with self._lock:
+            labels, revision = self.labels.copy(), self.revision
+            cached = self._suggestions
+        if cached is not None and cached[0] == revision and not extra:
+            return cached[1].labels, cached[1].confidence
+        result = suggest(self.prepared, labels, extra=extra)
+        if not extra:
+            with self._lock:
+                self._suggestions = (revision, result)
+        return result.labels, result.confidence
+
+    @_edit
+    def accept_suggestions(self, suggested: npt.ArrayLike, confidence: npt.ArrayLike, *, min_confidence: float = 0.5,
+                           semantic: Optional[int] = None, author: str = "") -> Edit:
+        """Label the unlabelled points whose suggestion (``suggest()``) reaches ``min_confidence``
+        (only those of class ``semantic`` when given) as one undoable edit; labelled points, also
+        those labelled since the suggestion was made, keep their label."""
+        suggested = np.asarray(suggested, np.uint32)
+        confidence = np.asarray(confidence, np.float32)
+        if suggested.shape != self.labels.shape or confidence.shape != self.labels.shape:
+            raise AnnotatorError(f"suggestions have {suggested.shape[0]} entries, the scan {len(self.labels)} points")
+        take = (suggested != 0) & (confidence >= min_confidence)
+        if semantic is not None:
+            take &= semantic_of(suggested) == semantic
+        if self.classes is not None:
+            take &= np.isin(semantic_of(suggested), list(self.classes))
+        what = "suggestions" if semantic is None else f"suggestions of class {semantic}"
+        with self._lock:
+            idx = np.flatnonzero(take & (self.labels == 0))
+            return self._apply(idx, suggested[idx], f"accept {what}", author)
 
     # -- internals ----------------------------------------------------------------------
     def _indices(self, mask: npt.ArrayLike) -> npt.NDArray[np.int64]:

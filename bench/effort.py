@@ -254,9 +254,11 @@ class Labeller:
         if judged.sum() < 0.01 * self.counted.sum():
             return
         precision = float(np.mean(semantic_of(labels[judged]).astype(np.int64) == self.gt[judged]))
+        self.run.steps.append(f"    (suggestions: {int(fill.sum())} points, {precision:.2f} right, "
+                              f"{self.run.suggest_s[-1]:.1f} s)")
         if precision >= SUGGEST_PRECISION:
-            self.session.prelabel(np.where(fill, labels, 0).astype(np.uint32), description="suggestions")
-            self.spend(1, f"accept {int(fill.sum())} suggestions ({precision:.2f} right)")
+            edit = self.session.accept_suggestions(labels, confidence, min_confidence=SUGGEST_CONFIDENCE)
+            self.spend(1, f"accept {edit.size} suggestions ({precision:.2f} right)")
 
 
 def _unseamed(pix: np.ndarray) -> int:

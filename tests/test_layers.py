@@ -23,7 +23,7 @@ LAYERS = [
     ("prepared", ("annotator.prepared", "annotator.scan_geometry")),
     ("segmenter+session", ("annotator.segmenter", "annotator.candidates", "annotator.ranking", "annotator.session", "annotator._journal",
                            "annotator.evaluation", "annotator.demo", "annotator.proposals", "annotator.prelabel",
-                           "annotator.odometry", "annotator.assist")),
+                           "annotator.odometry", "annotator.assist", "annotator.suggest")),
     ("workspace", ("annotator.workspace", "annotator.batch", "annotator.export", "annotator.learning")),
     ("top", ("annotator.app", "annotator.commands", "annotator.cli", "annotator.__main__")),
 ]

@@ -1,0 +1,219 @@
+"""Suggestions for the rest of a scan: a small model of the labels people accepted, per point.
+
+::
+
+    s = suggest(prepared, labels)                 # labels: (N,) uint32 of the session
+    s.labels, s.confidence                        # (N,) uint32 and float32; 0 where none
+
+1. Every point is described by ``annotator.scan_geometry.point_features`` (local shape, heights
+   above the local ground, surface texture, near-range reflectivity when the scan has intensity:
+   physical units, no pixels), computed once per scan.
+2. A small multilayer perceptron is trained on the labelled points (each class sampled alike,
+   so a person's few clicks on a small class count), with more samples from other labelled
+   scans of the dataset when given (``extra``).
+3. Its class probabilities are smoothed on the range image: each pixel takes in its
+   neighbours' in proportion to how alike they are (``ScanGeometry.affinity``: no mixing across
+   depth jumps, curbs or changes of texture and reflectivity), labelled pixels holding their
+   class (a few mean-field steps). A region next to a labelled one of the same surface follows it.
+
+The suggestion of a point is its most probable class, the confidence that probability.
+Labelled points, invalid points and classes with too few labelled points get none.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import numpy as np
+import numpy.typing as npt
+
+from .core.labels import semantic_of
+from .prepared import PreparedScan
+from .scan_geometry import ScanGeometry
+
+
+@dataclass(frozen=True)
+class SuggestConfig:
+    """The model and the smoothing.
+
+    Attributes:
+        hidden: units of the perceptron's two hidden layers.
+        steps, batch, learning_rate: Adam steps of ``batch`` samples.
+        min_class_points: a class needs this many labelled points to be suggested.
+        per_class: training samples drawn per class (with replacement when it has fewer).
+        smoothing_steps: mean-field steps on the range image (0: none).
+        smoothing_weight: how much the neighbours count against the point's own evidence.
+        seed: training is deterministic for a given seed and labels.
+    """
+
+    hidden: int = 64
+    steps: int = 300
+    batch: int = 512
+    learning_rate: float = 3e-3
+    min_class_points: int = 10
+    per_class: int = 4000
+    smoothing_steps: int = 10
+    smoothing_weight: float = 3.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Suggestions:
+    """A class and a confidence for every point (0 where there is no suggestion).
+
+    Attributes:
+        labels: (N,) uint32 semantic ids (instance 0).
+        confidence: (N,) float32 in [0, 1].
+        classes: the semantic ids the model knew.
+    """
+
+    labels: npt.NDArray[np.uint32]
+    confidence: npt.NDArray[np.float32]
+    classes: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class TrainingSamples:
+    """Feature rows and their semantic ids, e.g. from another labelled scan of the dataset."""
+
+    features: npt.NDArray[np.float32]
+    semantic: npt.NDArray[np.int64]
+    names: tuple[str, ...]
+
+
+def training_samples(prepared: PreparedScan, labels: npt.ArrayLike, *, per_class: int = 2000,
+                     seed: int = 0) -> TrainingSamples:
+    """Up to ``per_class`` labelled points of each class of a scan, as training rows for another scan."""
+    features = ScanGeometry.of(prepared).point_features
+    semantic = semantic_of(np.asarray(labels, np.uint32)).astype(np.int64)
+    idx = _balanced(semantic, prepared.scan.valid & (semantic > 0), per_class, np.random.default_rng(seed),
+                    replace=False)
+    return TrainingSamples(features.values[idx], semantic[idx], features.names)
+
+
+def suggest(prepared: PreparedScan, labels: npt.ArrayLike, config: SuggestConfig = SuggestConfig(), *,
+            extra: tuple[TrainingSamples, ...] = ()) -> Suggestions:
+    """Suggestions for the unlabelled valid points of a scan from its labelled ones (and ``extra``)."""
+    labels = np.asarray(labels, np.uint32)
+    n = len(prepared.scan)
+    none = Suggestions(np.zeros(n, np.uint32), np.zeros(n, np.float32))
+    features = ScanGeometry.of(prepared).point_features
+    semantic = semantic_of(labels).astype(np.int64)
+    valid = prepared.scan.valid
+    rows, targets = [features.values], [semantic]
+    for sample in extra:
+        if sample.names == features.names:  # features of another kind of scan (no intensity) do not mix
+            rows.append(sample.features)
+            targets.append(sample.semantic)
+    x_all, y_all = np.concatenate(rows), np.concatenate(targets)
+    own = np.zeros(len(y_all), bool)
+    own[:n] = valid
+    pool = (own | (np.arange(len(y_all)) >= n)) & (y_all > 0)
+    counts = np.bincount(y_all[pool], minlength=1)
+    classes = np.flatnonzero(counts >= config.min_class_points)
+    classes = classes[classes > 0]
+    if len(classes) < 2:
+        return none
+    rng = np.random.default_rng(config.seed)
+    train = _balanced(y_all, pool & np.isin(y_all, classes), config.per_class, rng, replace=True)
+    index = np.searchsorted(classes, y_all[train])
+    model = _fit(x_all[train], index, len(classes), config)
+    todo = np.flatnonzero(valid & (semantic == 0))
+    if not len(todo):
+        return Suggestions(none.labels, none.confidence, tuple(int(c) for c in classes))
+    probs = np.zeros((n, len(classes)), np.float32)
+    probs[todo] = model(features.values[todo])
+    labelled = valid & np.isin(semantic, classes)
+    probs[labelled, np.searchsorted(classes, semantic[labelled])] = 1.0
+    if config.smoothing_steps:
+        probs[todo] = _smoothed(prepared, probs, labelled, config)[todo]
+    out_labels, confidence = none.labels.copy(), none.confidence.copy()
+    out_labels[todo] = classes[probs[todo].argmax(axis=1)].astype(np.uint32)
+    confidence[todo] = probs[todo].max(axis=1)
+    return Suggestions(out_labels, confidence, tuple(int(c) for c in classes))
+
+
+def _balanced(semantic: np.ndarray, eligible: np.ndarray, per_class: int, rng: np.random.Generator, *,
+              replace: bool) -> npt.NDArray[np.int64]:
+    """Indices of up to ``per_class`` eligible rows of each class (exactly that many with ``replace``)."""
+    out = []
+    for c in np.unique(semantic[eligible]):
+        members = np.flatnonzero(eligible & (semantic == c))
+        k = per_class if replace else min(per_class, len(members))
+        out.append(rng.choice(members, k, replace=replace or k > len(members)))
+    return np.concatenate(out) if out else np.zeros(0, np.int64)
+
+
+def _fit(x: np.ndarray, y: np.ndarray, classes: int, config: SuggestConfig):
+    """A (F -> hidden -> hidden -> classes) ReLU perceptron on standardised features, trained with
+    Adam on the cross-entropy; returns ``predict(x) -> (M, classes) float32`` probabilities.
+
+    One torch thread: a few hundred small steps run several times faster on one core than with
+    threads that wait for each other (and the app's other threads keep the second core)."""
+    import torch
+
+    mean = x.mean(axis=0)
+    scale = x.std(axis=0) + 1e-6
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        generator = torch.Generator().manual_seed(config.seed)
+        torch.manual_seed(config.seed)
+        xt = torch.from_numpy(((x - mean) / scale).astype(np.float32))
+        yt = torch.from_numpy(y.astype(np.int64))
+        net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], config.hidden), torch.nn.ReLU(),
+                                  torch.nn.Linear(config.hidden, config.hidden), torch.nn.ReLU(),
+                                  torch.nn.Linear(config.hidden, classes))
+        optimiser = torch.optim.Adam(net.parameters(), lr=config.learning_rate, weight_decay=1e-4)
+        for _ in range(config.steps):
+            batch = torch.randint(0, len(xt), (min(config.batch, len(xt)),), generator=generator)
+            loss = torch.nn.functional.cross_entropy(net(xt[batch]), yt[batch])
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+        net.eval()
+    finally:
+        torch.set_num_threads(threads)
+
+    def predict(rows: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            logits = net(torch.from_numpy(((rows - mean) / scale).astype(np.float32)))
+            return torch.softmax(logits, dim=1).numpy()
+
+    return predict
+
+
+def _smoothed(prepared: PreparedScan, probs: np.ndarray, labelled: np.ndarray, config: SuggestConfig) -> np.ndarray:
+    """(N, K) probabilities after mean-field steps on the range image (see the module docstring);
+    points hidden behind a pixel's owner keep their own."""
+    proj = prepared.projection
+    filled = proj.filled
+    owner = np.where(filled, proj.owner, 0)
+    unary = np.where(filled[..., None], np.log(np.clip(probs[owner], 1e-4, 1.0)), 0.0).astype(np.float32)
+    clamp = filled & labelled[owner]
+    fixed = probs[owner][clamp]
+    weights = ScanGeometry.of(prepared).affinity
+    q = np.where(filled[..., None], probs[owner], 0.0).astype(np.float32)
+    for _ in range(config.smoothing_steps):
+        message = (weights[0][..., None] * _neighbour(q, 1, 0) + weights[1][..., None] * _neighbour(q, -1, 0)
+                   + weights[2][..., None] * _neighbour(q, 0, 1) + weights[3][..., None] * _neighbour(q, 0, -1))
+        logits = unary + config.smoothing_weight * message
+        logits -= logits.max(axis=-1, keepdims=True)
+        q = np.exp(logits)
+        q /= q.sum(axis=-1, keepdims=True)
+        q[clamp] = fixed
+    out = probs.copy()
+    own = proj.is_owner
+    out[own] = q[proj.pixel_row[own], proj.pixel_col[own]]
+    return out
+
+
+def _neighbour(q: np.ndarray, dr: int, dc: int) -> np.ndarray:
+    """q at the pixel (r + dr, c + dc) for every (r, c): columns wrap, rows repeat the edge (the
+    affinity there is 0)."""
+    out = np.roll(q, -dc, axis=1)
+    if dr > 0:
+        out = np.concatenate([out[dr:], np.repeat(out[-1:], dr, axis=0)], axis=0)
+    elif dr < 0:
+        out = np.concatenate([np.repeat(out[:1], -dr, axis=0), out[:dr]], axis=0)
+    return out
+

@@ -1,0 +1,94 @@
+"""Suggestion model bench: how much of the rest of a scan ``annotator.suggest`` gets right.
+
+A scan's labels are simulated from its ground truth: ``--seed-regions K`` of the largest
+connected regions of each class (range image, 8-connected), less their boundary pixels
+(``--erode`` pixels, a person's accept is rarely exact at the edges), are the labels; the model
+suggests the rest. Reported per scan (with its fit / report role from ``bench/splits.py``):
+accuracy of the suggestions over the rest's non-void points, and at confidence 0.5 and 0.8 the
+share of the rest suggested and how much of it is right; the time of one ``suggest`` call
+(features cached, as in the app after the first call; the first call's feature time apart).
+
+    .venv/bin/python bench/suggest.py [--only rellis] [--seed-regions 1] [--erode 2] [--set steps=600]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+
+import numpy as np
+
+from _protocol import boundary_distance, load_scans
+from splits import role
+
+from annotator.regions import mask_components
+from annotator.scan_geometry import ScanGeometry
+from annotator.suggest import SuggestConfig, suggest
+
+
+def seed_labels(bs, regions: int, erode: float) -> np.ndarray:
+    """(N,) uint32 labels: the cores of the ``regions`` largest ground-truth regions of each class."""
+    proj = bs.projection
+    gt = np.where(bs.labelled, bs.gt & 0xFFFF, 0)
+    gt_pix = np.where(proj.filled, gt[np.where(proj.filled, proj.owner, 0)], 0)
+    labels = np.zeros(len(gt), np.uint32)
+    for cls in np.unique(gt_pix[gt_pix > 0]):
+        comp = mask_components(gt_pix == cls, connectivity=8)
+        sizes = np.bincount(comp.ravel())
+        sizes[0] = 0
+        for k in np.argsort(sizes)[::-1][:regions]:
+            if sizes[k] == 0:
+                break
+            core = boundary_distance(comp == k) > erode
+            if core.sum() < 3:
+                core = comp == k
+            take = proj.points_in(core) & (gt == cls)
+            labels[take] = cls
+    return labels
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--only", help="substring of the scan names to run")
+    ap.add_argument("--seed-regions", type=int, default=1, help="largest regions of each class that are labelled")
+    ap.add_argument("--erode", type=float, default=2.0, help="boundary pixels of each region left unlabelled")
+    ap.add_argument("--demo-frames", type=int, default=2)
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="a SuggestConfig field")
+    args = ap.parse_args()
+    config = SuggestConfig()
+    for item in args.set:
+        name, _, text = item.partition("=")
+        kind = type(getattr(config, name, None))
+        if kind not in (int, float):
+            ap.error(f"--set {item}: {name!r} is not a number field of SuggestConfig")
+        config = dataclasses.replace(config, **{name: kind(text)})
+    print(f"{'scan':<22} {'split':<6} {'labelled':>8} {'rest':>6} {'right':>6} {'@0.5 share':>10} {'right':>6} "
+          f"{'@0.8 share':>10} {'right':>6} {'features s':>10} {'suggest s':>9}")
+    for bs in load_scans(args.demo_frames, only=args.only):
+        if bs.name.startswith("kitti"):
+            continue
+        labels = seed_labels(bs, args.seed_regions, args.erode)
+        t = time.perf_counter()
+        ScanGeometry.of(bs.prepared).point_features  # noqa: B018 - computed once per scan
+        ScanGeometry.of(bs.prepared).affinity  # noqa: B018
+        features_s = time.perf_counter() - t
+        t = time.perf_counter()
+        s = suggest(bs.prepared, labels, config)
+        suggest_s = time.perf_counter() - t
+        rest = bs.labelled & (labels == 0)
+        gt = (bs.gt & 0xFFFF).astype(np.int64)
+        right = s.labels.astype(np.int64) == gt
+        cells = []
+        for threshold in (0.5, 0.8):
+            taken = rest & (s.confidence >= threshold) & (s.labels > 0)
+            cells += [taken.sum() / max(1, rest.sum()), right[taken].mean() if taken.any() else 0.0]
+        print(f"{bs.name:<22} {role(bs.name):<6} {int((labels > 0).sum()):>8} {int(rest.sum()):>6} "
+              f"{right[rest].mean():>6.3f} {cells[0]:>10.3f} {cells[1]:>6.3f} {cells[2]:>10.3f} {cells[3]:>6.3f} "
+              f"{features_s:>10.2f} {suggest_s:>9.2f}")
+        sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
