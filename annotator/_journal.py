@@ -21,15 +21,13 @@ import os
 import struct
 import zlib
 from pathlib import Path
-from typing import TYPE_CHECKING, Optional
+from typing import Optional
 
 import numpy as np
 import numpy.typing as npt
 
 from .core.atomic import atomic_write_bytes
-
-if TYPE_CHECKING:
-    from .session import Edit, History
+from .history import Edit, History
 
 MAGIC = b"LAJ2"  # LAJ1 journals (no authors) are started afresh; their labels are untouched
 EDIT, UNDO, REDO, UNDONE = 0, 1, 2, 3  # UNDONE: an entry of the redo stack, as a compacted journal lists it
@@ -94,8 +92,6 @@ class Journal:
 
         The journal is rewritten compactly (done edits only) so it never grows without bound.
         """
-        from .session import Edit, History
-
         try:
             data = self.path.read_bytes()
         except OSError:  # none yet, or unreadable: no history (an unwritable folder shows on the first save)

@@ -40,7 +40,8 @@ from .core.labels import read_labels
 from .io import Frame, open_dataset
 from .prepared import PreparedScan, check_preset
 from .propagation import keyframe_points, propagate_scan
-from .session import Edit, Segmenter, Session
+from .history import Edit
+from .session import Segmenter, Session
 
 if TYPE_CHECKING:
     from .prelabel import Prelabeler

@@ -22,6 +22,7 @@ LAYERS = [
               "annotator.propagation")),
     ("prepared", ("annotator.prepared",)),
     ("segmenter+session", ("annotator.segmenter", "annotator.candidates", "annotator.session", "annotator._journal",
+                           "annotator.history",
                            "annotator.evaluation", "annotator.demo", "annotator.proposals", "annotator.prelabel",
                            "annotator.odometry", "annotator.assist")),
     ("workspace", ("annotator.workspace", "annotator.batch", "annotator.export", "annotator.learning")),
