@@ -2,7 +2,8 @@
 
 Each module in ``annotator/commands/`` defines ``register(subparsers)``, which adds its parser
 and sets ``func=run`` through ``set_defaults``. Modules are found automatically, so adding a
-sub-command means adding one file.
+sub-command means adding one file. ``serve`` is the browser app's own (``annotator.app``): this
+module joins the two front ends, which never import each other.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import sys
 from typing import Sequence
 
 from . import commands
+from .app import register_serve
 from .core.errors import AnnotatorError
 
 
@@ -23,11 +25,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="LiDAR semantic annotation with reflectivity calibration and SAM prompts.",
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
-        if info.name.startswith("_"):
-            continue
-        module = importlib.import_module(f"{commands.__name__}.{info.name}")
-        module.register(subparsers)
+    registers = {"serve": register_serve}
+    for info in pkgutil.iter_modules(commands.__path__):
+        if not info.name.startswith("_"):
+            registers[info.name] = importlib.import_module(f"{commands.__name__}.{info.name}").register
+    for name in sorted(registers):  # in name order, as --help lists them
+        registers[name](subparsers)
     return parser
 
 

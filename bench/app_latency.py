@@ -55,7 +55,11 @@ def measure(data: Path, clicks: int, sam_threads: int, cold_target: str = "large
     case); each time the first such object the start view shows.
     """
     from annotator.app import AnnotationApp
-    from annotator.app import _browser as B
+
+    try:
+        from annotator.app import browser as B
+    except ImportError:  # an older tree (--repo) has it under its private name only
+        from annotator.app import _browser as B
     from annotator.core.labels import read_labels
     from sam_adapter import pick_view
 

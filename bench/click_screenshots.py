@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 from _common import SHARED
 from _protocol import BenchScan, farthest_from_boundary, objects_of
-from annotator.app._browser import missing_requirements
+from annotator.app import browser as B
 
 RELLIS = SHARED / "rellis" / "000104.bin"
 PCAP = SHARED / "ouster" / "OS-1-128_v2.3.0_1024x10_lb_n3.pcap"
@@ -124,7 +124,6 @@ def _save_png(page, path: Path) -> int:
 
 def run_case(name: str, out: Path) -> dict:
     from annotator.app import AnnotationApp
-    from annotator.app import _browser as B
 
     path, make = CASES[name]
     labels = Path(tempfile.mkdtemp(prefix="click-shots-"))
@@ -210,7 +209,7 @@ def main() -> int:
     if not RELLIS.exists() or not PCAP.exists():
         print(f"skipped: shared data not found ({SHARED}); needs rellis/000104.bin and the OS-1-128 pcap")
         return 0
-    reason = missing_requirements()
+    reason = B.missing_requirements()
     if reason:
         print(f"skipped: {reason}")
         return 0

@@ -81,8 +81,7 @@ def part_a(args: argparse.Namespace) -> None:
     from annotator.core.ontology import load_ontology
     from annotator.core.sensors import load_profile
     from annotator.io import open_dataset
-    from annotator.prelabel import TrainConfig, evaluate, labelled_frames, load_model, train
-    from annotator.prelabel._train import resolve_device
+    from annotator.prelabel import TrainConfig, evaluate, labelled_frames, load_model, resolve_device, train
     from calibration import alternate_sectors, fit_cross_sensor, held_out_agreement, pair_points
 
     work = Path(args.work)

@@ -32,10 +32,7 @@ from _common import time_ms  # noqa: E402
 def forward(args: argparse.Namespace) -> None:
     import onnxruntime as ort
 
-    from annotator.prelabel import SalsaNext, count_parameters
-    from annotator.prelabel._checkpoint import ModelSpec
-    from annotator.prelabel._channels import INPUT_CONFIGS, Normalization
-    from annotator.prelabel._predict import onnx_bytes
+    from annotator.prelabel import INPUT_CONFIGS, ModelSpec, Normalization, SalsaNext, count_parameters, onnx_bytes
 
     torch.set_num_threads(args.threads)
     x = np.random.default_rng(0).standard_normal((1, 5, 64, 2048)).astype(np.float32)
@@ -65,8 +62,7 @@ def forward(args: argparse.Namespace) -> None:
 def table(args: argparse.Namespace) -> None:
     from annotator.core.ontology import load_ontology
     from annotator.demo import DemoConfig, generate_demo
-    from annotator.prelabel import TrainConfig, evaluate, labelled_frames, load_model, train
-    from annotator.prelabel._train import resolve_device
+    from annotator.prelabel import TrainConfig, evaluate, labelled_frames, load_model, resolve_device, train
 
     demo = Path(args.demo)
     if not (demo / "sequences" / "00" / "velodyne" / "000029.bin").exists():

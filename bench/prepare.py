@@ -58,7 +58,7 @@ def _old(path: str) -> dict[str, float]:
 
 def _new(path: str) -> dict[str, float]:
     """The same stages through ``Workspace`` and its ``PreparedScan``."""
-    from annotator.app import _colors as colors
+    from annotator.app import colors
     from annotator.segmenter import SamSegmenter, SegmenterConfig
     from annotator.workspace import Workspace
 

@@ -1,4 +1,8 @@
-"""``annotator serve PATH``: label a scan, a folder or a dataset in the browser."""
+"""``annotator serve PATH``: label a scan, a folder or a dataset in the browser.
+
+The app's own sub-command: ``annotator.cli`` registers it beside ``annotator/commands/``
+(the commands never import the app, nor the app the commands).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +13,9 @@ import sys
 import time
 
 from ..core.errors import AnnotatorError
+from ..core.sensors import unfitted_warning
+from ._guard import is_loopback
+from ._server import AnnotationApp, check_bind
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -44,10 +51,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..app import AnnotationApp
-    from ..app._guard import is_loopback
-    from ..app._server import check_bind
-
     # Everything a user can get wrong fails here, in one line, before the URL is printed.
     check_bind(args.host, args.port)
     if args.sam_threads is not None and args.sam_threads < 1:
@@ -62,8 +65,6 @@ def run(args: argparse.Namespace) -> int:
             raise AnnotatorError(f"{args.model}: no such model file (train one with annotator train, or add --learn)")
         app.workspace.prelabeler()  # a bad model file fails here, in one line
     app.check_first_frame()
-    from ..core.sensors import unfitted_warning
-
     first = app.workspace.session(0)
     shows_reflectivity = bool(set(first.preset) & set("ne"))  # the warning is about what reflectivity shows
     unfitted = unfitted_warning(first.prepared.profile) if shows_reflectivity else None
