@@ -42,7 +42,7 @@ def _check_points(projection: RangeProjection, points: np.ndarray) -> np.ndarray
     return points
 
 
-def _estimate_sensor_height(z: np.ndarray, filled: np.ndarray) -> float:
+def estimate_sensor_height(z: np.ndarray, filled: np.ndarray) -> float:
     """Height of the sensor over the ground: minus the median z of the lowest return per column.
 
     The lowest beam of a column usually hits the ground right around the vehicle; columns whose
@@ -102,7 +102,7 @@ def ground_pixels(
     z = np.zeros((h, w), np.float32)
     dist[filled] = np.hypot(points[own, 0], points[own, 1])
     z[filled] = points[own, 2]
-    height = _estimate_sensor_height(z, filled) if sensor_height is None else float(sensor_height)
+    height = estimate_sensor_height(z, filled) if sensor_height is None else float(sensor_height)
     slope = math.tan(math.radians(max_slope_deg))
     far = math.tan(math.radians(far_slope_deg))
     d_g = np.zeros(w, np.float32)

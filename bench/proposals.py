@@ -42,7 +42,7 @@ from annotator.core.labels import semantic_of  # noqa: E402
 from annotator.core.ontology import load_ontology  # noqa: E402
 from annotator.prepared import PreparedScan  # noqa: E402
 from annotator.proposals import Proposal, ProposalConfig, proposal_index, propose  # noqa: E402
-from annotator.regions import _estimate_sensor_height  # noqa: E402
+from annotator.regions import estimate_sensor_height  # noqa: E402
 
 
 def _iou(pred: np.ndarray, gt: np.ndarray, among: np.ndarray) -> float:
@@ -100,7 +100,7 @@ def patchwork_ground(bs: BenchScan):
     proj, pts, valid = bs.projection, bs.scan.points, bs.scan.valid
     params = pypatchworkpp.Parameters()
     z = proj.image_of(pts[:, 2])
-    params.sensor_height = _estimate_sensor_height(z, proj.filled)  # ours, as the column walk gets it
+    params.sensor_height = estimate_sensor_height(z, proj.filled)  # ours, as the column walk gets it
     params.verbose = False
     idx = np.flatnonzero(valid)
     xyzi = np.c_[pts[idx], np.zeros(len(idx))].astype(np.float64)

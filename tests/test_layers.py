@@ -46,8 +46,6 @@ BENCH_PRIVATE_ALLOWED = {
         "it measures older trees too (--repo), which have no public name for the browser helpers",
     ("bench/prepare.py", "annotator.app._colors"):
         "its _old() runs the serve path of commit c01d506, whose app has no public name for its colours",
-    ("bench/proposals.py", "annotator.regions._estimate_sensor_height"):
-        "regions.py is being reworked in the click-path part of issue 28; it makes the estimate public",
 }
 
 
