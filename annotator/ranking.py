@@ -185,12 +185,24 @@ def rank(candidates: list[Candidate]) -> list[Candidate]:
     return sorted(candidates, key=lambda c: -c.score)
 
 
+DUPLICATE_IOU = 0.95  # a candidate this alike a better one is not shown again
+
+
 def ranked(ctx: PromptContext, proposed: list[Proposed], weights: Mapping[str, float]) -> list[Candidate]:
     """The prompt's candidates shaped to its clicks (``annotator.candidates.shaped``), described and
-    scored with ``weights``, best first."""
+    scored with ``weights``, best first, without near-duplicates (``distinct``)."""
     out = []
     for p in proposed:
         mask, raw, edit = shaped(ctx, p)
         f = describe(ctx, mask, source=p.source, raw=raw, sam_score=p.sam_score, token=p.token)
         out.append(Candidate(mask, score(f, weights), p.source, p.token, p.low_res, p.window, f, edit, p.image))
-    return rank(out)
+    return distinct(rank(out))
+
+
+def distinct(candidates: list[Candidate], max_iou: float = DUPLICATE_IOU) -> list[Candidate]:
+    """The candidates (best first) less each one whose mask overlaps a better one's by IoU > ``max_iou``."""
+    kept: list[Candidate] = []
+    for c in candidates:
+        if all(mask_iou(c.mask, k.mask) <= max_iou for k in kept):
+            kept.append(c)
+    return kept

@@ -487,6 +487,22 @@ class Prompt:
             self._show((self.shown + 1) % len(self.candidates))
             return self.mask
 
+    def choose(self, k: int) -> npt.NDArray[np.bool_]:
+        """Show candidate ``k`` of the last click (0 = the best; the candidates are distinct, IoU
+        <= 0.95 between any two); the next click refines it. Returns its (N,) mask."""
+        with self._lock:
+            if not 0 <= k < len(self.candidates):
+                raise AnnotatorError(f"no candidate {k + 1}: the last click gave {len(self.candidates)}")
+            self._show(k)
+            return self.mask
+
+    def candidate_points(self, k: int) -> npt.NDArray[np.bool_]:
+        """(N,) points of candidate ``k`` (for previews; what is shown does not change)."""
+        with self._lock:
+            if not 0 <= k < len(self.candidates):
+                raise AnnotatorError(f"no candidate {k + 1}: the last click gave {len(self.candidates)}")
+            return self.session.to_points(self.candidates[k].mask)
+
     def undo_click(self) -> Optional[npt.NDArray[np.bool_]]:
         """Take the last click back (decoded afresh); returns the mask, None when no positive is left."""
         with self._lock:
