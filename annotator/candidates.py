@@ -54,7 +54,8 @@ class Candidate:
         mask: (H, W) bool on the range image.
         score: the ranking score (higher first).
         source: ``"sam"`` (token ``token``), ``"sam+snap"``, ``"segment"`` / ``"ground"`` / ``"grow"``
-            (geometry) or ``"previous"`` (the mask kept before this click, corrected by it).
+            (geometry), ``"suggested"`` (the region of the click's suggested class) or ``"previous"``
+            (the mask kept before this click, corrected by it).
         token: SAM's mask token (0-3), -1 for geometry.
         low_res: (256, 256) float32 SAM logits to refine from on the next click, or None.
         window: the SAM window it was decoded in, -1 for geometry.
@@ -78,7 +79,8 @@ class Candidate:
         """Short text for the app's panel, e.g. ``"SAM mask 2"`` or ``"previous mask + depth segment"``."""
         if self.source == "previous":
             return "previous mask, corrected"
-        what = {"segment": "depth segment", "ground": "ground patch", "grow": "like surface"}.get(self.source)
+        what = {"segment": "depth segment", "ground": "ground patch", "grow": "like surface",
+                "stuff": "kind of ground", "suggested": "suggested class"}.get(self.source)
         if what is None:
             what = (f"SAM mask {self.token}" + (f" of the {self.image} image" if self.image else "")
                     + (" (snapped)" if self.source == "sam+snap" else ""))
@@ -107,8 +109,9 @@ class Proposed:
 
 
 # ---------------------------------------------------------------- the prompt
-DEPTH_CAP = 20  # pixels: PromptContext.click_depth saturates here
 COMPACT_EXTENT = 10.0  # metres, set by hand (not tuned): a car spans about 5, a person 2; a wall or a tree line tens
+NEAR_M = 0.5  # metres round the newest click where a candidate should agree with it ...
+AROUND_M = 2.0  # ... and a little farther out
 
 
 @dataclass(frozen=True)
@@ -122,11 +125,11 @@ class PromptContext:
         kept: (H, W) bool, the mask kept before this click (with the other windows' parts),
             corrected by it; None on a first click.
         newest: the click this prompt adds (a first prompt: its last positive), or None.
-        direction: a refining click that edits the kept mask: True adds, False removes; None otherwise.
         ground_click: the newest click (a first prompt: every click) is on a ground patch.
-        gradient: (H, W) float32, the pseudo-RGB image's gradient magnitude, about 0..1.
+        xyz: (H, W, 3) float32, the point of each pixel (its owner), metres; 0 on empty pixels.
         window_edges: (H, W) bool, the first and last columns of the window SAM decoded in.
         clicked_extent: metres, the 3D bounding-box diagonal of the widest clicked object segment (0: none).
+        direction: a refining click that edits the kept mask: True adds, False removes; None otherwise.
         others: (H, W) bool, the masks other windows of the prompt add to every candidate.
         territory: (H, W) bool, where an editing click may change the mask (``click_territory``), or None.
         kept_mask: (H, W) bool, the kept mask before the click's correction (None on a first click).
@@ -139,7 +142,7 @@ class PromptContext:
     kept: Optional[BoolImage]
     newest: Optional[Click]
     ground_click: bool
-    gradient: npt.NDArray[np.float32]
+    xyz: npt.NDArray[np.float32]
     window_edges: BoolImage
     clicked_extent: float = 0.0
     direction: Optional[bool] = None
@@ -174,34 +177,40 @@ class PromptContext:
         return float(np.clip(1.0 - self.clicked_extent / COMPACT_EXTENT, 0.0, 1.0))
 
     @cached_property
-    def click_depth(self) -> float:
-        """How deep the newest refining click sits in its error region, as far as the kept mask
-        tells: its distance in pixels to the nearest filled pixel on the mask's other side (for a
-        negative click, outside the mask; for a positive one, inside), past its own patch, over
-        ``DEPTH_CAP`` (0..1; 0 on a first click). A deep click asks for a large edit."""
-        if self.kept is None or self.newest is None:
-            return 0.0
-        r, c, positive = self.newest.row, self.newest.col, self.newest.positive
-        h, w = self.kept.shape
-        rows = np.arange(max(0, r - DEPTH_CAP), min(h, r + DEPTH_CAP + 1))
-        cols = np.arange(c - DEPTH_CAP, c + DEPTH_CAP + 1)
-        labels = self.segments.labels
-        other = (self.kept if positive else ~self.kept)[rows][:, cols % w] & (labels[rows][:, cols % w] > 0)
-        dr, dc = np.meshgrid(rows - r, cols - c, indexing="ij")
-        other &= (np.abs(dr) > 2) | (np.abs(dc) > 2)  # the click's own patch was flipped by repair
-        if not other.any():
-            return 1.0
-        return float(min(np.sqrt(dr[other] ** 2 + dc[other] ** 2).min(), DEPTH_CAP) / DEPTH_CAP)
+    def near_pixels(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """(rows, cols) of the filled pixels within ``NEAR_M`` metres of the newest click's point."""
+        return self._within(NEAR_M)
+
+    @cached_property
+    def around_pixels(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """(rows, cols) of the filled pixels within ``AROUND_M`` metres of the newest click's point."""
+        return self._within(AROUND_M)
+
+    def _within(self, metres: float, reach: int = 40) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        if self.newest is None:
+            return None
+        r, c = self.newest.row, self.newest.col
+        h, w = self.segments.labels.shape
+        rows = np.arange(max(0, r - reach), min(h, r + reach + 1))
+        half = min(4 * reach, (w - 1) // 2)  # each column once, however narrow the image
+        cols = np.arange(c - half, c + half + 1) % w
+        rr, cc = np.meshgrid(rows, cols, indexing="ij")
+        near = (self.segments.labels[rr, cc] > 0) & (np.linalg.norm(self.xyz[rr, cc] - self.xyz[r, c], axis=-1) <= metres)
+        return rr[near], cc[near]
 
 
 # ---------------------------------------------------------------- what the candidates are
 def proposals(ctx: PromptContext, sam: list[Proposed], surface: Optional["SurfaceLinks"], *, snap_share: float,
               use_snap: bool = True, use_geometry: bool = True, grow_ground: tuple[float, ...] = (),
-              grow_object: tuple[float, ...] = (), previous_low_res=None, active: int = -1) -> list[Proposed]:
+              grow_object: tuple[float, ...] = (), previous_low_res=None, active: int = -1,
+              suggested: Optional[npt.NDArray[np.int32]] = None,
+              stuff: Optional[npt.NDArray[np.int32]] = None) -> list[Proposed]:
     """Every candidate of a prompt, in order: SAM's masks (each also snapped), the clicks' depth
     segment, the ground patch of a ground click, the regions of like surface grown from the
-    newest click (one per tolerance; ``surface`` gives the features and links), and, refining,
-    the mask kept so far corrected by the click."""
+    newest click (one per tolerance; ``surface`` gives the features and links), for a click on
+    the ground the region of its kind of surface (``stuff``: the (H, W) regions of
+    ``ScanGeometry.stuff``), on a first click with ``suggested`` the region of the click's
+    suggested class (``suggested_region``), and, refining, the mask kept so far corrected by the click."""
     seg = ctx.segments
     out: list[Proposed] = []
     for x in sam:
@@ -215,9 +224,33 @@ def proposals(ctx: PromptContext, sam: list[Proposed], surface: Optional["Surfac
     if use_geometry and (~seg.solid[ids[ids > 0]]).any():  # a click on the ground: its ground patch
         out.append(Proposed(np.isin(seg.labels, ids[(ids > 0) & ~seg.solid[ids]]), "ground"))
     out += [Proposed(region, "grow") for region in grown_regions(ctx, surface, grow_ground, grow_object)]
+    newest = ctx.newest
+    if stuff is not None and newest is not None and stuff[newest.row, newest.col] > 0:
+        out.append(Proposed(_as_edit(ctx, stuff == stuff[newest.row, newest.col], newest.positive), "stuff"))
+    if suggested is not None and not ctx.refining and ctx.newest is not None:
+        region = suggested_region(suggested, (ctx.newest.row, ctx.newest.col))
+        if region is not None:
+            out.append(Proposed(region, "suggested"))
     if ctx.refining:
         out.append(Proposed(ctx.kept, "previous", low_res=previous_low_res, window=active))
     return out
+
+
+def suggested_region(suggested: npt.NDArray[np.int32], click: tuple[int, int], *, reach: int = 2) -> Optional[BoolImage]:
+    """The connected region (8-neighbours, across the seam) of the pixels suggested as the class
+    most suggested within ``reach`` pixels of the click; None when nothing near it is suggested."""
+    r, c = click
+    h, w = suggested.shape
+    near = suggested[max(0, r - reach): r + reach + 1][:, np.arange(c - reach, c + reach + 1) % w]
+    near = near[near > 0]
+    if not near.size:
+        return None
+    cls = int(np.bincount(near).argmax())
+    same = suggested == cls
+    seed = np.zeros(same.shape, bool)
+    _patch(seed, r, c, reach, True)
+    parts = mask_components(same | seed, connectivity=8)
+    return same & np.isin(parts, np.unique(parts[seed & same]))
 
 
 def grown_regions(ctx: PromptContext, surface: Optional["SurfaceLinks"], grow_ground: tuple[float, ...],
@@ -243,12 +276,16 @@ def grown_regions(ctx: PromptContext, surface: Optional["SurfaceLinks"], grow_gr
     for region in similar_regions(surface.features, (r0, c0), tolerances, allowed, surface.right, surface.down):
         if own is not None:  # on an object, at least its depth segment: parts of it are SAM's to find
             region |= own
-        if ctx.direction is None and ctx.refining:
-            region = ctx.kept | region if positive else ctx.kept & ~region
-        elif not positive:
-            region = ~region
-        out.append(region)
+        out.append(_as_edit(ctx, region, positive))
     return out
+
+
+def _as_edit(ctx: PromptContext, region: BoolImage, positive: bool) -> BoolImage:
+    """A region found from the newest click as a candidate: added to (positive) or taken out of
+    (negative) the kept mask; an editing click's ``shaped`` keeps the change local."""
+    if ctx.direction is None and ctx.refining:
+        return ctx.kept | region if positive else ctx.kept & ~region
+    return region if positive else ~region
 
 
 def shaped(ctx: PromptContext, proposed: Proposed) -> tuple[BoolImage, BoolImage, str]:

@@ -26,7 +26,6 @@ import threading
 from collections import Counter
 from typing import Callable, Hashable, Optional, TypeVar
 
-import cv2
 import numpy as np
 import numpy.typing as npt
 
@@ -165,21 +164,6 @@ class PreparedScan:
     def column_azimuths(self) -> npt.NDArray[np.float64]:
         """(W,) radians: the direction each range image column looks (``RangeProjection.column_azimuths``)."""
         return self._memo("column_azimuths", lambda: self.projection.column_azimuths(self.scan.points))
-
-    def image_gradient(self, preset: str) -> npt.NDArray[np.float32]:
-        """(H, W) gradient magnitude of ``pseudo_rgb(preset)`` (the largest of its channels'), 1 at the
-        95th percentile, capped at 2."""
-
-        def compute() -> npt.NDArray[np.float32]:
-            image = self.pseudo_rgb(preset).astype(np.float32)
-            mag = np.zeros(image.shape[:2], np.float32)
-            for ch in range(image.shape[2]):
-                mag = np.maximum(mag, np.hypot(cv2.Sobel(image[..., ch], cv2.CV_32F, 1, 0, ksize=3),
-                                               cv2.Sobel(image[..., ch], cv2.CV_32F, 0, 1, ksize=3)))
-            scale = float(np.percentile(mag, 95)) or 1.0
-            return np.minimum(mag / scale, 2.0)
-
-        return self._memo(f"image_gradient:{check_preset(preset)}", compute)
 
     # -- items of higher layers -------------------------------------------------------------
     def derived(self, key: tuple[Hashable, ...], compute: Callable[[], T]) -> T:

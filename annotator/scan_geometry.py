@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -118,6 +119,20 @@ class ScanGeometry:
                                      lambda: surface_links(self.prepared, self.segments, bool(reflectivity)))
 
     @property
+    def xyz(self) -> npt.NDArray[np.float32]:
+        """(H, W, 3) float32 metres: the point of each pixel (its owner), 0 on empty pixels."""
+        p = self.prepared
+
+        def compute() -> npt.NDArray[np.float32]:
+            filled = p.projection.filled
+            out = np.where(filled[..., None], p.scan.points[np.where(filled, p.projection.owner, 0)], 0)
+            out = out.astype(np.float32)
+            out.flags.writeable = False
+            return out
+
+        return p.derived((ScanGeometry.xyz.fget,), compute)
+
+    @property
     def surface_images(self) -> dict[str, np.ndarray]:
         """(H, W) texture and reflectivity images of the surface (``surface_images``)."""
         return self.prepared.derived((surface_images,), lambda: surface_images(self.prepared))
@@ -126,6 +141,12 @@ class ScanGeometry:
     def affinity(self) -> npt.NDArray[np.float32]:
         """(4, H, W) likeness of each pixel to its neighbour below, above, right, left (``pixel_affinity``)."""
         return self.prepared.derived((pixel_affinity,), lambda: pixel_affinity(self.prepared, self.surface_images))
+
+    @property
+    def stuff(self) -> "StuffSplit":
+        """The ground split into kinds of surface and their connected regions (``stuff_split``)."""
+        return self.prepared.derived((stuff_split,), lambda: stuff_split(self.prepared, self.segments.ground,
+                                                                         self.surface_images, self.affinity))
 
     @property
     def point_features(self) -> "PointFeatures":
@@ -366,4 +387,119 @@ def _shifted(image: np.ndarray, dr: int, dc: int) -> np.ndarray:
         out = np.concatenate([np.repeat(out[:1], dr, axis=0), out[:-dr]], axis=0)
     elif dr < 0:
         out = np.concatenate([out[-dr:], np.repeat(out[-1:], -dr, axis=0)], axis=0)
+    return out
+
+
+# ---------------------------------------------------------------- the ground split by surface
+@dataclass(frozen=True)
+class StuffSplit:
+    """The ground divided into kinds of surface, without labels (``stuff_split``).
+
+    Attributes:
+        kinds: (H, W) int32 kind of each ground pixel, 1..K (0 off the ground and on empty pixels).
+        regions: (H, W) int32 connected regions of one kind (8-neighbours, across the seam), 1..R.
+    """
+
+    kinds: npt.NDArray[np.int32]
+    regions: npt.NDArray[np.int32]
+
+
+STUFF_KINDS = (2, 3, 4)  # the numbers of surface kinds tried; the Bayesian information criterion picks one
+
+
+def stuff_split(prepared: PreparedScan, ground: BoolImage, images: dict[str, np.ndarray],
+                affinity: npt.NDArray[np.float32], *, samples: int = 15000, steps: int = 10,
+                weight: float = 3.0, seed: int = 0) -> StuffSplit:
+    """The ground pixels clustered by their surface (``surface_images``: texture, how level it
+    lies, reflectivity and its texture, each over its robust spread on the ground) into 2-4 kinds
+    (a Gaussian mixture; the count by BIC), each pixel's kind then smoothed with its alike
+    neighbours (``pixel_affinity``, mean-field steps) so that a kind ends where the surface
+    changes, not pixel by pixel."""
+    from .regions import mask_components
+
+    ground = ground & prepared.projection.filled
+    kinds = np.zeros(ground.shape, np.int32)
+    if ground.sum() < 100 or not images:
+        return StuffSplit(kinds, mask_components(ground, connectivity=8))
+    scaled = []
+    for image in images.values():
+        v = image[ground]
+        med = float(np.median(v))
+        mad = float(np.median(np.abs(v - med))) * 1.4826 or 1.0
+        scaled.append(np.clip((image - med) / mad, -8, 8))
+    x = np.stack(scaled, axis=-1).astype(np.float32)[ground]
+    rng = np.random.default_rng(seed)
+    fit = x[rng.choice(len(x), min(len(x), samples), replace=False)]
+    mixture = min((_gaussian_mixture(fit, k, rng) for k in STUFF_KINDS), key=lambda m: m[-1])
+    posterior = np.full(ground.shape + (len(mixture[0]),), 1.0 / len(mixture[0]), np.float32)
+    posterior[ground] = _mixture_posterior(x, *mixture[:3])
+    smoothed = mean_field(posterior, affinity * ground[None], steps=steps, weight=weight)
+    kinds[ground] = smoothed[ground].argmax(axis=-1) + 1
+    regions = np.zeros(ground.shape, np.int32)
+    for k in range(1, len(mixture[0]) + 1):
+        part = mask_components(kinds == k, connectivity=8)
+        regions = np.where(part > 0, part + regions.max(), regions)
+    return StuffSplit(kinds, regions.astype(np.int32))
+
+
+def _gaussian_mixture(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 50):
+    """(means, variances, weights, BIC) of a diagonal Gaussian mixture fitted by EM."""
+    n, d = x.shape
+    mean = x[rng.choice(n, k, replace=False)]
+    var = np.tile(x.var(axis=0) + 1e-2, (k, 1))
+    weights = np.full(k, 1.0 / k)
+    for _ in range(iters):
+        log = _log_joint(x, mean, var, weights)
+        top = log.max(axis=1, keepdims=True)
+        resp = np.exp(log - top)
+        total = resp.sum(axis=1, keepdims=True)
+        resp /= total
+        nk = resp.sum(axis=0) + 1e-6
+        mean = resp.T @ x / nk[:, None]
+        var = resp.T @ (x * x) / nk[:, None] - mean ** 2 + 1e-2
+        weights = nk / n
+    loglik = float((np.log(total[:, 0]) + top[:, 0]).sum())
+    return mean, var, weights, -2 * loglik + (2 * k * d + k - 1) * np.log(n)
+
+
+def _log_joint(x: np.ndarray, mean: np.ndarray, var: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    return (-0.5 * (((x[:, None] - mean[None]) ** 2) / var[None] + np.log(2 * np.pi * var[None])).sum(axis=-1)
+            + np.log(weights)[None])
+
+
+def _mixture_posterior(x: np.ndarray, mean: np.ndarray, var: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    log = _log_joint(x, mean, var, weights)
+    log -= log.max(axis=1, keepdims=True)
+    p = np.exp(log)
+    return (p / p.sum(axis=1, keepdims=True)).astype(np.float32)
+
+
+def mean_field(probs: np.ndarray, affinity: np.ndarray, *, steps: int, weight: float,
+                clamp: Optional[BoolImage] = None) -> np.ndarray:
+    """(H, W, K) probabilities after ``steps`` mean-field steps: each pixel's log-probability plus
+    ``weight`` times its neighbours' probabilities weighed by ``affinity`` ((4, H, W): below, above,
+    right, left); pixels of ``clamp`` keep theirs."""
+    unary = np.log(np.clip(probs, 1e-4, 1.0))
+    q = probs.copy()
+    fixed = probs[clamp] if clamp is not None else None
+    for _ in range(steps):
+        message = (affinity[0][..., None] * _neighbour(q, 1, 0) + affinity[1][..., None] * _neighbour(q, -1, 0)
+                   + affinity[2][..., None] * _neighbour(q, 0, 1) + affinity[3][..., None] * _neighbour(q, 0, -1))
+        logits = unary + weight * message
+        logits -= logits.max(axis=-1, keepdims=True)
+        q = np.exp(logits)
+        q /= q.sum(axis=-1, keepdims=True)
+        if clamp is not None:
+            q[clamp] = fixed
+    return q
+
+
+def _neighbour(q: np.ndarray, dr: int, dc: int) -> np.ndarray:
+    """q at the pixel (r + dr, c + dc) for every (r, c): columns wrap, rows repeat the edge (the
+    affinity across it is 0)."""
+    out = np.roll(q, -dc, axis=1)
+    if dr > 0:
+        out = np.concatenate([out[dr:], np.repeat(out[-1:], dr, axis=0)], axis=0)
+    elif dr < 0:
+        out = np.concatenate([np.repeat(out[:1], -dr, axis=0), out[:dr]], axis=0)
     return out

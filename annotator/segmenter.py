@@ -31,7 +31,7 @@ from .candidates import (Candidate, Click, PromptContext, Proposed, click_territ
                          snap)
 from .core.errors import AnnotatorError
 from .prepared import PreparedScan, check_preset
-from .ranking import FIRST_CLICK_WEIGHTS, RANK_WEIGHTS, ranked
+from .ranking import ranked, shipped_rule
 from .scan_geometry import ScanGeometry
 
 
@@ -77,8 +77,13 @@ class SegmenterConfig:
     # click on the ground and on an object; () for none.
     grow_ground: tuple[float, ...] = (0.1, 0.2, 0.3)
     grow_object: tuple[float, ...] = (0.3, 0.5, 0.7)
-    # the ranking rule's weights for refining clicks and for a first click; None: annotator.ranking's
-    # RANK_WEIGHTS and FIRST_CLICK_WEIGHTS
+    # with suggestions of the scan's labels at hand, a first click also proposes the connected region of
+    # the unlabelled pixels suggested as the click's class (``annotator.candidates.suggested_region``)
+    suggested: bool = True
+    # a click on the ground also proposes the region of its kind of surface (``ScanGeometry.stuff``)
+    stuff: bool = True
+    # the ranking rule's weights for refining clicks and for a first click; None: the shipped rule
+    # (``annotator.ranking.shipped_rule``, web_assets/ranking.json)
     rank_weights: Optional[tuple[tuple[str, float], ...]] = None
     first_click_weights: Optional[tuple[tuple[str, float], ...]] = None
 
@@ -191,9 +196,10 @@ class SamSegmenter:
                                    disk_max_bytes=max(1, mb) << 20)
         self.cache = cache
         self.predictor = SamPredictor(self.backend, cache=self.cache)
-        self.weights = dict(config.rank_weights) if config.rank_weights is not None else RANK_WEIGHTS
+        rule = shipped_rule()
+        self.weights = dict(config.rank_weights) if config.rank_weights is not None else rule["refining"]
         self.first_click_weights = (dict(config.first_click_weights) if config.first_click_weights is not None
-                                    else FIRST_CLICK_WEIGHTS)
+                                    else rule["first_click"])
         # The same model with more threads for the encodes a prompt waits for (the cache is shared),
         # loaded beside the first encodes (half a second): until it is there, prompts use ``predictor``.
         self._prompt_predictor: Optional[SamPredictor] = None
@@ -259,15 +265,18 @@ class SamSegmenter:
         return iter([first] + [k for k in range(len(views)) if k != first])
 
     def prepare_geometry(self, prepared: PreparedScan, preset: str) -> None:
-        """Compute the per-scan arrays every prompt reads (``ScanGeometry``, the image gradient)
-        ahead of the first click, off the click's path."""
-        ScanGeometry.of(prepared).prepare(reflectivity=shows_reflectivity(preset))
-        prepared.image_gradient(preset)
+        """Compute the per-scan arrays every prompt reads (``ScanGeometry``) ahead of the first
+        click, off the click's path."""
+        geometry = ScanGeometry.of(prepared)
+        geometry.prepare(reflectivity=shows_reflectivity(preset))
+        if self.config.stuff:
+            geometry.stuff  # noqa: B018
 
     # -- prompts ----------------------------------------------------------------------
     def predict(self, prepared: PreparedScan, preset: str, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
                 new: Optional[Click] = None, box: Optional[tuple[int, int, int, int]] = None,
-                state: Optional[RefineState] = None) -> "Segmentation":
+                state: Optional[RefineState] = None, suggested: Optional[npt.NDArray[np.int32]] = None
+                ) -> "Segmentation":
         """Ranked candidate masks from (row, col) pixel prompts, and how to refine each.
 
         The window of the last positive click (or of the box centre) gives SAM's candidates (on a
@@ -276,8 +285,10 @@ class SamSegmenter:
         a wide object is covered by clicking along it. With ``state`` (the previous prompt's,
         ``Segmentation.state``) the prompt is that one plus ``new``, the click it adds: within a
         window, SAM refines the previous mask (its low-res logits fed back), and the click edits
-        the kept mask (``SegmenterConfig.monotone``). The geometry's candidates join SAM's; all
-        are shaped to the clicks (``annotator.candidates``) and ranked (``annotator.ranking``).
+        the kept mask (``SegmenterConfig.monotone``). The geometry's candidates join SAM's, and
+        with ``suggested`` ((H, W) suggested class of the unlabelled pixels, ``Session.suggest``)
+        on a first click the region of the click's suggested class; all are shaped to the clicks
+        (``annotator.candidates``) and ranked (``annotator.ranking``).
         """
         clicks = PromptClicks.of(positive, negative, new, state)
         geometry = ScanGeometry.of(prepared)
@@ -289,7 +300,8 @@ class SamSegmenter:
         proposed = proposals(ctx, decoded.sam, surface, snap_share=c.snap_share, use_snap=c.snap,
                              use_geometry=c.geometry, grow_ground=c.grow_ground, grow_object=c.grow_object,
                              previous_low_res=previous.low_res if previous is not None else None,
-                             active=decoded.active)
+                             active=decoded.active, suggested=suggested if c.suggested else None,
+                             stuff=geometry.stuff.regions if c.stuff and ctx.newest is not None else None)
         candidates = ranked(ctx, proposed, self.weights if ctx.refining else self.first_click_weights)
         return Segmentation(candidates, decoded.kept, decoded.active, decoded.active_xy, decoded.active_labels,
                             clicks.all)
@@ -392,7 +404,7 @@ class SamSegmenter:
             territory = click_territory(seg.labels.shape, (newest.row, newest.col), neg if direction else pos,
                                         row_weight=c.territory_row_weight)
         return PromptContext(
-            seg, pos, neg, clicked, kept, newest, clicks.on_ground(seg), prepared.image_gradient(preset), window_edges,
+            seg, pos, neg, clicked, kept, newest, clicks.on_ground(seg), geometry.xyz, window_edges,
             float(geometry.extents[solid_ids].max()) if clicked is not None else 0.0, direction, decoded.others,
             territory, state.mask if refining else None)
 

@@ -45,9 +45,10 @@ class Segmenter(Protocol):
 
     def predict(self, prepared: PreparedScan, preset: str, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
                 new: Optional[Click] = None, box: Optional[tuple[int, int, int, int]] = None,
-                state=None) -> "Segmentation":
+                state=None, suggested: Optional[npt.NDArray[np.int32]] = None) -> "Segmentation":
         """Ranked (H, W) candidate masks from (K, 2) (row, col) pixel prompts (``Segmentation``);
-        with ``state`` (the previous prompt's), ``new`` is the click this prompt adds to it."""
+        with ``state`` (the previous prompt's), ``new`` is the click this prompt adds to it;
+        ``suggested``: (H, W) suggested class of the unlabelled pixels, when known."""
 
 
 def _edit(method):
@@ -214,8 +215,25 @@ class Session:
         """Ranked candidates of (K, 2) (row, col) pixel prompts; ``to_points`` makes one a 3D mask.
 
         ``state``: the refinement state of the previous prompt (``Segmentation.state``), which
-        this one extends by the click ``new``."""
-        return self.segmenter.predict(self.prepared, self.preset, positive, negative, new=new, box=box, state=state)
+        this one extends by the click ``new``. When suggestions for the current labels are at
+        hand (``suggest()`` ran since the last edit), the segmenter sees them too."""
+        suggested = self.suggested_image()
+        extra = {"suggested": suggested} if suggested is not None else {}
+        return self.segmenter.predict(self.prepared, self.preset, positive, negative, new=new, box=box, state=state,
+                                      **extra)
+
+    def suggested_image(self) -> Optional[npt.NDArray[np.int32]]:
+        """(H, W) int32 suggested semantic id of each unlabelled pixel owner (0 elsewhere), from the
+        suggestions of the current labels; None when ``suggest()`` has not run since the last edit."""
+        with self._lock:
+            cached, revision = self._suggestions, self.revision
+            if cached is None or cached[0] != revision:
+                return None
+            labels = self.labels
+            proj = self.projection
+            owner = np.where(proj.filled, proj.owner, 0)
+            take = proj.filled & (labels[owner] == 0)
+            return np.where(take, cached[1].labels[owner], 0).astype(np.int32)
 
     def to_points(self, mask2d: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
         """(N,) points of an (H, W) range-image mask, occlusion-aware (``backproject``)."""

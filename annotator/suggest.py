@@ -28,7 +28,7 @@ import numpy.typing as npt
 
 from .core.labels import semantic_of
 from .prepared import PreparedScan
-from .scan_geometry import ScanGeometry
+from .scan_geometry import ScanGeometry, mean_field
 
 
 @dataclass(frozen=True)
@@ -46,9 +46,9 @@ class SuggestConfig:
     """
 
     hidden: int = 64
-    steps: int = 300
-    batch: int = 512
-    learning_rate: float = 3e-3
+    steps: int = 1000
+    batch: int = 1024
+    learning_rate: float = 1e-2
     min_class_points: int = 10
     per_class: int = 4000
     smoothing_steps: int = 10
@@ -188,32 +188,10 @@ def _smoothed(prepared: PreparedScan, probs: np.ndarray, labelled: np.ndarray, c
     proj = prepared.projection
     filled = proj.filled
     owner = np.where(filled, proj.owner, 0)
-    unary = np.where(filled[..., None], np.log(np.clip(probs[owner], 1e-4, 1.0)), 0.0).astype(np.float32)
-    clamp = filled & labelled[owner]
-    fixed = probs[owner][clamp]
-    weights = ScanGeometry.of(prepared).affinity
     q = np.where(filled[..., None], probs[owner], 0.0).astype(np.float32)
-    for _ in range(config.smoothing_steps):
-        message = (weights[0][..., None] * _neighbour(q, 1, 0) + weights[1][..., None] * _neighbour(q, -1, 0)
-                   + weights[2][..., None] * _neighbour(q, 0, 1) + weights[3][..., None] * _neighbour(q, 0, -1))
-        logits = unary + config.smoothing_weight * message
-        logits -= logits.max(axis=-1, keepdims=True)
-        q = np.exp(logits)
-        q /= q.sum(axis=-1, keepdims=True)
-        q[clamp] = fixed
+    q = mean_field(q, ScanGeometry.of(prepared).affinity, steps=config.smoothing_steps,
+                   weight=config.smoothing_weight, clamp=filled & labelled[owner])
     out = probs.copy()
     own = proj.is_owner
     out[own] = q[proj.pixel_row[own], proj.pixel_col[own]]
     return out
-
-
-def _neighbour(q: np.ndarray, dr: int, dc: int) -> np.ndarray:
-    """q at the pixel (r + dr, c + dc) for every (r, c): columns wrap, rows repeat the edge (the
-    affinity there is 0)."""
-    out = np.roll(q, -dc, axis=1)
-    if dr > 0:
-        out = np.concatenate([out[dr:], np.repeat(out[-1:], dr, axis=0)], axis=0)
-    elif dr < 0:
-        out = np.concatenate([np.repeat(out[:1], -dr, axis=0), out[:dr]], axis=0)
-    return out
-

@@ -173,3 +173,34 @@ def next_click(obj_pix: np.ndarray, mask_pix: np.ndarray, labelled_pix: np.ndarr
     if d_fn.max(initial=0) >= d_fp.max(initial=0):
         return np.unravel_index(int(d_fn.argmax()), fn.shape), True
     return np.unravel_index(int(d_fp.argmax()), fp.shape), False
+
+
+MAX_CLICKS = 10
+
+
+def point_iou(mask: np.ndarray, obj: np.ndarray, counted: np.ndarray) -> float:
+    """IoU of two (N,) point masks over the ``counted`` points (the non-void ones)."""
+    union = ((mask | obj) & counted).sum()
+    return float((mask & obj & counted).sum() / union) if union else 0.0
+
+
+def click_protocol(bs: BenchScan, obj: np.ndarray, step, max_clicks: int = MAX_CLICKS) -> list[float]:
+    """The standard protocol on one object: click 1 at its deepest pixel, each next click at the
+    deepest pixel of the larger error region (``next_click``), until nothing is left to fix or
+    ``max_clicks``; ``step(pos, neg, new) -> (N,) bool`` is the mask a method keeps after a click
+    (``pos``/``neg`` (K, 2) (row, col), ``new`` ((row, col), positive) or None on the first).
+    Returns the point IoU after each click (the last repeated up to ``max_clicks``)."""
+    proj = bs.projection
+    counted = bs.labelled
+    obj_pix = proj.image_of(obj, fill=False)
+    lab_pix = proj.image_of(counted, fill=False)
+    pos, neg, new, ious = [farthest_from_boundary(obj_pix)], [], None, []
+    for _ in range(max_clicks):
+        mask = step(np.array(pos, np.int64).reshape(-1, 2), np.array(neg, np.int64).reshape(-1, 2), new)
+        ious.append(point_iou(mask, obj, counted))
+        click = next_click(obj_pix, proj.image_of(mask, fill=False), lab_pix)
+        if click is None:
+            break
+        (pos if click[1] else neg).append(click[0])
+        new = ((int(click[0][0]), int(click[0][1])), bool(click[1]))
+    return ious + [ious[-1]] * (max_clicks - len(ious))

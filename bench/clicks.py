@@ -56,7 +56,7 @@ import numpy as np
 
 os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", "")  # measure the encoder, not the disk cache
 
-from _protocol import BenchScan, farthest_from_boundary, load_scans, next_click, objects_of  # noqa: E402
+from _protocol import MAX_CLICKS, BenchScan, click_protocol, load_scans, objects_of  # noqa: E402
 
 from annotator.backprojection import backproject  # noqa: E402
 from annotator.regions import ground_pixels, region_labels  # noqa: E402
@@ -64,7 +64,6 @@ from annotator.segmenter import SegmenterConfig  # noqa: E402
 from sam_adapter import (EmbeddingCache, SamOnnxBackend, SamPredictor, SamView,  # noqa: E402
                          locate_model, make_key)
 
-MAX_CLICKS = 10
 THRESHOLDS = (0.80, 0.85, 0.90)
 DROP = 0.05
 CROP_COLUMNS = 256
@@ -171,26 +170,16 @@ class ObjectResult:
 
 
 def run_object(bs: BenchScan, obj: np.ndarray, segment: Segment) -> tuple[list[float], list[float]]:
-    """Simulate 10 clicks on one object; returns point IoU and latency (ms) per click."""
-    proj = bs.projection
-    labelled = bs.labelled
-    obj_pix = proj.image_of(obj, fill=False)
-    lab_pix = proj.image_of(labelled, fill=False)
-    pos, neg = [farthest_from_boundary(obj_pix)], []
-    ious, lat = [], []
-    for _ in range(MAX_CLICKS):
+    """Simulate 10 clicks on one object (``_protocol.click_protocol``); returns point IoU and latency (ms) per click."""
+    lat: list[float] = []
+
+    def step(pos, neg, new):
         t = time.perf_counter()
-        mask = segment(np.array(pos, np.int64).reshape(-1, 2), np.array(neg, np.int64).reshape(-1, 2))
+        mask = segment(pos, neg)
         lat.append((time.perf_counter() - t) * 1000)
-        union = ((mask | obj) & labelled).sum()
-        ious.append(float((mask & obj & labelled).sum() / union) if union else 0.0)
-        mpix = proj.image_of(mask, fill=False)
-        click = next_click(obj_pix, mpix, lab_pix)
-        if click is None:
-            break
-        (pos if click[1] else neg).append(click[0])
-    ious += [ious[-1]] * (MAX_CLICKS - len(ious))  # nothing left to fix: IoU stays
-    return ious, lat
+        return mask
+
+    return click_protocol(bs, obj, step, MAX_CLICKS), lat
 
 
 def pick_objects(objs: list, cap: int, how: str) -> list:

@@ -16,12 +16,14 @@ the budget (120 actions) it repeats:
    half the region (a winding path that 10 vertices cannot follow), the polygon is undone and the
    region is drawn as two halves (its columns split at the median), each halved once more when
    needed; a region that gains nothing twice is left alone (a person moves on);
-3. ``clicks+suggest``: as ``clicks``, and after every accept, when the suggestions preview
-   (``Session.suggest()``, the points at confidence >= 0.5) is right on at least 80 % of the
-   points it would fill, accept them (the app's one key).
+3. ``ours``: as ``clicks``, with what the tool adds: after each click the labeller looks at the
+   top 4 candidates side by side and picks another when it fits the object better (IoU 0.05 or
+   more; one key); and after every accept, when the suggestions preview (``Session.suggest()``,
+   the points at confidence >= 0.5) is right on at least 80 % of the points it would fill, it
+   accepts them (one key), else each class of them that is (the class chosen, then the key).
 
 Costs: click 1, accept 1, undo 1, polygon vertex 1, polygon close 1, class change 1, protection
-toggle 1, suggestions accept 1. Reported per scan and workflow: actions to 80/90/95 %, accuracy
+toggle 1, candidate pick 1, suggestions accept 1. Reported per scan and workflow: actions to 80/90/95 %, accuracy
 after 10/30/60 actions, mIoU at the end, and per-class IoU after 30 actions. Scans and their
 roles (fit / report) come from ``bench/splits.py``.
 
@@ -56,7 +58,8 @@ from annotator.segmenter import SamSegmenter, SegmenterConfig  # noqa: E402
 from annotator.prepared import default_preset  # noqa: E402
 from annotator.session import Session  # noqa: E402
 
-WORKFLOWS = ("polygons", "clicks", "clicks+suggest")
+WORKFLOWS = ("polygons", "clicks", "ours")
+CHOICES = 4  # candidates the app shows side by side
 TARGETS = (0.80, 0.90, 0.95)
 CHECKPOINTS = (10, 30, 60)
 MAX_REFINE = 2
@@ -143,7 +146,7 @@ class Labeller:
                 self.polygons(pix, cls, size)
             else:
                 self.clicks(pix, cls, size)
-                if self.workflow == "clicks+suggest":
+                if self.workflow == "ours":
                     self.maybe_accept_suggestions()
             if int(self.right().sum()) <= before:
                 key = (cls, int(pix.sum()), tuple(np.argwhere(pix)[0]))
@@ -152,6 +155,10 @@ class Labeller:
                     self.given_up |= pix
             self.record()
         self.run.miou = float(np.mean(list(self.class_ious().values())))
+        wrong = self.counted & ~self.right()
+        self.run.steps.append("    left wrong, by class (unlabelled / labelled otherwise): " + ", ".join(
+            f"{c}: {int((wrong & (self.gt == c) & (self.session.labels == 0)).sum())}/"
+            f"{int((wrong & (self.gt == c) & (self.session.labels != 0)).sum())}" for c in np.unique(self.gt[wrong])))
         if not self.run.per_class_30:
             self.run.per_class_30 = self.class_ious()
         return self.run
@@ -183,6 +190,7 @@ class Labeller:
         try:
             mask = prompt.click(int(proj.owner[r, c]))
             self.spend(1, f"click class {cls} at ({r}, {c})")
+            mask = self.maybe_choose(prompt, mask, obj)
             for _ in range(MAX_REFINE):
                 if _iou(mask, obj, self.counted) >= STOP_IOU:
                     break
@@ -192,6 +200,7 @@ class Labeller:
                 (rr, cc), positive = nxt
                 mask = prompt.click(int(proj.owner[rr, cc]), positive=positive)
                 self.spend(1, f"{'positive' if positive else 'negative'} click")
+                mask = self.maybe_choose(prompt, mask, obj)
             before = int(self.right().sum())
             self.assign(mask, cls, "accept")
             gained = int(self.right().sum()) - before
@@ -201,6 +210,17 @@ class Labeller:
                 self.polygons(pix, cls, size)
         finally:
             prompt.close()
+
+    def maybe_choose(self, prompt, mask: np.ndarray, obj: np.ndarray) -> np.ndarray:
+        """``ours``: pick the best of the top candidates when it beats the shown one by 0.05 IoU."""
+        if self.workflow != "ours" or len(prompt.candidates) < 2:
+            return mask
+        ious = [_iou(prompt.candidate_points(k), obj, self.counted) for k in range(min(CHOICES, len(prompt.candidates)))]
+        best = int(np.argmax(ious))
+        if best == 0 or ious[best] < ious[0] + 0.05:
+            return mask
+        self.spend(1, f"pick candidate {best + 1} ({prompt.candidates[best].label}, IoU {ious[0]:.2f} -> {ious[best]:.2f})")
+        return prompt.choose(best)
 
     def assign(self, mask: np.ndarray, cls: int, what: str) -> None:
         """Label ``mask`` as ``cls`` with protection on or off, whichever leaves more points right."""
@@ -246,6 +266,9 @@ class Labeller:
         self.assign(mask, cls, "polygon close,")
 
     def maybe_accept_suggestions(self) -> None:
+        """Accept the suggestions when the preview is mostly right: all of them (one key) when at
+        least ``SUGGEST_PRECISION`` of the points they fill are right, else each class whose
+        suggestions are (its class chosen, then the key)."""
         t = time.perf_counter()
         labels, confidence = self.session.suggest()
         self.run.suggest_s.append(time.perf_counter() - t)
@@ -253,12 +276,24 @@ class Labeller:
         judged = fill & self.counted
         if judged.sum() < 0.01 * self.counted.sum():
             return
-        precision = float(np.mean(semantic_of(labels[judged]).astype(np.int64) == self.gt[judged]))
+        right = semantic_of(labels).astype(np.int64) == self.gt
+        precision = float(right[judged].mean())
         self.run.steps.append(f"    (suggestions: {int(fill.sum())} points, {precision:.2f} right, "
                               f"{self.run.suggest_s[-1]:.1f} s)")
         if precision >= SUGGEST_PRECISION:
             edit = self.session.accept_suggestions(labels, confidence, min_confidence=SUGGEST_CONFIDENCE)
             self.spend(1, f"accept {edit.size} suggestions ({precision:.2f} right)")
+            return
+        for cls in np.unique(semantic_of(labels[judged])):
+            mine = judged & (semantic_of(labels) == cls)
+            if mine.sum() < 0.005 * self.counted.sum() or right[mine].mean() < SUGGEST_PRECISION:
+                continue
+            if self.current_class != cls:
+                self.current_class = int(cls)
+                self.spend(1, f"class {cls}")
+            edit = self.session.accept_suggestions(labels, confidence, min_confidence=SUGGEST_CONFIDENCE,
+                                                   semantic=int(cls))
+            self.spend(1, f"accept {edit.size} suggestions of class {cls} ({right[mine].mean():.2f} right)")
 
 
 def _unseamed(pix: np.ndarray) -> int:

@@ -250,84 +250,82 @@ def test_rellis_ground_and_person(rellis_bin):
 
 
 # ---------------------------------------------------------------- candidate features and the ranking rule
-def _context(segments, solid, *, clicked=None, kept=None, positive=((1, 1),), negative=()):
+def _context(segments, solid, *, clicked=None, kept=None, positive=((1, 1),), negative=(), newest=None, spacing=0.1):
+    """A prompt context on a flat synthetic image whose pixels lie ``spacing`` metres apart."""
     from annotator.candidates import PromptContext
     from annotator.regions import segment_areas
     from annotator.scan_geometry import DepthSegments
 
     pos = np.array(positive, np.int64).reshape(-1, 2)
     depth = DepthSegments(segments, segment_areas(segments), np.asarray(solid))
-    return PromptContext(depth, pos, np.array(negative, np.int64).reshape(-1, 2), clicked, kept, None, False,
-                         np.zeros(segments.shape, np.float32), np.zeros(segments.shape, bool))
+    rows, cols = np.indices(segments.shape)
+    xyz = np.stack([cols * spacing, np.zeros_like(rows, float), -rows * spacing], axis=-1).astype(np.float32)
+    return PromptContext(depth, pos, np.array(negative, np.int64).reshape(-1, 2), clicked, kept, newest, False,
+                         xyz, np.zeros(segments.shape, bool))
 
 
-def test_rank_weights_name_every_feature_and_nothing_else():
-    from annotator.ranking import FEATURES, FIRST_CLICK_WEIGHTS, RANK_WEIGHTS
+def test_the_shipped_rule_names_features_only():
+    from annotator.ranking import FEATURES, shipped_rule
 
-    assert set(RANK_WEIGHTS) == set(FEATURES) == set(FIRST_CLICK_WEIGHTS) and len(set(FEATURES)) == len(FEATURES)
+    rule = shipped_rule()
+    for stage in ("first_click", "refining"):
+        assert set(rule[stage]) <= set(FEATURES), set(rule[stage]) - set(FEATURES)
+        assert all(np.isfinite(v) for v in rule[stage].values())
+    assert len(set(FEATURES)) == len(FEATURES) <= 20, "a few features, not many weights"
 
 
 def test_features_of_whole_and_cut_segments():
-    from annotator.ranking import FEATURES, describe
+    from annotator.ranking import describe
 
     segments = np.zeros((6, 12), np.int32)
-    segments[1:4, 1:5] = 1  # an object
+    segments[1:4, 1:5] = 1  # an object, 4 pixels (0.3 m) wide
     segments[4:, :] = 2  # ground
-    ctx = _context(segments, [False, True, False])
+    ctx = _context(segments, [False, True, False], clicked=segments == 1)
     whole = describe(ctx, segments == 1, source="segment")
-    f = dict(zip(FEATURES, whole))
-    assert len(whole) == len(FEATURES)
-    assert f["consistency"] == 1.0 and f["boundary_on_segment_edges"] == 1.0 and f["positives_in_raw"] == 1.0
-    assert f["source_segment"] == 1.0 and f["source_sam"] == 0.0 and f["previous_iou"] == 0.0
+    assert whole.consistency == 1.0 and whole.edges_on_segments == 1.0 and whole.clicked_iou == 1.0
+    assert whole.from_geometry == 1.0 and whole.from_sam == 0.0 and whole.previous_iou == 0.0
+    assert whole.log_extent == pytest.approx(np.log1p(np.hypot(0.3, 0.2)), rel=1e-5)  # metres, not pixels
     half = np.zeros_like(segments, dtype=bool)
     half[1:4, 1:3] = True  # SAM cutting the object in two
-    g = dict(zip(FEATURES, describe(ctx, half, source="sam", sam_score=0.9, token=2)))
-    assert g["consistency"] == 0.0 and g["boundary_on_segment_edges"] < 1.0
-    assert g["sam_score"] == 0.9 and g["token_2"] == 1.0 and g["token_1"] == 0.0
-    refining = dict(zip(FEATURES, describe(_context(segments, [False, True, False], kept=segments == 1), half,
-                                           source="sam", sam_score=0.9, token=2)))
-    assert refining["previous_iou"] == 0.5 and refining["refining_x_source_sam"] == 1.0
+    g = describe(ctx, half, source="sam", sam_score=0.9)
+    assert g.consistency == 0.0 and g.edges_on_segments < 1.0 and g.sam_score == 0.9 and g.from_sam == 1.0
+    refining = describe(_context(segments, [False, True, False], kept=segments == 1), half, source="sam", sam_score=0.9)
+    assert refining.previous_iou == 0.5
 
 
-def test_newest_click_agreement_counts_its_side_of_the_mask():
-    from dataclasses import replace
+def test_newest_click_agreement_counts_the_points_within_metres():
+    from annotator.candidates import AROUND_M, NEAR_M, Click
+    from annotator.ranking import describe
 
-    from annotator.candidates import Click
-    from annotator.ranking import FEATURES, describe
-
-    segments = np.ones((30, 40), np.int32)
-    segments[:, 30:] = 0  # empty columns do not count
-    ctx = replace(_context(segments, [False, True]), newest=Click(15, 27, False))  # a negative click
+    segments = np.ones((30, 80), np.int32)
+    segments[:, 60:] = 0  # empty columns do not count
+    ctx = _context(segments, [False, True], newest=Click(15, 40, False))  # a negative click
+    assert NEAR_M < AROUND_M
     mask = np.zeros(segments.shape, bool)
-    mask[:, :10] = True  # far from the click: its whole neighbourhood outside
-    f = dict(zip(FEATURES, describe(ctx, mask, source="sam")))
-    assert f["newest_agrees_7"] == 1.0 and f["newest_agrees_21"] == 1.0
-    mask[:, 20:] = True  # inside but for a 5 x 5 patch: 25 of 7 x 6 pixels near, 25 + 3 x 21 of 21 x 13 farther
-    mask[13:18, 25:30] = False
-    f = dict(zip(FEATURES, describe(ctx, mask, source="previous")))
-    assert f["newest_agrees_7"] == pytest.approx(25 / 42) and f["newest_agrees_21"] == pytest.approx(88 / 273)
-    no_click = dict(zip(FEATURES, describe(_context(segments, [False, True]), mask, source="sam")))
-    assert no_click["newest_agrees_7"] == 0.0
+    mask[:, :10] = True  # 3 m and more from the click: everything near it outside the mask
+    f = describe(ctx, mask, source="sam")
+    assert f.agrees_near == 1.0 and f.agrees_around == 1.0
+    mask[:, 30:] = True  # now the click's surroundings lie inside, but for 0.4 m round it
+    mask[11:20, 36:45] = False
+    f = describe(ctx, mask, source="previous")
+    near = [(r, c) for r in range(30) for c in range(60) if np.linalg.norm(ctx.xyz[r, c] - ctx.xyz[15, 40]) <= NEAR_M]
+    assert f.agrees_near == pytest.approx(np.mean([not mask[r, c] for r, c in near]))
+    assert 0 < f.agrees_around < f.agrees_near
+    assert describe(_context(segments, [False, True]), mask, source="sam").agrees_near == 0.0  # no click
 
 
-def test_click_depth_is_the_distance_to_the_other_side_of_the_kept_mask():
-    from dataclasses import replace
+def test_candidates_are_distinct():
+    from annotator.candidates import Candidate
+    from annotator.ranking import distinct
 
-    from annotator.candidates import DEPTH_CAP, Click
-
-    segments = np.ones((40, 100), np.int32)
-    kept = np.zeros(segments.shape, bool)
-    kept[5:35, 20:80] = True
-    ctx = _context(segments, [False, True], kept=kept)
-    assert ctx.click_depth == 0.0  # no newest click
-    deep = replace(ctx, newest=Click(20, 50, False))  # a negative click 15 pixels inside
-    assert deep.click_depth == pytest.approx(15 / DEPTH_CAP)
-    edge = replace(ctx, newest=Click(20, 22, False))  # 3 columns inside: the nearest pixel outside is past its patch
-    assert edge.click_depth == pytest.approx(3 / DEPTH_CAP)
-    far = replace(ctx, newest=Click(20, 5, True))  # a positive click 15 columns left of the mask
-    assert far.click_depth == pytest.approx(15 / DEPTH_CAP)
-    alone = replace(ctx, kept=np.zeros_like(kept), newest=Click(20, 5, True))  # nothing kept within reach
-    assert alone.click_depth == 1.0
+    a = np.zeros((10, 40), bool)
+    a[2:8, 5:25] = True  # 120 pixels
+    b = a.copy()
+    b[2, 5:10] = False  # 5 pixels fewer: IoU 0.96, a near-duplicate
+    c = a.copy()
+    c[2:4, 5:25] = False  # IoU 0.67: another candidate
+    kept = distinct([Candidate(a, 3.0, "sam"), Candidate(b, 2.0, "sam+snap"), Candidate(c, 1.0, "segment")])
+    assert [k.source for k in kept] == ["sam", "segment"]
 
 
 def test_repair_adds_a_positive_clicks_segment_unless_the_mask_cut_it():
@@ -395,16 +393,20 @@ def test_a_negative_click_never_takes_out_what_is_nearer_a_positive_click():
 
 
 def test_the_rule_prefers_the_object_to_the_whole_scan_and_the_mask_kept_to_a_jump():
-    from annotator.ranking import FIRST_CLICK_WEIGHTS, describe, score
+    from annotator.candidates import Click
+    from annotator.ranking import describe, score, shipped_rule
 
+    rule = shipped_rule()
     segments = np.zeros((64, 1024), np.int32)  # a scan-sized image: a car-sized object on the ground
     segments[20:40, 100:140] = 1
     segments[40:, :] = 2
     car = segments == 1
     everything = segments > 0  # SAM taking the whole scan
-    ctx = _context(segments, [False, True, False], clicked=car, positive=((30, 110),))
-    assert (score(describe(ctx, car, source="sam+snap", raw=car, sam_score=0.8, token=1), FIRST_CLICK_WEIGHTS)
-            > score(describe(ctx, everything, source="sam", sam_score=0.9, token=3), FIRST_CLICK_WEIGHTS))
-    ctx = _context(segments, [False, True, False], clicked=car, kept=car, positive=((30, 110), (35, 130)))
-    assert (score(describe(ctx, car, source="previous"))
-            > score(describe(ctx, everything, source="sam", sam_score=0.9, token=0)))
+    ctx = _context(segments, [False, True, False], clicked=car, positive=((30, 110),), newest=Click(30, 110, True))
+    ctx = type(ctx)(**{**ctx.__dict__, "clicked_extent": 4.0})
+    assert (score(describe(ctx, car, source="sam+snap", raw=car, sam_score=0.8), rule["first_click"])
+            > score(describe(ctx, everything, source="sam", sam_score=0.9), rule["first_click"]))
+    ctx = _context(segments, [False, True, False], clicked=car, kept=car, positive=((30, 110), (35, 130)),
+                   newest=Click(35, 130, True))
+    assert (score(describe(ctx, car, source="previous"), rule["refining"])
+            > score(describe(ctx, everything, source="sam", sam_score=0.9), rule["refining"]))

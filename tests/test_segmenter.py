@@ -172,8 +172,20 @@ def test_candidates_are_ranked_and_cycle(sam_model, demo_scan):
     p.click(_click_inside(s, vehicle))
     scores = [c.score for c in p.candidates]
     assert scores == sorted(scores, reverse=True) and len(scores) >= 3
-    assert {c.source for c in p.candidates} >= {"sam+snap", "segment"}
+    assert {c.source for c in p.candidates} & {"sam", "sam+snap"}
+    # the clicked depth segment is a candidate, or so alike one that it is not shown twice
+    from annotator.regions import mask_iou
+    from annotator.scan_geometry import ScanGeometry
+
+    seg = ScanGeometry.of(s.prepared).segments.labels
+    (row, col), = s.pixels_of(p.positive)
+    segment = seg == seg[row, col]
+    assert max(mask_iou(c.mask, segment) for c in p.candidates) > 0.95
+    masks = [c.mask for c in p.candidates]
+    assert all(mask_iou(a, b) <= 0.95 for i, a in enumerate(masks) for b in masks[i + 1:])  # distinct
     assert np.array_equal(p.cycle(), s.to_points(p.candidates[1].mask)) and p.shown == 1
+    assert np.array_equal(p.choose(2), s.to_points(p.candidates[2].mask)) and p.shown == 2
+    assert np.array_equal(p.candidate_points(0), s.to_points(p.candidates[0].mask)) and p.shown == 2
 
 
 def test_a_range_only_preset_asks_sam_on_the_height_image_too(sam_model, demo_scan):
@@ -187,10 +199,10 @@ def test_a_range_only_preset_asks_sam_on_the_height_image_too(sam_model, demo_sc
     p.click(click)
     k = p._segmentation.active
     assert seg.is_encoded(s.prepared, "rrr", k) and seg.is_encoded(s.prepared, "hhh", k)
-    second = [c for c in p.candidates if c.image == "hhh"]
-    assert len(second) >= 6 and {c.source for c in second} == {"sam", "sam+snap"}  # raw and snapped
+    second = [c for c in p.candidates if c.image == "hhh"]  # (near-duplicates of better ones are not shown)
+    assert len(second) >= 1 and {c.source for c in second} <= {"sam", "sam+snap"}
     assert all("of the hhh image" in c.label and c.low_res is None for c in second)
-    assert sum(c.image == "" and c.source.startswith("sam") for c in p.candidates) >= 6  # rrr's own masks too
+    assert any(c.image == "" and c.source.startswith("sam") for c in p.candidates)  # rrr's own masks too
     assert seg.second_image("rrr") == "hhh" and seg.second_image("xyz") == "hhh"
     assert seg.second_image("rin") is None and seg.second_image("hhh") is None
     q = Session.open(demo_scan, preset="rin", segmenter=seg).prompt()

@@ -23,7 +23,7 @@ class DiskSegmenter:
         self.calls = 0
         self.lock = threading.Lock()
 
-    def predict(self, prepared, preset, positive, negative=(), *, new=None, box=None, state=None):
+    def predict(self, prepared, preset, positive, negative=(), *, new=None, box=None, state=None, suggested=None):
         image = prepared.pseudo_rgb(preset)
         h, w = image.shape[:2]
         rr, cc = np.indices((h, w))

@@ -1,0 +1,108 @@
+"""Suggestions for the rest of a scan (``Session.suggest``) and the ground split by surface."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from annotator.core.labels import semantic_of
+from annotator.io import load_scan
+from annotator.prepared import PreparedScan
+from annotator.regions import mask_components
+from annotator.session import Session
+
+GRASS, TREE, CONCRETE = 3, 4, 23
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """A demo frame as a session without labels, and its ground truth."""
+    from annotator.cli import main
+
+    out = tmp_path_factory.mktemp("demo")
+    assert main(["demo-data", str(out), "--frames", "1"]) == 0
+    scan = load_scan(out / "sequences" / "00" / "velodyne" / "000000.bin")
+    truth = semantic_of(scan.labels).astype(np.int64)
+    scan.labels = None
+    return PreparedScan(scan), truth, out
+
+
+def _regions(prepared, truth, cls):
+    """(N,) point masks of the connected regions of class ``cls`` on the range image, largest first."""
+    proj = prepared.projection
+    pix = np.where(proj.filled, truth[np.where(proj.filled, proj.owner, 0)], 0) == cls
+    comp = mask_components(pix, connectivity=8)
+    sizes = np.bincount(comp.ravel())
+    sizes[0] = 0
+    return [proj.points_in(comp == k) & (truth == cls) for k in np.argsort(sizes)[::-1] if sizes[k]]
+
+
+def test_suggest_predicts_a_third_regions_class(demo, tmp_path):
+    """Two classes labelled (a grass field and a tree); another grass region and another tree,
+    never labelled, are suggested as grass and tree, with confidence, in a couple of seconds' work."""
+    prepared, truth, _ = demo
+    s = Session(prepared, label_path=tmp_path / "a.label", segmenter=object())
+    grass, tree = _regions(prepared, truth, GRASS), _regions(prepared, truth, TREE)
+    s.assign(grass[0], GRASS, 0)
+    s.assign(tree[0], TREE, 1)
+    labels, confidence = s.suggest()
+    assert labels.shape == confidence.shape == (len(prepared.scan),) and labels.dtype == np.uint32
+    for cls, region in ((GRASS, grass[1]), (TREE, tree[1])):
+        assert region.sum() > 200
+        assert np.mean(labels[region] == cls) > 0.9, (cls, np.mean(labels[region] == cls))
+        assert np.mean(confidence[region]) > 0.5
+    assert not labels[~prepared.scan.valid].any() and not confidence[~prepared.scan.valid].any()
+    assert set(np.unique(labels)) <= {0, GRASS, TREE}  # only classes a person labelled
+
+
+def test_suggestions_never_overwrite_accepted_labels(demo, tmp_path):
+    prepared, truth, _ = demo
+    s = Session(prepared, label_path=tmp_path / "b.label", segmenter=object())
+    grass, tree = _regions(prepared, truth, GRASS), _regions(prepared, truth, TREE)
+    s.assign(grass[0], GRASS, 0)
+    s.assign(tree[0], TREE, 1)
+    s.assign(grass[1], CONCRETE, 0)  # a person's label, even a wrong one, stays
+    before = s.labels_copy()
+    labels, confidence = s.suggest()
+    assert not labels[before != 0].any() and not confidence[before != 0].any()
+    edit = s.accept_suggestions(labels, confidence, min_confidence=0.5)
+    after = s.labels_copy()
+    assert edit.size > 0 and (after[before != 0] == before[before != 0]).all()
+    assert ((after != before) == np.isin(np.arange(len(after)), edit.indices)).all()
+    written = after[edit.indices]
+    assert (confidence[edit.indices] >= 0.5).all() and (written == labels[edit.indices]).all()
+    s.undo()
+    assert (s.labels_copy() == before).all()
+    # one class only
+    edit = s.accept_suggestions(labels, confidence, semantic=TREE)
+    assert edit.size and (semantic_of(s.labels_copy()[edit.indices]) == TREE).all()
+
+
+def test_no_suggestions_from_one_class(demo, tmp_path):
+    prepared, truth, _ = demo
+    s = Session(prepared, label_path=tmp_path / "c.label", segmenter=object())
+    labels, confidence = s.suggest()
+    assert not labels.any() and not confidence.any()
+    s.assign(_regions(prepared, truth, GRASS)[0], GRASS, 0)
+    labels, confidence = s.suggest()
+    assert not labels.any()  # a model needs two classes to tell apart
+
+
+def test_the_ground_splits_by_surface(demo):
+    """Without any label, the demo's ground splits into kinds of surface: its concrete path (smooth,
+    brighter) is mostly one region of its own, not part of the grass around it. (Its mud and
+    puddles, as rough and dark as the grass here, may share the grass's kind.)"""
+    from annotator.scan_geometry import ScanGeometry
+
+    prepared, truth, _ = demo
+    stuff = ScanGeometry.of(prepared).stuff
+    proj = prepared.projection
+    truth_pix = np.where(proj.filled, truth[np.where(proj.filled, proj.owner, 0)], 0)
+    assert 2 <= stuff.kinds.max() <= 4
+    for cls in (CONCRETE,):
+        patch = truth_pix == cls
+        ids, counts = np.unique(stuff.regions[patch], return_counts=True)
+        best = ids[np.argmax(counts)]
+        region = stuff.regions == best
+        assert best > 0 and (region & patch).sum() / region.sum() > 0.9, cls  # the region is that class
+        assert (region & patch).sum() / patch.sum() > 0.5, cls  # and holds most of it
