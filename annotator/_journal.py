@@ -25,16 +25,14 @@ import os
 import struct
 import zlib
 from pathlib import Path
-from typing import TYPE_CHECKING, Optional
+from typing import Optional
 
 import numpy as np
 import numpy.typing as npt
 
 from .core.atomic import atomic_write_bytes
 from .core.errors import FileAccessError
-
-if TYPE_CHECKING:
-    from .session import Edit, History
+from .history import Edit, History
 
 MAGIC = b"LAJ2"  # LAJ1 journals (no authors) are started afresh; their labels are untouched
 EDIT, UNDO, REDO, UNDONE = 0, 1, 2, 3  # UNDONE: an entry of the redo stack, as a compacted journal lists it
@@ -84,8 +82,6 @@ def parse_record(body: bytes, num_points: int) -> tuple[int, int, int, "Edit"]:
     """(kind, labels crc after it, back, edit) of one record body; ``BadRecord`` unless every field
     fits: a known kind, a body exactly as long as its point count says, point indices inside
     ``0..num_points-1`` and strictly increasing (as every edit's are)."""
-    from .session import Edit
-
     if len(body) < _BODY.size:
         raise BadRecord("record shorter than its fixed fields")
     kind, n, after_crc, back = _BODY.unpack_from(body)
@@ -123,8 +119,6 @@ def _replay(replay: "History", kind: int, back: int, edit: "Edit") -> None:
 def _bridge(done: list["Edit"], labels: npt.NDArray[np.uint32]) -> Optional["Edit"]:
     """The edit from the labels the ``done`` edits leave to ``labels``, on the points they touch (None
     when they agree): what records lost past a tear did, so that undoing through the history stays exact."""
-    from .session import Edit
-
     if not done:
         return None
     idx = np.concatenate([e.indices for e in done])[::-1]
@@ -193,8 +187,6 @@ class Journal:
         fit the labels (another tool wrote them) gives no history. With ``write`` the journal is
         then rewritten compactly; a journal that cannot be read raises ``FileAccessError``.
         """
-        from .session import History
-
         self.check()
         try:
             data = self.path.read_bytes()

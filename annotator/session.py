@@ -22,7 +22,7 @@ import threading
 import traceback
 import weakref
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Collection, Optional, Protocol
 
@@ -35,6 +35,7 @@ from .candidates import Click
 from .core.errors import AnnotatorError, SaveError
 from .core.labels import instance_of, pack_labels, read_labels, semantic_of, write_labels
 from .core.scan import Scan
+from .history import Edit, History  # re-exported: `from annotator.session import Edit, History` stays
 from .io import default_label_path, load_scan
 from .prepared import PreparedScan, check_preset, default_preset
 
@@ -80,106 +81,10 @@ class Segmenter(Protocol):
 
     def predict(self, prepared: PreparedScan, preset: str, positive: npt.ArrayLike, negative: npt.ArrayLike = (), *,
                 new: Optional[Click] = None, box: Optional[tuple[int, int, int, int]] = None,
-                state=None) -> "Segmentation":
+                state=None, suggested: Optional[npt.NDArray[np.int32]] = None) -> "Segmentation":
         """Ranked (H, W) candidate masks from (K, 2) (row, col) pixel prompts (``Segmentation``);
-        with ``state`` (the previous prompt's), ``new`` is the click this prompt adds to it."""
-
-
-@dataclass(frozen=True)
-class Edit:
-    """One reversible change: the points it touched, their labels before and after, who made it."""
-
-    indices: npt.NDArray[np.int64]
-    before: npt.NDArray[np.uint32]
-    after: npt.NDArray[np.uint32]
-    description: str = ""
-    author: str = ""  # "" for edits of the API and CLI; the app names each tab
-
-    @property
-    def size(self) -> int:
-        return len(self.indices)
-
-    @property
-    def nbytes(self) -> int:
-        return self.indices.nbytes + self.before.nbytes + self.after.nbytes
-
-    def copy(self) -> "Edit":
-        return Edit(self.indices.copy(), self.before.copy(), self.after.copy(), self.description, self.author)
-
-    def only(self, keep: npt.NDArray[np.bool_]) -> "Edit":
-        """This edit restricted to the points where ``keep`` is True."""
-        return Edit(self.indices[keep], self.before[keep], self.after[keep], self.description, self.author)
-
-
-@dataclass
-class History:
-    """Undo and redo stacks of edits, bounded in count and in bytes: the oldest edits drop off.
-
-    Several people may edit one scan: each undoes and redoes their own edits (``latest``),
-    and a new edit ends only its author's redo. The byte bound matters on big scans: one
-    accept on a 2 M-point scan can change 1.2 M points, 19 MB of history.
-    """
-
-    limit: int = 500
-    max_bytes: int = 256 << 20
-    done: list[Edit] = field(default_factory=list)
-    undone: list[Edit] = field(default_factory=list)
-
-    def push(self, edit: Edit) -> None:
-        self.done.append(edit)
-        self.undone[:] = [e for e in self.undone if e.author != edit.author]
-        self.trim()
-
-    def trim(self) -> None:
-        """Drop the oldest done edits beyond ``limit`` or ``max_bytes`` (the newest always stays)."""
-        del self.done[: max(0, len(self.done) - self.limit)]
-        total = self.nbytes
-        drop = 0
-        while total > self.max_bytes and drop < len(self.done) - 1:
-            total -= self.done[drop].nbytes
-            drop += 1
-        del self.done[:drop]
-        while total > self.max_bytes and len(self.undone) > 1:  # redo goes too, oldest first
-            total -= self.undone.pop(0).nbytes
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes the edits of both stacks hold."""
-        return sum(e.nbytes for e in self.done) + sum(e.nbytes for e in self.undone)
-
-    def undo_at(self, k: int, reverted: npt.NDArray[np.bool_]) -> Edit:
-        """Move ``done[k]`` to the redo stack, reverted on the ``reverted`` of its points; returns that part.
-
-        Its other points were relabelled by later edits: the first of those now starts from
-        the label before ``done[k]``, so undoing it later never brings this edit back.
-        """
-        full = self.done.pop(k)
-        part = full.only(reverted)
-        remaining, values = full.indices[~reverted], full.before[~reverted]  # sorted, as edits' indices are
-        for later in self.done[k:]:
-            if not remaining.size:
-                break
-            hit = np.isin(later.indices, remaining)
-            if hit.any():
-                later.before[hit] = values[np.searchsorted(remaining, later.indices[hit])]
-                rest = ~np.isin(remaining, later.indices[hit])
-                remaining, values = remaining[rest], values[rest]
-        self.undone.append(part)
-        return part
-
-    def redo_at(self, k: int, applied: npt.NDArray[np.bool_]) -> Edit:
-        """Move ``undone[k]`` back to the top of the done stack, kept on its ``applied`` points; returns that part."""
-        part = self.undone.pop(k).only(applied)
-        self.done.append(part)
-        return part
-
-    @staticmethod
-    def latest(stack: list[Edit], others: Collection[str]) -> Optional[int]:
-        """Index of the newest edit in ``stack`` not made by one of ``others``, or None."""
-        for k in range(len(stack) - 1, -1, -1):
-            if stack[k].author not in others:
-                return k
-        return None
+        with ``state`` (the previous prompt's), ``new`` is the click this prompt adds to it;
+        ``suggested``: (H, W) suggested class of the unlabelled pixels, when known."""
 
 
 def _edit(method):
@@ -274,6 +179,7 @@ class Session:
         self._listeners: list[Callable[[int], None]] = []
         self._prompts: "weakref.WeakSet[Prompt]" = weakref.WeakSet()
         self._retired = False
+        self._suggestions = None  # (revision, annotator.suggest.Suggestions) of the last suggest()
 
     @classmethod
     def open(cls, path: str | Path, *, preset: Optional[str] = None, sensor=None, labels: "str | Path | None" = None,
@@ -363,8 +269,25 @@ class Session:
         """Ranked candidates of (K, 2) (row, col) pixel prompts; ``to_points`` makes one a 3D mask.
 
         ``state``: the refinement state of the previous prompt (``Segmentation.state``), which
-        this one extends by the click ``new``."""
-        return self.segmenter.predict(self.prepared, self.preset, positive, negative, new=new, box=box, state=state)
+        this one extends by the click ``new``. When suggestions for the current labels are at
+        hand (``suggest()`` ran since the last edit), the segmenter sees them too."""
+        suggested = self.suggested_image()
+        extra = {"suggested": suggested} if suggested is not None else {}
+        return self.segmenter.predict(self.prepared, self.preset, positive, negative, new=new, box=box, state=state,
+                                      **extra)
+
+    def suggested_image(self) -> Optional[npt.NDArray[np.int32]]:
+        """(H, W) int32 suggested semantic id of each unlabelled pixel owner (0 elsewhere), from the
+        suggestions of the current labels; None when ``suggest()`` has not run since the last edit."""
+        with self._lock:
+            cached, revision = self._suggestions, self.revision
+            if cached is None or cached[0] != revision:
+                return None
+            labels = self.labels
+            proj = self.projection
+            owner = np.where(proj.filled, proj.owner, 0)
+            take = proj.filled & (labels[owner] == 0)
+            return np.where(take, cached[1].labels[owner], 0).astype(np.int32)
 
     def to_points(self, mask2d: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
         """(N,) points of an (H, W) range-image mask, occlusion-aware (``backproject``)."""
@@ -578,6 +501,45 @@ class Session:
         ids, counts = np.unique(sem, return_counts=True)
         return {int(i): int(c) for i, c in zip(ids, counts)}
 
+    # -- suggestions --------------------------------------------------------------------
+    def suggest(self, *, extra: tuple = ()) -> tuple[npt.NDArray[np.uint32], npt.NDArray[np.float32]]:
+        """(N,) uint32 suggested semantic ids and (N,) float32 confidences for the unlabelled points,
+        from a model of this scan's labels (and ``extra`` ``annotator.suggest.TrainingSamples`` of
+        other scans); 0 where there is none. Changes nothing; the model is trained outside the
+        lock and kept until the labels change."""
+        from .suggest import suggest
+
+        with self._lock:
+            labels, revision = self.labels.copy(), self.revision
+            cached = self._suggestions
+        if cached is not None and cached[0] == revision and not extra:
+            return cached[1].labels, cached[1].confidence
+        result = suggest(self.prepared, labels, extra=extra)
+        if not extra:
+            with self._lock:
+                self._suggestions = (revision, result)
+        return result.labels, result.confidence
+
+    @_edit
+    def accept_suggestions(self, suggested: npt.ArrayLike, confidence: npt.ArrayLike, *, min_confidence: float = 0.5,
+                           semantic: Optional[int] = None, author: str = "") -> Edit:
+        """Label the unlabelled points whose suggestion (``suggest()``) reaches ``min_confidence``
+        (only those of class ``semantic`` when given) as one undoable edit; labelled points, also
+        those labelled since the suggestion was made, keep their label."""
+        suggested = np.asarray(suggested, np.uint32)
+        confidence = np.asarray(confidence, np.float32)
+        if suggested.shape != self.labels.shape or confidence.shape != self.labels.shape:
+            raise AnnotatorError(f"suggestions have {suggested.shape[0]} entries, the scan {len(self.labels)} points")
+        take = (suggested != 0) & (confidence >= min_confidence)
+        if semantic is not None:
+            take &= semantic_of(suggested) == semantic
+        if self.classes is not None:
+            take &= np.isin(semantic_of(suggested), list(self.classes))
+        what = "suggestions" if semantic is None else f"suggestions of class {semantic}"
+        with self._lock:
+            idx = np.flatnonzero(take & (self.labels == 0))
+            return self._apply(idx, suggested[idx], f"accept {what}", author)
+
     # -- internals ----------------------------------------------------------------------
     def _indices(self, mask: npt.ArrayLike) -> npt.NDArray[np.int64]:
         arr = np.asarray(mask)
@@ -667,6 +629,22 @@ class Prompt:
                 return None
             self._show((self.shown + 1) % len(self.candidates))
             return self.mask
+
+    def choose(self, k: int) -> npt.NDArray[np.bool_]:
+        """Show candidate ``k`` of the last click (0 = the best; the candidates are distinct, IoU
+        <= 0.95 between any two); the next click refines it. Returns its (N,) mask."""
+        with self._lock:
+            if not 0 <= k < len(self.candidates):
+                raise AnnotatorError(f"no candidate {k + 1}: the last click gave {len(self.candidates)}")
+            self._show(k)
+            return self.mask
+
+    def candidate_points(self, k: int) -> npt.NDArray[np.bool_]:
+        """(N,) points of candidate ``k`` (for previews; what is shown does not change)."""
+        with self._lock:
+            if not 0 <= k < len(self.candidates):
+                raise AnnotatorError(f"no candidate {k + 1}: the last click gave {len(self.candidates)}")
+            return self.session.to_points(self.candidates[k].mask)
 
     def undo_click(self) -> Optional[npt.NDArray[np.bool_]]:
         """Take the last click back (decoded afresh); returns the mask, None when no positive is left."""

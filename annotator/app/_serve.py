@@ -1,4 +1,8 @@
-"""``annotator serve PATH``: label a scan, a folder or a dataset in the browser."""
+"""``annotator serve PATH``: label a scan, a folder or a dataset in the browser.
+
+The app's own sub-command: ``annotator.cli`` registers it beside ``annotator/commands/``
+(the commands never import the app, nor the app the commands).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +11,12 @@ import sys
 import time
 from pathlib import Path
 
+from .._stop import STOP
 from ..core.errors import AnnotatorError
+from ..core.lock import file_lock, folder_lock, writer_lock
+from ..core.sensors import unfitted_warning
+from ._guard import is_loopback
+from ._server import AnnotationApp, check_bind, limit_malloc_arenas
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -51,8 +60,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Serve until SIGINT or SIGTERM: either, at any moment, ends in a clean stop that saves every edit
     (exit 0), or names the edits it could not save and the recovery file that holds them (exit 2)."""
-    from .._stop import STOP
-
     try:
         return _serve(args, STOP.install())
     finally:
@@ -60,11 +67,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace, stop) -> int:
-    from ..app import AnnotationApp
-    from ..app._guard import is_loopback
-    from ..app._server import check_bind, limit_malloc_arenas
-    from ..core.lock import file_lock, folder_lock, writer_lock
-
     limit_malloc_arenas()
     # Everything a user can get wrong fails here, in one line, before the URL is printed.
     check_bind(args.host, args.port)
@@ -106,8 +108,6 @@ def _serve(args: argparse.Namespace, stop) -> int:
 
 
 def _warn_unfitted(app) -> None:
-    from ..core.sensors import unfitted_warning
-
     first = app.workspace.session(0)
     shows_reflectivity = bool(set(first.preset) & set("ne"))  # the warning is about what reflectivity shows
     unfitted = unfitted_warning(first.prepared.profile) if shows_reflectivity else None
