@@ -106,7 +106,6 @@ class Workspace:
             check against, and the demo is labelled from scratch.
         prelabel_model: a pre-label model file (``annotator train``) for ``prelabel``; without
             one (or while the file does not exist yet) ``prelabel`` makes zero-shot proposals.
-
         read_only: sessions refuse every edit and nothing is written (another process holds
             the labels: ``serve --read-only``).
         prompt_slots: how many prompts segment at once (``prompt_slot``; default: one per core).
@@ -155,6 +154,7 @@ class Workspace:
         self._lock = threading.RLock()
         self._failed: dict[int, tuple[tuple, AnnotatorError]] = {}  # frame -> (its files' stamps, why it failed)
         self._recovery_name = _recovery.new_path()
+        self._recovery_lock = threading.Lock()
         self.recovery_path: Optional[Path] = None  # this run's recovery file while it holds unsaved labels
         # where the dataset itself keeps each frame's labels (None: no import)
         self._own_labels: Optional[list[Path]] = None
@@ -211,10 +211,11 @@ class Workspace:
                 error = self._fail(i, exc)
                 with self._lock:
                     self._failed[i] = (self._stamps(i), error)
-                raise error from None if isinstance(exc, AnnotatorError) else exc
+                if error is exc:
+                    raise
+                raise error from exc
             with self._lock:
                 self._failed.pop(i, None)
-            with self._lock:
                 self._sessions[i] = session
                 self._evict(keep_frame=i)
             return session
@@ -225,10 +226,13 @@ class Workspace:
             return list(self._sessions)
 
     def _stamps(self, i: int) -> tuple:
-        """(size, mtime) of frame ``i``'s scan and label files: a failed frame is tried again when they change."""
+        """(size, mtime, inode) of frame ``i``'s scan, label and journal files: a failed frame is tried
+        again when one of them changes."""
+        from ._journal import journal_path
+
         frame = self.dataset.frames[i]
         out = []
-        for path in (frame.scan_path, frame.label_path):
+        for path in (frame.scan_path, frame.label_path, journal_path(frame.label_path)):
             try:
                 st = path.stat()
                 out.append((st.st_size, st.st_mtime_ns, st.st_ino))
@@ -545,12 +549,13 @@ class Workspace:
 
     def _keep_for_recovery(self, failed: list[Session]) -> None:
         """Write the labels of ``failed`` sessions to the recovery file (remove it when there are none)."""
-        if not failed:
-            _recovery.remove(self.recovery_path)
-            self.recovery_path = None
-            return
-        frames = [(s.label_path, s.scan.path or s.label_path, s.labels_copy()) for s in failed]
-        self.recovery_path = _recovery.write(self._recovery_name, frames, self.recovery_path)
+        with self._recovery_lock:  # the retry thread and close() may both get here
+            if not failed:
+                _recovery.remove(self.recovery_path)
+                self.recovery_path = None
+                return
+            frames = [(s.label_path, s.scan.path or s.label_path, s.labels_copy()) for s in failed]
+            self.recovery_path = _recovery.write(self._recovery_name, frames, self.recovery_path)
 
     def recoveries(self) -> list[tuple[Path, list[tuple[int, "_recovery.Entry", np.ndarray]]]]:
         """Recovery files of earlier runs holding labels of this workspace's frames: (file, [(frame,
