@@ -1,8 +1,10 @@
 """Labels the machine offers on one scan, for a person to keep or to name.
 
 - ``prelabels``: a trained pre-label model's labels (``annotator.prelabel``), else zero-shot
-  proposals (``annotator.proposals``): the ground with the ontology's ground class, the rest
-  as clusters (SAM-trimmed when the segmenter is SAM) left for a person to name;
+  proposals (``annotator.proposals``): the ground split by kind of surface, the rest as
+  clusters (SAM-trimmed when the segmenter is SAM), each named by the suggestions of the
+  scan's labels once two classes are labelled (``Session.suggest``), else the ground by the
+  ontology's ground classes and the rest left for a person to name;
 - ``carried_objects``: after labels were carried onto a scan (``Workspace.propagate_next``),
   each carried thing prompts SAM (click + box) on that scan, so it comes back as the whole
   object with its class and instance, for a person to accept.
@@ -63,7 +65,9 @@ def prelabels(session: Session, *, ontology: Optional[Ontology] = None, model=No
         return Prelabels(model.predict(session.prepared), [], f"model {model_name}")
     from .proposals import ProposalConfig, prelabels as proposal_labels, propose
 
-    proposals = propose(session.prepared, _sam_of(session), ProposalConfig(preset=session.preset), ontology=ontology)
+    suggested, _ = session.suggest()  # 0 everywhere until two classes are labelled
+    proposals = propose(session.prepared, _sam_of(session), ProposalConfig(preset=session.preset), ontology=ontology,
+                        suggested=suggested if suggested.any() else None)
     known = [p for p in proposals if p.semantic]
     unknown = [p.indices for p in proposals if not p.semantic]
     return Prelabels(proposal_labels(known, session.labels_copy()), unknown, "zero-shot proposals")

@@ -5,9 +5,9 @@ Three steps, all on the scan's range image (``PreparedScan.projection``)::
     proposals = propose(prepared, segmenter, ProposalConfig())   # segmenter None: geometry only
     labels = prelabels(proposals, session_labels)                  # accepted labels stay as they are
 
-1. *Ground*: :func:`annotator.regions.ground_pixels` (the column walk; on RELLIS-3D 000104 it
-   scores ground IoU 0.914 against Patchwork++'s 0.885, so Patchwork++ is not used, see
-   ``bench/proposals.py``), one proposal.
+1. *Ground*: :func:`annotator.regions.ground_pixels` (the column walk; ``bench/proposals.py``
+   compares it with Patchwork++), split into regions of one kind of surface
+   (``ScanGeometry.stuff``: texture, levelness, reflectivity), one proposal per region.
 2. *Clusters*: the non-ground pixels split by the Bogoslavskyi-Stachniss angle test
    (:func:`annotator.regions.region_labels`, here at ``angle_deg``), one proposal per
    cluster of at least ``min_points`` points.
@@ -17,12 +17,14 @@ Three steps, all on the scan's range image (``PreparedScan.projection``)::
    masks, the one with the highest pixel IoU with the cluster; when that IoU reaches
    ``min_agreement`` the proposal becomes the cluster's pixels inside SAM's mask (SAM trims,
    it never adds: its masks reach past the cluster into the neighbours), else the cluster
-   stands as it was. The IoU is the proposal's score either way. On RELLIS-3D 000104 SAM
-   mostly acts as a confidence test: the clusters it agrees with are the pure ones (0.958
-   before trimming, 0.963 after), the others 0.85.
+   stands as it was. The IoU is the proposal's score either way (SAM mostly acts as a
+   confidence test: the clusters it agrees with are the pure ones).
 
-Every point lies in at most one proposal. Things get class 0 ("unknown") until a person
-names them; the ground gets the ontology's ground class when it has only one, else 0.
+Every point lies in at most one proposal. With suggestions of the scan's labels
+(``Session.suggest``) each proposal takes the suggested class of most of its points. Without,
+things get class 0 ("unknown") until a person names them; the ground regions get the
+ontology's ground class when it has only one, else its smooth and rough ground classes for the
+smoothest and roughest kinds (``ground_names``), 0 for the kinds between.
 """
 
 from __future__ import annotations
@@ -121,42 +123,35 @@ def ground_class_guess(ontology: Optional[Ontology]) -> int:
 
 
 def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
-            config: ProposalConfig = ProposalConfig(), *, ontology: Optional[Ontology] = None) -> list[Proposal]:
-    """Zero-shot proposals of one scan: the ground, then clusters best first (disjoint).
+            config: ProposalConfig = ProposalConfig(), *, ontology: Optional[Ontology] = None,
+            suggested: Optional[npt.NDArray[np.uint32]] = None) -> list[Proposal]:
+    """Zero-shot proposals of one scan: the ground's regions of one kind of surface, largest
+    first, then clusters best first (disjoint).
 
     Args:
         prepared: the scan with its projection.
         segmenter: SAM on the scan's windows (``annotator.segmenter.SamSegmenter``), or None
             for geometry only.
         config: thresholds.
-        ontology: for the ground's class guess (see :func:`ground_class_guess`).
+        ontology: names the ground: its one ground class, or its smooth and rough ground
+            classes for the smoothest and roughest kinds (``ground_names``).
+        suggested: (N,) suggested semantic ids of the points (``Session.suggest``): a proposal
+            most of whose points have one suggested class is named so, whatever else.
     """
     if not 0.0 < config.angle_deg < 90.0:
         raise AnnotatorError(f"angle_deg must lie in (0, 90), not {config.angle_deg}")
     preset = check_preset(config.preset)
     proj = prepared.projection
-    points = prepared.scan.points
     ranges = prepared.ranges
-    filled = proj.filled
     geometry = ScanGeometry.of(prepared)
-    ground = geometry.ground  # the segmenter's ground too
-    out: list[Proposal] = []
-    ground_idx = np.flatnonzero(proj.points_in(ground & filled))
-    if len(ground_idx):
-        semantic = config.ground_class if config.ground_class is not None else ground_class_guess(ontology)
-        out.append(Proposal(ground_idx, "ground", int(semantic), config.geometry_score))
-
+    out = _ground_proposals(prepared, geometry, config, ontology)
     clusters = _clusters(prepared, geometry, config)
     if clusters is None:
-        return out
+        return _named(out, suggested)
     seg, ids = clusters
     refine = segmenter is not None and config.refine
-    # every point's cluster: its pixel's, when its range agrees with the pixel's owner
-    # (backproject's rule); grouped once for all clusters
-    point_seg = np.zeros(len(points), np.int64)
-    point_seg[backproject(filled, proj, ranges)] = 1
-    ok = point_seg > 0
-    point_seg[ok] = seg[proj.pixel_row[ok], proj.pixel_col[ok]]
+    # every point's cluster (``_point_segments``), grouped once for all clusters
+    point_seg = _point_segments(prepared, seg)
     order = np.argsort(point_seg, kind="stable")
     bounds = np.searchsorted(point_seg[order], np.r_[ids, ids + 1])
     members = {int(sid): order[a:b] for sid, a, b in zip(ids, bounds[: len(ids)], bounds[len(ids):])}
@@ -177,7 +172,91 @@ def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
                     refined = True
         if len(idx) >= config.min_points:
             things.append(Proposal(np.sort(idx), kind, 0, float(score), refined))
-    return out + sorted(things, key=lambda p: (-p.score, -len(p)))  # best first; ties: larger first
+    return _named(out + sorted(things, key=lambda p: (-p.score, -len(p))), suggested)  # ties: larger first
+
+
+def _ground_proposals(prepared: PreparedScan, geometry: ScanGeometry, config: ProposalConfig,
+                      ontology: Optional[Ontology]) -> list[Proposal]:
+    """One proposal per region of one kind of ground (``ScanGeometry.stuff``), largest first, never the
+    whole mixed ground as one; a region of fewer than ``min_points`` points joins the nearest larger one."""
+    proj = prepared.projection
+    regions = np.where(geometry.ground & proj.filled, geometry.stuff.regions, 0)
+    region_kind = np.zeros(int(regions.max()) + 1, np.int64)
+    region_kind[regions.ravel()] = geometry.stuff.kinds.ravel()  # one kind per region
+    counts = np.bincount(_point_segments(prepared, regions), minlength=len(region_kind))
+    counts[0] = 0
+    small = (counts < config.min_points)[regions] & (regions > 0)
+    if small.any() and (~small & (regions > 0)).any():
+        regions = _nearest_large(regions, small)
+    point_region = _point_segments(prepared, regions)
+    names = ground_names(geometry, ontology, config.ground_class)
+    order = np.argsort(point_region, kind="stable")
+    counts = np.bincount(point_region, minlength=len(region_kind))
+    starts = np.r_[0, np.cumsum(counts)]
+    out = []
+    for r in np.argsort(counts[1:], kind="stable")[::-1] + 1:
+        if counts[r] == 0:
+            break
+        idx = np.sort(order[starts[r]: starts[r + 1]])
+        out.append(Proposal(idx, "ground", int(names.get(int(region_kind[r]), 0)), config.geometry_score))
+    return out
+
+
+def _nearest_large(regions: npt.NDArray[np.int32], small: BoolImage) -> npt.NDArray[np.int32]:
+    """``regions`` with the ``small`` pixels given the region of the nearest pixel outside them."""
+    keep = (regions > 0) & ~small
+    _, nearest = cv2.distanceTransformWithLabels((~keep).astype(np.uint8), cv2.DIST_L2, 3,
+                                                 labelType=cv2.DIST_LABEL_PIXEL)
+    rows, cols = np.nonzero(keep)
+    lookup = np.zeros(int(nearest.max()) + 1, np.int32)
+    lookup[nearest[rows, cols]] = regions[rows, cols]
+    out = regions.copy()
+    out[small] = lookup[nearest[small]]
+    return out
+
+
+def ground_names(geometry: ScanGeometry, ontology: Optional[Ontology], ground_class: Optional[int] = None
+                 ) -> dict[int, int]:
+    """Kind of ground (``ScanGeometry.stuff.kinds``) -> raw class id for zero-shot pre-labels: every kind
+    ``ground_class`` when given or the ontology's one ground class; else, with the ontology's
+    ``ground_kinds``, its smooth class for the smoothest kind (lowest mean texture) and its rough class
+    for the roughest; the kinds between stay unknown (0), for a person to name."""
+    kinds = geometry.stuff.kinds
+    present = [k for k in range(1, int(kinds.max()) + 1) if (kinds == k).any()]
+    single = ground_class if ground_class is not None else ground_class_guess(ontology)
+    if single or ontology is None or len(present) < 2 or not ontology.ground_kinds:
+        return {k: int(single) for k in present}
+    texture = geometry.surface_images["texture"]
+    by_texture = sorted(present, key=lambda k: float(np.mean(texture[kinds == k])))
+    names = {k: 0 for k in present}
+    names[by_texture[0]] = ontology.ground_kinds.get("smooth", 0)
+    names[by_texture[-1]] = ontology.ground_kinds.get("rough", 0)
+    return names
+
+
+def _point_segments(prepared: PreparedScan, segments: npt.NDArray[np.int32]) -> npt.NDArray[np.int64]:
+    """(N,) segment of every point: its pixel's, when its range agrees with the pixel's owner
+    (``backproject``'s rule); 0 elsewhere."""
+    proj = prepared.projection
+    out = np.zeros(len(prepared.scan), np.int64)
+    out[backproject(proj.filled, proj, prepared.ranges)] = 1
+    ok = out > 0
+    out[ok] = segments[proj.pixel_row[ok], proj.pixel_col[ok]]
+    return out
+
+
+def _named(proposals: list[Proposal], suggested: Optional[npt.NDArray[np.uint32]]) -> list[Proposal]:
+    """Each proposal named by the suggested class of most of its points, when there is one."""
+    if suggested is None:
+        return proposals
+    out = []
+    for p in proposals:
+        votes = np.bincount(np.asarray(suggested, np.int64)[p.indices] & 0xFFFF)
+        votes[0] = 0
+        if votes.size and votes.max() > 0.5 * len(p):
+            p = Proposal(p.indices, p.kind, int(votes.argmax()), p.score, p.refined)
+        out.append(p)
+    return out
 
 
 def refine_region(prepared: PreparedScan, segmenter: "SamSegmenter", region: BoolImage,

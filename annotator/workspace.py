@@ -401,11 +401,16 @@ class Workspace:
         return Prelabelled(edit, found.to_name, found.source)
 
     def propagate_next(self, i: int, *, author: str = "") -> Propagated:
-        """Carry frame ``i``'s labels to the next frame of its sequence through their poses
-        (``annotator.propagation``), as one pre-label edit there (its unlabelled points only)."""
-        there = i + 1
-        if there >= len(self) or self.frames[there].sequence != self.frames[i].sequence:
+        """Carry frame ``i``'s labels to the next frame of its sequence (``propagate``)."""
+        if i + 1 >= len(self) or self.frames[i + 1].sequence != self.frames[i].sequence:
             raise AnnotatorError("this is the last scan of its sequence: nothing to propagate to")
+        return self.propagate(i, i + 1, author=author)
+
+    def propagate(self, i: int, there: int, *, author: str = "") -> Propagated:
+        """Carry frame ``i``'s labels to frame ``there`` of the same sequence through their poses
+        (``annotator.propagation``), as one pre-label edit there (its unlabelled points only)."""
+        if not 0 <= there < len(self) or there == i or self.frames[there].sequence != self.frames[i].sequence:
+            raise AnnotatorError(f"frame {there} is not another frame of frame {i}'s sequence")
         pose_here, pose_there = self.dataset.pose(i), self.dataset.pose(there)
         if pose_here is None or pose_there is None:
             raise AnnotatorError("the sequence has no poses.txt: labels cannot be carried between scans")

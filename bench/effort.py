@@ -23,7 +23,14 @@ the budget (120 actions) it repeats:
    accepts them (one key), else each class of them that is (the class chosen, then the key).
 
 Costs: click 1, accept 1, undo 1, polygon vertex 1, polygon close 1, class change 1, protection
-toggle 1, candidate pick 1, suggestions accept 1. Reported per scan and workflow: actions to 80/90/95 %, accuracy
+toggle 1, candidate pick 1, suggestions accept 1, propagate 1.
+
+``--sequence``: a demo sequence (seed 3, held out; ``--frames`` frames) labelled as a person with
+keyframes every ``--keyframes`` frames would: keyframe 0 from scratch, each later keyframe
+starting from the previous one's labels carried to it (``Workspace.propagate``, one action), both
+by the ``ours`` labeller to 95 %; the frames between take the keyframes' labels as batch
+propagation does (``annotator.propagation.propagate_scan``, nearer keyframe first, no action) and
+the labeller fixes those still below 95 %. Reported: actions per keyframe and per frame. Reported per scan and workflow: actions to 80/90/95 %, accuracy
 after 10/30/60 actions, mIoU at the end, and per-class IoU after 30 actions. Scans and their
 roles (fit / report) come from ``bench/splits.py``.
 
@@ -358,6 +365,68 @@ def class_table(runs: list[Run], names: dict[str, dict[int, str]]) -> str:
     return "\n".join(out)
 
 
+def sequence(args, segmenter) -> None:
+    """The ``--sequence`` mode (see the module docstring)."""
+    from annotator.cli import main as cli
+    from annotator.io import load_scan
+    from annotator.propagation import keyframe_points, propagate_scan
+    from annotator.workspace import Workspace
+
+    from _protocol import BenchScan
+
+    root = Path(tempfile.gettempdir()) / f"effort_seq3_{args.frames}"
+    if not (root / "sequences" / "00" / "velodyne" / f"{args.frames - 1:06d}.bin").exists():
+        cli(["demo-data", str(root), "--frames", str(args.frames), "--seed", "3"])
+    labels_dir = Path(tempfile.mkdtemp(prefix="effort-seq-"))
+    ws = Workspace(root, labels_dir=labels_dir, segmenter=segmenter, autosave=True)
+    keys = list(range(0, len(ws), args.keyframes))
+    actions: dict[int, int] = {}
+    accuracy: dict[int, float] = {}
+
+    def bench_scan(i: int) -> BenchScan:
+        truth = semantic_of(load_scan(ws.frames[i].scan_path).labels)
+        return BenchScan(f"demo-seq3/{i:06d}", ws.session(i).prepared, truth, ontology="rellis")
+
+    def label(i: int, start: int) -> None:
+        s = ws.session(i)
+        for k in segmenter.encode_order(s.prepared, s.preset):
+            segmenter.encode_view(s.prepared, s.preset, k)
+        segmenter.prepare_geometry(s.prepared, s.preset)
+        labeller = Labeller(bench_scan(i), s, "ours", args.budget + start)
+        labeller.actions = start
+        run = labeller.label(0.95)
+        actions[i], accuracy[i] = run.curve[-1][0], run.curve[-1][1]
+        print(f"  frame {i}: {actions[i]} actions, accuracy {accuracy[i]:.3f}", file=sys.stderr)
+
+    for n, k in enumerate(keys):
+        if n:
+            ws.propagate(keys[n - 1], k)  # the person's one action: carry the last keyframe here
+        label(k, 1 if n else 0)
+    for i in range(len(ws)):
+        if i in keys:
+            continue
+        nearer = sorted(keys, key=lambda k: abs(k - i))[:2]
+        carried = [keyframe_points(ws.session(k).scan.points, ws.session(k).scan.valid, ws.session(k).labels_copy(),
+                                   ws.dataset.pose(k)) for k in nearer]
+        s = ws.session(i)
+        got, _ = propagate_scan(carried, s.scan.points, s.scan.valid, ws.dataset.pose(i))
+        s.prelabel(got, description="batch propagation")
+        bs = bench_scan(i)
+        accuracy[i] = Labeller(bs, s, "ours", 0).accuracy()
+        if accuracy[i] < 0.95:
+            label(i, 0)
+        else:
+            actions[i] = 0
+        print(f"  frame {i}: propagated, accuracy {accuracy[i]:.3f}, {actions[i]} actions", file=sys.stderr)
+    ws.close()
+    total = sum(actions.values())
+    print(f"| frame | {' | '.join(str(i) for i in range(len(ws)))} | per frame |")
+    print(f"|---|{'---|' * len(ws)}---|")
+    print("| keyframe | " + " | ".join("yes" if i in keys else "" for i in range(len(ws))) + " | |")
+    print("| actions | " + " | ".join(str(actions[i]) for i in range(len(ws))) + f" | {total / len(ws):.2f} |")
+    print("| accuracy | " + " | ".join(f"{accuracy[i]:.3f}" for i in range(len(ws))) + " | |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--only", help="substring of the scan names to run")
@@ -367,12 +436,17 @@ def main() -> None:
     ap.add_argument("--demo-frames", type=int, default=2)
     ap.add_argument("--json", help="write every run (curves and steps) here")
     ap.add_argument("--steps", action="store_true", help="print each run's steps")
+    ap.add_argument("--sequence", action="store_true", help="a demo sequence with keyframes (see above)")
+    ap.add_argument("--frames", type=int, default=10, help="with --sequence: frames of the sequence")
+    ap.add_argument("--keyframes", type=int, default=5, help="with --sequence: keyframe spacing")
     args = ap.parse_args()
     workflows = args.workflows.split(",")
     unknown = set(workflows) - set(WORKFLOWS)
     if unknown:
         ap.error(f"unknown workflow(s) {', '.join(sorted(unknown))}: choose from {', '.join(WORKFLOWS)}")
     segmenter = SamSegmenter(SegmenterConfig())
+    if args.sequence:
+        return sequence(args, segmenter)
     runs: list[Run] = []
     from annotator.core.ontology import load_ontology
 

@@ -59,9 +59,10 @@ CHOSEN_ON: dict[str, tuple[str, ...]] = {
 
 
 def role(name: str) -> Role:
-    """``"fit"`` or ``"report"`` for a bench scan name (``group/frame``); unknown scans are refused."""
+    """``"fit"`` or ``"report"`` for a bench scan name (``group/frame``; a group listed alone, such
+    as a generated sequence, covers its frames); unknown scans are refused."""
     try:
-        return SPLITS[name].role
+        return SPLITS[name].role if name in SPLITS else SPLITS[name.split("/")[0]].role
     except KeyError:
         raise KeyError(f"{name!r} is not in bench/splits.py: add it there (fit or report) before benchmarking it") from None
 

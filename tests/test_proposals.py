@@ -70,9 +70,16 @@ def test_demo_ground_and_clusters(demo):
     counted = scan.valid & (gt != 0)
     ontology = load_ontology("rellis")
     proposals = propose(demo, None, ProposalConfig(), ontology=ontology)
-    assert proposals[0].kind == "ground" and proposals[0].semantic == 0  # rellis has six ground classes
-    assert all(p.kind in ("thing", "stuff") and p.semantic == 0 and not p.refined for p in proposals[1:])
-    assert len(proposals) > 20
+    ground = [p for p in proposals if p.kind == "ground"]
+    # the ground split by kind of surface, largest first, never one mixed ground proposal
+    assert len(ground) >= 2 and proposals[: len(ground)] == ground
+    assert [len(p) for p in ground] == sorted((len(p) for p in ground), reverse=True)
+    assert len(ground[0]) < 0.5 * sum(len(p) for p in ground)
+    # rellis has six ground classes: the kinds get its smooth and rough ones (concrete, grass) or none
+    assert {p.semantic for p in ground} <= {0, 3, 23}
+    things = proposals[len(ground):]
+    assert all(p.kind in ("thing", "stuff") and p.semantic == 0 and not p.refined for p in things)
+    assert len(things) > 20
     _check_disjoint(proposals, len(scan))
     assert scan.valid[np.concatenate([p.indices for p in proposals])].all()  # no-returns stay out
     gt_ground = np.isin(gt, sorted(ontology.ground_ids))
@@ -95,9 +102,10 @@ def test_prelabels_never_overwrite_accepted_labels(demo):
     where = proposal_index(proposals, n)
     free = ~accepted
     # the ground: its class, instance 0; every other proposal its own new instance, class unknown
-    g = free & (where == 0)
+    n_ground = sum(p.kind == "ground" for p in proposals)
+    g = free & (where >= 0) & (where < n_ground)
     assert g.any() and np.all(out[g] == 3)
-    things = free & (where > 0)
+    things = free & (where >= n_ground)
     assert np.all(semantic_of(out[things]) == 0) and np.all(instance_of(out[things]) > 7)
     per = {int(k): np.unique(instance_of(out[things & (where == k)])) for k in np.unique(where[things])}
     assert all(len(v) == 1 for v in per.values())
@@ -105,11 +113,25 @@ def test_prelabels_never_overwrite_accepted_labels(demo):
     assert np.all(out[free & (where < 0)] == 0)  # no proposal: stays unlabelled
     # a second pass over its own output changes nothing: everything labelled counts as accepted
     assert np.array_equal(prelabels(proposals, out), out)
-    # a ground of unknown class is an instance of class 0 like the things, so it stays visible
+    # a ground region of unknown class is an instance of class 0 like the things, so it stays visible
     unknown = prelabels(propose(demo, None, ProposalConfig()), np.zeros(n, np.uint32))
     ground = proposals[0].indices
     assert np.all(semantic_of(unknown[ground]) == 0) and len(np.unique(instance_of(unknown[ground]))) == 1
     assert instance_of(unknown[ground])[0] > 0
+
+
+def test_proposals_are_named_by_the_suggestions(demo):
+    """With suggestions of the scan's labels, each proposal takes the class most of its points are suggested."""
+    n = len(demo.scan)
+    gt = semantic_of(demo.scan.labels)
+    plain = propose(demo, None, ProposalConfig())
+    named = propose(demo, None, ProposalConfig(), suggested=gt)  # suggestions as good as the truth
+    assert [len(p) for p in named] == [len(p) for p in plain]
+    for p in named:
+        votes = np.bincount(gt[p.indices])
+        if votes.max() > 0.5 * len(p) and votes.argmax():
+            assert p.semantic == votes.argmax()
+    assert sum(p.semantic != 0 for p in named) > 0.8 * len(named)
 
 
 def test_bad_input_is_a_one_line_error(demo):

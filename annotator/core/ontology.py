@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
@@ -29,6 +29,8 @@ class Ontology:
         ignore_training_ids: training ids left out of training and of mIoU (0).
         stuff_ids: raw ids of amorphous classes (road, grass, ...): labelled with instance 0.
         ground_ids: raw ids of the ground surface (road, grass, ...), for ground candidates.
+        ground_kinds: ``"smooth"`` / ``"rough"`` -> the raw id a zero-shot pre-label gives the
+            smoothest and the roughest kind of ground a scan splits into (e.g. concrete and grass).
     """
 
     name: str
@@ -39,6 +41,7 @@ class Ontology:
     ignore_training_ids: tuple[int, ...] = (0,)
     stuff_ids: frozenset[int] = frozenset()
     ground_ids: frozenset[int] = frozenset()
+    ground_kinds: dict[str, int] = field(default_factory=dict)
 
     def is_stuff(self, raw_id: int) -> bool:
         """True for classes labelled without instances (void and the file's ``stuff`` list)."""
@@ -110,6 +113,13 @@ class Ontology:
                     for k, v in _mapping(data, "learning_map_inv").items()}
             stuff = frozenset(_raw_id(k, "stuff") for k in _id_list(data, "stuff", ()))
             ground = frozenset(_raw_id(k, "ground") for k in _id_list(data, "ground", ()))
+            kinds_given = data.get("ground_kinds", {})
+            if not isinstance(kinds_given, dict):
+                raise ValueError("ground_kinds must be a mapping of 'smooth' / 'rough' to class ids")
+            kinds = {str(k): _raw_id(v, f"ground_kinds[{k}]") for k, v in kinds_given.items()}
+            if set(kinds) - {"smooth", "rough"}:
+                raise ValueError("ground_kinds maps 'smooth' and 'rough' to ground classes, nothing else")
+            kinds = {k: v for k, v in kinds.items() if v in ground}  # a file that narrows 'ground' drops the rest
             if "ignore_training_ids" not in data and isinstance(data.get("learning_ignore"), dict):
                 # a semantic-kitti.yaml: learning_ignore maps training ids to True when ignored
                 ignore = tuple(sorted(_training_id(k, "learning_ignore") for k, v in data["learning_ignore"].items()
@@ -133,6 +143,7 @@ class Ontology:
             ignore_training_ids=ignore,
             stuff_ids=stuff,
             ground_ids=ground,
+            ground_kinds=kinds,
         )
 
 
