@@ -359,8 +359,8 @@ class Workspace:
 
     # -- export and shutdown ----------------------------------------------------------
     def export_zip(self, *, submission: bool = False) -> bytes:
-        """SemanticKITTI-layout labels of every labelled frame as a zip, named as on disk, checked
-        against their scans and the ontology (``annotator.export``, as ``annotator export``).
+        """SemanticKITTI-layout labels of every labelled frame as a zip, named and checked against
+        their scans and the ontology as ``annotator export`` does (``annotator.export``).
 
         A frame is in the zip when its label file exists or its open session has edits; open
         sessions give their labels from memory. ``submission``: the ``predictions/`` layout, every frame.

@@ -217,8 +217,9 @@ def test_export_writes_mapped_intensity(pair, tmp_path):
     ds = open_dataset(pair["root"] / "b", str(path))
     export(ds, lambda i: read_labels(ds.frames[i].label_path), load_ontology("rellis"), tmp_path / "out", mmdet3d=True)
     records = np.fromfile(tmp_path / "out" / "sequences" / "00" / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
+    index = np.fromfile(tmp_path / "out" / "sequences" / "00" / "point_index" / "000000.index", "<u4")
     cal = calibrate(pair["b"], load_profile(path))
-    assert np.allclose(records[:, 3], np.where(cal.valid, cal.intensity, 0) / 65535.0)
+    assert np.allclose(records[:, 3], (np.where(cal.valid, cal.intensity, 0) / 65535.0)[index])  # valid points only
     assert records[:, 3].max() < 1.0 + 1e-6  # the target's stored form (raw / 65535), not 0-255
 
 

@@ -200,7 +200,7 @@ def test_export_names_match_label_files_for_a_rellis_sequence(tmp_path, rellis_b
     frame = ws.frames[0]
     assert frame.label_path == tmp_path / "labels" / "00000" / "000104.label"
     ws.session(0).assign(np.arange(10), semantic=3, instance=0)
-    assert _export_names(ws) == ["sequences/00000/labels/000104.label"]
+    assert _export_names(ws) == ["sequences/00/labels/000104.label"]  # two-digit sequences, as the readers want
     # the Velodyne layout's labels live in its own label folder, in the listing and beside a scan
     from annotator.io import default_label_path
 
@@ -223,7 +223,8 @@ def test_export_names_match_label_files_for_a_pcap_recording(tmp_path):
         ws.session(k).assign(np.flatnonzero(ws.session(k).scan.valid)[:5], semantic=3, instance=0)
     on_disk = sorted(p.name for p in (tmp_path / "labels").glob("*.label"))
     assert on_disk == [f"{stem}_000000.label", f"{stem}_000002.label"]
-    assert _export_names(ws) == [f"sequences/00/labels/{name}" for name in on_disk]
+    # exported under the six-digit names every SemanticKITTI reader accepts (annotator export's names)
+    assert _export_names(ws) == ["sequences/00/labels/000000.label", "sequences/00/labels/000002.label"]
 
 
 def test_undo_survives_a_restart_and_a_torn_journal(tmp_path):
