@@ -296,3 +296,23 @@ def test_save_checkpoint_is_atomic_and_readable(tmp_path):
     torch.save({"weights": 1}, tmp_path / "b.pt")
     with pytest.raises(AnnotatorError, match="state_dict"):
         read_checkpoint(tmp_path / "b.pt")
+
+
+def test_checkpoints_load_into_the_official_dataparallel_as_saved(frames, tmp_path):
+    """The official user.py: nn.DataParallel(SalsaNext(n)).load_state_dict(ckpt["state_dict"], strict=True);
+    our SalsaNext has the official module names and shapes, so it stands in for the official class."""
+    cfg = TrainConfig(config="rxyzi", width=32, epochs=1, minutes=0.05, crop_width=64, threads=1, log_signal=False)
+    ckpt = train(frames[:1], [], cfg, RELLIS, tmp_path / "w32.pt", log=lambda _: None)
+    saved = torch.load(tmp_path / "w32.pt", map_location="cpu")  # the official call (weights_only by default now)
+    official = torch.nn.DataParallel(SalsaNext(num_classes=RELLIS.num_training_classes, in_channels=5, width=32))
+    official.load_state_dict(saved["state_dict"], strict=True)
+    assert all(k.startswith("module.") for k in ckpt["state_dict"])
+    assert main(["export-checkpoint", str(tmp_path / "w32.pt"), "--official", "--out", str(tmp_path / "official")]) == 0
+    exported = torch.load(tmp_path / "official" / "SalsaNext", map_location="cpu")
+    assert set(exported) == {"epoch", "state_dict"}
+    official.load_state_dict(exported["state_dict"], strict=True)
+    # width 8 (the default) cannot be the official network: refused in one line, nothing written
+    train(frames[:1], [], TrainConfig(config="rxyzn", width=8, epochs=1, crop_width=64, threads=1), RELLIS,
+          tmp_path / "w8.pt", log=lambda _: None)
+    assert main(["export-checkpoint", str(tmp_path / "w8.pt"), "--official", "--out", str(tmp_path / "no")]) == 2
+    assert not (tmp_path / "no").exists()

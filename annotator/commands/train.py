@@ -14,7 +14,10 @@ def register(subparsers) -> None:
                     "written atomically after every epoch; --resume continues a killed run.")
     p.add_argument("dataset", metavar="DATASET", help="dataset folder (SemanticKITTI / RELLIS-3D layout, flat folder) or scan")
     p.add_argument("--config", default="rxyzn", help="input channels: rxyzi, rxyzn, rxyzirn or rxyzi_gau (default rxyzn)")
-    p.add_argument("--width", type=int, default=8, help="SalsaNext width, 32 = official (default 8)")
+    p.add_argument("--width", type=int, default=8,
+                   help="SalsaNext width (default 8: 423 k parameters, about 4x faster on a CPU). 32 is the official "
+                        "network: only a width-32 model (with --config rxyzi --linear-signal for the same inputs) "
+                        "loads into the official SalsaNext code (see export-checkpoint)")
     budget = p.add_argument_group("how long (one of them, or both: whichever comes first)")
     budget.add_argument("--epochs", type=int, default=None, metavar="N", help="total epochs")
     budget.add_argument("--minutes", type=float, default=None, metavar="M", help="total training minutes")

@@ -5,12 +5,13 @@
 - ``train`` / ``TrainConfig``: crops, augmentations, weighted CE + Lovasz, resumable checkpoints;
 - ``Prelabeler(path).predict(prepared)``: per-point raw label ids (onnxruntime by default);
 - ``export_onnx``, ``load_model``, ``load_weights`` (official ``module.`` checkpoints too);
+  ``official_checkpoint``: a checkpoint as the official SalsaNext code loads it;
 - ``knn_labels``: RangeNet++ KNN post-processing, so points hidden by the projection get labels.
 """
 
 from ._channels import INPUT_CONFIGS, Normalization, channel_images
-from ._checkpoint import (ModelSpec, load_model, load_weights, official_state_dict, read_checkpoint, save_checkpoint,
-                          spec_of)
+from ._checkpoint import (ModelSpec, load_model, load_weights, official_checkpoint, official_state_dict, read_checkpoint,
+                          save_checkpoint, spec_of)
 from ._knn import knn_labels
 from ._loss import class_gaussian_nll, class_weights, lovasz_softmax, segmentation_loss
 from ._model import ResBlock, ResContextBlock, SalsaNext, UpBlock, count_parameters
@@ -20,7 +21,7 @@ from ._train import LabelledFrame, TrainConfig, evaluate, labelled_frames, split
 __all__ = [
     "INPUT_CONFIGS", "ModelSpec", "Normalization", "Prelabeler", "ResBlock", "ResContextBlock", "SalsaNext",
     "UpBlock", "channel_images", "class_gaussian_nll", "class_weights", "count_parameters", "export_onnx",
-    "knn_labels", "load_model", "load_weights", "lovasz_softmax", "official_state_dict", "onnx_bytes",
+    "knn_labels", "load_model", "load_weights", "lovasz_softmax", "official_checkpoint", "official_state_dict", "onnx_bytes",
     "read_checkpoint", "save_checkpoint", "segmentation_loss", "spec_of",
     "LabelledFrame", "TrainConfig", "evaluate", "labelled_frames", "split_frames", "train", "train_dataset",
 ]

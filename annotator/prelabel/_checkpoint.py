@@ -1,6 +1,8 @@
 """Model checkpoints: what a saved model holds, atomic saving, and loading official weights.
 
-Our checkpoints are the official layout (a dict with ``state_dict``) plus what inference needs:
+Our checkpoints are the official layout (a dict with ``state_dict``, keys prefixed ``module.`` as
+the official code saves them from DataParallel, so a width-32 five-input checkpoint loads into the
+official ``user.py`` as saved) plus what inference needs:
 ``model`` (a ``ModelSpec`` dict: configuration, width, classes, normalisation, id map) and, for
 resuming, ``optimizer``, ``epoch``, ``elapsed_s``, ``rng``. A checkpoint of the official code
 (``state_dict`` only, keys prefixed ``module.`` by DataParallel) loads as an ``rxyzi`` model on
@@ -153,5 +155,36 @@ def save_checkpoint(path: str | Path, ckpt: dict) -> Path:
 
 
 def official_state_dict(model: torch.nn.Module) -> dict:
-    """The state_dict as the official code saves it from DataParallel (``module.`` keys)."""
-    return {"module." + k: v for k, v in model.state_dict().items()}
+    """The state_dict as the official code saves it from DataParallel (``module.`` keys), on the CPU."""
+    return {"module." + k: v.detach().cpu() for k, v in model.state_dict().items()}
+
+
+OFFICIAL_WIDTH, OFFICIAL_INPUTS = 32, 5  # SalsaNext.py hard-codes both
+
+
+def official_checkpoint(ckpt: dict, *, source: str = "checkpoint") -> tuple[dict, list[str]]:
+    """The checkpoint as the official SalsaNext ``user.py`` / ``trainer.py`` load it
+    (``nn.DataParallel(SalsaNext(n)).load_state_dict(ckpt["state_dict"], strict=True)``), and the
+    ways the model's inputs differ from what the official code feeds it (empty when none).
+
+    Raises an ``AnnotatorError`` for a network the official code cannot build (it hard-codes
+    width 32 and 5 inputs; the learned-reflectivity head is ours).
+    """
+    spec = spec_of(ckpt, source=source)
+    shape = []
+    if spec.width != OFFICIAL_WIDTH:
+        shape.append(f"width {spec.width} (train with --width 32)")
+    if spec.in_channels != OFFICIAL_INPUTS:
+        shape.append(f"{spec.in_channels} input channels (the official network takes 5)")
+    if spec.reflectivity_head:
+        shape.append("the learned-reflectivity head (rxyzi_gau is not in the official code)")
+    if shape:
+        raise file_error(source, "the official SalsaNext cannot load this model: " + "; ".join(shape))
+    differences = []
+    if spec.config != "rxyzi":
+        differences.append(f"its 5th channel is {spec.normalization.channels[-1]}, the official code feeds the "
+                           ".bin remission (train --config rxyzi, or export scans with that channel)")
+    if any(spec.normalization.log_offset):
+        differences.append("it z-scores intensity in log space, the official code linearly (train --linear-signal)")
+    state = {"module." + k if not k.startswith("module.") else k: v for k, v in ckpt["state_dict"].items()}
+    return {"epoch": int(ckpt.get("epoch", 0)), "state_dict": state}, differences

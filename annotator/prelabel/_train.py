@@ -30,7 +30,7 @@ from ..evaluation import Confusion
 from ..io import open_dataset
 from ..prepared import PreparedScan
 from ._channels import INPUT_CONFIGS, REFLECTIVITY_TARGET, Normalization, channel_images, check_config, pad_to_16
-from ._checkpoint import ModelSpec, load_weights, read_checkpoint, save_checkpoint
+from ._checkpoint import ModelSpec, load_weights, official_state_dict, read_checkpoint, save_checkpoint
 from ._knn import knn_labels
 from ._loss import class_gaussian_nll, class_weights, segmentation_loss
 from ._predict import predict_image_labels
@@ -302,7 +302,7 @@ def train(train_frames: list[LabelledFrame], val_frames: list[LabelledFrame], cf
         history.append({"epoch": epoch, "loss": float(np.mean(losses)), "val_miou": miou, "seconds": seconds,
                         "steps": len(losses)})
         last = {
-            "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+            "state_dict": official_state_dict(model),  # ``module.`` keys: the official loader takes it as saved
             "model": spec.to_dict(),
             "optimizer": optimizer.state_dict(),
             "epoch": epoch,
