@@ -120,7 +120,8 @@ def ground_class_guess(ontology: Optional[Ontology]) -> int:
 
 
 def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
-            config: ProposalConfig = ProposalConfig(), *, ontology: Optional[Ontology] = None) -> list[Proposal]:
+            config: ProposalConfig = ProposalConfig(), *, ontology: Optional[Ontology] = None,
+            exclude: Optional[npt.NDArray[np.bool_]] = None) -> list[Proposal]:
     """Zero-shot proposals of one scan: the ground, then clusters best first (disjoint).
 
     Args:
@@ -129,6 +130,8 @@ def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
             for geometry only.
         config: thresholds.
         ontology: for the ground's class guess (see :func:`ground_class_guess`).
+        exclude: (N,) bool, points no proposal may hold (those a person labelled); a cluster
+            with fewer than ``min_points`` others is not offered, nor sent to SAM.
     """
     if not 0.0 < config.angle_deg < 90.0:
         raise AnnotatorError(f"angle_deg must lie in (0, 90), not {config.angle_deg}")
@@ -141,6 +144,8 @@ def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
     ground = prepared.memo("ground", lambda: ground_pixels(proj, points))
     out: list[Proposal] = []
     ground_idx = np.flatnonzero(proj.points_in(ground & filled))
+    free = np.ones(len(points), bool) if exclude is None else ~np.asarray(exclude, bool)
+    ground_idx = ground_idx[free[ground_idx]]
     if len(ground_idx):
         semantic = config.ground_class if config.ground_class is not None else ground_class_guess(ontology)
         out.append(Proposal(ground_idx, "ground", int(semantic), config.geometry_score))
@@ -164,6 +169,7 @@ def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
     for sid, (start, width) in zip(ids, spans):
         kind: Kind = "stuff" if width > config.stuff_columns else "thing"
         idx, score, refined = members[int(sid)], config.geometry_score, False
+        idx = idx[free[idx]]
         if refine and kind == "thing" and len(idx) >= config.refine_min_points:
             cluster = seg == sid
             sam = _sam_mask(prepared, segmenter, preset, cluster, (start, width), config)
@@ -172,7 +178,7 @@ def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
                 if score >= config.min_agreement:
                     # SAM trims the cluster; what it adds beyond stays out (on RELLIS the added
                     # pixels cut the refined proposals' purity from 0.963 to 0.933)
-                    idx = np.flatnonzero(backproject(sam & cluster, proj, ranges))
+                    idx = np.flatnonzero(backproject(sam & cluster, proj, ranges) & free)
                     refined = True
         if len(idx) >= config.min_points:
             things.append(Proposal(np.sort(idx), kind, 0, float(score), refined))

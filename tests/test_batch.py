@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from annotator.batch import SOURCE_PERSON, SOURCE_PROPAGATED, SOURCE_PROPOSAL, Autolabel, AutolabelConfig, output_paths
+from annotator.batch import (SOURCE_NONE, SOURCE_PERSON, SOURCE_PROPAGATED, SOURCE_PROPOSAL, Autolabel, AutolabelConfig,
+                             output_paths)
 from annotator.core.errors import AnnotatorError
 from annotator.core.labels import read_labels, semantic_of
+from annotator.io import open_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -94,16 +96,48 @@ def test_a_sequence_without_poses_gets_kiss_icp_odometry(demo, tmp_path):
     assert covered / total >= 0.9 and right / covered >= 0.97, (covered / total, right / covered)
 
 
+def _one_ground_ontology(tmp_path) -> Path:
+    """RELLIS with grass as its only ground class: zero-shot can name the ground."""
+    import json
+
+    from web_assets import asset_path
+
+    data = json.loads(Path(asset_path("ontologies", "rellis.json")).read_text())
+    data["ground"], data["name"] = [3], "rellis-one-ground"
+    path = tmp_path / "one-ground.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
 def test_person_labels_are_never_overwritten_by_proposals(demo, tmp_path):
     person = _person(tmp_path, demo, [0], keep=lambda lab: semantic_of(lab) == 17)  # only the people
-    job = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=True, sam=False), labels_dir=person)
-    job.run(progress=False)
+    job = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=True, sam=False,
+                                                            ontology=str(_one_ground_ontology(tmp_path))),
+                    labels_dir=person)
+    summary = job.run(progress=False)
     frame = job.labeler.dataset.frames[0]
     label, source, _ = output_paths(tmp_path / "out", frame)
     got, src = read_labels(label), np.fromfile(source, np.uint8)
     mine = semantic_of(_truth(demo, frame.name)) == 17
     assert (got[mine] == _truth(demo, frame.name)[mine]).all() and (src[mine] == SOURCE_PERSON).all()
-    assert (src[~mine] == SOURCE_PROPOSAL).sum() > 1000, "the rest got proposals"
+    ground = src == SOURCE_PROPOSAL
+    assert ground.sum() > 1000 and (semantic_of(got[ground]) == 3).all(), "the ground got the one ground class"
+    assert summary["void_points_this_run"]["clusters, class not known"] > 0
+
+
+def test_zero_shot_without_a_model_marks_no_void_point_as_proposal(demo, tmp_path):
+    """RELLIS has six ground classes and no model names the clusters: nothing is labelled, and the
+    arrays and the summary say so instead of 442k points of source "proposal" with class void."""
+    summary = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=True, sam=False),
+                        labels_dir=tmp_path / "nobody").run(progress=False)
+    for f in open_dataset(demo).frames:
+        label, source, confidence = output_paths(tmp_path / "out", f)
+        got, src, conf = read_labels(label), np.fromfile(source, np.uint8), np.fromfile(confidence, "<f2")
+        void = semantic_of(got) == 0
+        assert (src[void] == SOURCE_NONE).all() and (conf[void] == 0).all() and (got[void] == 0).all()
+    void = summary["void_points_this_run"]
+    assert void["ground, class not known"] > 100_000 and void["clusters, class not known"] > 10_000
+    assert summary["points_per_source"] == {"none": 10 * 131072}
 
 
 def test_a_broken_scan_is_skipped_and_reported(demo, tmp_path):
@@ -112,9 +146,19 @@ def test_a_broken_scan_is_skipped_and_reported(demo, tmp_path):
     (data / "sequences" / "00" / "velodyne" / "000003.bin").write_bytes(b"\x00" * 10)
     summary = Autolabel(data, tmp_path / "out", AutolabelConfig(proposals=True, sam=False),
                         labels_dir=tmp_path / "nobody").run(progress=False)
-    assert summary["labelled"] == 9 and list(summary["skipped"]) == ["000003"]
+    assert summary["labelled"] == 9 and summary["failed"] == 1 and list(summary["skipped"]) == ["000003"]
     assert "not a multiple" in summary["skipped"]["000003"]
     assert (tmp_path / "out" / "autolabel_summary.json").exists()
+    cli = subprocess.run([sys.executable, "-m", "annotator", "autolabel", str(data), "--out", str(tmp_path / "o2"),
+                          "--labels-dir", str(tmp_path / "nobody"), "--no-sam"], capture_output=True, text=True,
+                         cwd=REPO, check=False)
+    assert cli.returncode == 1 and "1 of 10 frames failed" in cli.stderr, "a failed frame is a failed run"
+    # an output folder that cannot be made: one line, before any work
+    (tmp_path / "file").write_text("x")
+    bad = subprocess.run([sys.executable, "-m", "annotator", "autolabel", str(data), "--out", str(tmp_path / "file" / "o"),
+                          "--labels-dir", str(tmp_path / "nobody"), "--no-sam"], capture_output=True, text=True,
+                         cwd=REPO, check=False)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr, bad.stderr
 
 
 def test_bad_options_are_one_line_errors(demo, tmp_path):
@@ -148,7 +192,9 @@ def test_a_killed_run_resumes_to_the_same_bytes(demo, tmp_path):
     assert 0 < done_before < 10, "the kill must land mid-run"
     for label in out.rglob("*.label"):  # whatever was written is whole
         assert label.stat().st_size == (reference / label.relative_to(out)).stat().st_size
-    result = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, check=False)
+    again = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, check=False)
+    assert again.returncode == 2 and "--resume to continue it" in again.stderr, "a run in OUT is not redone silently"
+    result = subprocess.run(cmd + ["--resume"], cwd=REPO, env=env, capture_output=True, text=True, check=False)
     assert result.returncode == 0, result.stderr
     assert f'"already_done": {done_before}' in result.stdout
     assert _outputs(out) == _outputs(reference)
@@ -205,3 +251,79 @@ def test_a_model_prelabels_keyframes_and_proposals_take_its_majority(demo, tmp_p
         if f.seq_index == 0:  # the person's labels stay
             mine = semantic_of(_truth(demo, f.name)) == 17
             assert (src[mine] == SOURCE_PERSON).all()
+
+
+def test_the_datasets_ground_truth_is_not_taken_for_person_labels(demo, tmp_path):
+    with pytest.raises(AnnotatorError, match="demo's labels beside its scans are its ground truth"):
+        Autolabel(demo, tmp_path / "out", AutolabelConfig(sam=False))
+    with pytest.raises(AnnotatorError, match="dataset's own label folder"):
+        Autolabel(demo, tmp_path / "out", AutolabelConfig(sam=False), labels_dir=demo)
+    assert not (tmp_path / "out").exists()
+    job = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=False, propagate=5), truth_as_person=True)
+    assert job.labeler.person_frames() == set(range(10)), "asked for: the truth is read as person labels"
+
+
+def test_resume_refuses_another_configuration(demo, tmp_path):
+    person = _person(tmp_path, demo, [0, 5])
+    config = AutolabelConfig(proposals=False, propagate=5)
+    Autolabel(demo, tmp_path / "out", config, labels_dir=person).run(progress=False)
+    summary = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=False, propagate=5, threads=2),
+                        labels_dir=person).run(progress=False)
+    assert summary["already_done"] == 10 and summary["points_per_source"]["person"] > 0  # threads change no label
+    with pytest.raises(AnnotatorError, match=r"another configuration \(config.propagate: 5 -> 2"):
+        Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=False, propagate=2), labels_dir=person)
+    with pytest.raises(AnnotatorError, match="--resume to continue it"):
+        Autolabel(demo, tmp_path / "out", config, labels_dir=person, resume=False)
+    redo = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=False, propagate=2), labels_dir=person,
+                     force=True).run(progress=False)
+    assert redo["labelled"] == 10 and redo["config"]["propagate"] == 2
+
+
+def test_pool_workers_die_with_a_killed_parent(demo, tmp_path):
+    import psutil
+
+    cmd = [sys.executable, "-m", "annotator", "autolabel", str(demo), "--out", str(tmp_path / "out"), "--labels-dir",
+           str(tmp_path / "nobody"), "--no-sam", "--workers", "2"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    parent = psutil.Process(proc.pid)
+    t0 = time.time()
+    while len(parent.children()) < 3 and time.time() - t0 < 120 and proc.poll() is None:  # 2 workers + tracker
+        time.sleep(0.05)
+    children = parent.children(recursive=True)
+    assert len(children) >= 2, "the pool started"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    gone, alive = psutil.wait_procs(children, timeout=15)
+    assert not alive, f"orphans: {[(p.pid, p.name()) for p in alive]}"
+
+
+def test_odometry_is_reported_and_checked_against_poses(demo, tmp_path):
+    pytest.importorskip("kiss_icp", reason="KISS-ICP is not installed")
+    person = _person(tmp_path, demo, [0, 5])
+    summary = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=False, propagate=5, odometry="kiss-icp"),
+                        labels_dir=person).run(progress=False)
+    odo = summary["odometry"]["00"]
+    assert odo["source"] == "kiss-icp" and odo["frames"] == 10 and len(odo["first_steps_m"]) == 3
+    truth = open_dataset(demo).poses["00"]
+    true_path = float(np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1).sum())
+    assert abs(odo["path_m"] - true_path) < 0.2 * true_path
+    assert 0 <= odo["vs_poses"]["mean_position_error_m"] <= odo["vs_poses"]["max_position_error_m"] < 2.0
+    plain = Autolabel(demo, tmp_path / "o2", AutolabelConfig(proposals=False, propagate=5), labels_dir=person)
+    assert plain.run(progress=False)["odometry"]["00"]["source"] == "poses.txt"
+
+
+def test_a_fully_labelled_keyframe_asks_sam_nothing(demo, tmp_path):
+    from annotator.proposals import propose
+    from annotator.prepared import PreparedScan
+
+    job = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=True, sam=True),
+                    labels_dir=_person(tmp_path, demo, [0, 1]))
+    assert job.labeler.run_frame(0, 0)[0] == "ok"
+    assert job.labeler._segmenter is None, "every point a person's: no SAM, no proposals"
+    label, source, _ = output_paths(tmp_path / "out", job.labeler.dataset.frames[0])
+    assert read_labels(label).tobytes() == _truth(demo, "000000").tobytes()
+    prepared = PreparedScan(open_dataset(demo).load(1, labels=False))
+    people = semantic_of(_truth(demo, "000001")) == 17
+    some = propose(prepared, None, exclude=people)
+    assert some and not any(people[p.indices].any() for p in some), "no proposal holds a person-labelled point"

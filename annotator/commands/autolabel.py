@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "autolabel", help="label every scan of a dataset: pre-labels, propagation across frames",
         description="Auto-label a dataset into OUT (SemanticKITTI layout, with per-point source and confidence "
-                    "files beside each .label). Labels a person made are never changed. Resumable: frames "
-                    "already in OUT are skipped unless --force.")
+                    "files beside each .label). Labels a person made are never changed. --resume continues a run "
+                    "(same configuration only), --force redoes it. Exits 1 when a frame failed.")
     p.add_argument("dataset", metavar="DATASET", help="SemanticKITTI / RELLIS-3D layout or a folder of scans")
     p.add_argument("--out", required=True, metavar="OUT", help="output folder (not the dataset's)")
     p.add_argument("--labels-dir", metavar="DIR", default=None,
@@ -31,22 +32,39 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--ontology", default="rellis", help="rellis, semantic-kitti or an ontology file")
     p.add_argument("--sensor", default=None, metavar="NAME|JSON", help="sensor profile (default: detected)")
     p.add_argument("--preset", default=None, help="SAM's pseudo-RGB channels (default rin; rrr for a scan without intensity)")
+    p.add_argument("--odometry", choices=("poses", "kiss-icp"), default="poses",
+                   help="poses: each sequence's poses.txt, KISS-ICP where there is none (default); kiss-icp: "
+                        "KISS-ICP for every sequence, its drift against poses.txt reported where there is one")
+    p.add_argument("--truth-as-person", action="store_true",
+                   help="read labels that are the dataset's ground truth (the demo's own, or --labels-dir equal to "
+                        "the dataset's label folders) as person labels anyway (refused by default)")
     group = p.add_mutually_exclusive_group()
-    group.add_argument("--resume", action="store_true", default=True,
-                       help="skip frames already labelled in OUT (the default)")
-    group.add_argument("--force", action="store_true", help="label every frame again")
+    group.add_argument("--resume", action="store_true",
+                       help="continue the run OUT holds (refused when OUT was labelled with another configuration)")
+    group.add_argument("--force", action="store_true", help="label every frame again, whatever OUT holds")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..batch import Autolabel, AutolabelConfig
+    """Exit 0 when every frame was labelled, 1 when some failed (the summary names them)."""
+    from ..batch import Autolabel, AutolabelConfig, check_engine
 
+    check_engine(args.engine, args.workers)
     config = AutolabelConfig(proposals=args.proposals, sam=args.sam, model=args.model, propagate=args.propagate,
-                             ontology=args.ontology, preset=args.preset, threads=args.threads)
+                             ontology=args.ontology, preset=args.preset, threads=args.threads, odometry=args.odometry)
     job = Autolabel(args.dataset, args.out, config, labels_dir=args.labels_dir, sensor=args.sensor,
-                    resume=not args.force)
+                    resume=args.resume, force=args.force, truth_as_person=args.truth_as_person)
     summary = job.run(engine=args.engine, workers=args.workers)
-    print(json.dumps({k: summary[k] for k in ("scans", "labelled", "already_done", "seconds", "scans_per_minute")}))
+    print(json.dumps({k: summary[k] for k in ("scans", "labelled", "already_done", "failed", "seconds",
+                                              "scans_per_minute")}))
+    void = summary["void_points_this_run"]
+    if void:
+        print("annotator: left void (valid points without a class): "
+              + ", ".join(f"{reason} {n:,}" for reason, n in void.items()), file=sys.stderr)
     for name, reason in summary["skipped"].items():
-        print(f"annotator: skipped {name}: {reason}")
+        print(f"annotator: failed {name}: {reason}", file=sys.stderr)
+    if summary["failed"]:
+        print(f"annotator: {summary['failed']} of {summary['failed'] + summary['labelled']} frames failed; "
+              "fix them and run again with --resume", file=sys.stderr)
+        return 1
     return 0
