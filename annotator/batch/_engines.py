@@ -9,6 +9,7 @@ import os
 import signal
 import threading
 import time
+import warnings
 from typing import Iterator, Optional
 
 from ..core.errors import AnnotatorError
@@ -76,9 +77,10 @@ def _run_ray(args: tuple, stage: int, frames: list[int], workers: int) -> Iterat
     Ray's own logging kept off the terminal (it would break the progress line)."""
     try:
         import ray
+        import ray.data
     except ImportError:
         raise AnnotatorError("--engine ray needs Ray: pip install 'lidar-annotator[ray]'") from None
-    for name in ("ray", "ray.data", "ray.train", "ray.tune"):
+    for name in ("ray", "ray.data"):  # after importing ray.data, which sets up its own logging
         logging.getLogger(name).setLevel(logging.ERROR)
     if not ray.is_initialized():
         ray.init(address=os.environ.get("RAY_ADDRESS"), include_dashboard=False, log_to_driver=False,
@@ -87,6 +89,15 @@ def _run_ray(args: tuple, stage: int, frames: list[int], workers: int) -> Iterat
     ctx.enable_progress_bars = False
     ctx.print_on_execution_start = False
     items = ray.data.from_items([{"index": i, "stage": stage} for i in frames])
-    done = items.map_batches(Labeler, fn_constructor_args=args, batch_size=1, concurrency=workers, num_cpus=1)
+    with warnings.catch_warnings():  # ray_remote_args_fn is deprecated from 2.61 on, with no successor yet
+        warnings.simplefilter("ignore", DeprecationWarning)
+        done = items.map_batches(Labeler, fn_constructor_args=args, batch_size=1, num_cpus=1,
+                                 compute=ray.data.ActorPoolStrategy(size=workers), ray_remote_args_fn=_no_restarts)
     for row in done.iter_rows():
         yield int(row["index"]), (str(row["status"]), json.loads(str(row["void"])))
+
+
+def _no_restarts() -> dict:
+    """A Labeler reports each frame's failure itself, so its actor need not restart (and Ray's core
+    worker then prints no note about restarting actors over the progress line)."""
+    return {"max_restarts": 0}
