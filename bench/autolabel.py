@@ -2,6 +2,13 @@
 mIoU of proposals / propagation against the truth, throughput of the local and Ray engines.
 
     python bench/autolabel.py [--frames 20] [--ks 2,5,10] [--sam] [--ray] [--workers 2] [--model MODEL.pt]
+                              [--keyframes] [--repo OTHER_CHECKOUT]
+
+``--keyframes``: scans/min of a propagated run (K = 5, proposals trimmed by SAM on the
+keyframes) with and without a person's labels on every keyframe, local and (with ``--ray``)
+Ray, each as a ratio to a run without proposals in the same process. ``--repo`` imports
+``annotator`` from another checkout (e.g. the commit before a change) so before and after
+run the same bench.
 
 Chosen on: the gates (0.1 m + 1 % of range) come from the issue's measurement on the
 synthetic sequence; nothing here is tuned on it further. Keyframes get the truth as "person"
@@ -20,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+_REPO = sys.argv[sys.argv.index("--repo") + 1] if "--repo" in sys.argv else str(Path(__file__).resolve().parents[1])
+sys.path.insert(0, _REPO)
 
 from annotator.batch import SOURCE_PROPAGATED, Autolabel, AutolabelConfig, output_paths  # noqa: E402
 from annotator.core.labels import read_labels, semantic_of  # noqa: E402
@@ -61,6 +69,29 @@ def propagation(data: Path, root: Path, n: int, k: int, **config) -> dict:
     return {"k": k, "coverage": covered / max(1, total), "accuracy": right / max(1, covered), "seconds": seconds}
 
 
+def keyframe_throughput(data: Path, root: Path, n: int, engines: list[tuple[str, int]], k: int = 5) -> None:
+    """Scans/min with SAM-trimmed proposals on the keyframes, with and without a person's labels on
+    every keyframe (the truth, standing in for a finished labelling), against propagation alone."""
+    person = _person_dir(data, root, k, n)
+    nobody = root / "nobody"
+    print(f"\nthroughput, --propagate {k}, SAM on the keyframes ({n // k} keyframes of {n} frames); "
+          "ratio to the same engine without proposals")
+    print(f"{'engine':>6} {'workers':>7} {'person keyframes':>16} {'proposals':>9} {'scans/min':>10} {'ratio':>6}")
+    for engine, workers in engines:
+        for labels, proposals in ((person, False), (nobody, True)):  # imports, SAM's model, ray.init: paid before timing
+            warm = Autolabel(data, root / f"kf-{engine}-warm-{labels.name}-{int(proposals)}",
+                             AutolabelConfig(proposals=proposals, sam=True, propagate=k), labels_dir=labels)
+            warm.run(engine=engine, workers=workers, progress=False)
+        base = None
+        for labels, proposals in ((person, False), (person, True), (nobody, True)):
+            out = root / f"kf-{engine}-{labels.name}-{int(proposals)}"
+            job = Autolabel(data, out, AutolabelConfig(proposals=proposals, sam=True, propagate=k), labels_dir=labels)
+            rate = job.run(engine=engine, workers=workers, progress=False)["scans_per_minute"]
+            base = base or rate
+            print(f"{engine:>6} {workers:>7} {str(labels is person):>16} {str(proposals):>9} {rate:10.1f} "
+                  f"{rate / base:6.2f}", flush=True)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=20)
@@ -70,11 +101,18 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--model", default=None,
                     help="a pre-label model (annotator train): mIoU of proposals / model / both / model + propagation")
+    ap.add_argument("--keyframes", action="store_true",
+                    help="only the throughput with and without person-labelled keyframes (local, and Ray with --ray)")
+    ap.add_argument("--repo", default=_REPO, help="the checkout whose annotator is measured (default this one)")
     args = ap.parse_args()
     root = Path(tempfile.mkdtemp(prefix="bench-autolabel-"))
     data = root / "data"
     generate_demo(data, DemoConfig(frames=args.frames, seed=3))
-    print(f"synthetic sequence: {args.frames} frames in {data}")
+    print(f"synthetic sequence: {args.frames} frames in {data}; annotator from {args.repo}")
+    if args.keyframes:
+        keyframe_throughput(data, root, args.frames, [("local", 1)] + ([("ray", args.workers)] if args.ray else []))
+        shutil.rmtree(root, ignore_errors=True)
+        return 0
     print("\npropagation from truth keyframes (gate 0.1 m + 1 % of range)")
     print(f"{'K':>3} {'coverage':>9} {'accuracy':>9} {'s/frame':>8}")
     for k in (int(v) for v in args.ks.split(",")):
