@@ -19,9 +19,10 @@ What a consumer finds (each rule from its own loading code, REFERENCE.md section
   frame back to its scan.
 - The data config (semantic-kitti.yaml schema, ``name: kitti``, the parser SalsaNext loads) always
   has ``train``, ``valid`` and ``test`` lists.
-- ``mmdet3d``: ``semantickitti_infos_{train,val,test}.pkl`` and ``mmdet3d_dataset.py``, the
-  dataset settings (classes, ``seg_label_mapping`` with unlabelled as the last index,
-  ``max_label``, ``ignore_index``) mmdetection3d needs to read this ontology's ids right.
+- ``mmdet3d``: ``semantickitti_infos_{train,val,test}.pkl``, ``mmdet3d_dataset.py`` (the dataset
+  settings: classes, ``seg_label_mapping`` with unlabelled as the last index, ``max_label``,
+  ``ignore_index``) and ``mmdet3d_classes.py`` (a dataset class with the ontology's classes),
+  what mmdetection3d needs to read this ontology's ids right.
 - ``with_confidence``: ``source/NNNNNN.source`` (uint8, ``annotator.batch`` codes),
   ``confidence/NNNNNN.confidence`` and ``weight/NNNNNN.weight`` (float32 per point: 1 for a
   person's labels, the confidence for machine labels, 0 for unlabelled points).
@@ -37,6 +38,7 @@ import csv
 import io
 import os
 import pickle
+import re
 import shutil
 import tempfile
 import zipfile
@@ -511,19 +513,46 @@ def mmdet3d_infos(records: dict[str, list[dict]], ontology: Ontology, prefix: st
              pickle.dumps({"metainfo": meta, "data_list": records.get(name, [])}, protocol=4)) for name in SPLITS]
 
 
+def mmdet3d_class_name(ontology: Ontology) -> str:
+    """``RellisSegDataset`` for ``rellis``: the dataset class the export registers for its ontology."""
+    return "".join(part.capitalize() for part in re.split(r"[^0-9A-Za-z]+", ontology.name) if part) + "SegDataset"
+
+
+def mmdet3d_module(ontology: Ontology) -> str:
+    """``mmdet3d_classes.py``: a ``SemanticKittiDataset`` with this ontology's classes. mmdetection3d
+    takes a config's ``classes`` only as a subset of its dataset class's own, so another ontology
+    needs its own class (its documented way to add a dataset)."""
+    meta = mmdet3d_metainfo(ontology)
+    kept = [t for t in sorted(set(ontology.learning_map_inv)) if t not in ontology.ignore_training_ids]
+    palette = [list(ontology.colors_rgb.get(ontology.learning_map_inv[t], (0, 0, 0))) for t in kept]
+    return "\n".join([
+        f'"""mmdetection3d dataset class of the {ontology.name} ontology (written by annotator export)."""',
+        "from mmdet3d.datasets import SemanticKittiDataset",
+        "from mmdet3d.registry import DATASETS", "", "",
+        "@DATASETS.register_module(force=True)",
+        f"class {mmdet3d_class_name(ontology)}(SemanticKittiDataset):",
+        f"    METAINFO = dict(classes={tuple(meta['classes'])!r}, palette={palette!r},",
+        f"                    seg_valid_class_ids=tuple(range({len(kept)})), seg_all_class_ids=tuple(range({len(kept)})))",
+        ""])
+
+
 def mmdet3d_config(ontology: Ontology, out: Path, prefix: str = "semantickitti") -> str:
     """``mmdet3d_dataset.py``: mmdetection3d's stock SemanticKITTI dataset settings with this
-    export's root, files and ontology (without it every raw id is read through SemanticKITTI's table)."""
+    export's root, files, dataset class and ontology mapping (without them every raw id is read
+    through SemanticKITTI's table)."""
     meta = mmdet3d_metainfo(ontology)
     loaders = []
     for loader, split in (("train", "train"), ("val", "valid"), ("test", "test")):
-        loaders.append(f"{loader}_dataloader = dict(dataset=dict(data_root=data_root, "
+        loaders.append(f"{loader}_dataloader = dict(dataset=dict(type=dataset_type, data_root=data_root, "
                        f"ann_file='{prefix}_infos_{MMDET3D_SPLIT[split]}.pkl', metainfo=metainfo, "
                        f"ignore_index={meta['ignore_index']}))")
     return "\n".join([
         f"# mmdetection3d dataset settings for this export ({ontology.name} ontology), written by annotator export.",
-        "# Use as a base of a model config:  _base_ = ['<this export>/mmdet3d_dataset.py', <model>, <schedule>]",
+        "# Use as a base of a model config (the export folder on PYTHONPATH, for its dataset class):",
+        "#   _base_ = ['<this export>/mmdet3d_dataset.py', <model>, <schedule>]",
         "_base_ = ['mmdet3d::_base_/datasets/semantickitti.py']",
+        "custom_imports = dict(imports=['mmdet3d_classes'], allow_failed_imports=False)",
+        f"dataset_type = {mmdet3d_class_name(ontology)!r}",
         f"data_root = {str(out.resolve()) + '/'!r}",
         f"class_names = {meta['classes']!r}",
         f"labels_map = {meta['seg_label_mapping']!r}  # raw id -> class index; {meta['ignore_index']} = ignored",
@@ -601,6 +630,7 @@ def _export_extras(sink, plan: ExportPlan, totals: _Totals, ontology: Ontology, 
         for path, data in mmdet3d_infos(totals.records, ontology):
             sink.add(path, data)
         sink.add("mmdet3d_dataset.py", mmdet3d_config(ontology, out).encode())
+        sink.add("mmdet3d_classes.py", mmdet3d_module(ontology).encode())
 
 
 # -- in memory, for the app's download button -------------------------------------------------

@@ -126,7 +126,12 @@ def salsanext(py: str, train: Path, export: Path, task: str, *args):
 def check_salsanext(args, repo: Path, data: Path, export: Path, work: Path) -> None:
     train = Path(args.salsanext) / "train"
     config = next(export.glob("*.yaml"), None)
-    scans = salsanext(args.salsanext_python, train, export, "laserscan", config or "")
+    source = export
+    if not list(export.glob("sequences/*/velodyne/*.bin")):  # a labels-only export: the scans of --format mmdet3d
+        source = work / "mm-plain"
+        annotator(repo, "export", data, "--out", source, "--format", "mmdet3d", "--no-stats")
+        print(f"      (the default export holds no scans; laserscan.py reads those of --format mmdet3d)")
+    scans = salsanext(args.salsanext_python, train, source, "laserscan", next(source.glob("*.yaml"), ""))
     errors = {k: v["error"] for k, v in scans.items() if "error" in v} if "error" not in scans else {"all": scans["error"]}
     nan = sum(v.get("nan_pitch", 0) for v in scans.values() if isinstance(v, dict))
     check("SalsaNext laserscan.py projection of every exported scan", bool(scans) and not errors and nan == 0,
@@ -159,7 +164,11 @@ def check_checkpoints(args, repo: Path, data: Path, work: Path, train: Path) -> 
             ours = _our_softmax(repo, model, work)
             diff = float(np.abs(np.load(work / "y.npy") - ours).max())
             detail = f"strict load as saved; softmax equals ours to {diff:.1e}"
-        check(f"SalsaNext user.py loads `annotator train` ({name}) as saved", "error" not in got, detail)
+        if name == "default":  # width 8 cannot be the official network: a load failure is the right answer
+            check("SalsaNext user.py refuses `annotator train`'s default width 8 (the official network is width 32)",
+                  "size mismatch" in detail, detail[:160])
+        else:
+            check(f"SalsaNext user.py loads `annotator train` ({name}) as saved", "error" not in got, detail)
         if name == "default":
             step = annotator(repo, "export-checkpoint", model, "--official", "--out", work / "official")
             check("export-checkpoint --official on the default width refuses in one line",
@@ -189,7 +198,10 @@ def check_skapi(args, repo: Path, export: Path, work: Path) -> None:
           and "doesn't exist" not in counted.stdout,
           f"sequences {rows}" if rows else (last_line(counted.stderr) or last_line(counted.stdout)))
     preds = _predictions(repo, export, work)
-    if preds is None:
+    if preds is None:  # still ask it about the data config
+        official = run([sys.executable, api / "evaluate_semantics.py", "--dataset", export, "--datacfg", config], cwd=api)
+        check("semantic-kitti-api evaluate_semantics.py reads the data config", official.returncode == 0,
+              last_line(official.stderr) or last_line(official.stdout))
         return
     official = run([sys.executable, api / "evaluate_semantics.py", "--dataset", export, "--predictions", preds,
                     "--datacfg", config], cwd=api)
@@ -259,6 +271,47 @@ print("RESULT " + json.dumps(out))
 '''
 
 
+# Without mmcv's compiled ops (mmcv-lite), ``mmdet3d.datasets`` does not import: its __init__
+# pulls the transforms, whose box structures import mmcv.ops. The dataset classes themselves need
+# only mmengine: this driver loads their module files under a bare ``mmdet3d.datasets`` package
+# and runs SemanticKittiDataset as it is (pkl, metainfo, get_seg_label_mapping, ignore index);
+# the two transforms' one-liners (LoadAnnotations3D: int32 mask % seg_offset; PointSegClassMapping:
+# seg_label_mapping[mask]) are done here.
+MMDET3D_LITE_DRIVER = r'''
+import json, sys, types, os, runpy
+import numpy as np
+import mmdet3d
+pkg = types.ModuleType("mmdet3d.datasets")
+pkg.__path__ = [os.path.join(os.path.dirname(mmdet3d.__file__), "datasets")]
+sys.modules["mmdet3d.datasets"] = pkg
+from mmdet3d.datasets.semantickitti_dataset import SemanticKittiDataset
+pkg.SemanticKittiDataset = SemanticKittiDataset
+export, stock = sys.argv[1], sys.argv[2]
+sys.path.insert(0, export)  # the export's dataset class, as custom_imports finds it
+import mmdet3d_classes
+def read(metainfo, ann, ignore, cls=SemanticKittiDataset):
+    ds = cls(data_root=export + "/", ann_file=ann, metainfo=dict(metainfo), pipeline=[], ignore_index=ignore,
+             test_mode=True, serialize_data=False)
+    values = []
+    for k in range(len(ds)):
+        info = ds.get_data_info(k)
+        mask = np.fromfile(info["pts_semantic_mask_path"], dtype=np.int32) % 2 ** 16
+        values.append(info["seg_label_mapping"][mask])
+    values = np.concatenate(values) if values else np.zeros(0, int)
+    classes = ds.metainfo["classes"]
+    return len(ds), {classes[c] if c < len(classes) else "ignored": int((values == c).sum()) for c in np.unique(values)}
+ns = runpy.run_path(os.path.join(export, "mmdet3d_dataset.py"))  # plain Python: the values the config merges
+out = {}
+for split, pkl in (("train", "semantickitti_infos_train.pkl"), ("val", "semantickitti_infos_val.pkl")):
+    n, classes = read(ns["metainfo"], pkl, ns["train_dataloader"]["dataset"]["ignore_index"],
+                      getattr(mmdet3d_classes, ns["dataset_type"]))
+    out[split] = {"scans": n, "classes": classes}
+stock_ns = runpy.run_path(stock)
+out["stock"] = read(stock_ns["metainfo"], "semantickitti_infos_train.pkl", 19)[1]
+print("RESULT " + json.dumps(out))
+'''
+
+
 def check_mmdet3d(args, repo: Path, data: Path, work: Path) -> None:
     mm = work / "mm"
     made = annotator(repo, "export", data, "--out", mm, "--format", "mmdet3d", "--split", "train=00:0-2", "val=00:3-",
@@ -270,16 +323,39 @@ def check_mmdet3d(args, repo: Path, data: Path, work: Path) -> None:
             print("skip  mmdetection3d's dataset class: no --mmdet3d-python")
         return
     stock = run([args.mmdet3d_python, "-c", "import mmdet3d, os; print(os.path.dirname(mmdet3d.__file__))"]).stdout.strip()
-    result = run([args.mmdet3d_python, "-c", MMDET3D_DRIVER, mm, f"{stock}/.mim/configs/_base_/datasets/semantickitti.py"])
+    stock_config = f"{stock}/.mim/configs/_base_/datasets/semantickitti.py"
+    result = run([args.mmdet3d_python, "-c", MMDET3D_DRIVER, mm, stock_config])
+    lite = "mmcv._ext" in result.stderr or "mmcv.ops" in result.stderr
+    if lite:
+        print("      mmdet3d.datasets needs mmcv's compiled ops (mmcv-lite has none): the dataset class alone, "
+              "the two transforms' one-liners done here")
+        result = run([args.mmdet3d_python, "-c", MMDET3D_LITE_DRIVER, mm, stock_config])
     m = re.search(r"^RESULT (.*)$", result.stdout, re.M)
     if not m:
         check("mmdetection3d SemanticKittiDataset on mmdet3d_dataset.py", False, last_line(result.stderr))
         return
     got = json.loads(m.group(1))
-    ok = got["train"]["scans"] == 3 and got["val"]["scans"] == 1 and "grass" in got["train"]["classes"]
-    check("mmdetection3d SemanticKittiDataset + PointSegClassMapping via mmdet3d_dataset.py", ok,
+    want = _class_counts(repo, mm)
+    ok = got["train"]["scans"] == 3 and got["val"]["scans"] == 1 and \
+        {k: v for k, v in got["train"]["classes"].items() if k != "ignored"} == want["train"] and \
+        {k: v for k, v in got["val"]["classes"].items() if k != "ignored"} == want["val"]
+    check(f"mmdetection3d SemanticKittiDataset{' (dataset class)' if lite else ' + its transforms'} via "
+          "mmdet3d_dataset.py", ok,
           f"train {got['train']['scans']} scans, val {got['val']['scans']}; classes {got['train']['classes']}")
     print(f"      the stock semantickitti.py on the same files reads: {got['stock']}")
+
+
+def _class_counts(repo: Path, mm: Path) -> dict:
+    """Points per training class name of each split's label files, through our ontology."""
+    code = ("import json, pickle, sys, numpy as np; from annotator.core.ontology import load_ontology; "
+            "o = load_ontology('rellis'); out = {}\n"
+            "for split in ('train', 'val'):\n"
+            "    info = pickle.load(open(f'{sys.argv[1]}/semantickitti_infos_{split}.pkl', 'rb'))\n"
+            "    t = np.concatenate([o.to_training(np.fromfile(f\"{sys.argv[1]}/{d['pts_semantic_mask_path']}\", '<u4') & 0xFFFF)"
+            " for d in info['data_list']])\n"
+            "    out[split] = {o.training_name(int(k)): int((t == k).sum()) for k in np.unique(t) if k}\n"
+            "print(json.dumps(out))")
+    return json.loads(run([sys.executable, "-c", code, mm], env_repo=repo).stdout)
 
 
 def main() -> int:

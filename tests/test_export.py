@@ -166,7 +166,9 @@ def test_frame_ranges_split_one_sequence_and_mmdet3d_gets_every_split(demo, tmp_
     exec(compile(text.replace("_base_ =", "_base = "), "mmdet3d_dataset.py", "exec"), namespace)  # plain Python
     assert namespace["metainfo"]["seg_label_mapping"] == meta["seg_label_mapping"]
     assert namespace["val_dataloader"]["dataset"]["ann_file"] == "semantickitti_infos_val.pkl"
-    assert namespace["data_root"] == str(out.resolve()) + "/"
+    assert namespace["data_root"] == str(out.resolve()) + "/" and namespace["dataset_type"] == "RellisSegDataset"
+    assert "class RellisSegDataset(SemanticKittiDataset)" in (out / "mmdet3d_classes.py").read_text()
+    assert "'grass', 'tree'" in (out / "mmdet3d_classes.py").read_text()
     # a sequence in two splits is in both (no split is dropped)
     both = _cli("export", demo, "--out", tmp_path / "both", "--format", "mmdet3d", "--no-stats",
                 "--split", "train=00", "valid=00")
@@ -185,7 +187,11 @@ def test_mmdetection3d_reads_our_classes_right(demo, tmp_path):
     register_all_modules()
     out = tmp_path / "mm"
     assert _cli("export", demo, "--out", out, "--format", "mmdet3d", "--no-stats").returncode == 0
+    from mmengine.utils import import_modules_from_strings
+
     cfg = Config.fromfile(out / "mmdet3d_dataset.py")
+    sys.path.insert(0, str(out))  # the export's dataset class, as a training run's custom_imports finds it
+    import_modules_from_strings(**cfg.custom_imports)
     cfg.train_dataloader.dataset.pipeline = [p for p in cfg.test_pipeline if p["type"] != "Pack3DDetInputs"]
     ds = DATASETS.build(cfg.train_dataloader.dataset)
     rellis = load_ontology("rellis")
