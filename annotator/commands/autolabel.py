@@ -24,12 +24,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="trim proposals with SAM click + box (default on; about 6 s a scan on 2 cores)")
     p.add_argument("--propagate", type=int, default=0, metavar="K",
                    help="every K-th frame (and every person-labelled one) is a keyframe; the others take "
-                        "labels carried from the nearer keyframes (needs poses.txt)")
+                        "labels carried from the nearer keyframes (poses.txt, or KISS-ICP odometry)")
     p.add_argument("--engine", choices=("local", "ray"), default="local",
                    help="local (in-process or a process pool) or ray (RAY_ADDRESS or a local Ray)")
     p.add_argument("--workers", type=int, default=1, metavar="N", help="parallel workers (default 1)")
     p.add_argument("--threads", type=int, default=1, metavar="T", help="model threads per worker (default 1)")
-    p.add_argument("--ontology", default="rellis", help="rellis, semantic-kitti or an ontology file")
+    p.add_argument("--ontology", default="rellis", help="rellis (default), semantic-kitti or an ontology file")
     p.add_argument("--sensor", default=None, metavar="NAME|JSON", help="sensor profile (default: detected)")
     p.add_argument("--preset", default=None, help="SAM's pseudo-RGB channels (default rin; rrr for a scan without intensity)")
     p.add_argument("--odometry", choices=("poses", "kiss-icp"), default="poses",
