@@ -19,6 +19,7 @@ local vs Ray in the same run (ratios, not absolute times, carry over).
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import tempfile
@@ -27,8 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-_REPO = sys.argv[sys.argv.index("--repo") + 1] if "--repo" in sys.argv else str(Path(__file__).resolve().parents[1])
+_REPO = str(Path(sys.argv[sys.argv.index("--repo") + 1] if "--repo" in sys.argv else Path(__file__).parents[1]).resolve())
 sys.path.insert(0, _REPO)
+# Ray's workers import from the driver's working folder, pool workers from PYTHONPATH: both the measured checkout
+os.environ["PYTHONPATH"] = os.pathsep.join([_REPO] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
+os.chdir(_REPO)
 
 from annotator.batch import SOURCE_PROPAGATED, Autolabel, AutolabelConfig, output_paths  # noqa: E402
 from annotator.core.labels import read_labels, semantic_of  # noqa: E402
