@@ -279,23 +279,47 @@ def test_resume_refuses_another_configuration(demo, tmp_path):
     assert redo["labelled"] == 10 and redo["config"]["propagate"] == 2
 
 
-def test_pool_workers_die_with_a_killed_parent(demo, tmp_path):
-    import psutil
+def _descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (Linux /proc)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(stat.parent.name))
+    out, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
 
+
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc (Linux)")
+def test_pool_workers_die_with_a_killed_parent(demo, tmp_path):
     cmd = [sys.executable, "-m", "annotator", "autolabel", str(demo), "--out", str(tmp_path / "out"), "--labels-dir",
            str(tmp_path / "nobody"), "--no-sam", "--workers", "2"]
     proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
-    parent = psutil.Process(proc.pid)
     t0 = time.time()
-    while len(parent.children()) < 3 and time.time() - t0 < 120 and proc.poll() is None:  # 2 workers + tracker
+    while len(_descendants(proc.pid)) < 3 and time.time() - t0 < 120 and proc.poll() is None:  # 2 workers + tracker
         time.sleep(0.05)
-    children = parent.children(recursive=True)
+    children = _descendants(proc.pid)
     assert len(children) >= 2, "the pool started"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    gone, alive = psutil.wait_procs(children, timeout=15)
-    assert not alive, f"orphans: {[(p.pid, p.name()) for p in alive]}"
+    t0 = time.time()
+    while any(map(_running, children)) and time.time() - t0 < 15:
+        time.sleep(0.1)
+    assert not any(map(_running, children)), f"orphans: {[c for c in children if _running(c)]}"
 
 
 def test_odometry_is_reported_and_checked_against_poses(demo, tmp_path):
