@@ -20,10 +20,10 @@ LAYERS = [
     ("core", ("annotator.core",)),
     ("pure", ("calibration", "sam_adapter", "annotator.io", "annotator.backprojection", "annotator.regions",
               "annotator.propagation")),
-    ("prepared", ("annotator.prepared",)),
-    ("segmenter+session", ("annotator.segmenter", "annotator.candidates", "annotator.session", "annotator._journal",
+    ("prepared", ("annotator.prepared", "annotator.scan_geometry")),
+    ("segmenter+session", ("annotator.segmenter", "annotator.candidates", "annotator.ranking", "annotator.session", "annotator._journal",
                            "annotator.evaluation", "annotator.demo", "annotator.proposals", "annotator.prelabel",
-                           "annotator.odometry")),
+                           "annotator.odometry", "annotator.assist")),
     ("workspace", ("annotator.workspace", "annotator.batch", "annotator.export", "annotator.learning")),
     ("top", ("annotator.app", "annotator.commands", "annotator.cli", "annotator.__main__")),
 ]
