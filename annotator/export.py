@@ -556,7 +556,8 @@ def mmdet3d_config(ontology: Ontology, out: Path, prefix: str = "semantickitti")
         f"data_root = {str(out.resolve()) + '/'!r}",
         f"class_names = {meta['classes']!r}",
         f"labels_map = {meta['seg_label_mapping']!r}  # raw id -> class index; {meta['ignore_index']} = ignored",
-        f"metainfo = dict(classes=class_names, seg_label_mapping=labels_map, max_label={meta['max_label']})",
+        "# _delete_: replace the base's SemanticKITTI metainfo, not merge into it (its ids reach 259)",
+        f"metainfo = dict(_delete_=True, classes=class_names, seg_label_mapping=labels_map, max_label={meta['max_label']})",
         *loaders, "", ])
 
 

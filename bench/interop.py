@@ -247,6 +247,7 @@ from mmdet3d.registry import DATASETS
 from mmdet3d.utils import register_all_modules
 register_all_modules()
 export, stock = sys.argv[1], sys.argv[2]
+sys.path.insert(0, export)  # custom_imports finds the export's dataset class there (as PYTHONPATH=EXPORT does)
 out = {}
 for split in ("train", "val"):
     cfg = Config.fromfile(f"{export}/mmdet3d_dataset.py")
@@ -303,7 +304,7 @@ def read(metainfo, ann, ignore, cls=SemanticKittiDataset):
 ns = runpy.run_path(os.path.join(export, "mmdet3d_dataset.py"))  # plain Python: the values the config merges
 out = {}
 for split, pkl in (("train", "semantickitti_infos_train.pkl"), ("val", "semantickitti_infos_val.pkl")):
-    n, classes = read(ns["metainfo"], pkl, ns["train_dataloader"]["dataset"]["ignore_index"],
+    n, classes = read({k: v for k, v in ns["metainfo"].items() if k != "_delete_"}, pkl, ns["train_dataloader"]["dataset"]["ignore_index"],
                       getattr(mmdet3d_classes, ns["dataset_type"]))
     out[split] = {"scans": n, "classes": classes}
 stock_ns = runpy.run_path(stock)

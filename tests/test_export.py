@@ -189,8 +189,8 @@ def test_mmdetection3d_reads_our_classes_right(demo, tmp_path):
     assert _cli("export", demo, "--out", out, "--format", "mmdet3d", "--no-stats").returncode == 0
     from mmengine.utils import import_modules_from_strings
 
-    cfg = Config.fromfile(out / "mmdet3d_dataset.py")
     sys.path.insert(0, str(out))  # the export's dataset class, as a training run's custom_imports finds it
+    cfg = Config.fromfile(out / "mmdet3d_dataset.py")
     import_modules_from_strings(**cfg.custom_imports)
     cfg.train_dataloader.dataset.pipeline = [p for p in cfg.test_pipeline if p["type"] != "Pack3DDetInputs"]
     ds = DATASETS.build(cfg.train_dataloader.dataset)
