@@ -12,6 +12,12 @@ The consumers' code is never copied here: their checkouts are given by path (bri
 scipy; ``--mmdet3d-python``: mmdet3d 1.4, mmengine, mmcv with its ops). ``--repo`` runs another
 checkout's ``annotator`` (e.g. the commit before a change) through the same checks.
 
+mmdetection3d here: ``pip install mmdet3d==1.4.0`` with its dependencies fails (one pins
+matplotlib 3.5, whose source build downloads freetype), and PyPI has mmcv 2.x only as source,
+so: ``mmengine``, ``mmdet==3.2.0 mmdet3d==1.4.0 --no-deps``, mmcv 2.1.0 built from source with
+``MMCV_WITH_OPS=1`` (hours on 2 cores), then the modules ``register_all_modules`` asks for.
+With mmcv-lite only, the dataset class runs alone (see ``MMDET3D_LITE_DRIVER``).
+
 What is exported: a demo sequence (Ouster-like OS1-64 scans with their no-return points, RELLIS
 ontology) with the default ``annotator export``, and an mmdet3d export split by frame ranges.
 Two environment shims, stated where they apply: SalsaNext's ``parser.py`` imports torchvision and
