@@ -124,7 +124,8 @@ def ground_class_guess(ontology: Optional[Ontology]) -> int:
 
 def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
             config: ProposalConfig = ProposalConfig(), *, ontology: Optional[Ontology] = None,
-            suggested: Optional[npt.NDArray[np.uint32]] = None) -> list[Proposal]:
+            suggested: Optional[npt.NDArray[np.uint32]] = None,
+            exclude: Optional[npt.NDArray[np.bool_]] = None) -> list[Proposal]:
     """Zero-shot proposals of one scan: the ground's regions of one kind of surface, largest
     first, then clusters best first (disjoint).
 
@@ -137,6 +138,8 @@ def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
             classes for the smoothest and roughest kinds (``ground_names``).
         suggested: (N,) suggested semantic ids of the points (``Session.suggest``): a proposal
             most of whose points have one suggested class is named so, whatever else.
+        exclude: (N,) bool, points no proposal may hold (those a person labelled); a cluster
+            with fewer than ``min_points`` others is not offered, nor sent to SAM.
     """
     if not 0.0 < config.angle_deg < 90.0:
         raise AnnotatorError(f"angle_deg must lie in (0, 90), not {config.angle_deg}")
@@ -144,7 +147,10 @@ def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
     proj = prepared.projection
     ranges = prepared.ranges
     geometry = ScanGeometry.of(prepared)
-    out = _ground_proposals(prepared, geometry, config, ontology)
+    free = np.ones(len(prepared.scan), bool) if exclude is None else ~np.asarray(exclude, bool)
+    out = sorted((q for q in (Proposal(p.indices[free[p.indices]], p.kind, p.semantic, p.score)
+                              for p in _ground_proposals(prepared, geometry, config, ontology)) if len(q)),
+                 key=lambda p: -len(p))
     clusters = _clusters(prepared, geometry, config)
     if clusters is None:
         return _named(out, suggested)
@@ -160,6 +166,7 @@ def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
     for sid, (start, width) in zip(ids, spans):
         kind: Kind = "stuff" if width > config.stuff_columns else "thing"
         idx, score, refined = members[int(sid)], config.geometry_score, False
+        idx = idx[free[idx]]
         if refine and kind == "thing" and len(idx) >= config.refine_min_points:
             cluster = seg == sid
             sam = _sam_mask(prepared, segmenter, preset, cluster, (start, width), config)
@@ -168,7 +175,7 @@ def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
                 if score >= config.min_agreement:
                     # SAM trims the cluster; what it adds beyond stays out (on RELLIS the added
                     # pixels cut the refined proposals' purity from 0.963 to 0.933)
-                    idx = np.flatnonzero(backproject(sam & cluster, proj, ranges))
+                    idx = np.flatnonzero(backproject(sam & cluster, proj, ranges) & free)
                     refined = True
         if len(idx) >= config.min_points:
             things.append(Proposal(np.sort(idx), kind, 0, float(score), refined))
