@@ -126,18 +126,22 @@ def test_person_labels_are_never_overwritten_by_proposals(demo, tmp_path):
 
 
 def test_zero_shot_without_a_model_marks_no_void_point_as_proposal(demo, tmp_path):
-    """RELLIS has six ground classes and no model names the clusters: nothing is labelled, and the
-    arrays and the summary say so instead of 442k points of source "proposal" with class void."""
+    """RELLIS has six ground classes and no model names the clusters: only the ground's smoothest
+    and roughest kinds get a class (concrete, grass: the ontology's ground_kinds), and the arrays
+    and the summary say what stayed void, instead of 442k points of source "proposal" with class void."""
     summary = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=True, sam=False),
                         labels_dir=tmp_path / "nobody").run(progress=False)
+    proposed = 0
     for f in open_dataset(demo).frames:
         label, source, confidence = output_paths(tmp_path / "out", f)
         got, src, conf = read_labels(label), np.fromfile(source, np.uint8), np.fromfile(confidence, "<f2")
         void = semantic_of(got) == 0
         assert (src[void] == SOURCE_NONE).all() and (conf[void] == 0).all() and (got[void] == 0).all()
+        assert set(np.unique(semantic_of(got[src == SOURCE_PROPOSAL]))) <= {3, 23}
+        proposed += int((src == SOURCE_PROPOSAL).sum())
     void = summary["void_points_this_run"]
-    assert void["ground, class not known"] > 100_000 and void["clusters, class not known"] > 10_000
-    assert summary["points_per_source"] == {"none": 10 * 131072}
+    assert void["clusters, class not known"] > 10_000
+    assert proposed > 100_000 and summary["points_per_source"] == {"none": 10 * 131072 - proposed, "proposal": proposed}
 
 
 def test_a_broken_scan_is_skipped_and_reported(demo, tmp_path):
