@@ -33,6 +33,7 @@ import numpy as np
 
 os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", "")
 
+from _common import REPO  # noqa: E402
 from _protocol import click_protocol, load_scans, objects_of, point_iou  # noqa: E402
 from splits import CHOSEN_ON  # noqa: E402
 
@@ -125,7 +126,8 @@ def fit(args) -> None:
     rule = fit_both(prompts)
     rule["provenance"] = {
         "fitted_on": scans, "prompts": len(prompts),
-        "recorded": str(path.as_posix()), "by": "bench/fit_ranker.py --record, then --fit (annotator.ranking.fit_rule)",
+        "recorded": path.resolve().relative_to(REPO).as_posix() if path.resolve().is_relative_to(REPO) else path.name,
+        "by": "bench/fit_ranker.py --record, then --fit (annotator.ranking.fit_rule)",
     }
     text = json.dumps(rule, indent=1) + "\n"
     if args.out:
