@@ -79,14 +79,11 @@ class PropagationConfig:
 
     Attributes:
         gate_m, gate_rel: a label is taken from the nearest keyframe point at most
-            ``gate_m + gate_rel * range`` away (0.1 m + 1 %: on the synthetic sequence with
-            K = 5 this gave 91.6 % coverage at 98.7 % accuracy, the issue's measurement).
+            ``gate_m + gate_rel * range`` away (0.1 m + 1 %).
         consensus_gate, consensus_k: points the tight gate leaves out take the label their
             ``consensus_k`` nearest keyframe points share, when all lie within
             ``consensus_gate`` times the gate (ground between two keyframe rings, mostly).
-            Chosen on the synthetic sequence seed 0 (10 frames, K = 5: consensus_gate 1 (off):
-            coverage 0.836 at accuracy 0.989; 2: 0.923 / 0.988; 4: 0.961 / 0.987; 6: 0.973 /
-            0.986); held out, seed 3 (20 frames): 4 gives 0.975 / 0.989 (``bench/autolabel.py``).
+            Chosen on the synthetic sequence seed 0 (``bench/autolabel.py``; ``bench/RESULTS.md``).
     """
 
     gate_m: float = 0.1

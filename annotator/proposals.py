@@ -55,26 +55,20 @@ BoolImage = npt.NDArray[np.bool_]
 class ProposalConfig:
     """Thresholds of :func:`propose`.
 
-    The defaults were chosen on RELLIS-3D 000104 alone (``bench/proposals.py``); the
-    synthetic demo, SemanticKITTI 000750 and KITTI 004139 are held out and only reported.
+    The defaults were chosen on RELLIS-3D 000104 alone (``bench/proposals.py``; the
+    measurements are in ``bench/RESULTS.md``).
 
     Attributes:
-        angle_deg: Bogoslavskyi-Stachniss angle of the clusters. 10 (the paper's value):
-            RELLIS cluster purity 0.904 at ``min_points`` 30, coverage 0.53; 8: 0.888, 12: 0.912
-            but coverage 0.48, 15: 0.912, coverage 0.39; 5 (the click segments'): 0.87.
+        angle_deg: Bogoslavskyi-Stachniss angle of the clusters (10, the paper's value).
         max_hole: empty pixels bridged inside a cluster (as ``region_labels``).
-        min_points: smallest cluster offered, in points; smaller ones stay unlabelled (30:
-            RELLIS purity 0.904, coverage 0.53; 50: 0.900, 0.49; 100: 0.894, 0.42).
+        min_points: smallest cluster offered, in points; smaller ones stay unlabelled.
         stuff_columns: a cluster wider than this many image columns is ``"stuff"`` (tree
             lines, walls, hedges: too wide for one SAM window); narrower ones are ``"thing"``.
         refine: prompt SAM with click + box when a segmenter is given.
-        refine_min_points: smaller clusters are not sent to SAM (a decode costs 50-200 ms on
-            2 cores; RELLIS: 30: 16 s per scan, trimmed purity 0.961; 100: 5.8 s, 0.972).
+        refine_min_points: smaller clusters are not sent to SAM (each decode costs time).
         preset: pseudo-RGB channels SAM sees (``"rin"``, as the app).
         box_margin: pixels added round the cluster's box on each side.
-        min_agreement: SAM's mask trims the cluster only when their pixel IoU reaches this
-            (RELLIS, purity of the proposals SAM trims: 0.4: 0.919, 0.5: 0.963, 0.6: 0.983
-            but 7 of 58 clusters).
+        min_agreement: SAM's mask trims the cluster only when their pixel IoU reaches this.
         geometry_score: the score of a proposal that has only geometry behind it.
         ground_class: raw class id for the ground proposal (None: the ontology's guess).
     """
@@ -173,8 +167,8 @@ def propose(prepared: PreparedScan, segmenter: "Optional[SamSegmenter]" = None,
             if sam is not None:
                 score = mask_iou(sam, cluster)
                 if score >= config.min_agreement:
-                    # SAM trims the cluster; what it adds beyond stays out (on RELLIS the added
-                    # pixels cut the refined proposals' purity from 0.963 to 0.933)
+                    # SAM trims the cluster; what it adds beyond stays out (it reaches into the
+                    # neighbours: the added pixels lower the proposals' purity)
                     idx = np.flatnonzero(backproject(sam & cluster, proj, ranges) & free)
                     refined = True
         if len(idx) >= config.min_points:

@@ -82,8 +82,7 @@ def ground_pixels(
     ground pixel do not pass as a slope. A horizontal majority vote over ``vote_width`` columns
     then removes isolated decisions.
 
-    The defaults were chosen on RELLIS-3D 000104 (ground IoU 0.914); held out, SemanticKITTI
-    000750 scores 0.935 on the points owning their pixel (``bench/regions.py``).
+    The defaults were chosen on RELLIS-3D 000104 (``bench/regions.py``; ``bench/RESULTS.md``).
 
     Args:
         projection: the scan's range image (H, W).
@@ -449,8 +448,7 @@ def surface_features(projection: RangeProjection, normals: npt.NDArray[np.float3
     Channels: the unit normal facing the sensor (``normals`` (3, H, W) with ``normals_ok``,
     e.g. ``calibration.range_image_normals``: any sensor has them) and, when ``reflectivity``
     (N,) is given, its log scaled so one robust standard deviation is ``reflectivity_weight``
-    (0.2: about the normal difference of an 11-degree turn; 0.1-0.35 were alike on RELLIS-3D
-    000104's ground, 0.7 and more worse). Each channel is averaged over ``smooth`` x ``smooth``
+    (0.2: about the normal difference of an 11-degree turn; chosen on RELLIS-3D 000104). Each channel is averaged over ``smooth`` x ``smooth``
     pixels with a normal against per-return noise, so the normals of rough surfaces (foliage)
     shrink towards 0 and resemble each other. Empty pixels are 0.
     """

@@ -40,8 +40,8 @@ class SegmenterConfig:
     """View geometry, model choice and which candidates a prompt gets.
 
     The window geometry was chosen on the demo and RELLIS-3D 000104, the candidate options on
-    RELLIS-3D 000104 and SemanticKITTI 000750 (``bench/splits.py`` lists which scans choose and
-    which report; ``bench/RESULTS.md`` has the measurements).
+    RELLIS-3D 000104 (``bench/splits.py`` lists which scans choose and which report;
+    ``bench/RESULTS.md`` has the measurements).
     """
 
     window_width: int = 768

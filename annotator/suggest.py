@@ -16,8 +16,10 @@
    depth jumps, curbs or changes of texture and reflectivity), labelled pixels holding their
    class (a few mean-field steps). A region next to a labelled one of the same surface follows it.
 
-The suggestion of a point is its most probable class, the confidence that probability.
-Labelled points, invalid points and classes with too few labelled points get none.
+The suggestion of a point is its most probable class; its confidence that probability, less for
+a point unlike every labelled sample (``SuggestConfig.novelty_scale``: the model has seen nothing
+like it, whatever its softmax says). Labelled points, invalid points and classes with too few
+labelled points get none.
 """
 
 from __future__ import annotations
@@ -42,6 +44,10 @@ class SuggestConfig:
         per_class: training samples drawn per class (with replacement when it has fewer).
         smoothing_steps: mean-field steps on the range image (0: none).
         smoothing_weight: how much the neighbours count against the point's own evidence.
+        novelty_scale: a point unlike every labelled sample is not confidently any of their
+            classes: the confidence is multiplied by exp(-d^2 / 2 s^2), d the point's distance to
+            the nearest training sample in standard deviations of the training features, s this
+            scale (0: off). Chosen on RELLIS-3D 000104 and the demo.
         seed: training is deterministic for a given seed and labels.
     """
 
@@ -53,6 +59,7 @@ class SuggestConfig:
     per_class: int = 4000
     smoothing_steps: int = 10
     smoothing_weight: float = 3.0
+    novelty_scale: float = 1.0
     seed: int = 0
 
 
@@ -129,7 +136,26 @@ def suggest(prepared: PreparedScan, labels: npt.ArrayLike, config: SuggestConfig
     out_labels, confidence = none.labels.copy(), none.confidence.copy()
     out_labels[todo] = classes[probs[todo].argmax(axis=1)].astype(np.uint32)
     confidence[todo] = probs[todo].max(axis=1)
+    if config.novelty_scale > 0:
+        confidence[todo] *= np.exp(-0.5 * (_novelty(x_all[train], features.values[todo]) / config.novelty_scale) ** 2)
     return Suggestions(out_labels, confidence, tuple(int(c) for c in classes))
+
+
+NOVELTY_ROWS = 4000
+
+
+def _novelty(train: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """(M,) distance of each query row to its nearest training row, in units of the training
+    rows' standard deviation per feature (open3d's k-d tree)."""
+    import open3d.core as o3c
+
+    mean, scale = train.mean(axis=0), train.std(axis=0) + 1e-6
+    rows = np.unique(train, axis=0)
+    rows = rows[np.random.default_rng(0).permutation(len(rows))[:NOVELTY_ROWS]]  # a few thousand answer alike
+    nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(((rows - mean) / scale).astype(np.float32)))
+    nns.knn_index()
+    _, d2 = nns.knn_search(o3c.Tensor(((query - mean) / scale).astype(np.float32)), 1)
+    return np.sqrt(d2.numpy()[:, 0])
 
 
 def _balanced(semantic: np.ndarray, eligible: np.ndarray, per_class: int, rng: np.random.Generator, *,
