@@ -110,8 +110,8 @@ class Proposed:
 
 # ---------------------------------------------------------------- the prompt
 COMPACT_EXTENT = 10.0  # metres, set by hand (not tuned): a car spans about 5, a person 2; a wall or a tree line tens
-NEAR_M = 0.5  # metres round the newest click where a candidate should agree with it ...
-AROUND_M = 2.0  # ... and a little farther out
+NEAR_M = 0.15  # metres round the newest click where a candidate should agree with it ...
+AROUND_M = 1.0  # ... and a little farther out
 
 
 @dataclass(frozen=True)

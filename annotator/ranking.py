@@ -33,6 +33,7 @@ class Features:
         consistency: share of the mask that does not cut an object's depth segment (1 for whole segments).
         clicked_iou: IoU with the depth segment of the clicked object (0 for a click on the ground).
         size_to_clicked: log of the candidate's pixels over the clicked segment's (clipped to +-5).
+        scan_share: the candidate's share of the scan's returns.
         log_extent: log(1 + metres): the diagonal of the 3D box round the candidate's points.
         compact_clicked: ``clicked_iou`` when the clicked segment is a thing's size (a car, a
             person; fading to 0 at ``annotator.candidates.COMPACT_EXTENT`` metres).
@@ -50,6 +51,7 @@ class Features:
     consistency: float
     clicked_iou: float
     size_to_clicked: float
+    scan_share: float
     log_extent: float
     compact_clicked: float
     ground_share: float
@@ -90,7 +92,8 @@ def describe(ctx: PromptContext, mask: BoolImage, *, source: str, raw: Optional[
     return Features(
         sam_score=sam_score,
         consistency=consistency(raw, seg.labels, seg.areas, seg.solid) if is_sam else 1.0,
-        clicked_iou=clicked_iou, size_to_clicked=size, log_extent=float(np.log1p(_extent_m(ctx, mask))),
+        clicked_iou=clicked_iou, size_to_clicked=size, scan_share=area / max(1, int(seg.areas[1:].sum())),
+        log_extent=float(np.log1p(_extent_m(ctx, mask))),
         compact_clicked=ctx.compactness * clicked_iou,
         ground_share=on_ground * ctx.ground_click, ground_share_off=on_ground * (not ctx.ground_click),
         edges_on_segments=np.count_nonzero(edge & seg.edges) / n_edge,
