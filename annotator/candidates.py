@@ -204,12 +204,12 @@ def proposals(ctx: PromptContext, sam: list[Proposed], surface: Optional["Surfac
               use_snap: bool = True, use_geometry: bool = True, grow_ground: tuple[float, ...] = (),
               grow_object: tuple[float, ...] = (), previous_low_res=None, active: int = -1,
               suggested: Optional[npt.NDArray[np.int32]] = None,
-              stuff: Optional[npt.NDArray[np.int32]] = None) -> list[Proposed]:
+              stuff: tuple[npt.NDArray[np.int32], ...] = ()) -> list[Proposed]:
     """Every candidate of a prompt, in order: SAM's masks (each also snapped), the clicks' depth
     segment, the ground patch of a ground click, the regions of like surface grown from the
     newest click (one per tolerance; ``surface`` gives the features and links), for a click on
-    the ground the region of its kind of surface (``stuff``: the (H, W) regions of
-    ``ScanGeometry.stuff``), on a first click with ``suggested`` the region of the click's
+    the ground the region of its kind of surface in each of ``stuff`` (the (H, W) region maps
+    of ``ScanGeometry.stuff.splits``), on a first click with ``suggested`` the region of the click's
     suggested class (``suggested_region``), and, refining, the mask kept so far corrected by the click."""
     seg = ctx.segments
     out: list[Proposed] = []
@@ -225,8 +225,9 @@ def proposals(ctx: PromptContext, sam: list[Proposed], surface: Optional["Surfac
         out.append(Proposed(np.isin(seg.labels, ids[(ids > 0) & ~seg.solid[ids]]), "ground"))
     out += [Proposed(region, "grow") for region in grown_regions(ctx, surface, grow_ground, grow_object)]
     newest = ctx.newest
-    if stuff is not None and newest is not None and stuff[newest.row, newest.col] > 0:
-        out.append(Proposed(_as_edit(ctx, stuff == stuff[newest.row, newest.col], newest.positive), "stuff"))
+    for regions in stuff if newest is not None else ():
+        if regions[newest.row, newest.col] > 0:
+            out.append(Proposed(_as_edit(ctx, regions == regions[newest.row, newest.col], newest.positive), "stuff"))
     if suggested is not None and not ctx.refining and ctx.newest is not None:
         region = suggested_region(suggested, (ctx.newest.row, ctx.newest.col))
         if region is not None:

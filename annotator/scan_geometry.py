@@ -27,8 +27,8 @@ from calibration import range_image_normals
 
 from .core.errors import AnnotatorError
 from .prepared import PreparedScan
-from .regions import (depth_links, ground_pixels, ratio_links, region_labels, row_elevation_steps, segment_areas,
-                      segment_edges, segment_extents, surface_features)
+from .regions import (depth_links, ground_pixels, mask_components, ratio_links, region_labels, row_elevation_steps,
+                      segment_areas, segment_edges, segment_extents, surface_features)
 
 BoolImage = npt.NDArray[np.bool_]
 
@@ -396,31 +396,33 @@ class StuffSplit:
     """The ground divided into kinds of surface, without labels (``stuff_split``).
 
     Attributes:
-        kinds: (H, W) int32 kind of each ground pixel, 1..K (0 off the ground and on empty pixels).
+        kinds: (H, W) int32 kind of each ground pixel, 1..K, for the number of kinds the Bayesian
+            information criterion prefers (0 off the ground and on empty pixels).
         regions: (H, W) int32 connected regions of one kind (8-neighbours, across the seam), 1..R.
+        splits: the regions of every number of kinds tried (``STUFF_KINDS``), coarsest first:
+            a surface split too finely at one count is whole at another.
     """
 
     kinds: npt.NDArray[np.int32]
     regions: npt.NDArray[np.int32]
+    splits: tuple[npt.NDArray[np.int32], ...] = ()
 
 
-STUFF_KINDS = (2, 3, 4)  # the numbers of surface kinds tried; the Bayesian information criterion picks one
+STUFF_KINDS = (2, 3, 4)  # the numbers of surface kinds tried
 
 
 def stuff_split(prepared: PreparedScan, ground: BoolImage, images: dict[str, np.ndarray],
                 affinity: npt.NDArray[np.float32], *, samples: int = 15000, steps: int = 10,
                 weight: float = 3.0, seed: int = 0) -> StuffSplit:
     """The ground pixels clustered by their surface (``surface_images``: texture, how level it
-    lies, reflectivity and its texture, each over its robust spread on the ground) into 2-4 kinds
-    (a Gaussian mixture; the count by BIC), each pixel's kind then smoothed with its alike
+    lies, reflectivity and its texture, each over its robust spread on the ground) into 2, 3 and
+    4 kinds (diagonal Gaussian mixtures), each pixel's kind then smoothed with its alike
     neighbours (``pixel_affinity``, mean-field steps) so that a kind ends where the surface
-    changes, not pixel by pixel."""
-    from .regions import mask_components
-
+    changes, not pixel by pixel. ``kinds`` and ``regions`` are the split the BIC prefers."""
     ground = ground & prepared.projection.filled
-    kinds = np.zeros(ground.shape, np.int32)
     if ground.sum() < 100 or not images:
-        return StuffSplit(kinds, mask_components(ground, connectivity=8))
+        empty = np.zeros(ground.shape, np.int32)
+        return StuffSplit(empty, mask_components(ground, connectivity=8), ())
     scaled = []
     for image in images.values():
         v = image[ground]
@@ -430,16 +432,27 @@ def stuff_split(prepared: PreparedScan, ground: BoolImage, images: dict[str, np.
     x = np.stack(scaled, axis=-1).astype(np.float32)[ground]
     rng = np.random.default_rng(seed)
     fit = x[rng.choice(len(x), min(len(x), samples), replace=False)]
-    mixture = min((_gaussian_mixture(fit, k, rng) for k in STUFF_KINDS), key=lambda m: m[-1])
-    posterior = np.full(ground.shape + (len(mixture[0]),), 1.0 / len(mixture[0]), np.float32)
-    posterior[ground] = _mixture_posterior(x, *mixture[:3])
-    smoothed = mean_field(posterior, affinity * ground[None], steps=steps, weight=weight)
-    kinds[ground] = smoothed[ground].argmax(axis=-1) + 1
-    regions = np.zeros(ground.shape, np.int32)
-    for k in range(1, len(mixture[0]) + 1):
+    kinds_of, regions_of, bic = [], [], []
+    for k in STUFF_KINDS:
+        mean, var, share, score = _gaussian_mixture(fit, k, rng)
+        posterior = np.full(ground.shape + (k,), 1.0 / k, np.float32)
+        posterior[ground] = _mixture_posterior(x, mean, var, share)
+        smoothed = mean_field(posterior, affinity * ground[None], steps=steps, weight=weight)
+        kinds = np.where(ground, smoothed.argmax(axis=-1) + 1, 0).astype(np.int32)
+        kinds_of.append(kinds)
+        regions_of.append(_kind_regions(kinds, k))
+        bic.append(score)
+    best = int(np.argmin(bic))
+    return StuffSplit(kinds_of[best], regions_of[best], tuple(regions_of))
+
+
+def _kind_regions(kinds: npt.NDArray[np.int32], count: int) -> npt.NDArray[np.int32]:
+    """(H, W) connected regions of one kind each, numbered across the kinds."""
+    regions = np.zeros(kinds.shape, np.int32)
+    for k in range(1, count + 1):
         part = mask_components(kinds == k, connectivity=8)
         regions = np.where(part > 0, part + regions.max(), regions)
-    return StuffSplit(kinds, regions.astype(np.int32))
+    return regions.astype(np.int32)
 
 
 def _gaussian_mixture(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 50):

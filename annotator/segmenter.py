@@ -301,7 +301,7 @@ class SamSegmenter:
                              use_geometry=c.geometry, grow_ground=c.grow_ground, grow_object=c.grow_object,
                              previous_low_res=previous.low_res if previous is not None else None,
                              active=decoded.active, suggested=suggested if c.suggested else None,
-                             stuff=geometry.stuff.regions if c.stuff and ctx.newest is not None else None)
+                             stuff=geometry.stuff.splits if c.stuff and ctx.newest is not None else ())
         candidates = ranked(ctx, proposed, self.weights if ctx.refining else self.first_click_weights)
         return Segmentation(candidates, decoded.kept, decoded.active, decoded.active_xy, decoded.active_labels,
                             clicks.all)

@@ -143,6 +143,9 @@ class Labeller:
 
     # -- the loop -----------------------------------------------------------------------
     def label(self, target: float) -> Run:
+        if self.workflow == "ours" and self.session.labels.any():  # labels carried here: suggestions first
+            self.maybe_accept_suggestions()
+            self.record()
         while self.actions < self.budget and self.accuracy() < target:
             region = self.largest_error_region()
             if region is None:
@@ -382,6 +385,7 @@ def sequence(args, segmenter) -> None:
     keys = list(range(0, len(ws), args.keyframes))
     actions: dict[int, int] = {}
     accuracy: dict[int, float] = {}
+    carried_accuracy: dict[int, float] = {}
 
     def bench_scan(i: int) -> BenchScan:
         truth = semantic_of(load_scan(ws.frames[i].scan_path).labels)
@@ -401,6 +405,8 @@ def sequence(args, segmenter) -> None:
     for n, k in enumerate(keys):
         if n:
             ws.propagate(keys[n - 1], k)  # the person's one action: carry the last keyframe here
+            carried_accuracy[k] = Labeller(bench_scan(k), ws.session(k), "ours", 0).accuracy()
+            print(f"  keyframe {k}: carried from {keys[n - 1]}, accuracy {carried_accuracy[k]:.3f}", file=sys.stderr)
         label(k, 1 if n else 0)
     for i in range(len(ws)):
         if i in keys:
@@ -411,19 +417,20 @@ def sequence(args, segmenter) -> None:
         s = ws.session(i)
         got, _ = propagate_scan(carried, s.scan.points, s.scan.valid, ws.dataset.pose(i))
         s.prelabel(got, description="batch propagation")
-        bs = bench_scan(i)
-        accuracy[i] = Labeller(bs, s, "ours", 0).accuracy()
-        if accuracy[i] < 0.95:
+        carried_accuracy[i] = Labeller(bench_scan(i), s, "ours", 0).accuracy()
+        print(f"  frame {i}: propagated, accuracy {carried_accuracy[i]:.3f}", file=sys.stderr)
+        if carried_accuracy[i] < 0.95:
             label(i, 0)
         else:
-            actions[i] = 0
-        print(f"  frame {i}: propagated, accuracy {accuracy[i]:.3f}, {actions[i]} actions", file=sys.stderr)
+            actions[i], accuracy[i] = 0, carried_accuracy[i]
     ws.close()
     total = sum(actions.values())
     print(f"| frame | {' | '.join(str(i) for i in range(len(ws)))} | per frame |")
     print(f"|---|{'---|' * len(ws)}---|")
     print("| keyframe | " + " | ".join("yes" if i in keys else "" for i in range(len(ws))) + " | |")
     print("| actions | " + " | ".join(str(actions[i]) for i in range(len(ws))) + f" | {total / len(ws):.2f} |")
+    print("| carried | " + " | ".join(f"{carried_accuracy[i]:.3f}" if i in carried_accuracy else ""
+                                      for i in range(len(ws))) + " | |")
     print("| accuracy | " + " | ".join(f"{accuracy[i]:.3f}" for i in range(len(ws))) + " | |")
 
 
