@@ -178,10 +178,13 @@ def next_click(obj_pix: np.ndarray, mask_pix: np.ndarray, labelled_pix: np.ndarr
 MAX_CLICKS = 10
 
 
-def point_iou(mask: np.ndarray, obj: np.ndarray, counted: np.ndarray) -> float:
-    """IoU of two (N,) point masks over the ``counted`` points (the non-void ones)."""
-    union = ((mask | obj) & counted).sum()
-    return float((mask & obj & counted).sum() / union) if union else 0.0
+def point_iou(mask: np.ndarray, obj: np.ndarray, counted: Optional[np.ndarray] = None, *, empty: float = 0.0) -> float:
+    """IoU of two (N,) point masks over the ``counted`` points (the non-void ones; None: all), the
+    one IoU of the benches; ``empty`` when neither holds a counted point."""
+    if counted is not None:
+        mask, obj = mask & counted, obj & counted
+    union = (mask | obj).sum()
+    return float((mask & obj).sum() / union) if union else empty
 
 
 def click_protocol(bs: BenchScan, obj: np.ndarray, step, max_clicks: int = MAX_CLICKS) -> list[float]:

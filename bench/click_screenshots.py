@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 from _common import SHARED
-from _protocol import BenchScan, farthest_from_boundary, objects_of
+from _protocol import BenchScan, farthest_from_boundary, objects_of, point_iou
 from annotator.app import browser as B
 
 RELLIS = SHARED / "rellis" / "000104.bin"
@@ -46,12 +46,6 @@ CAR_BOX = ((-1.6, 2.6), (10.5, 11.6), (-2.1, -0.7))
 ROAD_AT = (6.0, 0.0)  # metres ahead of the sensor, on its axis
 MAX_PNG = 300_000
 IMAGE_ZOOM = 2.0
-
-
-def _iou(a: np.ndarray, b: np.ndarray, over: np.ndarray | None = None) -> float:
-    if over is not None:
-        a, b = a & over, b & over
-    return float((a & b).sum() / max(1, (a | b).sum()))
 
 
 def _region(proj, member: np.ndarray) -> np.ndarray:
@@ -180,19 +174,19 @@ def run_case(name: str, out: Path) -> dict:
             row["session_candidate"] = f"{prompt.shown + 1}/{len(prompt.candidates)}: {prompt.candidates[prompt.shown].label}"
             row["browser_equals_session"] = bool(np.array_equal(direct, mask))
             # every candidate of that click, in rank order: (label, points, IoU with the object)
-            row["all_candidates"] = [(c.label, int(m.sum()), round(_iou(m, member), 3) if member is not None else None)
+            row["all_candidates"] = [(c.label, int(m.sum()), round(point_iou(m, member), 3) if member is not None else None)
                                      for c in prompt.candidates for m in [s.to_points(c.mask)]]
             prompt.close()
             if member is not None:
                 row["object_points"] = int(member.sum())
                 row["hit_on_object"] = bool(member[hit])
                 row["mask_in_object"] = int((mask & member).sum())
-                row["iou"] = _iou(mask, member)
-                row["session_iou"] = _iou(direct, member)
+                row["iou"] = point_iou(mask, member)
+                row["session_iou"] = point_iou(direct, member)
                 if "labelled" in case:  # the protocol's IoU: void points count neither way
                     row["mask_void_points"] = int((mask & s.scan.valid & ~case["labelled"]).sum())
-                    row["iou_non_void"] = _iou(mask, member, case["labelled"])
-                    row["session_iou_non_void"] = _iou(direct, member, case["labelled"])
+                    row["iou_non_void"] = point_iou(mask, member, case["labelled"])
+                    row["session_iou_non_void"] = point_iou(direct, member, case["labelled"])
             row["mask_share_of_scan"] = float(mask.sum() / s.scan.valid.sum())
             return row
     finally:

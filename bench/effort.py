@@ -55,7 +55,7 @@ import numpy as np
 
 os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", str(Path(tempfile.gettempdir()) / "bench-embeddings"))
 
-from _protocol import BenchScan, farthest_from_boundary, load_scans, next_click  # noqa: E402
+from _protocol import BenchScan, farthest_from_boundary, load_scans, next_click, point_iou  # noqa: E402
 from splits import role  # noqa: E402
 
 from annotator.core.geometry import points_in_polygon  # noqa: E402
@@ -202,7 +202,7 @@ class Labeller:
             self.spend(1, f"click class {cls} at ({r}, {c})")
             mask = self.maybe_choose(prompt, mask, obj)
             for _ in range(MAX_REFINE):
-                if _iou(mask, obj, self.counted) >= STOP_IOU:
+                if point_iou(mask, obj, self.counted) >= STOP_IOU:
                     break
                 nxt = next_click(obj_pix, proj.image_of(mask, fill=False), self.counted_pix)
                 if nxt is None:
@@ -225,7 +225,7 @@ class Labeller:
         """``ours``: pick the best of the top candidates when it beats the shown one by 0.05 IoU."""
         if self.workflow != "ours" or len(prompt.candidates) < 2:
             return mask
-        ious = [_iou(prompt.candidate_points(k), obj, self.counted) for k in range(min(CHOICES, len(prompt.candidates)))]
+        ious = [point_iou(prompt.candidate_points(k), obj, self.counted) for k in range(min(CHOICES, len(prompt.candidates)))]
         best = int(np.argmax(ious))
         if best == 0 or ious[best] < ious[0] + 0.05:
             return mask
@@ -341,11 +341,6 @@ def polygon_around(pix: np.ndarray) -> np.ndarray:
         r, c = rows[0], cols_[0]
         return np.array([[r - 1, c - 1], [r - 1, c + 1], [r + 1, c]])
     return np.stack([rows, cols_], axis=1)
-
-
-def _iou(mask: np.ndarray, obj: np.ndarray, counted: np.ndarray) -> float:
-    union = ((mask | obj) & counted).sum()
-    return float((mask & obj & counted).sum() / union) if union else 0.0
 
 
 # ---------------------------------------------------------------- reporting

@@ -36,7 +36,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 
 from _common import SHARED  # noqa: E402
-from _protocol import BenchScan, load_scans, objects_of  # noqa: E402
+from _protocol import BenchScan, load_scans, objects_of, point_iou  # noqa: E402
 
 from annotator.core.labels import semantic_of  # noqa: E402
 from annotator.core.ontology import load_ontology  # noqa: E402
@@ -46,8 +46,7 @@ from annotator.regions import estimate_sensor_height  # noqa: E402
 
 
 def _iou(pred: np.ndarray, gt: np.ndarray, among: np.ndarray) -> float:
-    union = ((pred | gt) & among).sum()
-    return float((pred & gt & among).sum() / union) if union else float("nan")
+    return point_iou(pred, gt, among, empty=float("nan"))
 
 
 def purity(proposals: list[Proposal], gt: np.ndarray, labelled: np.ndarray) -> tuple[float, int]:

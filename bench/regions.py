@@ -18,7 +18,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from _protocol import farthest_from_boundary, load_scans, objects_of
+from _protocol import farthest_from_boundary, load_scans, objects_of, point_iou
 
 from annotator.backprojection import backproject
 from annotator.core.ontology import load_ontology
@@ -26,8 +26,7 @@ from annotator.regions import ground_pixels, region_labels
 
 
 def _iou(pred: np.ndarray, gt: np.ndarray, among: np.ndarray) -> float:
-    union = ((pred | gt) & among).sum()
-    return float((pred & gt & among).sum() / union) if union else float("nan")
+    return point_iou(pred, gt, among, empty=float("nan"))
 
 
 def _ms(fn, repeat: int = 9) -> float:
