@@ -89,8 +89,9 @@ def test_one_writer_per_labels_folder(demo, tmp_path):
             _cli("serve", str(demo / "sequences" / "00"), "--labels-dir", str(labels), "--port", "0"))
         # other writers of the same folder: autolabel into it, export into it
         assert f"pid {first.proc.pid}" in _one_error_line(
-            _cli("autolabel", str(demo), "--out", str(labels), "--no-sam"))
-        exported = _cli("export", str(demo), "--labels-dir", str(labels), "--out", str(labels), "--no-stats")
+            _cli("autolabel", str(demo), "--out", str(labels), "--no-sam", "--truth-as-person"))
+        exported = _cli("export", str(demo), "--labels-dir", str(labels), "--out", str(labels), "--no-stats",
+                        "--ontology", "rellis")
         assert f"pid {first.proc.pid}" in _one_error_line(exported)
         # looking is allowed
         viewer = Server(str(demo), "--labels-dir", str(labels), "--read-only")
