@@ -343,7 +343,7 @@ class Workspace:
     def prompt_slot(self) -> Iterator[None]:
         """Hold one of the ``prompt_slots`` places of the prompts that segment at once (first come,
         first served). Ten tabs clicking at once on two cores made ten SAM runs share them (each one
-        slower) and hold ten clicks' temporaries at once (RSS +480 MB in ``bench/load.py``)."""
+        slower) and hold ten clicks' temporaries at once (``bench/load.py``, bench/RESULTS.md)."""
         with self._prompt_slots:
             yield
 

@@ -3,7 +3,7 @@
 viser runs every browser event (a click, a button, a hotkey) on one shared pool of 32 threads.
 An event of a tab that waits for SAM holds the tab's lock for seconds, so 300 quick clicks
 from one tab filled the pool with threads waiting for that lock, and every other tab's events,
-its connection among them, waited behind them (113 s). Here an event of a busy tab is only
+its connection among them, waited behind them (``bench/load.py --flood``). Here an event of a busy tab is only
 queued, and the thread already running that tab's events runs it next; so the pool serves the
 other tabs. Clicks that prompt SAM coalesce: a queued one is replaced by a newer one (the newest
 click wins), so a flood of clicks costs a few SAM runs, not one each. The queue is bounded:

@@ -230,8 +230,8 @@ class AnnotationApp:
 
     def _collect_soon(self, delay_s: float = 0.5) -> None:
         """Give a tab's memory back once it left: a tab and its viser handles hold each other (callbacks),
-        a cycle only Python's cyclic collector frees, and it runs rarely (RSS crept ~3 MB per tab that
-        left in ``bench/load.py --churn``). One collection for several tabs leaving together."""
+        a cycle only Python's cyclic collector frees, and it runs rarely (RSS crept round after round
+        in ``bench/load.py --churn``). One collection for several tabs leaving together."""
         with self._lock:
             if self._collector is not None:
                 self._collector.cancel()
@@ -288,8 +288,8 @@ def release_free_memory() -> None:
 
 def limit_malloc_arenas(arenas: int = 2) -> None:
     """Let glibc keep at most ``arenas`` malloc arenas (it makes up to 8 per core, one per busy thread,
-    and keeps what each freed: the server's 40 threads left RSS 960 MiB after 60 s of 10 tabs,
-    800 MiB with 2 arenas, in ``bench/load.py``). Process-wide, so the serve command calls it first."""
+    and keeps what each freed: the server's threads held much more RSS than they used, in
+    ``bench/load.py``). Process-wide, so the serve command calls it first."""
     try:
         import ctypes
 
