@@ -26,11 +26,11 @@ LAYERS = [
               "annotator.propagation")),
     ("prepared", ("annotator.prepared", "annotator.scan_geometry")),
     ("segmenter+session", ("annotator.segmenter", "annotator.candidates", "annotator.ranking", "annotator.session",
-                           "annotator._journal", "annotator.history", "annotator.evaluation", "annotator.demo",
-                           "annotator.proposals", "annotator.prelabel", "annotator.odometry", "annotator.assist",
-                           "annotator.suggest")),
+                           "annotator._journal", "annotator._recovery", "annotator.history", "annotator.evaluation",
+                           "annotator.demo", "annotator.proposals", "annotator.prelabel", "annotator.odometry",
+                           "annotator.assist", "annotator.suggest")),
     ("workspace", ("annotator.workspace", "annotator.batch", "annotator.export", "annotator.learning")),
-    ("top", ("annotator.app", "annotator.commands", "annotator.cli", "annotator.__main__")),
+    ("top", ("annotator.app", "annotator.commands", "annotator.cli", "annotator.__main__", "annotator._stop")),
 ]
 # What each layer may import besides itself and the layers below it: nothing extra, except
 # that the pure layer's members do not see each other (calibration and sam_adapter see only

@@ -7,15 +7,16 @@ The app's own sub-command: ``annotator.cli`` registers it beside ``annotator/com
 from __future__ import annotations
 
 import argparse
-import signal
-from pathlib import Path
 import sys
 import time
+from pathlib import Path
 
+from .._stop import STOP
 from ..core.errors import AnnotatorError
+from ..core.lock import file_lock, folder_lock, writer_lock
 from ..core.sensors import unfitted_warning
 from ._guard import is_loopback
-from ._server import AnnotationApp, check_bind
+from ._server import AnnotationApp, check_bind, limit_malloc_arenas
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -26,6 +27,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("path", metavar="PATH", help="scan file, folder of scans, or SemanticKITTI/RELLIS-3D dataset")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1: this machine only; any other needs the printed URL's token)")
+    p.add_argument("--token", action="store_true",
+                   help="ask for the printed URL's secret token on loopback too (a machine shared with other users)")
+    p.add_argument("--read-only", action="store_true",
+                   help="look without editing: no lock is taken, nothing is written (another process may be writing the labels)")
+    p.add_argument("--restore", action="store_true",
+                   help="put back the labels an earlier run could not save (its recovery file), as undoable edits")
     p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
                    help="another host name browsers use to reach the server, e.g. a reverse proxy's (repeatable)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 picks a free one)")
@@ -51,40 +58,75 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Serve until SIGINT or SIGTERM: either, at any moment, ends in a clean stop that saves every edit
+    (exit 0), or names the edits it could not save and the recovery file that holds them (exit 2)."""
+    try:
+        return _serve(args, STOP.install())
+    finally:
+        STOP.ignore()  # stopped: a late Ctrl-C while the interpreter exits must not kill it (exit -2)
+
+
+def _serve(args: argparse.Namespace, stop) -> int:
+    limit_malloc_arenas()
     # Everything a user can get wrong fails here, in one line, before the URL is printed.
     check_bind(args.host, args.port)
     if args.sam_threads is not None and args.sam_threads < 1:
         raise AnnotatorError(f"--sam-threads {args.sam_threads}: must be at least 1")
     if not args.point_size > 0 or args.point_size == float("inf"):
         raise AnnotatorError(f"--point-size {args.point_size}: must be a positive number of metres")
+    if args.read_only and (args.restore or args.learn):
+        raise AnnotatorError("--read-only writes nothing: it cannot --restore or --learn")
     app = AnnotationApp(args.path, labels_dir=args.labels_dir, ontology=args.ontology, sensor=args.sensor,
                         preset=args.preset, sam_threads=args.sam_threads,
-                        point_size=args.point_size, model=args.model, learn=args.learn)
-    if args.model and not args.learn:
-        if not Path(args.model).is_file():
-            raise AnnotatorError(f"{args.model}: no such model file (train one with annotator train, or add --learn)")
-        app.workspace.prelabeler()  # a bad model file fails here, in one line
-    app.check_first_frame()
+                        point_size=args.point_size, model=args.model, learn=args.learn, read_only=args.read_only)
+    # the folder named, and every folder a label file is written in (the same files reached another way)
+    written = [folder_lock(f.label_path.parent) for f in app.workspace.frames] + \
+        ([folder_lock(args.labels_dir)] if args.labels_dir else []) + ([file_lock(args.model)] if args.learn else [])
+    written = [] if args.read_only else written
+    with writer_lock(written, "serve", hint="or add --read-only to look without editing"):
+        if args.model and not args.learn:
+            if not Path(args.model).is_file():
+                raise AnnotatorError(f"{args.model}: no such model file (train one with annotator train, or add --learn)")
+            app.workspace.prelabeler()  # a bad model file fails here, in one line
+        app.check_first_frame()
+        _warn_unfitted(app)
+        _offer_recovery(app, restore=args.restore)
+        if stop.requested:
+            app.stop()
+            return 0
+        app.start(host=args.host, port=args.port, allow_hosts=args.allow_host, token=args.token)
+        try:
+            if not is_loopback(args.host):
+                print(f"annotator: warning: serving beyond this machine on {args.host or 'every interface'} without "
+                      "encryption; anyone with the URL (it holds the access token) can edit the labels", file=sys.stderr)
+            mode = " read-only" if args.read_only else ""
+            print(f"annotator: serving {len(app.workspace)} scan(s){mode} from {args.path} at {app.url}", flush=True)
+            stop.wait()
+        finally:
+            app.stop()  # a SaveError here (edits not on disk) exits 2 with the frames and the recovery file named
+    return 0
+
+
+def _warn_unfitted(app) -> None:
     first = app.workspace.session(0)
     shows_reflectivity = bool(set(first.preset) & set("ne"))  # the warning is about what reflectivity shows
     unfitted = unfitted_warning(first.prepared.profile) if shows_reflectivity else None
     if unfitted:
         print(f"annotator: warning: {unfitted}", file=sys.stderr)
-    signal.signal(signal.SIGTERM, _interrupt)  # `kill` saves like Ctrl-C does
-    app.start(host=args.host, port=args.port, allow_hosts=args.allow_host)
-    if not is_loopback(args.host):
-        print(f"annotator: warning: serving beyond this machine on {args.host or 'every interface'} without "
-              "encryption; anyone with the URL (it holds the access token) can edit the labels", file=sys.stderr)
-    print(f"annotator: serving {len(app.workspace)} scan(s) from {args.path} at {app.url}", flush=True)
-    try:
-        while True:
-            time.sleep(3600)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        app.stop()  # a SaveError here (edits not on disk) exits 2 with the frames named
-    return 0
 
 
-def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
+def _offer_recovery(app, *, restore: bool) -> None:
+    """Restore, or name, the labels earlier runs could not save (``Workspace.recoveries``)."""
+    ws = app.workspace
+    if restore:
+        lines = ws.restore()
+        for line in lines:
+            print(f"annotator: {line}", file=sys.stderr)
+        if not lines:
+            print("annotator: --restore: no recovery file holds labels of these scans", file=sys.stderr)
+        return
+    for path, hits in ws.recoveries():
+        names = ", ".join(ws.name(i) for i, _, _ in hits[:5]) + (", ..." if len(hits) > 5 else "")
+        when = time.strftime("%Y-%m-%d %H:%M", time.localtime(max(e.written for _, e, _ in hits)))
+        print(f"annotator: note: {path} holds labels of {len(hits)} frame(s) ({names}) that a run on {when} could "
+              "not save; start with --restore to put them back (undoable), or delete the file", file=sys.stderr)

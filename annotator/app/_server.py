@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import gc
 import html
 import io
 import socket
@@ -32,7 +33,7 @@ from ..workspace import Workspace
 from ._client import ClientUI
 from ._panel import CLASS_KEYS, class_counts
 from ._view import POINT_SIZE
-from ._guard import WILDCARD_HOSTS, AccessGuard, guarded_start, is_loopback
+from ._guard import WILDCARD_HOSTS, AccessGuard, guarded_start
 
 
 SAVE_RETRY_S = 3.0  # how often labels whose save failed are written again
@@ -58,13 +59,14 @@ class AnnotationApp:
         blink: the mask preview blinks (off: it stays, e.g. for screenshots).
         import_labels: with ``labels_dir``, a scan with no labels there yet starts from the
             dataset's own labels beside it (``Workspace``; never over existing labels, not for the demo).
+        read_only: look without editing: every edit is refused and nothing is written.
     """
 
     def __init__(self, path: str | Path, *, labels_dir: "str | Path | None" = None, ontology: str = "rellis",
                  sensor: Optional[str] = None, preset: Optional[str] = None, segmenter=None,
                  click_tolerance_deg: float = 0.6, sam_threads: Optional[int] = None,
                  point_size: float = POINT_SIZE, model: "str | Path | None" = None, learn: bool = False,
-                 blink: bool = True, import_labels: bool = True) -> None:
+                 blink: bool = True, import_labels: bool = True, read_only: bool = False) -> None:
         config = None
         if segmenter is None:
             from ..segmenter import SegmenterConfig, disk_cache_mb_from_env
@@ -77,7 +79,7 @@ class AnnotationApp:
         self.ontology = load_ontology(ontology)
         self.workspace = Workspace(path, profile=sensor, labels_dir=labels_dir, preset=preset, segmenter=segmenter,
                                    segmenter_config=config, ontology=self.ontology, import_labels=import_labels,
-                                   prelabel_model=model)
+                                   prelabel_model=model, read_only=read_only)
         self.workspace.on_change(self._labels_changed)
         self.click_tolerance_rad = float(np.deg2rad(click_tolerance_deg))
         self.point_size = float(point_size)
@@ -88,6 +90,7 @@ class AnnotationApp:
         self._clients: dict[int, ClientUI] = {}
         self._lock = threading.RLock()  # guards _clients
         self._stopping = threading.Event()
+        self._collector: Optional[threading.Timer] = None  # the collection after tabs left (``_collect_soon``)
         self.model_path = Path(model) if model else None
         self.learner = None
         if learn:
@@ -107,6 +110,8 @@ class AnnotationApp:
             raise AnnotatorError("no scans to serve")
         session = self.workspace.session(0)
         session.prepared.pseudo_rgb(session.preset)
+        if self.workspace.read_only:
+            return
         folder = session.label_path.parent
         try:
             folder.mkdir(parents=True, exist_ok=True)
@@ -116,17 +121,19 @@ class AnnotationApp:
             raise AnnotatorError(f"{folder}: labels cannot be written there ({exc.strerror or exc}); "
                                  "give a writable folder with --labels-dir") from None
 
-    def start(self, *, host: str = "127.0.0.1", port: int = 8080, allow_hosts: Iterable[str] = ()) -> int:
+    def start(self, *, host: str = "127.0.0.1", port: int = 8080, allow_hosts: Iterable[str] = (),
+              token: bool = False) -> int:
         """Start serving (non-blocking); returns the bound port (``port=0`` picks a free one).
 
-        Every request is checked (``_guard``): beyond loopback it needs the token of ``url``.
+        Every request is checked (``_guard``): beyond loopback, or with ``token`` on loopback too
+        (a machine other people log in to), it needs the token of ``url``.
         ``allow_hosts`` adds host names a browser may use (a reverse proxy's). A host that
         cannot be bound or a port outside 0..65535 raises ``AnnotatorError`` at once.
         """
         import viser
 
         check_bind(host, port)
-        self.guard = AccessGuard.for_bind(host, allow_hosts)
+        self.guard = AccessGuard.for_bind(host, allow_hosts, token=token)
         self.host = host
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner shows the URL without the token
             self.server = guarded_start(lambda: viser.ViserServer(host=host, port=port, verbose=False), self.guard)
@@ -148,8 +155,8 @@ class AnnotationApp:
         """The address to open in a browser (with the token when the server needs one)."""
         if self.host in WILDCARD_HOSTS:
             host = socket.gethostname()
-        else:
-            host = "localhost" if is_loopback(self.host) else self.host
+        else:  # "localhost" reaches 127.0.0.1 only: another loopback address (127.0.0.2) is printed as it is
+            host = "localhost" if self.host.lower() in ("localhost", "127.0.0.1") else self.host.strip("[]")
         if ":" in host:
             host = f"[{host}]"
         query = f"/?token={self.guard.token}" if self.guard.token else ""
@@ -178,10 +185,20 @@ class AnnotationApp:
                 self.learner.resume()
 
     def _retry_saves(self) -> None:
-        """Every few seconds, write again the labels whose save failed (the tab shows them unsaved meanwhile)."""
+        """Every few seconds, write again the labels whose save failed (the tab shows them unsaved
+        meanwhile), and look for label files changed behind the server's back: their tabs are told."""
+        conflicts: dict[int, int] = {}
         while not self._stopping.wait(SAVE_RETRY_S):
             if self.workspace.unsaved():
                 self.workspace.save_all()
+            now = self.workspace.check_disk()
+            for ui in self.clients:
+                if now.get(ui.frame) != conflicts.get(ui.frame):  # a change found, or a conflict resolved
+                    try:
+                        ui.refresh_panel(palette=False)
+                    except Exception:  # the tab may be closing
+                        traceback.print_exc()
+            conflicts = now
 
     @property
     def clients(self) -> list[ClientUI]:
@@ -199,15 +216,28 @@ class AnnotationApp:
         ui = ClientUI(self, client, others[0].frame if others else 0)
         with self._lock:
             self._clients[client.client_id] = ui
-        client.scene.on_click()(lambda e: ui.on_click(e.ray_origin, e.ray_direction, getattr(e, "screen_pos", None)))
-        client.scene.on_rect_select(modifier="shift")(ui.on_rect)
+        # through the tab's queue (``_events``): its SAM clicks coalesce, the newest wins
+        client.scene.on_click()(lambda e: ui.events.submit(ui.on_click, e.ray_origin, e.ray_direction,
+                                                           getattr(e, "screen_pos", None), key=ui.click_key()))
+        client.scene.on_rect_select(modifier="shift")(lambda e: ui.events.submit(ui.on_rect, e))
 
     def _disconnect(self, client) -> None:
         with self._lock:
             ui = self._clients.pop(client.client_id, None)
         if ui is not None:
             ui.close()
-        release_free_memory()
+        self._collect_soon()
+
+    def _collect_soon(self, delay_s: float = 0.5) -> None:
+        """Give a tab's memory back once it left: a tab and its viser handles hold each other (callbacks),
+        a cycle only Python's cyclic collector frees, and it runs rarely (RSS crept round after round
+        in ``bench/load.py --churn``). One collection for several tabs leaving together."""
+        with self._lock:
+            if self._collector is not None:
+                self._collector.cancel()
+            self._collector = threading.Timer(delay_s, _collect)
+            self._collector.daemon = True
+            self._collector.start()
 
     # -- shared per-frame views -------------------------------------------------------------
     def palette_html(self, frame: int) -> str:
@@ -232,11 +262,17 @@ class AnnotationApp:
     def _labels_changed(self, frame: int, revision: int) -> None:
         """A frame's labels changed (saved already): every tab on it redraws its colours."""
         for ui in self.clients:
-            if ui.frame == frame:
+            if ui.frame == frame and not ui.gone():
                 try:
                     ui.labels_changed()
-                except Exception:  # one tab's failed redraw (it may be closing) must not keep the others stale
-                    traceback.print_exc()
+                except Exception:  # one tab's failed redraw must not keep the others stale
+                    if not ui.gone():  # (a tab that left meanwhile has nothing to redraw)
+                        traceback.print_exc()
+
+
+def _collect() -> None:
+    gc.collect()
+    release_free_memory()
 
 
 def release_free_memory() -> None:
@@ -246,6 +282,18 @@ def release_free_memory() -> None:
         import ctypes
 
         ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: nothing to do
+        pass
+
+
+def limit_malloc_arenas(arenas: int = 2) -> None:
+    """Let glibc keep at most ``arenas`` malloc arenas (it makes up to 8 per core, one per busy thread,
+    and keeps what each freed: the server's threads held much more RSS than they used, in
+    ``bench/load.py``). Process-wide, so the serve command calls it first."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").mallopt(-8, int(arenas))  # M_ARENA_MAX
     except (OSError, AttributeError):  # not glibc: nothing to do
         pass
 

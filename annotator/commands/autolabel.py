@@ -47,14 +47,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Exit 0 when every frame was labelled, 1 when some failed (the summary names them)."""
-    from ..batch import Autolabel, AutolabelConfig, check_engine
+    from ..batch import Autolabel, AutolabelConfig, check_engine, output_paths
+    from ..core.lock import folder_lock, writer_lock
 
     check_engine(args.engine, args.workers)
     config = AutolabelConfig(proposals=args.proposals, sam=args.sam, model=args.model, propagate=args.propagate,
                              ontology=args.ontology, preset=args.preset, threads=args.threads, odometry=args.odometry)
     job = Autolabel(args.dataset, args.out, config, labels_dir=args.labels_dir, sensor=args.sensor,
                     resume=args.resume, force=args.force, truth_as_person=args.truth_as_person)
-    summary = job.run(engine=args.engine, workers=args.workers)
+    frames = job.labeler.dataset.frames
+    written = {folder_lock(job.out)} | {folder_lock(output_paths(job.out, f)[0].parent) for f in frames}
+    with writer_lock(written, "autolabel"):
+        summary = job.run(engine=args.engine, workers=args.workers)
     print(json.dumps({k: summary[k] for k in ("scans", "labelled", "already_done", "failed", "seconds",
                                               "scans_per_minute")}))
     void = summary["void_points_this_run"]

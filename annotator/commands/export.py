@@ -49,6 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from ..core.lock import folder_lock, writer_lock
     from ..export import ExportOptions, export, parse_split
     from ..io import open_dataset
 
@@ -59,8 +60,11 @@ def run(args: argparse.Namespace) -> int:
                             mmdet3d=args.format == "mmdet3d", with_confidence=args.with_confidence)
     ontology = _ontology(args, dataset)
     progress = None if args.quiet else _progress
-    summary = export(dataset, _labels_of(dataset), ontology, Path(args.out), options, sources_of=_sources_of(dataset),
-                     progress=progress, protect=[f.label_path for f in own.frames])
+    out = Path(args.out)
+    written = () if args.zip else {folder_lock(out)} | {folder_lock((out / f.export_path).parent) for f in dataset.frames}
+    with writer_lock(written, "export"):
+        summary = export(dataset, _labels_of(dataset), ontology, out, options, sources_of=_sources_of(dataset),
+                         progress=progress, protect=[f.label_path for f in own.frames])
     _warn(args, summary, dataset)
     print(json.dumps(summary))
     return 0
