@@ -225,7 +225,7 @@ def test_propagated_objects_come_back_as_sam_prompts_with_their_class_and_instan
         assert (mine & member).sum() / max(1, (mine | member).sum()) > 0.5
 
 
-def test_mask_and_unlabelled_colours_are_far_from_every_packaged_class_colour():
+def test_every_packaged_class_colour_reads_apart_from_the_others_the_greys_and_the_mask():
     from annotator.app import _colors as colors
     from annotator.core.ontology import available_ontologies, load_ontology
 
@@ -235,12 +235,21 @@ def test_mask_and_unlabelled_colours_are_far_from_every_packaged_class_colour():
         onto = load_ontology(name)
         ids = [k for k in onto.labels if k != 0]
         lab = colors.lab(onto.colors(ids))
+        pair = np.linalg.norm(lab[:, None] - lab[None], axis=2) + np.eye(len(ids)) * 1e9
+        i, j = np.unravel_index(np.argmin(pair), pair.shape)
+        assert pair.min() >= colors.CLASS_DISTANCE - 1e-6, (name, ids[i], ids[j], pair.min())
+        chroma = np.hypot(lab[:, 1], lab[:, 2])  # the delta E to the nearest grey
+        assert chroma.min() >= colors.GREY_DISTANCE - 1e-6, (name, ids[int(np.argmin(chroma))], chroma.min())
         to_mask = np.linalg.norm(lab - colors.lab(colors.MASK_RGB), axis=1)
         to_grey = np.linalg.norm(lab - colors.lab(colors.UNLABELLED_RGB), axis=1)
+        to_canvas = np.linalg.norm(lab - colors.lab(colors.BACKGROUND_RGB), axis=1)
         assert to_mask.min() >= colors.MASK_DISTANCE, (name, ids[int(np.argmin(to_mask))], to_mask.min())
         assert to_grey.min() >= colors.UNLABELLED_DISTANCE, (name, ids[int(np.argmin(to_grey))], to_grey.min())
-    for other in (colors.UNLABELLED_RGB, (255, 255, 255)):  # the grey and viser's white background
+        assert to_canvas.min() >= colors.GREY_DISTANCE, (name, ids[int(np.argmin(to_canvas))], to_canvas.min())
+    for other in (colors.UNLABELLED_RGB, colors.BACKGROUND_RGB):  # the grey and viser's dark canvas
         assert np.linalg.norm(colors.lab(colors.MASK_RGB) - colors.lab(other)) >= colors.MASK_DISTANCE
+    assert np.linalg.norm(colors.lab(colors.UNLABELLED_RGB) - colors.lab(colors.BACKGROUND_RGB)) >= 40, \
+        "unlabelled points are plain to see on the canvas"
     # the Lab conversion itself: white, black and a pure red at their textbook values
     np.testing.assert_allclose(colors.lab([[255, 255, 255], [0, 0, 0], [255, 0, 0]]),
                                [[100, 0, 0], [0, 0, 0], [53.24, 80.09, 67.20]], atol=0.3)

@@ -24,13 +24,17 @@ from ..prepared import PreparedScan
 
 ColorMode = Literal["labels", "reflectivity", "intensity", "range", "height"]
 COLOR_MODES: tuple[str, ...] = ("labels", "reflectivity", "intensity", "range", "height")
-# Olive: about the colour farthest (CIELAB delta E 40) from every class colour of the packaged
-# ontologies, the unlabelled grey and the white background (magenta was SemanticKITTI road,
-# delta E 5; a mint green was 28 from RELLIS tree). tests/test_app_events.py checks them all.
+# Olive: far (CIELAB delta E >= MASK_DISTANCE) from every class colour of the packaged ontologies
+# and from every grey (the unlabelled points, the range image, the dark canvas); magenta was
+# SemanticKITTI road (delta E 5). tests/test_app_events.py checks them all.
 MASK_RGB = np.array([144, 144, 8], dtype=np.float32)
-# A pale blue-grey, dim on viser's white background (delta E 19 from it): RELLIS concrete is the old grey 170.
-UNLABELLED_RGB = np.array([200, 205, 220], dtype=np.uint8)
+# The canvas is dark (viser's dark theme): unlabelled points a mid grey, visible on it and apart
+# from every class, whose chroma is at least GREY_DISTANCE (bench/palette.py parted the colours).
+UNLABELLED_RGB = np.array([128, 130, 136], dtype=np.uint8)
+BACKGROUND_RGB = np.array([16, 17, 19], dtype=np.uint8)  # viser's dark canvas
 MASK_DISTANCE = 35.0  # the least CIELAB delta E between the mask colour and any class colour
+CLASS_DISTANCE = 15.0  # ... between any two class colours of one ontology
+GREY_DISTANCE = 20.0  # ... between a class colour and any grey (its chroma)
 UNLABELLED_DISTANCE = 15.0  # ... between the unlabelled grey and any class colour
 # Per mode: the channel's unit and whether the ramp is logarithmic. Reflectivity is unitless only
 # when the profile has a reflectivity_scale (``scalar_legend`` says which).

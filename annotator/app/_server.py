@@ -130,7 +130,7 @@ class AnnotationApp:
         self.host = host
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner shows the URL without the token
             self.server = guarded_start(lambda: viser.ViserServer(host=host, port=port, verbose=False), self.guard)
-        self.server.gui.configure_theme(control_layout="fixed", control_width="large", dark_mode=False,
+        self.server.gui.configure_theme(control_layout="fixed", control_width="large", dark_mode=True,
                                         show_share_button=False)  # docked: the canvas is not under the panel
         self.server.scene.set_up_direction("+z")
         self.server.on_client_connect(self._connect)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
@@ -29,6 +29,10 @@ class Ontology:
         ignore_training_ids: training ids left out of training and of mIoU (0).
         stuff_ids: raw ids of amorphous classes (road, grass, ...): labelled with instance 0.
         ground_ids: raw ids of the ground surface (road, grass, ...), for ground candidates.
+        content: raw id -> the class's usual share of a dataset's points (a prior, e.g. for the
+            app's key table before a dataset's own labels are counted); may be empty.
+        source_colors_rgb: the colours as the source yaml gave them, where ``colors_rgb`` changed
+            some to read apart (``bench/palette.py``); may be empty.
     """
 
     name: str
@@ -39,6 +43,8 @@ class Ontology:
     ignore_training_ids: tuple[int, ...] = (0,)
     stuff_ids: frozenset[int] = frozenset()
     ground_ids: frozenset[int] = frozenset()
+    content: dict[int, float] = field(default_factory=dict)
+    source_colors_rgb: dict[int, tuple[int, int, int]] = field(default_factory=dict)
 
     def is_stuff(self, raw_id: int) -> bool:
         """True for classes labelled without instances (void and the file's ``stuff`` list)."""
@@ -110,6 +116,11 @@ class Ontology:
                     for k, v in _mapping(data, "learning_map_inv").items()}
             stuff = frozenset(_raw_id(k, "stuff") for k in _id_list(data, "stuff", ()))
             ground = frozenset(_raw_id(k, "ground") for k in _id_list(data, "ground", ()))
+            content = {_raw_id(k, "content"): _share(v, f"content[{k}]") for k, v in data.get("content", {}).items()} \
+                if isinstance(data.get("content"), dict) else {}
+            source_rgb = {_raw_id(k, "source_colors_rgb"): _rgb(v, f"source_colors_rgb[{k}]")
+                      for k, v in data.get("source_colors_rgb", {}).items()} \
+                if isinstance(data.get("source_colors_rgb"), dict) else {}
             if "ignore_training_ids" not in data and isinstance(data.get("learning_ignore"), dict):
                 # a semantic-kitti.yaml: learning_ignore maps training ids to True when ignored
                 ignore = tuple(sorted(_training_id(k, "learning_ignore") for k, v in data["learning_ignore"].items()
@@ -133,6 +144,8 @@ class Ontology:
             ignore_training_ids=ignore,
             stuff_ids=stuff,
             ground_ids=ground,
+            content=content,
+            source_colors_rgb=source_rgb,
         )
 
 
@@ -153,8 +166,10 @@ def _colours_given_as_rgb(data) -> bool:
         shared = [k for k in names if known.labels.get(k) == names[k] and k in given and k in known.colors_rgb]
         if len(shared) < 0.8 * max(1, len(names)):
             continue
-        as_rgb = sum(given[k] == known.colors_rgb[k] for k in shared)
-        as_bgr = sum(given[k][::-1] == known.colors_rgb[k] for k in shared)
+        # against the colours as shipped and as their source gave them (bench/palette.py parted some)
+        ref = [(known.colors_rgb[k], known.source_colors_rgb.get(k, known.colors_rgb[k])) for k in shared]
+        as_rgb = sum(given[k] in r for k, r in zip(shared, ref))
+        as_bgr = sum(given[k][::-1] in r for k, r in zip(shared, ref))
         return as_rgb > as_bgr
     return False
 
@@ -206,6 +221,12 @@ def _id_list(data: dict, key: str, default: tuple) -> list:
     if not isinstance(v, (list, tuple)):
         raise ValueError(f"{key} must be a list of ids, not {v!r}")
     return list(v)
+
+
+def _share(v: object, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= float(v) <= 1.0:
+        raise ValueError(f"{where}: a share of the points must be a number in 0..1, not {v!r}")
+    return float(v)
 
 
 def _rgb(v: object, where: str) -> tuple[int, int, int]:
