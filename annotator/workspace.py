@@ -160,6 +160,28 @@ class Workspace:
     def name(self, i: int) -> str:
         return self.dataset.frames[i].name
 
+    def class_shares(self, *, sample: int = 24) -> dict[int, float]:
+        """Each semantic id's share of the labelled points of up to ``sample`` frames spread over the
+        dataset (their label files here, else the dataset's own beside the scans); {} when none is labelled.
+        Unreadable label files are left out."""
+        frames = self.dataset.frames
+        if not frames:
+            return {}
+        counts = np.zeros(0x10000, np.int64)
+        for i in np.unique(np.linspace(0, len(frames) - 1, min(sample, len(frames))).round().astype(int)):
+            paths = [Path(frames[i].label_path)] + ([self._own_labels[i]] if self._own_labels is not None else [])
+            path = next((p for p in paths if p.is_file()), None)
+            if path is None:
+                continue
+            try:
+                labels = read_labels(path)
+            except AnnotatorError:
+                continue
+            counts += np.bincount(labels & 0xFFFF, minlength=0x10000)
+        counts[0] = 0
+        total = int(counts.sum())
+        return {int(k): float(counts[k] / total) for k in np.flatnonzero(counts)} if total else {}
+
     @property
     def segmenter(self) -> Segmenter:
         """The segmenter every session prompts through (SAM unless one was given)."""

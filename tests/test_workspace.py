@@ -349,3 +349,22 @@ def test_a_scan_without_intensity_opens_with_the_range_preset(tmp_path):
     ws = Workspace(xyz.parent, labels_dir=tmp_path / "labels", segmenter=DiskSegmenter())
     assert ws.prepare(0).stage == "ready" and ws.session(0).preset == "rrr"
     assert Workspace(folder, labels_dir=tmp_path / "labels2", segmenter=DiskSegmenter()).session(0).preset == "rin"
+
+
+def test_class_shares_count_the_labels_here_else_the_datasets_own(tmp_path):
+    from annotator.core.labels import write_labels
+
+    scans = _scans(tmp_path / "scans", n=4)
+    own = np.zeros(3000, np.uint32)
+    own[:300], own[300:400] = 3, 17  # the dataset's own labels beside scan 0: grass 3x person
+    write_labels(scans / "000000.label", own)
+    ws = Workspace(scans, labels_dir=tmp_path / "labels", import_labels=True)
+    assert ws.class_shares() == pytest.approx({3: 0.75, 17: 0.25})
+    mine = np.zeros(3000, np.uint32)
+    mine[:100] = 4
+    write_labels(tmp_path / "labels" / "000001.label", mine)  # the user's own file of another frame counts too
+    assert ws.class_shares() == pytest.approx({3: 300 / 500, 17: 100 / 500, 4: 100 / 500})
+    (tmp_path / "labels" / "000002.label").write_bytes(b"\x01\x02\x03")  # a torn file is left out
+    assert ws.class_shares() == pytest.approx({3: 300 / 500, 17: 100 / 500, 4: 100 / 500})
+    assert Workspace(_scans(tmp_path / "bare", n=2)).class_shares() == {}
+    ws.close()
