@@ -234,12 +234,7 @@ class Session:
 
         ``instance=None`` takes the next free instance id; pass 0 for stuff classes.
         """
-        if isinstance(semantic, bool) or not isinstance(semantic, (int, np.integer)):
-            raise AnnotatorError(f"semantic id {semantic!r} is not an integer")
-        if not 0 <= semantic <= 0xFFFF:
-            raise AnnotatorError(f"semantic id {semantic} outside 0..65535")
-        if self.classes is not None and semantic not in self.classes:
-            raise AnnotatorError(f"semantic id {semantic} is not a class of the ontology")
+        self._check_class(semantic)
         if instance is not None and (isinstance(instance, bool) or not isinstance(instance, (int, np.integer))
                                      or not 0 <= instance <= 0xFFFF):
             raise AnnotatorError(f"instance id {instance!r} outside 0..65535")
@@ -250,6 +245,33 @@ class Session:
             inst = self.next_instance() if instance is None else int(instance)
             new = pack_labels(np.full(len(idx), semantic), np.full(len(idx), inst))
             return self._apply(idx, new, description or f"assign {semantic}/{inst}", author)
+
+    @_edit
+    def assign_instances(self, mask: npt.ArrayLike, semantic: int, *, protect: bool = False, description: str = "",
+                         author: str = "") -> Edit:
+        """``assign`` with new instance ids, one per object the masked points hold side by side
+        (``annotator.instances.split_apart``: parts more than 0.6 m apart), as one undoable edit."""
+        from .instances import split_apart
+
+        self._check_class(semantic)
+        with self._lock:
+            idx = self._indices(mask)
+            if protect:
+                idx = idx[semantic_of(self.labels[idx]) == 0]
+            part = split_apart(self.scan.points[idx])
+            first, last = self.next_instance(), self.next_instance() + (int(part.max()) if part.size else 0)
+            if last > 0xFFFF:
+                raise AnnotatorError("no instance ids left (65535 in use)")
+            new = pack_labels(np.full(len(idx), semantic), first + part)
+            return self._apply(idx, new, description or f"assign {semantic}/{first}-{last}", author)
+
+    def _check_class(self, semantic: int) -> None:
+        if isinstance(semantic, bool) or not isinstance(semantic, (int, np.integer)):
+            raise AnnotatorError(f"semantic id {semantic!r} is not an integer")
+        if not 0 <= semantic <= 0xFFFF:
+            raise AnnotatorError(f"semantic id {semantic} outside 0..65535")
+        if self.classes is not None and semantic not in self.classes:
+            raise AnnotatorError(f"semantic id {semantic} is not a class of the ontology")
 
     @_edit
     def erase(self, mask: npt.ArrayLike, *, author: str = "") -> Edit:

@@ -144,3 +144,36 @@ def test_history_is_bounded_in_bytes_not_only_in_edits(session):
     session.history.max_bytes = 10
     session.assign(np.arange(400), semantic=20, instance=0)
     assert len(session.history.done) == 1, "the newest edit always stays undoable"
+
+
+def test_objects_side_by_side_in_one_mask_get_an_instance_each(session):
+    from annotator.instances import split_apart
+
+    rng = np.random.default_rng(0)
+    a = rng.normal([10.0, 0.0, 0.5], 0.3, (200, 3))  # two 'cars' 2 m apart, and a few stray points near one
+    b = rng.normal([10.0, 3.0, 0.5], 0.3, (120, 3))
+    stray = rng.normal([10.0, 1.3, 0.5], 0.05, (5, 3))
+    part = split_apart(np.vstack([a, b, stray]))
+    assert set(part[:200]) == {0} and set(part[200:320]) == {1}, "the larger part first, each its own"
+    assert set(part[320:]) == {0}, "stray points join the nearest large part"
+    assert not split_apart(a).any(), "one object: one part"
+    s = session
+    idx = np.flatnonzero(s.scan.valid)[:400]
+    edit = s.assign_instances(idx, 8, description="two objects")
+    assert s.revision == 1 and len(s.history.done) == 1 and set(np.unique(instance_of(s.labels[edit.indices]))) <= {1, 2}
+    s.undo()
+    assert not s.labels.any()
+
+
+def test_two_parked_kitti_cars_in_one_mask_become_two_instances(kitti_bin, tmp_path):
+    objects = kitti_bin.with_name("004139_objects.label")
+    truth = read_labels(objects)
+    s = Session.open(kitti_bin, labels=tmp_path / "k.label")
+    cars = (instance_of(truth) == 6) | (instance_of(truth) == 7)  # 76 and 136 points, 1.07 m apart
+    edit = s.assign_instances(cars, 10)
+    got = instance_of(s.labels)
+    assert edit.size == int(cars.sum())
+    for k in (6, 7):
+        ids = np.unique(got[instance_of(truth) == k])
+        assert len(ids) == 1, (k, ids)
+    assert got[instance_of(truth) == 6][0] != got[instance_of(truth) == 7][0]
