@@ -76,6 +76,12 @@ class FakeGui:
     def add_slider(self, label, min, max, step, initial_value, **kw) -> Handle:
         return self._add("slider", label, value=initial_value, min=min, max=max, step=step)
 
+    def add_text(self, label, initial_value, **kw) -> Handle:
+        return self._add("text", label, value=initial_value, **kw)
+
+    def add_image(self, image, label=None, **kw) -> Handle:
+        return self._add("image", label or f"image{len(self.handles)}", image=image, **kw)
+
     def add_checkbox(self, label, initial_value) -> Handle:
         return self._add("checkbox", label, value=initial_value)
 

@@ -380,7 +380,9 @@ def test_a_ctrl_drag_paints_a_stroke_one_undoable_edit_and_erases_with_the_erase
     rev = s.revision
     _drag(client, ui, targets)
     assert s.revision == rev + 1, "one stroke, one edit"
-    assert len(ui.last_stroke) >= 3
+    assert _in_order(path, ui.last_stroke), "every drag event's point is painted, in order"
+    steps = np.linalg.norm(np.diff(s.scan.points[ui.last_stroke], axis=0), axis=1)
+    assert np.mean(steps <= 1.0) >= 0.9, "the path between two events is painted too (the dabs overlap)"
     expected = np.zeros(len(s.labels), bool)
     for hit in ui.last_stroke:
         expected |= ui._shown_set & (np.linalg.norm(s.scan.points - s.scan.points[hit], axis=1) <= 1.0)
@@ -402,10 +404,25 @@ def test_a_ctrl_drag_paints_a_stroke_one_undoable_edit_and_erases_with_the_erase
     # in the range image view a stroke hits pixels: the same brush round each pixel's point
     client.press("R")
     ui._gui_tool.value = "brush"
-    rows, cols = s.projection.pixel_row[path], s.projection.pixel_col[path]
+    proj = s.projection
+    middle = ground[(proj.pixel_col[ground] > 900) & (proj.pixel_col[ground] < 1100)]  # a drag along the image
+    path = middle[np.argsort(proj.pixel_col[middle])][:: max(1, len(middle) // 4)][:4]
+    rows, cols = proj.pixel_row[path], proj.pixel_col[path]
     _drag(client, ui, [ui.pixel_world(r, c) for r, c in zip(rows, cols)])
-    assert ui.last_stroke == [int(i) for i in path]
-    np.testing.assert_array_equal(semantic_of(s.labels) == GRASS, expected)
+    assert _in_order(path, ui.last_stroke)
+    hit_rows, hit_cols = s.projection.pixel_row[ui.last_stroke], s.projection.pixel_col[ui.last_stroke]
+    gaps = np.hypot(np.diff(hit_rows), np.diff(hit_cols))
+    assert np.mean(gaps <= 4) >= 0.9, "on the image too, the path between events is painted"
+    painted = np.zeros(len(s.labels), bool)
+    for hit in ui.last_stroke:
+        painted |= ui._shown_set & (np.linalg.norm(s.scan.points - s.scan.points[hit], axis=1) <= 1.0)
+    np.testing.assert_array_equal(semantic_of(s.labels) == GRASS, painted)
+
+
+def _in_order(wanted, got) -> bool:
+    """Whether ``wanted`` is a subsequence of ``got``."""
+    it = iter(int(g) for g in got)
+    return all(any(int(w) == g for g in it) for w in wanted)
 
 
 def test_polygon_on_the_range_image_labels_the_points_inside(app, demo):
@@ -469,6 +486,7 @@ def test_hidden_classes_and_the_height_filter_hide_points_from_view_and_clicks(a
     ui.view_3d()
     ui._gui_protect.value = False  # an accepted mask that reaches under a hidden class leaves it alone
     ui.mask = vehicle | ((sem == GRASS) & s.scan.valid)
+    ui._gui_class.value = f"{GRASS} grass"
     ui.accept()
     assert (semantic_of(s.labels[vehicle]) == VEHICLE).all() and (semantic_of(s.labels[(sem == GRASS) & s.scan.valid]) != 0).all()
     ui.set_class_shown(VEHICLE, True)
@@ -583,7 +601,8 @@ def test_the_window_the_camera_looks_towards_encodes_first(app):
     ws, s = app.workspace, ui.session
     azimuths = s.projection.column_azimuths(s.scan.points)
     seen = lambda: float(azimuths[int(ws._focus[ui.frame])])  # noqa: E731  (the column focused, as an azimuth)
-    assert abs(seen()) < 0.02  # the start view looks along +x
+    ahead = float(np.arctan2(ui.home[1][1], ui.home[1][0]))  # the start view looks towards the densest quarter
+    assert abs(np.angle(np.exp(1j * (seen() - ahead)))) < 0.02
     fake.move_camera((0.0, -20.0, 15.0), (0.0, 8.0, 0.0))  # orbit centre to the left of the sensor
     assert abs(seen() - np.pi / 2) < 0.02
     fake.move_camera((0.0, 0.0, 20.0), (0.0, 0.0, 0.0))  # straight down on the sensor: focus stays
@@ -703,3 +722,187 @@ def test_a_click_on_the_window_being_encoded_waits_for_that_encode(app):
     assert not [e for e in log if e[0] != "done"], f"nothing is cancelled: {log}"
     assert sum(b.encode_calls for b in backends) == runs + len(views), "window 0 encoded once, not twice"
     assert seg.encode_view(s.prepared, s.preset, 0) is mine and ws.preparation(1).stage == "ready"
+
+
+def test_no_default_class_an_accept_asks_and_messages_count_what_changed(app, demo):
+    client, ui = connect(app)
+    s = ui.session
+    sem = semantic_of(_truth(demo))
+    vehicle = (sem == VEHICLE) & s.scan.valid
+    assert ui.chosen_class() is None, "no class is chosen before the person picks one"
+    ui.mask = vehicle.copy()
+    client.press("enter")
+    assert not s.labels.any() and "choose a class" in ui.message and ui.mask is not None, ui.message
+    half = np.flatnonzero(vehicle)[: vehicle.sum() // 2]
+    s.assign(half, PERSON, author="someone")  # labelled before: protection keeps them
+    key = app.class_keys.key_of(VEHICLE)
+    client.press(key)  # the number key of the class
+    assert ui.chosen_class() == VEHICLE and f"(key {key})" in ui.message
+    client.press("enter")
+    changed = int(vehicle.sum()) - len(half)
+    assert f"accept: {changed} points labelled vehicle" in ui.message and f"{len(half)} labelled points kept" in ui.message
+    ui.mask = vehicle.copy()
+    client.press("enter")  # everything has a label now: nothing changes, and it says so
+    assert "nothing changed" in ui.message and "kept" in ui.message, ui.message
+
+
+def test_the_number_keys_follow_the_classes_used_and_a_pin_moves_a_class(app, demo, tmp_path):
+    from annotator.app._keys import ClassKeys, find_classes
+
+    client, ui = connect(app)
+    truth = semantic_of(_truth(demo))
+    ids, counts = np.unique(truth[truth != 0], return_counts=True)
+    most = [int(i) for i in ids[np.argsort(-counts, kind="stable")]]
+    keys = app.class_keys.keys()
+    assert [keys[k] for k in "1234567890"[: len(most)]] == most[:10], "the classes the dataset uses most, first"
+    assert f'data-class="{most[0]}" data-key="1"' in app.palette_html(0), "the class table shows the keys"
+    ui._gui_class.value = f"{PERSON} person"
+    ui.pin_class("1")  # the pin dropdown: the chosen class on key 1, for every tab
+    assert app.class_keys.keys()["1"] == PERSON and app.class_keys.key_of(most[0]) != "1"
+    other_client, other = connect(app)
+    other_client.press("1")
+    assert other.chosen_class() == PERSON
+    pins = ClassKeys(list(app.ontology.labels), {}, {}, pins_path=app.class_keys.pins_path)
+    assert pins.keys()["1"] == PERSON, "pins are kept beside the labels"
+    # the search box: a few letters find the class
+    assert find_classes("bu", app.ontology.labels)[0] == 19 and find_classes("con", app.ontology.labels)[0] == 23
+    ui.find_class("bu")
+    assert ui.chosen_class() == 19 and "found by 'bu'" in ui.message
+    ui.find_class("zzq")
+    assert "no class matches" in ui.message and ui.chosen_class() == 19
+
+
+def test_h_j_k_l_pick_the_candidates_shown_side_by_side(app, demo):
+    client, ui = connect(app)
+    vehicle = (_truth(demo) & 0xFFFF) == VEHICLE
+    ui.add_prompt(_inside(ui, vehicle))
+    p = ui.prompt
+    assert len(p.candidates) >= 2
+    ui.show_previews()  # (the tab shows them a moment after the mask)
+    n = min(4, len(p.candidates))
+    assert ui.preview_points == [int(p.candidate_points(k).sum()) for k in range(n)]
+    assert ui._gui_previews.visible and ui._gui_previews.image.shape[1] == n * 132 + (n - 1) * 6
+    assert f'data-count="{n}"' in ui._gui_preview_text.content and "<kbd>H</kbd>" in ui._gui_preview_text.content
+    client.press("J")
+    assert p.shown == 1 and np.array_equal(ui.mask, p.candidate_points(1)) and 'data-shown="1"' in ui._gui_preview_text.content
+    client.press("H")
+    assert p.shown == 0
+    if len(p.candidates) < 4:
+        client.press("L")
+        assert "candidates only" in ui.message
+    client.press("M")  # M still cycles
+    assert p.shown == 1
+    ui.discard()
+    client.press("J")
+    assert "no candidates" in ui.message
+
+
+def test_suggestions_preview_and_the_keys_that_accept_them(app, demo):
+    import time
+
+    client, ui = connect(app)
+    s = ui.session
+    truth = semantic_of(_truth(demo))
+    valid = s.scan.valid
+    for cls in (GRASS, VEHICLE):  # two classes labelled, in part
+        idx = np.flatnonzero((truth == cls) & valid)
+        s.assign(idx[: len(idx) // 3], cls, author=ui.author)
+    labelled = s.labels.copy()
+    client.press("G")
+    t0 = time.time()
+    while ui.suggested is None and time.time() - t0 < 120:
+        time.sleep(0.2)
+    got = ui.suggested
+    assert got is not None and got.revision == s.revision
+    shown = ui.point_colors()
+    take = got.above(ui.threshold(), s.labels)
+    assert take.any()
+    k = np.flatnonzero(take)[0]
+    assert (shown[k] == colors_dimmed(app, got.labels[k])).all(), "a suggestion is drawn in its class colour, dimmed"
+    assert ui.status()["suggestions"]["points"] == int(take.sum())
+    img = ui.image_pixels()
+    row, col = s.projection.pixel_row[k], s.projection.pixel_col[k]
+    if s.projection.is_owner[k]:
+        assert not np.array_equal(img[row, col], ui.image_pixels()[row, col] * 0), "on the range image too"
+    ui._gui_class.value = f"{VEHICLE} vehicle"
+    client.press("B")  # only the chosen class's
+    only = take & (semantic_of(got.labels) == VEHICLE)
+    assert (semantic_of(s.labels[only]) == VEHICLE).all() and (s.labels[take & ~only] == 0).all()
+    assert f"{int(only.sum())} points labelled as suggested" in ui.message or not only.any(), ui.message
+    assert (s.labels[labelled != 0] == labelled[labelled != 0]).all()
+    client.press("V")  # the rest above the confidence
+    assert (semantic_of(s.labels[take]) == semantic_of(got.labels[take])).all()
+    assert (s.labels[labelled != 0] == labelled[labelled != 0]).all(), "suggestions never overwrite accepted labels"
+    assert "points labelled as suggested" in ui.message and "Z undoes" in ui.message
+    t0 = time.time()  # after the edit, new suggestions are made in the background
+    while (ui.suggested is None or ui.suggested.revision != s.revision) and time.time() - t0 < 120:
+        time.sleep(0.2)
+    assert ui.suggested.revision == s.revision
+    client.press("Z")
+    client.press("Z")
+    np.testing.assert_array_equal(s.labels, labelled)
+    client.press("G")
+    assert ui.suggested is None and ui.status()["suggestions"]["points"] == 0
+
+
+def colors_dimmed(app, semantic):
+    from annotator.app import _colors as colors
+
+    return colors.dimmed(app.ontology.colors([semantic]))[0]
+
+
+def test_the_range_image_fills_small_masks_snaps_polygons_to_its_edges_and_says_the_last_scan(app, demo):
+    from annotator.app import _colors as colors
+
+    client, ui = connect(app)
+    s = ui.session
+    proj = s.projection
+    small = np.zeros(len(s.scan), bool)
+    small[np.flatnonzero(proj.is_owner)[1000:1004]] = True  # a mask of a few pixels
+    ui.mask = small
+    img = ui.image_pixels()
+    pix = img[proj.pixel_row[small], proj.pixel_col[small]].astype(float)
+    mask_rgb = colors.MASK_RGB
+    assert (np.linalg.norm(pix - mask_rgb, axis=1) < 60).all(), "every pixel of a small mask is filled"
+    ui.mask = None
+    client.press("R")
+    client.press("T"), client.press("T"), client.press("T")
+    assert ui._gui_tool.value == "polygon"
+    h, w = proj.shape
+    cam = np.asarray(ui.client.camera.position, float)
+    c0 = 1000
+    for r, c in ((h - 6.0, c0), (h - 6.0, c0 + 40), (h - 0.4, c0 + 40), (h - 0.4, c0)):  # the last two on the bottom row
+        ui.on_click(cam, ui.pixel_world(r - 0.5, c - 0.5) - cam)
+    assert ui.polygon[2][0] == h and ui.polygon[3][0] == h, ui.polygon
+    ui._gui_class.value = f"{GRASS} grass"
+    client.press("enter")
+    bottom = proj.is_owner & (proj.pixel_row == h - 1) & (proj.pixel_col >= c0) & (proj.pixel_col < c0 + 40)
+    assert bottom.any() and (semantic_of(s.labels[bottom]) == GRASS).all(), "the polygon takes in the bottom row"
+    client.press("pagedown")
+    assert ui.frame == 1
+    client.press("pagedown")
+    assert ui.frame == 1 and "last scan" in ui.message
+    client.press("pageup"), client.press("pageup")
+    assert ui.frame == 0 and "first scan" in ui.message
+
+
+def test_f_flies_to_the_mask_and_a_things_mask_is_split_into_instances(app, demo):
+    client, ui = connect(app)
+    s = ui.session
+    truth = _truth(demo)
+    sem, inst = semantic_of(truth), instance_of(truth)
+    vehicle = (sem == VEHICLE) & s.scan.valid
+    ui.mask = vehicle.copy()
+    client.press("F")
+    cam = ui.client.camera
+    centre = s.scan.points[vehicle].mean(axis=0)
+    assert np.linalg.norm(np.asarray(cam.look_at) - centre) < 3.0 and "the mask" in ui.message
+    assert np.linalg.norm(np.asarray(cam.position) - centre) < 40.0
+    persons = [k for k in np.unique(inst[sem == PERSON]) if (inst == k).sum() > 50][:2]
+    two = np.isin(inst, persons) & s.scan.valid
+    if len(persons) == 2:
+        ui.mask = two
+        ui._gui_class.value = f"{PERSON} person"
+        client.press("enter")
+        got = instance_of(s.labels)
+        assert len({int(np.unique(got[inst == k])[0]) for k in persons}) == 2 and "2 instances" in ui.message, ui.message

@@ -171,6 +171,7 @@ def test_the_tab_shows_a_failed_save_until_a_retry_writes_it(tmp_path):
     other_client, other = connect(app)
     ui.add_prompt(int(np.flatnonzero(ui.session.projection.is_owner)[100]))
     _break(labels)
+    ui._gui_class.value = "3 grass"
     client.press("enter")
     status = ui.status()
     assert status["unsaved"] and "labels not saved" in status["save_error"]
@@ -199,6 +200,7 @@ def test_a_hostile_tab_cannot_break_the_others_nor_write_foreign_classes(tmp_pat
     bad_client.press("enter")
     assert "not in the ontology" in bad.status()["message"] and not bad.session.labels.any()
     good.add_prompt(int(np.flatnonzero(good.session.projection.is_owner)[300]))
+    good._gui_class.value = "3 grass"
     good_client.press("enter")
     assert good.session.labels.any() and good.status()["revision"] == 1
     app.workspace.close()

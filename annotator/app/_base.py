@@ -34,6 +34,8 @@ if TYPE_CHECKING:
     from ..core.ontology import Ontology
     from ..session import Prompt, Session
     from ..workspace import Workspace
+    from ._keys import ClassKeys
+    from ._suggested import Suggested
 
 
 class AppHost(Protocol):
@@ -51,6 +53,15 @@ class AppHost(Protocol):
     def palette_html(self, frame: int) -> str:
         """The class table with counts of frame ``frame``."""
 
+    class_keys: "ClassKeys"  # which class each number key picks (the same in every tab)
+
+    def pin_class(self, key: str, semantic: int) -> None:
+        """Put class ``semantic`` on number key ``key`` in every tab."""
+
+    def suggestions(self, frame: int) -> "Optional[Suggested]":
+        """Frame ``frame``'s suggestions for its labels of now, or None while they are made (in the
+        background: the tabs on that frame are told with ``suggestions_ready``)."""
+
 
 def reported(method: Callable) -> Callable:
     """Run an event handler; a failure becomes the tab's status message (user errors in one line)."""
@@ -67,6 +78,25 @@ def reported(method: Callable) -> Callable:
         return None
 
     return wrapper
+
+
+def edit_report(what: str, name: str, selected: int, changed: int, kept: int, *, erase: bool = False,
+                instances: int = 0) -> str:
+    """What an edit says: the points it changed, how many "Protect labelled points" kept, and that
+    it changed nothing when so. ``selected`` points were asked for, ``changed`` changed (the
+    edit's size), ``kept`` were left alone by protection; the rest had that label already."""
+    same = max(0, selected - changed - kept)
+    verb = "erased" if erase else f"labelled {name}"
+    parts = []
+    if kept:
+        parts.append(f"{kept} labelled points kept (Protect labelled points)")
+    if same:
+        parts.append(f"{same} {'unlabelled' if erase else 'had that label'} already")
+    note = "; ".join(parts)
+    if not changed:
+        return f"{what}: nothing changed" + (f": {note}" if note else " (no points)")
+    inst = f" as {instances} instances (apart in 3D)" if instances > 1 else ""
+    return f"{what}: {changed} points {verb}{inst}" + (f"; {note}" if note else "")
 
 
 class TabState:
@@ -109,6 +139,16 @@ class TabState:
     _gui_negative: "viser.GuiCheckboxHandle"
     _gui_protect: "viser.GuiCheckboxHandle"
     _gui_box: "viser.GuiDropdownHandle"
+    _gui_find: "viser.GuiTextHandle"
+    _gui_pin: "viser.GuiDropdownHandle"
+    _gui_suggest: "viser.GuiCheckboxHandle"
+    _gui_confidence: "viser.GuiSliderHandle"
+    _gui_previews: "viser.GuiImageHandle"
+    _gui_preview_text: "viser.GuiHtmlHandle"
+    _gui_suggest_text: "viser.GuiHtmlHandle"
+    # -- the candidates shown side by side (``_client``) and the suggestions (``_client``, ``_view``)
+    preview_points: list[int]  # point count of each previewed candidate (H J K L), [] when none
+    suggested: Optional["Suggested"]  # the frame's suggestions drawn now, None when hidden or not made yet
     # -- what the panel says (``_panel``)
     message: str
     busy: str  # what this tab waits for now ("segmenting the click ..."), "" when idle

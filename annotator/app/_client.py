@@ -6,8 +6,9 @@ previews and refines its own mask; accepted edits go to the shared ``Session``, 
 them, and the workspace tells every tab on that scan to redraw.
 
 ``ClientUI`` is the tab: it loads frames, accepts, undoes and redoes, and asks the core for
-pre-labels and propagation; the scene, the click tools and the panel are its parts
-(``_view``, ``_tools``, ``_panel``; ``_base`` says which state each one uses).
+pre-labels and propagation; the scene, the click tools, the panel and the choices offered (a
+click's candidates side by side, the suggestions) are its parts (``_view``, ``_tools``,
+``_panel``, ``_choices``; ``_base`` says which state each one uses).
 
 Every event handler reports failures in the tab's status line (``reported``) instead of
 letting viser's thread swallow them.
@@ -25,9 +26,10 @@ import numpy.typing as npt
 
 from ..core.labels import semantic_of
 from . import _colors as colors
-from ._base import AppHost, reported
+from ._base import AppHost, edit_report, reported
+from ._choices import TabChoices
 from ._panel import TabPanel
-from ._tools import TabTools
+from ._tools import TabTools, protected_count
 from ._view import HEIGHT_OFF, TabView
 
 if TYPE_CHECKING:
@@ -36,7 +38,7 @@ if TYPE_CHECKING:
 BLINK_S = (0.6, 0.3)  # the mask preview is shown, then hidden (the labels under it show), in turn
 
 
-class ClientUI(TabView, TabTools, TabPanel):
+class ClientUI(TabView, TabTools, TabPanel, TabChoices):
     """State and controls of one browser tab."""
 
     def __init__(self, app: AppHost, client: "viser.ClientHandle", frame: int = 0) -> None:
@@ -61,6 +63,8 @@ class ClientUI(TabView, TabTools, TabPanel):
         # pre-label proposals to name with P: (point indices, class or None, instance or None)
         self.proposals: list[tuple[npt.NDArray[np.int64], Optional[int], Optional[int]]] = []
         self.polygon: list[tuple[float, float]] = []  # polygon tool vertices: screen (u, v) or image (row, col)
+        self.preview_points: list[int] = []  # point count of each candidate previewed (H J K L)
+        self.suggested = None  # the suggestions drawn (``_choices``), None when hidden
         self.hidden_classes: set[int] = set()
         self.max_height: Optional[float] = None  # the height filter: points above it are hidden
         self._prelabel_job: Optional[threading.Thread] = None
@@ -88,6 +92,7 @@ class ClientUI(TabView, TabTools, TabPanel):
             self.mask = None
             self.proposals = []  # they were the old frame's
             self.polygon = []
+            self.suggested = None  # the old frame's too
             s = self.session
             self.message = self.app.workspace.imported.get(self.frame, "")  # "" clears the last scan's message
             self.prompt = s.prompt()
@@ -96,12 +101,15 @@ class ClientUI(TabView, TabTools, TabPanel):
             self._draw_mask()  # after /scan: drawn later, so the mask wins the depth ties
             self._draw_markers()
             self._image_rgb = s.prepared.pseudo_rgb(s.preset)
+            self._display_rgb = colors.display_image(s.prepared, s.preset)
             self._draw_image()
+            self.clear_previews()
             if camera:
-                self.view_3d()
+                self.view_3d(home=True)
             self.focus_view()  # before prefetch: the window in view encodes first
             self._gui_frame.value = self.frame
             self._gui_legend.content = colors.legend_html(s.prepared, self.mode)
+            self.redraw_suggestions()
             self.refresh_panel()
             self.client.flush()
             # This scan first (when not prepared yet); the next one only once this one is ready,
@@ -122,29 +130,60 @@ class ClientUI(TabView, TabTools, TabPanel):
             with self.lock:
                 self._add_cloud()
         self.refresh_colors()
+        self.redraw_suggestions()  # a new round starts in the background; the ones shown lose the points labelled
         self.refresh_panel()
+
+    @reported
+    def next_scan(self) -> None:
+        if self.frame >= len(self.app.workspace) - 1:
+            self.set_message(f"this is the last scan ({len(self.app.workspace)}/{len(self.app.workspace)}): "
+                             "PageUp goes back", palette=False)
+            return
+        self.load_frame(self.frame + 1)
+
+    @reported
+    def previous_scan(self) -> None:
+        if self.frame <= 0:
+            self.set_message(f"this is the first scan (1/{len(self.app.workspace)}): PageDown goes on", palette=False)
+            return
+        self.load_frame(self.frame - 1)
 
     # -- edits --------------------------------------------------------------------------
     @reported
     def accept(self) -> None:
+        """Label the mask as the chosen class; a thing's mask holding objects apart in 3D gets an
+        instance each (``Session.assign_instances``), unless an instance was chosen (N, a carried object)."""
         with self.lock:
             if self.mask is None or not self.mask.any():
                 self.set_message("nothing to accept: click an object first")
                 return
-            semantic = self.current_class()
-            instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
+            semantic = self.need_class("the mask")
+            if semantic is None:
+                return
+            stuff = self.app.ontology.is_stuff(semantic)
             name = self.app.ontology.labels.get(semantic, semantic)
             mask, s = self.mask, self.session  # the frame the mask belongs to, even if the tab moves on
             if self.hidden_classes or self.max_height is not None:
                 mask = mask & self._shown_set  # what the preview shows: hidden points keep their labels
+            instance = 0 if stuff else self.instance
+            protect = bool(self._gui_protect.value)
+            kept = protected_count(s, mask, semantic, protect)
             self.prompt.clear()
             self.mask = None
             self.mask_seq += 1
+            self.clear_previews()
             self._draw_markers()
-            self.message = f"labelled {int(mask.sum())} points as {name}"
         # outside the tab's lock: the session tells every tab, and each redraw takes its tab's lock
-        s.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"accept {name}",
-                 author=self.author)
+        if instance is None:
+            edit = s.assign_instances(mask, semantic, protect=protect, description=f"accept {name}", author=self.author)
+        else:
+            edit = s.assign(mask, semantic, instance, protect=protect, description=f"accept {name}", author=self.author)
+        instances = len(np.unique(edit.after >> 16)) if edit.size and not stuff else 0
+        self.set_message(edit_report("accept", name, int(mask.sum()), edit.size, kept, instances=instances))
+        if not edit.size:  # no listener was told: the preview goes here
+            with self.lock:
+                self._draw_mask()
+                self._draw_image_soon()
 
     @reported
     def undo(self) -> None:
@@ -221,7 +260,7 @@ class ClientUI(TabView, TabTools, TabPanel):
         with self.lock:
             if frame == self.frame:
                 self.proposals = offers
-        self.set_message(f"{len(offers)} carried objects to confirm: P shows each with its class and instance, A accepts")
+        self.set_message(f"{len(offers)} carried objects to confirm: P shows each with its class and instance, Enter accepts")
 
     @reported
     def next_proposal(self) -> None:
@@ -248,13 +287,13 @@ class ClientUI(TabView, TabTools, TabPanel):
             self.mask = mask
             self.mask_seq += 1
             if semantic is not None:  # a carried object: A gives it the same class and instance as before
-                self._gui_class.value = next(n for n in self._gui_class.options if n.split(" ", 1)[0] == str(semantic))
+                self.choose_class(semantic)
                 self.instance = instance
             self._draw_markers()
             self._draw_mask()
             self._draw_image_soon()
-            what = "pick a class and press A" if semantic is None else \
-                f"{self.app.ontology.labels.get(semantic, semantic)} instance {instance}: press A"
+            what = "choose its class (number key, / or the list) and press Enter" if semantic is None else \
+                f"{self.app.ontology.labels.get(semantic, semantic)} instance {instance}: press Enter"
             self.set_message(f"proposal: {idx.size} points, {len(self.proposals)} more; {what}", palette=False)
 
     # -- the tab's life: the ticker, closing --------------------------------------------
@@ -288,3 +327,4 @@ class ClientUI(TabView, TabTools, TabPanel):
             job.join(timeout=120)  # SAM inside it must not be cut off at interpreter exit
         if self.prompt is not None:
             self.prompt.close()
+

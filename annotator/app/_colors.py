@@ -1,7 +1,11 @@
 """Point colours for the 3D view and the pseudo-RGB range image. Pure numpy, no viser.
 
 Colour modes: ``labels`` (ontology colours), ``reflectivity`` (near-range calibrated, from the
-scan's ``PreparedScan``), ``intensity``, ``range``, ``height``.
+scan's ``PreparedScan``), ``intensity``, ``range``, ``height``. The range image the app shows is
+the pseudo-RGB image SAM sees with each channel's contrast stretched over the scan's own values
+(``display_image``), in grey, labels opaque in their class colour over it (every class colour has
+a chroma of 20 or more, so none is lost among the greys); suggestions are their class colour
+dimmed (``dimmed``).
 Scalar modes are scaled with robust percentiles of the valid points and mapped through a
 turbo-like colour ramp (``scalar_legend`` gives the range and units shown beside it); labelled
 points keep their class colour over a scalar mode (``overlay_labels``). The mask preview has a
@@ -173,37 +177,126 @@ def _pixels(projection: RangeProjection, points: npt.NDArray[np.bool_]) -> npt.N
 
 def image_with_mask(image: npt.NDArray[np.uint8], projection: RangeProjection,
                     mask: npt.NDArray[np.bool_] | None, *, alpha: float = 0.8) -> npt.NDArray[np.uint8]:
-    """Overlay the (N,) point mask on the (H, W, 3) image through each pixel's owner, with a white
-    outline (its edge pixels), so it stands out from any image colour (copy)."""
+    """Overlay the (N,) point mask on the (H, W, 3) image through each pixel's owner, every mask pixel
+    filled, with a white outline on the pixels just outside it, so it stands out from any image
+    colour and a mask of a few pixels is still filled (copy)."""
     if mask is None or not mask.any():
         return image
     pix = _pixels(projection, mask)
     out = image.copy()
     out[pix] = (image[pix].astype(np.float32) * (1 - alpha) + MASK_RGB * alpha).astype(np.uint8)
-    inner = pix.copy()
-    inner[1:] &= pix[:-1]
-    inner[:-1] &= pix[1:]
-    inner[:, 1:] &= pix[:, :-1]
-    inner[:, :-1] &= pix[:, 1:]
-    out[pix & ~inner] = 255
+    ring = np.zeros_like(pix)
+    ring[1:] |= pix[:-1]
+    ring[:-1] |= pix[1:]
+    ring[:, 1:] |= pix[:, :-1]
+    ring[:, :-1] |= pix[:, 1:]
+    out[ring & ~pix] = 255
     return out
 
 
 def image_with_labels(image: npt.NDArray[np.uint8], projection: RangeProjection, labels: npt.NDArray[np.uint32],
-                      ontology: Ontology, *, alpha: float = 0.8) -> npt.NDArray[np.uint8]:
-    """The (H, W, 3) image as the range image view draws it: in dark grey (its luminance, at most
-    115 of 255), each labelled pixel (its owner's label) in its class colour, so labels, light
-    grey concrete too, read apart from the image (copy)."""
+                      ontology: Ontology) -> npt.NDArray[np.uint8]:
+    """The (H, W, 3) image as the range image view draws it: in grey (its luminance, 20-150 of 255),
+    each labelled pixel (its owner's label) opaque in its class colour (copy)."""
     proj = projection
-    grey = image.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32) * 0.45
+    grey = 20.0 + image.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32) * (130.0 / 255.0)
     out = np.repeat(grey[..., None], 3, axis=2)
+    out[~proj.filled] = 0  # no return: black, as the canvas
     sem = np.zeros(proj.shape, np.uint32)
     own = proj.is_owner
     sem[proj.pixel_row[own], proj.pixel_col[own]] = semantic_of(labels[own])
     named = sem != 0
     if named.any():
-        out[named] = out[named] * (1 - alpha) + ontology.colors(sem[named]).astype(np.float32) * alpha
+        out[named] = ontology.colors(sem[named]).astype(np.float32)
     return out.astype(np.uint8)
+
+
+def dimmed(rgb: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+    """(K, 3) class colours as suggestions show them: towards the unlabelled grey, plainly not accepted."""
+    return (np.asarray(rgb, np.float32) * 0.55 + UNLABELLED_RGB.astype(np.float32) * 0.45).astype(np.uint8)
+
+
+def image_with_suggestions(image: npt.NDArray[np.uint8], projection: RangeProjection,
+                           suggested: npt.NDArray[np.uint32], take: npt.NDArray[np.bool_],
+                           ontology: Ontology) -> npt.NDArray[np.uint8]:
+    """The (H, W, 3) image with the pixels of the ``take`` (N,) points in their suggested class's
+    colour, half over the image (dimmed, as in 3D) (copy)."""
+    own = take & projection.is_owner
+    if not own.any():
+        return image
+    out = image.copy()
+    rows, cols = projection.pixel_row[own], projection.pixel_col[own]
+    rgb = ontology.colors(semantic_of(suggested[own])).astype(np.float32)
+    out[rows, cols] = (out[rows, cols].astype(np.float32) * 0.45 + rgb * 0.55).astype(np.uint8)
+    return out
+
+
+def display_image(prepared: PreparedScan, preset: str) -> npt.NDArray[np.uint8]:
+    """(H, W, 3) the range image as the app shows it: ``prepared.pseudo_rgb(preset)`` with each
+    channel stretched between its 1st and 99th percentile over the scan's returns (a KITTI scan's
+    dim reflectance reads like a bright one), and a pixel without a return between two rows that
+    have one drawn as their mean (the stripes of a sensor whose beams fall between the image's
+    rows); once per scan and preset. SAM still sees ``pseudo_rgb``."""
+
+    def compute() -> npt.NDArray[np.uint8]:
+        image = prepared.pseudo_rgb(preset).astype(np.float32)
+        filled = prepared.projection.filled
+        out = np.zeros_like(image)
+        for c in range(3):
+            values = image[..., c][filled]
+            lo, hi = np.percentile(values, (1, 99)) if values.size else (0.0, 255.0)
+            out[..., c] = np.clip((image[..., c] - lo) / max(hi - lo, 1e-6), 0, 1) * 255
+        out[~filled] = 0
+        gap = np.zeros_like(filled)
+        gap[1:-1] = ~filled[1:-1] & filled[:-2] & filled[2:]
+        out[1:-1][gap[1:-1]] = (out[:-2][gap[1:-1]] + out[2:][gap[1:-1]]) / 2
+        done = out.astype(np.uint8)
+        done.flags.writeable = False
+        return done
+
+    return prepared.derived((display_image, preset), compute)
+
+
+def candidate_previews(backdrop: npt.NDArray[np.uint8], projection: RangeProjection,
+                       masks: list[npt.NDArray[np.bool_]], *, shown: int = 0, cell: tuple[int, int] = (84, 132),
+                       gap: int = 6) -> npt.NDArray[np.uint8]:
+    """(cell_h, K * (cell_w + gap) - gap, 3) the K candidates' (N,) point masks side by side, each over
+    the same crop of ``backdrop`` (the range image as drawn) round all of them, scaled up with crisp
+    pixels; the one shown now framed in white, the others in grey."""
+    h, w = projection.shape
+    union = np.zeros((h, w), bool)
+    pix = [_pixels(projection, m) for m in masks]
+    for p in pix:
+        union |= p
+    shift = 0
+    cols = np.flatnonzero(union.any(axis=0))
+    if cols.size and cols.max() - cols.min() > w / 2:  # across the image's seam: look at it rolled by half
+        shift = w // 2
+        cols = np.flatnonzero(np.roll(union, shift, axis=1).any(axis=0))
+    rows = np.flatnonzero(union.any(axis=1))
+    if not rows.size:
+        rows, cols = np.array([0, h - 1]), np.array([0, w - 1])
+    r0, r1 = max(0, rows.min() - 3), min(h, rows.max() + 4)
+    span = max(cols.max() - cols.min() + 1, (r1 - r0) * 2)  # at least as wide as tall (rows look taller)
+    c0 = int(np.clip((cols.min() + cols.max()) // 2 - span // 2 - 4, 0, max(0, w - span - 8)))
+    c1 = min(w, c0 + span + 8)
+    cell_h, cell_w = cell
+    tiles = []
+    for k, p in enumerate(pix):
+        img = image_with_mask(np.roll(backdrop, shift, axis=1), projection, None)
+        mask_pix = np.roll(p, shift, axis=1)
+        img = img.copy()
+        img[mask_pix] = (img[mask_pix].astype(np.float32) * 0.2 + MASK_RGB * 0.8).astype(np.uint8)
+        crop = img[r0:r1, c0:c1]
+        ys = np.minimum((np.arange(cell_h) * crop.shape[0] / cell_h).astype(int), crop.shape[0] - 1)
+        xs = np.minimum((np.arange(cell_w) * crop.shape[1] / cell_w).astype(int), crop.shape[1] - 1)
+        tile = crop[ys][:, xs].copy()
+        frame = (255, 255, 255) if k == shown else (90, 90, 90)
+        tile[:2], tile[-2:], tile[:, :2], tile[:, -2:] = frame, frame, frame, frame
+        tiles.append(tile)
+        if k < len(pix) - 1:
+            tiles.append(np.zeros((cell_h, gap, 3), np.uint8))
+    return np.concatenate(tiles, axis=1)
 
 
 def image_markers(image: npt.NDArray[np.uint8], pixels: list[tuple[int, int, tuple[int, int, int]]], *,

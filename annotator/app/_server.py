@@ -18,6 +18,7 @@ import errno
 import html
 import io
 import socket
+import sys
 import threading
 import traceback
 from pathlib import Path
@@ -30,7 +31,10 @@ from ..core.errors import AnnotatorError
 from ..core.ontology import load_ontology
 from ..workspace import Workspace
 from ._client import ClientUI
-from ._panel import CLASS_KEYS, class_counts
+from ._keys import PINS_FILE, ClassKeys
+from ._page import page_helper
+from ._panel import class_counts
+from ._suggested import Suggested, SuggestionJobs
 from ._view import POINT_SIZE
 from ._guard import WILDCARD_HOSTS, AccessGuard, guarded_start, is_loopback
 
@@ -79,6 +83,9 @@ class AnnotationApp:
                                    segmenter_config=config, ontology=self.ontology, import_labels=import_labels,
                                    prelabel_model=model)
         self.workspace.on_change(self._labels_changed)
+        self.class_keys = ClassKeys(list(self.ontology.labels), self.workspace.class_shares(), self.ontology.content,
+                                    pins_path=self._pins_path())
+        self._suggestions = SuggestionJobs(self.workspace, self._suggestions_ready)
         self.click_tolerance_rad = float(np.deg2rad(click_tolerance_deg))
         self.point_size = float(point_size)
         self.blink = bool(blink)
@@ -98,6 +105,12 @@ class AnnotationApp:
             self.learner = BackgroundLearner(path, self.model_path, labels_dir=labels_dir,
                                              config=LearnerConfig(ontology=ontology))
             self.workspace.on_change(lambda frame, revision: self.learner.labels_changed())
+
+    def _pins_path(self) -> Optional[Path]:
+        """Where the number-key pins are kept: beside the first scan's labels (None without scans)."""
+        if not len(self.workspace):
+            return None
+        return Path(self.workspace.frames[0].label_path).parent / PINS_FILE
 
     # -- lifecycle -------------------------------------------------------------------------
     def check_first_frame(self) -> None:
@@ -160,6 +173,7 @@ class AnnotationApp:
         self._stopping.set()
         for ui in self.clients:  # their background jobs end before the sessions are saved
             ui.close()
+        self._suggestions.close()
         if self.learner is not None:
             self.learner.stop()
         try:
@@ -196,6 +210,7 @@ class AnnotationApp:
     def _connect(self, client) -> None:
         hide_software_gl_warning(client)
         others = self.clients
+        page_helper(client)  # the page's own part: zoom to the pointer, thinning on slow frames, crisp image, ...
         ui = ClientUI(self, client, others[0].frame if others else 0)
         with self._lock:
             self._clients[client.client_id] = ui
@@ -211,22 +226,54 @@ class AnnotationApp:
 
     # -- shared per-frame views -------------------------------------------------------------
     def palette_html(self, frame: int) -> str:
+        """The class table of frame ``frame``: number key, colour, id, name, count and share of each
+        class, the classes on number keys first (in key order), then the others most used first."""
         s = self.workspace.session(frame)
         counts = class_counts(s.labels_copy(), s.scan.valid)
         total = max(1, int(s.scan.valid.sum()))
         done = total - counts.get(0, 0)
+        keyed = self.class_keys.keys()
+        order = list(keyed.values()) + [c for c in self.class_keys.by_use() if c not in keyed.values()]
         rows = []
-        classes = [(raw, name) for raw, name in sorted(self.ontology.labels.items()) if raw != 0]
-        for k, (raw, name) in enumerate(classes):
+        for raw in order:
+            name = self.ontology.labels[raw]
             r, g, b = (int(c) for c in self.ontology.colors([raw])[0])
             n = counts.get(raw, 0)
-            key = CLASS_KEYS[k] if k < len(CLASS_KEYS) else ""  # the number key that picks it
-            rows.append(f'<tr><td><kbd>{key}</kbd></td><td><span style="display:inline-block;width:0.9em;height:0.9em;'
-                        f'background:rgb({r},{g},{b})"></span></td><td>{raw}</td><td>{html.escape(name)}</td>'
+            key = self.class_keys.key_of(raw) or ""
+            pin = " &#128204;" if key in self.class_keys.pins else ""
+            rows.append(f'<tr data-class="{raw}" data-key="{key}"><td><kbd>{key}</kbd>{pin}</td><td><span style="display:inline-block;'
+                        f'width:0.9em;height:0.9em;background:rgb({r},{g},{b})"></span></td><td>{raw}</td><td>{html.escape(name)}</td>'
                         f'<td style="text-align:right">{n}</td><td style="text-align:right">{100 * n / total:.1f}%</td></tr>')
         return (f'<div id="ann-progress" data-labelled="{done / total:.4f}" style="font-size:0.8em">'
                 f'<b>{100 * done / total:.1f}%</b> of {total} valid points labelled'
                 f'<table style="width:100%">{"".join(rows)}</table></div>')
+
+    def pin_class(self, key: str, semantic: int) -> None:
+        """Put class ``semantic`` on number key ``key``, for every tab (the pins are kept beside the labels)."""
+        try:
+            self.class_keys.pin(key, semantic)
+        except OSError as exc:  # the pin holds until the app stops
+            print(f"annotator: the key pins could not be saved ({exc})", file=sys.stderr)
+        for ui in self.clients:
+            ui.refresh_panel()
+
+    # -- suggestions (made in the background, one job per frame) ----------------------------
+    def suggestions(self, frame: int) -> Optional[Suggested]:
+        return self._suggestions.get(frame)
+
+    def suggestions_busy(self, frame: int) -> bool:
+        return self._suggestions.busy(frame)
+
+    def suggestion_failure(self, frame: int) -> str:
+        return self._suggestions.failed.get(frame, "")
+
+    def _suggestions_ready(self, frame: int, suggested: Optional[Suggested]) -> None:
+        for ui in self.clients:
+            if ui.frame == frame:
+                try:
+                    ui.suggestions_ready(suggested)
+                except Exception:  # one tab's failed redraw (it may be closing) must not keep the others stale
+                    traceback.print_exc()
 
     # -- edits (shared by every tab) --------------------------------------------------------
     def _labels_changed(self, frame: int, revision: int) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
+import threading
 import time
 from typing import Optional
 
@@ -21,11 +22,13 @@ import numpy.typing as npt
 from ..core.errors import AnnotatorError
 from ..core.geometry import points_in_polygon
 from . import _colors as colors
-from ._base import TabState, reported
+from ._base import TabState, edit_report, reported
+from ._keys import CANDIDATE_KEYS
 from ._picking import nearest_to_ray, points_in_rect, project_to_screen
 
 TOOLS = ("SAM click", "brush", "eraser", "polygon")
 STROKE_CATCHER_M = 500.0  # radius of the invisible sphere that takes ctrl-drags: beyond any scan and the range image
+STROKE_RAYS = 48  # at most this many rays between two drag events (the page sends one per 50 ms at most)
 
 
 class TabTools(TabState):
@@ -35,6 +38,7 @@ class TabTools(TabState):
         """No stroke under way yet; one worker thread takes this tab's ctrl-drag events in order."""
         self._polygon_world: list = []  # in 3D: where each vertex's marker stands (the point hit, or 15 m out)
         self._stroke = None  # a ctrl-drag in progress: (session, (N,) points under it, points hit)
+        self._stroke_ray = None  # the pointer ray of the stroke's last event (the path since is painted too)
         self._stroke_cloud = None
         self._stroke_worker = concurrent.futures.ThreadPoolExecutor(
             1, thread_name_prefix=f"tab-{self.client.client_id}-stroke")
@@ -48,11 +52,11 @@ class TabTools(TabState):
             prompt, tool = self.prompt, self._gui_tool.value
         if tool == "polygon":
             if self.view == "image":
-                pixel = self.image_pixel_of_ray(origin, direction)
-                if pixel is None:
+                at = self.image_point_of_ray(origin, direction)  # its edges snap to the image's
+                if at is None:
                     self.set_message("the click is outside the range image", palette=False)
                     return
-                return self.add_polygon_vertex(pixel)
+                return self.add_polygon_vertex(at)
             if screen_pos is None:
                 raise AnnotatorError("this click has no screen position for a polygon vertex")
             return self.add_polygon_vertex(tuple(screen_pos), ray=(origin, direction))
@@ -109,6 +113,7 @@ class TabTools(TabState):
             self.set_message(self._mask_message(), palette=False)
             self.client.flush()  # send the mask now, in its own message window
             self._draw_image_soon()  # the range image (PNG) a moment later, in a later window
+            self._previews_soon()  # and the candidates side by side
 
     @reported
     def undo_click(self) -> None:
@@ -121,14 +126,29 @@ class TabTools(TabState):
             self.mask_seq += 1
             self._draw_mask()
             self._draw_markers()
+            self.show_previews()
             self.set_message(f"took back the last click; {len(self.prompt.clicks)} left", palette=False)
             self._draw_image_soon()
 
     def _mask_message(self) -> str:
         p = self.prompt
         if p is not None and len(p.candidates) > 1:  # the point count is in the status line already
-            return f"candidate {p.shown + 1}/{len(p.candidates)}: {p.candidates[p.shown].label} (M: next)"
+            keys = " ".join(CANDIDATE_KEYS[: len(p.candidates)])
+            return f"candidate {p.shown + 1}/{len(p.candidates)}: {p.candidates[p.shown].label} ({keys}: pick, M: next)"
         return "mask ready"
+
+    def _previews_soon(self, delay_s: float = 0.15) -> None:
+        """The candidate previews after ``delay_s``, off the click's path (the mask goes first)."""
+        prompt = self.prompt
+
+        def show() -> None:
+            with self.lock:
+                if self.prompt is prompt and not self._closed.is_set():
+                    self.show_previews()
+
+        timer = threading.Timer(delay_s, show)
+        timer.daemon = True
+        timer.start()
 
     @reported
     def next_candidate(self) -> None:
@@ -141,6 +161,7 @@ class TabTools(TabState):
             self.mask = mask
             self.mask_seq += 1
             self._draw_mask()
+            self.show_previews()
             self.set_message(self._mask_message(), palette=False)
             self._draw_image_soon()
 
@@ -164,8 +185,9 @@ class TabTools(TabState):
     def _apply_brush(self, s, mask: npt.NDArray[np.bool_], what: str, erase: bool, note: str = "") -> None:
         radius = float(self._gui_radius.value)
         if erase:
-            self.message = f"{what}: erased {int(mask.sum())} points ({radius:g} m{note})"
-            s.erase(mask, author=self.author)
+            edit = s.erase(mask, author=self.author)
+            self.set_message(edit_report(what.replace("brush", "eraser"), "", int(mask.sum()), edit.size, 0, erase=True)
+                             + f" ({radius:g} m{note})")
             return
         self._assign_chosen(s, mask, what, f" ({radius:g} m{note})")
 
@@ -177,15 +199,22 @@ class TabTools(TabState):
         undoable edit."""
         if self._gui_tool.value not in ("brush", "eraser") and self._stroke is None:
             return  # the tool changed as the drag began (the catcher is hidden now)
+        if phase == "start":
+            self._stroke_refused = self._gui_tool.value == "brush" and self.need_class("the stroke") is None
+        if getattr(self, "_stroke_refused", False):  # no class to paint: this drag paints nothing
+            return
         with self.lock:
             s = self.session
             if phase == "start" or self._stroke is None or self._stroke[0] is not s:
                 self._stroke = (s, np.zeros(len(s.scan), bool), [])  # the session, its points, the hits
             _, mask, hits = self._stroke
-            idx = self.point_of_ray(origin, np.subtract(target, origin), quiet=True)
-            if idx is not None and (not hits or hits[-1] != idx):
-                hits.append(int(idx))
-                mask |= self.brush_mask(idx)
+            ray = np.subtract(target, origin)
+            last = self._stroke_ray if phase != "start" else None
+            for idx in self.points_along(origin, last, ray):  # the path between two events too: none is skipped
+                if not hits or hits[-1] != idx:
+                    hits.append(int(idx))
+                    mask |= self.brush_mask(idx)
+            self._stroke_ray = ray
             erase = self._gui_tool.value == "eraser"
             if phase != "end":
                 self._draw_stroke(mask, erase)
@@ -193,12 +222,38 @@ class TabTools(TabState):
                 self.refresh_panel(palette=False)
                 return
             self._stroke = None
+            self._stroke_ray = None
             self.last_stroke = list(hits)
             self._draw_stroke(None, erase)
         if mask.any():
             self._apply_brush(s, mask, "brush stroke", erase, f", {len(hits)} dabs")
         else:
             self.set_message("the stroke passed no point", palette=False)
+
+    def points_along(self, origin, previous: Optional[np.ndarray], ray: np.ndarray) -> list[int]:
+        """The shown points the pointer passed from ray ``previous`` to ``ray`` (from the camera at
+        ``origin``), in order: rays between the two, close enough that the brush dabs overlap
+        (a third of its radius apart at the hit's distance), at most ``STROKE_RAYS``."""
+        rays = [np.asarray(ray, float)]
+        if previous is not None:
+            a, b = np.asarray(previous, float), np.asarray(ray, float)
+            a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+            angle = float(np.arccos(np.clip(a @ b, -1.0, 1.0)))
+            if self.view == "image":  # on the image plane, about a column and a half apart
+                dist = float(np.linalg.norm(self.pixel_world(0, 0) - np.asarray(origin)))
+                spacing = 1.5 * self.image_size_m()[0] / self._image_rgb.shape[1]
+            else:
+                hit = self.point_of_ray(origin, b, quiet=True)
+                dist = float(np.linalg.norm(self.session.scan.points[hit] - np.asarray(origin))) if hit is not None else 20.0
+                spacing = float(self._gui_radius.value) / 3
+            steps = int(np.clip(np.ceil(angle * dist / spacing), 1, STROKE_RAYS))
+            rays = [a * (1 - t) + b * t for t in np.linspace(0, 1, steps + 1)[1:]]
+        out = []
+        for r in rays:
+            idx = self.point_of_ray(origin, r, quiet=True)
+            if idx is not None and (not out or out[-1] != idx):
+                out.append(int(idx))
+        return out
 
     def _add_stroke_catcher(self) -> None:
         """An invisible sphere round the scene that takes ctrl-drags (viser's point clouds take no
@@ -236,20 +291,24 @@ class TabTools(TabState):
         if mask is None or not mask.any():
             return
         idx = np.flatnonzero(mask)
-        semantic = 0 if erase else self.current_class()
+        semantic = 0 if erase else (self.chosen_class() or 0)
         rgb = colors.label_colors(np.full(idx.size, semantic, np.uint32), self.app.ontology)
         self._stroke_cloud = self._small_cloud("/stroke", self.session.scan.points[idx], rgb, self.app.point_size * 1.5,
                                                "square")
 
     def _assign_chosen(self, s, mask: npt.NDArray[np.bool_], what: str, note: str = "") -> None:
         """Label ``mask`` (N,) of session ``s`` as the chosen class and instance: one undoable edit,
-        "``what`` CLASS"; outside the tab's lock (the session tells every tab, each redraw takes its lock)."""
-        semantic = self.current_class()
+        "``what`` CLASS", and say what changed; outside the tab's lock (the session tells every tab,
+        each redraw takes its lock). Without a chosen class, ask for one and change nothing."""
+        semantic = self.need_class(f"the {what}")
+        if semantic is None:
+            return
         instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
         name = self.app.ontology.labels.get(semantic, semantic)
-        self.message = f"{what}: {int(mask.sum())} points as {name}{note}"
-        s.assign(mask, semantic, instance, protect=self._gui_protect.value, description=f"{what} {name}",
-                 author=self.author)
+        protect = bool(self._gui_protect.value)
+        kept = protected_count(s, mask, semantic, protect)
+        edit = s.assign(mask, semantic, instance, protect=protect, description=f"{what} {name}", author=self.author)
+        self.set_message(edit_report(what, name, int(mask.sum()), edit.size, kept) + note)
 
     # -- polygon ------------------------------------------------------------------------
     @reported
@@ -277,6 +336,8 @@ class TabTools(TabState):
             if len(self.polygon) < 3:
                 self.set_message("a polygon needs 3 vertices or more", palette=False)
                 return
+            if self.need_class("the polygon") is None:
+                return  # the vertices stay: pick a class, then Enter again
             s, poly = self.session, np.asarray(self.polygon)
             if self.view == "3d":  # the camera of now: keep it still while placing vertices
                 cam = self.client.camera
@@ -293,10 +354,10 @@ class TabTools(TabState):
         if self.view == "image":
             self._draw_image_soon()
 
-    def _enter(self) -> None:
+    def enter(self) -> None:
         (self.close_polygon if self._gui_tool.value == "polygon" and self.polygon else self.accept)()
 
-    def _escape(self) -> None:
+    def escape(self) -> None:
         if self.polygon:
             with self.lock:
                 self.polygon = []
@@ -333,11 +394,18 @@ class TabTools(TabState):
                 self._draw_image()
             return
         s = session or self.session
-        self.message = f"{action}: {int(mask.sum())} points in the box"
         if action == "erase":
-            s.erase(mask, author=self.author)
+            edit = s.erase(mask, author=self.author)
+            self.set_message(edit_report("box erase", "", int(mask.sum()), edit.size, 0, erase=True))
         else:
-            semantic = self.current_class()
-            instance = 0 if self.app.ontology.is_stuff(semantic) else self.instance
-            s.assign(mask, semantic, instance, protect=self._gui_protect.value, description="box assign",
-                     author=self.author)
+            self._assign_chosen(s, mask, "box")
+
+
+def protected_count(session, mask: npt.NDArray[np.bool_], semantic: int, protect: bool) -> int:
+    """How many of the ``mask`` (N,) points "Protect labelled points" keeps from becoming ``semantic``."""
+    if not protect:
+        return 0
+    from ..core.labels import semantic_of
+
+    sem = semantic_of(session.labels[mask])
+    return int(((sem != 0) & (sem != semantic)).sum())

@@ -4,6 +4,11 @@
 clouds (labelled, and unlabelled drawn smaller), the mask preview over it, a marker per click,
 and the range image as an image plane ahead of the scan; only one of the 3D scan and the range
 image is shown at a time. It also turns a pointer ray into the point or pixel it hits.
+
+The clouds' points are sent in a shuffled order (``draw_order``): a browser without a GPU draws
+only the first part of them while the camera moves (``_page``), and any first part is an even
+thinning of the whole scan. The range image opens at one pixel per column, rows stretched to
+``row_px``, centred where the 3D view looked; the page pans and zooms it with crisp pixels.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from ..core.errors import AnnotatorError
 from ..core.labels import semantic_of
 from . import _colors as colors
 from ._base import TabState, reported
+from ._camera import fit_view, home_view, native_distance
 from ._picking import matrix_quat, nearest_to_ray
 
 POINT_SIZE = 0.05  # metres (default of AnnotationApp.point_size); "square": the cheapest shape to draw
@@ -26,16 +32,21 @@ IMAGE_WIDTH_M = 100.0  # the range image stands in the scene, ahead of and above
 IMAGE_CENTER = np.array([80.0, 0.0, 40.0])
 # image local x -> world -y, local y -> world +z, normal -> world -x (faces the origin)
 IMAGE_ROT = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-IMAGE_ROW_PX = 4.5  # drawn height of one sensor row at a 1280 px wide canvas (the image spans the width)
+IMAGE_ROWS_PX = 560.0  # the range image's drawn height at one pixel per column: rows stretched to fill it ...
+ROW_PX = (4.0, 12.0)  # ... each row between these many pixels (128 rows: 4.4; 64: 8.75; 32: 12)
 MARKER_SIZE = 0.2  # metres: click markers (positive: green circles, negative: red diamonds, pending: yellow)
 POSITIVE_RGB, NEGATIVE_RGB, PENDING_RGB, POLYGON_RGB = (0, 200, 0), (230, 0, 0), (255, 200, 0), (255, 120, 0)
 HEIGHT_OFF = 30.0  # metres: the height filter at its top hides nothing
 
 
-def image_stretch(rows: int, cols: int) -> float:
-    """Vertical stretch of a (rows, cols) range image: each row ~IMAGE_ROW_PX px at 1280 px wide, 32-128 rows."""
-    ratio = float(np.clip(rows * IMAGE_ROW_PX / 1280.0, 0.08, 0.5))  # drawn height / width
-    return ratio * cols / rows
+def row_px(rows: int) -> float:
+    """Drawn height of one range image row, in columns' widths (pixels at one pixel per column)."""
+    return float(np.clip(IMAGE_ROWS_PX / rows, *ROW_PX))
+
+
+def draw_order(n: int) -> npt.NDArray[np.int64]:
+    """(n,) a fixed shuffle of 0..n-1: the points' order in the clouds (any first part thins evenly)."""
+    return np.random.default_rng(0).permutation(n)
 
 
 class TabView(TabState):
@@ -52,6 +63,8 @@ class TabView(TabState):
         self._image = None
         self._image_timer: Optional[threading.Timer] = None
         self._markers: list = []
+        self._pose_3d: Optional[tuple] = None  # the 3D camera (position, look-at) when the range image was opened
+        self.home: tuple = ((-9.0, 0.0, 7.0), (9.0, 0.0, 0.0))  # the scan's opening view (``_camera.home_view``)
 
     # -- the point clouds ---------------------------------------------------------------
     def base_colors(self, idx: npt.NDArray[np.int64]) -> npt.NDArray[np.uint8]:
@@ -61,11 +74,17 @@ class TabView(TabState):
         """
         labels = self.session.labels[idx]
         if self.mode == "labels":
-            return colors.label_colors(labels, self.app.ontology)
-        scalar = colors.scalar_colors(self.session.prepared, self.mode)[idx]
-        if self._gui_overlay.value:
-            return colors.overlay_labels(scalar, labels, self.app.ontology)
-        return scalar
+            out = colors.label_colors(labels, self.app.ontology)
+        else:
+            out = colors.scalar_colors(self.session.prepared, self.mode)[idx]
+            if not self._gui_overlay.value:
+                return out
+            out = colors.overlay_labels(out, labels, self.app.ontology)
+        if self.suggested is not None:  # suggestions on the unlabelled points, in dimmed class colours
+            sug = self.suggested
+            take = (labels == 0) & (sug.labels[idx] != 0) & (sug.confidence[idx] >= self.threshold())
+            out[take] = colors.dimmed(self.app.ontology.colors(sug.labels[idx][take]))
+        return out
 
     def point_colors(self) -> npt.NDArray[np.uint8]:
         """(N, 3) colours the browser was sent, in file order (no-returns, not shown: 0)."""
@@ -91,7 +110,8 @@ class TabView(TabState):
         s = self.session
         # Only returns are drawn (no-returns are ~40% of an OS1 scan); _shown maps the
         # drawn points back to file order for colours, clicks and boxes.
-        self._shown = np.flatnonzero(self.shown_mask())
+        order = s.prepared.derived((draw_order, len(s.scan)), lambda: draw_order(len(s.scan)))
+        self._shown = order[self.shown_mask()[order]]  # the drawn points, shuffled
         self._shown_set = np.zeros(len(s.scan), bool)
         self._shown_set[self._shown] = True
         self._send_clouds()
@@ -185,7 +205,7 @@ class TabView(TabState):
     def image_size_m(self) -> tuple[float, float]:
         """(width, height) of the range image in the scene, metres (the stretch suits the sensor's rows)."""
         h, w = self._image_rgb.shape[:2]
-        return IMAGE_WIDTH_M, IMAGE_WIDTH_M * h / w * image_stretch(h, w)
+        return IMAGE_WIDTH_M, IMAGE_WIDTH_M / w * h * row_px(h)
 
     def image_pixels(self) -> npt.NDArray[np.uint8]:
         """(H, W, 3) the range image as drawn: pseudo-RGB, labels blended in, the mask, click crosses;
@@ -194,8 +214,11 @@ class TabView(TabState):
         labels = s.labels
         if self._stroke is not None and self._stroke[0] is s:  # a stroke in progress: as it will label
             labels = labels.copy()
-            labels[self._stroke[1]] = 0 if self._gui_tool.value == "eraser" else self.current_class()
-        img = colors.image_with_labels(self._image_rgb, s.projection, labels, self.app.ontology)
+            labels[self._stroke[1]] = 0 if self._gui_tool.value == "eraser" else (self.chosen_class() or 0)
+        img = colors.image_with_labels(self._display_rgb, s.projection, labels, self.app.ontology)
+        if self.suggested is not None:
+            img = colors.image_with_suggestions(img, s.projection, self.suggested.labels,
+                                                self.suggested.above(self.threshold(), labels), self.app.ontology)
         img = colors.image_with_mask(img, s.projection, self.mask)
         if self.hidden_classes or self.max_height is not None:  # hidden points look like no return here too
             owner = s.projection.owner
@@ -206,7 +229,7 @@ class TabView(TabState):
         proj = s.projection
         pix = [(int(proj.pixel_row[i]), int(proj.pixel_col[i]), rgb) for i, rgb in clicks if proj.pixel_row[i] >= 0]
         if self.view == "image":
-            pix += [(int(r), int(c), POLYGON_RGB) for r, c in self.polygon]
+            pix += [(min(int(r), proj.shape[0] - 1), min(int(c), proj.shape[1] - 1), POLYGON_RGB) for r, c in self.polygon]
         return colors.image_markers(img, pix)
 
     def _draw_image(self) -> None:
@@ -242,6 +265,17 @@ class TabView(TabState):
 
     def image_pixel_of_ray(self, origin, direction) -> Optional[tuple[int, int]]:
         """The (row, col) of the range image a click ray hits, None when it misses the image."""
+        at = self.image_point_of_ray(origin, direction, snap_px=0.0)
+        if at is None:
+            return None
+        h, w = self._image_rgb.shape[:2]
+        row, col = int(np.floor(at[0])), int(np.floor(at[1]))
+        return (row, col) if 0 <= row < h and 0 <= col < w else None
+
+    def image_point_of_ray(self, origin, direction, *, snap_px: float = 1.5) -> Optional[tuple[float, float]]:
+        """Where a click ray hits the range image, in continuous (row, col) (pixel (r, c) spans r..r+1);
+        within ``snap_px`` pixels of an edge, on it (a polygon vertex there takes in the edge pixels);
+        None beyond that."""
         o, d = np.asarray(origin, float), np.asarray(direction, float)
         normal = IMAGE_ROT[:, 2]
         denom = d @ normal
@@ -251,9 +285,11 @@ class TabView(TabState):
         local = IMAGE_ROT.T @ (hit - IMAGE_CENTER)
         width, height = self.image_size_m()
         h, w = self._image_rgb.shape[:2]
-        col = int(np.floor((local[0] / width + 0.5) * w))
-        row = int(np.floor((0.5 - local[1] / height) * h))
-        return (row, col) if 0 <= row < h and 0 <= col < w else None
+        col, row = (local[0] / width + 0.5) * w, (0.5 - local[1] / height) * h
+        if not (-snap_px <= row <= h + snap_px and -snap_px <= col <= w + snap_px):
+            return None
+        snap = lambda v, end: 0.0 if v < snap_px else (float(end) if v > end - snap_px else float(v))  # noqa: E731
+        return (snap(row, h), snap(col, w)) if snap_px > 0 else (float(row), float(col))
 
     def pixel_world(self, row: float, col: float) -> npt.NDArray[np.float64]:
         """World position of the centre of range image pixel (row, col) (the inverse of image_pixel_of_ray)."""
@@ -275,12 +311,38 @@ class TabView(TabState):
             self.polygon = []
             self.refresh_panel(palette=False)
 
-    def view_3d(self) -> None:
+    def view_3d(self, *, home: bool = False) -> None:
+        """The 3D scan, from where the camera was before the range image (``home``: the scan's opening view)."""
         cam = self.client.camera
         cam.up_direction = (0.0, 0.0, 1.0)
-        pos, target = np.array([-22.0, 0.0, 18.0]), np.array([8.0, 0.0, 0.0])
-        cam.position, cam.look_at = tuple(pos), tuple(target)
+        if home or self._pose_3d is None:
+            s = self.session
+            self.home = s.prepared.derived((home_view,), lambda: home_view(s.scan.points, s.scan.valid))
+            pose = self.home
+        else:
+            pose = self._pose_3d
+        cam.position, cam.look_at = pose
         self._set_view("3d")
+
+    @reported
+    def frame_selection(self) -> None:
+        """Fly to the mask; without one to the chosen class's points; else to the whole scan (3D), or
+        the whole image (range image view)."""
+        s = self.session
+        target, what = None, ""
+        if self.mask is not None and self.mask.any():
+            target, what = self.mask & s.scan.valid, "the mask"
+        elif self.chosen_class() is not None and (semantic_of(s.labels) == self.chosen_class()).any():
+            target = (semantic_of(s.labels) == self.chosen_class()) & s.scan.valid
+            what = f"the {self.app.ontology.labels[self.chosen_class()]} points"
+        if self.view == "image":
+            self._frame_image(target)
+        else:
+            cam = self.client.camera
+            pts = s.scan.points[target if target is not None else s.scan.valid]
+            cam.position, cam.look_at = fit_view(pts, cam.position, cam.look_at, cam.fov, cam.aspect)
+        self.set_message(f"showing {what or ('the whole image' if self.view == 'image' else 'the whole scan')}",
+                         palette=False)
 
     def focus_view(self) -> None:
         """Encode next the SAM window the 3D camera looks towards: where a first click most likely lands.
@@ -303,13 +365,56 @@ class TabView(TabState):
             self.app.workspace.focus(frame, float(np.nanargmin(off)))
 
     def view_image(self) -> None:
-        """The range image across the whole canvas width, alone (the 3D scan is hidden meanwhile)."""
+        """The range image alone (the 3D scan hidden meanwhile), one pixel per column, centred where
+        the 3D view looked; the page pans (drag) and zooms (wheel) it."""
         cam = self.client.camera
+        if self.view == "3d":
+            self._pose_3d = (tuple(cam.position), tuple(cam.look_at))
         cam.up_direction = (0.0, 0.0, 1.0)
         width, _ = self.image_size_m()
-        dist = 0.5 * width / (np.tan(cam.fov / 2) * cam.aspect)  # the image spans the canvas width
-        cam.position, cam.look_at = tuple(IMAGE_CENTER - np.array([dist, 0, 0])), tuple(IMAGE_CENTER)
+        h, w = self._image_rgb.shape[:2]
+        dist = native_distance(width, w, int(getattr(cam, "image_width", 0) or 900), cam.fov, cam.aspect)
+        fitted = 0.5 * width / (np.tan(cam.fov / 2) * cam.aspect)  # the whole width: narrower canvases than the image
+        dist = min(dist, fitted)
+        col = self.looked_at_column()
+        x = ((col + 0.5) / w - 0.5) * width if col is not None else 0.0
+        seen = dist * np.tan(cam.fov / 2) * cam.aspect  # half the width in view
+        x = float(np.clip(x, -width / 2 + seen, width / 2 - seen)) if seen < width / 2 else 0.0
+        centre = IMAGE_CENTER + IMAGE_ROT @ np.array([x, 0.0, 0.0])
+        cam.position, cam.look_at = tuple(centre - np.array([dist, 0, 0])), tuple(centre)
         self._set_view("image")
+
+    def _frame_image(self, target: Optional[npt.NDArray[np.bool_]]) -> None:
+        """Show ``target``'s pixels (None: the whole image) in the range image view."""
+        cam = self.client.camera
+        width, height = self.image_size_m()
+        h, w = self._image_rgb.shape[:2]
+        fitted = 0.5 * width / (np.tan(cam.fov / 2) * cam.aspect)
+        centre, dist = IMAGE_CENTER, fitted
+        proj = self.session.projection
+        if target is not None and (target & (proj.pixel_row >= 0)).any():
+            on = target & (proj.pixel_row >= 0)
+            r0, r1 = np.percentile(proj.pixel_row[on], [1, 99])
+            c0, c1 = np.percentile(proj.pixel_col[on], [1, 99])
+            if c1 - c0 < w / 2:  # not across the image's seam
+                a, b = self.pixel_world(r0, c0), self.pixel_world(r1 + 1, c1 + 1)
+                centre = (a + b) / 2
+                span_w = max(abs(a[1] - b[1]) * 1.6, width / w * 40)
+                span_h = max(abs(a[2] - b[2]) * 1.6, height / h * 6)
+                dist = min(fitted, max(span_w / (2 * np.tan(cam.fov / 2) * cam.aspect), span_h / (2 * np.tan(cam.fov / 2))))
+        cam.position, cam.look_at = tuple(np.asarray(centre) - np.array([dist, 0, 0])), tuple(centre)
+
+    def looked_at_column(self) -> Optional[float]:
+        """The range image column of the direction the 3D camera looks (or looked, before the image view)."""
+        pos, target = self._pose_3d if self.view == "image" and self._pose_3d else \
+            (self.client.camera.position, self.client.camera.look_at)
+        target, pos = np.asarray(target, float), np.asarray(pos, float)
+        toward = target if np.hypot(*target[:2]) > 2.0 else target - pos
+        if np.hypot(*toward[:2]) < 1e-6:
+            return None
+        azimuths = self.session.prepared.column_azimuths
+        off = np.abs(np.angle(np.exp(1j * (azimuths - np.arctan2(toward[1], toward[0])))))
+        return float(np.nanargmin(off)) if np.isfinite(off).any() else None
 
     # -- pointer rays to points ---------------------------------------------------------
     def point_of_ray(self, origin, direction, *, quiet: bool = False) -> Optional[int]:
@@ -334,20 +439,25 @@ class TabView(TabState):
         return idx
 
     def pixel_point(self, row: int, col: int, *, quiet: bool = False) -> Optional[int]:
-        """The point of range image pixel (row, col): its owner, or the nearest owner within 3 columns of the row."""
+        """The point of range image pixel (row, col): its owner, or the owner nearest it within a row
+        and 3 columns (a click a hair beside an object, on a pixel without a return, still hits it)."""
         proj = self.session.projection
         h, w = proj.shape
         if not (0 <= row < h and 0 <= col < w):
             return None
-        owners = proj.owner[row]
-        if owners[col] < 0:
-            filled = np.flatnonzero(owners >= 0)
-            if not filled.size or np.abs(filled - col).min() > 3:
-                if not quiet:
-                    self.set_message("empty pixel", palette=False)
-                return None
-            col = int(filled[np.argmin(np.abs(filled - col))])
-        return int(owners[col])
+        if proj.owner[row, col] >= 0:
+            return int(proj.owner[row, col])
+        rows = np.arange(max(0, row - 1), min(h, row + 2))
+        cols = np.arange(col - 3, col + 4) % w
+        window = proj.owner[np.ix_(rows, cols)]
+        rr, cc = np.nonzero(window >= 0)
+        if not rr.size:
+            if not quiet:
+                self.set_message("empty pixel: no return there (sky, or beyond the sensor's range)", palette=False)
+            return None
+        dist = (np.abs(rows[rr] - row) * row_px(h)) ** 2 + (cc - 3) ** 2  # rows are drawn taller than columns
+        k = int(np.argmin(dist))
+        return int(window[rr[k], cc[k]])
 
     # -- filters: classes shown, height -------------------------------------------------
     @reported

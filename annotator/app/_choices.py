@@ -1,0 +1,200 @@
+"""What a tab offers to choose from: a click's top candidates side by side, and suggestions for the rest.
+
+- Candidates: after a click, the panel's Candidates folder shows its top four candidates
+  (``Prompt.candidates``, ranked, no two alike) as crops of the range image, each under its key
+  (``_keys.CANDIDATE_KEYS``: H J K L) with its point count; the key shows that candidate as the
+  mask (``Prompt.choose``), the next click refines it. M still cycles through all of them.
+- Suggestions (``Session.suggest``, made in the background by the app, ``_suggested``): with
+  **G** the unlabelled points a suggestion would label are drawn in their class colour, dimmed
+  (3D and range image), from the panel's confidence up; **V** accepts them all, **B** only those
+  of the chosen class, each one undoable edit that never touches a labelled point. After every
+  edit new suggestions are made in the background and replace the ones shown.
+"""
+
+from __future__ import annotations
+
+import html
+from typing import Optional
+
+import numpy as np
+
+from ..core.labels import semantic_of
+from . import _colors as colors
+from ._base import TabState, edit_report, reported
+from ._keys import CANDIDATE_KEYS
+from ._suggested import Suggested
+
+NO_CANDIDATES = '<div id="ann-candidates" data-count="0" style="font-size:0.8em">a click shows its candidates here</div>'
+
+
+class TabChoices(TabState):
+    """A click's candidates side by side, and the suggestions, of one tab."""
+
+    # -- candidates ---------------------------------------------------------------------
+    def clear_previews(self) -> None:
+        self.preview_points = []
+        self._gui_previews.visible = False
+        self._gui_preview_text.content = NO_CANDIDATES
+
+    def show_previews(self) -> None:
+        """(Under the tab's lock) the top candidates of the last click as range image crops, side by side."""
+        p = self.prompt
+        if p is None or len(p.candidates) < 2:
+            self.clear_previews()
+            return
+        s = self.session
+        masks = [p.candidate_points(k) for k in range(min(len(CANDIDATE_KEYS), len(p.candidates)))]
+        self.preview_points = [int(m.sum()) for m in masks]
+        backdrop = colors.image_with_labels(self._display_rgb, s.projection, s.labels, self.app.ontology)
+        self._gui_previews.image = colors.candidate_previews(backdrop, s.projection, masks, shown=p.shown)
+        self._gui_previews.visible = True
+        cells = []
+        for k, (key, n) in enumerate(zip(CANDIDATE_KEYS, self.preview_points)):
+            style = "font-weight:bold;text-decoration:underline" if k == p.shown else ""
+            cells.append(f'<span data-k="{k}" data-points="{n}" style="{style}"><kbd>{key}</kbd> '
+                         f'{n} pts <span style="opacity:0.7">{html.escape(p.candidates[k].label)}</span></span>')
+        more = f" &middot; M: all {len(p.candidates)}" if len(p.candidates) > len(masks) else ""
+        self._gui_preview_text.content = (f'<div id="ann-candidates" data-count="{len(masks)}" data-shown="{p.shown}" '
+                                          f'style="font-size:0.8em;display:flex;flex-wrap:wrap;gap:0.3em 0.8em">'
+                                          f'{"".join(cells)}{more}</div>')
+
+    @reported
+    def pick_candidate(self, k: int) -> None:
+        """Show candidate ``k`` (0-based) of the last click as the mask."""
+        with self.lock:
+            p = self.prompt
+            if p is None or not p.candidates:
+                self.set_message("no candidates: click an object first", palette=False)
+                return
+            if k >= len(p.candidates):
+                self.set_message(f"the last click has {len(p.candidates)} candidates only", palette=False)
+                return
+            self.mask = p.choose(k)
+            self.mask_seq += 1
+            self._draw_mask()
+            self.show_previews()
+            self.set_message(self._mask_message(), palette=False)
+            self._draw_image_soon()
+
+    def candidate_0(self) -> None:
+        self.pick_candidate(0)
+
+    def candidate_1(self) -> None:
+        self.pick_candidate(1)
+
+    def candidate_2(self) -> None:
+        self.pick_candidate(2)
+
+    def candidate_3(self) -> None:
+        self.pick_candidate(3)
+
+    # -- suggestions --------------------------------------------------------------------
+    def suggestions_shown(self) -> bool:
+        return bool(self._gui_suggest.value)
+
+    def threshold(self) -> float:
+        return float(self._gui_confidence.value)
+
+    @reported
+    def toggle_suggestions(self) -> None:
+        self._gui_suggest.value = not self._gui_suggest.value  # viser runs show_suggestions on the change
+        self.show_suggestions(bool(self._gui_suggest.value))  # (a test's fake tab does not)
+
+    @reported
+    def show_suggestions(self, on: bool) -> None:
+        if on == (self.suggested is not None or getattr(self, "_suggest_wanted", False)):
+            return
+        self._suggest_wanted = on
+        if not on:
+            self.suggested = None
+            self.refresh_colors()
+            self._gui_suggest_text.content = ""
+            self.set_message("suggestions hidden", palette=False)
+            return
+        self.redraw_suggestions()
+        if self.suggested is None:
+            self.set_message("making suggestions from this scan's labels ...", palette=False)
+
+    def redraw_suggestions(self) -> None:
+        """Show the frame's latest suggestions (a new round starts in the background when they are
+        older than the labels); nothing while they are hidden."""
+        if not self.suggestions_shown() or self._closed.is_set():
+            return
+        got = self.app.suggestions(self.frame)
+        if got is not self.suggested:
+            self.suggested = got
+            self.refresh_colors()
+        self._suggest_summary()
+
+    def suggestions_ready(self, suggested: Optional[Suggested]) -> None:
+        """New suggestions of this tab's frame (on the app's worker thread)."""
+        if not self.suggestions_shown() or self._closed.is_set():
+            return
+        if suggested is not None and suggested is not self.suggested:
+            self.suggested = suggested
+            self.refresh_colors()
+            if self.message.startswith("making suggestions"):
+                self.message = "suggestions ready: V accepts them all, B those of the chosen class"
+        self._suggest_summary()
+        self.refresh_panel(palette=False)
+
+    def suggestion_status(self) -> dict:
+        got = self.suggested
+        if got is None:
+            return {"shown": self.suggestions_shown(), "points": 0, "revision": None, "threshold": self.threshold()}
+        return {"shown": True, "points": int(got.above(self.threshold(), self.session.labels).sum()),
+                "revision": got.revision, "threshold": self.threshold()}
+
+    def _suggest_summary(self) -> None:
+        got, s = self.suggested, self.session
+        failed = self.app.suggestion_failure(self.frame)
+        making = self.app.suggestions_busy(self.frame)
+        if got is None:
+            text = f"could not make suggestions: {failed}" if failed else "making suggestions ..."
+            self._gui_suggest_text.content = f'<div id="ann-suggest" data-points="0" style="font-size:0.8em">{html.escape(text)}</div>'
+            return
+        counts = got.counts(self.threshold(), s.labels)
+        names = self.app.ontology.labels
+        total = sum(counts.values())
+        rows = " &middot; ".join(f"{html.escape(names.get(k, str(k)))} {n}" for k, n in list(counts.items())[:6])
+        chosen = self.chosen_class()
+        mine = f"; B: {counts.get(chosen, 0)} points of {html.escape(names.get(chosen, ''))}" if chosen is not None else ""
+        state = " (making new ones for the latest labels ...)" if making or got.revision != s.revision else ""
+        self._gui_suggest_text.content = (
+            f'<div id="ann-suggest" data-points="{total}" data-revision="{got.revision}" style="font-size:0.8em">'
+            f'{total} unlabelled points suggested at confidence &ge; {self.threshold():.2f}{state}'
+            f'{": " + rows if rows else ""}{mine}</div>')
+
+    @reported
+    def accept_suggestions(self, semantic: Optional[int] = None) -> None:
+        """Label the suggested unlabelled points from the panel's confidence up (``semantic``: that class
+        only), one undoable edit. With the suggestions hidden, this shows them first."""
+        if not self.suggestions_shown() or self.suggested is None:
+            if not self.suggestions_shown():
+                self.toggle_suggestions()
+                self.set_message("suggestions shown first: look, then press the key again to accept", palette=False)
+            else:
+                self.set_message("the suggestions are still being made: a moment", palette=False)
+            return
+        got, s, threshold = self.suggested, self.session, self.threshold()
+        if not (got.labels != 0).any():
+            self.set_message("no suggestions yet: label some points of two classes or more first", palette=False)
+            return
+        take = got.above(threshold, s.labels) & ((semantic_of(got.labels) == semantic) if semantic is not None else True)
+        names = self.app.ontology.labels
+        what = "accept suggestions" + (f" of {names.get(semantic, semantic)}" if semantic is not None else "")
+        edit = s.accept_suggestions(got.labels, got.confidence, min_confidence=threshold, semantic=semantic,
+                                    author=self.author)
+        if not edit.size:
+            self.set_message(f"{what}: nothing changed: no unlabelled point is suggested at confidence >= "
+                             f"{threshold:.2f} (lower it in Suggestions)", palette=False)
+            return
+        ids, n = np.unique(semantic_of(edit.after), return_counts=True)
+        by_class = ", ".join(f"{names.get(int(k), int(k))} {int(c)}" for k, c in sorted(zip(ids, n), key=lambda t: -t[1]))
+        self.set_message(edit_report(what, "as suggested", int(take.sum()), edit.size, 0)
+                         + f" ({by_class}; confidence >= {threshold:.2f}); Z undoes")
+
+    def accept_class_suggestions(self) -> None:
+        semantic = self.need_class("the suggestions to accept")
+        if semantic is not None:
+            self.accept_suggestions(semantic)

@@ -1,0 +1,186 @@
+// The annotation app's part that runs in the page (installed once per page by annotator/app/_page.py).
+//
+// viser draws the scene; this script only tunes how, through the handles viser exposes on
+// window.__viserMutable (its camera controls, scene, renderer). Each part fails alone and leaves
+// viser's own behaviour in place.
+//
+// 1. Zoom towards the pointer (camera-controls' dollyToCursor), not to the orbit centre.
+// 2. Keeping up without a GPU: every frame's main-thread cost is measured (the time from the end
+//    of the render call until the page runs again); when a full frame costs more than SLOW_MS, the
+//    scan's two point clouds are drawn thinned to a point budget (their first points: the server
+//    sends them shuffled) while the camera moves, a stroke is painted, a click waits or a mask
+//    blinks, and in full once idle; frames nothing asked for (viser's 1 Hz heartbeat) are skipped
+//    while idle, but one every SAFETY_MS is drawn. With a GPU the full frames are cheap: nothing changes.
+// 3. The range image: crisp pixels when zoomed in (nearest filter); in its view the left drag pans.
+// 4. "/" puts the cursor in the Find class box; Enter or Escape there gives the keys back.
+// 5. When the connection to the server is lost, "Connecting..." becomes "Server stopped" with what to do.
+(() => {
+  const A = (window.__annPage = window.__annPage || {});
+  if (A.installed) return;
+  A.installed = true;
+  const SLOW_MS = 60, TARGET_MS = 40, MIN_POINTS = 3000, IDLE_MS = 350, CLICK_MS = 1500, QUIET_MS = 700;
+  const SAFETY_MS = 4000;
+  const S = (A.state = {slow: false, fullMs: null, perPoint: null, budget: null, thinned: 0, full: 0,
+                        skipped: 0, stroke: false, view: "3d", disconnected: false, installed: false, errors: []});
+  const now = () => performance.now();
+  let lastMove = -1e9, lastPointer = -1e9, lastRequest = now(), lastDrawn = 0, idleTimer = null;
+  let camKey = "", drawnNow = 0, thinnedNow = false;
+  const fail = (where, e) => { if (S.errors.length < 20) S.errors.push(where + ": " + (e && e.message || e)); };
+
+  const clouds = (M) => {
+    const out = [];
+    for (const name of ["/scan", "/scan_unlabelled"]) {
+      const node = M.nodeRefFromName[name];
+      if (node) node.traverse((o) => { if (o.isPoints && o.geometry && o.geometry.attributes.position) out.push(o); });
+    }
+    return out;
+  };
+  const transient = (t) => t - lastMove < IDLE_MS || S.stroke || t - lastPointer < CLICK_MS;
+  const active = (M, t) => transient(t) || !!M.nodeRefFromName["/mask"];  // a mask preview blinks
+  const camSig = (cam) => cam ? cam.position.toArray().concat(cam.quaternion.toArray(), [cam.fov])
+    .map((v) => v.toFixed(4)).join(",") : "";
+
+  function beforeRender(M) {
+    const t = now();
+    const key = camSig(M.camera);
+    if (key !== camKey) { camKey = key; lastMove = t; }
+    const pts = clouds(M);
+    const total = pts.reduce((n, p) => n + p.geometry.attributes.position.count, 0);
+    const thin = S.slow && S.perPoint && active(M, t);
+    const frac = thin ? Math.min(1, Math.max(MIN_POINTS, TARGET_MS / S.perPoint) / Math.max(total, 1)) : 1;
+    drawnNow = 0;
+    for (const p of pts) {
+      const n = p.geometry.attributes.position.count;
+      const k = frac >= 1 ? Infinity : Math.ceil(n * frac);
+      p.geometry.setDrawRange(0, k);
+      drawnNow += Math.min(n, k);
+    }
+    thinnedNow = frac < 1;
+    S.budget = thinnedNow ? drawnNow : null;
+    if (thinnedNow && transient(t)) {  // once the camera, pointer or stroke rests, one full frame
+      clearTimeout(idleTimer);
+      idleTimer = setTimeout(() => M.requestRender(), Math.max(IDLE_MS, CLICK_MS - (t - lastPointer)) + 30);
+    }
+    crispImage(M);
+  }
+
+  function afterRender() {
+    const t0 = now(), drawn = drawnNow, thinned = thinnedNow;
+    setTimeout(() => {  // the page runs again: what the frame cost the main thread
+      const ms = now() - t0;
+      if (thinned) { S.thinned++; return; }
+      S.full++;
+      S.fullMs = S.fullMs === null ? ms : 0.5 * S.fullMs + 0.5 * ms;
+      if (drawn > 0) S.perPoint = S.fullMs / drawn;
+      S.slow = S.fullMs > SLOW_MS;
+    }, 0);
+  }
+
+  function gate(M, gl) {  // skip frames nothing asked for while idle (viser's heartbeat), on a slow page
+    const render = gl.render.bind(gl);
+    gl.render = (scene, camera) => {
+      const t = now();
+      const moved = camSig(M.camera) !== camKey;
+      if (S.slow && !moved && !active(M, t) && t - lastRequest > QUIET_MS && t - lastDrawn < SAFETY_MS) {
+        S.skipped++;
+        return;
+      }
+      lastDrawn = t;
+      render(scene, camera);
+    };
+    const request = M.requestRender;
+    M.requestRender = () => { lastRequest = now(); request(); };
+  }
+
+  function crispImage(M) {
+    const node = M.nodeRefFromName["/range_image"];
+    if (!node) return;
+    node.traverse((o) => {
+      const map = o.material && o.material.map;
+      if (map && map.magFilter !== 1003) { map.magFilter = 1003; map.needsUpdate = true; }  // THREE.NearestFilter
+    });
+  }
+
+  function viewMode(M) {  // the status element says which view the tab shows
+    try {
+      const el = document.querySelector("#ann-status");
+      const view = el ? JSON.parse(el.getAttribute("data-json") || "{}").view : null;
+      if (view && view !== S.view) {
+        S.view = view;
+        M.cameraControl.mouseButtons.left = view === "image" ? 2 : 1;  // TRUCK (pan) : ROTATE
+      }
+    } catch (e) { fail("view", e); }
+  }
+
+  function findBox() {
+    const label = [...document.querySelectorAll("label")].find((l) => l.textContent.trim().startsWith("Find class"));
+    return label && label.htmlFor ? document.getElementById(label.htmlFor) : null;
+  }
+
+  function keys() {
+    document.addEventListener("keydown", (e) => {
+      const box = findBox();
+      if (!box) return;
+      const typing = /^(INPUT|TEXTAREA|SELECT)$/.test((document.activeElement || {}).tagName || "");
+      if (e.key === "/" && !typing) { e.preventDefault(); e.stopPropagation(); box.focus(); box.select(); }
+      else if (document.activeElement === box && (e.key === "Enter" || e.key === "Escape")) { e.preventDefault(); box.blur(); }
+    }, true);
+  }
+
+  let banner = null, lostSince = null;
+  function connection() {
+    const walker = document.createTreeWalker(document.body, NodeFilter.SHOW_TEXT);
+    let node, lost = null;
+    while ((node = walker.nextNode())) {
+      const v = node.nodeValue.trim();
+      if (v === "Connecting..." || v === "Inactive" || v === "Server stopped") { lost = node; break; }
+    }
+    if (lost) {
+      lostSince = lostSince === null ? now() : lostSince;
+      if (now() - lostSince < 1500) return;  // a blip: viser reconnects by itself
+      S.disconnected = true;
+      lost.nodeValue = "Server stopped";
+      if (!banner) {
+        banner = document.createElement("div");
+        banner.id = "ann-disconnected";
+        banner.style.cssText = "position:fixed;top:0;left:0;right:0;z-index:10000;background:#c62828;color:white;" +
+          "padding:0.6em 1em;font:bold 14px sans-serif";
+        banner.textContent = "The annotation server stopped (or the connection to it was lost). Every accepted edit " +
+          "was saved when it was made. Start the server again (the same 'annotator serve' command); this page " +
+          "reconnects by itself, or reload it.";
+        document.body.appendChild(banner);
+      }
+    } else {
+      lostSince = null;
+      S.disconnected = false;
+      if (banner) { banner.remove(); banner = null; }
+    }
+  }
+
+  function install() {
+    const M = window.__viserMutable;
+    if (!M || !M.cameraControl || !M.scene || !M.scene.__r3f) { setTimeout(install, 200); return; }
+    try { M.cameraControl.dollyToCursor = true; } catch (e) { fail("zoom", e); }
+    try {
+      const scene = M.scene, before = scene.onBeforeRender, after = scene.onAfterRender;
+      scene.onBeforeRender = function (...args) {
+        try { beforeRender(M); } catch (e) { fail("before", e); }
+        if (before) before.apply(this, args);
+      };
+      scene.onAfterRender = function (...args) {
+        try { afterRender(); } catch (e) { fail("after", e); }
+        if (after) after.apply(this, args);
+      };
+      gate(M, M.scene.__r3f.root.getState().gl);
+    } catch (e) { fail("frames", e); }
+    const canvas = M.canvas || document.querySelector("canvas");
+    const target = canvas ? canvas.parentElement || canvas : document;
+    target.addEventListener("pointerdown", (e) => { lastPointer = now(); S.stroke = e.ctrlKey || e.metaKey; }, true);
+    window.addEventListener("pointerup", () => { if (S.stroke) { S.stroke = false; lastPointer = now(); } }, true);
+    target.addEventListener("wheel", () => { lastMove = now(); }, {capture: true, passive: true});
+    keys();
+    setInterval(() => { viewMode(M); try { connection(); } catch (e) { fail("connection", e); } }, 500);
+    S.installed = true;
+  }
+  install();
+})();
