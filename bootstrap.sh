@@ -48,7 +48,6 @@ ANNOTATOR="$VENV/bin/annotator"
 case "$mode" in
     demo)
         [ -f "$DEMO_DIR/sequences/00/poses.txt" ] || "$ANNOTATOR" demo-data "$DEMO_DIR" --frames 10
-        "$ANNOTATOR" info "$DEMO_DIR"
         exec "$ANNOTATOR" serve "$DEMO_DIR" --ontology rellis --labels-dir "$DEMO_LABELS" "$@"
         ;;
     test)

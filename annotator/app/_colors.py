@@ -134,8 +134,8 @@ def legend_html(prepared: PreparedScan, mode: str) -> str:
     stops = ", ".join(f"rgb({r:.0f},{g:.0f},{b:.0f})" for r, g, b in _RAMP)
     return (f'<div id="ann-legend" data-mode="{mode}" data-low="{lo:.4g}" data-high="{hi:.4g}" data-unit="{unit}" '
             f'style="font-size:0.8em"><div style="height:0.8em;background:linear-gradient(to right, {stops})"></div>'
-            f'<div style="display:flex;justify-content:space-between"><span>{lo:.3g}</span>'
-            f'<span>{mode} ({unit}); labelled points keep their class colour</span><span>{hi:.3g}</span></div></div>')
+            f'<div style="display:flex;justify-content:space-between"><span>{lo:.3g}</span><span>{hi:.3g}</span></div>'
+            f'<div>{mode} ({unit}); labelled points keep their class colour</div></div>')
 
 
 def overlay_labels(scalar: npt.NDArray[np.uint8], labels: npt.NDArray[np.uint32],

@@ -379,9 +379,9 @@ def unfitted_warning(profile: SensorProfile) -> Optional[str]:
     else:
         eta = "the paper's eta(R)" if profile.near_range else "no near-range model"
         what = f"is an unfitted default (incidence exponent {profile.incidence_exponent:g}, {eta})"
-    return (f"sensor profile {profile.name!r} {what}: its reflectivity can spread classes more than raw "
-            "intensity (RELLIS-3D frame 104: grass and bush); fit it with 'annotator calibrate fit "
-            "LABELLED_SCANS --out PROFILE.json' and pass --sensor PROFILE.json")
+    return (f"sensor profile {profile.name!r} {what}: its reflectivity is approximate until fitted to "
+            "this sensor; fit it with 'annotator calibrate fit LABELLED_SCANS --out PROFILE.json' and pass "
+            "--sensor PROFILE.json")
 
 
 def available_profiles() -> list[str]:
