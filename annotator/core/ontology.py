@@ -33,6 +33,8 @@ class Ontology:
             app's key table before a dataset's own labels are counted); may be empty.
         source_colors_rgb: the colours as the source yaml gave them, where ``colors_rgb`` changed
             some to read apart (``bench/palette.py``); may be empty.
+        ground_kinds: ``"smooth"`` / ``"rough"`` -> the raw id a zero-shot pre-label gives the
+            smoothest and the roughest kind of ground a scan splits into (e.g. concrete and grass).
     """
 
     name: str
@@ -45,6 +47,7 @@ class Ontology:
     ground_ids: frozenset[int] = frozenset()
     content: dict[int, float] = field(default_factory=dict)
     source_colors_rgb: dict[int, tuple[int, int, int]] = field(default_factory=dict)
+    ground_kinds: dict[str, int] = field(default_factory=dict)
 
     def is_stuff(self, raw_id: int) -> bool:
         """True for classes labelled without instances (void and the file's ``stuff`` list)."""
@@ -121,6 +124,13 @@ class Ontology:
             source_rgb = {_raw_id(k, "source_colors_rgb"): _rgb(v, f"source_colors_rgb[{k}]")
                       for k, v in data.get("source_colors_rgb", {}).items()} \
                 if isinstance(data.get("source_colors_rgb"), dict) else {}
+            kinds_given = data.get("ground_kinds", {})
+            if not isinstance(kinds_given, dict):
+                raise ValueError("ground_kinds must be a mapping of 'smooth' / 'rough' to class ids")
+            kinds = {str(k): _raw_id(v, f"ground_kinds[{k}]") for k, v in kinds_given.items()}
+            if set(kinds) - {"smooth", "rough"}:
+                raise ValueError("ground_kinds maps 'smooth' and 'rough' to ground classes, nothing else")
+            kinds = {k: v for k, v in kinds.items() if v in ground}  # a file that narrows 'ground' drops the rest
             if "ignore_training_ids" not in data and isinstance(data.get("learning_ignore"), dict):
                 # a semantic-kitti.yaml: learning_ignore maps training ids to True when ignored
                 ignore = tuple(sorted(_training_id(k, "learning_ignore") for k, v in data["learning_ignore"].items()
@@ -146,6 +156,7 @@ class Ontology:
             ground_ids=ground,
             content=content,
             source_colors_rgb=source_rgb,
+            ground_kinds=kinds,
         )
 
 
