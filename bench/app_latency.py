@@ -14,7 +14,10 @@ embedding cache:
   of the page's main thread per frame, over 5 idle seconds (what any click may have to wait for);
 - warm clicks, once the scan and the next one are encoded (nothing left in the background): the median time from a click on the canvas to the
   mask's status arriving (the status element is sent right after the mask's points on the same
-  websocket, so its arrival bounds them).
+  websocket, so its arrival bounds them);
+- a stroke: a 20-step ctrl-drag with the brush across the ground, as Playwright moves the mouse
+  (each step waits for the page to take it): how long the drag took, and how many of the 20
+  pointer positions ended up painted (the point under each, as a click there would hit it).
 
 Usage::
 
@@ -74,7 +77,7 @@ def measure(data: Path, clicks: int, sam_threads: int, cold_target: str = "large
         with B.browser_page(f"http://127.0.0.1:{port}") as page:
             page.evaluate(STALLS_JS)
             ui = app.clients[-1]
-            B.wait_camera(ui, (-22.0, 0.0, 18.0), timeout=60)
+            B.wait_camera(ui, getattr(ui, "home", ((-22.0, 0.0, 18.0),))[0], timeout=60)  # older trees: a fixed start view
             out["stage_at_first_click"] = app.workspace.preparation(0).stage
             s = ui.session
             pts = s.scan.points
@@ -155,10 +158,61 @@ def measure(data: Path, clicks: int, sam_threads: int, cold_target: str = "large
             out["idle_frame_stall_ms"] = statistics.median(stalls) if stalls else 0.0
             out.update(warm_median_ms=statistics.median(lat), warm_p90_ms=float(np.percentile(lat, 90)),
                        warm_prompt_ms=statistics.median(prompt_ms), warm_clicks=len(lat), missed=missed)
+            out.update(stroke(page, ui, gt & 0xFFFF, B))
     finally:
         app.stop()
         shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def stroke(page, ui, semantic: np.ndarray, B, steps: int = 20) -> dict:
+    """A ``steps``-step ctrl-drag with the brush (0.5 m) across the ground of the start view: its time
+    and how many of the steps' pointer positions were painted."""
+    from annotator.app._picking import nearest_to_ray
+
+    s = ui.session
+    ui._gui_class.value = next(n for n in ui._gui_class.options if n.startswith("3 "))  # grass
+    ui._gui_tool.value = "brush"
+    ui._gui_radius.value = 0.5
+    time.sleep(1.0)
+    grass = np.flatnonzero((semantic == 3) & s.projection.is_owner & (s.labels == 0))
+    look = np.asarray(ui.client.camera.look_at, float)
+    near = grass[np.argsort(np.linalg.norm(s.scan.points[grass, :2] - look[:2], axis=1))]
+    a = B.clickable_point(ui, near, semantic == 3, page=page)
+    b = B.clickable_point(ui, near[np.linalg.norm(s.scan.points[near] - s.scan.points[a], axis=1) > 6.0],
+                          semantic == 3, page=page)
+    (xa, ya), (xb, yb) = B.screen_of(page, ui, s.scan.points[a]), B.screen_of(page, ui, s.scan.points[b])
+    before = s.labels.copy()
+    rev = s.revision
+    t0 = time.perf_counter()
+    page.keyboard.down("Control")
+    try:
+        page.mouse.move(xa, ya)
+        page.mouse.down()
+        page.mouse.move(xb, yb, steps=steps)
+        page.mouse.up()
+    finally:
+        page.keyboard.up("Control")
+    drag_s = time.perf_counter() - t0
+    t1 = time.time()
+    while s.revision == rev and time.time() - t1 < 60:
+        time.sleep(0.05)
+    applied_s = time.perf_counter() - t0
+    painted = s.labels != before
+    cam, box = np.asarray(ui.client.camera.position, float), B.canvas_box(page)
+    wxyz, fov, aspect = ui.client.camera.wxyz, ui.client.camera.fov, ui.client.camera.aspect
+    from annotator.app._picking import quat_matrix
+
+    rot, t = quat_matrix(wxyz), np.tan(fov / 2)
+    hit_steps = 0
+    for k in range(1, steps + 1):
+        x, y = xa + (xb - xa) * k / steps, ya + (yb - ya) * k / steps
+        u, v = (x - box["x"]) / box["width"], (y - box["y"]) / box["height"]
+        d = rot @ np.array([(u - 0.5) * 2 * t * aspect, (v - 0.5) * 2 * t, 1.0])
+        hit = nearest_to_ray(s.scan.points, s.scan.valid, cam, d, tolerance_rad=ui.app.click_tolerance_rad)
+        hit_steps += bool(hit is not None and painted[hit])
+    ui._gui_tool.value = "SAM click"
+    return {"stroke_s": drag_s, "stroke_applied_s": applied_s, "stroke_steps_painted": hit_steps, "stroke_steps": steps}
 
 
 def run_tree(tree: Path, data: Path, args) -> dict:
@@ -209,10 +263,13 @@ def main() -> int:
               f"{ {True: 'encoded', False: 'not encoded yet'}.get(r.get('cold_window_encoded'), 'unknown')}; target at "
               f"{r['cold_target_azimuth_deg']:.0f} deg); warm click -> mask "
               f"median {r['warm_median_ms']:.0f} ms, p90 {r['warm_p90_ms']:.0f} ms over {r['warm_clicks']} clicks "
-              f"(Session.prompt median {r['warm_prompt_ms']:.0f} ms; {r['missed']} lost); sam threads {args.sam_threads or 'all'}")
+              f"(Session.prompt median {r['warm_prompt_ms']:.0f} ms; {r['missed']} lost); a {r['stroke_steps']}-step stroke "
+              f"took {r['stroke_s']:.1f} s ({r['stroke_applied_s']:.1f} s to its edit) and painted "
+              f"{r['stroke_steps_painted']}/{r['stroke_steps']} of its steps; sam threads {args.sam_threads or 'all'}")
     if "before" in results:
         b, a = results["before"], results["after"]
-        print("after/before: " + ", ".join(f"{k} {a[k] / b[k]:.2f}" for k in ("cold_marker_ms", "cold_mask_ms", "warm_median_ms")))
+        print("after/before: " + ", ".join(f"{k} {a[k] / b[k]:.2f}" for k in
+                                           ("cold_marker_ms", "cold_mask_ms", "warm_median_ms", "idle_frame_stall_ms", "stroke_s")))
     return 0
 
 

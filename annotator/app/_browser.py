@@ -16,7 +16,7 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-from ._picking import nearest_to_ray, project_to_screen
+from ._picking import nearest_to_ray, project_to_screen, quat_matrix
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -101,6 +101,13 @@ def wait_camera(ui, position, timeout: float = 10.0) -> None:
             raise TimeoutError("browser camera never reached the requested pose")
         time.sleep(0.05)
     time.sleep(0.3)
+
+
+def ray_of(ui, u: float, v: float) -> np.ndarray:
+    """(3,) world direction of the ray through canvas position (u, v) in [0, 1] with the browser's camera."""
+    cam = ui.client.camera
+    t = np.tan(cam.fov / 2)
+    return quat_matrix(cam.wxyz) @ np.array([(u - 0.5) * 2 * t * cam.aspect, (v - 0.5) * 2 * t, 1.0])
 
 
 def canvas_box(page) -> dict:

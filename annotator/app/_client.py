@@ -202,6 +202,7 @@ class ClientUI(TabView, TabTools, TabPanel, TabChoices):
             self.prompt.clear()
             self.mask = None
             self.mask_seq += 1
+            self.clear_previews()
             self._draw_markers()
             self._draw_mask()
             self._draw_image()

@@ -167,7 +167,7 @@ def overlay_mask(colors: npt.NDArray[np.uint8], mask: npt.NDArray[np.bool_] | No
     return out
 
 
-def _pixels(projection: RangeProjection, points: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+def point_pixels(projection: RangeProjection, points: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
     """(H, W) True where a pixel holds one of the (N,) ``points``."""
     ok = points & (projection.pixel_row >= 0)
     pix = np.zeros(projection.shape, dtype=bool)
@@ -182,7 +182,7 @@ def image_with_mask(image: npt.NDArray[np.uint8], projection: RangeProjection,
     colour and a mask of a few pixels is still filled (copy)."""
     if mask is None or not mask.any():
         return image
-    pix = _pixels(projection, mask)
+    pix = point_pixels(projection, mask)
     out = image.copy()
     out[pix] = (image[pix].astype(np.float32) * (1 - alpha) + MASK_RGB * alpha).astype(np.uint8)
     ring = np.zeros_like(pix)
@@ -265,7 +265,7 @@ def candidate_previews(backdrop: npt.NDArray[np.uint8], projection: RangeProject
     pixels; the one shown now framed in white, the others in grey."""
     h, w = projection.shape
     union = np.zeros((h, w), bool)
-    pix = [_pixels(projection, m) for m in masks]
+    pix = [point_pixels(projection, m) for m in masks]
     for p in pix:
         union |= p
     shift = 0
@@ -300,15 +300,21 @@ def candidate_previews(backdrop: npt.NDArray[np.uint8], projection: RangeProject
 
 
 def image_markers(image: npt.NDArray[np.uint8], pixels: list[tuple[int, int, tuple[int, int, int]]], *,
-                  radius: int = 2) -> npt.NDArray[np.uint8]:
-    """The (H, W, 3) image with a white cross, ``rgb`` at its centre, at each (row, col, rgb) (copy)."""
+                  radius: int = 2, keep: npt.NDArray[np.bool_] | None = None) -> npt.NDArray[np.uint8]:
+    """The (H, W, 3) image with a white cross, ``rgb`` at its centre pixel, at each (row, col, rgb);
+    the cross's arms leave the ``keep`` (H, W) pixels (the mask's) as they are, so a small mask
+    stays visible under its own click (copy)."""
     if not pixels:
         return image
     out = image.copy()
     h, w = out.shape[:2]
-    for row, col, rgb in pixels:  # a handful of clicks: drawn one by one
-        rs, cs = slice(max(0, row - radius), min(h, row + radius + 1)), slice(max(0, col - 3 * radius), min(w, col + 3 * radius + 1))
-        out[rs, col % w] = (255, 255, 255)
-        out[row, cs] = (255, 255, 255)
-        out[max(0, row - 1):row + 2, max(0, col - 1):col + 2] = rgb
+    arms = np.zeros((h, w), bool)
+    for row, col, _ in pixels:  # a handful of clicks: drawn one by one
+        arms[max(0, row - radius):min(h, row + radius + 1), col % w] = True
+        arms[row, max(0, col - 3 * radius):min(w, col + 3 * radius + 1)] = True
+    if keep is not None:
+        arms &= ~keep
+    out[arms] = 255
+    for row, col, rgb in pixels:
+        out[row, col % w] = rgb
     return out

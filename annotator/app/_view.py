@@ -230,7 +230,8 @@ class TabView(TabState):
         pix = [(int(proj.pixel_row[i]), int(proj.pixel_col[i]), rgb) for i, rgb in clicks if proj.pixel_row[i] >= 0]
         if self.view == "image":
             pix += [(min(int(r), proj.shape[0] - 1), min(int(c), proj.shape[1] - 1), POLYGON_RGB) for r, c in self.polygon]
-        return colors.image_markers(img, pix)
+        keep = colors.point_pixels(proj, self.mask) if self.mask is not None else None
+        return colors.image_markers(img, pix, keep=keep)
 
     def _draw_image(self) -> None:
         # viser draws an image's row 0 at the plane's local -y, the bottom of this plane: send it
@@ -272,10 +273,10 @@ class TabView(TabState):
         row, col = int(np.floor(at[0])), int(np.floor(at[1]))
         return (row, col) if 0 <= row < h and 0 <= col < w else None
 
-    def image_point_of_ray(self, origin, direction, *, snap_px: float = 1.5) -> Optional[tuple[float, float]]:
+    def image_point_of_ray(self, origin, direction, *, snap_px: float = 1.0) -> Optional[tuple[float, float]]:
         """Where a click ray hits the range image, in continuous (row, col) (pixel (r, c) spans r..r+1);
-        within ``snap_px`` pixels of an edge, on it (a polygon vertex there takes in the edge pixels);
-        None beyond that."""
+        within ``snap_px`` pixels of an edge (on its outermost pixels), on the edge itself: a polygon
+        vertex there takes in the edge pixels; None beyond that."""
         o, d = np.asarray(origin, float), np.asarray(direction, float)
         normal = IMAGE_ROT[:, 2]
         denom = d @ normal

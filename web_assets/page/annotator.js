@@ -11,6 +11,10 @@
 //    sends them shuffled) while the camera moves, a stroke is painted, a click waits or a mask
 //    blinks, and in full once idle; frames nothing asked for (viser's 1 Hz heartbeat) are skipped
 //    while idle, but one every SAFETY_MS is drawn. With a GPU the full frames are cheap: nothing changes.
+//    (window.__annPage.forceThin = true thins as on a slow page: the browser tests use it.)
+//    The stroke catcher (the invisible sphere that takes ctrl-drags) is left out of every frame
+//    (hidden for the draw only, so it still takes the drags): drawn, a screen-filling sphere cost
+//    software WebGL more than the whole scan.
 // 3. The range image: crisp pixels when zoomed in (nearest filter); in its view the left drag pans.
 // 4. "/" puts the cursor in the Find class box; Enter or Escape there gives the keys back.
 // 5. When the connection to the server is lost, "Connecting..." becomes "Server stopped" with what to do.
@@ -20,11 +24,11 @@
   A.installed = true;
   const SLOW_MS = 60, TARGET_MS = 40, MIN_POINTS = 3000, IDLE_MS = 350, CLICK_MS = 1500, QUIET_MS = 700;
   const SAFETY_MS = 4000;
-  const S = (A.state = {slow: false, fullMs: null, perPoint: null, budget: null, thinned: 0, full: 0,
+  const S = (A.state = {slow: false, fullMs: null, thinnedMs: null, perPoint: null, budget: null, thinned: 0, full: 0,
                         skipped: 0, stroke: false, view: "3d", disconnected: false, installed: false, errors: []});
   const now = () => performance.now();
   let lastMove = -1e9, lastPointer = -1e9, lastRequest = now(), lastDrawn = 0, idleTimer = null;
-  let camKey = "", drawnNow = 0, thinnedNow = false;
+  let camKey = "", drawnNow = 0, thinnedNow = false, hidden = [];
   const fail = (where, e) => { if (S.errors.length < 20) S.errors.push(where + ": " + (e && e.message || e)); };
 
   const clouds = (M) => {
@@ -46,8 +50,8 @@
     if (key !== camKey) { camKey = key; lastMove = t; }
     const pts = clouds(M);
     const total = pts.reduce((n, p) => n + p.geometry.attributes.position.count, 0);
-    const thin = S.slow && S.perPoint && active(M, t);
-    const frac = thin ? Math.min(1, Math.max(MIN_POINTS, TARGET_MS / S.perPoint) / Math.max(total, 1)) : 1;
+    const thin = (S.slow || A.forceThin) && (S.perPoint || A.forceThin) && active(M, t);
+    const frac = thin ? Math.min(1, Math.max(MIN_POINTS, TARGET_MS / (S.perPoint || 1)) / Math.max(total, 1)) : 1;
     drawnNow = 0;
     for (const p of pts) {
       const n = p.geometry.attributes.position.count;
@@ -62,13 +66,18 @@
       idleTimer = setTimeout(() => M.requestRender(), Math.max(IDLE_MS, CLICK_MS - (t - lastPointer)) + 30);
     }
     crispImage(M);
+    hidden = [];
+    const catcher = M.nodeRefFromName["/stroke_catcher"];
+    if (catcher) catcher.traverse((o) => { if (o.isMesh && o.visible) { o.visible = false; hidden.push(o); } });
   }
 
   function afterRender() {
+    for (const o of hidden) o.visible = true;  // pointer events still hit it
+    hidden = [];
     const t0 = now(), drawn = drawnNow, thinned = thinnedNow;
     setTimeout(() => {  // the page runs again: what the frame cost the main thread
       const ms = now() - t0;
-      if (thinned) { S.thinned++; return; }
+      if (thinned) { S.thinned++; S.thinnedMs = S.thinnedMs === null ? ms : 0.8 * S.thinnedMs + 0.2 * ms; return; }
       S.full++;
       S.fullMs = S.fullMs === null ? ms : 0.5 * S.fullMs + 0.5 * ms;
       if (drawn > 0) S.perPoint = S.fullMs / drawn;
@@ -114,7 +123,11 @@
 
   function findBox() {
     const label = [...document.querySelectorAll("label")].find((l) => l.textContent.trim().startsWith("Find class"));
-    return label && label.htmlFor ? document.getElementById(label.htmlFor) : null;
+    for (let up = label, k = 0; up && k < 5; up = up.parentElement, k++) {  // the input beside the label
+      const input = up.querySelector && up.querySelector("input[type=text], input:not([type])");
+      if (input) return input;
+    }
+    return null;
   }
 
   function keys() {
