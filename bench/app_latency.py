@@ -17,7 +17,11 @@ embedding cache:
   websocket, so its arrival bounds them);
 - a stroke: a 20-step ctrl-drag with the brush across the ground, as Playwright moves the mouse
   (each step waits for the page to take it): how long the drag took, and how many of the 20
-  pointer positions ended up painted (the point under each, as a click there would hit it).
+  pointer positions ended up painted (the point under each, as a click there would hit it;
+  within the pixel the page rounds the position to, since at a grazing angle half a pixel is
+  another ring of the ground);
+- idle, how long per second the page's main thread is blocked by frames (the frames drawn
+  while nothing changes times what each costs).
 
 Usage::
 
@@ -156,6 +160,7 @@ def measure(data: Path, clicks: int, sam_threads: int, cold_target: str = "large
             time.sleep(5.0)
             stalls = [d for _, d in page.evaluate("() => window.__stalls")]
             out["idle_frame_stall_ms"] = statistics.median(stalls) if stalls else 0.0
+            out["idle_blocked_ms_per_s"] = sum(stalls) / 5.0
             out.update(warm_median_ms=statistics.median(lat), warm_p90_ms=float(np.percentile(lat, 90)),
                        warm_prompt_ms=statistics.median(prompt_ms), warm_clicks=len(lat), missed=missed)
             out.update(stroke(page, ui, gt & 0xFFFF, B))
@@ -205,12 +210,15 @@ def stroke(page, ui, semantic: np.ndarray, B, steps: int = 20) -> dict:
 
     rot, t = quat_matrix(wxyz), np.tan(fov / 2)
     hit_steps = 0
-    for k in range(1, steps + 1):
+    for k in range(1, steps + 1):  # the page rounds a pointer position to its pixel: any ray within it counts
         x, y = xa + (xb - xa) * k / steps, ya + (yb - ya) * k / steps
-        u, v = (x - box["x"]) / box["width"], (y - box["y"]) / box["height"]
-        d = rot @ np.array([(u - 0.5) * 2 * t * aspect, (v - 0.5) * 2 * t, 1.0])
-        hit = nearest_to_ray(s.scan.points, s.scan.valid, cam, d, tolerance_rad=ui.app.click_tolerance_rad)
-        hit_steps += bool(hit is not None and painted[hit])
+        hits = []
+        for dx in (-0.5, 0.0, 0.5):
+            for dy in (-0.5, 0.0, 0.5):
+                u, v = (x + dx - box["x"]) / box["width"], (y + dy - box["y"]) / box["height"]
+                d = rot @ np.array([(u - 0.5) * 2 * t * aspect, (v - 0.5) * 2 * t, 1.0])
+                hits.append(nearest_to_ray(s.scan.points, s.scan.valid, cam, d, tolerance_rad=ui.app.click_tolerance_rad))
+        hit_steps += any(h is not None and painted[h] for h in hits)
     ui._gui_tool.value = "SAM click"
     return {"stroke_s": drag_s, "stroke_applied_s": applied_s, "stroke_steps_painted": hit_steps, "stroke_steps": steps}
 
@@ -257,7 +265,8 @@ def main() -> int:
     for name, r in results.items():
         marker = r.get("cold_server_marker_ms")
         print(f"{name:6s}: cold first click -> marker {r['cold_marker_ms']:.0f} ms (the page's main thread stalled "
-              f"{r['cold_marker_stalled_ms']:.0f} ms of it; idle, each frame stalls it {r['idle_frame_stall_ms']:.0f} ms), -> mask {r['cold_mask_ms']:.0f} ms "
+              f"{r['cold_marker_stalled_ms']:.0f} ms of it; idle, each frame stalls it {r['idle_frame_stall_ms']:.0f} ms, "
+              f"{r['idle_blocked_ms_per_s']:.0f} ms per second), -> mask {r['cold_mask_ms']:.0f} ms "
               f"(server: event -> marker sent {'-' if marker is None else f'{marker:.0f}'} ms, -> mask sent "
               f"{r['cold_server_mask_ms']:.0f} ms; scan {r['stage_at_first_click']} at the click, its window "
               f"{ {True: 'encoded', False: 'not encoded yet'}.get(r.get('cold_window_encoded'), 'unknown')}; target at "
@@ -269,7 +278,7 @@ def main() -> int:
     if "before" in results:
         b, a = results["before"], results["after"]
         print("after/before: " + ", ".join(f"{k} {a[k] / b[k]:.2f}" for k in
-                                           ("cold_marker_ms", "cold_mask_ms", "warm_median_ms", "idle_frame_stall_ms", "stroke_s")))
+                                           ("cold_marker_ms", "cold_mask_ms", "warm_median_ms", "idle_frame_stall_ms", "idle_blocked_ms_per_s", "stroke_s")))
     return 0
 
 

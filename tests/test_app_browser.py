@@ -106,14 +106,18 @@ def _label_object(page, ui, member: np.ndarray, *, max_clicks: int = 3) -> tuple
 
 
 def _assert_drawn_the_right_way_round(page, image: np.ndarray) -> None:
-    """The range image in the page is the image of the scan, not upside down or mirrored: the
-    brightness profiles of its rows and columns match the image's, not the reversed ones."""
+    """The range image in the page (shown whole) is the image of the scan, not upside down or
+    mirrored: the brightness profiles of its rows and columns match the image's, not the reversed ones."""
     import cv2
 
+    from annotator.app import _colors as colors
+
     shot = cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_GRAYSCALE).astype(float)
-    canvas = shot[:, : shot.shape[1] * 2 // 3]  # left of the docked panel; the background is white
-    rows = np.flatnonzero((canvas < 250).mean(axis=1) > 0.5)
-    cols = np.flatnonzero((canvas[rows] < 250).mean(axis=0) > 0.5)
+    canvas = shot[:, : shot.shape[1] * 2 // 3]  # left of the docked panel; the canvas is dark
+    background = float(np.mean(colors.BACKGROUND_RGB))
+    drawn_px = np.abs(canvas - background) > 12
+    rows = np.flatnonzero(drawn_px.mean(axis=1) > 0.5)
+    cols = np.flatnonzero(drawn_px[rows].mean(axis=0) > 0.5)
     drawn = canvas[rows[0]: rows[-1] + 1, cols[0]: cols[-1] + 1]
     ref = cv2.resize(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32), drawn.shape[::-1],
                      interpolation=cv2.INTER_AREA)
@@ -133,7 +137,7 @@ def test_click_accept_undo_redo_reload(app, demo):
     url = f"http://127.0.0.1:{app.port}"
     with B.browser_page(url) as page:
         ui = app.clients[-1]
-        B.wait_camera(ui, (-22.0, 0.0, 18.0))
+        B.wait_camera(ui, ui.home[0])
         # the person nearest the sensor: click it, the mask covers it
         persons = [k for k in np.unique(inst[sem == PERSON])]
         k = max(persons, key=lambda k: int((inst == k).sum()))
@@ -163,9 +167,8 @@ def test_click_accept_undo_redo_reload(app, demo):
         clicks, iou = _label_object(page, ui, vmember)
         assert iou >= 0.8 and clicks <= 3, (clicks, iou)
         keys = ui.app.palette_html(0)  # the class table shows each number key beside its class
-        digit = next(k for k, (raw, _) in zip("1234567890", sorted((r, n) for r, n in ui.app.ontology.labels.items()
-                                                                       if r != 0)) if raw == VEHICLE)
-        assert f"<kbd>{digit}</kbd>" in keys
+        digit = ui.app.class_keys.key_of(VEHICLE)
+        assert f'data-class="{VEHICLE}" data-key="{digit}"><td><kbd>{digit}</kbd>' in keys
         page.keyboard.press(digit)  # the number key picks the class
         B.wait_status(page, lambda st: st["message"].startswith(f"class {VEHICLE} "))
         assert ui._gui_class.value == f"{VEHICLE} vehicle"
@@ -184,12 +187,13 @@ def test_click_accept_undo_redo_reload(app, demo):
         on_person = (saved & 0xFFFF) == PERSON
         assert (colors[on_person] == person_rgb).all()
         assert np.array_equal(read_labels(label_file), saved)
-        B.wait_camera(ui2, (-22.0, 0.0, 18.0))
+        B.wait_camera(ui2, ui2.home[0])
         page.screenshot(path=str(ARTIFACTS / "app_labels.png"))
         ui2._set_mode("reflectivity")
         time.sleep(1.5)
         page.screenshot(path=str(ARTIFACTS / "app_reflectivity.png"))
         ui2.view_image()
+        ui2.frame_selection()  # F in the range image view, no mask, no class: the whole image
         time.sleep(1.5)
         page.screenshot(path=str(ARTIFACTS / "app_range_image.png"))
         _assert_drawn_the_right_way_round(page, ui2.image_pixels())
@@ -244,7 +248,7 @@ def test_shift_drag_box_assigns_and_export_matches_disk(app, demo):
     label_file = demo / "labels" / "00" / "000000.label"
     with B.browser_page(f"http://127.0.0.1:{app.port}") as page:
         ui = app.clients[-1]
-        B.wait_camera(ui, (-22.0, 0.0, 18.0))
+        B.wait_camera(ui, ui.home[0])
         B.choose(page, "Class", f"{GRASS} grass", ui._gui_class)
         B.choose(page, "Shift-drag box", "assign", ui._gui_box)
         s = ui.session
@@ -305,7 +309,7 @@ def test_rellis_person_click_accept(tmp_path):
         assert app.workspace.preparation(0).stage == "ready", app.workspace.preparation(0)
         with B.browser_page(f"http://127.0.0.1:{port}") as page:
             ui = app.clients[-1]
-            B.wait_camera(ui, (-22.0, 0.0, 18.0))
+            B.wait_camera(ui, ui.home[0])
             # look at the person (2.5 m from the sensor) from behind the sensor, a little above; aim at
             # it alone: another person 10-15 m off pulls the mean of all class-17 points aside, and from
             # there an unlabelled object beside the near person hides most of its body (the mask then
@@ -351,13 +355,13 @@ def test_brush_polygon_hide_class_and_undo_through_the_page(app, demo):
     sem = _truth(demo) & 0xFFFF
     with B.browser_page(f"http://127.0.0.1:{app.port}") as page:
         ui = app.clients[-1]
-        B.wait_camera(ui, (-22.0, 0.0, 18.0))
+        B.wait_camera(ui, ui.home[0])
         s = ui.session
         start = s.labels.copy()
         # a brush stroke: three dabs on the ground with the grass class (number key), radius 1 m
         B.choose(page, "Click tool (T)", "brush", ui._gui_tool)
         ui._gui_radius.value = 1.0
-        digit = next(k for k, raw in zip("1234567890", sorted(r for r in app.ontology.labels if r)) if raw == GRASS)
+        digit = app.class_keys.key_of(GRASS)
         page.keyboard.press(digit)
         B.wait_status(page, lambda st: st["message"].startswith(f"class {GRASS} "))
         ground = np.flatnonzero((sem == GRASS) & s.projection.is_owner & (s.labels == 0))
@@ -474,7 +478,7 @@ def test_cold_first_click_marks_at_once_and_the_busy_indicator_says_ready(demo, 
     try:
         with B.browser_page(f"http://127.0.0.1:{port}") as page:
             ui = app.clients[-1]
-            B.wait_camera(ui, (-22.0, 0.0, 18.0))
+            B.wait_camera(ui, ui.home[0])
             st = B.status(page)
             busy = page.locator("#ann-busy").first.inner_text()
             assert st["stage"] in ("opening", "encoding"), f"the scan was ready before the page: {st}"

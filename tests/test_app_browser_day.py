@@ -250,12 +250,13 @@ def test_a_stroke_registers_every_step_with_thinned_clouds(page, app, demo):
     cam = np.asarray(ui.client.camera.position)
     box = B.canvas_box(page)
     missed = []
-    for k in range(1, steps + 1):  # where the pointer was at each step: its point was painted
+    for k in range(1, steps + 1):  # where the pointer was at each step (within the pixel the page rounds it to)
         x, y = xa + (xb - xa) * k / steps, ya + (yb - ya) * k / steps
-        u, v = (x - box["x"]) / box["width"], (y - box["y"]) / box["height"]
-        direction = B.ray_of(ui, u, v)
-        hit = nearest_to_ray(s.scan.points, ui._shown_set, cam, direction, tolerance_rad=app.click_tolerance_rad)
-        if hit is not None and not painted[hit]:
+        hits = [nearest_to_ray(s.scan.points, ui._shown_set, cam,
+                               B.ray_of(ui, (x + dx - box["x"]) / box["width"], (y + dy - box["y"]) / box["height"]),
+                               tolerance_rad=app.click_tolerance_rad)
+                for dx in (-0.5, 0.0, 0.5) for dy in (-0.5, 0.0, 0.5)]
+        if not any(h is not None and painted[h] for h in hits):
             missed.append(k)
     assert not missed, f"steps {missed} of {steps} left unpainted ({st['message']}; {took:.1f} s)"
     print(f"20-step stroke: {took:.1f} s, {st['message']}")

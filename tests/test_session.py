@@ -177,3 +177,30 @@ def test_two_parked_kitti_cars_in_one_mask_become_two_instances(kitti_bin, tmp_p
         ids = np.unique(got[instance_of(truth) == k])
         assert len(ids) == 1, (k, ids)
     assert got[instance_of(truth) == 6][0] != got[instance_of(truth) == 7][0]
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="a click decodes one SAM window (annotator/segmenter.py, candidates.py): its "
+                                       "masks stop at that window's edges; the click-path rework owns this (issue 29)")
+def test_rellis_concrete_and_tree_masks_do_not_end_at_a_sam_window_edge(rellis_bin, tmp_path, sam_model):
+    """A click deep inside RELLIS 000104's concrete and its tree line: where the class goes on past
+    an edge of the window the click was decoded in, the mask goes on too."""
+    truth = semantic_of(read_labels(rellis_bin.with_suffix(".label")))
+    s = Session.open(rellis_bin, labels=tmp_path / "r.label")
+    proj = s.projection
+    views = s.segmenter.windows(s.prepared, s.preset).views
+    edges = sorted({v.x0 for v in views if v.x0} | {v.x0 + v.width for v in views if v.x0 + v.width < proj.shape[1]})
+    cut = []
+    for cls in (23, 4):  # concrete, tree
+        member = (truth == cls) & proj.is_owner
+        cols = proj.pixel_col[member]
+        for q in (0.2, 0.5, 0.8):
+            point = int(np.flatnonzero(member)[np.argsort(cols)[int(q * (len(cols) - 1))]])
+            mask = s.prompt().click(point) & proj.is_owner
+            got = np.unique(proj.pixel_col[mask])
+            for e in edges:
+                for inside, outside in ((e - 1, e), (e, e - 1)):
+                    goes_on = int((member & (proj.pixel_col == outside)).sum())
+                    if (got == inside).any() and not (got == outside).any() and goes_on > 3:
+                        cut.append((cls, int(proj.pixel_col[point]), e, goes_on))
+    assert not cut, f"masks end at SAM window edges (class, clicked column, edge, class pixels just past it): {cut}"
