@@ -85,6 +85,7 @@ class Shots:
     def shot(self, name: str, settle_s: float = 2.5) -> None:
         if self.only and name not in self.only:
             return
+        B.wait_scene(self.page, self.ui, timeout=120)
         time.sleep(settle_s)
         size = save_png(self.page, self.out / f"{name}.png")
         print(f"  {name}.png: {size // 1000} kB; {B.status(self.page)['message']}")

@@ -110,6 +110,20 @@ def ray_of(ui, u: float, v: float) -> np.ndarray:
     return quat_matrix(cam.wxyz) @ np.array([(u - 0.5) * 2 * t * cam.aspect, (v - 0.5) * 2 * t, 1.0])
 
 
+def wait_scene(page, ui, timeout: float = 30.0) -> None:
+    """Wait until the page has applied every scene message the server sent: nothing queued, and
+    a mask preview drawn exactly when the tab has one (a software-WebGL page under load lags seconds)."""
+    t0 = time.time()
+    while True:
+        state = page.evaluate("() => { const M = window.__viserMutable; return M ? [M.messageQueue.length, "
+                              "!!M.nodeRefFromName['/mask']] : [1, false]; }")
+        if state == [0, ui._mask_cloud is not None]:
+            return
+        if time.time() - t0 > timeout:
+            raise TimeoutError(f"the page never caught up with the scene: {state}")
+        time.sleep(0.1)
+
+
 def canvas_box(page) -> dict:
     boxes = [c.bounding_box() for c in page.locator("canvas").all()]
     boxes = [b for b in boxes if b]

@@ -9,8 +9,10 @@
 //    of the render call until the page runs again); when a full frame costs more than SLOW_MS, the
 //    scan's two point clouds are drawn thinned to a point budget (their first points: the server
 //    sends them shuffled) while the camera moves, a stroke is painted, a click waits or a mask
-//    blinks, and in full once idle; frames nothing asked for (viser's 1 Hz heartbeat) are skipped
-//    while idle, but one every SAFETY_MS is drawn. With a GPU the full frames are cheap: nothing changes.
+//    blinks, and in full once idle; while idle, a frame that would draw what the screen shows
+//    already (viser's 1 Hz heartbeat: same objects, poses, buffers, materials, textures, camera and
+//    canvas) is skipped, but one every SAFETY_MS is drawn. With a GPU the full frames are cheap:
+//    nothing changes.
 //    (window.__annPage.forceThin = true thins as on a slow page: the browser tests use it.)
 //    The stroke catcher (the invisible sphere that takes ctrl-drags) is left out of every frame
 //    (hidden for the draw only, so it still takes the drags): drawn, a screen-filling sphere cost
@@ -22,12 +24,12 @@
   const A = (window.__annPage = window.__annPage || {});
   if (A.installed) return;
   A.installed = true;
-  const SLOW_MS = 60, TARGET_MS = 40, MIN_POINTS = 3000, IDLE_MS = 350, CLICK_MS = 1500, QUIET_MS = 700;
+  const SLOW_MS = 60, TARGET_MS = 40, MIN_POINTS = 3000, IDLE_MS = 350, CLICK_MS = 1500;
   const SAFETY_MS = 4000;
   const S = (A.state = {slow: false, fullMs: null, thinnedMs: null, perPoint: null, budget: null, thinned: 0, full: 0,
                         skipped: 0, stroke: false, view: "3d", disconnected: false, installed: false, errors: []});
   const now = () => performance.now();
-  let lastMove = -1e9, lastPointer = -1e9, lastRequest = now(), lastDrawn = 0, idleTimer = null;
+  let lastMove = -1e9, lastPointer = -1e9, lastDrawn = 0, idleTimer = null;
   let camKey = "", drawnNow = 0, thinnedNow = false, hidden = [];
   const fail = (where, e) => { if (S.errors.length < 20) S.errors.push(where + ": " + (e && e.message || e)); };
 
@@ -85,20 +87,37 @@
     }, 0);
   }
 
-  function gate(M, gl) {  // skip frames nothing asked for while idle (viser's heartbeat), on a slow page
+  function sceneSig(M, gl) {  // what a frame would show: objects, their poses, buffers, materials, textures
+    const parts = [camSig(M.camera), gl.domElement.width, gl.domElement.height];
+    M.scene.traverse((o) => {
+      parts.push(o.id, o.visible ? 1 : 0, o.position.x, o.position.y, o.position.z, o.quaternion.x, o.quaternion.y,
+                 o.quaternion.z, o.scale.x, o.scale.y, o.scale.z);
+      const g = o.geometry;
+      if (g) {
+        parts.push(g.id, g.index ? g.index.version : -1);
+        for (const k in g.attributes) parts.push(g.attributes[k].version);
+      }
+      const m = o.material;
+      if (m && !Array.isArray(m)) { parts.push(m.id, m.version); if (m.map) parts.push(m.map.id, m.map.version); }
+    });
+    return parts.join(",");
+  }
+
+  function gate(M, gl) {  // on a slow page, skip the frames that would draw what is on screen already
     const render = gl.render.bind(gl);
+    let drawnSig = "", drawnFull = false;
     gl.render = (scene, camera) => {
       const t = now();
-      const moved = camSig(M.camera) !== camKey;
-      if (S.slow && !moved && !active(M, t) && t - lastRequest > QUIET_MS && t - lastDrawn < SAFETY_MS) {
-        S.skipped++;
+      const sig = sceneSig(M, gl);
+      if (S.slow && sig === drawnSig && drawnFull && !active(M, t) && t - lastDrawn < SAFETY_MS) {
+        S.skipped++;  // viser's 1 Hz heartbeat, or a frame nothing visible changed for
         return;
       }
       lastDrawn = t;
+      drawnSig = sig;
       render(scene, camera);
+      drawnFull = !thinnedNow;
     };
-    const request = M.requestRender;
-    M.requestRender = () => { lastRequest = now(); request(); };
   }
 
   function crispImage(M) {
