@@ -41,6 +41,8 @@ SPLITS: dict[str, BenchSplit] = {
 CHOSEN_ON: dict[str, tuple[str, ...]] = {
     # SegmenterConfig window geometry (bench/clicks.py --window --view-height)
     "segmenter.window": ("demo/000000", "demo/000001", "rellis/000104"),
+    # the rellis ontology's class shares, the app's key-table order before a dataset's labels are counted
+    "ontology.rellis.content": ("rellis/000104",),
     # candidates: grow tolerances, click territory, snap share, depth-segment angle (bench/clicks.py, bench/regions.py)
     "segmenter.candidates": ("rellis/000104",),
     # the ranking rules' weights (bench/fit_ranker.py)

@@ -57,6 +57,7 @@ class TabChoices(TabState):
         self._gui_preview_text.content = (f'<div id="ann-candidates" data-count="{len(masks)}" data-shown="{p.shown}" '
                                           f'style="font-size:0.8em;display:flex;flex-wrap:wrap;gap:0.3em 0.8em">'
                                           f'{"".join(cells)}{more}</div>')
+        self.refresh_panel(palette=False)  # the status carries the previews' point counts
 
     @reported
     def pick_candidate(self, k: int) -> None:
