@@ -326,6 +326,8 @@ def test_edits_a_read_only_disk_refuses_at_shutdown_are_recovered(demo, tmp_path
         tab.wait()
         tab.set("Click tool (T)", "brush")
         tab.wait(lambda s: s["tool"] == "brush")
+        tab.command("1")  # the class on key 1: an edit needs a class
+        tab.wait(lambda s: s["class"] is not None)
         _brush(tab, targets[100])
         saved = read_labels(labels / "00" / "000000.label")
         subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
@@ -449,6 +451,8 @@ def test_next_onto_a_frame_that_fails_keeps_the_tab_usable(demo, tmp_path):
             assert st["frame"] == 0 and "131076 labels" in st["message"] and st["stage"] == "ready"
             tab.set("Click tool (T)", "brush")
             tab.wait(lambda s: s["tool"] == "brush")
+            tab.command("1")  # the class on key 1: an edit needs a class
+            tab.wait(lambda s: s["class"] is not None)
             assert _brush(tab, targets[10]) == 1, "the tab still edits its frame"
             assert other.wait(lambda s: s["revision"] == 1, 30)["frame"] == 0, "the other tab sees it"
             tab.command("pagedown")  # the same bad frame again: the same message, not a wedge
@@ -474,6 +478,8 @@ def test_the_tab_is_told_of_a_label_file_changed_behind_the_server(demo, tmp_pat
             tab.wait()
             tab.set("Click tool (T)", "brush")
             tab.wait(lambda s: s["tool"] == "brush")
+            tab.command("1")  # the class on key 1: an edit needs a class
+            tab.wait(lambda s: s["class"] is not None)
             _brush(tab, targets[10])
             mine = read_labels(path)
             theirs = np.full(len(mine), 17, np.uint32)
@@ -494,7 +500,7 @@ def test_the_tab_is_told_of_a_label_file_changed_behind_the_server(demo, tmp_pat
             tab.wait(lambda s: not s["conflict"] and s["message"].startswith("reloaded"), 30)
             np.testing.assert_array_equal(read_labels(path), theirs)
             tab.click_point(targets[10])  # the same dab on the same points again: nothing changes
-            assert "nothing changed" in tab.wait(lambda s: s["message"].startswith("nothing"), 30)["message"]
+            tab.wait(lambda s: "nothing changed" in s["message"], 30)
     finally:
         code, err = server.stop()
     assert code == 0 and "Traceback" not in err, err
@@ -583,13 +589,16 @@ def test_an_accept_that_changes_nothing_says_so(tmp_path):
     app = AnnotationApp(_scans(tmp_path / "scans", n=1), labels_dir=tmp_path / "labels", segmenter=DiskSegmenter())
     client, ui = connect(app)
     point = int(np.flatnonzero(ui.session.projection.is_owner)[100])
+    first, other = sorted(k for k in app.ontology.labels if k)[:2]
+    ui.choose_class(first)
     ui.add_prompt(point)
     client.press("enter")
-    assert ui.status()["message"].startswith("labelled") and ui.status()["revision"] == 1
-    ui.add_prompt(point)  # the same object again, protect on: every point is labelled already
+    assert ui.status()["message"].startswith("accept: ") and ui.status()["revision"] == 1
+    ui.choose_class(other)
+    ui.add_prompt(point)  # the same object again as another class, protect on: every point is labelled already
     client.press("enter")
     st = ui.status()
-    assert st["revision"] == 1 and st["message"].startswith("nothing changed") and "protected" in st["message"]
+    assert st["revision"] == 1 and "nothing changed" in st["message"] and "Protect labelled points" in st["message"]
     assert ui._mask_cloud is None and st["mask_points"] == 0, "the preview goes, as after any accept"
     app.workspace.close()
 
