@@ -44,6 +44,8 @@ APART = ("annotator.app", "annotator.commands")  # neither imports the other; an
 BENCH_PRIVATE_ALLOWED = {
     ("bench/app_latency.py", "annotator.app._browser"):
         "it measures older trees too (--repo), which have no public name for the browser helpers",
+    ("bench/app_latency.py", "annotator.app._picking"):
+        "its stroke measure runs on older trees too (--repo), whose ray picking has no public name",
     ("bench/prepare.py", "annotator.app._colors"):
         "its _old() runs the serve path of commit c01d506, whose app has no public name for its colours",
 }
