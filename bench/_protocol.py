@@ -40,6 +40,8 @@ class BenchScan:
         prepared: the scan with its derived arrays, as the app and the segmenter see them.
         gt: (N,) uint32 raw semantic id per point.
         ignore: ids that are void (neither hit nor error).
+        background: ids that are no object but count (a mask on them is an error): the unlabelled
+            points of a scan whose labels mark objects only (KITTI 004139's boxes).
         presets: pseudo-RGB presets the scan supports (None: all).
         ontology: ontology name of ``gt`` (for ground classes), or None.
     """
@@ -48,6 +50,7 @@ class BenchScan:
     prepared: PreparedScan
     gt: np.ndarray
     ignore: tuple[int, ...] = (0,)
+    background: tuple[int, ...] = ()
     presets: Optional[set[str]] = None
     ontology: Optional[str] = None
 
@@ -105,9 +108,9 @@ def load_scans(demo_frames: int = 2, *, only: Optional[str] = None, rellis_senso
         scan = load_scan(kitti, labels=False)
         labels = np.fromfile(SHARED / "kitti" / "004139_objects.label", dtype=np.uint32)
         if kitti_instances:  # semantic | instance << 16: every box its own "class"
-            out.append(_bench_scan("kitti-instances/004139", scan, labels))
+            out.append(_bench_scan("kitti-instances/004139", scan, labels, ignore=(), background=(0,)))
         else:
-            out.append(_bench_scan("kitti/004139", scan, semantic_of(labels)))
+            out.append(_bench_scan("kitti/004139", scan, semantic_of(labels), ignore=(), background=(0,)))
     return out
 
 
@@ -123,7 +126,7 @@ def objects_of(bs: BenchScan, min_points: int = 200) -> list[tuple[int, np.ndarr
     owner_gt[proj.filled] = gt[proj.owner[proj.filled]]
     out = []
     for cls in np.unique(gt[bs.scan.valid]):
-        if cls in bs.ignore:
+        if cls in bs.ignore or cls in bs.background:
             continue
         comp = mask_components(owner_gt == cls, connectivity=8)
         counts = np.bincount(_point_components(proj, comp, gt == cls), minlength=comp.max() + 1)
