@@ -299,11 +299,12 @@ class AnnotationApp:
 
     def _suggestions_ready(self, frame: int, suggested: Optional[Suggested]) -> None:
         for ui in self.clients:
-            if ui.frame == frame:
+            if ui.frame == frame and not ui.gone():
                 try:
                     ui.suggestions_ready(suggested)
-                except Exception:  # one tab's failed redraw (it may be closing) must not keep the others stale
-                    traceback.print_exc()
+                except Exception:  # one tab's failed redraw must not keep the others stale
+                    if not ui.gone():  # (a tab that left meanwhile has nothing to redraw)
+                        traceback.print_exc()
 
     # -- edits (shared by every tab) --------------------------------------------------------
     def _labels_changed(self, frame: int, revision: int) -> None:
