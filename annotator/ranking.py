@@ -18,7 +18,7 @@ from typing import Mapping, Optional
 import numpy as np
 import numpy.typing as npt
 
-from .candidates import AROUND_M, NEAR_M, BoolImage, Candidate, PromptContext, Proposed, boundary, consistency, shaped
+from .candidates import BoolImage, Candidate, PromptContext, Proposed, boundary, consistency, shaped
 from .regions import mask_iou
 
 GEOMETRY_SOURCES = ("segment", "ground", "grow", "stuff")

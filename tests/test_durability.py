@@ -44,10 +44,13 @@ def demo(tmp_path_factory):
 class Server:
     """``annotator serve`` as its own process; ``port`` from the URL it prints."""
 
+    started: list["Server"] = []  # killed after each test if still running (a test failed before stop)
+
     def __init__(self, *args: str, env: dict | None = None, timeout_s: float = 120.0) -> None:
         self.proc = subprocess.Popen([sys.executable, "-m", "annotator", "serve", *args, "--port", "0"],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
                                      env={**os.environ, **(env or {})})
+        Server.started.append(self)
         self.line = self.proc.stdout.readline()
         found = re.search(r"serving .* at (http://\S+)", self.line)
         if not found:
@@ -62,6 +65,16 @@ class Server:
             self.proc.send_signal(sig)
         _, err = self.proc.communicate(timeout=timeout_s)
         return self.proc.returncode, err
+
+
+@pytest.fixture(autouse=True)
+def _no_server_left():
+    yield
+    while Server.started:
+        server = Server.started.pop()
+        if server.proc.poll() is None:
+            server.proc.kill()
+            server.proc.communicate()
 
 
 def _cli(*args: str, timeout_s: float = 300.0) -> subprocess.CompletedProcess:

@@ -18,7 +18,7 @@ import numpy.typing as npt
 from ..core.atomic import atomic_write
 from ..core.errors import AnnotatorError
 from ..core.labels import instance_of, pack_labels, read_labels, semantic_of, write_labels
-from ..core.ontology import Ontology, load_ontology
+from ..core.ontology import load_ontology
 from ..io import Dataset, Frame, open_dataset, read_poses
 from ..prepared import PreparedScan, check_preset, default_preset
 from ..propagation import PropagationConfig, keyframe_points, propagate_scan
