@@ -17,10 +17,11 @@ from __future__ import annotations
 import hashlib
 import os
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterator, Mapping, Optional
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
@@ -82,6 +83,13 @@ class SegmenterConfig:
     suggested: bool = True
     # a click on the ground also proposes the region of its kind of surface (``ScanGeometry.stuff``)
     stuff: bool = True
+    # a first click's top candidates from SAM that reach an edge of their window, where the scan goes on
+    # into the next window, are continued there (``SamSegmenter._continued``), through at most this many
+    # windows a side (0: never) ...
+    continue_windows: int = 3
+    continue_top: int = 4  # ... the first this many candidates (those the app previews) ...
+    # ... while the next window's mask agrees with the candidate where the two windows overlap (IoU there)
+    continue_agreement: float = 0.8
     # the ranking rule's weights for refining clicks and for a first click; None: the shipped rule
     # (``annotator.ranking.shipped_rule``, web_assets/ranking.json)
     rank_weights: Optional[tuple[tuple[str, float], ...]] = None
@@ -288,7 +296,9 @@ class SamSegmenter:
         the kept mask (``SegmenterConfig.monotone``). The geometry's candidates join SAM's, and
         with ``suggested`` ((H, W) suggested class of the unlabelled pixels, ``Session.suggest``)
         on a first click the region of the click's suggested class; all are shaped to the clicks
-        (``annotator.candidates``) and ranked (``annotator.ranking``).
+        (``annotator.candidates``) and ranked (``annotator.ranking``). A first click's top
+        candidates from SAM then go on into the next windows where they reach their window's edge
+        (``_continued``).
         """
         clicks = PromptClicks.of(positive, negative, new, state)
         geometry = ScanGeometry.of(prepared)
@@ -303,6 +313,11 @@ class SamSegmenter:
                              active=decoded.active, suggested=suggested if c.suggested else None,
                              stuff=geometry.stuff.splits if c.stuff and ctx.newest is not None else ())
         candidates = ranked(ctx, proposed, self.weights if ctx.refining else self.first_click_weights)
+        if c.continue_windows and clicks.direction(c.monotone) is None and len(clicks.positive):
+            # after ranking: a candidate's place is earned on what its own window saw
+            clicked = {pick_view(self.windows(prepared, preset).views, float(col)) for col in clicks.positive[:, 1]}
+            candidates = [self._continued(prepared, preset, cand, clicked) if i < c.continue_top else cand
+                          for i, cand in enumerate(candidates)]
         return Segmentation(candidates, decoded.kept, decoded.active, decoded.active_xy, decoded.active_labels,
                             clicks.all)
 
@@ -376,6 +391,59 @@ class SamSegmenter:
             found += [Proposed(view.to_source(other.masks[m], fill=False), "sam", sam_score=float(other.scores[m]),
                                token=int(other.tokens[m]), window=k, image=second) for m in range(len(other.scores))]
         return found
+
+    def _continued(self, prepared: PreparedScan, preset: str, cand: Candidate, clicked: set[int]) -> Candidate:
+        """Candidate ``cand`` from SAM, continued into the windows beyond each edge of its window it
+        reaches: the next window decodes seeds deep inside the mask where the two windows overlap, and
+        its mask agreeing best with ``cand`` there joins, if it agrees enough (``continue_agreement``);
+        window by window, up to ``continue_windows`` a side, never into a window of ``clicked`` (its
+        own clicks' mask joins anyway), and only into the depth segments and ground regions of one
+        kind the mask mostly covers where the windows overlap (``regions_under``: unbounded, SAM's
+        mask there ran past the object). SAM sees one window at a time: without this, a road or a
+        tree line ends at the edge of the window it was clicked in."""
+        if cand.window < 0:
+            return cand  # geometry: not cut by windows
+        c = self.config
+        image = cand.image or preset
+        views = self.windows(prepared, image).views
+        mask = cand.mask
+        for step in (-1, 1):
+            here, used = cand.window, {cand.window} | clicked
+            for _ in range(c.continue_windows):
+                there = next_window(views, here, step)
+                if there is None or there in used:
+                    break
+                part = self._decode_beyond(prepared, image, views[here], views[there], there, mask, step)
+                if part is None:
+                    break
+                mask, here = mask | part, there
+                used.add(there)
+        return cand if mask is cand.mask else replace(cand, mask=mask)
+
+    def _decode_beyond(self, prepared: PreparedScan, image: str, here: SamView, there: SamView, k: int,
+                       mask: npt.NDArray[np.bool_], step: int) -> Optional[npt.NDArray[np.bool_]]:
+        """Window ``k`` (``there``)'s mask continuing ``mask`` past ``here``'s edge on side ``step``
+        (-1 left, 1 right), or None where the mask does not reach that edge or no mask agrees."""
+        cols = here.columns()
+        if mask[:, cols[-1 if step > 0 else 0]].sum() < 2:
+            return None
+        shared = cols[there.contains(cols)]
+        seeds = deep_seeds(mask[:, shared])
+        if not len(seeds):
+            return None
+        xy = np.stack([shared[seeds[:, 1]], seeds[:, 0]], axis=1).astype(np.float32)
+        pred = self.predictor.predict(there.to_view(xy), np.ones(len(xy), np.int32), multimask=True,
+                                      embedding=self.encode_view(prepared, image, k, prompt=True, second=False))
+        best, agreement = None, self.config.continue_agreement
+        for m in pred.masks:
+            part = there.to_source(m, fill=False)
+            a, b = part[:, shared], mask[:, shared]
+            iou = (a & b).sum() / max(1, (a | b).sum())
+            if iou >= agreement:
+                best, agreement = part, iou
+        if best is None:
+            return None
+        return best & regions_under(ScanGeometry.of(prepared), mask, shared)
 
     def _context(self, prepared: PreparedScan, preset: str, geometry: ScanGeometry, clicks: "PromptClicks",
                  decoded: "_Decoded", state: Optional[RefineState]) -> PromptContext:
@@ -503,6 +571,39 @@ class Segmentation:
         if chosen.low_res is not None:  # a geometric candidate: SAM decodes afresh next time
             windows[self.active] = WindowState(self.active_xy, self.active_labels, chosen.low_res)
         return RefineState(windows, chosen.mask, chosen.score, self.clicks)
+
+
+def regions_under(geometry: ScanGeometry, mask: npt.NDArray[np.bool_], cols: np.ndarray) -> npt.NDArray[np.bool_]:
+    """(H, W) bool: the object depth segments and the regions of one kind of ground that ``mask``
+    covers at least half of within columns ``cols``: where a continued mask may go."""
+    seg = geometry.segments
+    out = np.zeros(mask.shape, bool)
+    for ids in (np.where(seg.solid[seg.labels], seg.labels, 0), geometry.stuff.regions):
+        inside = ids[:, cols]
+        total = np.bincount(inside.ravel(), minlength=int(ids.max()) + 1)
+        covered = np.bincount(inside[mask[:, cols]], minlength=len(total))
+        chosen = np.flatnonzero((2 * covered >= total) & (total > 0))
+        out |= np.isin(ids, chosen[chosen > 0])
+    return out
+
+
+def next_window(views: list[SamView], k: int, step: int) -> Optional[int]:
+    """The window after (``step`` 1) or before (-1) window ``k``; round the seam of a 360-degree
+    scan; None past the first or last window of one that is not."""
+    j = k + step
+    if views[k].wrap:
+        j %= len(views)
+    return j if 0 <= j < len(views) and j != k else None
+
+
+def deep_seeds(mask: npt.NDArray[np.bool_], most: int = 3, min_pixels: int = 4) -> npt.NDArray[np.intp]:
+    """(K, 2) row, col of the pixel farthest from the edge of each of the ``most`` largest
+    connected parts of ``mask`` (those of at least ``min_pixels``), largest first."""
+    _, parts, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    depth = cv2.distanceTransform(np.pad(mask, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    order = [i for i in np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1 if stats[i, cv2.CC_STAT_AREA] >= min_pixels]
+    seeds = [np.unravel_index(np.argmax(np.where(parts == i, depth, -1.0)), mask.shape) for i in order[:most]]
+    return np.array(seeds, dtype=np.intp).reshape(-1, 2)
 
 
 def _click_set(xy: np.ndarray, labels: np.ndarray) -> set:

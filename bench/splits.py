@@ -45,6 +45,8 @@ CHOSEN_ON: dict[str, tuple[str, ...]] = {
     "ontology.rellis.content": ("rellis/000104",),
     # candidates: grow tolerances, click territory, snap share, depth-segment angle (bench/clicks.py, bench/regions.py)
     "segmenter.candidates": ("rellis/000104",),
+    # a first click's masks continued into the next windows: how many, the agreement, the bound (bench/clicks.py)
+    "segmenter.continue": ("rellis/000104", "demo/000000", "demo/000001"),
     # the ranking rules' weights (bench/fit_ranker.py)
     "ranking.weights": ("rellis/000104", "demo/000000", "demo/000001"),
     # the second image of range-only presets (bench/clicks.py --presets rrr --set second_image=): first

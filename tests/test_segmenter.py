@@ -98,6 +98,25 @@ def test_refinement_follows_clicks_whatever_their_order():
     assert state.saw(state.xy[::-1], state.labels[::-1]) and not state.saw(state.xy[:1], state.labels[:1])
 
 
+def test_a_mask_is_continued_from_seeds_deep_inside_it_into_the_next_window_round_the_seam():
+    from annotator.segmenter import deep_seeds, next_window
+    from sam_adapter import plan_views
+
+    ring = plan_views((64, 2048), window_width=768, overlap=256, row_factor=12.0, wrap=True)
+    assert [next_window(ring, k, 1) for k in range(len(ring))] == [1, 2, 3, 0]
+    assert next_window(ring, 0, -1) == 3
+    flat = plan_views((64, 2048), window_width=768, overlap=256, row_factor=12.0)
+    assert next_window(flat, 0, -1) is None and next_window(flat, len(flat) - 1, 1) is None
+    mask = np.zeros((20, 30), bool)
+    mask[2:12, 0:10] = True  # the larger part, touching the image edge
+    mask[15:18, 20:23] = True
+    mask[0, 29] = True  # too small to seed
+    seeds = deep_seeds(mask)
+    # largest part first, each at its deepest pixel (the image edge counts as the mask's edge); the
+    # one-pixel part seeds nothing
+    assert [tuple(int(v) for v in s) for s in seeds] == [(6, 4), (16, 21)]
+
+
 def test_embeddings_are_cached(sam_model, demo_scan):
     from annotator.segmenter import SamSegmenter
 

@@ -180,8 +180,6 @@ def test_two_parked_kitti_cars_in_one_mask_become_two_instances(kitti_bin, tmp_p
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="a click decodes one SAM window (annotator/segmenter.py, candidates.py): its "
-                                       "masks stop at that window's edges; the click-path rework owns this (issue 29)")
 def test_rellis_concrete_and_tree_masks_do_not_end_at_a_sam_window_edge(rellis_bin, tmp_path, sam_model):
     """A click deep inside RELLIS 000104's concrete and its tree line: where the class goes on past
     an edge of the window the click was decoded in, the mask goes on too."""
