@@ -39,22 +39,25 @@ class TabChoices(TabState):
     def show_previews(self) -> None:
         """(Under the tab's lock) the top candidates of the last click as range image crops, side by side."""
         p = self.prompt
-        if p is None or len(p.candidates) < 2:
+        # one look at the prompt's candidates: a click of this tab may replace them meanwhile
+        candidates, shown = (list(p.candidates), p.shown) if p is not None else ([], 0)
+        if len(candidates) < 2:
             self.clear_previews()
             return
         s = self.session
-        masks = [p.candidate_points(k) for k in range(min(len(CANDIDATE_KEYS), len(p.candidates)))]
+        top = candidates[:len(CANDIDATE_KEYS)]
+        masks = [s.to_points(c.mask) for c in top]
         self.preview_points = [int(m.sum()) for m in masks]
         backdrop = colors.image_with_labels(self._display_rgb, s.projection, s.labels, self.app.ontology)
-        self._gui_previews.image = colors.candidate_previews(backdrop, s.projection, masks, shown=p.shown)
+        self._gui_previews.image = colors.candidate_previews(backdrop, s.projection, masks, shown=shown)
         self._gui_previews.visible = True
         cells = []
-        for k, (key, n) in enumerate(zip(CANDIDATE_KEYS, self.preview_points)):
-            style = "font-weight:bold;text-decoration:underline" if k == p.shown else ""
+        for k, (key, n, c) in enumerate(zip(CANDIDATE_KEYS, self.preview_points, top)):
+            style = "font-weight:bold;text-decoration:underline" if k == shown else ""
             cells.append(f'<span data-k="{k}" data-points="{n}" style="{style}"><kbd>{key}</kbd> '
-                         f'{n} pts <span style="opacity:0.7">{html.escape(p.candidates[k].label)}</span></span>')
-        more = f" &middot; M: all {len(p.candidates)}" if len(p.candidates) > len(masks) else ""
-        self._gui_preview_text.content = (f'<div id="ann-candidates" data-count="{len(masks)}" data-shown="{p.shown}" '
+                         f'{n} pts <span style="opacity:0.7">{html.escape(c.label)}</span></span>')
+        more = f" &middot; M: all {len(candidates)}" if len(candidates) > len(masks) else ""
+        self._gui_preview_text.content = (f'<div id="ann-candidates" data-count="{len(masks)}" data-shown="{shown}" '
                                           f'style="font-size:0.8em;display:flex;flex-wrap:wrap;gap:0.3em 0.8em">'
                                           f'{"".join(cells)}{more}</div>')
         self.refresh_panel(palette=False)  # the status carries the previews' point counts

@@ -138,9 +138,10 @@ class TabTools(TabState):
 
     def _mask_message(self) -> str:
         p = self.prompt
-        if p is not None and len(p.candidates) > 1:  # the point count is in the status line already
-            keys = " ".join(CANDIDATE_KEYS[: len(p.candidates)])
-            return f"candidate {p.shown + 1}/{len(p.candidates)}: {p.candidates[p.shown].label} ({keys}: pick, M: next)"
+        candidates, shown = (list(p.candidates), p.shown) if p is not None else ([], 0)  # one look (as previews)
+        if len(candidates) > 1 and shown < len(candidates):  # the point count is in the status line already
+            keys = " ".join(CANDIDATE_KEYS[: len(candidates)])
+            return f"candidate {shown + 1}/{len(candidates)}: {candidates[shown].label} ({keys}: pick, M: next)"
         return "mask ready"
 
     def _previews_soon(self, delay_s: float = 0.15) -> None:
