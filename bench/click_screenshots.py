@@ -24,7 +24,6 @@ go to ``--out`` as PNG < 300 kB.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import os
 import shutil
@@ -34,7 +33,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import SHARED
+from _common import SHARED, save_png
 from _protocol import BenchScan, farthest_from_boundary, objects_of, point_iou
 from annotator.app import browser as B
 
@@ -44,7 +43,6 @@ PERSON = 17
 # the sedan: x along the kerb, y its near side, z from above the road (the road there is at z -2.2 to -2.4) to its roof
 CAR_BOX = ((-1.6, 2.6), (10.5, 11.6), (-2.1, -0.7))
 ROAD_AT = (6.0, 0.0)  # metres ahead of the sensor, on its axis
-MAX_PNG = 300_000
 IMAGE_ZOOM = 2.0
 
 
@@ -99,23 +97,6 @@ def _camera_for(point: np.ndarray, back: float, up: float) -> np.ndarray:
     return np.array([point[0] - back * away[0], point[1] - back * away[1], point[2] + up])
 
 
-def _save_png(page, path: Path) -> int:
-    """Page screenshot as PNG, colour-quantised when needed to stay under MAX_PNG bytes."""
-    from PIL import Image
-
-    raw = page.screenshot()
-    if len(raw) > MAX_PNG:
-        img = Image.open(io.BytesIO(raw)).convert("RGB")
-        for colours in (256, 128, 64):
-            buf = io.BytesIO()
-            img.quantize(colors=colours, method=Image.Quantize.MEDIANCUT).save(buf, format="PNG", optimize=True)
-            raw = buf.getvalue()
-            if len(raw) <= MAX_PNG:
-                break
-    path.write_bytes(raw)
-    return len(raw)
-
-
 def run_case(name: str, out: Path) -> dict:
     from annotator.app import AnnotationApp
 
@@ -153,7 +134,7 @@ def run_case(name: str, out: Path) -> dict:
                    "candidate": st["candidate"], "candidates": st["candidates"],
                    "valid_points": int(s.scan.valid.sum()), "camera": [round(float(v), 2) for v in pos]}
             shot = out / f"click_{name}_3d.png"
-            row["png_3d"] = [shot.name, _save_png(page, shot)]
+            row["png_3d"] = [shot.name, save_png(page, shot)]
             ui.view_image()
             # zoomed in on the clicked column (as a person zooms with the wheel), at the image's
             # middle row, so every row stays in view
@@ -166,7 +147,7 @@ def run_case(name: str, out: Path) -> dict:
             B.wait_camera(ui, zoomed)
             page.wait_for_timeout(3000)  # the range image PNG with the mask drawn
             shot = out / f"click_{name}_image.png"
-            row["png_image"] = [shot.name, _save_png(page, shot)]
+            row["png_image"] = [shot.name, save_png(page, shot)]
             # the same intended click through the core, no browser
             prompt = s.prompt()
             direct = prompt.click(target)

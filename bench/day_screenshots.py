@@ -22,38 +22,19 @@ The counts are printed; the images are for a person to look at.
 from __future__ import annotations
 
 import argparse
-import io
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from _common import SHARED
+from _common import SHARED, save_png
 from _protocol import BenchScan, farthest_from_boundary, objects_of
 from annotator.app import browser as B
 
 RELLIS = SHARED / "rellis" / "000104.bin"
 KITTI = SHARED / "kitti" / "004139.bin"
-MAX_PNG = 300_000
 PERSON, GRASS, TREE, BUSH, CONCRETE = 17, 3, 4, 19, 23
-
-
-def save_png(page, path: Path) -> int:
-    """Page screenshot as PNG, colour-quantised when needed to stay under MAX_PNG bytes."""
-    from PIL import Image
-
-    raw = page.screenshot()
-    if len(raw) > MAX_PNG:
-        img = Image.open(io.BytesIO(raw)).convert("RGB")
-        for colours in (256, 128, 64):
-            buf = io.BytesIO()
-            img.quantize(colors=colours, method=Image.Quantize.MEDIANCUT).save(buf, format="PNG", optimize=True)
-            raw = buf.getvalue()
-            if len(raw) <= MAX_PNG:
-                break
-    path.write_bytes(raw)
-    return len(raw)
 
 
 class Shots:

@@ -33,6 +33,19 @@ def shared_file(*parts: str) -> Path:
     return path
 
 
+def bench_module(name: str):
+    """A module of ``bench/`` (the benches import each other by bare name, so ``bench/`` goes on
+    ``sys.path`` while it imports)."""
+    import importlib
+    import sys
+
+    sys.path.insert(0, str(REPO / "bench"))
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.pop(0)
+
+
 @pytest.fixture
 def rellis_bin() -> Path:
     return shared_file("rellis", "000104.bin")

@@ -7,19 +7,15 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
+
+from conftest import bench_module
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _splits():
-    sys.path.insert(0, str(REPO / "bench"))
-    try:
-        import splits
-    finally:
-        sys.path.pop(0)
-    return splits
+    return bench_module("splits")
 
 
 def test_every_scan_that_chose_a_default_is_a_fit_scan():

@@ -3,18 +3,16 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
+
+from conftest import bench_module
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def test_the_shipped_weights_regenerate_from_the_recorded_prompts():
-    sys.path.insert(0, str(REPO / "bench"))
-    try:
-        from fit_ranker import fit_both, load_prompts
-    finally:
-        sys.path.pop(0)
+    fit_ranker = bench_module("fit_ranker")
+    fit_both, load_prompts = fit_ranker.fit_both, fit_ranker.load_prompts
     shipped = json.loads((REPO / "web_assets" / "ranking.json").read_text())
     recorded = REPO / shipped["provenance"]["recorded"]
     prompts, scans = load_prompts(recorded)
@@ -27,11 +25,8 @@ def test_the_shipped_weights_regenerate_from_the_recorded_prompts():
 
 
 def test_the_rule_was_fitted_on_fit_scans_only():
-    sys.path.insert(0, str(REPO / "bench"))
-    try:
-        from splits import CHOSEN_ON, role
-    finally:
-        sys.path.pop(0)
+    splits = bench_module("splits")
+    CHOSEN_ON, role = splits.CHOSEN_ON, splits.role
     shipped = json.loads((REPO / "web_assets" / "ranking.json").read_text())
     assert all(role(name) == "fit" for name in shipped["provenance"]["fitted_on"])
     assert set(shipped["provenance"]["fitted_on"]) == set(CHOSEN_ON["ranking.weights"])
