@@ -23,7 +23,7 @@ import sys
 import threading
 import traceback
 from pathlib import Path
-from typing import Iterable, Optional
+from typing import Callable, Iterable, Optional
 
 import numpy as np
 
@@ -298,21 +298,19 @@ class AnnotationApp:
         return self._suggestions.failed.get(frame, "")
 
     def _suggestions_ready(self, frame: int, suggested: Optional[Suggested]) -> None:
-        for ui in self.clients:
-            if ui.frame == frame and not ui.gone():
-                try:
-                    ui.suggestions_ready(suggested)
-                except Exception:  # one tab's failed redraw must not keep the others stale
-                    if not ui.gone():  # (a tab that left meanwhile has nothing to redraw)
-                        traceback.print_exc()
+        self._tell_tabs(frame, lambda ui: ui.suggestions_ready(suggested))
 
     # -- edits (shared by every tab) --------------------------------------------------------
     def _labels_changed(self, frame: int, revision: int) -> None:
         """A frame's labels changed (saved already): every tab on it redraws its colours."""
+        self._tell_tabs(frame, lambda ui: ui.labels_changed())
+
+    def _tell_tabs(self, frame: int, tell: Callable[[ClientUI], None]) -> None:
+        """``tell(ui)`` for every tab still open on ``frame`` (from a session's or a worker's thread)."""
         for ui in self.clients:
             if ui.frame == frame and not ui.gone():
                 try:
-                    ui.labels_changed()
+                    tell(ui)
                 except Exception:  # one tab's failed redraw must not keep the others stale
                     if not ui.gone():  # (a tab that left meanwhile has nothing to redraw)
                         traceback.print_exc()
