@@ -22,7 +22,7 @@ boundary stands and a click corrects a small patch around itself.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import TYPE_CHECKING, Optional
 
@@ -235,6 +235,21 @@ def proposals(ctx: PromptContext, sam: list[Proposed], surface: Optional["Surfac
     if ctx.refining:
         out.append(Proposed(ctx.kept, "previous", low_res=previous_low_res, window=active))
     return out
+
+
+def box_image(shape: tuple[int, int], box: tuple[int, int, int, int]) -> BoolImage:
+    """(H, W) bool: the pixels of ``box`` = (row0, col0, row1, col1), its corners included."""
+    inside = np.zeros(shape, bool)
+    r0, c0, r1, c1 = box
+    inside[r0:r1 + 1, c0:c1 + 1] = True
+    return inside
+
+
+def within_box(proposed: list[Proposed], inside: BoolImage) -> list[Proposed]:
+    """The candidates clipped to a box's pixels (a box bounds what the person selects), less the
+    ones left empty."""
+    clipped = [replace(p, mask=p.mask & inside) for p in proposed]
+    return [p for p in clipped if p.mask.any()]
 
 
 def suggested_region(suggested: npt.NDArray[np.int32], click: tuple[int, int], *, reach: int = 2) -> Optional[BoolImage]:

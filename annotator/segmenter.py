@@ -28,11 +28,11 @@ import numpy.typing as npt
 from sam_adapter import (EmbeddingCache, EncodeCancel, SamOnnxBackend, SamPredictor, SamView, locate_model, make_key,
                          pick_view, plan_views)
 
-from .candidates import (Candidate, Click, PromptContext, Proposed, click_territory, consistency, proposals, repair,
-                         snap)
+from .candidates import (Candidate, Click, PromptContext, Proposed, box_image, click_territory, consistency, proposals, repair,
+                         snap, within_box)
 from .core.errors import AnnotatorError
 from .prepared import PreparedScan, check_preset
-from .ranking import ranked, shipped_rule
+from .ranking import distinct, ranked, shipped_rule
 from .scan_geometry import ScanGeometry
 
 
@@ -298,7 +298,8 @@ class SamSegmenter:
         on a first click the region of the click's suggested class; all are shaped to the clicks
         (``annotator.candidates``) and ranked (``annotator.ranking``). A first click's top
         candidates from SAM then go on into the next windows where they reach their window's edge
-        (``_continued``).
+        (``_continued``). ``box`` (row0, col0, row1, col1), corners included, goes to SAM with the
+        clicks and bounds every candidate: none reaches past it (nor into the next windows).
         """
         clicks = PromptClicks.of(positive, negative, new, state)
         geometry = ScanGeometry.of(prepared)
@@ -312,8 +313,13 @@ class SamSegmenter:
                              previous_low_res=previous.low_res if previous is not None else None,
                              active=decoded.active, suggested=suggested if c.suggested else None,
                              stuff=geometry.stuff.splits if c.stuff and ctx.newest is not None else ())
+        inside = box_image(ctx.segments.labels.shape, box) if box is not None else None
+        if inside is not None:
+            proposed = within_box(proposed, inside)
         candidates = ranked(ctx, proposed, self.weights if ctx.refining else self.first_click_weights)
-        if c.continue_windows and clicks.direction(c.monotone) is None and len(clicks.positive):
+        if inside is not None:  # shaping may repair a mask a little past the box: clipped once more
+            candidates = distinct([replace(cand, mask=cand.mask & inside) for cand in candidates])
+        elif c.continue_windows and clicks.direction(c.monotone) is None and len(clicks.positive):
             # after ranking: a candidate's place is earned on what its own window saw
             clicked = {pick_view(self.windows(prepared, preset).views, float(col)) for col in clicks.positive[:, 1]}
             candidates = [self._continued(prepared, preset, cand, clicked) if i < c.continue_top else cand

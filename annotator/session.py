@@ -609,11 +609,14 @@ class Prompt:
             negative clicks only.
         candidates: the ranked candidates of the last decode (``annotator.candidates.Candidate``).
         shown: index of the candidate ``mask`` shows (0: the best; ``cycle()`` moves on).
+        box: (row0, col0, row1, col1) range-image pixels, corners included, that bound the
+            prompt (``set_box``), or None.
     """
 
     def __init__(self, session: Session) -> None:
         self.session = session
         self.clicks: list[tuple[int, bool]] = []
+        self.box: Optional[tuple[int, int, int, int]] = None
         self.mask: Optional[npt.NDArray[np.bool_]] = None
         self.candidates: list = []
         self.shown = 0
@@ -642,6 +645,24 @@ class Prompt:
                 return self._run()
             except BaseException:
                 self.clicks.pop()
+                raise
+
+    def set_box(self, corner: tuple[int, int], other: tuple[int, int]) -> npt.NDArray[np.bool_]:
+        """Bound the prompt by the box between two range-image pixels (row, col), both included, and
+        return the new (N,) mask. SAM takes the box with the clicks and every candidate is clipped
+        to it; a box alone is a prompt. A new box replaces the last one and starts the refinement
+        afresh (the clicks stay). When segmenting fails, the prompt stays as it was."""
+        h, w = self.session.projection.shape
+        (ra, ca), (rb, cb) = (int(corner[0]), int(corner[1])), (int(other[0]), int(other[1]))
+        if not (0 <= min(ra, rb) and max(ra, rb) < h and 0 <= min(ca, cb) and max(ca, cb) < w):
+            raise AnnotatorError(f"box corners ({ra}, {ca}), ({rb}, {cb}) lie outside the {h} x {w} range image")
+        with self._lock:
+            before = (self.box, self._segmentation)
+            self.box, self._segmentation = (min(ra, rb), min(ca, cb), max(ra, rb), max(ca, cb)), None
+            try:
+                return self._run()
+            except BaseException:
+                self.box, self._segmentation = before
                 raise
 
     def cycle(self) -> Optional[npt.NDArray[np.bool_]]:
@@ -675,7 +696,7 @@ class Prompt:
             if self.clicks:
                 self.clicks.pop()
             self._segmentation = None
-            if not self.positive:
+            if not self.positive and self.box is None:
                 self.mask, self.candidates = None, []
                 return None
             try:
@@ -685,9 +706,9 @@ class Prompt:
                 raise
 
     def clear(self) -> None:
-        """Forget every click and the mask."""
+        """Forget every click, the box and the mask."""
         with self._lock:
-            self.clicks, self.mask, self.candidates, self._segmentation = [], None, [], None
+            self.clicks, self.mask, self.candidates, self._segmentation, self.box = [], None, [], None, None
 
     def close(self) -> None:
         """Release the handle (its scan may then be evicted from a workspace)."""
@@ -697,7 +718,7 @@ class Prompt:
     def _run(self) -> npt.NDArray[np.bool_]:
         if self.closed:
             raise AnnotatorError("this prompt was closed; ask the session for a new one")
-        if not self.positive:
+        if not self.positive and self.box is None:
             if self.clicks:  # negatives alone select nothing
                 self.mask, self.candidates = np.zeros(len(self.session.scan), bool), []
                 return self.mask
@@ -709,9 +730,12 @@ class Prompt:
             point, positive = self.clicks[-1]
             (row, col), = s.pixels_of([point])
             new = Click(int(row), int(col), positive)
-        self._segmentation = s.segment(s.pixels_of(self.positive), s.pixels_of(self.negative), new=new,
-                                       state=previous)
-        self.candidates = self._segmentation.candidates
+        segmentation = s.segment(s.pixels_of(self.positive), s.pixels_of(self.negative), new=new,
+                                 box=self.box, state=previous)
+        if not segmentation.candidates:  # a box over no returns
+            raise AnnotatorError("nothing to select in this box: it holds no returns")
+        self._segmentation = segmentation
+        self.candidates = segmentation.candidates
         self._show(0)
         return self.mask
 

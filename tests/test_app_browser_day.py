@@ -4,7 +4,8 @@ What issue 29 asked to be shown through the page: a class reached by the search 
 without a class that asks, message counts with "Protect labelled points", a polygon on the
 range image's bottom row, a small mask filled on the range image, zoom towards the pointer, a
 ctrl-drag stroke that registers every step with the thinned clouds on; and issue 25's keys:
-a click's candidates picked with H J K L, the suggestions shown (G) and accepted (V); and the
+a click's candidates picked with H J K L, a SAM box drawn on the range image, the suggestions
+shown (G) and accepted (V); and the
 page saying "Server stopped" when the server goes. Skips without chromium, Playwright or the
 SAM model.
 """
@@ -180,6 +181,46 @@ def test_a_polygon_on_the_range_images_bottom_row_and_a_small_mask_filled(page, 
     st = B.wait_status(page, lambda st: st["revision"] > rev)
     bottom = proj.is_owner & (proj.pixel_row == h - 1) & (proj.pixel_col > c0 + 1) & (proj.pixel_col < c0 + 39)
     assert bottom.any() and (semantic_of(s.labels[bottom]) == GRASS).all(), st["message"]
+    page.keyboard.press("r")
+    B.wait_status(page, lambda st: st["view"] == "3d")
+
+
+def test_a_sam_box_drawn_on_the_range_image(page, app, demo):
+    """Two corners clicked on the page's range image: SAM's mask stays inside the box; Enter labels it."""
+    from annotator.app import _browser as B
+    from annotator.core.labels import semantic_of
+
+    page, ui = page
+    s = ui.session
+    proj = s.projection
+    vehicle = semantic_of(_truth(demo)) == VEHICLE
+    page.keyboard.press("r")
+    B.wait_status(page, lambda st: st["view"] == "image")
+    ui.mask = vehicle  # F: fly to it on the image
+    page.keyboard.press("f")
+    B.wait_status(page, lambda st: "showing the mask" in st["message"])
+    ui.mask = None
+    B.wait_camera(ui, ui.client.camera.position)
+    B.choose(page, "Click tool (T)", "SAM box", ui._gui_tool)
+    page.keyboard.press(app.class_keys.key_of(VEHICLE))
+    B.wait_status(page, lambda st: st["class"] == VEHICLE)
+    rows, cols = proj.pixel_row[vehicle & proj.is_owner], proj.pixel_col[vehicle & proj.is_owner]
+    corner, other = (int(rows.min()) - 1, int(cols.min()) - 1), (int(rows.max()) + 1, int(cols.max()) + 1)
+    seq = B.status(page)["mask_seq"]
+    for rr, cc in (corner, other):
+        page.mouse.click(*B.screen_of(page, ui, ui.pixel_world(rr, cc)))  # the pixel's centre
+    st = B.wait_status(page, lambda st: st["mask_seq"] > seq and st["box"] is not None)
+    assert st["box"] == [*corner, *other], st
+    inside = np.zeros(proj.shape, bool)
+    inside[corner[0]:other[0] + 1, corner[1]:other[1] + 1] = True
+    in_box = proj.points_in(inside)
+    assert ui.mask.any() and not (ui.mask & ~in_box).any()
+    rev = s.revision
+    page.keyboard.press("Enter")
+    B.wait_status(page, lambda st: st["revision"] > rev)
+    labelled = semantic_of(s.labels) == VEHICLE
+    assert (labelled & vehicle).sum() >= 0.6 * vehicle.sum() and not (labelled & ~in_box).any()
+    s.undo()
     page.keyboard.press("r")
     B.wait_status(page, lambda st: st["view"] == "3d")
 

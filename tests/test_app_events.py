@@ -906,3 +906,37 @@ def test_f_flies_to_the_mask_and_a_things_mask_is_split_into_instances(app, demo
         client.press("enter")
         got = instance_of(s.labels)
         assert len({int(np.unique(got[inst == k])[0]) for k in persons}) == 2 and "2 instances" in ui.message, ui.message
+
+
+def test_a_sam_box_on_the_range_image_bounds_the_mask_and_enter_accepts_it(app, demo):
+    client, ui = connect(app)
+    s = ui.session
+    vehicle = (_truth(demo) & 0xFFFF) == VEHICLE
+    for _ in range(4):
+        client.press("T")
+    assert ui._gui_tool.value == "SAM box"
+    cam = np.asarray(ui.client.camera.position, float)
+    ui.on_click(cam, np.array([1.0, 0.0, 0.0]))
+    assert "range image" in ui.status()["message"] and ui.box_corner is None, "the box is drawn on the range image"
+    client.press("R")
+    proj = s.projection
+    rows, cols = proj.pixel_row[vehicle & proj.is_owner], proj.pixel_col[vehicle & proj.is_owner]
+    corner, other = (rows.min() - 1, cols.min() - 1), (rows.max() + 1, cols.max() + 1)
+    cam = np.asarray(ui.client.camera.position, float)
+    ui.on_click(cam, ui.pixel_world(*corner) - cam)  # the pixel's centre
+    assert ui.box_corner == corner and "opposite corner" in ui.status()["message"]
+    client.press("escape")
+    assert ui.box_corner is None and ui.status()["box"] is None
+    ui.on_click(cam, ui.pixel_world(*corner) - cam)
+    ui.on_click(cam, ui.pixel_world(*other) - cam)
+    assert ui.status()["box"] == [*corner, *other]
+    inside = np.zeros(proj.shape, bool)
+    inside[corner[0]:other[0] + 1, corner[1]:other[1] + 1] = True
+    in_box = proj.points_in(inside)
+    assert ui.mask is not None and ui.mask.any() and not (ui.mask & ~in_box).any()
+    assert (ui.mask & vehicle).sum() / (ui.mask | vehicle).sum() >= 0.6
+    ui._gui_class.value = f"{VEHICLE} vehicle"
+    client.press("enter")
+    labelled = semantic_of(s.labels) == VEHICLE
+    assert labelled.any() and not (labelled & ~in_box).any()
+    assert ui.status()["box"] is None, "an accept ends the prompt and its box"

@@ -270,3 +270,36 @@ def test_a_refining_click_near_a_window_edge_brings_no_other_windows_mask(sam_mo
         sizes.append(int(s.candidates[0].mask.sum()))
         state = s.state(0)
     assert sizes[0] > 100 and sizes[2] < 2 * sizes[1], sizes
+
+
+def test_a_sam_box_bounds_the_mask_and_clicks_refine_it(sam_model, demo_scan):
+    """A box alone is a prompt; every candidate stays inside it, a click inside refines it, and a
+    box outside the image or over no returns is refused with the prompt as it was."""
+    from annotator.core.errors import AnnotatorError
+
+    s = Session.open(demo_scan, preset="rin")
+    truth = semantic_of(s.labels)
+    vehicle = _largest_component(s, truth == 8)
+    proj = s.projection
+    rows, cols = proj.pixel_row[vehicle & proj.is_owner], proj.pixel_col[vehicle & proj.is_owner]
+    h, w = proj.shape
+    corner, other = (max(0, rows.min() - 2), max(0, cols.min() - 2)), (min(h - 1, rows.max() + 2), min(w - 1, cols.max() + 2))
+    inside = np.zeros(proj.shape, bool)
+    inside[corner[0]:other[0] + 1, corner[1]:other[1] + 1] = True
+    in_box = proj.points_in(inside)
+    p = s.prompt()
+    mask = p.set_box(other, corner)  # corners in either order
+    assert p.box == (*corner, *other)
+    assert mask.any() and not (mask & ~in_box).any()
+    assert all(not (p.candidate_points(k) & ~in_box).any() for k in range(len(p.candidates)))
+    iou = _iou(mask, vehicle, truth != 0)
+    assert iou >= 0.7, f"box-only vehicle IoU {iou:.2f}"
+    refined = p.click(_click_inside(s, vehicle))
+    assert not (refined & ~in_box).any() and _iou(refined, vehicle, truth != 0) >= 0.7
+    with pytest.raises(AnnotatorError, match="outside the"):
+        p.set_box((0, 0), (h, 5))
+    empty = cv2.erode((~proj.filled).astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0)
+    r, c = np.argwhere(empty > 0)[0]  # a pixel with no return round it (the demo's sky)
+    with pytest.raises(AnnotatorError, match="no returns"):
+        p.set_box((r - 1, c - 1), (r + 1, c + 1))
+    assert p.box == (*corner, *other) and np.array_equal(p.mask, refined), "a refused box changes nothing"

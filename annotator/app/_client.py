@@ -66,6 +66,7 @@ class ClientUI(TabView, TabTools, TabPanel, TabChoices):
         # pre-label proposals to name with P: (point indices, class or None, instance or None)
         self.proposals: list[tuple[npt.NDArray[np.int64], Optional[int], Optional[int]]] = []
         self.polygon: list[tuple[float, float]] = []  # polygon tool vertices: screen (u, v) or image (row, col)
+        self.box_corner: Optional[tuple[int, int]] = None  # SAM box tool: its first corner, (row, col)
         self.preview_points: list[int] = []  # point count of each candidate previewed (H J K L)
         self.suggested = None  # the suggestions drawn (``_choices``), None when hidden
         self.hidden_classes: set[int] = set()
@@ -113,7 +114,7 @@ class ClientUI(TabView, TabTools, TabPanel, TabChoices):
             self.frame = target
             self.mask = None
             self.proposals = []  # they were the old frame's
-            self.polygon = []
+            self.polygon, self.box_corner = [], None
             self.suggested = None  # the old frame's too
             self.message = self.app.workspace.imported.get(self.frame, "")  # "" clears the last scan's message
             self.prompt = s.prompt()

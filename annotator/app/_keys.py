@@ -49,7 +49,7 @@ KEYS: tuple[Key, ...] = (
     Key("P", "next_proposal", "suggestions", "show the next pre-label proposal to name"),
     Key("Z", "undo", "edit", "undo"),
     Key("Y", "redo", "edit", "redo"),
-    Key("T", "next_tool", "edit", "next click tool (SAM click, brush, eraser, polygon)"),
+    Key("T", "next_tool", "edit", "next click tool (SAM click, brush, eraser, polygon, SAM box)"),
     Key("F", "frame_selection", "view", "fly to the mask (no mask: the chosen class; none: the scan)"),
     Key("R", "toggle_view", "view", "3D / range image"),
     Key("C", "next_mode", "view", "next colour mode"),

@@ -36,7 +36,8 @@ HELP = (
     "Shift-drag a box to assign / erase. Click tools (**T**): the brush paints the class within its "
     "radius, the eraser unlabels; with either, **Ctrl**-drag paints a stroke (one undoable edit). The "
     "polygon takes a vertex per click (keep the camera still; on the range image its edges snap to the "
-    "image's) and **Enter** labels the points inside. Protect keeps labelled points. **G** shows the "
+    "image's) and **Enter** labels the points inside. The SAM box takes two opposite corners on the "
+    "range image: SAM's masks inside it, clicks refine them. Protect keeps labelled points. **G** shows the "
     "suggestions for the unlabelled points (dimmed class colours), **V** accepts them all above the "
     "confidence, **B** those of the chosen class. **F** flies to the mask or the class. Every edit "
     "saves at once and **Z** undoes it. The keys are listed under Keys.")
@@ -71,7 +72,8 @@ class TabPanel(TabState):
                 "read_only": s.read_only, "queued": self.events.pending,
                 "busy": self.busy_text(prep), "markers": len(self.positive) + len(self.negative) + (self.pending is not None),
                 "marker_seq": self.marker_seq, "hit": self.last_hit, "view": self.view, "tool": self._gui_tool.value,
-                "polygon": len(self.polygon), "hidden": sorted(self.hidden_classes), "shown_points": int(self._shown.size),
+                "polygon": len(self.polygon), "box": list(self.prompt.box) if self.prompt is not None and self.prompt.box else None,
+                "hidden": sorted(self.hidden_classes), "shown_points": int(self._shown.size),
                 "suggestions": self.suggestion_status(), "message": self.message}
 
     def busy_text(self, prep) -> str:

@@ -26,7 +26,7 @@ from ._base import TabState, edit_report, reported
 from ._keys import CANDIDATE_KEYS
 from ._picking import nearest_to_ray, points_in_rect, project_to_screen
 
-TOOLS = ("SAM click", "brush", "eraser", "polygon")
+TOOLS = ("SAM click", "brush", "eraser", "polygon", "SAM box")
 STROKE_CATCHER_M = 500.0  # radius of the invisible sphere that takes ctrl-drags: beyond any scan and the range image
 STROKE_RAYS = 48  # at most this many rays between two drag events (the page sends one per 50 ms at most)
 
@@ -55,6 +55,8 @@ class TabTools(TabState):
         self._t_event = time.perf_counter()
         with self.lock:
             prompt, tool = self.prompt, self._gui_tool.value
+        if tool == "SAM box":
+            return self.add_box_corner(origin, direction)
         if tool == "polygon":
             if self.view == "image":
                 at = self.image_point_of_ray(origin, direction)  # its edges snap to the image's
@@ -119,6 +121,39 @@ class TabTools(TabState):
             self.client.flush()  # send the mask now, in its own message window
             self._draw_image_soon()  # the range image (PNG) a moment later, in a later window
             self._previews_soon()  # and the candidates side by side
+
+    @reported
+    def add_box_corner(self, origin, direction) -> None:
+        """A SAM box click on the range image: the first sets a corner, the second the opposite one
+        and the box goes to the tab's prompt (SAM's masks inside it; clicks refine them after)."""
+        if self.view != "image":
+            self.set_message("the SAM box is drawn on the range image: press R for it", palette=False)
+            return
+        at = self.image_point_of_ray(origin, direction)
+        if at is None:
+            self.set_message("the click is outside the range image", palette=False)
+            return
+        h, w = self.session.projection.shape
+        pixel = (min(max(int(at[0]), 0), h - 1), min(max(int(at[1]), 0), w - 1))
+        with self.lock:
+            if self.box_corner is None:
+                self.box_corner = pixel
+                self._draw_image()
+                self.set_message("SAM box: click its opposite corner (Escape drops it)", palette=False)
+                return
+            corner, self.box_corner = self.box_corner, None
+            self.busy = "segmenting the box"
+            try:
+                with self.app.workspace.prompt_slot():
+                    self.mask = self.prompt.set_box(corner, pixel)
+            finally:
+                self.busy = ""
+            self.mask_seq += 1
+            self._draw_mask()
+            self._draw_markers()
+            self.set_message(self._mask_message(), palette=False)
+            self._draw_image_soon()
+            self._previews_soon()
 
     @reported
     def undo_click(self) -> None:
@@ -370,7 +405,12 @@ class TabTools(TabState):
         (self.close_polygon if self._gui_tool.value == "polygon" and self.polygon else self.accept)()
 
     def escape(self) -> None:
-        if self.polygon:
+        if self.box_corner is not None:
+            with self.lock:
+                self.box_corner = None
+                self._draw_image_soon()
+            self.set_message("box corner dropped", palette=False)
+        elif self.polygon:
             with self.lock:
                 self.polygon = []
                 self._draw_markers()
