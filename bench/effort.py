@@ -18,12 +18,18 @@ the budget (120 actions) it repeats:
    needed; a region that gains nothing twice is left alone (a person moves on);
 3. ``ours``: as ``clicks``, with what the tool adds: after each click the labeller looks at the
    top 4 candidates side by side and picks another when it fits the object better (IoU 0.05 or
-   more; one key); and after every accept, when the suggestions preview (``Session.suggest()``,
-   the points at confidence >= 0.5) is right on at least 80 % of the points it would fill, it
-   accepts them (one key), else each class of them that is (the class chosen, then the key).
+   more; one key); a region that is a patch of an object already mostly right (a fix: a click's
+   masks go for the whole object) gets a SAM box instead of clicks (``Prompt.set_box``: its two
+   corners a pixel round the region on the range image, 2 actions; the best of the top 4 for
+   the region's wrong points picked as above), and so does a region whose click accept was
+   undone; the polygon comes when the box's accept gains less than half the region too (undone:
+   1). After every accept, when the suggestions preview (``Session.suggest()``) is right on at
+   least 80 % of the points it would fill at the lowest confidence slider level of 0.5-0.9
+   that is (moving the slider: 1), it accepts them (one key), else each class of them that is
+   (the class chosen, then the key).
 
 Costs: click 1, accept 1, undo 1, polygon vertex 1, polygon close 1, class change 1, protection
-toggle 1, candidate pick 1, suggestions accept 1, propagate 1.
+toggle 1, candidate pick 1, box 2 (its corners), confidence slider 1, suggestions accept 1, propagate 1.
 
 ``--sequence``: a demo sequence (seed 3, held out; ``--frames`` frames) labelled as a person with
 keyframes every ``--keyframes`` frames would: keyframe 0 from scratch, each later keyframe
@@ -59,6 +65,7 @@ from _protocol import BenchScan, farthest_from_boundary, load_scans, next_click,
 from splits import role  # noqa: E402
 
 from annotator.core.geometry import points_in_polygon  # noqa: E402
+from annotator.core.errors import AnnotatorError  # noqa: E402
 from annotator.core.labels import semantic_of  # noqa: E402
 from annotator.regions import mask_components  # noqa: E402
 from annotator.segmenter import SamSegmenter, SegmenterConfig  # noqa: E402
@@ -72,7 +79,7 @@ CHECKPOINTS = (10, 30, 60)
 MAX_REFINE = 2
 STOP_IOU = 0.85
 MAX_VERTICES = 10
-SUGGEST_CONFIDENCE = 0.5
+SUGGEST_LEVELS = (0.5, 0.6, 0.7, 0.8, 0.9)  # where the labeller may set the app's confidence slider (0.5 to start)
 SUGGEST_PRECISION = 0.8
 
 
@@ -106,7 +113,7 @@ class Labeller:
         self.gt = np.where(self.counted, bs.gt & 0xFFFF, 0).astype(np.int64)
         self.gt_pix = np.where(proj.filled, self.gt[np.where(proj.filled, proj.owner, 0)], 0)
         self.counted_pix = proj.image_of(self.counted, fill=False)
-        self.actions, self.current_class, self.protect = 0, None, False
+        self.actions, self.current_class, self.protect, self.confidence = 0, None, False, SUGGEST_LEVELS[0]
         self.given_up = np.zeros(proj.shape, bool)  # pixels of regions that gained nothing twice
         self.failures: dict[tuple, int] = {}
         self.run = Run(bs.name, workflow)
@@ -154,6 +161,10 @@ class Labeller:
             before = int(self.right().sum())
             if self.workflow == "polygons":
                 self.polygons(pix, cls, size)
+            elif self.workflow == "ours" and self.is_fix(pix, cls):
+                if not self.boxed(pix, cls, size):
+                    self.polygons(pix, cls, size)
+                self.maybe_accept_suggestions()
             else:
                 self.clicks(pix, cls, size)
                 if self.workflow == "ours":
@@ -217,15 +228,58 @@ class Labeller:
             if gained < 0.5 * size:
                 session.undo()
                 self.spend(1, f"undo (gained {gained} of {size})")
-                self.polygons(pix, cls, size)
+                if not (self.workflow == "ours" and self.boxed(pix, cls, size)):
+                    self.polygons(pix, cls, size)
         finally:
             prompt.close()
 
-    def maybe_choose(self, prompt, mask: np.ndarray, obj: np.ndarray) -> np.ndarray:
-        """``ours``: pick the best of the top candidates when it beats the shown one by 0.05 IoU."""
+    def is_fix(self, pix: np.ndarray, cls: int) -> bool:
+        """Whether the region is a patch of an object that is mostly right already (a click's masks
+        go for the whole object: a box suits it better)."""
+        r, c = farthest_from_boundary(pix)
+        comp = mask_components(self.gt_pix == cls, connectivity=8)
+        obj = self.proj.points_in(comp == comp[r, c]) & (self.gt == cls)
+        return bool(self.right()[obj].mean() >= 0.5) if obj.any() else False
+
+    def boxed(self, pix: np.ndarray, cls: int, size: int) -> bool:
+        """``ours``: a SAM box round the region (its two corners on the range image, a pixel out);
+        the labeller picks among the top candidates for the region's wrong points (the object's
+        right ones do not count) and accepts; when that gains less than half the region, undoes it.
+        Returns whether the region was done. A region across the seam gets no box."""
+        rows, cols = np.nonzero(pix)
+        h, w = pix.shape
+        if cols.max() - cols.min() > w // 2:
+            return False
+        prompt = self.session.prompt()
+        try:
+            mask = prompt.set_box((max(0, rows.min() - 1), max(0, cols.min() - 1)),
+                                  (min(h - 1, rows.max() + 1), min(w - 1, cols.max() + 1)))
+        except AnnotatorError:
+            prompt.close()
+            return False
+        self.spend(2, "box (two corners)")
+        try:
+            right = self.right()
+            todo = self.proj.points_in(pix) & (self.gt == cls) & ~right
+            mask = self.maybe_choose(prompt, mask, todo, self.counted & ~((self.gt == cls) & right))
+            before = int(right.sum())
+            self.assign(mask, cls, "accept")
+            gained = int(self.right().sum()) - before
+            if gained >= 0.5 * size:
+                return True
+            self.session.undo()
+            self.spend(1, f"undo (gained {gained} of {size})")
+            return False
+        finally:
+            prompt.close()
+
+    def maybe_choose(self, prompt, mask: np.ndarray, obj: np.ndarray, counted: Optional[np.ndarray] = None) -> np.ndarray:
+        """``ours``: pick the best of the top candidates when it beats the shown one by 0.05 IoU
+        (over the ``counted`` points: default the labelled ones)."""
         if self.workflow != "ours" or len(prompt.candidates) < 2:
             return mask
-        ious = [point_iou(prompt.candidate_points(k), obj, self.counted) for k in range(min(CHOICES, len(prompt.candidates)))]
+        counted = self.counted if counted is None else counted
+        ious = [point_iou(prompt.candidate_points(k), obj, counted) for k in range(min(CHOICES, len(prompt.candidates)))]
         best = int(np.argmax(ious))
         if best == 0 or ious[best] < ious[0] + 0.05:
             return mask
@@ -276,34 +330,52 @@ class Labeller:
         self.assign(mask, cls, "polygon close,")
 
     def maybe_accept_suggestions(self) -> None:
-        """Accept the suggestions when the preview is mostly right: all of them (one key) when at
-        least ``SUGGEST_PRECISION`` of the points they fill are right, else each class whose
-        suggestions are (its class chosen, then the key)."""
+        """Accept the suggestions when the preview is mostly right: all of them (one key) at the
+        lowest confidence of ``SUGGEST_LEVELS`` where at least ``SUGGEST_PRECISION`` of the points
+        they fill are right, else each class at the lowest level where its suggestions are (the
+        class chosen, then the key); moving the confidence slider costs one action."""
         t = time.perf_counter()
         labels, confidence = self.session.suggest()
         self.run.suggest_s.append(time.perf_counter() - t)
-        fill = (semantic_of(self.session.labels) == 0) & (labels != 0) & (confidence >= SUGGEST_CONFIDENCE)
-        judged = fill & self.counted
-        if judged.sum() < 0.01 * self.counted.sum():
-            return
         right = semantic_of(labels).astype(np.int64) == self.gt
-        precision = float(right[judged].mean())
-        self.run.steps.append(f"    (suggestions: {int(fill.sum())} points, {precision:.2f} right, "
-                              f"{self.run.suggest_s[-1]:.1f} s)")
-        if precision >= SUGGEST_PRECISION:
-            edit = self.session.accept_suggestions(labels, confidence, min_confidence=SUGGEST_CONFIDENCE)
-            self.spend(1, f"accept {edit.size} suggestions ({precision:.2f} right)")
+        open_ = (semantic_of(self.session.labels) == 0) & (labels != 0) & self.counted
+        shown = open_ & (confidence >= SUGGEST_LEVELS[0])
+        if shown.sum() < 0.01 * self.counted.sum():
             return
-        for cls in np.unique(semantic_of(labels[judged])):
-            mine = judged & (semantic_of(labels) == cls)
-            if mine.sum() < 0.005 * self.counted.sum() or right[mine].mean() < SUGGEST_PRECISION:
+        self.run.steps.append(f"    (suggestions: {int(shown.sum())} points, {right[shown].mean():.2f} right, "
+                              f"{self.run.suggest_s[-1]:.1f} s)")
+        level = self.lowest_level(open_, confidence, right, 0.01)
+        if level is not None:
+            self.slide_to(level)
+            edit = self.session.accept_suggestions(labels, confidence, min_confidence=level)
+            self.spend(1, f"accept {edit.size} suggestions at confidence {level}")
+            return
+        for cls in np.unique(semantic_of(labels[shown])):
+            mine = open_ & (semantic_of(labels) == cls)
+            level = self.lowest_level(mine, confidence, right, 0.005)
+            if level is None:
                 continue
             if self.current_class != cls:
                 self.current_class = int(cls)
                 self.spend(1, f"class {cls}")
-            edit = self.session.accept_suggestions(labels, confidence, min_confidence=SUGGEST_CONFIDENCE,
-                                                   semantic=int(cls))
-            self.spend(1, f"accept {edit.size} suggestions of class {cls} ({right[mine].mean():.2f} right)")
+            self.slide_to(level)
+            edit = self.session.accept_suggestions(labels, confidence, min_confidence=level, semantic=int(cls))
+            self.spend(1, f"accept {edit.size} suggestions of class {cls} at confidence {level}")
+
+    def lowest_level(self, open_: np.ndarray, confidence: np.ndarray, right: np.ndarray, share: float
+                     ) -> Optional[float]:
+        """The lowest confidence level whose suggestions (of ``open_`` points) fill at least
+        ``share`` of the scan and are right on ``SUGGEST_PRECISION`` of them, or None."""
+        for level in SUGGEST_LEVELS:
+            fill = open_ & (confidence >= level)
+            if fill.sum() >= share * self.counted.sum() and right[fill].mean() >= SUGGEST_PRECISION:
+                return level
+        return None
+
+    def slide_to(self, level: float) -> None:
+        if level != self.confidence:
+            self.confidence = level
+            self.spend(1, f"confidence slider to {level}")
 
 
 def _unseamed(pix: np.ndarray) -> int:
