@@ -11,6 +11,7 @@ Issue 29's closing shots and issue 25's app ones, written to ``--out`` as PNG (<
   suggest_rellis_preview    ... then G: the suggestions for the rest, dimmed class colours, in 3D
   suggest_rellis_preview_image ... and on the range image
   candidates_rellis_tree    a click on the tree line: its top candidates side by side in the panel (H J K L)
+  box_rellis_image          ... then a SAM box on the range image round the largest part of the grass not labelled grass
 
 A "person" here clicks each class's largest region (bench/_protocol.py's objects_of) at its pixel
 farthest from the boundary, once, and accepts it as that class, with "Protect labelled points" on.
@@ -150,7 +151,35 @@ def main() -> int:
         B.wait_status(r.page, lambda st: len(st["previews"]) >= 2, timeout=30)
         r.shot("candidates_rellis_tree")
         print(f"    candidates: {B.status(r.page)['previews']} points, {B.status(r.page)['candidates'][:4]}")
+        r.ui.discard()
+        print("  " + sam_box(r, objects[GRASS]))
+        r.shot("box_rellis_image")
     return 0
+
+
+def sam_box(r: Shots, member: np.ndarray) -> str:
+    """A SAM box on the range image round the largest part of ``member`` that is not labelled as its class yet."""
+    from annotator.core.labels import semantic_of
+    from annotator.regions import mask_components
+
+    ui, s = r.ui, r.ui.session
+    proj = s.projection
+    todo = proj.image_of(member & (semantic_of(s.labels) != GRASS), fill=False)
+    parts = mask_components(todo, connectivity=8)
+    sizes = np.bincount(parts.ravel())
+    sizes[0] = 0
+    rows, cols = np.nonzero(parts == sizes.argmax())
+    r.page.keyboard.press("r")
+    B.wait_status(r.page, lambda st: st["view"] == "image")
+    ui._gui_tool.value = "SAM box"
+    cam = np.asarray(ui.client.camera.position, float)
+    for corner in ((rows.min() - 1, cols.min() - 1), (rows.max() + 1, cols.max() + 1)):
+        ui.add_box_corner(cam, ui.pixel_world(*corner) - cam)
+    r.page.keyboard.press("f")  # fly to the mask
+    B.wait_status(r.page, lambda st: "showing the mask" in st["message"])
+    got = ui.mask & member & (semantic_of(s.labels) != GRASS)
+    return (f"grass: a SAM box round its largest part not labelled grass ({int(sizes.max())} pixels): the mask holds "
+            f"{int(got.sum())} of its points, {int((ui.mask & ~member).sum())} others")
 
 
 if __name__ == "__main__":

@@ -318,3 +318,14 @@ def image_markers(image: npt.NDArray[np.uint8], pixels: list[tuple[int, int, tup
     for row, col, rgb in pixels:
         out[row, col % w] = rgb
     return out
+
+
+def image_box(image: npt.NDArray[np.uint8], box: tuple[int, int, int, int], rgb: tuple[int, int, int]
+              ) -> npt.NDArray[np.uint8]:
+    """The (H, W, 3) image with the outline of ``box`` = (row0, col0, row1, col1) drawn in ``rgb``
+    on its edge pixels (copy)."""
+    out = image.copy()
+    r0, c0, r1, c1 = box
+    out[[r0, r1], c0:c1 + 1] = rgb
+    out[r0:r1 + 1, [c0, c1]] = rgb
+    return out

@@ -230,11 +230,10 @@ class TabView(TabState):
         pix = [(int(proj.pixel_row[i]), int(proj.pixel_col[i]), rgb) for i, rgb in clicks if proj.pixel_row[i] >= 0]
         if self.view == "image":
             pix += [(min(int(r), proj.shape[0] - 1), min(int(c), proj.shape[1] - 1), POLYGON_RGB) for r, c in self.polygon]
-            box = self.prompt.box if self.prompt is not None else None
-            corners = [self.box_corner] if self.box_corner is not None else []
-            if box is not None:
-                corners += [(box[0], box[1]), (box[0], box[3]), (box[2], box[1]), (box[2], box[3])]
-            pix += [(r, c, POLYGON_RGB) for r, c in corners]
+            if self.box_corner is not None:
+                pix.append((*self.box_corner, POLYGON_RGB))
+            if self.prompt is not None and self.prompt.box is not None:
+                img = colors.image_box(img, self.prompt.box, POLYGON_RGB)
         keep = colors.point_pixels(proj, self.mask) if self.mask is not None else None
         return colors.image_markers(img, pix, keep=keep)
 
