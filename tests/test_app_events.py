@@ -935,6 +935,12 @@ def test_a_sam_box_on_the_range_image_bounds_the_mask_and_enter_accepts_it(app, 
     in_box = proj.points_in(inside)
     assert ui.mask is not None and ui.mask.any() and not (ui.mask & ~in_box).any()
     assert (ui.mask & vehicle).sum() / (ui.mask | vehicle).sum() >= 0.6
+    from annotator.app._view import POLYGON_RGB
+
+    img = ui.image_pixels()  # the box's outline on the range image
+    (r0, c0), (r1, c1) = corner, other
+    for edge in (img[[r0, r1], c0:c1 + 1], img[r0:r1 + 1, [c0, c1]]):
+        assert (edge == POLYGON_RGB).all()
     ui._gui_class.value = f"{VEHICLE} vehicle"
     client.press("enter")
     labelled = semantic_of(s.labels) == VEHICLE
