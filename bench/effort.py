@@ -18,15 +18,16 @@ the budget (120 actions) it repeats:
    needed; a region that gains nothing twice is left alone (a person moves on);
 3. ``ours``: as ``clicks``, with what the tool adds: after each click the labeller looks at the
    top 4 candidates side by side and picks another when it fits the object better (IoU 0.05 or
-   more; one key); a region that is a patch of an object already mostly right (a fix: a click's
-   masks go for the whole object) gets a SAM box instead of clicks (``Prompt.set_box``: its two
-   corners a pixel round the region on the range image, 2 actions; the best of the top 4 for
-   the region's wrong points picked as above), and so does a region whose click accept was
-   undone; the polygon comes when the box's accept gains less than half the region too (undone:
-   1). After every accept, when the suggestions preview (``Session.suggest()``) is right on at
-   least 80 % of the points it would fill at the lowest confidence slider level of 0.5-0.9
-   that is (moving the slider: 1), it accepts them (one key), else each class of them that is
-   (the class chosen, then the key).
+   more; one key); a region that is a patch of an object already half right (a fix: a click's
+   masks go for the whole object) or that fills 70 % of its bounding box on the range image (a
+   thing) gets a SAM box instead of clicks (``Prompt.set_box``: its two corners a pixel round
+   the region, 2 actions; the best of the top 4 for the region's wrong points picked as above),
+   and so does a region whose click accept was undone; the polygon comes when the box's accept
+   gains less than half the region too (undone: 1). After every accept, when the suggestions
+   preview (``Session.suggest()``) is right on at least 80 % of the points it would fill at the
+   lowest confidence slider level of 0.3-0.9 that is (moving the slider from where it is: 1),
+   it accepts them (one key), else each class of them at its lowest such level (the class
+   chosen, the slider, the key).
 
 Costs: click 1, accept 1, undo 1, polygon vertex 1, polygon close 1, class change 1, protection
 toggle 1, candidate pick 1, box 2 (its corners), confidence slider 1, suggestions accept 1, propagate 1.
@@ -79,7 +80,10 @@ CHECKPOINTS = (10, 30, 60)
 MAX_REFINE = 2
 STOP_IOU = 0.85
 MAX_VERTICES = 10
-SUGGEST_LEVELS = (0.5, 0.6, 0.7, 0.8, 0.9)  # where the labeller may set the app's confidence slider (0.5 to start)
+SUGGEST_LEVELS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)  # where the labeller sets the app's confidence slider (0.3-0.99)
+SLIDER_START = 0.6  # the app's
+FIX_RIGHT = 0.5  # a region is a fix when its object is this much right already ...
+BOX_FILL = 0.7  # ... and a thing when it fills this much of its bounding box: both get a box first (chosen on the fit scans)
 SUGGEST_PRECISION = 0.8
 
 
@@ -113,7 +117,7 @@ class Labeller:
         self.gt = np.where(self.counted, bs.gt & 0xFFFF, 0).astype(np.int64)
         self.gt_pix = np.where(proj.filled, self.gt[np.where(proj.filled, proj.owner, 0)], 0)
         self.counted_pix = proj.image_of(self.counted, fill=False)
-        self.actions, self.current_class, self.protect, self.confidence = 0, None, False, SUGGEST_LEVELS[0]
+        self.actions, self.current_class, self.protect, self.confidence = 0, None, False, SLIDER_START
         self.given_up = np.zeros(proj.shape, bool)  # pixels of regions that gained nothing twice
         self.failures: dict[tuple, int] = {}
         self.run = Run(bs.name, workflow)
@@ -161,7 +165,7 @@ class Labeller:
             before = int(self.right().sum())
             if self.workflow == "polygons":
                 self.polygons(pix, cls, size)
-            elif self.workflow == "ours" and self.is_fix(pix, cls):
+            elif self.workflow == "ours" and (self.is_fix(pix, cls) or self.fills_box(pix)):  # a box first
                 if not self.boxed(pix, cls, size):
                     self.polygons(pix, cls, size)
                 self.maybe_accept_suggestions()
@@ -239,7 +243,16 @@ class Labeller:
         r, c = farthest_from_boundary(pix)
         comp = mask_components(self.gt_pix == cls, connectivity=8)
         obj = self.proj.points_in(comp == comp[r, c]) & (self.gt == cls)
-        return bool(self.right()[obj].mean() >= 0.5) if obj.any() else False
+        return bool(self.right()[obj].mean() >= FIX_RIGHT) if obj.any() else False
+
+    @staticmethod
+    def fills_box(pix: np.ndarray) -> bool:
+        """Whether the region fills ``BOX_FILL`` of its bounding box on the range image (a thing a
+        box holds, not a winding stretch of ground)."""
+        rows, cols = np.nonzero(pix)
+        if cols.max() - cols.min() > pix.shape[1] // 2:  # across the seam
+            return False
+        return pix.sum() >= BOX_FILL * (rows.max() - rows.min() + 1) * (cols.max() - cols.min() + 1)
 
     def boxed(self, pix: np.ndarray, cls: int, size: int) -> bool:
         """``ours``: a SAM box round the region (its two corners on the range image, a pixel out);

@@ -57,6 +57,8 @@ CHOSEN_ON: dict[str, tuple[str, ...]] = {
     # the stuff partition and the suggestion model (bench/effort.py, bench/suggest.py)
     "stuff": ("rellis/000104", "demo/000000", "demo/000001"),
     "suggest": ("rellis/000104", "demo/000000", "demo/000001"),
+    # the effort bench's ours labeller: when it draws a SAM box first (FIX_RIGHT, BOX_FILL in bench/effort.py)
+    "effort.box_rule": ("rellis/000104", "demo/000000", "demo/000001"),
     # propagation gates (bench/autolabel.py runs on demo seed 3 only to report)
     "propagation": ("demo/000000",),
 }
