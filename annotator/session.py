@@ -650,8 +650,10 @@ class Prompt:
     def set_box(self, corner: tuple[int, int], other: tuple[int, int]) -> npt.NDArray[np.bool_]:
         """Bound the prompt by the box between two range-image pixels (row, col), both included, and
         return the new (N,) mask. SAM takes the box with the clicks and every candidate is clipped
-        to it; a box alone is a prompt. A new box replaces the last one and starts the refinement
-        afresh (the clicks stay). When segmenting fails, the prompt stays as it was."""
+        to it; a box alone is a prompt. SAM sees the box in the window of its centre (or of the last
+        positive click): a box wider than a window (``SegmenterConfig.window_width``) is cut to it.
+        A new box replaces the last one and starts the refinement afresh (the clicks stay). When
+        segmenting fails, the prompt stays as it was."""
         h, w = self.session.projection.shape
         (ra, ca), (rb, cb) = (int(corner[0]), int(corner[1])), (int(other[0]), int(other[1]))
         if not (0 <= min(ra, rb) and max(ra, rb) < h and 0 <= min(ca, cb) and max(ca, cb) < w):
