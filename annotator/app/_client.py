@@ -357,7 +357,9 @@ class ClientUI(TabView, TabTools, TabPanel, TabChoices):
             job.join(timeout=120)  # SAM inside it must not be cut off at interpreter exit
         if self.prompt is not None:
             self.prompt.close()
-        # the arrays go at once, whenever the collector frees the tab itself (it and its handles form cycles)
-        self.mask = self._shown = self._shown_set = self._labelled = self._mask_idx = None
-        self.proposals = []
-        self.suggested = None
+        # the arrays go at once, whenever the collector frees the tab itself (it and its handles form cycles);
+        # under the lock, so work that checked the tab was open (a preview timer) ends on whole arrays
+        with self.lock:
+            self.mask = self._shown = self._shown_set = self._labelled = self._mask_idx = None
+            self.proposals = []
+            self.suggested = None

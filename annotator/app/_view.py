@@ -262,7 +262,8 @@ class TabView(TabState):
 
         def draw() -> None:
             with self.lock:
-                self._draw_image()
+                if not self._closed.is_set():  # a tab gone meanwhile has no arrays left to draw
+                    self._draw_image()
 
         self._image_timer = threading.Timer(delay_s, draw)
         self._image_timer.daemon = True
