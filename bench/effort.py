@@ -238,8 +238,8 @@ class Labeller:
             prompt.close()
 
     def is_fix(self, pix: np.ndarray, cls: int) -> bool:
-        """Whether the region is a patch of an object that is mostly right already (a click's masks
-        go for the whole object: a box suits it better)."""
+        """Whether the region is a patch of an object that is ``FIX_RIGHT`` right already (a click's
+        masks go for the whole object: a box suits it better)."""
         r, c = farthest_from_boundary(pix)
         comp = mask_components(self.gt_pix == cls, connectivity=8)
         obj = self.proj.points_in(comp == comp[r, c]) & (self.gt == cls)
