@@ -47,7 +47,7 @@ class SuggestConfig:
         novelty_scale: a point unlike every labelled sample is not confidently any of their
             classes: the confidence is multiplied by exp(-d^2 / 2 s^2), d the point's distance to
             the nearest training sample in standard deviations of the training features, s this
-            scale (0: off). Chosen on RELLIS-3D 000104 and the demo.
+            scale (0: off). Chosen on RELLIS-3D 000104 and the demo (bench/effort.py).
         seed: training is deterministic for a given seed and labels.
     """
 
@@ -59,7 +59,7 @@ class SuggestConfig:
     per_class: int = 4000
     smoothing_steps: int = 10
     smoothing_weight: float = 3.0
-    novelty_scale: float = 1.0
+    novelty_scale: float = 2.0
     seed: int = 0
 
 
