@@ -152,20 +152,21 @@ def main() -> int:
         r.shot("candidates_rellis_tree")
         print(f"    candidates: {B.status(r.page)['previews']} points, {B.status(r.page)['candidates'][:4]}")
         r.ui.discard()
-        print("  " + sam_box(r, objects[GRASS]))
+        print("  " + sam_box(r, GRASS, objects[GRASS]))
         r.shot("box_rellis_image")
     return 0
 
 
-def sam_box(r: Shots, member: np.ndarray) -> str:
-    """A SAM box on the range image round the largest part of ``member`` that is not labelled as its class yet."""
+def sam_box(r: Shots, cls: int, member: np.ndarray) -> str:
+    """A SAM box on the range image, a pixel round the largest part of ``member`` not labelled ``cls`` yet."""
     from annotator.core.labels import semantic_of
     from annotator.regions import mask_components
 
     ui, s = r.ui, r.ui.session
     proj = s.projection
-    todo = proj.image_of(member & (semantic_of(s.labels) != GRASS), fill=False)
-    parts = mask_components(todo, connectivity=8)
+    h, w = proj.shape
+    todo = member & (semantic_of(s.labels) != cls)
+    parts = mask_components(proj.image_of(todo, fill=False), connectivity=8)
     sizes = np.bincount(parts.ravel())
     sizes[0] = 0
     rows, cols = np.nonzero(parts == sizes.argmax())
@@ -173,13 +174,13 @@ def sam_box(r: Shots, member: np.ndarray) -> str:
     B.wait_status(r.page, lambda st: st["view"] == "image")
     ui._gui_tool.value = "SAM box"
     cam = np.asarray(ui.client.camera.position, float)
-    for corner in ((rows.min() - 1, cols.min() - 1), (rows.max() + 1, cols.max() + 1)):
+    for corner in ((max(rows.min() - 1, 0), max(cols.min() - 1, 0)), (min(rows.max() + 1, h - 1), min(cols.max() + 1, w - 1))):
         ui.add_box_corner(cam, ui.pixel_world(*corner) - cam)
     r.page.keyboard.press("f")  # fly to the mask
     B.wait_status(r.page, lambda st: "showing the mask" in st["message"])
-    got = ui.mask & member & (semantic_of(s.labels) != GRASS)
-    return (f"grass: a SAM box round its largest part not labelled grass ({int(sizes.max())} pixels): the mask holds "
-            f"{int(got.sum())} of its points, {int((ui.mask & ~member).sum())} others")
+    name = r.app.ontology.labels[cls]
+    return (f"{name}: a SAM box round its largest part not labelled {name} ({int(sizes.max())} pixels): the mask "
+            f"holds {int((ui.mask & todo).sum())} of its points, {int((ui.mask & ~member).sum())} others")
 
 
 if __name__ == "__main__":
