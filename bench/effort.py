@@ -168,11 +168,10 @@ class Labeller:
             elif self.workflow == "ours" and (self.is_fix(pix, cls) or self.fills_box(pix)):  # a box first
                 if not self.boxed(pix, cls, size):
                     self.polygons(pix, cls, size)
-                self.maybe_accept_suggestions()
             else:
                 self.clicks(pix, cls, size)
-                if self.workflow == "ours":
-                    self.maybe_accept_suggestions()
+            if self.workflow == "ours":
+                self.maybe_accept_suggestions()
             if int(self.right().sum()) <= before:
                 key = (cls, int(pix.sum()), tuple(np.argwhere(pix)[0]))
                 self.failures[key] = self.failures.get(key, 0) + 1
@@ -249,24 +248,21 @@ class Labeller:
     def fills_box(pix: np.ndarray) -> bool:
         """Whether the region fills ``BOX_FILL`` of its bounding box on the range image (a thing a
         box holds, not a winding stretch of ground)."""
-        rows, cols = np.nonzero(pix)
-        if cols.max() - cols.min() > pix.shape[1] // 2:  # across the seam
-            return False
-        return pix.sum() >= BOX_FILL * (rows.max() - rows.min() + 1) * (cols.max() - cols.min() + 1)
+        box = bounding_box(pix)
+        return box is not None and pix.sum() >= BOX_FILL * (box[2] - box[0] + 1) * (box[3] - box[1] + 1)
 
     def boxed(self, pix: np.ndarray, cls: int, size: int) -> bool:
         """``ours``: a SAM box round the region (its two corners on the range image, a pixel out);
         the labeller picks among the top candidates for the region's wrong points (the object's
         right ones do not count) and accepts; when that gains less than half the region, undoes it.
         Returns whether the region was done. A region across the seam gets no box."""
-        rows, cols = np.nonzero(pix)
-        h, w = pix.shape
-        if cols.max() - cols.min() > w // 2:
+        box = bounding_box(pix)
+        if box is None:
             return False
+        h, w = pix.shape
         prompt = self.session.prompt()
         try:
-            mask = prompt.set_box((max(0, rows.min() - 1), max(0, cols.min() - 1)),
-                                  (min(h - 1, rows.max() + 1), min(w - 1, cols.max() + 1)))
+            mask = prompt.set_box((max(0, box[0] - 1), max(0, box[1] - 1)), (min(h - 1, box[2] + 1), min(w - 1, box[3] + 1)))
         except AnnotatorError:
             prompt.close()
             return False
@@ -389,6 +385,15 @@ class Labeller:
         if level != self.confidence:
             self.confidence = level
             self.spend(1, f"confidence slider to {level}")
+
+
+def bounding_box(pix: np.ndarray) -> Optional[tuple[int, int, int, int]]:
+    """(row0, col0, row1, col1) of a pixel region, None when it spans more than half the columns
+    (across the seam: no box on the image holds it)."""
+    rows, cols = np.nonzero(pix)
+    if cols.max() - cols.min() > pix.shape[1] // 2:
+        return None
+    return int(rows.min()), int(cols.min()), int(rows.max()), int(cols.max())
 
 
 def _unseamed(pix: np.ndarray) -> int:
