@@ -123,10 +123,10 @@ def suggest(prepared: PreparedScan, labels: npt.ArrayLike, config: SuggestConfig
     rng = np.random.default_rng(config.seed)
     train = _balanced(y_all, pool & np.isin(y_all, classes), config.per_class, rng, replace=True)
     index = np.searchsorted(classes, y_all[train])
-    model = _fit(x_all[train], index, len(classes), config)
     todo = np.flatnonzero(valid & (semantic == 0))
     if not len(todo):
         return Suggestions(none.labels, none.confidence, tuple(int(c) for c in classes))
+    model = _fit(x_all[train], index, len(classes), config)
     probs = np.zeros((n, len(classes)), np.float32)
     probs[todo] = model(features.values[todo])
     labelled = valid & np.isin(semantic, classes)
@@ -139,6 +139,14 @@ def suggest(prepared: PreparedScan, labels: npt.ArrayLike, config: SuggestConfig
     if config.novelty_scale > 0:
         confidence[todo] *= np.exp(-0.5 * (_novelty(x_all[train], features.values[todo]) / config.novelty_scale) ** 2)
     return Suggestions(out_labels, confidence, tuple(int(c) for c in classes))
+
+
+def warm_up(prepared: PreparedScan) -> None:
+    """Compute now, off a person's path, what the first ``suggest`` call of a scan would otherwise
+    wait for: its features and affinities (once per scan)."""
+    geometry = ScanGeometry.of(prepared)
+    geometry.point_features  # noqa: B018 - computed once per scan
+    geometry.affinity  # noqa: B018
 
 
 NOVELTY_ROWS = 4000
@@ -171,41 +179,61 @@ def _balanced(semantic: np.ndarray, eligible: np.ndarray, per_class: int, rng: n
 
 def _fit(x: np.ndarray, y: np.ndarray, classes: int, config: SuggestConfig):
     """A (F -> hidden -> hidden -> classes) ReLU perceptron on standardised features, trained with
-    Adam on the cross-entropy; returns ``predict(x) -> (M, classes) float32`` probabilities.
+    Adam (torch's update, L2 weight decay) on the cross-entropy of ``batch`` samples a step;
+    returns ``predict(x) -> (M, classes) float32`` probabilities.
 
-    One torch thread: a few hundred small steps run several times faster on one core than with
-    threads that wait for each other (and the app's other threads keep the second core)."""
-    import torch
-
-    mean = x.mean(axis=0)
-    scale = x.std(axis=0) + 1e-6
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        generator = torch.Generator().manual_seed(config.seed)
-        torch.manual_seed(config.seed)
-        xt = torch.from_numpy(((x - mean) / scale).astype(np.float32))
-        yt = torch.from_numpy(y.astype(np.int64))
-        net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], config.hidden), torch.nn.ReLU(),
-                                  torch.nn.Linear(config.hidden, config.hidden), torch.nn.ReLU(),
-                                  torch.nn.Linear(config.hidden, classes))
-        optimiser = torch.optim.Adam(net.parameters(), lr=config.learning_rate, weight_decay=1e-4)
-        for _ in range(config.steps):
-            batch = torch.randint(0, len(xt), (min(config.batch, len(xt)),), generator=generator)
-            loss = torch.nn.functional.cross_entropy(net(xt[batch]), yt[batch])
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-        net.eval()
-    finally:
-        torch.set_num_threads(threads)
+    In numpy, gradients by hand: at this size each step is a dozen small products, and numpy
+    calls cost a fraction of an autograd step's overhead (and no torch import on first use)."""
+    rng = np.random.default_rng(config.seed)
+    mean, scale = x.mean(axis=0), x.std(axis=0) + 1e-6
+    xs = ((x - mean) / scale).astype(np.float32)
+    sizes = (x.shape[1], config.hidden, config.hidden, classes)
+    shapes = [s for fan_in, fan_out in zip(sizes[:-1], sizes[1:]) for s in ((fan_in, fan_out), (fan_out,))]
+    bounds = [1.0 / np.sqrt(fan_in) for fan_in in sizes[:-1] for _ in (0, 1)]  # torch.nn.Linear's initial ranges
+    flat = np.concatenate([rng.uniform(-b, b, shape).ravel() for b, shape in zip(bounds, shapes)]).astype(np.float32)
+    ends = np.cumsum([int(np.prod(shape)) for shape in shapes])
+    params = [flat[end - int(np.prod(shape)):end].reshape(shape) for end, shape in zip(ends, shapes)]  # views
+    first, second = np.zeros_like(flat), np.zeros_like(flat)  # Adam's moments, one array for all parameters
+    batch = min(config.batch, len(xs))
+    for step in range(1, config.steps + 1):
+        pick = rng.integers(0, len(xs), batch)
+        g = np.concatenate([g.ravel() for g in _gradients(params, xs[pick], y[pick])])
+        g += 1e-4 * flat
+        first *= 0.9
+        first += 0.1 * g
+        second *= 0.999
+        second += 0.001 * g * g
+        step_size = config.learning_rate / (1 - 0.9 ** step)
+        flat -= step_size * first / (np.sqrt(second / (1 - 0.999 ** step)) + 1e-8)
 
     def predict(rows: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            logits = net(torch.from_numpy(((rows - mean) / scale).astype(np.float32)))
-            return torch.softmax(logits, dim=1).numpy()
+        return _forward(params, ((rows - mean) / scale).astype(np.float32))[2]
 
     return predict
+
+
+def _gradients(params: list, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The gradients of the mean cross-entropy of rows ``x`` with classes ``y`` by each parameter."""
+    h1, h2, d3 = _forward(params, x)
+    _, _, w2, _, w3, _ = params
+    d3[np.arange(len(y)), y] -= 1.0  # at the logits: softmax - one-hot
+    d3 /= len(y)
+    d2 = (d3 @ w3.T) * (h2 > 0)
+    d1 = (d2 @ w2.T) * (h1 > 0)
+    ones = np.ones(len(y), x.dtype)  # ones @ d: a column sum, several times faster than d.sum(0)
+    return x.T @ d1, ones @ d1, h1.T @ d2, ones @ d2, h2.T @ d3, ones @ d3
+
+
+def _forward(params: list, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The perceptron's two hidden activations and its softmax probabilities for rows ``x``."""
+    w1, b1, w2, b2, w3, b3 = params
+    h1 = np.maximum(x @ w1 + b1, 0)
+    h2 = np.maximum(h1 @ w2 + b2, 0)
+    z = h2 @ w3 + b3
+    z -= z.max(axis=1, keepdims=True)
+    np.exp(z, out=z)
+    z /= z.sum(axis=1, keepdims=True)
+    return h1, h2, z
 
 
 def _smoothed(prepared: PreparedScan, probs: np.ndarray, labelled: np.ndarray, config: SuggestConfig) -> np.ndarray:

@@ -42,6 +42,7 @@ from .prepared import PreparedScan, check_preset
 from .propagation import keyframe_points, propagate_scan
 from .history import Edit
 from .session import Segmenter, Session
+from .suggest import warm_up
 
 if TYPE_CHECKING:
     from .prelabel import Prelabeler
@@ -317,7 +318,8 @@ class Workspace:
             return any(p.stage == "encoding" for p in self._preparation.values())
 
     def prepare(self, i: int) -> Preparation:
-        """Open frame ``i``, build its image and prompt geometry and encode its SAM windows (blocking).
+        """Open frame ``i``, build its image and prompt geometry, encode its SAM windows, then
+        compute what its first suggestions need (``annotator.suggest.warm_up``) (blocking).
 
         A failure is kept as the frame's ``Preparation`` (stage ``failed``, one-line error)
         and returned, not raised: the app shows it in the tab.
@@ -352,6 +354,8 @@ class Workspace:
                 done.add(k)
                 n = len(done)
                 self._set_stage(i, "encoding" if n < len(views) else "ready", n, len(views))
+            if not self._closing.is_set():  # then what the first suggestions would wait for
+                warm_up(session.prepared)
         except Exception as exc:  # shown to the user, never swallowed
             self._fail(i, exc)
         return self.preparation(i)

@@ -5,8 +5,9 @@ connected regions of each class (range image, 8-connected), less their boundary 
 (``--erode`` pixels, a person's accept is rarely exact at the edges), are the labels; the model
 suggests the rest. Reported per scan (with its fit / report role from ``bench/splits.py``):
 accuracy of the suggestions over the rest's non-void points, and at confidence 0.5 and 0.8 the
-share of the rest suggested and how much of it is right; the time of one ``suggest`` call
-(features cached, as in the app after the first call; the first call's feature time apart).
+share of the rest suggested and how much of it is right; the median time of ``--repeat``
+``suggest`` calls after ``warm_up`` (the scan's features and affinities), as in the app, which
+warms each frame it prepares; the warm-up's time apart.
 
     .venv/bin/python bench/suggest.py [--only rellis] [--seed-regions 1] [--erode 2] [--set steps=600]
 """
@@ -24,8 +25,7 @@ from _protocol import boundary_distance, load_scans
 from splits import role
 
 from annotator.regions import mask_components
-from annotator.scan_geometry import ScanGeometry
-from annotator.suggest import SuggestConfig, suggest
+from annotator.suggest import SuggestConfig, suggest, warm_up
 
 
 def seed_labels(bs, regions: int, erode: float) -> np.ndarray:
@@ -55,6 +55,7 @@ def main() -> None:
     ap.add_argument("--seed-regions", type=int, default=1, help="largest regions of each class that are labelled")
     ap.add_argument("--erode", type=float, default=2.0, help="boundary pixels of each region left unlabelled")
     ap.add_argument("--demo-frames", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=3, help="suggest calls timed per scan (the median is printed)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="a SuggestConfig field")
     args = ap.parse_args()
     config = SuggestConfig()
@@ -65,18 +66,20 @@ def main() -> None:
             ap.error(f"--set {item}: {name!r} is not a number field of SuggestConfig")
         config = dataclasses.replace(config, **{name: kind(text)})
     print(f"{'scan':<22} {'split':<6} {'labelled':>8} {'rest':>6} {'right':>6} {'@0.5 share':>10} {'right':>6} "
-          f"{'@0.8 share':>10} {'right':>6} {'features s':>10} {'suggest s':>9}")
+          f"{'@0.8 share':>10} {'right':>6} {'warm-up s':>10} {'suggest s':>9}")
     for bs in load_scans(args.demo_frames, only=args.only):
         if bs.name.startswith("kitti"):
             continue
         labels = seed_labels(bs, args.seed_regions, args.erode)
         t = time.perf_counter()
-        ScanGeometry.of(bs.prepared).point_features  # noqa: B018 - computed once per scan
-        ScanGeometry.of(bs.prepared).affinity  # noqa: B018
-        features_s = time.perf_counter() - t
-        t = time.perf_counter()
-        s = suggest(bs.prepared, labels, config)
-        suggest_s = time.perf_counter() - t
+        warm_up(bs.prepared)  # as the app does when it prepares a frame
+        warm_s = time.perf_counter() - t
+        times = []
+        for _ in range(args.repeat):  # the machine is noisy: the median of a few calls
+            t = time.perf_counter()
+            s = suggest(bs.prepared, labels, config)
+            times.append(time.perf_counter() - t)
+        suggest_s = float(np.median(times))
         rest = bs.labelled & (labels == 0)
         gt = (bs.gt & 0xFFFF).astype(np.int64)
         right = s.labels.astype(np.int64) == gt
@@ -86,7 +89,7 @@ def main() -> None:
             cells += [taken.sum() / max(1, rest.sum()), right[taken].mean() if taken.any() else 0.0]
         print(f"{bs.name:<22} {role(bs.name):<6} {int((labels > 0).sum()):>8} {int(rest.sum()):>6} "
               f"{right[rest].mean():>6.3f} {cells[0]:>10.3f} {cells[1]:>6.3f} {cells[2]:>10.3f} {cells[3]:>6.3f} "
-              f"{features_s:>10.2f} {suggest_s:>9.2f}")
+              f"{warm_s:>10.2f} {suggest_s:>9.2f}")
         sys.stdout.flush()
 
 

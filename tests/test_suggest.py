@@ -106,3 +106,38 @@ def test_the_ground_splits_by_surface(demo):
         region = stuff.regions == best
         assert best > 0 and (region & patch).sum() / region.sum() > 0.9, cls  # the region is that class
         assert (region & patch).sum() / patch.sum() > 0.5, cls  # and holds most of it
+
+
+def test_warm_up_computes_what_the_first_suggestions_read(demo):
+    """After ``warm_up`` a scan's features and affinities are there: the first ``suggest`` computes neither."""
+    from annotator.scan_geometry import pixel_affinity, point_features
+    from annotator.suggest import warm_up
+
+    _, _, out = demo
+    scan = load_scan(out / "sequences" / "00" / "velodyne" / "000000.bin")
+    prepared = PreparedScan(scan)
+    warm_up(prepared)
+    for what in (point_features, pixel_affinity):
+        prepared.derived((what,), lambda: pytest.fail(f"{what.__name__} computed again after warm_up"))
+
+
+def test_the_perceptrons_gradients_match_finite_differences():
+    """The suggestion model's hand-written backward pass against central differences of its loss."""
+    from annotator.suggest import _forward, _gradients
+
+    rng = np.random.default_rng(3)
+    shapes = [(3, 5), (5,), (5, 4), (4,), (4, 3), (3,)]
+    params = [rng.normal(size=shape) for shape in shapes]
+    x, y = rng.normal(size=(7, 3)), rng.integers(0, 3, 7)
+
+    def loss(ps):
+        return -np.mean(np.log(_forward(ps, x)[2][np.arange(len(y)), y]))
+
+    for k, grad in enumerate(_gradients(params, x, y)):
+        numeric = np.zeros_like(params[k])
+        for i in np.ndindex(params[k].shape):
+            for sign in (1, -1):
+                shifted = [p.copy() for p in params]
+                shifted[k][i] += sign * 1e-6
+                numeric[i] += sign * loss(shifted) / 2e-6
+        np.testing.assert_allclose(grad, numeric, atol=1e-6, err_msg=f"parameter {k}")
