@@ -21,9 +21,11 @@ the budget (120 actions) it repeats:
    more; one key); a region that is a patch of an object already half right (a fix: a click's
    masks go for the whole object) or that fills 70 % of its bounding box on the range image (a
    thing) gets a SAM box instead of clicks (``Prompt.set_box``: its two corners a pixel round
-   the region, 2 actions; the best of the top 4 for the region's wrong points picked as above),
-   and so does a region whose click accept was undone; the polygon comes when the box's accept
-   gains less than half the region too (undone: 1). After every accept, when the suggestions
+   the region, 2 actions; the best of the top 4 for the region's wrong points picked as above).
+   ``ours`` judges an accept by its preview, as a person does: a click's or a box's mask whose
+   preview gains less than half the region is not accepted (no accept, no undo); the region then
+   gets a box after its clicks, and when the box fails too the labeller moves on to the next region
+   (no polygon: ten actions for a region SAM could not get). After every accept, when the suggestions
    preview (``Session.suggest()``) is right on at least 80 % of the points it would fill at the
    lowest confidence slider level of 0.3-0.9 that is (moving the slider from where it is: 1),
    it accepts them (one key), else each class of them at its lowest such level (the class
@@ -167,7 +169,7 @@ class Labeller:
                 self.polygons(pix, cls, size)
             elif self.workflow == "ours" and (self.is_fix(pix, cls) or self.fills_box(pix)):  # a box first
                 if not self.boxed(pix, cls, size):
-                    self.polygons(pix, cls, size)
+                    self.move_on(pix)
             else:
                 self.clicks(pix, cls, size)
             if self.workflow == "ours":
@@ -225,16 +227,26 @@ class Labeller:
                 mask = prompt.click(int(proj.owner[rr, cc]), positive=positive)
                 self.spend(1, f"{'positive' if positive else 'negative'} click")
                 mask = self.maybe_choose(prompt, mask, obj)
+            if self.workflow == "ours" and self.preview_gain(mask, cls) < 0.5 * size:
+                self.run.steps.append("    (the preview gains less than half the region: not accepted)")
+                if not self.boxed(pix, cls, size):
+                    self.move_on(pix)
+                return
             before = int(self.right().sum())
             self.assign(mask, cls, "accept")
             gained = int(self.right().sum()) - before
             if gained < 0.5 * size:
                 session.undo()
                 self.spend(1, f"undo (gained {gained} of {size})")
-                if not (self.workflow == "ours" and self.boxed(pix, cls, size)):
-                    self.polygons(pix, cls, size)
+                self.polygons(pix, cls, size)
         finally:
             prompt.close()
+
+    def move_on(self, pix: np.ndarray) -> None:
+        """``ours``: leave a region no click or box gets (a polygon round it costs ten actions for a
+        few hundred points; the next region is the better use of them)."""
+        self.given_up |= pix
+        self.run.steps.append("    (moved on to the next region)")
 
     def is_fix(self, pix: np.ndarray, cls: int) -> bool:
         """Whether the region is a patch of an object that is ``FIX_RIGHT`` right already (a click's
@@ -254,8 +266,8 @@ class Labeller:
     def boxed(self, pix: np.ndarray, cls: int, size: int) -> bool:
         """``ours``: a SAM box round the region (its two corners on the range image, a pixel out);
         the labeller picks among the top candidates for the region's wrong points (the object's
-        right ones do not count) and accepts; when that gains less than half the region, undoes it.
-        Returns whether the region was done. A region across the seam gets no box."""
+        right ones do not count) and accepts unless the preview gains less than half the region.
+        Returns whether it accepted. A region across the seam gets no box."""
         box = bounding_box(pix)
         if box is None:
             return False
@@ -271,14 +283,11 @@ class Labeller:
             right = self.right()
             todo = self.proj.points_in(pix) & (self.gt == cls) & ~right
             mask = self.maybe_choose(prompt, mask, todo, self.counted & ~((self.gt == cls) & right))
-            before = int(right.sum())
+            if self.preview_gain(mask, cls) < 0.5 * size:
+                self.run.steps.append("    (the preview gains less than half the region: not accepted)")
+                return False
             self.assign(mask, cls, "accept")
-            gained = int(self.right().sum()) - before
-            if gained >= 0.5 * size:
-                return True
-            self.session.undo()
-            self.spend(1, f"undo (gained {gained} of {size})")
-            return False
+            return True
         finally:
             prompt.close()
 
@@ -295,8 +304,8 @@ class Labeller:
         self.spend(1, f"pick candidate {best + 1} ({prompt.candidates[best].label}, IoU {ious[0]:.2f} -> {ious[best]:.2f})")
         return prompt.choose(best)
 
-    def assign(self, mask: np.ndarray, cls: int, what: str) -> None:
-        """Label ``mask`` as ``cls`` with protection on or off, whichever leaves more points right."""
+    def preview_scores(self, mask: np.ndarray, cls: int) -> dict[bool, int]:
+        """Points right after labelling ``mask`` as ``cls``, with protection off and on (what the preview shows)."""
         labels = self.session.labels
         score = {}
         for protect in (False, True):
@@ -304,6 +313,15 @@ class Labeller:
             take = mask & ((semantic_of(labels) == 0) if protect else True)
             trial[take] = cls
             score[protect] = int(self.right(trial).sum())
+        return score
+
+    def preview_gain(self, mask: np.ndarray, cls: int) -> int:
+        """Points an accept of ``mask`` as ``cls`` would make right, with the better protection."""
+        return max(self.preview_scores(mask, cls).values()) - int(self.right().sum())
+
+    def assign(self, mask: np.ndarray, cls: int, what: str) -> None:
+        """Label ``mask`` as ``cls`` with protection on or off, whichever leaves more points right."""
+        score = self.preview_scores(mask, cls)
         protect = score[True] > score[False] if score[True] != score[False] else self.protect
         if self.current_class != cls:
             self.current_class = cls

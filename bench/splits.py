@@ -59,6 +59,8 @@ CHOSEN_ON: dict[str, tuple[str, ...]] = {
     "suggest": ("rellis/000104", "demo/000000", "demo/000001"),
     # the effort bench's ours labeller: when it draws a SAM box first (FIX_RIGHT, BOX_FILL in bench/effort.py)
     "effort.box_rule": ("rellis/000104", "demo/000000", "demo/000001"),
+    # ... and when it moves on from a region instead of drawing a polygon round it (``Labeller.move_on``)
+    "effort.move_on": ("rellis/000104", "demo/000000", "demo/000001"),
     # propagation gates (bench/autolabel.py runs on demo seed 3 only to report)
     "propagation": ("demo/000000",),
 }
