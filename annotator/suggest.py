@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
+from threadpoolctl import threadpool_limits
 
 from .core.labels import semantic_of
 from .prepared import PreparedScan
@@ -183,7 +184,9 @@ def _fit(x: np.ndarray, y: np.ndarray, classes: int, config: SuggestConfig):
     returns ``predict(x) -> (M, classes) float32`` probabilities.
 
     In numpy, gradients by hand: at this size each step is a dozen small products, and numpy
-    calls cost a fraction of an autograd step's overhead (and no torch import on first use)."""
+    calls cost a fraction of an autograd step's overhead (and no torch import on first use).
+    One BLAS thread: threads for products this small only wait for each other, and they spin
+    against whatever else holds the cores (SAM encoding a scan) for many times the work."""
     rng = np.random.default_rng(config.seed)
     mean, scale = x.mean(axis=0), x.std(axis=0) + 1e-6
     xs = ((x - mean) / scale).astype(np.float32)
@@ -193,23 +196,30 @@ def _fit(x: np.ndarray, y: np.ndarray, classes: int, config: SuggestConfig):
     flat = np.concatenate([rng.uniform(-b, b, shape).ravel() for b, shape in zip(bounds, shapes)]).astype(np.float32)
     ends = np.cumsum([int(np.prod(shape)) for shape in shapes])
     params = [flat[end - int(np.prod(shape)):end].reshape(shape) for end, shape in zip(ends, shapes)]  # views
-    first, second = np.zeros_like(flat), np.zeros_like(flat)  # Adam's moments, one array for all parameters
     batch = min(config.batch, len(xs))
-    for step in range(1, config.steps + 1):
-        pick = rng.integers(0, len(xs), batch)
-        g = np.concatenate([g.ravel() for g in _gradients(params, xs[pick], y[pick])])
-        g += 1e-4 * flat
-        first *= 0.9
-        first += 0.1 * g
-        second *= 0.999
-        second += 0.001 * g * g
-        step_size = config.learning_rate / (1 - 0.9 ** step)
-        flat -= step_size * first / (np.sqrt(second / (1 - 0.999 ** step)) + 1e-8)
+    with threadpool_limits(1, user_api="blas"):
+        _train(flat, params, xs, y, batch, config, rng)
 
     def predict(rows: np.ndarray) -> np.ndarray:
         return _forward(params, ((rows - mean) / scale).astype(np.float32))[2]
 
     return predict
+
+
+def _train(flat: np.ndarray, params: list, xs: np.ndarray, y: np.ndarray, batch: int, config: SuggestConfig,
+           rng: np.random.Generator) -> None:
+    """``config.steps`` Adam steps on ``flat`` (``params`` are views of it) in place, ``batch`` rows a step."""
+    avg_grad, avg_square = np.zeros_like(flat), np.zeros_like(flat)  # Adam's moments, one array for all parameters
+    for step in range(1, config.steps + 1):
+        pick = rng.integers(0, len(xs), batch)
+        g = np.concatenate([part.ravel() for part in _gradients(params, xs[pick], y[pick])])
+        g += 1e-4 * flat  # weight decay
+        avg_grad *= 0.9
+        avg_grad += 0.1 * g
+        avg_square *= 0.999
+        avg_square += 0.001 * g * g
+        step_size = config.learning_rate / (1 - 0.9 ** step)
+        flat -= step_size * avg_grad / (np.sqrt(avg_square / (1 - 0.999 ** step)) + 1e-8)  # the views in params too
 
 
 def _gradients(params: list, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, ...]:
