@@ -45,6 +45,9 @@ class SuggestConfig:
         per_class: training samples drawn per class (with replacement when it has fewer).
         smoothing_steps: mean-field steps on the range image (0: none).
         smoothing_weight: how much the neighbours count against the point's own evidence.
+        blas_threads: BLAS threads for the perceptron's products (``bench/suggest.py --busy``:
+            with another process on a core, two threads wait on each other for several times
+            the work of one).
         novelty_scale: a point unlike every labelled sample is not confidently any of their
             classes: the confidence is multiplied by exp(-d^2 / 2 s^2), d the point's distance to
             the nearest training sample in standard deviations of the training features, s this
@@ -61,6 +64,7 @@ class SuggestConfig:
     smoothing_steps: int = 10
     smoothing_weight: float = 3.0
     novelty_scale: float = 2.0
+    blas_threads: int = 1
     seed: int = 0
 
 
@@ -185,8 +189,8 @@ def _fit(x: np.ndarray, y: np.ndarray, classes: int, config: SuggestConfig):
 
     In numpy, gradients by hand: at this size each step is a dozen small products, and numpy
     calls cost a fraction of an autograd step's overhead (and no torch import on first use).
-    One BLAS thread: threads for products this small only wait for each other, and they spin
-    against whatever else holds the cores (SAM encoding a scan) for many times the work."""
+    ``config.blas_threads`` (1): more threads for products this small spin against whatever
+    else holds the cores (SAM encoding a scan)."""
     rng = np.random.default_rng(config.seed)
     mean, scale = x.mean(axis=0), x.std(axis=0) + 1e-6
     xs = ((x - mean) / scale).astype(np.float32)
@@ -197,7 +201,7 @@ def _fit(x: np.ndarray, y: np.ndarray, classes: int, config: SuggestConfig):
     ends = np.cumsum([int(np.prod(shape)) for shape in shapes])
     params = [flat[end - int(np.prod(shape)):end].reshape(shape) for end, shape in zip(ends, shapes)]  # views
     batch = min(config.batch, len(xs))
-    with threadpool_limits(1, user_api="blas"):
+    with threadpool_limits(config.blas_threads, user_api="blas"):
         _train(flat, params, xs, y, batch, config, rng)
 
     def predict(rows: np.ndarray) -> np.ndarray:

@@ -39,7 +39,9 @@ keyframes every ``--keyframes`` frames would: keyframe 0 from scratch, each late
 starting from the previous one's labels carried to it (``Workspace.propagate``, one action), both
 by the ``ours`` labeller to 95 %; the frames between take the keyframes' labels as batch
 propagation does (``annotator.propagation.propagate_scan``, nearer keyframe first, no action) and
-the labeller fixes those still below 95 %. Reported: actions per keyframe and per frame. Reported per scan and workflow: actions to 80/90/95 %, accuracy
+the labeller fixes those still below 95 %. With ``--chain`` every frame instead starts from the
+one before it, labelled to 95 % and carried with the app's "Propagate to next scan" (one action).
+Reported: actions per keyframe and per frame. Reported per scan and workflow: actions to 80/90/95 %, accuracy
 after 10/30/60 actions, mIoU at the end, and per-class IoU after 30 actions. Scans and their
 roles (fit / report) come from ``bench/splits.py``.
 
@@ -505,6 +507,8 @@ def sequence(args, segmenter) -> None:
         actions[i], accuracy[i] = run.curve[-1][0], run.curve[-1][1]
         print(f"  frame {i}: {actions[i]} actions, accuracy {accuracy[i]:.3f}", file=sys.stderr)
 
+    if args.chain:
+        return chain(ws, bench_scan, label, actions, accuracy, carried_accuracy)
     for n, k in enumerate(keys):
         if n:
             ws.propagate(keys[n - 1], k)  # the person's one action: carry the last keyframe here
@@ -526,15 +530,43 @@ def sequence(args, segmenter) -> None:
             label(i, 0)
         else:
             actions[i], accuracy[i] = 0, carried_accuracy[i]
+    bound = {}  # what the same propagation gives from keyframes labelled exactly (the ground truth)
+    for i in range(len(ws)):
+        if i not in keys:
+            nearer = sorted(keys, key=lambda k: abs(k - i))[:2]
+            truth = [keyframe_points(ws.session(k).scan.points, ws.session(k).scan.valid,
+                                     bench_scan(k).gt.astype(np.uint32), ws.dataset.pose(k)) for k in nearer]
+            s = ws.session(i)
+            got, _ = propagate_scan(truth, s.scan.points, s.scan.valid, ws.dataset.pose(i))
+            bs = bench_scan(i)
+            bound[i] = float(np.mean((semantic_of(got) == bs.gt)[bs.labelled]))
     ws.close()
+    print_sequence(len(ws), keys, actions, accuracy, carried_accuracy)
+    print("| from true keyframes | " + " | ".join(f"{bound[i]:.3f}" if i in bound else "" for i in range(len(ws))) + " | |")
+
+
+def chain(ws, bench_scan, label, actions: dict, accuracy: dict, carried_accuracy: dict) -> None:
+    """``--chain``: frame 0 from scratch; every later frame starts from the one before, labelled
+    to 95 % and carried with the app's "Propagate to next scan" (``Workspace.propagate_next``, 1 action)."""
+    for i in range(len(ws)):
+        if i:
+            ws.propagate_next(i - 1)
+            carried_accuracy[i] = Labeller(bench_scan(i), ws.session(i), "ours", 0).accuracy()
+            print(f"  frame {i}: carried from {i - 1}, accuracy {carried_accuracy[i]:.3f}", file=sys.stderr)
+        label(i, 1 if i else 0)
+    ws.close()
+    print_sequence(len(ws), [0], actions, accuracy, carried_accuracy)
+
+
+def print_sequence(frames: int, keys: list[int], actions: dict, accuracy: dict, carried_accuracy: dict) -> None:
     total = sum(actions.values())
-    print(f"| frame | {' | '.join(str(i) for i in range(len(ws)))} | per frame |")
-    print(f"|---|{'---|' * len(ws)}---|")
-    print("| keyframe | " + " | ".join("yes" if i in keys else "" for i in range(len(ws))) + " | |")
-    print("| actions | " + " | ".join(str(actions[i]) for i in range(len(ws))) + f" | {total / len(ws):.2f} |")
+    print(f"| frame | {' | '.join(str(i) for i in range(frames))} | per frame |")
+    print(f"|---|{'---|' * frames}---|")
+    print("| keyframe | " + " | ".join("yes" if i in keys else "" for i in range(frames)) + " | |")
+    print("| actions | " + " | ".join(str(actions[i]) for i in range(frames)) + f" | {total / frames:.2f} |")
     print("| carried | " + " | ".join(f"{carried_accuracy[i]:.3f}" if i in carried_accuracy else ""
-                                      for i in range(len(ws))) + " | |")
-    print("| accuracy | " + " | ".join(f"{accuracy[i]:.3f}" for i in range(len(ws))) + " | |")
+                                      for i in range(frames)) + " | |")
+    print("| accuracy | " + " | ".join(f"{accuracy[i]:.3f}" for i in range(frames)) + " | |")
 
 
 def main() -> None:
@@ -549,6 +581,8 @@ def main() -> None:
     ap.add_argument("--sequence", action="store_true", help="a demo sequence with keyframes (see above)")
     ap.add_argument("--frames", type=int, default=10, help="with --sequence: frames of the sequence")
     ap.add_argument("--keyframes", type=int, default=5, help="with --sequence: keyframe spacing")
+    ap.add_argument("--chain", action="store_true",
+                    help="with --sequence: each frame carried from the one before instead (see above)")
     args = ap.parse_args()
     workflows = args.workflows.split(",")
     unknown = set(workflows) - set(WORKFLOWS)

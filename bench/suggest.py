@@ -9,13 +9,18 @@ share of the rest suggested and how much of it is right; the median time of ``--
 ``suggest`` calls after ``warm_up`` (the scan's features and affinities), as in the app, which
 warms each frame it prepares; the warm-up's time apart.
 
-    .venv/bin/python bench/suggest.py [--only rellis] [--seed-regions 1] [--erode 2] [--set steps=600]
+    .venv/bin/python bench/suggest.py [--only rellis] [--seed-regions 1] [--erode 2] [--set steps=600] [--busy]
+
+``--busy``: the timing with another process keeping one core busy, and the same with 2 BLAS
+threads (``SuggestConfig.blas_threads``) beside it, with their ratio.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import subprocess
 import sys
 import time
 
@@ -49,6 +54,31 @@ def seed_labels(bs, regions: int, erode: float) -> np.ndarray:
     return labels
 
 
+def timed(prepared, labels: np.ndarray, config: SuggestConfig, repeat: int):
+    """The suggestions and the median seconds of ``repeat`` calls (the machine is noisy)."""
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        s = suggest(prepared, labels, config)
+        times.append(time.perf_counter() - t)
+    return s, float(np.median(times))
+
+
+@contextlib.contextmanager
+def busy_core(on: bool):
+    """With ``on``, another process keeps one core busy meanwhile (as SAM encoding does in the app)."""
+    if not on:
+        yield
+        return
+    spin = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.5)
+        yield
+    finally:
+        spin.kill()
+        spin.wait()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--only", help="substring of the scan names to run")
@@ -56,6 +86,8 @@ def main() -> None:
     ap.add_argument("--erode", type=float, default=2.0, help="boundary pixels of each region left unlabelled")
     ap.add_argument("--demo-frames", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=3, help="suggest calls timed per scan (the median is printed)")
+    ap.add_argument("--busy", action="store_true",
+                    help="time with another process on one core, and again with 2 BLAS threads (the ratio)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="a SuggestConfig field")
     args = ap.parse_args()
     config = SuggestConfig()
@@ -66,7 +98,8 @@ def main() -> None:
             ap.error(f"--set {item}: {name!r} is not a number field of SuggestConfig")
         config = dataclasses.replace(config, **{name: kind(text)})
     print(f"{'scan':<22} {'split':<6} {'labelled':>8} {'rest':>6} {'right':>6} {'@0.5 share':>10} {'right':>6} "
-          f"{'@0.8 share':>10} {'right':>6} {'warm-up s':>10} {'suggest s':>9}")
+          f"{'@0.8 share':>10} {'right':>6} {'warm-up s':>10} {'suggest s':>9}"
+          + (f" {'2 BLAS s':>10} {'ratio':>6}" if args.busy else ""))
     for bs in load_scans(args.demo_frames, only=args.only):
         if bs.name.startswith("kitti"):
             continue
@@ -74,12 +107,10 @@ def main() -> None:
         t = time.perf_counter()
         warm_up(bs.prepared)  # as the app does when it prepares a frame
         warm_s = time.perf_counter() - t
-        times = []
-        for _ in range(args.repeat):  # the machine is noisy: the median of a few calls
-            t = time.perf_counter()
-            s = suggest(bs.prepared, labels, config)
-            times.append(time.perf_counter() - t)
-        suggest_s = float(np.median(times))
+        with busy_core(args.busy):
+            s, suggest_s = timed(bs.prepared, labels, config, args.repeat)
+            if args.busy:
+                _, two_s = timed(bs.prepared, labels, dataclasses.replace(config, blas_threads=2), args.repeat)
         rest = bs.labelled & (labels == 0)
         gt = (bs.gt & 0xFFFF).astype(np.int64)
         right = s.labels.astype(np.int64) == gt
@@ -89,7 +120,7 @@ def main() -> None:
             cells += [taken.sum() / max(1, rest.sum()), right[taken].mean() if taken.any() else 0.0]
         print(f"{bs.name:<22} {role(bs.name):<6} {int((labels > 0).sum()):>8} {int(rest.sum()):>6} "
               f"{right[rest].mean():>6.3f} {cells[0]:>10.3f} {cells[1]:>6.3f} {cells[2]:>10.3f} {cells[3]:>6.3f} "
-              f"{warm_s:>10.2f} {suggest_s:>9.2f}")
+              f"{warm_s:>10.2f} {suggest_s:>9.2f}" + (f" {two_s:>10.2f} {two_s / suggest_s:>6.2f}" if args.busy else ""))
         sys.stdout.flush()
 
 
