@@ -355,10 +355,19 @@ class Workspace:
                 n = len(done)
                 self._set_stage(i, "encoding" if n < len(views) else "ready", n, len(views))
             if not self._closing.is_set():  # then what the first suggestions would wait for
-                warm_up(session.prepared)
+                self._warm_suggestions(session)
         except Exception as exc:  # shown to the user, never swallowed
             self._fail(i, exc)
         return self.preparation(i)
+
+    @staticmethod
+    def _warm_suggestions(session: Session) -> None:
+        """``annotator.suggest.warm_up`` for a prepared frame; a failure there is not the frame's
+        (it is ready to label): it is logged, and the suggestions' own round reports it when asked."""
+        try:
+            warm_up(session.prepared)
+        except Exception:
+            traceback.print_exc()
 
     def focus(self, i: int, column: float) -> None:
         """Encode next the SAM window of frame ``i`` holding range image ``column`` (where a person clicked)."""

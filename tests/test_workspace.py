@@ -147,6 +147,37 @@ def test_preparation_reports_errors(tmp_path):
     assert failed.stage == "failed" and "000001.bin" in failed.error
 
 
+class WindowedSegmenter(DiskSegmenter):
+    """DiskSegmenter with one SAM window to encode (nothing to compute), as the real one has several."""
+
+    def windows(self, prepared, preset):
+        return type("Windows", (), {"views": [None]})()
+
+    def encode_order(self, prepared, preset, near_column=None):
+        return iter([0])
+
+    def encode_view(self, prepared, preset, k, cancel=None):
+        return None
+
+
+def test_preparation_warms_the_suggestions_and_survives_their_failure(tmp_path, monkeypatch):
+    """After its SAM windows a prepared frame has its suggestion features; when computing them
+    fails the frame is ready all the same (the suggestions report their own failure when asked)."""
+    import annotator.workspace as workspace
+    from annotator.scan_geometry import point_features
+
+    ws = Workspace(_scans(tmp_path / "scans", n=2), labels_dir=tmp_path / "labels", segmenter=WindowedSegmenter())
+    assert ws.prepare(0).stage == "ready"
+    ws.session(0).prepared.derived((point_features,), lambda: pytest.fail("computed again after prepare"))
+
+    def broken(prepared):
+        raise RuntimeError("no features today")
+
+    monkeypatch.setattr(workspace, "warm_up", broken)
+    assert ws.prepare(1).stage == "ready"
+    ws.close()
+
+
 def test_prepared_scan_computes_each_item_once(kitti_bin):
     from annotator.io import load_scan
 
