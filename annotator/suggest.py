@@ -45,9 +45,10 @@ class SuggestConfig:
         per_class: training samples drawn per class (with replacement when it has fewer).
         smoothing_steps: mean-field steps on the range image (0: none).
         smoothing_weight: how much the neighbours count against the point's own evidence.
-        blas_threads: BLAS threads for the perceptron's products (``bench/suggest.py --busy``:
-            with another process on a core, two threads wait on each other for several times
-            the work of one).
+        blas_threads: BLAS threads for the perceptron's products (``bench/suggest.py --busy``
+            compares: with another process on a core, more threads wait on each other). The
+            limit holds for the whole process while a model trains; the prediction, one pass of
+            larger products, keeps BLAS's own.
         novelty_scale: a point unlike every labelled sample is not confidently any of their
             classes: the confidence is multiplied by exp(-d^2 / 2 s^2), d the point's distance to
             the nearest training sample in standard deviations of the training features, s this
