@@ -530,7 +530,18 @@ def sequence(args, segmenter) -> None:
             label(i, 0)
         else:
             actions[i], accuracy[i] = 0, carried_accuracy[i]
-    bound = {}  # what the same propagation gives from keyframes labelled exactly (the ground truth)
+    bound = from_true_keyframes(ws, keys, bench_scan)
+    ws.close()
+    print_sequence(len(ws), keys, actions, accuracy, carried_accuracy)
+    print("| from true keyframes | " + " | ".join(f"{bound[i]:.3f}" if i in bound else "" for i in range(len(ws))) + " | |")
+
+
+def from_true_keyframes(ws, keys: list[int], bench_scan) -> dict[int, float]:
+    """Frame -> the accuracy the same propagation gives it from keyframes labelled exactly
+    (their ground truth): what the frames between keyframes cost when the keyframes are right."""
+    from annotator.propagation import keyframe_points, propagate_scan
+
+    bound = {}
     for i in range(len(ws)):
         if i not in keys:
             nearer = sorted(keys, key=lambda k: abs(k - i))[:2]
@@ -540,9 +551,7 @@ def sequence(args, segmenter) -> None:
             got, _ = propagate_scan(truth, s.scan.points, s.scan.valid, ws.dataset.pose(i))
             bs = bench_scan(i)
             bound[i] = float(np.mean((semantic_of(got) == bs.gt)[bs.labelled]))
-    ws.close()
-    print_sequence(len(ws), keys, actions, accuracy, carried_accuracy)
-    print("| from true keyframes | " + " | ".join(f"{bound[i]:.3f}" if i in bound else "" for i in range(len(ws))) + " | |")
+    return bound
 
 
 def chain(ws, bench_scan, label, actions: dict, accuracy: dict, carried_accuracy: dict) -> None:
