@@ -196,11 +196,13 @@ def _fit(x: np.ndarray, y: np.ndarray, classes: int, config: SuggestConfig):
     mean, scale = x.mean(axis=0), x.std(axis=0) + 1e-6
     xs = ((x - mean) / scale).astype(np.float32)
     sizes = (x.shape[1], config.hidden, config.hidden, classes)
-    shapes = [s for fan_in, fan_out in zip(sizes[:-1], sizes[1:]) for s in ((fan_in, fan_out), (fan_out,))]
-    bounds = [1.0 / np.sqrt(fan_in) for fan_in in sizes[:-1] for _ in (0, 1)]  # torch.nn.Linear's initial ranges
-    flat = np.concatenate([rng.uniform(-b, b, shape).ravel() for b, shape in zip(bounds, shapes)]).astype(np.float32)
-    ends = np.cumsum([int(np.prod(shape)) for shape in shapes])
-    params = [flat[end - int(np.prod(shape)):end].reshape(shape) for end, shape in zip(ends, shapes)]  # views
+    parts = []  # w1, b1, w2, b2, w3, b3 in torch.nn.Linear's initial ranges
+    for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+        bound = 1.0 / np.sqrt(fan_in)
+        parts += [rng.uniform(-bound, bound, (fan_in, fan_out)), rng.uniform(-bound, bound, fan_out)]
+    flat = np.concatenate([p.ravel() for p in parts]).astype(np.float32)
+    pieces = np.split(flat, np.cumsum([p.size for p in parts])[:-1])
+    params = [piece.reshape(p.shape) for piece, p in zip(pieces, parts)]  # views of flat
     batch = min(config.batch, len(xs))
     with threadpool_limits(config.blas_threads, user_api="blas"):
         _train(flat, params, xs, y, batch, config, rng)
@@ -235,7 +237,7 @@ def _gradients(params: list, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, 
     d3 /= len(y)
     d2 = (d3 @ w3.T) * (h2 > 0)
     d1 = (d2 @ w2.T) * (h1 > 0)
-    ones = np.ones(len(y), x.dtype)  # ones @ d: a column sum, several times faster than d.sum(0)
+    ones = np.ones(len(y), x.dtype)  # ones @ d: the column sums as one product (d.sum(0) is slower at this size)
     return x.T @ d1, ones @ d1, h1.T @ d2, ones @ d2, h2.T @ d3, ones @ d3
 
 
