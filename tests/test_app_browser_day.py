@@ -109,7 +109,7 @@ def test_a_class_by_search_an_accept_that_asks_and_counts_with_protection(page, 
     s.assign(protected, PERSON, author="another-tab")  # labelled before: "Protect labelled points" keeps them
     rev = s.revision
     page.keyboard.press("Enter")
-    st = B.wait_status(page, lambda st: st["revision"] > rev)
+    st = B.wait_status(page, lambda st: st["revision"] > rev and st["message"].startswith("accept:"))
     changed = int((mask & (semantic_of(s.labels) == VEHICLE)).sum())
     assert changed == int(mask.sum()) - len(protected)
     assert f"accept: {changed} points labelled vehicle" in st["message"], st["message"]
@@ -334,8 +334,8 @@ def test_candidate_keys_and_the_suggestions_through_the_page(page, app, demo):
     assert st["suggestions"]["revision"] == s.revision
     rev = s.revision
     page.keyboard.press("v")
-    st = B.wait_status(page, lambda st: st["revision"] > rev)
-    assert "labelled as suggested" in st["message"], st["message"]
+    # the edit's own refresh can show the new revision a moment before its message: wait for both
+    B.wait_status(page, lambda st: st["revision"] > rev and "labelled as suggested" in st["message"])
     assert (s.labels[labelled != 0] == labelled[labelled != 0]).all(), "suggestions never overwrite accepted labels"
     assert (s.labels != 0).sum() > (labelled != 0).sum()
     page.keyboard.press("g")
