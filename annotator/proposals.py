@@ -43,6 +43,7 @@ from .core.ontology import Ontology
 from .prepared import PreparedScan, check_preset
 from .regions import mask_iou
 from .scan_geometry import ScanGeometry
+from .suggest import majority_class
 
 if TYPE_CHECKING:
     from .segmenter import SamSegmenter
@@ -252,11 +253,8 @@ def _named(proposals: list[Proposal], suggested: Optional[npt.NDArray[np.uint32]
         return proposals
     out = []
     for p in proposals:
-        votes = np.bincount(np.asarray(suggested, np.int64)[p.indices] & 0xFFFF)
-        votes[0] = 0
-        if votes.size and votes.max() > 0.5 * len(p):
-            p = Proposal(p.indices, p.kind, int(votes.argmax()), p.score, p.refined)
-        out.append(p)
+        name = majority_class(suggested, p.indices)
+        out.append(p if name is None else Proposal(p.indices, p.kind, name, p.score, p.refined))
     return out
 
 

@@ -289,6 +289,19 @@ class Session:
             take = proj.filled & (labels[owner] == 0)
             return np.where(take, cached[1].labels[owner], 0).astype(np.int32)
 
+    def mask_class(self, mask: npt.ArrayLike) -> Optional[int]:
+        """The class the suggestions give most of the mask's unlabelled points (more than half of
+        them), from the latest ``suggest()``, also one made before the last edits; None without
+        suggestions or such a class. What the app chooses for a mask before the person does."""
+        from .suggest import majority_class
+
+        with self._lock:
+            cached, labels = self._suggestions, self.labels
+            if cached is None:
+                return None
+            open_ = self._indices(mask)
+            return majority_class(cached[1].labels, open_[labels[open_] == 0])
+
     def to_points(self, mask2d: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
         """(N,) points of an (H, W) range-image mask, occlusion-aware (``backproject``)."""
         return backproject(mask2d, self.projection, self.prepared.ranges)

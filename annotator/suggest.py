@@ -25,6 +25,8 @@ labelled points get none.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
+
 import numpy as np
 import numpy.typing as npt
 from threadpoolctl import threadpool_limits
@@ -145,6 +147,18 @@ def suggest(prepared: PreparedScan, labels: npt.ArrayLike, config: SuggestConfig
     if config.novelty_scale > 0:
         confidence[todo] *= np.exp(-0.5 * (_novelty(x_all[train], features.values[todo]) / config.novelty_scale) ** 2)
     return Suggestions(out_labels, confidence, tuple(int(c) for c in classes))
+
+
+def majority_class(suggested: npt.ArrayLike, points: npt.ArrayLike) -> Optional[int]:
+    """The semantic id suggested for more than half of ``points`` (indices or an (N,) bool mask
+    into ``suggested``, (N,) suggested ids as ``Suggestions.labels``), or None: no class has them."""
+    picked = np.asarray(suggested, np.uint32)[np.asarray(points)]
+    if not picked.size:
+        return None
+    votes = np.bincount(semantic_of(picked).astype(np.int64))
+    votes[0] = 0
+    best = int(votes.argmax())
+    return best if votes[best] > 0.5 * picked.size else None
 
 
 def warm_up(prepared: PreparedScan) -> None:

@@ -78,6 +78,28 @@ def test_suggestions_never_overwrite_accepted_labels(demo, tmp_path):
     assert edit.size and (semantic_of(s.labels_copy()[edit.indices]) == TREE).all()
 
 
+def test_a_masks_class_is_the_suggestion_of_most_of_its_unlabelled_points(demo, tmp_path):
+    """``Session.mask_class``: None before any suggestions; then the class of a never-labelled
+    grass region; labelled points have no vote, and a mask split half and half has no class."""
+    from annotator.suggest import majority_class
+
+    prepared, truth, _ = demo
+    s = Session(prepared, label_path=tmp_path / "m.label", segmenter=object())
+    grass, tree = _regions(prepared, truth, GRASS), _regions(prepared, truth, TREE)
+    s.assign(grass[0], GRASS, 0)
+    s.assign(tree[0], TREE, 1)
+    assert s.mask_class(grass[1]) is None, "no suggestions made yet"
+    labels, _ = s.suggest()
+    assert s.mask_class(grass[1]) == GRASS and s.mask_class(tree[1]) == TREE
+    assert s.mask_class(grass[0]) is None, "labelled points do not vote"
+    assert s.mask_class(grass[0] | tree[1]) == TREE
+    s.assign(tree[1], TREE, 2)  # after an edit the latest suggestions still count, for the points still open
+    assert s.mask_class(grass[1] | tree[1]) == GRASS
+    assert majority_class(np.array([GRASS, GRASS, TREE, 0], np.uint32), np.arange(4)) is None
+    assert majority_class(np.array([GRASS, GRASS, TREE, 0], np.uint32), np.array([True, True, True, False])) == GRASS
+    assert majority_class(np.zeros(3, np.uint32), np.zeros(3, bool)) is None
+
+
 def test_no_suggestions_from_one_class(demo, tmp_path):
     prepared, truth, _ = demo
     s = Session(prepared, label_path=tmp_path / "c.label", segmenter=object())
