@@ -82,8 +82,8 @@ class FakeGui:
     def add_image(self, image, label=None, **kw) -> Handle:
         return self._add("image", label or f"image{len(self.handles)}", image=image, **kw)
 
-    def add_checkbox(self, label, initial_value) -> Handle:
-        return self._add("checkbox", label, value=initial_value)
+    def add_checkbox(self, label, initial_value, **kw) -> Handle:
+        return self._add("checkbox", label, value=initial_value, **kw)
 
     def add_button(self, label, **kw) -> Handle:
         return self._add("button", label, **kw)

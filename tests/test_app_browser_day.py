@@ -330,8 +330,8 @@ def test_candidate_keys_and_the_suggestions_through_the_page(page, app, demo):
         s.assign(idx[: len(idx) // 3], cls, author=ui.author)
     labelled = s.labels.copy()
     page.keyboard.press("g")
-    st = B.wait_status(page, lambda st: st["suggestions"]["points"] > 0, timeout=120)
-    assert st["suggestions"]["revision"] == s.revision
+    st = B.wait_status(page, lambda st: st["suggestions"]["points"] > 0 and st["suggestions"]["revision"] == s.revision,
+                       timeout=120)  # (those of an older revision, made after the first edit, may come first)
     rev = s.revision
     page.keyboard.press("v")
     # the edit's own refresh can show the new revision a moment before its message: wait for both

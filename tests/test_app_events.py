@@ -809,8 +809,8 @@ def test_suggestions_preview_and_the_keys_that_accept_them(app, demo):
         s.assign(idx[: len(idx) // 3], cls, author=ui.author)
     labelled = s.labels.copy()
     client.press("G")
-    t0 = time.time()
-    while ui.suggested is None and time.time() - t0 < 120:
+    t0 = time.time()  # (those of an older revision, made after the first edit, may come first)
+    while (ui.suggested is None or ui.suggested.revision != s.revision) and time.time() - t0 < 120:
         time.sleep(0.2)
     got = ui.suggested
     assert got is not None and got.revision == s.revision
@@ -843,6 +843,48 @@ def test_suggestions_preview_and_the_keys_that_accept_them(app, demo):
     np.testing.assert_array_equal(s.labels, labelled)
     client.press("G")
     assert ui.suggested is None and ui.status()["suggestions"]["points"] == 0
+
+
+def test_a_mask_takes_the_suggestions_class_unless_one_was_chosen_by_hand(app, demo):
+    """Suggestions made after an edit (hidden or not) give a clicked mask its class; a class the
+    person chose since the last accept stays; after the accept the next mask takes theirs again."""
+    import time
+
+    client, ui = connect(app)
+    s = ui.session
+    truth = semantic_of(_truth(demo))
+
+    def suggestions_made() -> None:
+        t0 = time.time()
+        while (app.suggestions(ui.frame) is None or app.suggestions(ui.frame).revision != s.revision) \
+                and time.time() - t0 < 120:
+            time.sleep(0.2)
+
+    for cls in (GRASS, VEHICLE):  # two classes labelled, in part
+        idx = np.flatnonzero((truth == cls) & s.scan.valid)
+        s.assign(idx[: len(idx) // 3], cls, author="another-tab")
+    assert not ui.suggestions_shown()
+    suggestions_made()
+    grass = (truth == GRASS) & (s.labels == 0) & s.scan.valid
+    ui._gui_mask_class.value = False  # off: no class chosen for the mask
+    ui.add_prompt(_inside(ui, grass))
+    assert s.mask_class(ui.mask) is not None and ui.chosen_class() is None
+    ui.discard()
+    ui._gui_mask_class.value = True
+    ui.add_prompt(_inside(ui, grass))
+    expected = s.mask_class(ui.mask)
+    assert expected in (GRASS, VEHICLE), "the mask's points are mostly suggested as one class"
+    assert ui.chosen_class() == expected and "the suggestions' for most of it" in ui.message, ui.message
+    ui.discard()
+    other = VEHICLE if expected == GRASS else GRASS
+    ui.choose_class(other)  # by hand: the next mask keeps it
+    ui.add_prompt(_inside(ui, grass))
+    assert ui.chosen_class() == other and "suggestions'" not in ui.message
+    ui.accept()
+    assert ui.class_by_hand is False
+    suggestions_made()
+    ui.add_prompt(_inside(ui, (truth == GRASS) & (s.labels == 0) & s.scan.valid))
+    assert ui.chosen_class() == s.mask_class(ui.mask) or s.mask_class(ui.mask) is None
 
 
 def colors_dimmed(app, semantic):

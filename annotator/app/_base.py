@@ -118,6 +118,7 @@ class TabState:
     prompt: Optional["Prompt"]  # this tab's prompt handle on the current frame's session
     mask: Optional[npt.NDArray[np.bool_]]  # (N,) the preview: the prompt's mask, plus box additions
     instance: Optional[int]  # None: a new instance id on every accept
+    class_by_hand: bool  # a class chosen since the last accept: masks keep it (``_choices.class_for_mask``)
     pending: Optional[tuple[int, bool]]  # the click being segmented: (point, positive)
     # pre-label proposals to name with P: (point indices, class or None, instance or None)
     proposals: list[tuple[npt.NDArray[np.int64], Optional[int], Optional[int]]]
@@ -149,6 +150,7 @@ class TabState:
     _gui_pin: "viser.GuiDropdownHandle"
     _gui_suggest: "viser.GuiCheckboxHandle"
     _gui_confidence: "viser.GuiSliderHandle"
+    _gui_mask_class: "viser.GuiCheckboxHandle"
     _gui_previews: "viser.GuiImageHandle"
     _gui_preview_text: "viser.GuiHtmlHandle"
     _gui_suggest_text: "viser.GuiHtmlHandle"

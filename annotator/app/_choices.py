@@ -9,6 +9,11 @@
   (3D and range image), from the panel's confidence up; **V** accepts them all, **B** only those
   of the chosen class, each one undoable edit that never touches a labelled point. After every
   edit new suggestions are made in the background and replace the ones shown.
+- The class of a mask: with "Class from suggestions" on (the default), a mask shown after a click,
+  a box or a candidate pick makes the suggestions' class of most of its unlabelled points the
+  chosen one (``Session.mask_class``), unless the person chose a class since the last accept;
+  Enter then labels it so, a number key first changes it. The suggestions are made after every
+  edit for this, shown or not.
 """
 
 from __future__ import annotations
@@ -77,7 +82,7 @@ class TabChoices(TabState):
             self.mask_seq += 1
             self._draw_mask()
             self.show_previews()
-            self.set_message(self._mask_message(), palette=False)
+            self.set_message(self._mask_message() + self.class_for_mask(), palette=False)
             self._draw_image_soon()
 
     def candidate_0(self) -> None:
@@ -91,6 +96,33 @@ class TabChoices(TabState):
 
     def candidate_3(self) -> None:
         self.pick_candidate(3)
+
+    # -- the class of a mask -------------------------------------------------------------
+    def class_for_mask(self) -> str:
+        """(Under the tab's lock, a mask just shown) the mask's class from the suggestions becomes
+        the chosen one (see the module); returns what the mask's message adds ("" when nothing changed)."""
+        if not self._gui_mask_class.value or self.class_by_hand or self.mask is None:
+            return ""
+        semantic = self.session.mask_class(self.mask)
+        if semantic is None or semantic not in self.app.ontology.labels or semantic == self._class_or_none():
+            return ""
+        self._class_said = self._class_for_mask = semantic  # said here, in the mask's message
+        self._gui_class.value = self.option_of(semantic)  # (viser's _class_changed sees it as the tool's)
+        key = self.app.class_keys.key_of(semantic)
+        return (f"; class {self.option_of(semantic)}, the suggestions' for most of it"
+                f"{f' (key {key})' if key else ''}: a number key changes it")
+
+    def class_chosen_by_hand(self, semantic: Optional[int]) -> None:
+        """A class chosen (key, search, list): no mask takes the suggestions' until the next accept."""
+        if semantic != getattr(self, "_class_for_mask", None):
+            self.class_by_hand = True
+        self._class_for_mask = None
+
+    def make_suggestions_for_masks(self) -> None:
+        """After an edit: the frame's suggestions made anew in the background for the masks' class,
+        when that is on and they are not shown (shown, ``redraw_suggestions`` does it)."""
+        if self._gui_mask_class.value and not self.suggestions_shown() and not self._closed.is_set():
+            self.app.suggestions(self.frame)
 
     # -- suggestions --------------------------------------------------------------------
     def suggestions_shown(self) -> bool:

@@ -53,6 +53,7 @@ class ClientUI(TabView, TabTools, TabPanel, TabChoices):
         self.mode = "labels"
         self.view = "3d"
         self.instance: Optional[int] = None  # None: a new instance id on every accept
+        self.class_by_hand = False  # a class chosen since the last accept (``_choices.class_for_mask``)
         self.mask_seq = 0  # bumps whenever this tab's mask preview changes
         self.last_prompt_ms = 0.0  # Session.prompt (with its lock wait) of the last prompt
         self.last_server_ms = 0.0  # click event to the mask's points queued for sending
@@ -153,6 +154,7 @@ class ClientUI(TabView, TabTools, TabPanel, TabChoices):
                 self._add_cloud()
         self.refresh_colors()
         self.redraw_suggestions()  # a new round starts in the background; the ones shown lose the points labelled
+        self.make_suggestions_for_masks()
         self.refresh_panel()
 
     @reported
@@ -191,6 +193,7 @@ class ClientUI(TabView, TabTools, TabPanel, TabChoices):
             protect = bool(self._gui_protect.value)
             kept = protected_count(s, mask, semantic, protect)
             self.prompt.clear()
+            self.class_by_hand = False  # the next mask may take the suggestions' class
             self.mask = None
             self.mask_seq += 1
             self.clear_previews()

@@ -39,8 +39,9 @@ HELP = (
     "image's) and **Enter** labels the points inside. The SAM box takes two opposite corners on the "
     "range image: SAM's masks inside it, clicks refine them. Protect keeps labelled points. **G** shows the "
     "suggestions for the unlabelled points (dimmed class colours), **V** accepts them all above the "
-    "confidence, **B** those of the chosen class. **F** flies to the mask or the class. Every edit "
-    "saves at once and **Z** undoes it. The keys are listed under Keys.")
+    "confidence, **B** those of the chosen class; a mask comes with the suggested class of most of its "
+    "points (Class from suggestions), unless you chose one since the last accept. **F** flies to the mask "
+    "or the class. Every edit saves at once and **Z** undoes it. The keys are listed under Keys.")
 
 
 class TabPanel(TabState):
@@ -213,6 +214,8 @@ class TabPanel(TabState):
         self._gui_suggest = gui.add_checkbox("Show suggestions (G)", False)
         self._gui_confidence = gui.add_slider("Suggest from confidence", min=0.3, max=0.99, step=0.01,
                                               initial_value=0.6)
+        self._gui_mask_class = gui.add_checkbox("Class from suggestions", True,
+                                                hint="a mask gets the suggestions' class of most of its points")
         accept = gui.add_button_group("Accept suggestions", ("All (V)", "Chosen class (B)"))
         self._gui_suggest_text = gui.add_html("")
         self._gui_suggest.on_update(self._on(lambda _: self.show_suggestions(bool(self._gui_suggest.value))))
@@ -278,6 +281,7 @@ class TabPanel(TabState):
     def _class_changed(self) -> None:
         """Say which class is chosen now (once per choice), and update what depends on it."""
         semantic = self.chosen_class()
+        self.class_chosen_by_hand(semantic)
         why, self._class_from = getattr(self, "_class_from", ""), ""
         if semantic is None or (semantic == getattr(self, "_class_said", None) and not why):
             return

@@ -117,7 +117,7 @@ class TabTools(TabState):
             self._draw_mask()  # the mask's points first: what the user waits for
             self._draw_markers()
             self.last_server_ms = (time.perf_counter() - t_event) * 1000  # click event -> mask queued
-            self.set_message(self._mask_message(), palette=False)
+            self.set_message(self._mask_message() + self.class_for_mask(), palette=False)
             self.client.flush()  # send the mask now, in its own message window
             self._draw_image_soon()  # the range image (PNG) a moment later, in a later window
             self._previews_soon()  # and the candidates side by side
@@ -151,7 +151,7 @@ class TabTools(TabState):
             self.mask_seq += 1
             self._draw_mask()
             self._draw_markers()
-            self.set_message(self._mask_message(), palette=False)
+            self.set_message(self._mask_message() + self.class_for_mask(), palette=False)
             self._draw_image_soon()
             self._previews_soon()
 
@@ -168,7 +168,8 @@ class TabTools(TabState):
             self._draw_mask()
             self._draw_markers()
             self.show_previews()
-            self.set_message(f"took back the last click; {len(self.prompt.clicks)} left", palette=False)
+            self.set_message(f"took back the last click; {len(self.prompt.clicks)} left" + self.class_for_mask(),
+                             palette=False)
             self._draw_image_soon()
 
     def _mask_message(self) -> str:
@@ -204,7 +205,7 @@ class TabTools(TabState):
             self.mask_seq += 1
             self._draw_mask()
             self.show_previews()
-            self.set_message(self._mask_message(), palette=False)
+            self.set_message(self._mask_message() + self.class_for_mask(), palette=False)
             self._draw_image_soon()
 
     # -- brush, eraser and strokes ------------------------------------------------------
