@@ -29,7 +29,9 @@ the budget (120 actions) it repeats:
    preview (``Session.suggest()``) is right on at least 80 % of the points it would fill at the
    lowest confidence slider level of 0.3-0.9 that is (moving the slider from where it is: 1),
    it accepts them (one key), else each class of them at its lowest such level (the class
-   chosen, the slider, the key).
+   chosen, the slider, the key). As in the app, a mask comes with the class the latest
+   suggestions give most of its unlabelled points (``Session.mask_class``): no class action
+   when that is the region's.
 
 Costs: click 1, accept 1, undo 1, polygon vertex 1, polygon close 1, class change 1, protection
 toggle 1, candidate pick 1, box 2 (its corners), confidence slider 1, suggestions accept 1, propagate 1.
@@ -325,6 +327,9 @@ class Labeller:
         """Label ``mask`` as ``cls`` with protection on or off, whichever leaves more points right."""
         score = self.preview_scores(mask, cls)
         protect = score[True] > score[False] if score[True] != score[False] else self.protect
+        chosen = self.session.mask_class(mask) if self.workflow == "ours" else None
+        if chosen is not None:  # the app chooses the suggestions' class for a mask: no action when right
+            self.current_class = chosen
         if self.current_class != cls:
             self.current_class = cls
             self.spend(1, f"class {cls}")
