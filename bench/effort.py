@@ -44,7 +44,8 @@ propagation does (``annotator.propagation.propagate_scan``, nearer keyframe firs
 the labeller fixes those still below 95 %. With ``--chain`` every frame instead starts from the
 one before it, labelled to 95 % and carried with the app's "Propagate to next scan" (one action).
 Reported: actions per keyframe and per frame. Reported per scan and workflow: actions to 80/90/95 %, accuracy
-after 10/30/60 actions, mIoU at the end, and per-class IoU after 30 actions. Scans and their
+after 10/30/60 actions (the accuracy is taken after every action), mIoU at the end, and per-class IoU
+after 30 actions. Scans and their
 roles (fit / report) come from ``bench/splits.py``.
 
     .venv/bin/python bench/effort.py [--only rellis] [--workflows polygons,clicks,clicks+suggest]
@@ -147,11 +148,10 @@ class Labeller:
         return out
 
     def spend(self, n: int, what: str) -> None:
-        before = self.actions
+        """Count an action done (its edit made already): the accuracy is recorded after each."""
         self.actions += n
-        if before < 30 <= self.actions and not self.run.per_class_30:
-            self.run.per_class_30 = self.class_ious()
         self.run.steps.append(f"{self.actions:>3} {what}")
+        self.record()
 
     def record(self) -> None:
         self.run.curve.append((self.actions, self.accuracy()))
@@ -183,7 +183,6 @@ class Labeller:
                 self.failures[key] = self.failures.get(key, 0) + 1
                 if self.failures[key] >= 2:
                     self.given_up |= pix
-            self.record()
         self.run.miou = float(np.mean(list(self.class_ious().values())))
         wrong = self.counted & ~self.right()
         self.run.steps.append("    left wrong, by class (unlabelled / labelled otherwise): " + ", ".join(
