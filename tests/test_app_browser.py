@@ -135,9 +135,10 @@ def test_click_accept_undo_redo_reload(app, demo):
     sem, inst = gt & 0xFFFF, gt >> 16
     label_file = demo / "labels" / "00" / "000000.label"
     url = f"http://127.0.0.1:{app.port}"
+    before = list(app.clients)
     with B.browser_page(url) as page:
-        ui = app.clients[-1]
-        B.wait_camera(ui, ui.home[0])
+        ui = B.newest_tabs(app, before)[0]
+        B.wait_camera(ui, ui.home[0], page=page)
         # the person nearest the sensor: click it, the mask covers it
         persons = [k for k in np.unique(inst[sem == PERSON])]
         k = max(persons, key=lambda k: int((inst == k).sum()))
@@ -178,16 +179,17 @@ def test_click_accept_undo_redo_reload(app, demo):
         saved = read_labels(label_file)
 
         # reload: a new tab state, same labels in the view and on disk
+        before = list(app.clients)
         page.reload()
         page.wait_for_selector("#ann-status", timeout=60000)
-        ui2 = app.clients[-1]
+        ui2 = B.newest_tabs(app, before)[0]
         B.wait_status(page, lambda st: st["revision"] == rev + 1)
         colors = ui2.point_colors()
         person_rgb = app.ontology.colors([PERSON])[0]
         on_person = (saved & 0xFFFF) == PERSON
         assert (colors[on_person] == person_rgb).all()
         assert np.array_equal(read_labels(label_file), saved)
-        B.wait_camera(ui2, ui2.home[0])
+        B.wait_camera(ui2, ui2.home[0], page=page)
         page.screenshot(path=str(ARTIFACTS / "app_labels.png"))
         ui2._set_mode("reflectivity")
         time.sleep(1.5)
@@ -216,8 +218,9 @@ def test_two_tabs_see_each_others_edits_and_undo_their_own(app, demo):
     from annotator.app import _browser as B
 
     url = f"http://127.0.0.1:{app.port}"
+    before = list(app.clients)
     with B.browser_page(url, tabs=2) as (page_a, page_b):
-        ui_a, ui_b = app.clients[-2:]
+        ui_a, ui_b = B.newest_tabs(app, before, 2)
         s = ui_a.session
         rev = s.revision
         pick = np.flatnonzero(s.scan.valid & ((s.labels & 0xFFFF) == 0))[:500]
@@ -246,9 +249,10 @@ def test_shift_drag_box_assigns_and_export_matches_disk(app, demo):
 
     ARTIFACTS.mkdir(exist_ok=True)
     label_file = demo / "labels" / "00" / "000000.label"
+    before = list(app.clients)
     with B.browser_page(f"http://127.0.0.1:{app.port}") as page:
-        ui = app.clients[-1]
-        B.wait_camera(ui, ui.home[0])
+        ui = B.newest_tabs(app, before)[0]
+        B.wait_camera(ui, ui.home[0], page=page)
         B.choose(page, "Class", f"{GRASS} grass", ui._gui_class)
         B.choose(page, "Shift-drag box", "assign", ui._gui_box)
         s = ui.session
@@ -257,7 +261,7 @@ def test_shift_drag_box_assigns_and_export_matches_disk(app, demo):
         start = (box["x"] + 0.08 * box["width"], box["y"] + 0.62 * box["height"])
         end = (box["x"] + 0.38 * box["width"], box["y"] + 0.92 * box["height"])
         B.shift_drag(page, start, end)
-        B.wait_status(page, lambda st: st["revision"] > rev)
+        B.wait_status(page, lambda st: st["revision"] > rev and st["message"].startswith("box:"))  # (then coloured)
         cam = ui.client.camera
         inside = points_in_rect(s.scan.points, s.projection.projected, cam.position, cam.wxyz, cam.fov, cam.aspect,
                                 B.canvas_fraction(page, start), B.canvas_fraction(page, end))
@@ -307,9 +311,10 @@ def test_rellis_person_click_accept(tmp_path):
         while not app.workspace.preparation(0).stage in ("ready", "failed") and time.time() - t0 < 180:
             time.sleep(0.2)
         assert app.workspace.preparation(0).stage == "ready", app.workspace.preparation(0)
+        before = list(app.clients)
         with B.browser_page(f"http://127.0.0.1:{port}") as page:
-            ui = app.clients[-1]
-            B.wait_camera(ui, ui.home[0])
+            ui = B.newest_tabs(app, before)[0]
+            B.wait_camera(ui, ui.home[0], page=page)
             # look at the person (2.5 m from the sensor) from behind the sensor, a little above; aim at
             # it alone: another person 10-15 m off pulls the mean of all class-17 points aside, and from
             # there an unlabelled object beside the near person hides most of its body (the mask then
@@ -319,7 +324,7 @@ def test_rellis_person_click_accept(tmp_path):
             away = centre[:2] / np.linalg.norm(centre[:2])
             pos = centre + np.array([-5.0 * away[0], -5.0 * away[1], 2.5])
             ui.client.camera.position, ui.client.camera.look_at = tuple(pos), tuple(centre)
-            B.wait_camera(ui, pos)
+            B.wait_camera(ui, pos, page=page)
             clicks, iou = _label_object(page, ui, member)
             page.screenshot(path=str(ARTIFACTS / "app_rellis_person.png"))
             # IoU here is over every class-17 point (the far person too) and counts void points in the
@@ -353,9 +358,10 @@ def test_brush_polygon_hide_class_and_undo_through_the_page(app, demo):
     ARTIFACTS.mkdir(exist_ok=True)
     label_file = demo / "labels" / "00" / "000000.label"
     sem = _truth(demo) & 0xFFFF
+    before = list(app.clients)
     with B.browser_page(f"http://127.0.0.1:{app.port}") as page:
-        ui = app.clients[-1]
-        B.wait_camera(ui, ui.home[0])
+        ui = B.newest_tabs(app, before)[0]
+        B.wait_camera(ui, ui.home[0], page=page)
         s = ui.session
         start = s.labels.copy()
         # a brush stroke: three dabs on the ground with the grass class (number key), radius 1 m
@@ -453,12 +459,12 @@ def test_brush_polygon_hide_class_and_undo_through_the_page(app, demo):
         name = f"Show {hide} {app.ontology.labels[hide]}" if hide else "Show unlabelled"
         page.get_by_text("Show classes", exact=True).click()
         page.get_by_label(name, exact=True).click()
-        B.wait_status(page, lambda st: hide in st["hidden"])
+        B.wait_status(page, lambda st: hide in st["hidden"] and st["message"].startswith("hiding"))  # (then drawn)
         members = s.scan.valid & ((s.labels & 0xFFFF) == hide)
         assert not ui._shown_set[members].any() and ui._shown_set[s.scan.valid & ~members].all()
         assert B.status(page)["shown_points"] == int((s.scan.valid & ~members).sum())
         page.get_by_label(name, exact=True).click()
-        B.wait_status(page, lambda st: hide not in st["hidden"])
+        B.wait_status(page, lambda st: hide not in st["hidden"] and st["message"].startswith("showing"))
         assert ui._shown_set[s.scan.valid].all()
         B.choose(page, "Click tool (T)", "SAM click", ui._gui_tool)
 
@@ -476,9 +482,10 @@ def test_cold_first_click_marks_at_once_and_the_busy_indicator_says_ready(demo, 
     paused.enter_context(app.workspace.encoding_paused())
     port = app.start(port=0)
     try:
+        before = list(app.clients)
         with B.browser_page(f"http://127.0.0.1:{port}") as page:
-            ui = app.clients[-1]
-            B.wait_camera(ui, ui.home[0])
+            ui = B.newest_tabs(app, before)[0]
+            B.wait_camera(ui, ui.home[0], page=page)
             st = B.status(page)
             busy = page.locator("#ann-busy").first.inner_text()
             assert st["stage"] in ("opening", "encoding"), f"the scan was ready before the page: {st}"

@@ -54,9 +54,10 @@ def app(demo):
 def page(app):
     from annotator.app import _browser as B
 
+    before = list(app.clients)
     with B.browser_page(f"http://127.0.0.1:{app.port}") as page:
-        ui = app.clients[-1]
-        B.wait_camera(ui, ui.home[0])
+        ui = B.newest_tabs(app, before)[0]
+        B.wait_camera(ui, ui.home[0], page=page)
         page.wait_for_function("() => window.__annPage && window.__annPage.state.installed", timeout=30000)
         yield page, ui
         ui.session.set_labels(np.zeros(len(ui.session.scan), np.uint32), author=ui.author)  # the next test starts clean
@@ -130,7 +131,7 @@ def test_a_polygon_on_the_range_images_bottom_row_and_a_small_mask_filled(page, 
     h, w = proj.shape
     page.keyboard.press("r")
     B.wait_status(page, lambda st: st["view"] == "image")
-    B.wait_camera(ui, ui.client.camera.position)
+    B.wait_camera(ui, ui.client.camera.position, page=page)
     # a small mask: a person clicked on the range image, every one of its pixels filled on the page
     truth = semantic_of(_truth(demo))
     inst = _truth(demo) >> 16
@@ -143,7 +144,7 @@ def test_a_polygon_on_the_range_images_bottom_row_and_a_small_mask_filled(page, 
     page.keyboard.press("f")
     B.wait_status(page, lambda st: "showing the mask" in st["message"])
     ui.mask = None
-    B.wait_camera(ui, ui.client.camera.position)
+    B.wait_camera(ui, ui.client.camera.position, page=page)
     x, y = on_screen(r, c)
     seq = B.status(page)["mask_seq"]
     page.mouse.click(x, y)
@@ -167,7 +168,7 @@ def test_a_polygon_on_the_range_images_bottom_row_and_a_small_mask_filled(page, 
     B.wait_status(page, lambda st: st["view"] == "3d")
     page.keyboard.press("r")
     B.wait_status(page, lambda st: st["view"] == "image")
-    B.wait_camera(ui, ui.client.camera.position)
+    B.wait_camera(ui, ui.client.camera.position, page=page)
     _, mid = ui.image_pixel_of_ray(ui.client.camera.position, B.ray_of(ui, 0.4, 0.5))
     c0 = int(np.clip(mid - 20, 0, w - 60))
     corners = [(h - 8, c0), (h - 8, c0 + 40), (h - 1, c0 + 40), (h - 1, c0)]  # the bottom row's pixels
@@ -200,7 +201,7 @@ def test_a_sam_box_drawn_on_the_range_image(page, app, demo):
     page.keyboard.press("f")
     B.wait_status(page, lambda st: "showing the mask" in st["message"])
     ui.mask = None
-    B.wait_camera(ui, ui.client.camera.position)
+    B.wait_camera(ui, ui.client.camera.position, page=page)
     B.choose(page, "Click tool (T)", "SAM box", ui._gui_tool)
     page.keyboard.press(app.class_keys.key_of(VEHICLE))
     B.wait_status(page, lambda st: st["class"] == VEHICLE)
@@ -321,8 +322,9 @@ def test_candidate_keys_and_the_suggestions_through_the_page(page, app, demo):
     page.keyboard.press("j")  # candidate 2
     st = B.wait_status(page, lambda st: st["mask_seq"] > seq)
     assert st["candidate"] == 1 and st["mask_points"] == st["previews"][1]
+    seq = st["mask_seq"]
     page.keyboard.press("h")
-    st = B.wait_status(page, lambda st: st["candidate"] == 0)
+    st = B.wait_status(page, lambda st: st["mask_seq"] > seq and st["candidate"] == 0)
     assert st["mask_points"] == st["previews"][0]
     page.keyboard.press("Escape")
     for cls in (GRASS, VEHICLE):  # part of two classes labelled: the suggestions have something to learn from

@@ -93,14 +93,44 @@ def wait_status(page, pred, timeout: float = 30.0) -> dict:
         time.sleep(0.02)
 
 
-def wait_camera(ui, position, timeout: float = 10.0) -> None:
-    """Wait until the browser reports the camera at ``position`` (after the app set it)."""
+PAGE_CAMERA_JS = ("() => { const M = window.__viserMutable; if (!M || !M.camera) return null; "
+                  "return [M.messageQueue.length].concat(M.camera.position.toArray(), M.camera.quaternion.toArray()); }")
+
+
+def newest_tabs(app, before, count: int = 1, timeout: float = 30.0) -> list:
+    """The ``count`` tabs that connected to ``app`` since ``before`` (its tabs then), once all have:
+    a page shows its status a moment before the app lists its tab."""
+    t0 = time.time()
+    while True:
+        new = [ui for ui in list(app.clients) if ui not in before and not ui.gone()]
+        if len(new) >= count:
+            return new[-count:]
+        if time.time() - t0 > timeout:
+            raise TimeoutError(f"{len(new)} of {count} new tabs connected")
+        time.sleep(0.05)
+
+
+def wait_camera(ui, position, timeout: float = 10.0, page=None) -> None:
+    """Wait until the server's camera is at ``position`` (after the app set it) and, with ``page``,
+    until the page has applied it: no message queued and its camera still over two looks 0.15 s apart
+    (the server's value changes at once; the page's when it has drawn it)."""
     t0 = time.time()
     while np.linalg.norm(np.asarray(ui.client.camera.position) - np.asarray(position)) > 1e-2:
         if time.time() - t0 > timeout:
             raise TimeoutError("browser camera never reached the requested pose")
         time.sleep(0.05)
-    time.sleep(0.3)
+    if page is None:
+        time.sleep(0.3)
+        return
+    last = None
+    while True:
+        now = page.evaluate(PAGE_CAMERA_JS)
+        if now is not None and now[0] == 0 and now == last:
+            return
+        if time.time() - t0 > timeout:
+            raise TimeoutError(f"the page's camera never came to rest: {now}")
+        last = now
+        time.sleep(0.15)
 
 
 def ray_of(ui, u: float, v: float) -> np.ndarray:
@@ -174,8 +204,10 @@ def on_canvas(page, ui, idx: int) -> bool:
 
 
 def click_point(page, ui, idx: int, *, timeout: float = 30.0) -> dict:
-    """Click scan point ``idx`` on the canvas; wait for the new mask; returns the status."""
-    seq = status(page)["mask_seq"]
+    """Click scan point ``idx`` on the canvas; wait for the new mask (or the tab saying it hit no
+    point: the status line is cleared first, so an earlier miss's words do not count); returns the status."""
+    ui.set_message("", palette=False)
+    seq = wait_status(page, lambda st: st["message"] == "")["mask_seq"]
     x, y = screen_of(page, ui, ui.session.scan.points[idx])
     page.mouse.click(x, y)
     return wait_status(page, lambda st: st["mask_seq"] > seq or (st["message"] and "no point" in st["message"]),

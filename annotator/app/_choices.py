@@ -142,7 +142,8 @@ class TabChoices(TabState):
             return
         self._suggest_wanted = on
         if not on:
-            self.suggested = None
+            with self.lock:
+                self.suggested = None
             self.refresh_colors()
             self._gui_suggest_text.content = ""
             self.set_message("suggestions hidden", palette=False)
@@ -164,13 +165,14 @@ class TabChoices(TabState):
 
     def suggestions_ready(self, suggested: Optional[Suggested]) -> None:
         """New suggestions of this tab's frame (on the app's worker thread)."""
-        if not self.suggestions_shown() or self._closed.is_set():
-            return
-        if suggested is not None and suggested is not self.suggested:
-            self.suggested = suggested
-            self.refresh_colors()
-            if self.message.startswith("making suggestions"):
-                self.message = "suggestions ready: V accepts them all, B those of the chosen class"
+        with self.lock:  # (G hiding them meanwhile must not be undone here)
+            if not self.suggestions_shown() or self._closed.is_set():
+                return
+            if suggested is not None and suggested is not self.suggested:
+                self.suggested = suggested
+                self.refresh_colors()
+                if self.message.startswith("making suggestions"):
+                    self.message = "suggestions ready: V accepts them all, B those of the chosen class"
         self._suggest_summary()
         self.refresh_panel(palette=False)
 

@@ -93,8 +93,9 @@ class TabTools(TabState):
             s = self.session
             prep = self.app.workspace.preparation(self.frame)
             waiting = prep.stage in ("opening", "encoding")
-            self.pending = (int(idx), not negative)
+            # busy first: a status drawn between the two shows the marker with what it waits for
             self.busy = "segmenting the click (the scan's SAM windows are still encoding)" if waiting else "segmenting the click"
+            self.pending = (int(idx), not negative)
             if waiting:  # a long wait: the marker now, before SAM runs (warm, it comes with the mask)
                 self._draw_markers()
                 if self.view == "image":
