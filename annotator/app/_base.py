@@ -119,6 +119,7 @@ class TabState:
     mask: Optional[npt.NDArray[np.bool_]]  # (N,) the preview: the prompt's mask, plus box additions
     instance: Optional[int]  # None: a new instance id on every accept
     class_by_hand: bool  # a class chosen since the last accept: masks keep it (``_choices.class_for_mask``)
+    _class_for_mask: Optional[int]  # the class the tool chose for the mask shown (not by hand)
     pending: Optional[tuple[int, bool]]  # the click being segmented: (point, positive)
     # pre-label proposals to name with P: (point indices, class or None, instance or None)
     proposals: list[tuple[npt.NDArray[np.int64], Optional[int], Optional[int]]]

@@ -114,7 +114,7 @@ class TabChoices(TabState):
 
     def class_chosen_by_hand(self, semantic: Optional[int]) -> None:
         """A class chosen (key, search, list): no mask takes the suggestions' until the next accept."""
-        if semantic != getattr(self, "_class_for_mask", None):
+        if semantic != self._class_for_mask:
             self.class_by_hand = True
         self._class_for_mask = None
 

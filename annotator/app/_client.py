@@ -54,6 +54,7 @@ class ClientUI(TabView, TabTools, TabPanel, TabChoices):
         self.view = "3d"
         self.instance: Optional[int] = None  # None: a new instance id on every accept
         self.class_by_hand = False  # a class chosen since the last accept (``_choices.class_for_mask``)
+        self._class_for_mask: Optional[int] = None  # the class the tool chose for the mask shown
         self.mask_seq = 0  # bumps whenever this tab's mask preview changes
         self.last_prompt_ms = 0.0  # Session.prompt (with its lock wait) of the last prompt
         self.last_server_ms = 0.0  # click event to the mask's points queued for sending
