@@ -327,7 +327,10 @@ class Labeller:
         score = self.preview_scores(mask, cls)
         protect = score[True] > score[False] if score[True] != score[False] else self.protect
         chosen = self.session.mask_class(mask) if self.workflow == "ours" else None
-        if chosen is not None:  # the app chooses the suggestions' class for a mask: no action when right
+        if chosen is not None and chosen != self.current_class:  # the app chooses the suggestions' class for a mask
+            gain = "saved a class action" if chosen == cls else \
+                "cost a class action" if self.current_class == cls else "no difference"
+            self.run.steps.append(f"    (class {chosen} from the suggestions: {gain})")
             self.current_class = chosen
         if self.current_class != cls:
             self.current_class = cls
@@ -510,6 +513,8 @@ def sequence(args, segmenter) -> None:
         run = labeller.label(0.95)
         actions[i], accuracy[i] = run.curve[-1][0], run.curve[-1][1]
         print(f"  frame {i}: {actions[i]} actions, accuracy {accuracy[i]:.3f}", file=sys.stderr)
+        if args.steps:
+            print("\n".join("      " + step for step in run.steps), file=sys.stderr)
 
     if args.chain:
         return chain(ws, bench_scan, label, actions, accuracy, carried_accuracy)
