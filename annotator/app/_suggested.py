@@ -1,4 +1,5 @@
-"""The suggestions of each frame (``Session.suggest``), made in the background for the tabs that show them.
+"""The suggestions of each frame (``Session.suggest``), made in the background for the tabs that show
+them or take a mask's class from them (``_choices``).
 
 ``SuggestionJobs.get(frame)`` returns the frame's latest suggestions at once (possibly made for an
 older revision of its labels, or None before the first) and, when they are older than the labels,
