@@ -882,6 +882,16 @@ def test_a_mask_takes_the_suggestions_class_unless_one_was_chosen_by_hand(app, d
     assert ui.chosen_class() == other and "suggestions'" not in ui.message
     ui.accept()
     assert ui.class_by_hand is False
+    ui.choose_class(other)  # chosen by hand for B: after that accept too, masks take the suggestions' class
+    assert ui.class_by_hand is True
+    ui._gui_confidence.value = 0.3
+    client.press("G")  # shown first, as a person looks before accepting
+    suggestions_made()
+    t0 = time.time()
+    while (ui.suggested is None or ui.suggested.revision != s.revision) and time.time() - t0 < 120:
+        time.sleep(0.2)
+    ui.accept_class_suggestions()
+    assert "labelled as suggested" in ui.message and ui.class_by_hand is False, ui.message
     suggestions_made()
     ui.add_prompt(_inside(ui, (truth == GRASS) & (s.labels == 0) & s.scan.valid))
     assert ui.chosen_class() == s.mask_class(ui.mask) or s.mask_class(ui.mask) is None

@@ -11,8 +11,9 @@
   edit new suggestions are made in the background and replace the ones shown.
 - The class of a mask: with "Class from suggestions" on (the default), a mask shown after a click,
   a box or a candidate pick makes the suggestions' class of most of its unlabelled points the
-  chosen one (``Session.mask_class``), unless the person chose a class since the last accept;
-  Enter then labels it so, a number key first changes it. The suggestions are made after every
+  chosen one (``Session.mask_class``), unless the person chose a class since the last accept (of
+  a mask, a polygon, a box, a stroke or suggestions); Enter then labels it so, a number key first
+  changes it. The suggestions are made after every
   edit for this, shown or not.
 """
 
@@ -223,6 +224,7 @@ class TabChoices(TabState):
         what = "accept suggestions" + (f" of {names.get(semantic, semantic)}" if semantic is not None else "")
         edit = s.accept_suggestions(got.labels, got.confidence, min_confidence=threshold, semantic=semantic,
                                     author=self.author)
+        self.class_by_hand = False  # an accept: the next mask may take the suggestions' class
         if not edit.size:
             self.set_message(f"{what}: nothing changed: no unlabelled point is suggested at confidence >= "
                              f"{threshold:.2f} (lower it in Suggestions)", palette=False)

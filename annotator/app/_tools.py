@@ -357,6 +357,7 @@ class TabTools(TabState):
         protect = bool(self._gui_protect.value)
         kept = protected_count(s, mask, semantic, protect)
         edit = s.assign(mask, semantic, instance, protect=protect, description=f"{what} {name}", author=self.author)
+        self.class_by_hand = False  # an accept: the next mask may take the suggestions' class
         self.set_message(edit_report(what, name, int(mask.sum()), edit.size, kept) + note)
 
     # -- polygon ------------------------------------------------------------------------
