@@ -28,8 +28,8 @@ the budget (120 actions) it repeats:
    (no polygon: ten actions for a region SAM could not get). After every accept, when the suggestions
    preview (``Session.suggest()``) is right on at least 80 % of the points it would fill at the
    lowest confidence slider level of 0.3-0.9 that is (moving the slider from where it is: 1),
-   it accepts them (one key), else each class of them at its lowest such level (the class
-   chosen, the slider, the key). As in the app, a mask comes with the class the latest
+   it accepts them (one key), else each class of them at its lowest such level (the slider, the
+   class's button under "Accept one class": the chosen class stays). As in the app, a mask comes with the class the latest
    suggestions give most of its unlabelled points (``Session.mask_class``): no class action
    when that is the region's.
 
@@ -72,6 +72,8 @@ os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", str(Path(tempfile.gettempdir(
 from _protocol import BenchScan, farthest_from_boundary, load_scans, next_click, point_iou  # noqa: E402
 from splits import role  # noqa: E402
 
+from annotator.app._choices import CLASS_BUTTONS  # noqa: E402
+from annotator.app._suggested import Suggested  # noqa: E402
 from annotator.core.geometry import points_in_polygon  # noqa: E402
 from annotator.core.errors import AnnotatorError  # noqa: E402
 from annotator.core.labels import semantic_of  # noqa: E402
@@ -369,7 +371,7 @@ class Labeller:
         """Accept the suggestions when the preview is mostly right: all of them (one key) at the
         lowest confidence of ``SUGGEST_LEVELS`` where at least ``SUGGEST_PRECISION`` of the points
         they fill are right, else each class at the lowest level where its suggestions are (the
-        class chosen, then the key); moving the confidence slider costs one action."""
+        class's button, which leaves the chosen class as it is); moving the confidence slider costs one action."""
         t = time.perf_counter()
         labels, confidence = self.session.suggest()
         self.run.suggest_s.append(time.perf_counter() - t)
@@ -391,12 +393,18 @@ class Labeller:
             level = self.lowest_level(mine, confidence, right, 0.005)
             if level is None:
                 continue
-            if self.current_class != cls:
+            self.slide_to(level)
+            if not self.has_button(labels, confidence, int(cls)) and self.current_class != cls:  # then B
                 self.current_class = int(cls)
                 self.spend(1, f"class {cls}")
-            self.slide_to(level)
             edit = self.session.accept_suggestions(labels, confidence, min_confidence=level, semantic=int(cls))
             self.spend(1, f"accept {edit.size} suggestions of class {cls} at confidence {level}")
+
+    def has_button(self, labels: np.ndarray, confidence: np.ndarray, cls: int) -> bool:
+        """Whether the app's "Accept one class" has a button for ``cls`` at the slider's level (it
+        has one for each of the ``CLASS_BUTTONS`` classes suggested most)."""
+        suggested = Suggested(self.session.revision, labels, confidence)
+        return cls in list(suggested.counts(self.confidence, self.session.labels))[:CLASS_BUTTONS]
 
     def lowest_level(self, open_: np.ndarray, confidence: np.ndarray, right: np.ndarray, share: float
                      ) -> Optional[float]:

@@ -89,7 +89,7 @@ class FakeGui:
         return self._add("button", label, **kw)
 
     def add_button_group(self, label, options, **kw) -> Handle:
-        return self._add("button_group", label, options=tuple(options), value=options[0])
+        return self._add("button_group", label, options=tuple(options), value=options[0], **kw)
 
     @contextmanager
     def add_folder(self, label, **kw):

@@ -334,6 +334,14 @@ def test_candidate_keys_and_the_suggestions_through_the_page(page, app, demo):
     page.keyboard.press("g")
     st = B.wait_status(page, lambda st: st["suggestions"]["points"] > 0 and st["suggestions"]["revision"] == s.revision,
                        timeout=120)  # (those of an older revision, made after the first edit, may come first)
+    got = ui.suggested
+    grass = got.above(ui.threshold(), s.labels) & (semantic_of(got.labels) == GRASS)
+    rev = s.revision
+    page.get_by_role("button", name=f"grass {int(grass.sum())}", exact=True).click()  # that class's button
+    B.wait_status(page, lambda st: st["revision"] > rev and "labelled as suggested" in st["message"])
+    added = (s.labels != 0) & (labelled == 0)
+    assert added.any() and (semantic_of(s.labels[added]) == GRASS).all(), "the button accepts its class only"
+    page.evaluate("() => document.activeElement && document.activeElement.blur()")  # hotkeys go to the page again
     rev = s.revision
     page.keyboard.press("v")
     # the edit's own refresh can show the new revision a moment before its message: wait for both

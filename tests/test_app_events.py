@@ -800,6 +800,8 @@ def test_h_j_k_l_pick_the_candidates_shown_side_by_side(app, demo):
 def test_suggestions_preview_and_the_keys_that_accept_them(app, demo):
     import time
 
+    from annotator.app._choices import NO_SUGGESTED_CLASS
+
     client, ui = connect(app)
     s = ui.session
     truth = semantic_of(_truth(demo))
@@ -838,11 +840,30 @@ def test_suggestions_preview_and_the_keys_that_accept_them(app, demo):
     while (ui.suggested is None or ui.suggested.revision != s.revision) and time.time() - t0 < 120:
         time.sleep(0.2)
     assert ui.suggested.revision == s.revision
+    client.press("Z")  # V undone: the rest open again, and suggested anew
+    t0 = time.time()
+    while (ui.suggested is None or ui.suggested.revision != s.revision) and time.time() - t0 < 120:
+        time.sleep(0.2)
+    now = ui.suggested
+    ui._suggest_summary()
+    buttons = client.gui.handles["Accept one class"]
+    counts = now.counts(ui.threshold(), s.labels)
+    assert GRASS in counts and buttons.visible and buttons.options == tuple(
+        f"{app.ontology.labels[k]} {n}" for k, n in list(counts.items())[:6]), "a button per class, its count on it"
+    grass = now.above(ui.threshold(), s.labels) & (semantic_of(now.labels) == GRASS)
+    buttons.value = f"grass {int(grass.sum())}"  # (viser sets the clicked button's text as the value)
+    buttons.fire("click")  # that class only
+    assert (semantic_of(s.labels[grass]) == GRASS).all() and ui.chosen_class() == VEHICLE, "the chosen class stays"
+    assert f"{int(grass.sum())} points labelled as suggested" in ui.message, ui.message
+    buttons.value = NO_SUGGESTED_CLASS
+    buttons.fire("click")
+    assert "no suggestions to accept" in ui.message
     client.press("Z")
     client.press("Z")
     np.testing.assert_array_equal(s.labels, labelled)
     client.press("G")
     assert ui.suggested is None and ui.status()["suggestions"]["points"] == 0
+    assert not buttons.visible, "hidden suggestions: no class buttons"
 
 
 def test_a_mask_takes_the_suggestions_class_unless_one_was_chosen_by_hand(app, demo):

@@ -155,6 +155,7 @@ class TabState:
     _gui_previews: "viser.GuiImageHandle"
     _gui_preview_text: "viser.GuiHtmlHandle"
     _gui_suggest_text: "viser.GuiHtmlHandle"
+    _gui_accept_one: "viser.GuiButtonGroupHandle"  # a button per suggested class ("grass 2924"), hidden when none
     # -- the candidates shown side by side (``_client``) and the suggestions (``_client``, ``_view``)
     preview_points: list[int]  # point count of each previewed candidate (H J K L), [] when none
     suggested: Optional["Suggested"]  # the frame's suggestions drawn now, None when hidden or not made yet

@@ -7,7 +7,9 @@
 - Suggestions (``Session.suggest``, made in the background by the app, ``_suggested``): with
   **G** the unlabelled points a suggestion would label are drawn in their class colour, dimmed
   (3D and range image), from the panel's confidence up; **V** accepts them all, **B** only those
-  of the chosen class, each one undoable edit that never touches a labelled point. After every
+  of the chosen class, and the panel's "Accept one class" has a button for each of the classes
+  suggested most (its point count on it) that accepts that class's only, the chosen class left as
+  it is: each one undoable edit that never touches a labelled point. After every
   edit new suggestions are made in the background and replace the ones shown.
 - The class of a mask: with "Class from suggestions" on (the default), a mask shown after a click,
   a box or a candidate pick makes the suggestions' class of most of its unlabelled points the
@@ -29,6 +31,9 @@ from . import _colors as colors
 from ._base import TabState, edit_report, reported
 from ._keys import CANDIDATE_KEYS
 from ._suggested import Suggested
+
+NO_SUGGESTED_CLASS = "- no suggestions -"
+CLASS_BUTTONS = 6  # "Accept one class": the classes suggested most, a button each
 
 NO_CANDIDATES = '<div id="ann-candidates" data-count="0" style="font-size:0.8em">a click shows its candidates here</div>'
 
@@ -147,6 +152,7 @@ class TabChoices(TabState):
                 self.suggested = None
             self.refresh_colors()
             self._gui_suggest_text.content = ""
+            self._show_class_buttons({})
             self.set_message("suggestions hidden", palette=False)
             return
         self.redraw_suggestions()
@@ -173,7 +179,8 @@ class TabChoices(TabState):
                 self.suggested = suggested
                 self.refresh_colors()
                 if self.message.startswith("making suggestions"):
-                    self.message = "suggestions ready: V accepts them all, B those of the chosen class"
+                    self.message = ("suggestions ready: V accepts them all, B those of the chosen class, "
+                                    "Accept one class a class's")
         self._suggest_summary()
         self.refresh_panel(palette=False)
 
@@ -191,8 +198,10 @@ class TabChoices(TabState):
         if got is None:
             text = f"could not make suggestions: {failed}" if failed else "making suggestions ..."
             self._gui_suggest_text.content = f'<div id="ann-suggest" data-points="0" style="font-size:0.8em">{html.escape(text)}</div>'
+            self._show_class_buttons({})
             return
         counts = got.counts(self.threshold(), s.labels)
+        self._show_class_buttons(counts)
         names = self.app.ontology.labels
         total = sum(counts.values())
         rows = " &middot; ".join(f"{html.escape(names.get(k, str(k)))} {n}" for k, n in list(counts.items())[:6])
@@ -203,6 +212,26 @@ class TabChoices(TabState):
             f'<div id="ann-suggest" data-points="{total}" data-revision="{got.revision}" style="font-size:0.8em">'
             f'{total} unlabelled points suggested at confidence &ge; {self.threshold():.2f}{state}'
             f'{": " + rows if rows else ""}{mine}</div>')
+
+    def _show_class_buttons(self, counts: dict[int, int]) -> None:
+        """"Accept one class": a button "name count" for each of the classes suggested most (hidden when none)."""
+        names = self.app.ontology.labels
+        options = tuple(f"{names.get(k, str(k))} {n}" for k, n in list(counts.items())[:CLASS_BUTTONS])
+        if options and tuple(self._gui_accept_one.options) != options:
+            self._gui_accept_one.options = options
+        if self._gui_accept_one.visible != bool(options):
+            self._gui_accept_one.visible = bool(options)
+
+    @reported
+    def accept_suggested_class(self, button: str) -> None:
+        """A button of "Accept one class" ("grass 2924"): that class's suggestions accepted as B would,
+        the chosen class left as it is."""
+        name = button.rsplit(" ", 1)[0]
+        semantic = next((k for k, v in self.app.ontology.labels.items() if v == name and k != 0), None)
+        if semantic is None:
+            self.set_message("no suggestions to accept yet", palette=False)
+            return
+        self.accept_suggestions(semantic)
 
     @reported
     def accept_suggestions(self, semantic: Optional[int] = None) -> None:

@@ -22,6 +22,7 @@ from ..core.errors import AnnotatorError
 from ..core.labels import semantic_of
 from . import _colors as colors
 from ._base import TabState, reported
+from ._choices import NO_SUGGESTED_CLASS
 from ._keys import CAMERA_KEYS, DIGITS, GROUPS, KEYS, PAGE_KEYS, find_classes
 from ._tools import TOOLS
 from ._view import HEIGHT_OFF
@@ -39,7 +40,7 @@ HELP = (
     "image's) and **Enter** labels the points inside. The SAM box takes two opposite corners on the "
     "range image: SAM's masks inside it, clicks refine them. Protect keeps labelled points. **G** shows the "
     "suggestions for the unlabelled points (dimmed class colours), **V** accepts them all above the "
-    "confidence, **B** those of the chosen class; a mask comes with the suggested class of most of its "
+    "confidence, **B** those of the chosen class, a class's button under Accept one class that class's; a mask comes with the suggested class of most of its "
     "points (Class from suggestions), unless you chose one since the last accept. **F** flies to the mask "
     "or the class. Every edit saves at once and **Z** undoes it. The keys are listed under Keys.")
 
@@ -217,11 +218,14 @@ class TabPanel(TabState):
         self._gui_mask_class = gui.add_checkbox("Class from suggestions", True,
                                                 hint="a mask gets the suggestions' class of most of its points")
         accept = gui.add_button_group("Accept suggestions", ("All (V)", "Chosen class (B)"))
+        self._gui_accept_one = gui.add_button_group("Accept one class", (NO_SUGGESTED_CLASS,), visible=False,
+                                                    hint="the suggestions of this class only (the chosen class stays)")
         self._gui_suggest_text = gui.add_html("")
         self._gui_suggest.on_update(self._on(lambda _: self.show_suggestions(bool(self._gui_suggest.value))))
         self._gui_confidence.on_update(self._on(lambda _: self.redraw_suggestions()))
         accept.on_click(self._on(lambda e: self.accept_suggestions() if e.target.value.startswith("All")
                                  else self.accept_class_suggestions()))
+        self._gui_accept_one.on_click(self._on(lambda e: self.accept_suggested_class(str(e.target.value))))
 
     def _build_show_folder(self) -> None:
         """A checkbox per class (and one for the unlabelled points) that shows or hides its points."""
