@@ -65,7 +65,7 @@ def prelabels(session: Session, *, ontology: Optional[Ontology] = None, model=No
         return Prelabels(model.predict(session.prepared), [], f"model {model_name}")
     from .proposals import ProposalConfig, prelabels as proposal_labels, propose
 
-    suggested, _ = session.suggest()  # 0 everywhere until two classes are labelled
+    suggested, _ = session.suggest()  # 0 everywhere until two classes are labelled (here or in the frames near it)
     proposals = propose(session.prepared, _sam_of(session), ProposalConfig(preset=session.preset), ontology=ontology,
                         suggested=suggested if suggested.any() else None)
     known = [p for p in proposals if p.semantic]

@@ -179,7 +179,9 @@ class Session:
         self._listeners: list[Callable[[int], None]] = []
         self._prompts: "weakref.WeakSet[Prompt]" = weakref.WeakSet()
         self._retired = False
-        self._suggestions = None  # (revision, annotator.suggest.Suggestions) of the last suggest()
+        self._suggestions = None  # (revision, annotator.suggest.Suggestions, dataset key) of the last suggest()
+        # other scans' labels for the suggestions (a ``Workspace`` sets it): () -> (key, TrainingSamples)
+        self.dataset_samples: Optional[Callable[[], tuple[tuple, tuple]]] = None
 
     @classmethod
     def open(cls, path: str | Path, *, preset: Optional[str] = None, sensor=None, labels: "str | Path | None" = None,
@@ -539,20 +541,24 @@ class Session:
     # -- suggestions --------------------------------------------------------------------
     def suggest(self, *, extra: tuple = ()) -> tuple[npt.NDArray[np.uint32], npt.NDArray[np.float32]]:
         """(N,) uint32 suggested semantic ids and (N,) float32 confidences for the unlabelled points,
-        from a model of this scan's labels (and ``extra`` ``annotator.suggest.TrainingSamples`` of
-        other scans); 0 where there is none. Changes nothing; the model is trained outside the
-        lock and kept until the labels change."""
+        from a model of this scan's labels and the other scans' of ``dataset_samples`` (or of
+        ``extra`` ``annotator.suggest.TrainingSamples`` when given); 0 where there is none. Changes
+        nothing; the model is trained outside the lock and kept until the labels (this scan's or
+        the other scans') change."""
         from .suggest import suggest
 
         with self._lock:
             labels, revision = self.labels.copy(), self.revision
             cached = self._suggestions
-        if cached is not None and cached[0] == revision and not extra:
+        if extra:
+            result = suggest(self.prepared, labels, extra=extra)
+            return result.labels, result.confidence
+        key, samples = self.dataset_samples() if self.dataset_samples is not None else ((), ())
+        if cached is not None and cached[0] == revision and cached[2] == key:
             return cached[1].labels, cached[1].confidence
-        result = suggest(self.prepared, labels, extra=extra)
-        if not extra:
-            with self._lock:
-                self._suggestions = (revision, result)
+        result = suggest(self.prepared, labels, extra=samples)
+        with self._lock:
+            self._suggestions = (revision, result, key)
         return result.labels, result.confidence
 
     @_edit

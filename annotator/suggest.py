@@ -10,7 +10,8 @@
    physical units, no pixels), computed once per scan.
 2. A small multilayer perceptron is trained on the labelled points (each class sampled alike,
    so a person's few clicks on a small class count), with more samples from other labelled
-   scans of the dataset when given (``extra``).
+   scans of the dataset when given (``extra``: a workspace's session passes the labelled frames
+   nearest it, ``Workspace.dataset_samples``).
 3. Its class probabilities are smoothed on the range image: each pixel takes in its
    neighbours' in proportion to how alike they are (``ScanGeometry.affinity``: no mixing across
    depth jumps, curbs or changes of texture and reflectivity), labelled pixels holding their

@@ -10,6 +10,7 @@ frame's labels change::
     ws.on_change(lambda frame, revision: ...)
     ws.prelabel(0)                    # a model's or zero-shot pre-labels into frame 0's unlabelled points
     ws.propagate_next(0)              # frame 0's labels carried to frame 1 (poses needed)
+    ws.session(2).suggest()           # suggestions from frame 2's labels and those of the labelled frames nearest it
     data = ws.export_zip()            # SemanticKITTI layout, names as on disk
 
 Eviction never drops work: a session with unsaved edits or an open prompt handle stays, and
@@ -46,8 +47,10 @@ from .suggest import warm_up
 
 if TYPE_CHECKING:
     from .prelabel import Prelabeler
+    from .suggest import TrainingSamples
 
 ChangeListener = Callable[[int, int], None]
+DATASET_FRAMES = 3  # labelled frames, the nearest first, whose labels also train a frame's suggestions
 Stage = Literal["closed", "opening", "encoding", "ready", "failed"]
 
 
@@ -149,6 +152,8 @@ class Workspace:
         self._prelabeler_mtime: Optional[int] = None
         self._prelabeler_lock = threading.Lock()
         self._opening: dict[int, threading.Lock] = {}
+        self._samples: dict[int, tuple[tuple, Optional["TrainingSamples"]]] = {}  # frame -> (labels stamp, rows)
+        self._samples_lock = threading.Lock()
         self._listeners: list[ChangeListener] = []
         self._threads: dict[int, threading.Thread] = {}
         self._closing = threading.Event()
@@ -272,6 +277,7 @@ class Workspace:
                           read_only=self.read_only)
         self._import_labels(i, session)
         session.subscribe(lambda revision, i=i: self._notify(i, revision))
+        session.dataset_samples = lambda i=i: self.dataset_samples(i)
         return session
 
     def _import_labels(self, i: int, session: Session) -> None:
@@ -465,6 +471,59 @@ class Workspace:
         with self._lock:
             self._preparation[i] = Preparation("failed", error=str(error))
         return error
+
+    # -- the other frames' labels for a frame's suggestions --------------------------
+    def dataset_samples(self, i: int) -> tuple[tuple, tuple["TrainingSamples", ...]]:
+        """(key, samples): training rows of the ``DATASET_FRAMES`` labelled frames nearest to frame
+        ``i`` (their labels in memory when open, else their label files), for ``Session.suggest``;
+        the key changes when any of their labels do. A frame that cannot be read is left out."""
+        with self._lock:
+            sessions = dict(self._sessions)  # (the sessions' locks are taken without the workspace's)
+        key, samples = [], []
+        for j in sorted(range(len(self)), key=lambda j: (abs(j - i), j)):
+            if len(samples) >= DATASET_FRAMES:
+                break
+            if j == i:
+                continue
+            stamp = self._labels_stamp(j, sessions.get(j))
+            if stamp is None:
+                continue
+            got = self._frame_samples(j, stamp, sessions.get(j))
+            if got is not None:
+                key.append((j, stamp))
+                samples.append(got)
+        return tuple(key), tuple(samples)
+
+    def _labels_stamp(self, j: int, session: Optional[Session]) -> Optional[tuple]:
+        """What frame ``j``'s labels are now (None: it has none): an open session's revision, else
+        its label file's size and mtime."""
+        if session is not None:
+            return ("session", id(session), session.revision) if session.labels.any() else None
+        try:
+            st = Path(self.dataset.frames[j].label_path).stat()
+        except OSError:
+            return None
+        return ("file", st.st_size, st.st_mtime_ns) if st.st_size else None
+
+    def _frame_samples(self, j: int, stamp: tuple, session: Optional[Session]) -> Optional["TrainingSamples"]:
+        from .suggest import training_samples
+
+        with self._samples_lock:
+            cached = self._samples.get(j)
+        if cached is not None and cached[0] == stamp:
+            return cached[1]
+        try:
+            if session is not None:
+                prepared, labels = session.prepared, session.labels_copy()
+            else:
+                scan = self.dataset.load(j)
+                prepared, labels = PreparedScan(scan), scan.labels
+            got = training_samples(prepared, labels) if labels is not None and labels.any() else None
+        except AnnotatorError:
+            got = None
+        with self._samples_lock:
+            self._samples[j] = (stamp, got)
+        return got
 
     # -- pre-labels and propagation ---------------------------------------------------
     def prelabeler(self) -> Optional["Prelabeler"]:

@@ -163,3 +163,42 @@ def test_the_perceptrons_gradients_match_finite_differences():
                 shifted[k][i] += sign * 1e-6
                 numeric[i] += sign * loss(shifted) / 2e-6
         np.testing.assert_allclose(grad, numeric, atol=1e-6, err_msg=f"parameter {k}")
+
+
+def test_a_frame_without_labels_gets_suggestions_from_the_labelled_frames_near_it(tmp_path):
+    """A workspace's suggestions for a frame are trained on the other frames' labels too: the
+    nearest labelled ones, read again when their labels change."""
+    from annotator.cli import main
+    from annotator.workspace import Workspace
+
+    assert main(["demo-data", str(tmp_path / "data"), "--frames", "3"]) == 0
+    ws = Workspace(tmp_path / "data", labels_dir=tmp_path / "labels", autosave=True)
+    try:
+        truth = [semantic_of(load_scan(f.scan_path).labels) for f in ws.frames]  # (the demo's, beside its scans)
+        assert ws.dataset_samples(2) == ((), ()), "no frame is labelled yet"
+        s0 = ws.session(0)
+        for cls in (GRASS, TREE, CONCRETE):  # part of three classes of frame 0
+            idx = np.flatnonzero((truth[0] == cls) & s0.scan.valid)
+            s0.assign(idx[: len(idx) // 2], cls)
+        s2 = ws.session(2)
+        labels, confidence = s2.suggest()
+        assert not s2.labels.any(), "suggestions change nothing"
+        known = np.isin(truth[2], (GRASS, TREE, CONCRETE)) & s2.scan.valid
+        assert (labels[known] != 0).mean() > 0.9, "frame 2 has suggestions without a label of its own"
+        assert (semantic_of(labels[known]) == truth[2][known]).mean() > 0.7
+        key, samples = ws.dataset_samples(2)
+        assert [j for j, _ in key] == [0]
+        fresh = Workspace(tmp_path / "data", labels_dir=tmp_path / "labels", read_only=True)
+        try:  # nothing open there: frame 0's label file is read
+            on_disk = fresh.dataset_samples(2)[1]
+            assert len(on_disk) == 1 and np.array_equal(on_disk[0].semantic, samples[0].semantic)
+        finally:
+            fresh.close()
+        s1 = ws.session(1)
+        idx = np.flatnonzero((truth[1] == GRASS) & s1.scan.valid)
+        s1.assign(idx[:100], GRASS)
+        assert [j for j, _ in ws.dataset_samples(2)[0]] == [1, 0], "the nearest labelled frame first"
+        again, _ = s2.suggest()
+        assert not np.array_equal(again, labels), "other frames' new labels make new suggestions"
+    finally:
+        ws.close()
