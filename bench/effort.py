@@ -24,7 +24,8 @@ the budget (120 actions) it repeats:
    the region, 2 actions; the best of the top 4 for the region's wrong points picked as above).
    ``ours`` judges an accept by its preview, as a person does: a click's or a box's mask whose
    preview gains less than half the region is not accepted (no accept, no undo); the region then
-   gets a box after its clicks, and when the box fails too the labeller moves on to the next region
+   gets a box after its clicks (at once, without refining clicks, when the first click's mask
+   gains less than a third of the region), and when the box fails too the labeller moves on to the next region
    (no polygon: ten actions for a region SAM could not get). After every accept, when the suggestions
    preview (``Session.suggest()``) is right on at least 80 % of the points it would fill at the
    lowest confidence slider level of 0.3-0.9 that is (moving the slider from where it is: 1),
@@ -43,7 +44,15 @@ by the ``ours`` labeller to 95 %; the frames between take the keyframes' labels 
 propagation does (``annotator.propagation.propagate_scan``, nearer keyframe first, no action) and
 the labeller fixes those still below 95 %. With ``--chain`` every frame instead starts from the
 one before it, labelled to 95 % and carried with the app's "Propagate to next scan" (one action).
-Reported: actions per keyframe and per frame. Reported per scan and workflow: actions to 80/90/95 %, accuracy
+Reported: actions per keyframe and per frame.
+
+``--dataset``: scans of a dataset labelled one after another without propagation (other scenes, or
+frames too far apart): the fit demo frames (seed 0, frames 0 and 1), then the held-out seed 3's
+frames 0 and 5, as one workspace, each by the ``ours`` labeller to 95 % or the budget. A frame's
+suggestions learn from the labels the labeller left on the labelled frames nearest it
+(``Workspace.dataset_samples``), so it looks at them before its first click.
+
+Reported per scan and workflow: actions to 80/90/95 %, accuracy
 after 10/30/60 actions (the accuracy is taken after every action), mIoU at the end, and per-class IoU
 after 30 actions. Scans and their
 roles (fit / report) come from ``bench/splits.py``.
@@ -72,8 +81,7 @@ os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", str(Path(tempfile.gettempdir(
 from _protocol import BenchScan, farthest_from_boundary, load_scans, next_click, point_iou  # noqa: E402
 from splits import role  # noqa: E402
 
-from annotator.app._choices import CLASS_BUTTONS  # noqa: E402
-from annotator.app._suggested import Suggested  # noqa: E402
+from annotator.app import CLASS_BUTTONS, Suggested  # noqa: E402
 from annotator.core.geometry import points_in_polygon  # noqa: E402
 from annotator.core.errors import AnnotatorError  # noqa: E402
 from annotator.core.labels import semantic_of  # noqa: E402
@@ -93,6 +101,7 @@ SUGGEST_LEVELS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)  # where the labeller sets 
 SLIDER_START = 0.6  # the app's
 FIX_RIGHT = 0.5  # a region is a fix when its object is this much right already ...
 BOX_FILL = 0.7  # ... and a thing when it fills this much of its bounding box: both get a box first (chosen on the fit scans)
+HOPELESS_GAIN = 1 / 3  # a first click whose mask gains less than this share of its region: a box, no refining clicks (fit scans)
 SUGGEST_PRECISION = 0.8
 
 
@@ -162,7 +171,7 @@ class Labeller:
 
     # -- the loop -----------------------------------------------------------------------
     def label(self, target: float) -> Run:
-        if self.workflow == "ours" and self.session.labels.any():  # labels carried here: suggestions first
+        if self.workflow == "ours":  # labels carried here, or other frames labelled: suggestions first
             self.maybe_accept_suggestions()
             self.record()
         while self.actions < self.budget and self.accuracy() < target:
@@ -222,7 +231,8 @@ class Labeller:
             mask = prompt.click(int(proj.owner[r, c]))
             self.spend(1, f"click class {cls} at ({r}, {c})")
             mask = self.maybe_choose(prompt, mask, obj)
-            for _ in range(MAX_REFINE):
+            hopeless = self.workflow == "ours" and self.preview_gain(mask, cls) < HOPELESS_GAIN * size
+            for _ in range(0 if hopeless else MAX_REFINE):  # (a person sees the mask is far off: a box next)
                 if point_iou(mask, obj, self.counted) >= STOP_IOU:
                     break
                 nxt = next_click(obj_pix, proj.image_of(mask, fill=False), self.counted_pix)
@@ -553,6 +563,52 @@ def sequence(args, segmenter) -> None:
     print("| from true keyframes | " + " | ".join(f"{bound[i]:.3f}" if i in bound else "" for i in range(len(ws))) + " | |")
 
 
+DATASET_FRAMES = ((0, 0), (0, 1), (3, 0), (3, 5))  # (demo seed, frame): the fit frames, then held-out ones
+DATASET_NAMES = {0: "demo", 3: "demo-seq3"}  # their names in bench/splits.py
+
+
+def dataset(args, segmenter) -> None:
+    """The ``--dataset`` mode (see the module docstring)."""
+    import shutil
+
+    from annotator.cli import main as cli
+    from annotator.io import load_scan
+    from annotator.workspace import Workspace
+
+    from _protocol import BenchScan
+
+    root = Path(tempfile.gettempdir()) / "effort_dataset"
+    velodyne = root / "sequences" / "00" / "velodyne"
+    if not (velodyne / f"{len(DATASET_FRAMES) - 1:06d}.bin").exists():
+        for seed in sorted({seed for seed, _ in DATASET_FRAMES}):
+            frames = 1 + max(f for s, f in DATASET_FRAMES if s == seed)
+            cli(["demo-data", str(root / f"seed{seed}"), "--frames", str(frames), "--seed", str(seed)])
+        (root / "sequences" / "00" / "labels").mkdir(parents=True, exist_ok=True)
+        velodyne.mkdir(parents=True, exist_ok=True)
+        for k, (seed, frame) in enumerate(DATASET_FRAMES):
+            for kind, ext in (("velodyne", "bin"), ("labels", "label")):
+                shutil.copy(root / f"seed{seed}" / "sequences" / "00" / kind / f"{frame:06d}.{ext}",
+                            root / "sequences" / "00" / kind / f"{k:06d}.{ext}")
+    ws = Workspace(root / "sequences" / "00", labels_dir=tempfile.mkdtemp(prefix="effort-dataset-"),
+                   segmenter=segmenter, autosave=True)
+    runs = []
+    for k, (seed, frame) in enumerate(DATASET_FRAMES):
+        s = ws.session(k)
+        for w in segmenter.encode_order(s.prepared, s.preset):
+            segmenter.encode_view(s.prepared, s.preset, w)
+        segmenter.prepare_geometry(s.prepared, s.preset)
+        truth = semantic_of(load_scan(ws.frames[k].scan_path).labels)  # (the demo's, beside its scans)
+        name = f"{DATASET_NAMES[seed]}/{frame:06d}"
+        run = Labeller(BenchScan(name, s.prepared, truth, ontology="rellis"), s, "ours", args.budget).label(args.target)
+        runs.append(run)
+        print(f"  {name} ({role(name)}, after {k} labelled): {run.curve[-1][0]} actions, accuracy "
+              f"{run.curve[-1][1]:.3f}", file=sys.stderr)
+        if args.steps:
+            print("\n".join("      " + step for step in run.steps), file=sys.stderr)
+    ws.close()
+    print(table(runs))
+
+
 def from_true_keyframes(ws, keys: list[int], bench_scan) -> dict[int, float]:
     """Frame -> the accuracy the same propagation gives it from keyframes labelled exactly
     (their ground truth): what the frames between keyframes cost when the keyframes are right."""
@@ -605,6 +661,7 @@ def main() -> None:
     ap.add_argument("--json", help="write every run (curves and steps) here")
     ap.add_argument("--steps", action="store_true", help="print each run's steps")
     ap.add_argument("--sequence", action="store_true", help="a demo sequence with keyframes (see above)")
+    ap.add_argument("--dataset", action="store_true", help="demo scans of other scenes labelled one after another")
     ap.add_argument("--frames", type=int, default=10, help="with --sequence: frames of the sequence")
     ap.add_argument("--keyframes", type=int, default=5, help="with --sequence: keyframe spacing")
     ap.add_argument("--chain", action="store_true",
@@ -617,6 +674,8 @@ def main() -> None:
     segmenter = SamSegmenter(SegmenterConfig())
     if args.sequence:
         return sequence(args, segmenter)
+    if args.dataset:
+        return dataset(args, segmenter)
     runs: list[Run] = []
     from annotator.core.ontology import load_ontology
 

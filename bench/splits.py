@@ -57,7 +57,8 @@ CHOSEN_ON: dict[str, tuple[str, ...]] = {
     # the stuff partition and the suggestion model (bench/effort.py, bench/suggest.py)
     "stuff": ("rellis/000104", "demo/000000", "demo/000001"),
     "suggest": ("rellis/000104", "demo/000000", "demo/000001"),
-    # the effort bench's ours labeller: when it draws a SAM box first (FIX_RIGHT, BOX_FILL in bench/effort.py)
+    # the effort bench's ours labeller: when it draws a SAM box first (FIX_RIGHT, BOX_FILL in bench/effort.py,
+    # and HOPELESS_GAIN: after a first click far off, no refining clicks)
     "effort.box_rule": ("rellis/000104", "demo/000000", "demo/000001"),
     # ... and when it moves on from a region instead of drawing a polygon round it (``Labeller.move_on``)
     "effort.move_on": ("rellis/000104", "demo/000000", "demo/000001"),
