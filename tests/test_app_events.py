@@ -918,6 +918,33 @@ def test_a_mask_takes_the_suggestions_class_unless_one_was_chosen_by_hand(app, d
     assert ui.chosen_class() == s.mask_class(ui.mask) or s.mask_class(ui.mask) is None
 
 
+def test_a_new_frame_takes_its_suggestions_from_the_labelled_frame_before_it(app, demo):
+    """With frame 0 labelled, frame 1's suggestions are made once it is ready, before any label of
+    its own: G shows them and its first mask comes with a class."""
+    import time
+
+    client, ui = connect(app)
+    s0 = ui.session
+    truth0 = semantic_of(_truth(demo))
+    for cls in (GRASS, VEHICLE):
+        idx = np.flatnonzero((truth0 == cls) & s0.scan.valid)
+        s0.assign(idx[: len(idx) // 2], cls, author=ui.author)
+    client.press("pagedown")  # the next scan
+    assert ui.frame == 1
+    s1 = ui.session
+    truth1 = semantic_of(read_labels(demo / "data" / "sequences" / "00" / "labels" / "000001.label"))
+    grass = (truth1 == GRASS) & s1.scan.valid
+    t0 = time.time()  # (mask_class reads what a round left; it starts none itself)
+    while s1.mask_class(grass) is None and time.time() - t0 < 120:
+        time.sleep(0.2)
+    got = app.suggestions(1)
+    assert got is not None and not s1.labels.any() and (got.labels != 0).any(), "suggestions before any label here"
+    ui.add_prompt(_inside(ui, grass))
+    assert ui.chosen_class() == s1.mask_class(ui.mask) == GRASS, ui.message
+    client.press("G")
+    assert ui.suggested is got and ui.status()["suggestions"]["points"] > 0
+
+
 def colors_dimmed(app, semantic):
     from annotator.app import _colors as colors
 

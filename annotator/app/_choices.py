@@ -16,7 +16,8 @@
   chosen one (``Session.mask_class``), unless the person chose a class since the last accept (of
   a mask, a polygon, a box, a stroke or suggestions); Enter then labels it so, a number key first
   changes it. The suggestions are made after every
-  edit for this, shown or not.
+  edit for this, shown or not, and once a frame is ready (the labelled frames near it may give it
+  suggestions before its first label).
 """
 
 from __future__ import annotations
@@ -125,8 +126,9 @@ class TabChoices(TabState):
         self._class_for_mask = None
 
     def make_suggestions_for_masks(self) -> None:
-        """After an edit: the frame's suggestions made anew in the background for the masks' class,
-        when that is on and they are not shown (shown, ``redraw_suggestions`` does it)."""
+        """After an edit, and once a frame shown is ready: the frame's suggestions made (anew) in the
+        background for the masks' class, when that is on and they are not shown (shown,
+        ``redraw_suggestions`` does it)."""
         if self._gui_mask_class.value and not self.suggestions_shown() and not self._closed.is_set():
             self.app.suggestions(self.frame)
 

@@ -146,6 +146,7 @@ class ClientUI(TabView, TabTools, TabPanel, TabChoices):
         while not self._closed.is_set() and self.frame == frame and ws.preparation(frame).stage not in ("ready", "failed"):
             time.sleep(0.25)
         if self.frame == frame and not self._closed.is_set():
+            self.make_suggestions_for_masks()  # (other frames' labels may give this one suggestions already)
             ws.prefetch(frame + 1)
 
     def labels_changed(self) -> None:
