@@ -9,9 +9,10 @@
    above the local ground, surface texture, near-range reflectivity when the scan has intensity:
    physical units, no pixels), computed once per scan.
 2. A small multilayer perceptron is trained on the labelled points (each class sampled alike,
-   so a person's few clicks on a small class count), with more samples from other labelled
-   scans of the dataset when given (``extra``: a workspace's session passes the labelled frames
-   nearest it, ``Workspace.dataset_samples``).
+   so a person's few clicks on a small class count), with samples from other labelled scans of
+   the dataset when given (``extra``: a workspace's session passes the labelled frames nearest
+   it, ``Workspace.dataset_samples``) where the scan's own labels of a class are too few: a
+   scan's own labels describe it best, the others fill in the classes it lacks.
 3. Its class probabilities are smoothed on the range image: each pixel takes in its
    neighbours' in proportion to how alike they are (``ScanGeometry.affinity``: no mixing across
    depth jumps, curbs or changes of texture and reflectivity), labelled pixels holding their
@@ -130,7 +131,10 @@ def suggest(prepared: PreparedScan, labels: npt.ArrayLike, config: SuggestConfig
     if len(classes) < 2:
         return none
     rng = np.random.default_rng(config.seed)
-    train = _balanced(y_all, pool & np.isin(y_all, classes), config.per_class, rng, replace=True)
+    if len(y_all) > n:  # other scans' rows only top up what this scan's labels lack
+        train = _topped_up(y_all, pool & np.isin(y_all, classes), n, config.per_class, rng)
+    else:
+        train = _balanced(y_all, pool & np.isin(y_all, classes), config.per_class, rng, replace=True)
     index = np.searchsorted(classes, y_all[train])
     todo = np.flatnonzero(valid & (semantic == 0))
     if not len(todo):
@@ -195,6 +199,23 @@ def _balanced(semantic: np.ndarray, eligible: np.ndarray, per_class: int, rng: n
         members = np.flatnonzero(eligible & (semantic == c))
         k = per_class if replace else min(per_class, len(members))
         out.append(rng.choice(members, k, replace=replace or k > len(members)))
+    return np.concatenate(out) if out else np.zeros(0, np.int64)
+
+
+def _topped_up(semantic: np.ndarray, eligible: np.ndarray, own: int, per_class: int, rng: np.random.Generator
+               ) -> npt.NDArray[np.int64]:
+    """``per_class`` eligible rows of each class: the scan's own (the first ``own`` rows) first, up
+    to ``per_class`` of them, the rest drawn from the other scans' rows (from its own again when
+    there are none): a scan's own labels describe it best, the others fill in what it lacks."""
+    out = []
+    for c in np.unique(semantic[eligible]):
+        members = np.flatnonzero(eligible & (semantic == c))
+        mine, others = members[members < own], members[members >= own]
+        k = min(len(mine), per_class)
+        picked = [rng.choice(mine, k, replace=False)]
+        if k < per_class:
+            picked.append(rng.choice(others if len(others) else mine, per_class - k, replace=True))
+        out.append(np.concatenate(picked))
     return np.concatenate(out) if out else np.zeros(0, np.int64)
 
 
