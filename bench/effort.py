@@ -563,7 +563,7 @@ def sequence(args, segmenter) -> None:
     print("| from true keyframes | " + " | ".join(f"{bound[i]:.3f}" if i in bound else "" for i in range(len(ws))) + " | |")
 
 
-DATASET_FRAMES = ((0, 0), (0, 1), (3, 0), (3, 5))  # (demo seed, frame): the fit frames, then held-out ones
+DATASET_SCANS = ((0, 0), (0, 1), (3, 0), (3, 5))  # (demo seed, frame): the fit frames, then held-out ones
 DATASET_NAMES = {0: "demo", 3: "demo-seq3"}  # their names in bench/splits.py
 
 
@@ -579,20 +579,20 @@ def dataset(args, segmenter) -> None:
 
     root = Path(tempfile.gettempdir()) / "effort_dataset"
     velodyne = root / "sequences" / "00" / "velodyne"
-    if not (velodyne / f"{len(DATASET_FRAMES) - 1:06d}.bin").exists():
-        for seed in sorted({seed for seed, _ in DATASET_FRAMES}):
-            frames = 1 + max(f for s, f in DATASET_FRAMES if s == seed)
+    if not (velodyne / f"{len(DATASET_SCANS) - 1:06d}.bin").exists():
+        for seed in sorted({seed for seed, _ in DATASET_SCANS}):
+            frames = 1 + max(f for s, f in DATASET_SCANS if s == seed)
             cli(["demo-data", str(root / f"seed{seed}"), "--frames", str(frames), "--seed", str(seed)])
         (root / "sequences" / "00" / "labels").mkdir(parents=True, exist_ok=True)
         velodyne.mkdir(parents=True, exist_ok=True)
-        for k, (seed, frame) in enumerate(DATASET_FRAMES):
+        for k, (seed, frame) in enumerate(DATASET_SCANS):
             for kind, ext in (("velodyne", "bin"), ("labels", "label")):
                 shutil.copy(root / f"seed{seed}" / "sequences" / "00" / kind / f"{frame:06d}.{ext}",
                             root / "sequences" / "00" / kind / f"{k:06d}.{ext}")
     ws = Workspace(root / "sequences" / "00", labels_dir=tempfile.mkdtemp(prefix="effort-dataset-"),
                    segmenter=segmenter, autosave=True)
     runs = []
-    for k, (seed, frame) in enumerate(DATASET_FRAMES):
+    for k, (seed, frame) in enumerate(DATASET_SCANS):
         s = ws.session(k)
         for w in segmenter.encode_order(s.prepared, s.preset):
             segmenter.encode_view(s.prepared, s.preset, w)
