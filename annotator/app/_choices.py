@@ -206,7 +206,7 @@ class TabChoices(TabState):
         self._show_class_buttons(counts)
         names = self.app.ontology.labels
         total = sum(counts.values())
-        rows = " &middot; ".join(f"{html.escape(names.get(k, str(k)))} {n}" for k, n in list(counts.items())[:6])
+        rows = " &middot; ".join(f"{html.escape(names.get(k, str(k)))} {n}" for k, n in list(counts.items())[:CLASS_BUTTONS])
         chosen = self.chosen_class()
         mine = f"; B: {counts.get(chosen, 0)} points of {html.escape(names.get(chosen, ''))}" if chosen is not None else ""
         state = " (making new ones for the latest labels ...)" if making or got.revision != s.revision else ""
