@@ -180,8 +180,9 @@ class Session:
         self._prompts: "weakref.WeakSet[Prompt]" = weakref.WeakSet()
         self._retired = False
         self._suggestions = None  # (revision, annotator.suggest.Suggestions, dataset key) of the last suggest()
-        # other scans' labels for the suggestions (a ``Workspace`` sets it): () -> (key, TrainingSamples)
-        self.dataset_samples: Optional[Callable[[], tuple[tuple, tuple]]] = None
+        # other scans' labels for the suggestions (a ``Workspace`` sets it, ``NearbyLabels``):
+        # .key() -> what they are now (cheap), .samples() -> (that key, TrainingSamples ...)
+        self.dataset = None
 
     @classmethod
     def open(cls, path: str | Path, *, preset: Optional[str] = None, sensor=None, labels: "str | Path | None" = None,
@@ -541,7 +542,7 @@ class Session:
     # -- suggestions --------------------------------------------------------------------
     def suggest(self, *, extra: tuple = ()) -> tuple[npt.NDArray[np.uint32], npt.NDArray[np.float32]]:
         """(N,) uint32 suggested semantic ids and (N,) float32 confidences for the unlabelled points,
-        from a model of this scan's labels and the other scans' of ``dataset_samples`` (or of
+        from a model of this scan's labels and the other scans' of ``dataset`` (or of
         ``extra`` ``annotator.suggest.TrainingSamples`` when given); 0 where there is none. Changes
         nothing; the model is trained outside the lock and kept until the labels (this scan's or
         the other scans') change."""
@@ -553,13 +554,18 @@ class Session:
         if extra:
             result = suggest(self.prepared, labels, extra=extra)
             return result.labels, result.confidence
-        key, samples = self.dataset_samples() if self.dataset_samples is not None else ((), ())
+        key, samples = self.dataset.samples() if self.dataset is not None else ((), ())
         if cached is not None and cached[0] == revision and cached[2] == key:
             return cached[1].labels, cached[1].confidence
         result = suggest(self.prepared, labels, extra=samples)
         with self._lock:
             self._suggestions = (revision, result, key)
         return result.labels, result.confidence
+
+    def suggestion_inputs(self) -> tuple:
+        """What ``suggest()`` would be made from now: this scan's label revision and the other
+        scans' labels (``dataset.key()``). Cheap: equal inputs, equal suggestions."""
+        return self.revision, (self.dataset.key() if self.dataset is not None else ())
 
     @_edit
     def accept_suggestions(self, suggested: npt.ArrayLike, confidence: npt.ArrayLike, *, min_confidence: float = 0.5,

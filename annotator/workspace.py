@@ -20,6 +20,7 @@ their labels, so it comes back when a frame is reopened, after eviction or a res
 
 from __future__ import annotations
 
+import itertools
 import os
 import threading
 import traceback
@@ -88,6 +89,22 @@ class Propagated:
 
     edit: Edit
     carried: npt.NDArray[np.uint32]
+
+
+@dataclass(frozen=True)
+class NearbyLabels:
+    """The labelled frames near frame ``frame`` of a workspace, as its session's suggestions take
+    them (``Session.dataset``): ``key()`` says what their labels are now, cheaply; ``samples()``
+    gives (key, their training rows)."""
+
+    workspace: "Workspace"
+    frame: int
+
+    def key(self) -> tuple:
+        return self.workspace.dataset_key(self.frame)
+
+    def samples(self) -> tuple[tuple, tuple["TrainingSamples", ...]]:
+        return self.workspace.dataset_samples(self.frame)
 
 
 class Workspace:
@@ -277,7 +294,7 @@ class Workspace:
                           read_only=self.read_only)
         self._import_labels(i, session)
         session.subscribe(lambda revision, i=i: self._notify(i, revision))
-        session.dataset_samples = lambda i=i: self.dataset_samples(i)
+        session.dataset = NearbyLabels(self, i)
         return session
 
     def _import_labels(self, i: int, session: Session) -> None:
@@ -473,26 +490,45 @@ class Workspace:
         return error
 
     # -- the other frames' labels for a frame's suggestions --------------------------
+    def dataset_key(self, i: int) -> tuple:
+        """What the other frames' labels behind frame ``i``'s suggestions are now: ((frame, stamp), ...)
+        of its ``DATASET_FRAMES`` nearest labelled frames. Cheap (a file's stat, a session's
+        revision; nothing read), so a frame's suggestions can be judged stale on the UI path."""
+        with self._lock:
+            sessions = dict(self._sessions)
+        return tuple(itertools.islice(self._nearest_labelled(i, sessions), DATASET_FRAMES))
+
     def dataset_samples(self, i: int) -> tuple[tuple, tuple["TrainingSamples", ...]]:
         """(key, samples): training rows of the ``DATASET_FRAMES`` labelled frames nearest to frame
         ``i`` (their labels in memory when open, else their label files), for ``Session.suggest``;
-        the key changes when any of their labels do. A frame that cannot be read is left out."""
+        the key is ``dataset_key(i)`` after their rows were read. A frame that cannot be read is
+        left out (and the next one taken)."""
         with self._lock:
             sessions = dict(self._sessions)  # (the sessions' locks are taken without the workspace's)
         key, samples = [], []
-        for j in sorted(range(len(self)), key=lambda j: (abs(j - i), j)):
+        for j, stamp in self._nearest_labelled(i, sessions):
             if len(samples) >= DATASET_FRAMES:
                 break
-            if j == i:
-                continue
-            stamp = self._labels_stamp(j, sessions.get(j))
-            if stamp is None:
-                continue
             got = self._frame_samples(j, stamp, sessions.get(j))
             if got is not None:
                 key.append((j, stamp))
                 samples.append(got)
         return tuple(key), tuple(samples)
+
+    def _nearest_labelled(self, i: int, sessions: dict) -> Iterator[tuple[int, tuple]]:
+        """(frame, labels stamp) of the labelled frames other than ``i``, the nearest first, without
+        those known to fail to read with the labels they have now."""
+        for j in sorted(range(len(self)), key=lambda j: (abs(j - i), j)):
+            if j == i:
+                continue
+            stamp = self._labels_stamp(j, sessions.get(j))
+            if stamp is None:
+                continue
+            with self._samples_lock:
+                cached = self._samples.get(j)
+            if cached is not None and cached[0] == stamp and cached[1] is None:
+                continue
+            yield j, stamp
 
     def _labels_stamp(self, j: int, session: Optional[Session]) -> Optional[tuple]:
         """What frame ``j``'s labels are now (None: it has none): an open session's revision, else

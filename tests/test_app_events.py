@@ -944,6 +944,22 @@ def test_a_new_frame_takes_its_suggestions_from_the_labelled_frame_before_it(app
     client.press("G")
     assert ui.suggested is got and ui.status()["suggestions"]["points"] > 0
 
+    # Back on frame 0 a person labels a third class; on frame 1 again (its own labels unchanged)
+    # the suggestions are made anew and know it.
+    client.press("G")  # hidden again: the round below is the one a mask's class asks for
+    assert PERSON not in set(np.unique(got.labels)), "no person labelled anywhere yet"
+    client.press("pageup")
+    assert ui.frame == 0
+    person = np.flatnonzero((truth0 == PERSON) & s0.scan.valid)
+    s0.assign(person, PERSON, author=ui.author)
+    client.press("pagedown")
+    assert ui.frame == 1 and s1.revision == got.revision
+    t0 = time.time()
+    while (app.suggestions(1) is got or app.suggestions_busy(1)) and time.time() - t0 < 120:
+        time.sleep(0.2)
+    again = app.suggestions(1)
+    assert again is not got and PERSON in set(np.unique(again.labels)), "frame 0's new class reached frame 1"
+
 
 def colors_dimmed(app, semantic):
     from annotator.app import _colors as colors

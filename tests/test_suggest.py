@@ -187,7 +187,9 @@ def test_a_frame_without_labels_gets_suggestions_from_the_labelled_frames_near_i
         assert (labels[known] != 0).mean() > 0.9, "frame 2 has suggestions without a label of its own"
         assert (semantic_of(labels[known]) == truth[2][known]).mean() > 0.7
         key, samples = ws.dataset_samples(2)
-        assert [j for j, _ in key] == [0]
+        assert [j for j, _ in key] == [0] and ws.dataset_key(2) == key
+        inputs = s2.suggestion_inputs()
+        assert inputs == (s2.revision, key)
         fresh = Workspace(tmp_path / "data", labels_dir=tmp_path / "labels", read_only=True)
         try:  # nothing open there: frame 0's label file is read
             on_disk = fresh.dataset_samples(2)[1]
@@ -198,6 +200,7 @@ def test_a_frame_without_labels_gets_suggestions_from_the_labelled_frames_near_i
         idx = np.flatnonzero((truth[1] == GRASS) & s1.scan.valid)
         s1.assign(idx[:100], GRASS)
         assert [j for j, _ in ws.dataset_samples(2)[0]] == [1, 0], "the nearest labelled frame first"
+        assert s2.suggestion_inputs() != inputs and s2.revision == inputs[0], "another frame's labels: new inputs"
         again, _ = s2.suggest()
         assert not np.array_equal(again, labels), "other frames' new labels make new suggestions"
     finally:

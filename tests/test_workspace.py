@@ -400,3 +400,27 @@ def test_class_shares_count_the_labels_here_else_the_datasets_own(tmp_path):
     assert ws.class_shares() == pytest.approx({3: 300 / 500, 17: 100 / 500, 4: 100 / 500})
     assert Workspace(_scans(tmp_path / "bare", n=2)).class_shares() == {}
     ws.close()
+
+
+def test_the_nearby_labels_key_changes_with_them_and_leaves_out_a_frame_that_cannot_be_read(tmp_path):
+    """``dataset_key`` is what ``dataset_samples`` read, without reading: a torn label file counts
+    only until it was found torn, and another frame's new labels change it."""
+    from annotator.core.labels import write_labels
+
+    scans = _scans(tmp_path / "scans", n=4)
+    ws = Workspace(scans, labels_dir=tmp_path / "labels")
+    try:
+        assert ws.dataset_key(2) == () and ws.session(2).suggestion_inputs() == (0, ())
+        mine = np.zeros(3000, np.uint32)
+        mine[:200], mine[200:400] = 3, 17
+        write_labels(tmp_path / "labels" / "000000.label", mine)
+        (tmp_path / "labels" / "000001.label").write_bytes(b"\x01\x02\x03")  # torn: not 4 bytes a point
+        assert [j for j, _ in ws.dataset_key(2)] == [1, 0], "not read yet: the torn frame counts"
+        key, samples = ws.dataset_samples(2)
+        assert [j for j, _ in key] == [0] and len(samples) == 1
+        assert ws.dataset_key(2) == key, "the torn frame is known now"
+        s3 = ws.session(3)
+        s3.assign(np.arange(50), 3)
+        assert [j for j, _ in ws.dataset_key(2)] == [3, 0] != [j for j, _ in key]
+    finally:
+        ws.close()

@@ -2,8 +2,8 @@
 them or take a mask's class from them (``_choices``).
 
 ``SuggestionJobs.get(frame)`` returns the frame's latest suggestions at once (possibly made for an
-older revision of its labels, or None before the first) and, when they are older than the labels,
-makes new ones on a thread of their own: a second or two on two cores, never on a browser event's
+older revision of its labels, or None before the first) and, when they are older than its labels
+or than the other frames' labels they learn from (``Session.suggestion_inputs``), makes new ones on a thread of their own: a second or two on two cores, never on a browser event's
 thread. Each result goes to ``ready(frame, suggested)``, which the app passes on to the tabs on
 that frame. One job per frame, whatever the number of tabs; an edit made while it runs starts
 one more round when it ends.
@@ -30,13 +30,18 @@ class Suggested:
     """A frame's suggestions, made from its labels at ``revision``.
 
     Attributes:
+        inputs: ``Session.suggestion_inputs()`` when they were made (the revision first).
         labels: (N,) uint32 suggested semantic ids, 0 where none (labelled points have none).
         confidence: (N,) float32 in [0, 1].
     """
 
-    revision: int
+    inputs: tuple
     labels: npt.NDArray[np.uint32]
     confidence: npt.NDArray[np.float32]
+
+    @property
+    def revision(self) -> int:
+        return self.inputs[0]
 
     def above(self, threshold: float, labels_now: npt.NDArray[np.uint32]) -> npt.NDArray[np.bool_]:
         """(N,) the points a suggestion would label now: suggested at ``threshold`` or above, still unlabelled."""
@@ -61,10 +66,10 @@ class SuggestionJobs:
 
     def get(self, frame: int) -> Optional[Suggested]:
         """The frame's latest suggestions (None before the first); a new round starts when they are stale."""
-        session = self.workspace.session(frame)
+        inputs = self.workspace.session(frame).suggestion_inputs()
         with self._lock:
             latest = self._latest.get(frame)
-            stale = latest is None or latest.revision != session.revision
+            stale = latest is None or latest.inputs != inputs
             if stale and frame not in self._running:
                 job = threading.Thread(target=self._run, args=(frame,), name=f"suggest-{frame}", daemon=True)
                 self._running[frame] = job
@@ -79,13 +84,13 @@ class SuggestionJobs:
         try:
             while True:
                 session = self.workspace.session(frame)
-                revision = session.revision
+                inputs = session.suggestion_inputs()  # (taken first: a change meanwhile makes one round more)
                 labels, confidence = session.suggest()
-                done = Suggested(revision, labels, confidence)
-                with self._lock:
+                done = Suggested(inputs, labels, confidence)
+                again = session.suggestion_inputs() != inputs  # labels changed meanwhile: one more round
+                with self._lock:  # (the inputs taken outside it: they take the workspace's lock)
                     self._latest[frame] = done
                     self.failed.pop(frame, None)
-                    again = session.revision != revision  # edited meanwhile: one more round
                     if not again:
                         del self._running[frame]
                 self._ready(frame, done)
