@@ -87,6 +87,16 @@ class Segmenter(Protocol):
         ``suggested``: (H, W) suggested class of the unlabelled pixels, when known."""
 
 
+class DatasetLabels(Protocol):
+    """Other scans' labels a session's suggestions learn from (``annotator.workspace.NearbyLabels``)."""
+
+    def key(self) -> tuple:
+        """What those labels are now; cheap (nothing read)."""
+
+    def samples(self) -> tuple[tuple, tuple]:
+        """(the key, ``annotator.suggest.TrainingSamples`` of those scans)."""
+
+
 def _edit(method):
     """Run an editing method under the session's lock, then tell the listeners (outside it) if anything changed."""
 
@@ -180,9 +190,7 @@ class Session:
         self._prompts: "weakref.WeakSet[Prompt]" = weakref.WeakSet()
         self._retired = False
         self._suggestions = None  # (revision, annotator.suggest.Suggestions, dataset key) of the last suggest()
-        # other scans' labels for the suggestions (a ``Workspace`` sets it, ``NearbyLabels``):
-        # .key() -> what they are now (cheap), .samples() -> (that key, TrainingSamples ...)
-        self.dataset = None
+        self.dataset: Optional[DatasetLabels] = None  # other scans' labels for the suggestions (a Workspace sets it)
 
     @classmethod
     def open(cls, path: str | Path, *, preset: Optional[str] = None, sensor=None, labels: "str | Path | None" = None,
