@@ -227,7 +227,9 @@ def point_features(prepared: PreparedScan) -> PointFeatures:
       distance of the neighbours to the point's tangent plane per metre of range, and
       ``smooth_vertical``, the mean |normal z|;
     - with intensity: ``log_reflectivity`` (near-range calibrated) averaged over the 5 x 5
-      pixels and its spread there, ``reflectivity_texture``.
+      pixels and its spread there, ``reflectivity_texture``; and ``point_log_reflectivity``, the
+      point's own, which changes where the surface does, not two pixels before (the mean where
+      the point has none).
     """
     scan = prepared.scan
     valid_idx = np.flatnonzero(scan.valid)
@@ -239,10 +241,19 @@ def point_features(prepared: PreparedScan) -> PointFeatures:
                      "height_3m", "height_10m", "log_range"):
             cols[name] = np.zeros(len(valid_idx))
     cols.update(_image_texture(prepared, valid_idx))
+    if "log_reflectivity" in cols:
+        cols["point_log_reflectivity"] = _own_log_reflectivity(prepared, valid_idx, cols["log_reflectivity"])
     values = np.zeros((len(scan), len(cols)), np.float32)
     values[valid_idx] = np.stack([np.asarray(v, np.float32) for v in cols.values()], axis=1)
     values[~np.isfinite(values)] = 0
     return PointFeatures(values, tuple(cols))
+
+
+def _own_log_reflectivity(prepared: PreparedScan, valid_idx: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """Log near-range reflectivity of each valid point, ``fallback`` where it has none."""
+    r = prepared.values("near_range_reflectivity")[valid_idx]
+    have = np.isfinite(r) & (r > 0)
+    return np.where(have, np.log(np.where(have, r, 1.0)), fallback)
 
 
 def _local_shape(points: npt.NDArray[np.float64]) -> dict[str, np.ndarray]:
