@@ -143,6 +143,43 @@ def test_warm_up_computes_what_the_first_suggestions_read(demo):
         prepared.derived((what,), lambda: pytest.fail(f"{what.__name__} computed again after warm_up"))
 
 
+def test_point_features_hold_each_points_own_reflectivity_beside_the_mean_round_it(demo, tmp_path):
+    """``point_log_reflectivity`` is the point's log near-range reflectivity, not the 5 x 5 mean
+    (which crosses a change of surface two pixels early); a scan without intensity has neither."""
+    from annotator.scan_geometry import ScanGeometry
+
+    prepared, truth, out = demo
+    features = ScanGeometry.of(prepared).point_features
+    names = list(features.names)
+    own = features.values[:, names.index("point_log_reflectivity")]
+    mean = features.values[:, names.index("log_reflectivity")]
+    r = prepared.values("near_range_reflectivity")
+    have = prepared.scan.valid & np.isfinite(r) & (r > 0)
+    np.testing.assert_allclose(own[have], np.log(r[have]), rtol=1e-5, atol=1e-5)
+    # On the pixels where grass meets concrete, a cut between the two classes' medians tells them
+    # apart by the point's own value, hardly better than a coin by the mean round it.
+    proj = prepared.projection
+    image = np.where(proj.filled, truth[np.where(proj.filled, proj.owner, 0)], 0)
+    meets = np.zeros(image.shape, bool)
+    for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        shifted = np.roll(np.roll(image, dr, 0), dc, 1)
+        meets |= ((image == GRASS) & (shifted == CONCRETE)) | ((image == CONCRETE) & (shifted == GRASS))
+    edge = proj.is_owner & have & meets[proj.pixel_row, proj.pixel_col]
+    assert edge.sum() > 200
+
+    def right_at_edge(v):
+        g, c = np.median(v[have & (truth == GRASS)]), np.median(v[have & (truth == CONCRETE)])
+        says_grass = (v < (g + c) / 2) == (g < (g + c) / 2)
+        return float(np.mean(says_grass[edge] == (truth[edge] == GRASS)))
+
+    assert right_at_edge(own) > 0.7 and right_at_edge(own) > right_at_edge(mean) + 0.15
+
+    xyz_path = tmp_path / "xyz.npy"
+    np.save(xyz_path, prepared.scan.points[:, :3])
+    bare = ScanGeometry.of(PreparedScan(load_scan(xyz_path))).point_features
+    assert "point_log_reflectivity" not in bare.names and "log_reflectivity" not in bare.names
+
+
 def test_the_perceptrons_gradients_match_finite_differences():
     """The suggestion model's hand-written backward pass against central differences of its loss."""
     from annotator.suggest import _forward, _gradients
