@@ -190,7 +190,8 @@ class Session:
         self._prompts: "weakref.WeakSet[Prompt]" = weakref.WeakSet()
         self._retired = False
         self._suggestions = None  # (revision, annotator.suggest.Suggestions, dataset key) of the last suggest()
-        self.dataset: Optional[DatasetLabels] = None  # other scans' labels for the suggestions (a Workspace sets it)
+        # other scans' labels for the suggestions (a Workspace sets it)
+        self.nearby_labels: Optional[DatasetLabels] = None
 
     @classmethod
     def open(cls, path: str | Path, *, preset: Optional[str] = None, sensor=None, labels: "str | Path | None" = None,
@@ -550,7 +551,7 @@ class Session:
     # -- suggestions --------------------------------------------------------------------
     def suggest(self, *, extra: tuple = ()) -> tuple[npt.NDArray[np.uint32], npt.NDArray[np.float32]]:
         """(N,) uint32 suggested semantic ids and (N,) float32 confidences for the unlabelled points,
-        from a model of this scan's labels and the other scans' of ``dataset`` (or of
+        from a model of this scan's labels and the other scans' of ``nearby_labels`` (or of
         ``extra`` ``annotator.suggest.TrainingSamples`` when given); 0 where there is none. Changes
         nothing; the model is trained outside the lock and kept until the labels (this scan's or
         the other scans') change."""
@@ -562,7 +563,7 @@ class Session:
         if extra:
             result = suggest(self.prepared, labels, extra=extra)
             return result.labels, result.confidence
-        key, samples = self.dataset.samples() if self.dataset is not None else ((), ())
+        key, samples = self.nearby_labels.samples() if self.nearby_labels is not None else ((), ())
         if cached is not None and cached[0] == revision and cached[2] == key:
             return cached[1].labels, cached[1].confidence
         result = suggest(self.prepared, labels, extra=samples)
@@ -572,8 +573,8 @@ class Session:
 
     def suggestion_inputs(self) -> tuple:
         """What ``suggest()`` would be made from now: this scan's label revision and the other
-        scans' labels (``dataset.key()``). Cheap: equal inputs, equal suggestions."""
-        return self.revision, (self.dataset.key() if self.dataset is not None else ())
+        scans' labels (``nearby_labels.key()``). Cheap: equal inputs, equal suggestions."""
+        return self.revision, (self.nearby_labels.key() if self.nearby_labels is not None else ())
 
     @_edit
     def accept_suggestions(self, suggested: npt.ArrayLike, confidence: npt.ArrayLike, *, min_confidence: float = 0.5,

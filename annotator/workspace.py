@@ -94,7 +94,7 @@ class Propagated:
 @dataclass(frozen=True)
 class NearbyLabels:
     """The labelled frames near frame ``frame`` of a workspace, as its session's suggestions take
-    them (``Session.dataset``): ``key()`` says what their labels are now, cheaply; ``samples()``
+    them (``Session.nearby_labels``): ``key()`` says what their labels are now, cheaply; ``samples()``
     gives (key, their training rows)."""
 
     workspace: "Workspace"
@@ -294,7 +294,7 @@ class Workspace:
                           read_only=self.read_only)
         self._import_labels(i, session)
         session.subscribe(lambda revision, i=i: self._notify(i, revision))
-        session.dataset = NearbyLabels(self, i)
+        session.nearby_labels = NearbyLabels(self, i)
         return session
 
     def _import_labels(self, i: int, session: Session) -> None:
