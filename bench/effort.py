@@ -498,14 +498,19 @@ def class_table(runs: list[Run], names: dict[str, dict[int, str]]) -> str:
     return "\n".join(out)
 
 
+def encoded(segmenter, prepared, preset: str) -> None:
+    """Every SAM window of a scan encoded and its geometry prepared, as the app does before a click."""
+    for k in segmenter.encode_order(prepared, preset):
+        segmenter.encode_view(prepared, preset, k)
+    segmenter.prepare_geometry(prepared, preset)
+
+
 def sequence(args, segmenter) -> None:
     """The ``--sequence`` mode (see the module docstring)."""
     from annotator.cli import main as cli
     from annotator.io import load_scan
     from annotator.propagation import keyframe_points, propagate_scan
     from annotator.workspace import Workspace
-
-    from _protocol import BenchScan
 
     root = Path(tempfile.gettempdir()) / f"effort_seq3_{args.frames}"
     if not (root / "sequences" / "00" / "velodyne" / f"{args.frames - 1:06d}.bin").exists():
@@ -523,9 +528,7 @@ def sequence(args, segmenter) -> None:
 
     def label(i: int, start: int) -> None:
         s = ws.session(i)
-        for k in segmenter.encode_order(s.prepared, s.preset):
-            segmenter.encode_view(s.prepared, s.preset, k)
-        segmenter.prepare_geometry(s.prepared, s.preset)
+        encoded(segmenter, s.prepared, s.preset)
         labeller = Labeller(bench_scan(i), s, "ours", args.budget + start)
         labeller.actions = start
         run = labeller.label(0.95)
@@ -575,8 +578,6 @@ def dataset(args, segmenter) -> None:
     from annotator.io import load_scan
     from annotator.workspace import Workspace
 
-    from _protocol import BenchScan
-
     root = Path(tempfile.gettempdir()) / "effort_dataset"
     velodyne = root / "sequences" / "00" / "velodyne"
     if not (velodyne / f"{len(DATASET_SCANS) - 1:06d}.bin").exists():
@@ -594,9 +595,7 @@ def dataset(args, segmenter) -> None:
     runs = []
     for k, (seed, frame) in enumerate(DATASET_SCANS):
         s = ws.session(k)
-        for w in segmenter.encode_order(s.prepared, s.preset):
-            segmenter.encode_view(s.prepared, s.preset, w)
-        segmenter.prepare_geometry(s.prepared, s.preset)
+        encoded(segmenter, s.prepared, s.preset)
         truth = semantic_of(load_scan(ws.frames[k].scan_path).labels)  # (the demo's, beside its scans)
         name = f"{DATASET_NAMES[seed]}/{frame:06d}"
         run = Labeller(BenchScan(name, s.prepared, truth, ontology="rellis"), s, "ours", args.budget).label(args.target)
@@ -689,9 +688,7 @@ def main() -> None:
             session = Session(bs.prepared, label_path=Path(tempfile.gettempdir()) / "effort.label",
                               segmenter=segmenter, preset=preset)
             if workflow != "polygons":
-                for k in segmenter.encode_order(bs.prepared, preset):
-                    segmenter.encode_view(bs.prepared, preset, k)
-                segmenter.prepare_geometry(bs.prepared, preset)
+                encoded(segmenter, bs.prepared, preset)
             t = time.perf_counter()
             run = Labeller(bs, session, workflow, args.budget).label(args.target)
             runs.append(run)
