@@ -28,6 +28,7 @@ import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -46,6 +47,17 @@ DEFAULT_REFLECTIVITY = {GRASS: 0.25, TREE: 0.30, POLE: 0.55, VEHICLE: 0.62, LOG:
                         PERSON: 0.38, FENCE: 0.48, BUSH: 0.22, CONCRETE: 0.45, BARRIER: 0.70,
                         PUDDLE: 0.05, MUD: 0.12, RUBBLE: 0.35}
 GROUND_CLASSES = (GRASS, CONCRETE, PUDDLE, MUD)  # sorted (searchsorted); instance id 0
+# The urban scene (``DemoConfig(scene="urban")``) is labelled in SemanticKITTI raw ids, which share
+# no id with the RELLIS-3D ones above.
+CAR, WALKER, ROAD, PARKING, SIDEWALK, BUILDING, RAILING = 10, 30, 40, 44, 48, 50, 51
+VEGETATION, TRUNK, TERRAIN, POST, SIGN = 70, 71, 72, 80, 81
+URBAN_CLASS_NAMES = {CAR: "car", WALKER: "person", ROAD: "road", PARKING: "parking", SIDEWALK: "sidewalk",
+                     BUILDING: "building", RAILING: "fence", VEGETATION: "vegetation", TRUNK: "trunk",
+                     TERRAIN: "terrain", POST: "pole", SIGN: "traffic-sign"}
+URBAN_REFLECTIVITY = {CAR: 0.60, WALKER: 0.38, ROAD: 0.12, PARKING: 0.16, SIDEWALK: 0.32, BUILDING: 0.42,
+                      RAILING: 0.48, VEGETATION: 0.30, TRUNK: 0.22, TERRAIN: 0.26, POST: 0.55, SIGN: 0.90}
+URBAN_STUFF = (ROAD, PARKING, SIDEWALK, VEGETATION, TERRAIN, BUILDING)  # instance id 0
+SCENES = ("offroad", "urban")
 GENERATOR = "annotator demo-data"
 SEQUENCE = Path("sequences") / "00"
 _FRAME_FILE = re.compile(r"(\d{6})\.(bin|label|npy)")
@@ -59,7 +71,7 @@ class DemoConfig:
     seed: int = 0
     sensor: str = "os1-64"
     frame_spacing_m: float = 1.0
-    sensor_height_m: float = 1.0
+    sensor_height_m: Optional[float] = None  # None: the scene's (off-road 1.0 m, urban 1.73 m as KITTI's)
     intensity_constant: float = 1.0e6  # C of the LiDAR equation, raw counts * m^2
     noise_rel: float = 0.02  # sigma of the multiplicative Gaussian intensity noise
     eta_k: float = 0.045  # true near-range model, deliberately not the profile default
@@ -70,7 +82,9 @@ class DemoConfig:
     instance_rho_jitter: float = 0.03  # per-object reflectivity varies by up to +-3 %
     ground_cell_m: float = 0.5
     ground_margin_m: float = 80.0
-    reflectivity: dict[int, float] = field(default_factory=lambda: dict(DEFAULT_REFLECTIVITY))
+    reflectivity: dict[int, float] = field(default_factory=lambda: {**DEFAULT_REFLECTIVITY, **URBAN_REFLECTIVITY})
+    scene: str = "offroad"  # or "urban": a street (road, parking, curb, sidewalk, terrain, buildings)
+    curb_m: float = 0.14  # the urban sidewalk's height above the road
     # The vendor-style 8-bit response of Velodyne profiles (``sensor="vlp-32c"``), see the module docstring.
     vendor_gain: float = 1.2  # g
     vendor_compression: float = 0.7  # s: the vendor's nonlinear 8-bit mapping
@@ -87,6 +101,20 @@ class DemoConfig:
             raise AnnotatorError(f"--frames must be at least 1, not {self.frames}")
         if self.seed < 0:
             raise AnnotatorError(f"--seed must be a non-negative integer, not {self.seed}")
+        if self.scene not in SCENES:
+            raise AnnotatorError(f"--scene {self.scene}: use one of {', '.join(SCENES)}")
+
+    @property
+    def mount_height_m(self) -> float:
+        """The sensor's height above the ground (road) under it."""
+        if self.sensor_height_m is not None:
+            return self.sensor_height_m
+        return 1.73 if self.scene == "urban" else 1.0
+
+    @property
+    def class_names(self) -> dict[int, str]:
+        """The scene's classes: RELLIS-3D raw ids off-road, SemanticKITTI raw ids in the street."""
+        return URBAN_CLASS_NAMES if self.scene == "urban" else CLASS_NAMES
 
     @property
     def near_range(self) -> NearRangeModel:
@@ -230,8 +258,8 @@ class _Terrain:
 class _Path:
     """A smooth S-shaped path y = A sin(2 pi x / L + phi), parametrised by arc length s (metres)."""
 
-    def __init__(self, rng, s_lo: float, s_hi: float):
-        amp, wavelength, phase = rng.uniform(2, 4), rng.uniform(50, 70), rng.uniform(0, 2 * np.pi)
+    def __init__(self, rng, s_lo: float, s_hi: float, bend: float = 1.0):
+        amp, wavelength, phase = bend * rng.uniform(2, 4), rng.uniform(50, 70), rng.uniform(0, 2 * np.pi)
         u = np.arange(s_lo - 1, s_hi + 1, 0.05)
         y = amp * np.sin(2 * np.pi * u / wavelength + phase)
         self.heading = np.arctan(amp * 2 * np.pi / wavelength * np.cos(2 * np.pi * u / wavelength + phase))
@@ -243,6 +271,49 @@ class _Path:
         h = np.interp(s, self.s, self.heading)
         return (np.interp(s, self.s, self.x) - lateral * np.sin(h),
                 np.interp(s, self.s, self.y) + lateral * np.cos(h), h)
+
+
+class _Street:
+    """An urban street along the path, by lateral offset u (metres, left positive) from its centre
+    line: road to 3.5 m, then a parking lane on some stretches (road elsewhere) to 6 m, a curb of
+    ``curb_m``, sidewalk to 9 m, a terrain strip to 12 m, terrain beyond (buildings stand there).
+    ``street(x, y)`` is the surface height: a quarter of the off-road relief, a 2 % camber, the curb."""
+
+    ROAD_M, LANE_M, WALK_M, STRIP_M = 3.5, 6.0, 9.0, 12.0
+
+    def __init__(self, rng, terrain: _Terrain, path: _Path, s_lo: float, s_hi: float, curb_m: float):
+        self.terrain, self.path, self.curb_m = terrain, path, curb_m
+        starts = np.arange(s_lo, s_hi, 30.0)
+        self.parking = [[(a, a + rng.uniform(12, 24)) for a in starts + rng.uniform(0, 6, len(starts))
+                         if rng.random() < 0.7] for _ in range(2)]  # right side (u < 0), left side
+
+    def station(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        """(s, u) of world points: arc length and lateral offset (the path is a function y = f(x))."""
+        p = self.path
+        return np.interp(x, p.x, p.s), (y - np.interp(x, p.x, p.y)) * np.cos(np.interp(x, p.x, p.heading))
+
+    def parked(self, s, u) -> np.ndarray:
+        """Whether (s, u) is on a stretch with a parking lane on that side."""
+        out = np.zeros(np.shape(s), bool)
+        for side, spans in zip((-1, 1), self.parking):
+            for a, b in spans:
+                out |= (np.sign(u) == side) & (s >= a) & (s < b)
+        return out
+
+    def __call__(self, x, y):
+        return self.height(x, y, self.station(x, y)[1])
+
+    def height(self, x, y, u):
+        """The surface height at world (x, y), lateral offset u."""
+        a = np.abs(u)
+        return 0.25 * self.terrain(x, y) - 0.02 * np.minimum(a, self.LANE_M) + self.curb_m * (a >= self.LANE_M)
+
+    def classes(self, s, u) -> np.ndarray:
+        """The ground class (SemanticKITTI raw id) at arc length s, lateral offset u; the curb's face
+        (the last 2 mm before ``LANE_M``) is sidewalk, as SemanticKITTI labels it."""
+        a = np.abs(u)
+        lane = np.where(self.parked(s, u), PARKING, ROAD)
+        return np.select([a < self.ROAD_M, a < self.LANE_M - 2e-3, a < self.WALK_M], [ROAD, lane, SIDEWALK], TERRAIN)
 
 
 class _SceneBuilder:
@@ -278,7 +349,7 @@ class _SceneBuilder:
 
     def place(self, make, cls, x, y, yaw, radius) -> bool:
         """Add one object instance at ground level if its footprint is free."""
-        if np.any(np.hypot(self.occupied[:, 0] - x, self.occupied[:, 1] - y) < self.occupied[:, 2] + radius):
+        if not self.free(x, y, radius):
             return False
         inst, rho = self.new_instance(cls, x, y, radius)
         self.add(make(self.rng), cls, inst, rho, _rot(yaw), (x, y, float(self.terrain(x, y))))
@@ -292,18 +363,18 @@ class _SceneBuilder:
             x, y, h = self.path.at(s, side * self.rng.uniform(*lat))
             self.place(make, cls, x, y, h + self.rng.normal(0, 0.3), radius)
 
-    def fence(self, s0: float, lateral: float, length: float = 16.0, post_gap: float = 2.5):
+    def fence(self, s0: float, lateral: float, length: float = 16.0, post_gap: float = 2.5, cls: int = FENCE):
         """One fence instance of posts and two rails, parallel to the path, following the ground."""
         x, y, h = self.path.at(s0 + np.arange(0, length + 0.1, post_gap), lateral)
         p = np.stack([x, y, self.terrain(x, y)], -1)
-        inst, rho = self.new_instance(FENCE, *self.path.at(s0 + length / 2, lateral)[:2], length / 2 + 1)
+        inst, rho = self.new_instance(cls, *self.path.at(s0 + length / 2, lateral)[:2], length / 2 + 1)
         for i in range(len(p)):
-            self.add([_box(0.1, 0.1, 1.4, -0.2)], FENCE, inst, rho, _rot(h[i]), p[i])
+            self.add([_box(0.1, 0.1, 1.4, -0.2)], cls, inst, rho, _rot(h[i]), p[i])
         for a, b in zip(p[:-1], p[1:]):
             d = b - a
             rot = _rot(np.arctan2(d[1], d[0]), -np.arctan2(d[2], np.hypot(d[0], d[1])))
             rails = [_box(np.linalg.norm(d), 0.04, 0.1, z) for z in (0.45, 1.05)]
-            self.add(rails, FENCE, inst, rho, rot, (a + b) / 2)
+            self.add(rails, cls, inst, rho, rot, (a + b) / 2)
 
     def ground(self, x0, x1, y0, y1, blobs):
         """The ground grid, material per triangle from noisy-edged patches (class, cx, cy, r, phase)."""
@@ -321,12 +392,102 @@ class _SceneBuilder:
         rho = np.array([self.cfg.reflectivity[s] for s in GROUND_CLASSES], np.float32)
         self.add([(v, f)], sem, 0, rho[np.searchsorted(GROUND_CLASSES, sem)])
 
+    def street_ground(self, street: _Street, s0: float, s1: float, u_max: float, cell: float = 0.25):
+        """The street's ground: a grid along the path (arc length x lateral offset) whose columns
+        meet the curb, so its face is vertical; class per triangle from ``street.classes``; terrain
+        gets 2 cm of roughness."""
+        curb = street.LANE_M * np.array([-1, 1])
+        u = np.unique(np.round(np.concatenate([np.arange(-u_max, u_max + cell, cell), curb, curb * (1 - 1e-4)]), 6))
+        gs, gu = np.meshgrid(np.arange(s0, s1 + cell, cell), u, indexing="ij")
+        gx, gy, _ = self.path.at(gs, gu)
+        gz = street.height(gx, gy, gu)
+        gz += np.where(np.abs(gu) >= street.WALK_M, 0.02, 0.0) * self.rng.standard_normal(gz.shape)
+        v = np.stack([gx, gy, gz], -1).reshape(-1, 3)
+        f = _grid_tris(gs.shape[0], gs.shape[1], wrap=False)
+        sem = street.classes(gs.reshape(-1)[f].mean(axis=1), gu.reshape(-1)[f].mean(axis=1))
+        rho = np.zeros(256, np.float32)
+        for c in (ROAD, PARKING, SIDEWALK, TERRAIN):
+            rho[c] = self.cfg.reflectivity[c]
+        self.add([(v, f)], sem, 0, rho[sem])
+
+    def stuff(self, parts, cls, x, y, yaw, radius, z=None):
+        """Add a class without instances (instance 0) at (x, y), on the ground unless ``z``; reserves its footprint."""
+        self.occupied = np.vstack([self.occupied, [x, y, radius]])
+        z = float(self.terrain(x, y)) if z is None else z
+        self.add(parts, cls, 0, np.float32(self.cfg.reflectivity[cls]), _rot(yaw), (x, y, z))
+
+    def free(self, x, y, radius) -> bool:
+        return not np.any(np.hypot(self.occupied[:, 0] - x, self.occupied[:, 1] - y) < self.occupied[:, 2] + radius)
+
     def arrays(self):
         """Vertices (V,3) float32, triangles (T,3) uint32, sem (T,), inst (T,), rho (T,) float32."""
         v, f = np.concatenate(self.v).astype(np.float32), np.concatenate(self.f)
         keep = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1) > 1e-8
         return (v, f[keep].astype(np.uint32), np.concatenate(self.sem)[keep].astype(np.uint16),
                 np.concatenate(self.inst)[keep].astype(np.uint16), np.concatenate(self.rho)[keep])
+
+
+def _populate_urban(b: _SceneBuilder, length: float) -> None:
+    """The street's ground, buildings, parked and oncoming cars, trees, hedges, poles with signs,
+    fences and people on the sidewalks (SemanticKITTI classes)."""
+    street, rng, (lo, hi) = b.terrain, b.rng, (b.s_lo, b.s_hi)
+    for side in (-1, 1):
+        _buildings(b, side, lo - 35.0, hi + 35.0)
+    for side, spans in zip((-1, 1), street.parking):
+        for a, c in spans:
+            for s in np.arange(a + 3.0, c - 2.0, 5.6):
+                if rng.random() < 0.75:
+                    x, y, h = b.path.at(s, side * 4.8)
+                    b.place(_vehicle, CAR, x, y, h + rng.normal(0, 0.04), 2.2)
+    for s in np.arange(lo, hi, 25.0) + rng.uniform(0, 25, len(np.arange(lo, hi, 25.0))):
+        if rng.random() < 0.5:  # oncoming traffic in the left lane, stopped
+            x, y, h = b.path.at(s, _Street.ROAD_M / 2)
+            b.place(_vehicle, CAR, x, y, h + np.pi, 2.2)
+    for side in (-1, 1):
+        _street_furniture(b, side, lo, hi)
+    b.scatter(_person, WALKER, 7.0, (_Street.LANE_M + 0.8, _Street.WALK_M - 0.5), 0.6)
+    m = b.cfg.ground_margin_m
+    b.street_ground(street, -m, length + m, m)
+
+
+def _buildings(b: _SceneBuilder, side: int, s0: float, s1: float) -> None:
+    """A row of box buildings behind the terrain strip, some gaps between them."""
+    rng, s = b.rng, s0
+    while s < s1:
+        width, depth, height = rng.uniform(8, 22), rng.uniform(8, 14), rng.uniform(4, 16)
+        front = _Street.STRIP_M + rng.uniform(0.3, 3.0)
+        x, y, h = b.path.at(s + width / 2, side * (front + depth / 2))
+        b.stuff([_box(width, depth, height + 0.5, -0.5)], BUILDING, x, y, h, min(width, depth) / 2)
+        s += width + (rng.uniform(0, 2) if rng.random() < 0.6 else rng.uniform(5, 12))
+
+
+def _street_furniture(b: _SceneBuilder, side: int, lo: float, hi: float) -> None:
+    """Trees (trunk and crown) and hedges on the terrain strip, poles (some with a sign) at the
+    curb, a fence now and then along the strip's back."""
+    rng, inner = b.rng, _Street.LANE_M + 0.4
+    for s in np.arange(lo, hi, 9.0) + rng.uniform(-2, 2, len(np.arange(lo, hi, 9.0))):
+        x, y, h = b.path.at(s, side * rng.uniform(9.8, 11.2))
+        if not b.free(x, y, 1.0):
+            continue
+        trunk_h, r = rng.uniform(2.0, 3.5), rng.uniform(0.12, 0.25)
+        inst, rho = b.new_instance(TRUNK, x, y, 1.0)
+        z = float(b.terrain(x, y))
+        b.add([_cylinder(r, -0.2, trunk_h + 0.4, 12)], TRUNK, inst, rho, None, (x, y, z))
+        rxy, rz = rng.uniform(1.5, 2.8), rng.uniform(1.3, 2.4)
+        crown = _jitter(_ellipsoid(rxy, rxy, rz, 22, 12), rng, 0.12)
+        b.add([crown], VEGETATION, 0, np.float32(b.cfg.reflectivity[VEGETATION]), None, (x, y, z + trunk_h + 0.8 * rz))
+    for s in np.arange(lo, hi, 3.0):
+        x, y, h = b.path.at(s + rng.uniform(0, 3), side * rng.uniform(9.6, 11.4))
+        if rng.random() < 0.35 and b.free(x, y, 0.8):
+            b.stuff(_bush(rng), VEGETATION, x, y, h, 0.8)
+    for s in np.arange(lo, hi, 16.0) + rng.uniform(0, 16, len(np.arange(lo, hi, 16.0))):
+        x, y, h = b.path.at(s, side * inner)
+        if b.place(_pole, POST, x, y, h, 0.4) and rng.random() < 0.5:
+            inst, rho = b.new_instance(SIGN, x, y, 0.0)
+            board = _box(0.04, 0.7, 0.7, rng.uniform(2.2, 2.8))
+            b.add([board], SIGN, inst, rho, _rot(h), (x, y, float(b.terrain(x, y))))
+    for s in np.arange(lo, hi, 45.0):
+        b.fence(s + rng.uniform(0, 20), side * (_Street.STRIP_M - 0.3), length=12.0, cls=RAILING)
 
 
 @dataclass
@@ -357,10 +518,14 @@ class DemoScene:
         self.vendor8 = self.profile.vendor == "velodyne"
         rng = np.random.default_rng([cfg.seed, 1])
         length = (cfg.frames - 1) * cfg.frame_spacing_m
-        terrain, path = _Terrain(rng), _Path(rng, -cfg.ground_margin_m, length + cfg.ground_margin_m)
+        bend = 0.25 if cfg.scene == "urban" else 1.0  # a street bends less than a trail
+        terrain, path = _Terrain(rng), _Path(rng, -cfg.ground_margin_m, length + cfg.ground_margin_m, bend)
+        lateral = 0.0
+        if cfg.scene == "urban":  # the street's surface is the ground; the sensor drives in the right lane
+            terrain, lateral = _Street(rng, terrain, path, -40.0, length + 40.0, cfg.curb_m), -_Street.ROAD_M / 2
         b = _SceneBuilder(cfg, rng, terrain, path)
         b.s_lo, b.s_hi = -35.0, length + 35.0  # objects this far beyond the first and last frame
-        self._populate(b, length)
+        (_populate_urban if cfg.scene == "urban" else self._populate)(b, length)
         self.vertices, self.triangles, self.tri_sem, self.tri_inst, self.tri_rho = b.arrays()
         self.instances = b.instances
         v, f = self.vertices.astype(np.float64), self.triangles
@@ -368,10 +533,10 @@ class DemoScene:
         self.tri_normals = n / np.linalg.norm(n, axis=1, keepdims=True)  # (T,3) unit, world frame
         self.raycaster = o3d.t.geometry.RaycastingScene()
         self.raycaster.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.triangles))
-        x, y, h = path.at(np.arange(cfg.frames) * cfg.frame_spacing_m)
+        x, y, h = path.at(np.arange(cfg.frames) * cfg.frame_spacing_m, lateral)
         self.poses = np.tile(np.eye(4), (cfg.frames, 1, 1))
         self.poses[:, :3, :3] = [_rot(a) for a in h]
-        self.poses[:, :3, 3] = np.stack([x, y, terrain(x, y) + cfg.sensor_height_m], -1)
+        self.poses[:, :3, 3] = np.stack([x, y, terrain(x, y) + cfg.mount_height_m], -1)
         self.directions = ray_directions(self.profile)
 
     @staticmethod
@@ -468,7 +633,7 @@ class DemoScene:
         cfg = self.cfg
         return {
             "generator": GENERATOR, "version": 1, "seed": cfg.seed, "frames": cfg.frames,
-            "sensor": cfg.sensor, "sensor_height_m": cfg.sensor_height_m,
+            "sensor": cfg.sensor, "scene": cfg.scene, "sensor_height_m": cfg.mount_height_m,
             "frame_spacing_m": cfg.frame_spacing_m,
             "near_range": {"k": cfg.eta_k, "d": cfg.eta_d, "r_n": cfg.eta_r_n},
             "intensity_constant": cfg.intensity_constant, "noise_rel": cfg.noise_rel,
@@ -477,9 +642,9 @@ class DemoScene:
                      "[0, 65535]; eta(R) = 1 - exp(-k max(R + d, 0)^2) for R < r_n else 1; "
                      "stored intensity = raw / 65535",
             "instance_rho_jitter": cfg.instance_rho_jitter,
-            "reflectivity": {str(c): {"name": CLASS_NAMES[c], "rho": cfg.reflectivity[c]}
-                             for c in sorted(CLASS_NAMES)},
-            "instances": [{**i, "name": CLASS_NAMES[i["class"]]} for i in self.instances],
+            "reflectivity": {str(c): {"name": name, "rho": cfg.reflectivity[c]}
+                             for c, name in sorted(cfg.class_names.items())},
+            "instances": [{**i, "name": cfg.class_names[i["class"]]} for i in self.instances],
         }
 
 

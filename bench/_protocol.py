@@ -73,6 +73,22 @@ def _bench_scan(name, scan, gt, **kw) -> BenchScan:
     return BenchScan(name, PreparedScan(dataclasses.replace(scan, labels=None)), np.asarray(gt, np.uint32), **kw)
 
 
+def _demo_root(frames: int, scene: str) -> Path:
+    """A generated demo sequence of ``frames`` frames (made once per temp folder)."""
+    root = Path(tempfile.gettempdir()) / (f"clicks_demo_{frames}" if scene == "offroad" else f"clicks_demo_{scene}_{frames}")
+    if not (root / "sequences" / "00" / "velodyne" / f"{frames - 1:06d}.bin").exists():
+        from annotator.cli import main
+
+        main(["demo-data", str(root), "--frames", str(frames), "--scene", scene])
+    return root
+
+
+def _without_intensity(scan: Scan) -> Scan:
+    """The scan as a file without an intensity field would load (x, y, z only)."""
+    return dataclasses.replace(scan, intensity=np.zeros(len(scan), np.float32),
+                               extra={**scan.extra, "no_intensity": np.ones(1, bool)})
+
+
 def load_scans(demo_frames: int = 2, *, only: Optional[str] = None, rellis_sensor: Optional[str] = None,
                kitti_instances: bool = False) -> list[BenchScan]:
     """The benchmark scans: generated demo frames, RELLIS-3D 000104, SemanticKITTI 000750 and
@@ -83,15 +99,13 @@ def load_scans(demo_frames: int = 2, *, only: Optional[str] = None, rellis_senso
     separate objects, not one as the standard protocol's class components make them."""
     out: list[BenchScan] = []
     want = lambda name: only is None or only in name  # noqa: E731
-    if demo_frames and want("demo"):
-        root = Path(tempfile.gettempdir()) / f"clicks_demo_{demo_frames}"
-        if not (root / "sequences" / "00" / "velodyne" / f"{demo_frames - 1:06d}.bin").exists():
-            from annotator.cli import main
-
-            main(["demo-data", str(root), "--frames", str(demo_frames)])
-        for k in range(demo_frames):
-            scan = load_scan(root / "sequences" / "00" / "velodyne" / f"{k:06d}.bin")
-            out.append(_bench_scan(f"demo/{k:06d}", scan, semantic_of(scan.labels), ontology="rellis"))
+    for scene, name, ontology in (("offroad", "demo", "rellis"), ("urban", "demo-urban", "semantic-kitti")):
+        for k in [k for k in range(demo_frames) if want(f"{name}/{k:06d}")]:
+            scan = load_scan(_demo_root(demo_frames, scene) / "sequences" / "00" / "velodyne" / f"{k:06d}.bin")
+            if scene == "urban":  # x, y, z only, as SemanticKITTI's
+                scan = _without_intensity(scan)
+            out.append(_bench_scan(f"{name}/{k:06d}", scan, semantic_of(scan.labels), ontology=ontology,
+                                   presets=GEOMETRY_PRESETS if scene == "urban" else None))
     rellis = SHARED / "rellis" / "000104.bin"
     if rellis.exists() and want("rellis/000104"):
         scan = load_scan(rellis, rellis_sensor)

@@ -151,3 +151,55 @@ def test_cli_sensor_must_be_a_packaged_name(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert err.startswith("annotator: error:") and "vlp-32c" in err and "\n" not in err, err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.fixture(scope="module")
+def street(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("street")
+    assert main(["demo-data", str(out), "--frames", "1", "--scene", "urban"]) == 0
+    return out / "sequences" / "00"
+
+
+def test_the_street_is_labelled_in_semantic_kitti_classes(street):
+    """Road, parking, sidewalk, terrain, buildings, vegetation, trunks, cars, poles and people, all
+    SemanticKITTI ids; the classes without instances have instance 0, every other object its own."""
+    from annotator.core.ontology import load_ontology
+    from annotator.demo import URBAN_CLASS_NAMES, URBAN_STUFF
+
+    pts, labels, rho, normals = load(street, 0)
+    sem, inst = semantic_of(labels), instance_of(labels)
+    counts = dict(zip(*np.unique(sem[sem > 0], return_counts=True)))
+    assert set(counts) <= set(URBAN_CLASS_NAMES) <= set(load_ontology("semantic-kitti").labels)
+    for cls in (10, 40, 44, 48, 50, 70, 71, 72, 80):  # car, road, parking, sidewalk, building, ..., pole
+        assert counts.get(cls, 0) >= 100, (cls, counts)
+    stuff = np.isin(sem, URBAN_STUFF)
+    assert np.all(inst[stuff] == 0) and np.all(inst[~stuff & (sem > 0)] > 0)
+    truth = json.loads((street / "demo_truth.json").read_text())
+    assert truth["scene"] == "urban" and truth["sensor_height_m"] == pytest.approx(1.73)
+    assert {int(c) for c in truth["reflectivity"]} == set(URBAN_CLASS_NAMES)
+
+
+def test_the_sidewalk_stands_a_curb_above_the_road_beside_it(street):
+    """A sidewalk point whose 8 nearest road or parking points (across the ground) lie within a
+    metre stands about ``curb_m`` above them: the step a stuff split has to find without intensity."""
+    import open3d.core as o3c
+
+    pts, labels, _, _ = load(street, 0)
+    sem = semantic_of(labels)
+    walk, road = pts[sem == 48, :3], pts[np.isin(sem, (40, 44)), :3]
+    flat = lambda p: o3c.Tensor(np.c_[p[:, :2], np.zeros(len(p))].astype(np.float32))  # noqa: E731
+    nns = o3c.nns.NearestNeighborSearch(flat(road))
+    nns.knn_index()
+    idx, d2 = (a.numpy() for a in nns.knn_search(flat(walk), 8))
+    beside = d2.max(axis=1) < 1.0
+    step = walk[beside, 2] - np.median(road[idx[beside].astype(np.int64), 2], axis=1)
+    assert beside.sum() > 200
+    assert np.median(step) == pytest.approx(DemoConfig().curb_m, abs=0.03)
+
+
+def test_an_unknown_scene_is_one_line(tmp_path, capsys):
+    with pytest.raises(Exception, match="--scene city: use one of offroad, urban"):
+        DemoConfig(scene="city")
+    assert main(["demo-data", str(tmp_path / "x"), "--scene", "city"]) == 2
+    assert "\n" not in capsys.readouterr().err.strip()
+    assert not (tmp_path / "x").exists()

@@ -1,4 +1,4 @@
-"""``annotator demo-data OUT``: write the synthetic off-road demo sequence with ground truth."""
+"""``annotator demo-data OUT``: write a synthetic demo sequence (off-road or a street) with ground truth."""
 
 from __future__ import annotations
 
@@ -11,11 +11,12 @@ from ..core.errors import AnnotatorError
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "demo-data",
-        help="write a synthetic off-road LiDAR sequence with ground truth",
+        help="write a synthetic LiDAR sequence (off-road or a street) with ground truth",
         description=(
             "Ray cast a seeded off-road scene with an Ouster OS1-64-like sensor and write a "
             "SemanticKITTI-layout sequence to OUT/sequences/00: velodyne/*.bin (organised, "
-            "intensity raw/65535), labels/*.label (RELLIS-3D ids), poses.txt, calib.txt, and the "
+            "intensity raw/65535), labels/*.label (RELLIS-3D ids; SemanticKITTI ids with --scene urban), "
+            "poses.txt, calib.txt, and the "
             "ground truth reflectivity/*.npy, normals/*.npy and demo_truth.json. OUT must be new, "
             "empty or a previous demo output."
         ),
@@ -26,6 +27,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sensor", default="os1-64", metavar="NAME",
                    help="the sensor that scans the scene (default os1-64); vlp-32c renders the same scene with "
                         "32 beams and a vendor-style 8-bit intensity (a second sensor for cross-sensor tests)")
+    p.add_argument("--scene", default="offroad", metavar="NAME",
+                   help="offroad (default, RELLIS-3D classes) or urban: a street with road, parking, curb, "
+                        "sidewalk, terrain, buildings, cars and trees (SemanticKITTI classes)")
     p.set_defaults(func=run)
 
 
@@ -40,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     profile = load_profile(args.sensor)
     if profile.beam_altitudes_deg is None:
         raise AnnotatorError(f"--sensor {args.sensor}: the demo needs a profile with beam_altitudes_deg")
-    summary = generate_demo(args.out, DemoConfig(frames=args.frames, seed=args.seed, sensor=profile.name))
+    summary = generate_demo(args.out, DemoConfig(frames=args.frames, seed=args.seed, sensor=profile.name,
+                                                    scene=args.scene))
     print(summary.line())
     return 0
