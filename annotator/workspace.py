@@ -91,6 +91,15 @@ class Propagated:
     carried: npt.NDArray[np.uint32]
 
 
+def _outward(i: int, n: int) -> Iterator[int]:
+    """The frames of 0..n-1 other than ``i``, the nearest first (the one before before the one after)."""
+    for d in range(1, max(i + 1, n - i)):
+        if i - d >= 0:
+            yield i - d
+        if i + d < n:
+            yield i + d
+
+
 @dataclass(frozen=True)
 class NearbyLabels:
     """The labelled frames near frame ``frame`` of a workspace, as its session's suggestions take
@@ -518,10 +527,9 @@ class Workspace:
     def _nearest_labelled(self, i: int, sessions: dict) -> Iterator[tuple[int, tuple]]:
         """(frame, labels stamp) of the labelled frames other than ``i``, the nearest first, without
         those known to fail to read with the labels they have now."""
-        for j in sorted(range(len(self)), key=lambda j: (abs(j - i), j)):
-            if j == i:
-                continue
-            stamp = self._labels_stamp(j, sessions.get(j))
+        listings: dict[str, frozenset[str]] = {}  # one listing per label folder per walk, not a stat per frame
+        for j in _outward(i, len(self)):
+            stamp = self._labels_stamp(j, sessions.get(j), listings)
             if stamp is None:
                 continue
             with self._samples_lock:
@@ -530,13 +538,22 @@ class Workspace:
                 continue
             yield j, stamp
 
-    def _labels_stamp(self, j: int, session: Optional[Session]) -> Optional[tuple]:
+    def _labels_stamp(self, j: int, session: Optional[Session], listings: dict[str, frozenset[str]]) -> Optional[tuple]:
         """What frame ``j``'s labels are now (None: it has none): an open session's revision, else
-        its label file's size and mtime."""
+        its label file's size and mtime. ``listings`` caches the names in each label folder."""
         if session is not None:
             return ("session", id(session), session.revision) if session.labels.any() else None
+        path = os.fspath(self.dataset.frames[j].label_path)  # strings: pathlib costs more than the stat
+        folder, name = os.path.split(path)
+        if folder not in listings:
+            try:
+                listings[folder] = frozenset(os.listdir(folder or "."))
+            except OSError:
+                listings[folder] = frozenset()
+        if name not in listings[folder]:
+            return None
         try:
-            st = Path(self.dataset.frames[j].label_path).stat()
+            st = os.stat(path)
         except OSError:
             return None
         return ("file", st.st_size, st.st_mtime_ns) if st.st_size else None
