@@ -52,6 +52,7 @@ if TYPE_CHECKING:
 
 ChangeListener = Callable[[int, int], None]
 DATASET_FRAMES = 3  # labelled frames, the nearest first, whose labels also train a frame's suggestions
+_STAT_FRAMES = 16  # the nearest frames' label files are stat'ed, the rest looked up in their folder's listing
 Stage = Literal["closed", "opening", "encoding", "ready", "failed"]
 
 
@@ -527,9 +528,10 @@ class Workspace:
     def _nearest_labelled(self, i: int, sessions: dict) -> Iterator[tuple[int, tuple]]:
         """(frame, labels stamp) of the labelled frames other than ``i``, the nearest first, without
         those known to fail to read with the labels they have now."""
-        listings: dict[str, frozenset[str]] = {}  # one listing per label folder per walk, not a stat per frame
-        for j in _outward(i, len(self)):
-            stamp = self._labels_stamp(j, sessions.get(j), listings)
+        listings: dict[str, frozenset[str]] = {}
+        for step, j in enumerate(_outward(i, len(self))):
+            # near frames are stat'ed; far ones looked up in one listing per label folder, not a stat each
+            stamp = self._labels_stamp(j, sessions.get(j), listings if step >= _STAT_FRAMES else None)
             if stamp is None:
                 continue
             with self._samples_lock:
@@ -538,20 +540,23 @@ class Workspace:
                 continue
             yield j, stamp
 
-    def _labels_stamp(self, j: int, session: Optional[Session], listings: dict[str, frozenset[str]]) -> Optional[tuple]:
+    def _labels_stamp(self, j: int, session: Optional[Session],
+                      listings: Optional[dict[str, frozenset[str]]]) -> Optional[tuple]:
         """What frame ``j``'s labels are now (None: it has none): an open session's revision, else
-        its label file's size and mtime. ``listings`` caches the names in each label folder."""
+        its label file's size and mtime. ``listings``, when given, caches the names in each label
+        folder, and a file not listed there is not stat'ed."""
         if session is not None:
             return ("session", id(session), session.revision) if session.labels.any() else None
         path = os.fspath(self.dataset.frames[j].label_path)  # strings: pathlib costs more than the stat
-        folder, name = os.path.split(path)
-        if folder not in listings:
-            try:
-                listings[folder] = frozenset(os.listdir(folder or "."))
-            except OSError:
-                listings[folder] = frozenset()
-        if name not in listings[folder]:
-            return None
+        if listings is not None:
+            folder, name = os.path.split(path)
+            if folder not in listings:
+                try:
+                    listings[folder] = frozenset(os.listdir(folder or "."))
+                except OSError:
+                    listings[folder] = frozenset()
+            if name not in listings[folder]:
+                return None
         try:
             st = os.stat(path)
         except OSError:

@@ -402,6 +402,27 @@ def test_class_shares_count_the_labels_here_else_the_datasets_own(tmp_path):
     ws.close()
 
 
+def test_far_labelled_frames_are_found_from_their_folder_listing(tmp_path):
+    """Past the nearest frames the walk looks label files up in their folder's listing: a far
+    frame's labels still count, an empty label file does not, and a file written after one look
+    counts at the next."""
+    from annotator.core.labels import write_labels
+    from annotator.workspace import _STAT_FRAMES
+
+    n = _STAT_FRAMES + 24
+    ws = Workspace(_scans(tmp_path / "scans", n=n, points=40), labels_dir=tmp_path / "labels")
+    try:
+        labels = tmp_path / "labels"
+        labels.mkdir()
+        write_labels(labels / f"{n - 1:06d}.label", np.full(40, 3, np.uint32))
+        (labels / f"{n - 2:06d}.label").write_bytes(b"")  # an empty file is no labels
+        assert [j for j, _ in ws.dataset_key(0)] == [n - 1]
+        write_labels(labels / f"{n - 3:06d}.label", np.full(40, 3, np.uint32))
+        assert [j for j, _ in ws.dataset_key(0)] == [n - 3, n - 1]
+    finally:
+        ws.close()
+
+
 def test_the_nearby_labels_key_changes_with_them_and_leaves_out_a_frame_that_cannot_be_read(tmp_path):
     """``dataset_key`` is what ``dataset_samples`` read, without reading: a torn label file counts
     only until it was found torn, and another frame's new labels change it."""
