@@ -31,8 +31,8 @@ SPLITS: dict[str, BenchSplit] = {
     "rellis/000104": BenchSplit("fit", "RELLIS-3D 00000 frame 104, Ouster OS1-64, off-road, full labels"),
     "demo/000000": BenchSplit("fit", "synthetic off-road demo, seed 0, frame 0 (RELLIS classes)"),
     "demo/000001": BenchSplit("fit", "synthetic off-road demo, seed 0, frame 1"),
-    "demo-urban/000000": BenchSplit("report", "synthetic street (`demo-data --scene urban`), seed 0, frame 0, x,y,z only (SemanticKITTI classes)"),
-    "demo-urban/000001": BenchSplit("report", "synthetic street, seed 0, frame 1, x,y,z only"),
+    "demo-urban/000000": BenchSplit("fit", "synthetic street (`demo-data --scene urban`), seed 0, frame 0, x,y,z only (SemanticKITTI classes)"),
+    "demo-urban/000001": BenchSplit("fit", "synthetic street, seed 0, frame 1, x,y,z only"),
     "semantickitti/000750": BenchSplit("report", "SemanticKITTI 08 frame 750 (Open3D-ML's cut), HDL-64E, x,y,z only, city"),
     "kitti/004139": BenchSplit("report", "KITTI object 004139, HDL-64E, boxes only (22 objects; the rest unlabelled)"),
     "kitti-instances/004139": BenchSplit("report", "KITTI 004139, each box its own object"),
@@ -58,7 +58,8 @@ CHOSEN_ON: dict[str, tuple[str, ...]] = {
     "proposals": ("rellis/000104",),
     # the stuff partition and the suggestion model (bench/effort.py, bench/suggest.py)
     "stuff": ("rellis/000104", "demo/000000", "demo/000001"),
-    "suggest": ("rellis/000104", "demo/000000", "demo/000001"),
+    # (its features re-checked on the street frames too: the column features were not kept)
+    "suggest": ("rellis/000104", "demo/000000", "demo/000001", "demo-urban/000000", "demo-urban/000001"),
     # the effort bench's ours labeller: when it draws a SAM box first (FIX_RIGHT, BOX_FILL in bench/effort.py,
     # and HOPELESS_GAIN: after a first click far off, no refining clicks)
     "effort.box_rule": ("rellis/000104", "demo/000000", "demo/000001"),
