@@ -7,9 +7,12 @@ The app's own sub-command: ``annotator.cli`` registers it beside ``annotator/com
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 from .._stop import STOP
 from ..core.errors import AnnotatorError
@@ -37,7 +40,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="another host name browsers use to reach the server, e.g. a reverse proxy's (repeatable)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 picks a free one)")
     p.add_argument("--labels-dir", metavar="DIR", default=None, help="read and write labels here instead of beside the scans")
-    p.add_argument("--ontology", default="rellis", help="rellis, semantic-kitti or an ontology file (default rellis)")
+    p.add_argument("--ontology", default=None,
+                   help="rellis, semantic-kitti or an ontology file (default: the packaged one that holds every "
+                        "class id of the labels there, rellis when there are none or both do)")
     p.add_argument("--sensor", default=None, metavar="NAME|JSON",
                    help="sensor profile name or .json, e.g. one from 'annotator calibrate fit' (default: detected)")
     p.add_argument("--preset", default=None,
@@ -66,6 +71,40 @@ def run(args: argparse.Namespace) -> int:
         STOP.ignore()  # stopped: a late Ctrl-C while the interpreter exits must not kill it (exit -2)
 
 
+DETECT_FILES = 20  # label files read to tell the ontology
+
+
+def _ontology(args: argparse.Namespace) -> tuple[str, str]:
+    """(ontology, how it was chosen): ``--ontology``, else the packaged ontology that holds every
+    class id of the labels the app will show (``--labels-dir``'s files, else the dataset's own; up
+    to ``DETECT_FILES``, a file that cannot be read left out): rellis when there are none or every
+    packaged ontology holds them."""
+    from ..core.labels import read_labels, semantic_of
+    from ..core.ontology import available_ontologies, load_ontology
+    from ..io import open_dataset
+
+    if args.ontology is not None:
+        return args.ontology, ""
+    ids: set[int] = set()
+    for labels_dir in ([args.labels_dir] if args.labels_dir else []) + [None]:
+        frames = open_dataset(args.path, labels_dir=labels_dir).frames
+        for path in itertools.islice((f.label_path for f in frames if f.label_path.is_file()), DETECT_FILES):
+            try:
+                ids |= set(np.unique(semantic_of(read_labels(path))).tolist())
+            except AnnotatorError:
+                continue
+        if ids - {0}:
+            break
+    ids.discard(0)
+    fits = [name for name in available_ontologies() if ids <= set(load_ontology(name).labels)]
+    if not fits:
+        raise AnnotatorError(f"{args.labels_dir or args.path}: no packaged ontology has every class id of its labels "
+                             f"({sorted(ids)[:12]}); give --ontology FILE")
+    if len(fits) > 1:
+        return "rellis", ""
+    return fits[0], f"annotator: ontology {fits[0]} (from the labels' class ids; --ontology to choose)"
+
+
 def _serve(args: argparse.Namespace, stop) -> int:
     limit_malloc_arenas()
     # Everything a user can get wrong fails here, in one line, before the URL is printed.
@@ -76,9 +115,12 @@ def _serve(args: argparse.Namespace, stop) -> int:
         raise AnnotatorError(f"--point-size {args.point_size}: must be a positive number of metres")
     if args.read_only and (args.restore or args.learn):
         raise AnnotatorError("--read-only writes nothing: it cannot --restore or --learn")
-    app = AnnotationApp(args.path, labels_dir=args.labels_dir, ontology=args.ontology, sensor=args.sensor,
+    ontology, chosen = _ontology(args)
+    app = AnnotationApp(args.path, labels_dir=args.labels_dir, ontology=ontology, sensor=args.sensor,
                         preset=args.preset, sam_threads=args.sam_threads,
                         point_size=args.point_size, model=args.model, learn=args.learn, read_only=args.read_only)
+    if chosen:
+        print(chosen, file=sys.stderr)
     # the folder named, and every folder a label file is written in (the same files reached another way)
     written = [folder_lock(f.label_path.parent) for f in app.workspace.frames] + \
         ([folder_lock(args.labels_dir)] if args.labels_dir else []) + ([file_lock(args.model)] if args.learn else [])
