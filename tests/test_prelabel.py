@@ -246,6 +246,10 @@ def test_train_cli_refuses_bad_requests(demo, tmp_path, capsys):
     (unlabelled / f"{scan.stem}.label").write_bytes(np.zeros(64 * 2048, np.uint32).tobytes())  # nothing labelled
     assert main(["train", str(unlabelled), "--epochs", "1", "--out", str(tmp_path / "m.pt")]) == 2
     assert "no labelled frames" in capsys.readouterr().err and not (tmp_path / "m.pt").exists()
+    (unlabelled / f"{scan.stem}.label").write_bytes(np.full(64 * 2048, 40, np.uint32).tobytes())  # road: SemanticKITTI
+    assert main(["train", str(unlabelled), "--epochs", "1", "--ontology", "rellis", "--out", str(tmp_path / "m.pt")]) == 2
+    err = capsys.readouterr().err
+    assert "none of its 1 label files has a training class of ontology rellis" in err and "--ontology" in err, err
     assert main(["train", str(demo), "--config", "rgb", "--epochs", "1", "--out", str(tmp_path / "m.pt")]) == 2
     assert "unknown input configuration" in capsys.readouterr().err
     assert main(["train", str(demo), "--out", str(tmp_path / "m.pt")]) == 2

@@ -7,12 +7,9 @@ The app's own sub-command: ``annotator.cli`` registers it beside ``annotator/com
 from __future__ import annotations
 
 import argparse
-import itertools
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 from .._stop import STOP
 from ..core.errors import AnnotatorError
@@ -71,38 +68,14 @@ def run(args: argparse.Namespace) -> int:
         STOP.ignore()  # stopped: a late Ctrl-C while the interpreter exits must not kill it (exit -2)
 
 
-DETECT_FILES = 20  # label files read to tell the ontology
-
-
 def _ontology(args: argparse.Namespace) -> tuple[str, str]:
-    """(ontology, how it was chosen): ``--ontology``, else the packaged ontology that holds every
-    class id of the labels the app will show (``--labels-dir``'s files, else the dataset's own; up
-    to ``DETECT_FILES``, a file that cannot be read left out): rellis when there are none or every
-    packaged ontology holds them."""
-    from ..core.labels import read_labels, semantic_of
-    from ..core.ontology import available_ontologies, load_ontology
-    from ..io import open_dataset
+    """(ontology, what to say about it): ``--ontology``, else the one the labels are in (``labels_ontology``)."""
+    from ..io import labels_ontology
 
     if args.ontology is not None:
         return args.ontology, ""
-    ids: set[int] = set()
-    for labels_dir in ([args.labels_dir] if args.labels_dir else []) + [None]:
-        frames = open_dataset(args.path, labels_dir=labels_dir).frames
-        for path in itertools.islice((f.label_path for f in frames if f.label_path.is_file()), DETECT_FILES):
-            try:
-                ids |= set(np.unique(semantic_of(read_labels(path))).tolist())
-            except AnnotatorError:
-                continue
-        if ids - {0}:
-            break
-    ids.discard(0)
-    fits = [name for name in available_ontologies() if ids <= set(load_ontology(name).labels)]
-    if not fits:
-        raise AnnotatorError(f"{args.labels_dir or args.path}: no packaged ontology has every class id of its labels "
-                             f"({sorted(ids)[:12]}); give --ontology FILE")
-    if len(fits) > 1:
-        return "rellis", ""
-    return fits[0], f"annotator: ontology {fits[0]} (from the labels' class ids; --ontology to choose)"
+    name, detected = labels_ontology(args.path, labels_dir=args.labels_dir)
+    return name, f"annotator: ontology {name} (from the labels' class ids; --ontology to choose)" if detected else ""
 
 
 def _serve(args: argparse.Namespace, stop) -> int:

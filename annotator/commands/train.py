@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 
 
 def register(subparsers) -> None:
@@ -24,7 +25,9 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="MODEL.pt", help="checkpoint to write")
     p.add_argument("--resume", action="store_true", help="continue the checkpoint at --out")
     p.add_argument("--labels-dir", metavar="DIR", default=None, help="read labels here instead of beside the scans")
-    p.add_argument("--ontology", default="rellis", help="rellis, semantic-kitti or an ontology file (default rellis)")
+    p.add_argument("--ontology", default=None,
+                   help="rellis, semantic-kitti or an ontology file (default: the packaged one that holds every "
+                        "class id of the labels, rellis when both do)")
     p.add_argument("--sensor", default=None, metavar="NAME|JSON", help="sensor profile (default: detected)")
     p.add_argument("--val-frames", type=int, default=None, metavar="K",
                    help="labelled frames held out for validation, the last K (default: a tenth)")
@@ -43,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from ..core.errors import AnnotatorError
     from ..core.lock import file_lock, writer_lock
+    from ..io import labels_ontology
     from ..prelabel import TrainConfig, train_dataset
 
     if args.epochs is None and args.minutes is None:
@@ -54,8 +58,13 @@ def run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(config=args.config, width=args.width, epochs=args.epochs, minutes=args.minutes,
                       batch_size=args.batch_size, lr=args.lr, log_signal=not args.linear_signal, seed=args.seed,
                       threads=args.threads, device=args.device)
+    ontology = args.ontology
+    if ontology is None:
+        ontology, detected = labels_ontology(args.dataset, labels_dir=args.labels_dir)
+        if detected:
+            print(f"annotator: ontology {ontology} (from the labels' class ids; --ontology to choose)", file=sys.stderr)
     with writer_lock([file_lock(args.out)], "train"):
         train_dataset(args.dataset, cfg, args.out, resume=args.resume, labels_dir=args.labels_dir,
-                      ontology=args.ontology, val_frames=args.val_frames, sensor=args.sensor,
+                      ontology=ontology, val_frames=args.val_frames, sensor=args.sensor,
                       log=lambda line: print(line, flush=True))
     return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -235,3 +236,39 @@ def _sequence_dirs(root: Path) -> list[tuple[str, Path]]:
     if _detect_sequence_layout(root):
         return [(root.name, root)]
     return [(d.name, d) for d in sorted(_list_dir(root)) if d.is_dir() and _detect_sequence_layout(d)]
+
+
+LABEL_FILES_FOR_ONTOLOGY = 20  # label files read to tell a dataset's ontology
+
+
+def labels_ontology(path: str | Path, *, labels_dir: "str | Path | None" = None,
+                    default: str = "rellis") -> tuple[str, bool]:
+    """(packaged ontology name, whether the labels chose it) for the dataset at ``path``: the one
+    that defines every class id of its labels (``labels_dir``'s files when they have any, else the
+    dataset's own; up to ``LABEL_FILES_FOR_ONTOLOGY`` of them, a file that cannot be read left
+    out); ``default`` when there are none or every packaged ontology defines them.
+
+    Raises:
+        AnnotatorError: no packaged ontology defines them all (the caller needs an ontology file).
+    """
+    from ..core.errors import AnnotatorError
+    from ..core.labels import read_labels, semantic_of
+    from ..core.ontology import available_ontologies, load_ontology
+
+    ids: set[int] = set()
+    for folder in ([labels_dir] if labels_dir else []) + [None]:
+        frames = open_dataset(path, labels_dir=folder).frames
+        found = (f.label_path for f in frames if f.label_path.is_file())
+        for label_path in itertools.islice(found, LABEL_FILES_FOR_ONTOLOGY):
+            try:
+                ids |= set(np.unique(semantic_of(read_labels(label_path))).tolist())
+            except AnnotatorError:
+                continue
+        ids.discard(0)
+        if ids:
+            break
+    fits = [name for name in available_ontologies() if ids <= set(load_ontology(name).labels)]
+    if not fits:
+        raise AnnotatorError(f"{labels_dir or path}: no packaged ontology has every class id of its labels "
+                             f"({sorted(ids)[:12]}); give --ontology FILE")
+    return (fits[0], True) if len(fits) == 1 else (default, False)

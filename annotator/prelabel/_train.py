@@ -112,10 +112,11 @@ def labelled_frames(dataset: str | Path, config: str, ontology: Ontology, *, lab
     """Every frame of ``dataset`` that has a label file, as training data; frames without are skipped."""
     ds = open_dataset(dataset, sensor, labels_dir=labels_dir)
     channels = INPUT_CONFIGS[check_config(config)]
-    out = []
+    out, label_files = [], 0
     for i, frame in enumerate(ds.frames):
         if not frame.label_path.exists():
             continue
+        label_files += 1
         scan = ds.load(i)
         point_labels = ontology.to_training(scan.labels)
         if not (point_labels > 0).any():
@@ -126,6 +127,9 @@ def labelled_frames(dataset: str | Path, config: str, ontology: Ontology, *, lab
         out.append(LabelledFrame(f"{frame.sequence}/{frame.name}" if frame.sequence else frame.name, prepared,
                                  point_labels, channel_images(prepared, channels), target,
                                  proj.image_of(point_labels.astype(np.int64), fill=0)))
+    if not out and label_files:
+        raise file_error(dataset, f"no labelled frames to train on: none of its {label_files} label files has a "
+                                  f"training class of ontology {ontology.name} (see --ontology)")
     if not out:
         raise file_error(dataset, "no labelled frames to train on (no .label files found; see --labels-dir)")
     return out

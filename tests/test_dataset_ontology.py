@@ -1,4 +1,5 @@
-"""``annotator serve`` without ``--ontology`` takes the packaged ontology its labels are in."""
+"""Without ``--ontology``, ``serve`` and ``train`` take the packaged ontology the labels are in
+(``annotator.io.labels_ontology``)."""
 
 from __future__ import annotations
 
