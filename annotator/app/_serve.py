@@ -92,8 +92,6 @@ def _serve(args: argparse.Namespace, stop) -> int:
     app = AnnotationApp(args.path, labels_dir=args.labels_dir, ontology=ontology, sensor=args.sensor,
                         preset=args.preset, sam_threads=args.sam_threads,
                         point_size=args.point_size, model=args.model, learn=args.learn, read_only=args.read_only)
-    if chosen:
-        print(chosen, file=sys.stderr)
     # the folder named, and every folder a label file is written in (the same files reached another way)
     written = [folder_lock(f.label_path.parent) for f in app.workspace.frames] + \
         ([folder_lock(args.labels_dir)] if args.labels_dir else []) + ([file_lock(args.model)] if args.learn else [])
@@ -111,6 +109,8 @@ def _serve(args: argparse.Namespace, stop) -> int:
             return 0
         app.start(host=args.host, port=args.port, allow_hosts=args.allow_host, token=args.token)
         try:
+            if chosen:  # said once started, so that an error before stays one line
+                print(chosen, file=sys.stderr)
             if not is_loopback(args.host):
                 print(f"annotator: warning: serving beyond this machine on {args.host or 'every interface'} without "
                       "encryption; anyone with the URL (it holds the access token) can edit the labels", file=sys.stderr)

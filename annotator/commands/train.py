@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
 
 def register(subparsers) -> None:
@@ -58,12 +57,9 @@ def run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(config=args.config, width=args.width, epochs=args.epochs, minutes=args.minutes,
                       batch_size=args.batch_size, lr=args.lr, log_signal=not args.linear_signal, seed=args.seed,
                       threads=args.threads, device=args.device)
-    ontology = args.ontology
-    if ontology is None:
-        ontology, detected = labels_ontology(args.dataset, labels_dir=args.labels_dir)
-        if detected:
-            print(f"annotator: ontology {ontology} (from the labels' class ids; --ontology to choose)", file=sys.stderr)
     with writer_lock([file_lock(args.out)], "train"):
+        # (the first progress line names the ontology; a line here would make a later error two)
+        ontology = args.ontology or labels_ontology(args.dataset, labels_dir=args.labels_dir)[0]
         train_dataset(args.dataset, cfg, args.out, resume=args.resume, labels_dir=args.labels_dir,
                       ontology=ontology, val_frames=args.val_frames, sensor=args.sensor,
                       log=lambda line: print(line, flush=True))
