@@ -80,7 +80,7 @@ class DemoConfig:
     min_range_m: float = 0.3
     max_range_m: float = 120.0
     instance_rho_jitter: float = 0.03  # per-object reflectivity varies by up to +-3 %
-    ground_cell_m: float = 0.5
+    ground_cell_m: float = 0.5  # the off-road ground grid (the street's is 0.25 m)
     ground_margin_m: float = 80.0
     reflectivity: dict[int, float] = field(default_factory=lambda: {**DEFAULT_REFLECTIVITY, **URBAN_REFLECTIVITY})
     scene: str = "offroad"  # or "urban": a street (road, parking, curb, sidewalk, terrain, buildings)
@@ -439,7 +439,8 @@ def _populate_urban(b: _SceneBuilder, length: float) -> None:
                 if rng.random() < 0.75:
                     x, y, h = b.path.at(s, side * 4.8)
                     b.place(_vehicle, CAR, x, y, h + rng.normal(0, 0.04), 2.2)
-    for s in np.arange(lo, hi, 25.0) + rng.uniform(0, 25, len(np.arange(lo, hi, 25.0))):
+    stations = np.arange(lo, hi, 25.0)
+    for s in stations + rng.uniform(0, 25, len(stations)):
         if rng.random() < 0.5:  # oncoming traffic in the left lane, stopped
             x, y, h = b.path.at(s, _Street.ROAD_M / 2)
             b.place(_vehicle, CAR, x, y, h + np.pi, 2.2)
@@ -465,7 +466,8 @@ def _street_furniture(b: _SceneBuilder, side: int, lo: float, hi: float) -> None
     """Trees (trunk and crown) and hedges on the terrain strip, poles (some with a sign) at the
     curb, a fence now and then along the strip's back."""
     rng, inner = b.rng, _Street.LANE_M + 0.4
-    for s in np.arange(lo, hi, 9.0) + rng.uniform(-2, 2, len(np.arange(lo, hi, 9.0))):
+    stations = np.arange(lo, hi, 9.0)
+    for s in stations + rng.uniform(-2, 2, len(stations)):
         x, y, h = b.path.at(s, side * rng.uniform(9.8, 11.2))
         if not b.free(x, y, 1.0):
             continue
@@ -480,7 +482,8 @@ def _street_furniture(b: _SceneBuilder, side: int, lo: float, hi: float) -> None
         x, y, h = b.path.at(s + rng.uniform(0, 3), side * rng.uniform(9.6, 11.4))
         if rng.random() < 0.35 and b.free(x, y, 0.8):
             b.stuff(_bush(rng), VEGETATION, x, y, h, 0.8)
-    for s in np.arange(lo, hi, 16.0) + rng.uniform(0, 16, len(np.arange(lo, hi, 16.0))):
+    stations = np.arange(lo, hi, 16.0)
+    for s in stations + rng.uniform(0, 16, len(stations)):
         x, y, h = b.path.at(s, side * inner)
         if b.place(_pole, POST, x, y, h, 0.4) and rng.random() < 0.5:
             inst, rho = b.new_instance(SIGN, x, y, 0.0)
