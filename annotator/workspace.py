@@ -93,7 +93,7 @@ class Propagated:
 
 
 def _outward(i: int, n: int) -> Iterator[int]:
-    """The frames of 0..n-1 other than ``i``, the nearest first (the one before before the one after)."""
+    """The frames of 0..n-1 other than ``i``, the nearest first (at each distance, the earlier one first)."""
     for d in range(1, max(i + 1, n - i)):
         if i - d >= 0:
             yield i - d

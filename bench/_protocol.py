@@ -91,8 +91,9 @@ def _without_intensity(scan: Scan) -> Scan:
 
 def load_scans(demo_frames: int = 2, *, only: Optional[str] = None, rellis_sensor: Optional[str] = None,
                kitti_instances: bool = False) -> list[BenchScan]:
-    """The benchmark scans: generated demo frames, RELLIS-3D 000104, SemanticKITTI 000750 and
-    KITTI 004139 (objects only, everything else void) when ../shared/data holds them.
+    """The benchmark scans: generated demo frames (off-road, and the street x, y, z only),
+    RELLIS-3D 000104, SemanticKITTI 000750 and KITTI 004139 (objects only, everything else void)
+    when ../shared/data holds them.
 
     ``kitti_instances``: KITTI 004139's ground truth keeps its box instances (as
     ``kitti-instances/004139``), so touching boxes of one class (a group of pedestrians) are

@@ -246,7 +246,7 @@ def labels_ontology(path: str | Path, *, labels_dir: "str | Path | None" = None,
     """(packaged ontology name, whether the labels chose it) for the dataset at ``path``: the one
     that defines every class id of its labels (``labels_dir``'s files when they have any, else the
     dataset's own; up to ``LABEL_FILES_FOR_ONTOLOGY`` of them, a file that cannot be read left
-    out); ``default`` when there are none or every packaged ontology defines them.
+    out); ``default`` when there are none or more than one packaged ontology defines them.
 
     Raises:
         AnnotatorError: no packaged ontology defines them all (the caller needs an ontology file).
