@@ -161,8 +161,8 @@ def street(tmp_path_factory) -> Path:
 
 
 def test_the_street_is_labelled_in_semantic_kitti_classes(street):
-    """Road, parking, sidewalk, terrain, buildings, vegetation, trunks, cars, poles and people, all
-    SemanticKITTI ids; the classes without instances have instance 0, every other object its own."""
+    """Road, parking, sidewalk, terrain, buildings, vegetation, trunks, cars and poles in view, every
+    class a SemanticKITTI id; the classes without instances have instance 0, every other object its own."""
     from annotator.core.ontology import load_ontology
     from annotator.demo import URBAN_CLASS_NAMES, URBAN_STUFF
 
