@@ -80,13 +80,13 @@ def frame_key(path: Path, root: Path) -> tuple[str | None, str]:
 
 def detect_ontology(pairs: list[tuple[Path, Path]]):
     """The packaged ontology whose classes hold every ground-truth id, or a clear error."""
-    from ..core.ontology import available_ontologies
+    from ..core.ontology import ontologies_defining
     from ..core.labels import semantic_of
 
     ids = set()
     for _, g in pairs[:50]:
         ids |= set(np.unique(semantic_of(read_labels(g))).tolist())
-    fits = [o for o in (load_ontology(name) for name in available_ontologies()) if ids <= set(o.labels)]
+    fits = [load_ontology(name) for name in ontologies_defining(ids)]
     if not ids - {0} and fits:  # nothing labelled: any ontology says "nothing to evaluate"
         return fits[0]
     if len(fits) != 1:

@@ -254,6 +254,11 @@ def available_ontologies() -> list[str]:
     return list_assets("ontologies")
 
 
+def ontologies_defining(ids: "set[int]") -> list[str]:
+    """Names of the packaged ontologies that define every class id in ``ids``."""
+    return [name for name in available_ontologies() if set(ids) <= set(load_ontology(name).labels)]
+
+
 def load_ontology(name_or_path: "str | Path | Ontology") -> Ontology:
     """Load a packaged ontology (``"rellis"``, ``"semantic-kitti"``) or a JSON / yaml file.
 

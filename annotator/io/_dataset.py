@@ -253,7 +253,7 @@ def labels_ontology(path: str | Path, *, labels_dir: "str | Path | None" = None,
     """
     from ..core.errors import AnnotatorError
     from ..core.labels import read_labels, semantic_of
-    from ..core.ontology import available_ontologies, load_ontology
+    from ..core.ontology import ontologies_defining
 
     ids: set[int] = set()
     for folder in ([labels_dir] if labels_dir else []) + [None]:
@@ -267,7 +267,7 @@ def labels_ontology(path: str | Path, *, labels_dir: "str | Path | None" = None,
         ids.discard(0)
         if ids:
             break
-    fits = [name for name in available_ontologies() if ids <= set(load_ontology(name).labels)]
+    fits = ontologies_defining(ids)
     if not fits:
         raise AnnotatorError(f"{labels_dir or path}: no packaged ontology has every class id of its labels "
                              f"({sorted(ids)[:12]}); give --ontology FILE")
