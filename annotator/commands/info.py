@@ -46,6 +46,8 @@ def scan_info(scan: Scan) -> dict:
         "has_labels": scan.labels is not None,
         "label_counts": {},
     }
+    if "inferred_from" in scan.sensor.extra:  # no packaged profile fits: the beams read off the scan
+        info["sensor_inferred"] = scan.sensor.description
     if scan.labels is not None:
         ids, counts = np.unique(semantic_of(scan.labels), return_counts=True)
         info["label_counts"] = {str(int(i)): int(c) for i, c in zip(ids, counts)}
@@ -58,6 +60,8 @@ def _print_scan(info: dict) -> None:
     org = f"organised {info['rows']}x{info['columns']}" if info["organized"] else "unorganised"
     print(f"{info['path']}")
     print(f"  format      {info['format']} (sensor {info['sensor']}, {org})")
+    if "sensor_inferred" in info:
+        print(f"  sensor      {info['sensor_inferred']}; no packaged profile fits (--sensor PROFILE.json sets one)")
     print(f"  points      {info['points']:,} ({info['valid_points']:,} valid)")
     print(f"  range       {info['range_m'][0]:.2f} - {info['range_m'][1]:.2f} m")
     if info["has_intensity"]:

@@ -10,6 +10,7 @@ import tokenize
 
 import numpy as np
 
+from ..core.beams import FIT_SHARE, beam_fit, infer_profile
 from ..core.errors import AnnotatorError, FileAccessError, file_error, open_regular_file, os_problem
 from ..core.labels import read_labels
 from ..core.sensors import SensorProfile, available_profiles, load_profile
@@ -265,10 +266,12 @@ def _point_file_scan(path, fields, profile, fmt, organised_hint) -> Scan:
         extra["no_intensity"] = np.ones(1, bool)
     ring = _ring_field(path, fields.get("ring"))
     if profile is None:
-        profile = _guess_organised_profile(n, int(ring.max()) + 1 if ring is not None and n else 0) or load_profile("hdl-64e")
+        profile = (_guess_organised_profile(n, int(ring.max()) + 1 if ring is not None and n else 0)
+                   or _point_file_profile(path, xyz, ring, intensity))
         # Point files carry the sensor's raw intensity; only RELLIS-3D's .bin stores raw / 65535.
         profile = profile.replace(intensity_scale=1.0)
-    if ring is not None and n and int(ring.max()) >= profile.rows:
+    inferred = "inferred_from" in profile.extra  # its rows are the rings present, whatever their numbers
+    if ring is not None and n and int(ring.max()) >= profile.rows and not inferred:
         raise file_error(path, f"ring field reaches {int(ring.max())} but sensor {profile.name!r} has {profile.rows} rows: "
                                "pass --sensor with a profile of that many beams")
     organised = False
@@ -297,6 +300,23 @@ def _ring_field(path: Path, ring: Optional[np.ndarray]) -> Optional[np.ndarray]:
     if r.size and (r.min() < 0 or r.max() > 0xFFFF):
         raise file_error(path, f"ring field holds {r.min() if r.min() < 0 else r.max()}: rings are beam numbers 0..rows-1")
     return r.astype(np.int32)
+
+
+def _point_file_profile(path: Path, xyz: np.ndarray, ring: Optional[np.ndarray], intensity: np.ndarray) -> SensorProfile:
+    """The sensor of a point file that names none: the packaged profile whose beams fit its
+    elevations best, when they fit (``core.beams.FIT_SHARE``), else the beams read off the scan
+    when they fit, else hdl-64e."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        r = np.linalg.norm(xyz, axis=1)
+    valid = np.isfinite(r) & (r > 0.3)
+    fits = {name: beam_fit(xyz, valid, load_profile(name)) for name in available_profiles()}
+    best = min(fits, key=fits.get)
+    if fits[best] <= FIT_SHARE:
+        return load_profile(best)
+    inferred = infer_profile(xyz, valid, ring=ring, intensity=intensity, source=path)
+    if inferred is not None and beam_fit(xyz, valid, inferred) <= FIT_SHARE:
+        return inferred
+    return load_profile("hdl-64e")
 
 
 def _guess_organised_profile(n: int, rings: int) -> Optional[SensorProfile]:

@@ -1,0 +1,126 @@
+"""Point files from sensors with no packaged profile: the beams are read off the scan."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from annotator.core.beams import FIT_SHARE, beam_fit, infer_profile
+from annotator.core.projection import project
+from annotator.core.sensors import load_profile
+from annotator.io import load_scan, open_dataset
+
+VLP16_ALTITUDES = np.arange(-15.0, 16.0, 2.0)  # no packaged profile has these beams
+
+
+def spinning_scan(altitudes, columns=1800, seed=0, drop=0.3, height=1.2):
+    """Points of a spinning sensor over flat ground and a ring of walls: one return per beam and
+    azimuth step, ``drop`` of them missing (sky, absorbers); (N, 3) float32 and each point's beam."""
+    rng = np.random.default_rng(seed)
+    alt = np.radians(np.asarray(altitudes, float))
+    az = -2 * np.pi * (np.arange(columns) + 0.5) / columns
+    a, e = np.meshgrid(az, alt, indexing="ij")
+    ring = np.broadcast_to(np.arange(len(alt)), a.shape)
+    wall = rng.uniform(8.0, 40.0, columns)[:, None]  # metres to a wall in each direction
+    ground = np.where(e < -1e-3, height / np.maximum(np.tan(-e), 1e-6), np.inf)
+    r = np.minimum(wall / np.cos(e), ground / np.cos(e))
+    keep = rng.random(a.shape) > drop
+    x, y, z = r * np.cos(e) * np.cos(a), r * np.cos(e) * np.sin(a), r * np.sin(e)
+    pts = np.stack([x[keep], y[keep], z[keep]], 1).astype(np.float32)
+    return pts, ring[keep].astype(np.uint16)
+
+
+def write_pcd(path, pts, ring=None, intensity=None):
+    names = ["x", "y", "z", "intensity"] + (["ring"] if ring is not None else [])
+    rec = np.zeros(len(pts), dtype=[(n, "<u2" if n == "ring" else "<f4") for n in names])
+    rec["x"], rec["y"], rec["z"] = pts.T
+    rec["intensity"] = np.full(len(pts), 40.0) if intensity is None else intensity
+    if ring is not None:
+        rec["ring"] = ring
+    header = (f"VERSION 0.7\nFIELDS {' '.join(names)}\nSIZE {' '.join('2' if n == 'ring' else '4' for n in names)}\n"
+              f"TYPE {' '.join('U' if n == 'ring' else 'F' for n in names)}\nCOUNT {' '.join('1' for _ in names)}\n"
+              f"WIDTH {len(pts)}\nHEIGHT 1\nPOINTS {len(pts)}\nDATA binary\n")
+    path.write_bytes(header.encode() + rec.tobytes())
+    return path
+
+
+def test_a_16_beam_pcd_gets_its_own_beams_not_an_hdl64(tmp_path):
+    pts, _ = spinning_scan(VLP16_ALTITUDES)
+    scan = load_scan(write_pcd(tmp_path / "vlp16.pcd", pts))
+    prof = scan.sensor
+    assert prof.name == "inferred-16x1800" and "inferred_from" in prof.extra
+    np.testing.assert_allclose(sorted(prof.beam_altitudes_deg), VLP16_ALTITUDES, atol=0.01)
+    proj = project(scan)
+    assert proj.shape == (16, 1800)
+    assert (proj.filled.sum(axis=1) > 0.5 * 1800).all()  # every beam a row of its own
+    assert proj.owned_share > 0.95
+    # before, as an HDL-64E: the beams above +2 deg were clamped into row 0 and most rows empty
+    old = project(load_scan(tmp_path / "vlp16.pcd", "hdl-64e"))
+    assert old.owned_share < 0.6
+
+
+def test_the_ring_field_gives_the_beams_whatever_their_numbers(tmp_path):
+    pts, ring = spinning_scan(VLP16_ALTITUDES, seed=1)
+    scan = load_scan(write_pcd(tmp_path / "r.pcd", pts, ring=ring + 1))  # numbered 1..16: no ring 0
+    assert scan.sensor.rows == 16 and "ring field" in scan.sensor.description
+    np.testing.assert_allclose(sorted(scan.sensor.beam_altitudes_deg), VLP16_ALTITUDES, atol=0.01)
+    proj = project(scan)
+    top = np.argmax(VLP16_ALTITUDES[ring])  # a point of the +15 deg beam is in row 0
+    assert proj.pixel_row[top] == 0
+
+
+def test_a_packaged_sensor_keeps_its_profile(tmp_path):
+    vlp32 = load_profile("vlp-32c")
+    pts, _ = spinning_scan(vlp32.beam_altitudes_deg, drop=0.2)
+    scan = load_scan(write_pcd(tmp_path / "vlp32.pcd", pts))
+    assert scan.sensor.name == "vlp-32c"  # its calibration and beams, not a copy read off the scan
+    assert beam_fit(scan.points, scan.valid, vlp32) < 0.01
+
+
+def test_points_without_beams_stay_an_hdl64(tmp_path):
+    rng = np.random.default_rng(2)
+    pts = (rng.normal(size=(20000, 3)) * [20, 20, 2]).astype(np.float32)
+    scan = load_scan(write_pcd(tmp_path / "cloud.pcd", pts))
+    assert scan.sensor.name == "hdl-64e"
+    # elevations strewn between the beams sit a quarter of the spacing off them
+    fit = beam_fit(scan.points, scan.valid, load_profile("os1-128"))
+    assert 0.2 < fit < 0.3 and fit > FIT_SHARE
+
+
+def test_infer_profile_needs_beams():
+    pts, ring = spinning_scan(VLP16_ALTITUDES)
+    assert infer_profile(pts, np.ones(len(pts), bool), ring=np.zeros(len(pts), np.uint16)) is None
+    assert infer_profile(pts[:3], np.ones(3, bool)) is None
+
+
+def test_every_frame_of_a_dataset_gets_frame_0s_beams(tmp_path):
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    for k, drop in enumerate((0.3, 0.3)):
+        alts = VLP16_ALTITUDES if k == 0 else VLP16_ALTITUDES[1:]  # frame 1: its top beam saw only sky
+        write_pcd(folder / f"{k:06d}.pcd", spinning_scan(alts, seed=k, drop=drop)[0])
+    ds = open_dataset(folder)
+    second = ds.load(1)  # loaded first: still frame 0's beams
+    first = ds.load(0)
+    assert second.sensor == first.sensor and second.sensor.rows == 16
+    alone = load_scan(folder / "000001.pcd")
+    assert alone.sensor.rows == 15
+
+
+def test_info_says_the_sensor_was_read_off_the_scan(tmp_path):
+    path = write_pcd(tmp_path / "vlp16.pcd", spinning_scan(VLP16_ALTITUDES)[0])
+    out = subprocess.run([sys.executable, "-m", "annotator", "info", str(path)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    line = next(l for l in out.stdout.splitlines() if l.strip().startswith("sensor "))
+    assert "inferred from vlp16.pcd (its elevation histogram): 16 beams +15.0 to -15.0 deg" in line
+    assert "--sensor PROFILE.json" in line
+
+
+@pytest.mark.parametrize("columns", [1024, 1800])
+def test_the_azimuth_steps_are_read_off_the_scan(tmp_path, columns):
+    pts, _ = spinning_scan(VLP16_ALTITUDES, columns=columns, drop=0.4)
+    scan = load_scan(write_pcd(tmp_path / f"c{columns}.pcd", pts))
+    assert scan.sensor.columns == columns
