@@ -37,6 +37,10 @@ SPLITS: dict[str, BenchSplit] = {
     "kitti/004139": BenchSplit("report", "KITTI object 004139, HDL-64E, boxes only (22 objects; the rest unlabelled)"),
     "kitti-instances/004139": BenchSplit("report", "KITTI 004139, each box its own object"),
     "demo-seq3": BenchSplit("report", "synthetic off-road demo, seed 3: another scene and path (sequences)"),
+    # the demo's scene rendered by sensors we ship no profile for (bench/unknown_sensors.py), as PCDs without rings
+    "demo-vlp16/000000": BenchSplit("fit", "synthetic off-road demo, seed 0, frame 0, a VLP-16-like sensor (16 beams, 2 deg apart)"),
+    "demo-pandar64/000000": BenchSplit("fit", "the same, a Pandar64-like sensor (64 beams, 48 of them 0.17 deg apart)"),
+    "demo-os0-128/000000": BenchSplit("fit", "the same, an OS0-128-like sensor (128 beams over 90 deg)"),
 }
 
 # Every fitted default and the scans that chose it (bench that re-measures it in brackets).
@@ -65,6 +69,9 @@ CHOSEN_ON: dict[str, tuple[str, ...]] = {
     "effort.box_rule": ("rellis/000104", "demo/000000", "demo/000001"),
     # ... and when it moves on from a region instead of drawing a polygon round it (``Labeller.move_on``)
     "effort.move_on": ("rellis/000104", "demo/000000", "demo/000001"),
+    # a point file's sensor: the beam fit that keeps a profile and the near-range cut of the beams read off a scan
+    # (FIT_SHARE, MIN_RANGE_M in annotator/core/beams.py; bench/unknown_sensors.py)
+    "sensor.inference": ("rellis/000104", "demo-vlp16/000000", "demo-pandar64/000000", "demo-os0-128/000000"),
     # propagation gates (bench/autolabel.py runs on demo seed 3 only to report)
     "propagation": ("demo/000000",),
 }
