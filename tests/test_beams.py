@@ -48,18 +48,19 @@ def write_pcd(path, pts, ring=None, intensity=None):
 
 
 def test_a_16_beam_pcd_gets_its_own_beams_not_an_hdl64(tmp_path):
-    pts, _ = spinning_scan(VLP16_ALTITUDES)
+    pts, beam = spinning_scan(VLP16_ALTITUDES)
     scan = load_scan(write_pcd(tmp_path / "vlp16.pcd", pts))
     prof = scan.sensor
     assert prof.name == "inferred-16x1800" and "inferred_from" in prof.extra
     np.testing.assert_allclose(sorted(prof.beam_altitudes_deg), VLP16_ALTITUDES, atol=0.01)
+    beams_per_row = lambda proj: np.array([len(np.unique(beam[proj.pixel_row == k])) for k in range(proj.shape[0])])  # noqa: E731
     proj = project(scan)
-    assert proj.shape == (16, 1800)
-    assert (proj.filled.sum(axis=1) > 0.5 * 1800).all()  # every beam a row of its own
-    assert proj.owned_share > 0.95
-    # before, as an HDL-64E: the beams above +2 deg were clamped into row 0 and most rows empty
+    assert proj.shape[0] == 16 and (beams_per_row(proj) == 1).all()  # every beam a row of its own
+    assert (proj.filled.sum(axis=1) > 0.8 * proj.shape[1]).all()
+    # before, as an HDL-64E: the beams above +2 deg were clamped into row 0, and most rows empty
     old = project(load_scan(tmp_path / "vlp16.pcd", "hdl-64e"))
-    assert old.owned_share < 0.6
+    assert beams_per_row(old)[0] == 7 and (beams_per_row(old) == 0).sum() > 40
+    assert proj.owned_share > 2 * old.owned_share
 
 
 def test_the_ring_field_gives_the_beams_whatever_their_numbers(tmp_path):
@@ -124,3 +125,21 @@ def test_the_azimuth_steps_are_read_off_the_scan(tmp_path, columns):
     pts, _ = spinning_scan(VLP16_ALTITUDES, columns=columns, drop=0.4)
     scan = load_scan(write_pcd(tmp_path / f"c{columns}.pcd", pts))
     assert scan.sensor.columns == columns
+
+
+def test_a_kitti_style_bin_of_another_sensor_gets_its_beams(tmp_path):
+    """x, y, z, intensity float32 records, as tools converting a recording to KITTI's layout write
+    them: before, an 8-bit intensity made any such file a VLP-32C, a 0-1 one an HDL-64E."""
+    pts, _ = spinning_scan(VLP16_ALTITUDES)
+    for name, intensity in (("eight_bit.bin", 40.0), ("remission.bin", 0.4)):
+        path = tmp_path / name
+        np.column_stack([pts, np.full(len(pts), intensity, np.float32)]).astype("<f4").tofile(path)
+        scan = load_scan(path, labels=False)
+        assert scan.sensor.rows == 16 and "inferred_from" in scan.sensor.extra, name
+        assert scan.sensor.intensity_max == (255.0 if intensity > 1 else 1.0)
+    np.save(tmp_path / "cloud.npy", pts)
+    assert load_scan(tmp_path / "cloud.npy").sensor.rows == 16
+    # the sensors we ship keep theirs
+    vlp32, _ = spinning_scan(load_profile("vlp-32c").beam_altitudes_deg, drop=0.2)
+    np.column_stack([vlp32, np.full(len(vlp32), 40.0, np.float32)]).astype("<f4").tofile(tmp_path / "vlp32.bin")
+    assert load_scan(tmp_path / "vlp32.bin", labels=False).sensor.name == "vlp-32c"

@@ -1,8 +1,9 @@
 """A spinning LiDAR's beams told from one of its scans: the profile of a sensor we ship none for.
 
-A point file (PCD, PLY) from a sensor without a packaged profile used to be read as an HDL-64E:
+An unorganised file (PCD, PLY, .npy, a KITTI-style .bin) from a sensor without a packaged
+profile used to be read as an HDL-64E (a .bin with 8-bit intensity as a VLP-32C):
 its beams outside that sensor's field of view were clamped into the top or bottom row, and a
-16-beam scan filled a third of a 64-row image. :func:`infer_profile` reads the geometry off the
+16-beam scan left most of a 64-row image empty. :func:`infer_profile` reads the geometry off the
 scan instead:
 
 - the beams: each ring's median elevation when the file has a ``ring`` field, else the peaks of
@@ -58,8 +59,8 @@ def infer_profile(points: npt.NDArray[np.float32], valid: npt.NDArray[np.bool_],
             return None  # a ring field that says little (every point ring 0): not a sensor's
         ids, beam = np.unique(ring[idx], return_inverse=True)
         far = r > MIN_RANGE_M
-        alts = np.array([np.median(el[(beam == b) & far]) if np.any((beam == b) & far) else np.median(el[beam == b])
-                         for b in range(len(ids))])
+        alts = np.where(np.bincount(beam[far], minlength=len(ids)) > 0,  # a ring with no far point: all of its own
+                        _medians(beam[far], el[far], len(ids)), _medians(beam, el, len(ids)))
     else:
         alts = elevation_peaks(el[r > MIN_RANGE_M])
         if len(alts) < MIN_BEAMS:
@@ -75,7 +76,7 @@ def infer_profile(points: npt.NDArray[np.float32], valid: npt.NDArray[np.bool_],
         name=name, rows=len(alts), columns=columns,
         fov_up_deg=float(alts_sorted[0]), fov_down_deg=float(alts_sorted[-1]),
         beam_altitudes_deg=tuple(float(round(a, 3)) for a in alts_sorted),
-        intensity_max=255.0 if top <= 255 else 65535.0 if top <= 65535 else top,
+        intensity_max=next((m for m in (1.0, 255.0, 65535.0) if top <= m), top),  # remission, 8 or 16 bits
         max_range=250.0,
         description=f"inferred from {Path(source).name} ({how}): {len(alts)} beams "
                     f"{alts_sorted[0]:+.1f} to {alts_sorted[-1]:+.1f} deg, {columns} azimuth steps",
@@ -108,14 +109,18 @@ def _beam_medians(peaks: np.ndarray, el: np.ndarray) -> np.ndarray:
     bins quantise it)."""
     beam = _nearest(peaks, el)
     near = np.abs(el - peaks[beam]) <= 3 * PEAK_BIN_DEG
-    beam, e = beam[near], el[near]
-    order = np.lexsort((e, beam))
-    beam, e = beam[order], e[order]
-    start = np.searchsorted(beam, np.arange(len(peaks)))
-    count = np.bincount(beam, minlength=len(peaks))
-    out = peaks.astype(np.float64).copy()
+    return np.where(np.bincount(beam[near], minlength=len(peaks)) > 0, _medians(beam[near], el[near], len(peaks)), peaks)
+
+
+def _medians(group: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """(n,) median of ``values`` in each of groups 0..n-1 (NaN for an empty group)."""
+    order = np.lexsort((values, group))
+    group, values = group[order], values[order]
+    start = np.searchsorted(group, np.arange(n))
+    count = np.bincount(group, minlength=n)
+    out = np.full(n, np.nan)
     has = count > 0
-    out[has] = 0.5 * (e[start[has] + (count[has] - 1) // 2] + e[start[has] + count[has] // 2])
+    out[has] = 0.5 * (values[start[has] + (count[has] - 1) // 2] + values[start[has] + count[has] // 2])
     return out
 
 

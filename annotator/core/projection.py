@@ -230,11 +230,10 @@ def rows_of_rings(points: npt.NDArray[np.float32], ring: np.ndarray, valid: npt.
 
 def image_columns(scan: Scan, profile: Optional[SensorProfile] = None, *, min_fill: float = 0.85) -> int:
     """Range-image width for a scan: the profile's, halved while a sparse unorganised cloud
-    (e.g. a subsampled one) would fill less than ``min_fill`` of the pixels. A profile inferred
-    from the scan (``core.beams``) keeps its columns: they are its median azimuth step."""
+    (e.g. a subsampled one) would fill less than ``min_fill`` of the pixels."""
     profile = profile or scan.sensor
     w = profile.columns
-    if scan.organized or "inferred_from" in profile.extra:  # an inferred grid is the cloud's own steps already
+    if scan.organized:
         return w
     while w > 256 and scan.num_valid < min_fill * profile.rows * w:
         w //= 2

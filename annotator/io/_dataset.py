@@ -58,7 +58,7 @@ class Dataset:
         self.frames = frames
         self.poses = poses
         self.sensor = sensor
-        self._inferred: Optional[SensorProfile] = None  # frame 0's beams, when no profile fits its files
+        self._detected: Optional[SensorProfile] = None  # the sensor frame 0 was read with, when none is given
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -86,18 +86,19 @@ class Dataset:
         """Load frame ``i`` with its labels (when they exist) and pose."""
         f = self.frames[i]
         label = f.label_path if labels and os.path.lexists(f.label_path) else False
-        scan = load_scan(f.scan_path, self.sensor or self._inferred, labels=label, frame=f.recording_frame or 0)
-        if self.sensor is None and self._inferred is None and "inferred_from" in scan.sensor.extra:
-            # a sensor read off its scans: every frame gets frame 0's beams, whichever loads first
-            # (one grid for SAM, propagation and training; the same in every process)
+        sensor = self.sensor or self._detected
+        scan = load_scan(f.scan_path, sensor, labels=label, frame=f.recording_frame or 0)
+        if sensor is None:
+            # no sensor given: every frame gets the one frame 0 was read with, whichever loads first
+            # (one grid for SAM, propagation and training, the same in every process)
             first = self.frames[0]
             try:
-                self._inferred = scan.sensor if f is first else \
+                self._detected = scan.sensor if f is first else \
                     load_scan(first.scan_path, labels=False, frame=first.recording_frame or 0).sensor
             except AnnotatorError:  # frame 0 unreadable: its own message comes when it is opened
-                self._inferred = scan.sensor
-            if self._inferred is not scan.sensor:
-                scan = load_scan(f.scan_path, self._inferred, labels=label, frame=f.recording_frame or 0)
+                self._detected = scan.sensor
+            if self._detected != scan.sensor:
+                scan = load_scan(f.scan_path, self._detected, labels=label, frame=f.recording_frame or 0)
         scan.pose = self.pose(i)
         return scan
 

@@ -202,15 +202,18 @@ def _scan_from_arrays(points, intensity, profile, fmt, *, organised, extra=None,
 
 def _scan_from_bin(data: np.ndarray, fmt: str, profile: Optional[SensorProfile], path: Optional[Path] = None) -> Scan:
     """A scan from (N, 4) x,y,z,i records; Velodyne files are never organised (firing order)."""
+    by_beams = profile is None and not load_profile(_BIN_SENSORS[fmt]).organized
+    if by_beams:  # a KITTI-style .bin from any spinning sensor: its beams say which (the file order is no grid)
+        profile = _profile_from_beams(path or Path("scan.bin"), data[:, :3], None, data[:, 3], _BIN_SENSORS[fmt])
     profile = profile or load_profile(_BIN_SENSORS[fmt])
-    organised = profile.organized and fmt != "vlp-bin"
+    organised = profile.organized and fmt != "vlp-bin" and not by_beams
     return _scan_from_arrays(data[:, :3], data[:, 3], profile, fmt, organised=organised, path=path)
 
 
 def _load_npy(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
     data = _read_npy(path)
-    profile = profile or load_profile("hdl-64e")
     intensity = data[:, 3] if data.shape[1] == 4 else np.zeros(len(data), np.float32)
+    profile = profile or _profile_from_beams(path, data[:, :3], None, intensity, "hdl-64e")
     scan = _scan_from_arrays(data[:, :3], intensity, profile, "npy", organised=False, path=path)
     if data.shape[1] == 3:
         scan.extra["no_intensity"] = np.ones(1, bool)  # marker: the file carried no intensity
@@ -267,7 +270,7 @@ def _point_file_scan(path, fields, profile, fmt, organised_hint) -> Scan:
     ring = _ring_field(path, fields.get("ring"))
     if profile is None:
         profile = (_guess_organised_profile(n, int(ring.max()) + 1 if ring is not None and n else 0)
-                   or _point_file_profile(path, xyz, ring, intensity))
+                   or _profile_from_beams(path, xyz, ring, intensity, "hdl-64e"))
         # Point files carry the sensor's raw intensity; only RELLIS-3D's .bin stores raw / 65535.
         profile = profile.replace(intensity_scale=1.0)
     inferred = "inferred_from" in profile.extra  # its rows are the rings present, whatever their numbers
@@ -302,13 +305,16 @@ def _ring_field(path: Path, ring: Optional[np.ndarray]) -> Optional[np.ndarray]:
     return r.astype(np.int32)
 
 
-def _point_file_profile(path: Path, xyz: np.ndarray, ring: Optional[np.ndarray], intensity: np.ndarray) -> SensorProfile:
-    """The sensor of a point file that names none: the packaged profile whose beams fit its
-    elevations best, when they fit (``core.beams.FIT_SHARE``), else the beams read off the scan
-    when they fit, else hdl-64e."""
+def _profile_from_beams(path: Path, xyz: np.ndarray, ring: Optional[np.ndarray], intensity: np.ndarray,
+                        default: str) -> SensorProfile:
+    """The sensor of an unorganised file that names none: the format's ``default`` profile when
+    its beams fit the file's elevations (``core.beams.FIT_SHARE``), else the packaged profile
+    that fits best when one fits, else the beams read off the scan when they fit, else ``default``."""
     with np.errstate(invalid="ignore", over="ignore"):
         r = np.linalg.norm(xyz, axis=1)
     valid = np.isfinite(r) & (r > 0.3)
+    if beam_fit(xyz, valid, load_profile(default)) <= FIT_SHARE:
+        return load_profile(default)
     fits = {name: beam_fit(xyz, valid, load_profile(name)) for name in available_profiles()}
     best = min(fits, key=fits.get)
     if fits[best] <= FIT_SHARE:
@@ -316,7 +322,7 @@ def _point_file_profile(path: Path, xyz: np.ndarray, ring: Optional[np.ndarray],
     inferred = infer_profile(xyz, valid, ring=ring, intensity=intensity, source=path)
     if inferred is not None and beam_fit(xyz, valid, inferred) <= FIT_SHARE:
         return inferred
-    return load_profile("hdl-64e")
+    return load_profile(default)
 
 
 def _guess_organised_profile(n: int, rings: int) -> Optional[SensorProfile]:
