@@ -11,6 +11,7 @@ import pytest
 from annotator.core.beams import FIT_SHARE, beam_fit, infer_profile
 from annotator.core.projection import project
 from annotator.core.sensors import load_profile
+from annotator.core.errors import AnnotatorError
 from annotator.io import load_scan, open_dataset
 
 VLP16_ALTITUDES = np.arange(-15.0, 16.0, 2.0)  # no packaged profile has these beams
@@ -143,3 +144,24 @@ def test_a_kitti_style_bin_of_another_sensor_gets_its_beams(tmp_path):
     vlp32, _ = spinning_scan(load_profile("vlp-32c").beam_altitudes_deg, drop=0.2)
     np.column_stack([vlp32, np.full(len(vlp32), 40.0, np.float32)]).astype("<f4").tofile(tmp_path / "vlp32.bin")
     assert load_scan(tmp_path / "vlp32.bin", labels=False).sensor.name == "vlp-32c"
+
+
+HDL32_ALTITUDES = np.linspace(-30.67, 10.67, 32)  # nuScenes' HDL-32E
+
+
+def test_a_nuscenes_pcd_bin_reads_its_five_fields_and_ring(tmp_path):
+    pts, ring = spinning_scan(HDL32_ALTITUDES[::-1], columns=1084, drop=0.2, height=1.84)
+    records = np.column_stack([pts, np.full(len(pts), 12.0), ring]).astype("<f4")  # x, y, z, intensity, ring
+    path = tmp_path / "n008-2018-08-01-15-16-36-0400__LIDAR_TOP__1533151603547590.pcd.bin"
+    records.tofile(path)
+    scan = load_scan(path)
+    assert scan.format == "nuscenes-bin" and len(scan) == len(pts)
+    np.testing.assert_array_equal(scan.ring, ring)
+    assert scan.sensor.rows == 32 and "ring field" in scan.sensor.description
+    np.testing.assert_allclose(sorted(scan.sensor.beam_altitudes_deg), HDL32_ALTITUDES, atol=0.01)
+    assert project(scan).pixel_row[np.argmax(HDL32_ALTITUDES[::-1][ring])] == 0  # the top beam's row
+    # read as KITTI's four fields, a file of 4k points would have been garbage: now its name says five
+    torn = tmp_path / "torn.pcd.bin"
+    torn.write_bytes(records.tobytes()[:-4])
+    with pytest.raises(AnnotatorError, match=r"torn.pcd.bin.*multiple of 20 B \(float32 x,y,z,intensity,ring records\)"):
+        load_scan(torn)

@@ -18,7 +18,7 @@ from . import _ouster
 from ._pointfiles import read_pcd_fields, read_ply_fields
 from ..core.scan import Scan
 
-FORMATS = ("kitti-bin", "rellis-ouster-bin", "vlp-bin", "ply", "pcd", "npy", "ouster")
+FORMATS = ("kitti-bin", "rellis-ouster-bin", "vlp-bin", "nuscenes-bin", "ply", "pcd", "npy", "ouster")
 SCAN_SUFFIXES = (".bin", ".ply", ".pcd", ".npy", ".pcap", ".osf")
 
 # (scan folder, label folder) of each known layout, inside one sequence folder.
@@ -34,6 +34,8 @@ _LABEL_DIRS = dict(LAYOUT_DIRS.values())
 def detect_format(path: Path) -> str:
     """Guess the format from the extension and, for ``.bin``, from the content."""
     suffix = path.suffix.lower()
+    if path.name.lower().endswith(".pcd.bin"):
+        return "nuscenes-bin"
     if suffix == ".bin":
         return _detect_bin(path)
     by_suffix = {".ply": "ply", ".pcd": "pcd", ".npy": "npy", ".pcap": "ouster", ".osf": "ouster"}
@@ -131,7 +133,9 @@ def load_scan(
     if format is not None and format not in FORMATS:
         raise AnnotatorError(f"unknown format {format!r}: use one of {', '.join(FORMATS)}")
     profile = load_profile(sensor) if sensor is not None else None
-    if format in _BIN_SENSORS or (format is None and path.suffix.lower() == ".bin"):
+    if format == "nuscenes-bin" or (format is None and path.name.lower().endswith(".pcd.bin")):
+        scan = _load_nuscenes(path, profile)
+    elif format in _BIN_SENSORS or (format is None and path.suffix.lower() == ".bin"):
         data = _read_records(path, 4)  # read once: detection looks at the same records
         scan = _scan_from_bin(data, format or _detect_bin(path, data), profile, path)
     else:
@@ -153,13 +157,13 @@ def _valid_mask(points: np.ndarray, profile: SensorProfile) -> np.ndarray:
     return finite & (r >= profile.min_range) & (r <= profile.max_range)
 
 
-def _read_records(path: Path, width: int) -> np.ndarray:
+def _read_records(path: Path, width: int, fields: str = "x,y,z,intensity") -> np.ndarray:
     """(N, width) float32 records of a KITTI-style ``.bin``; NaN/inf anywhere in a record is corruption."""
     record = 4 * width
     with open_regular_file(path, "scan") as f:
         size = os.fstat(f.fileno()).st_size
         if size % record:
-            raise file_error(path, f"size {size} B is not a multiple of {record} B (float32 x,y,z,intensity records): truncated file?")
+            raise file_error(path, f"size {size} B is not a multiple of {record} B (float32 {fields} records): truncated file?")
         try:
             data = np.fromfile(f, dtype="<f4")
         except OSError as exc:
@@ -208,6 +212,20 @@ def _scan_from_bin(data: np.ndarray, fmt: str, profile: Optional[SensorProfile],
     profile = profile or load_profile(_BIN_SENSORS[fmt])
     organised = profile.organized and fmt != "vlp-bin" and not by_beams
     return _scan_from_arrays(data[:, :3], data[:, 3], profile, fmt, organised=organised, path=path)
+
+
+def _load_nuscenes(path: Path, profile: Optional[SensorProfile]) -> Scan:
+    """A nuScenes ``.pcd.bin``: float32 x, y, z, intensity (0-255), ring index records, in the
+    sensor frame; its beams decide the profile (nuScenes' HDL-32E is not packaged)."""
+    data = _read_records(path, 5, "x,y,z,intensity,ring")
+    ring = _ring_field(path, data[:, 4])
+    xyz, intensity = data[:, :3], data[:, 3]
+    if profile is None:
+        profile = _profile_from_beams(path, xyz, ring, intensity, "hdl-64e")
+    _check_ring(path, ring, profile)
+    scan = _scan_from_arrays(xyz, intensity, profile, "nuscenes-bin", organised=False, path=path)
+    scan.ring = ring
+    return scan
 
 
 def _load_npy(path: Path, profile: Optional[SensorProfile], frame: int) -> Scan:
@@ -273,10 +291,7 @@ def _point_file_scan(path, fields, profile, fmt, organised_hint) -> Scan:
                    or _profile_from_beams(path, xyz, ring, intensity, "hdl-64e"))
         # Point files carry the sensor's raw intensity; only RELLIS-3D's .bin stores raw / 65535.
         profile = profile.replace(intensity_scale=1.0)
-    inferred = "inferred_from" in profile.extra  # its rows are the rings present, whatever their numbers
-    if ring is not None and n and int(ring.max()) >= profile.rows and not inferred:
-        raise file_error(path, f"ring field reaches {int(ring.max())} but sensor {profile.name!r} has {profile.rows} rows: "
-                               "pass --sensor with a profile of that many beams")
+    _check_ring(path, ring, profile)
     organised = False
     if n == profile.points_per_scan and profile.organized:
         if ring is not None:
@@ -288,6 +303,14 @@ def _point_file_scan(path, fields, profile, fmt, organised_hint) -> Scan:
     if ring is not None and not organised:
         scan.ring = ring  # rings without a column grid still help projection
     return scan
+
+
+def _check_ring(path: Path, ring: Optional[np.ndarray], profile: SensorProfile) -> None:
+    """A ring beyond the profile's rows is an error, except for beams read off the scan (their rows
+    are the rings present, whatever their numbers)."""
+    if ring is not None and len(ring) and int(ring.max()) >= profile.rows and "inferred_from" not in profile.extra:
+        raise file_error(path, f"ring field reaches {int(ring.max())} but sensor {profile.name!r} has {profile.rows} rows: "
+                               "pass --sensor with a profile of that many beams")
 
 
 def _ring_field(path: Path, ring: Optional[np.ndarray]) -> Optional[np.ndarray]:
