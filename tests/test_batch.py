@@ -355,3 +355,29 @@ def test_a_fully_labelled_keyframe_asks_sam_nothing(demo, tmp_path):
     people = semantic_of(_truth(demo, "000001")) == 17
     some = propose(prepared, None, exclude=people)
     assert some and not any(people[p.indices].any() for p in some), "no proposal holds a person-labelled point"
+
+
+def test_the_ontology_comes_from_the_person_labels_and_a_resume_keeps_its_own(demo, tmp_path):
+    from annotator.batch import RUN_FILE, run_ontology
+
+    assert run_ontology(demo, tmp_path / "out", tmp_path / "nobody") == ("rellis", "ontology rellis, from the labels' class ids (--ontology to choose)")
+    person = tmp_path / "person" / "00"
+    person.mkdir(parents=True)
+    road = np.where(semantic_of(_truth(demo, "000000")) > 0, 40, 0).astype(np.uint32)  # SemanticKITTI's road
+    (person / "000000.label").write_bytes(road.tobytes())
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "annotator", "autolabel", str(demo), "--out", str(out), "--labels-dir",
+           str(tmp_path / "person"), "--no-proposals", "--no-sam", "--propagate", "5"]
+    first = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, check=False)
+    assert first.returncode == 0, first.stderr
+    assert "ontology semantic-kitti, from the labels' class ids" in first.stderr
+    import json
+
+    assert json.loads((out / RUN_FILE).read_text())["config"]["ontology"] == "semantic-kitti"
+    # frame 5 labelled since with RELLIS-3D ids as well: the run's own ontology still resumes it
+    (person / "000005.label").write_bytes(_truth(demo, "000005").tobytes())
+    assert run_ontology(demo, out, tmp_path / "person", resume=True) == ("semantic-kitti", None)
+    with pytest.raises(AnnotatorError, match="no packaged ontology has every class id"):
+        run_ontology(demo, out, tmp_path / "person")
+    again = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, cwd=REPO, check=False)
+    assert again.returncode == 0, again.stderr

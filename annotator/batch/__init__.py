@@ -42,10 +42,10 @@ dataset must be on a shared file system.
 from ._labeler import (SOURCE_MODEL, SOURCE_NAMES, SOURCE_NONE, SOURCE_PERSON, SOURCE_PROPAGATED, SOURCE_PROPOSAL,
                        AutolabelConfig, FrameLabels, Labeler, keyframes, odometry_path, output_paths)
 from ._poses import ensure_poses, odometry_report
-from ._run import RUN_FILE, SUMMARY_FILE, Autolabel, check_engine
+from ._run import RUN_FILE, SUMMARY_FILE, Autolabel, check_engine, run_ontology
 
 __all__ = [
     "SOURCE_MODEL", "SOURCE_NAMES", "SOURCE_NONE", "SOURCE_PERSON", "SOURCE_PROPAGATED", "SOURCE_PROPOSAL",
     "Autolabel", "AutolabelConfig", "FrameLabels", "Labeler", "RUN_FILE", "SUMMARY_FILE", "check_engine", "ensure_poses",
-    "keyframes", "odometry_path", "odometry_report", "output_paths",
+    "keyframes", "odometry_path", "odometry_report", "output_paths", "run_ontology",
 ]

@@ -17,7 +17,7 @@ import numpy as np
 from ..core.atomic import atomic_write_text
 from ..core.errors import AnnotatorError, FileAccessError, os_problem
 from ..core.labels import read_labels, semantic_of
-from ..io import open_dataset
+from ..io import labels_ontology, open_dataset
 from ._engines import run_stage
 from ._labeler import SOURCE_NAMES, AutolabelConfig, Labeler, keyframes, output_paths
 from ._poses import ensure_poses
@@ -168,6 +168,20 @@ def _check_writable(out: Path) -> None:
         os.unlink(probe)
     except OSError as exc:
         raise FileAccessError(out, os_problem(exc, "output folder"), exc.errno) from None
+
+
+def run_ontology(dataset: str | Path, out: str | Path, labels_dir: "str | Path | None" = None, *,
+                 resume: bool = False) -> tuple[str, Optional[str]]:
+    """(ontology, a note to show or None) of a run not given one: a resumed run's own (labels that
+    appeared since would otherwise refuse the resume), else the packaged ontology that defines
+    every class id of the person labels (``labels_dir``'s, else the dataset's own:
+    ``io.labels_ontology``), rellis when they say nothing."""
+    if resume:
+        recorded = ((_read_json(Path(out) / RUN_FILE) or {}).get("config") or {}).get("ontology")
+        if isinstance(recorded, str):
+            return recorded, None
+    name, detected = labels_ontology(dataset, labels_dir=labels_dir)
+    return name, (f"ontology {name}, from the labels' class ids (--ontology to choose)" if detected else None)
 
 
 def _read_json(path: Path) -> Optional[dict]:

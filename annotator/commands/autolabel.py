@@ -29,7 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="local (in-process or a process pool) or ray (RAY_ADDRESS or a local Ray)")
     p.add_argument("--workers", type=int, default=1, metavar="N", help="parallel workers (default 1)")
     p.add_argument("--threads", type=int, default=1, metavar="T", help="model threads per worker (default 1)")
-    p.add_argument("--ontology", default="rellis", help="rellis (default), semantic-kitti or an ontology file")
+    p.add_argument("--ontology", default=None,
+                   help="rellis, semantic-kitti or an ontology file (default: a resumed run's own, else the one that "
+                        "holds every class id of the person labels, else of the dataset's; rellis when there are none)")
     p.add_argument("--sensor", default=None, metavar="NAME|JSON", help="sensor profile (default: detected)")
     p.add_argument("--preset", default=None, help="SAM's pseudo-RGB channels (default rin; rrr for a scan without intensity)")
     p.add_argument("--odometry", choices=("poses", "kiss-icp"), default="poses",
@@ -47,12 +49,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Exit 0 when every frame was labelled, 1 when some failed (the summary names them)."""
-    from ..batch import Autolabel, AutolabelConfig, check_engine, output_paths
+    from ..batch import Autolabel, AutolabelConfig, check_engine, output_paths, run_ontology
     from ..core.lock import folder_lock, writer_lock
 
     check_engine(args.engine, args.workers)
+    ontology, note = (args.ontology, None) if args.ontology else \
+        run_ontology(args.dataset, args.out, args.labels_dir, resume=args.resume)
     config = AutolabelConfig(proposals=args.proposals, sam=args.sam, model=args.model, propagate=args.propagate,
-                             ontology=args.ontology, preset=args.preset, threads=args.threads, odometry=args.odometry)
+                             ontology=ontology, preset=args.preset, threads=args.threads, odometry=args.odometry)
     job = Autolabel(args.dataset, args.out, config, labels_dir=args.labels_dir, sensor=args.sensor,
                     resume=args.resume, force=args.force, truth_as_person=args.truth_as_person)
     frames = job.labeler.dataset.frames
@@ -61,6 +65,8 @@ def run(args: argparse.Namespace) -> int:
         summary = job.run(engine=args.engine, workers=args.workers)
     print(json.dumps({k: summary[k] for k in ("scans", "labelled", "already_done", "failed", "seconds",
                                               "scans_per_minute")}))
+    if note:  # after the run, so that an error before it stays one line
+        print(f"annotator: {note}", file=sys.stderr)
     void = summary["void_points_this_run"]
     if void:
         print("annotator: left void (valid points without a class): "
