@@ -119,6 +119,11 @@ def test_info_says_the_sensor_was_read_off_the_scan(tmp_path):
     line = next(l for l in out.stdout.splitlines() if l.strip().startswith("sensor "))
     assert "inferred from vlp16.pcd (its elevation histogram): 16 beams +15.0 to -15.0 deg" in line
     assert "--sensor PROFILE.json" in line
+    saved = tmp_path / "mine.json"
+    load_scan(path).sensor.save(saved)  # the profile passed back (as calibrate fit writes it): no such line
+    given = subprocess.run([sys.executable, "-m", "annotator", "info", str(path), "--sensor", str(saved)],
+                           capture_output=True, text=True)
+    assert given.returncode == 0 and "inferred-16x1800" in given.stdout and "  sensor  " not in given.stdout
 
 
 @pytest.mark.parametrize("columns", [1024, 1800])

@@ -27,8 +27,8 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def scan_info(scan: Scan) -> dict:
-    """JSON-ready summary of one scan."""
+def scan_info(scan: Scan, *, sensor_given: bool = False) -> dict:
+    """JSON-ready summary of one scan (``sensor_given``: its profile came from ``--sensor``)."""
     r = scan.range[scan.valid]
     info = {
         "path": str(scan.path),
@@ -46,7 +46,7 @@ def scan_info(scan: Scan) -> dict:
         "has_labels": scan.labels is not None,
         "label_counts": {},
     }
-    if "inferred_from" in scan.sensor.extra:  # no packaged profile fits: the beams read off the scan
+    if "inferred_from" in scan.sensor.extra and not sensor_given:  # no packaged profile fits: the beams read off the scan
         info["sensor_inferred"] = scan.sensor.description
     if scan.labels is not None:
         ids, counts = np.unique(semantic_of(scan.labels), return_counts=True)
@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
             raise AnnotatorError(f"{path}: --frame {frame} given, but a single scan has only frame 0 "
                                  "(--frame picks a frame of a recording or a dataset)")
         scan = load_scan(path, args.sensor, format=args.format)
-        info = scan_info(scan)
+        info = scan_info(scan, sensor_given=args.sensor is not None)
         print(json.dumps(info, indent=1)) if args.json else _print_scan(info)
         _warn_unfitted(scan.sensor)
         return 0
@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
         "labelled_frames": labelled,
         "poses": sorted(ds.poses),
         "frame": frame,
-        "scan": scan_info(scan := ds.load(frame)),
+        "scan": scan_info(scan := ds.load(frame), sensor_given=args.sensor is not None),
     }
     if args.json:
         print(json.dumps(info, indent=1))
