@@ -1,8 +1,9 @@
 """Scans from sensors with no packaged profile: the beams read off the scan (``annotator.core.beams``).
 
-A point file (PCD, PLY) names no sensor. Before, one that no packaged organised profile matched
-was read as an HDL-64E; now the loader keeps a packaged profile whose beams explain the
-elevations (``PACKAGED_FIT_DEG``) and otherwise reads the beams off the scan.
+A file that names no sensor (PCD, PLY, .npy, a KITTI-style .bin) used to be read as an HDL-64E
+(a .bin with 8-bit intensity as a VLP-32C). Now the loader keeps a packaged profile whose beams
+fit the file's elevations (``annotator.core.beams.FIT_SHARE``) and otherwise reads the beams off
+the scan.
 
 1. The beams read off each scan, written as a PCD of x, y, z, intensity without a ring field (the
    harder case: the elevation histogram), against the sensor's own beams: the real scans' packaged
@@ -10,8 +11,9 @@ elevations (``PACKAGED_FIT_DEG``) and otherwise reads the beams off the scan.
    VLP-16-like 16-beam, a Pandar64-like 64-beam with uneven spacing, an OS0-128-like 90-degree
    sensor). Columns: beams found / the sensor's, the median and largest distance from a found beam
    to the nearest true one, the true beams with no found one within 0.1 deg, the azimuth steps
-   found / the sensor's, what the loader picks for the PCD, and the beam fit (median distance from
-   a point's elevation to the nearest beam) of the sensor's profile, the inferred one and hdl-64e.
+   found / the sensor's, what the loader picks for the PCD, and the beam fit (``beam_fit``: the
+   median distance from a point's elevation to the nearest beam, over the beam spacing) of the
+   sensor's profile, of the inferred one, and of the best-fitting packaged one.
 2. Whole-scan effort (``bench/effort.py``'s ``ours`` labeller, and polygons in the same run) on
    those PCDs read as before (hdl-64e), with the beams read off the scan, and (the real scans)
    with the sensor's own profile; RELLIS-3D and SemanticKITTI are read with the inferred profile
