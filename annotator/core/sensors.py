@@ -194,6 +194,11 @@ class SensorProfile:
         return self.organization is not None
 
     @property
+    def inferred(self) -> bool:
+        """True for a profile read off a scan (``core.beams.infer_profile``), not a sensor's own."""
+        return "inferred_from" in self.extra
+
+    @property
     def calibration_fitted(self) -> bool:
         """True when the reflectivity constants were fitted (``calibrate fit``, or a map onto a fitted target)."""
         if self.cross_sensor is not None:

@@ -86,19 +86,17 @@ class Dataset:
         """Load frame ``i`` with its labels (when they exist) and pose."""
         f = self.frames[i]
         label = f.label_path if labels and os.path.lexists(f.label_path) else False
-        sensor = self.sensor or self._detected
-        scan = load_scan(f.scan_path, sensor, labels=label, frame=f.recording_frame or 0)
-        if sensor is None:
-            # no sensor given: every frame gets the one frame 0 was read with, whichever loads first
+        first = self.frames[0]
+        if self.sensor is None and self._detected is None and f is not first:
+            # no sensor given: every frame gets the one frame 0 is read with, whichever loads first
             # (one grid for SAM, propagation and training, the same in every process)
-            first = self.frames[0]
             try:
-                self._detected = scan.sensor if f is first else \
-                    load_scan(first.scan_path, labels=False, frame=first.recording_frame or 0).sensor
+                self._detected = load_scan(first.scan_path, labels=False, frame=first.recording_frame or 0).sensor
             except AnnotatorError:  # frame 0 unreadable: its own message comes when it is opened
-                self._detected = scan.sensor
-            if self._detected != scan.sensor:
-                scan = load_scan(f.scan_path, self._detected, labels=label, frame=f.recording_frame or 0)
+                pass
+        scan = load_scan(f.scan_path, self.sensor or self._detected, labels=label, frame=f.recording_frame or 0)
+        if self.sensor is None and self._detected is None:  # frame 0 itself (or frame 0 unreadable)
+            self._detected = scan.sensor
         scan.pose = self.pose(i)
         return scan
 

@@ -308,7 +308,7 @@ def _point_file_scan(path, fields, profile, fmt, organised_hint) -> Scan:
 def _check_ring(path: Path, ring: Optional[np.ndarray], profile: SensorProfile) -> None:
     """A ring beyond the profile's rows is an error, except for beams read off the scan (their rows
     are the rings present, whatever their numbers)."""
-    if ring is not None and len(ring) and int(ring.max()) >= profile.rows and "inferred_from" not in profile.extra:
+    if ring is not None and len(ring) and int(ring.max()) >= profile.rows and not profile.inferred:
         raise file_error(path, f"ring field reaches {int(ring.max())} but sensor {profile.name!r} has {profile.rows} rows: "
                                "pass --sensor with a profile of that many beams")
 
@@ -336,16 +336,17 @@ def _profile_from_beams(path: Path, xyz: np.ndarray, ring: Optional[np.ndarray],
     with np.errstate(invalid="ignore", over="ignore"):
         r = np.linalg.norm(xyz, axis=1)
     valid = np.isfinite(r) & (r > 0.3)
-    if beam_fit(xyz, valid, load_profile(default)) <= FIT_SHARE:
-        return load_profile(default)
-    fits = {name: beam_fit(xyz, valid, load_profile(name)) for name in available_profiles()}
-    best = min(fits, key=fits.get)
+    packaged = {name: load_profile(name) for name in available_profiles()}
+    fits = {default: beam_fit(xyz, valid, packaged[default])}
+    if fits[default] > FIT_SHARE:
+        fits.update({name: beam_fit(xyz, valid, p) for name, p in packaged.items() if name != default})
+    best = default if fits[default] <= FIT_SHARE else min(fits, key=fits.get)
     if fits[best] <= FIT_SHARE:
-        return load_profile(best)
+        return packaged[best]
     inferred = infer_profile(xyz, valid, ring=ring, intensity=intensity, source=path)
     if inferred is not None and beam_fit(xyz, valid, inferred) <= FIT_SHARE:
         return inferred
-    return load_profile(default)
+    return packaged[default]
 
 
 def _guess_organised_profile(n: int, rings: int) -> Optional[SensorProfile]:
