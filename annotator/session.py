@@ -41,6 +41,7 @@ from .prepared import PreparedScan, check_preset, default_preset
 
 if TYPE_CHECKING:
     from .segmenter import Segmentation
+    from .strays import Strays
 
 
 @dataclass(frozen=True)
@@ -190,6 +191,7 @@ class Session:
         self._prompts: "weakref.WeakSet[Prompt]" = weakref.WeakSet()
         self._retired = False
         self._suggestions = None  # (revision, annotator.suggest.Suggestions, dataset key) of the last suggest()
+        self._strays = None  # (revision, annotator.strays.Strays) of the last strays()
         # other scans' labels for the suggestions (a Workspace sets it)
         self.nearby_labels: Optional[DatasetLabels] = None
 
@@ -595,6 +597,30 @@ class Session:
         with self._lock:
             idx = np.flatnonzero(take & (self.labels == 0))
             return self._apply(idx, suggested[idx], f"accept {what}", author)
+
+    def strays(self) -> "Strays":
+        """The stray labels at class edges of the labels now (``annotator.strays``): slivers and
+        islands of a class in another's surface, with the class round them. Changes nothing; cached
+        until the labels change."""
+        from .strays import find_strays
+
+        with self._lock:
+            labels, revision, cached = self.labels.copy(), self.revision, self._strays
+        if cached is not None and cached[0] == revision:
+            return cached[1]
+        found = find_strays(self.scan.points, self.scan.valid, labels)
+        with self._lock:
+            self._strays = (revision, found)
+        return found
+
+    @_edit
+    def accept_strays(self, strays: "Strays", *, author: str = "") -> Edit:
+        """Relabel ``strays`` (``strays()``) as proposed, one undoable edit; a point whose label
+        changed since they were found keeps its label."""
+        if len(strays) and int(strays.indices.max()) >= len(self.labels):
+            raise AnnotatorError(f"strays index {int(strays.indices.max())} is past the scan's {len(self.labels)} points")
+        still = self.labels[strays.indices] == strays.before
+        return self._apply(strays.indices[still], strays.after[still], "clean up strays", author)
 
     # -- internals ----------------------------------------------------------------------
     def _indices(self, mask: npt.ArrayLike) -> npt.NDArray[np.int64]:

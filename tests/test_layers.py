@@ -23,7 +23,7 @@ LAYERS = [
     ("assets", ("web_assets",)),
     ("core", ("annotator.core",)),
     ("pure", ("calibration", "sam_adapter", "annotator.io", "annotator.backprojection", "annotator.regions",
-              "annotator.propagation", "annotator.instances")),
+              "annotator.propagation", "annotator.instances", "annotator.strays")),
     ("prepared", ("annotator.prepared", "annotator.scan_geometry")),
     ("segmenter+session", ("annotator.segmenter", "annotator.candidates", "annotator.ranking", "annotator.session",
                            "annotator._journal", "annotator._recovery", "annotator.history", "annotator.evaluation",
@@ -36,7 +36,8 @@ LAYERS = [
 # that the pure layer's members do not see each other (calibration and sam_adapter see only
 # the core; io and back-projection see the core).
 PURE_MAY_USE = {"calibration": set(), "sam_adapter": set(), "annotator.io": set(), "annotator.backprojection": set(),
-                "annotator.regions": set(), "annotator.propagation": set(), "annotator.instances": set()}
+                "annotator.regions": set(), "annotator.propagation": set(), "annotator.instances": set(),
+                "annotator.strays": set()}
 UI_ONLY = ("viser", "playwright")  # third-party modules only the app layer imports
 APART = ("annotator.app", "annotator.commands")  # neither imports the other; annotator.cli joins them
 # Private names benches may still import, each with its reason; an entry that no longer
