@@ -1062,3 +1062,47 @@ def test_a_sam_box_on_the_range_image_bounds_the_mask_and_enter_accepts_it(app, 
     labelled = semantic_of(s.labels) == VEHICLE
     assert labelled.any() and not (labelled & ~in_box).any()
     assert ui.status()["box"] is None, "an accept ends the prompt and its box"
+
+
+def test_u_shows_the_strays_as_the_mask_and_u_again_gives_them_the_class_round_them(app, demo):
+    """An island of vehicle points left in the grass (as a mask's leak leaves one): the panel's
+    button counts the strays after the edit, U shows them as the mask, Esc drops them, U shows them
+    again and U (Enter alike) accepts them as grass, one undoable edit."""
+    import time
+
+    from annotator.app._choices import STRAYS_BUTTON
+
+    client, ui = connect(app)
+    s = ui.session
+    truth = semantic_of(_truth(demo))
+    valid = s.scan.valid
+    for cls in (GRASS, VEHICLE):
+        s.assign((truth == cls) & valid, cls, author=ui.author)
+    grass = np.flatnonzero((truth == GRASS) & valid & (np.linalg.norm(s.scan.points, axis=1) < 15))
+    seed = grass[len(grass) // 2]
+    island = grass[np.argsort(np.linalg.norm(s.scan.points[grass] - s.scan.points[seed], axis=1))[:9]]
+    s.assign(island, VEHICLE, 5, author=ui.author)
+    before = s.labels.copy()
+    t0 = time.time()
+    while (ui.app.suggestions(ui.frame) is None or ui.app.suggestions(ui.frame).revision != s.revision) \
+            and time.time() - t0 < 120:
+        ui.make_suggestions_for_masks()
+        time.sleep(0.2)
+    counted = ui.app.suggestions(ui.frame).strays
+    assert counted >= 9 and client.gui.handles[STRAYS_BUTTON].label == f"Clean up strays: {counted} (U)"
+    client.press("U")
+    assert ui.mask is not None and ui.mask[island].all() and int(ui.mask.sum()) == counted
+    assert "stray labels at class edges" in ui.message and "grass" in ui.message, ui.message
+    np.testing.assert_array_equal(s.labels, before)  # shown, not changed
+    client.press("escape")
+    assert ui.mask is None and not ui.showing_strays()
+    client.press("U")
+    client.press("U")
+    grass_labels = set(before[np.setdiff1d(grass, island)].tolist())
+    assert (semantic_of(s.labels[island]) == GRASS).all() and set(s.labels[island].tolist()) <= grass_labels
+    assert "clean up strays" in ui.message and "Z undoes" in ui.message and ui.mask is None, ui.message
+    client.press("Z")
+    np.testing.assert_array_equal(s.labels, before)
+    client.press("U")
+    client.press("enter")  # Enter accepts the strays shown, not the mask as the chosen class
+    assert (semantic_of(s.labels[island]) == GRASS).all()

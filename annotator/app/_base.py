@@ -156,9 +156,11 @@ class TabState:
     _gui_preview_text: "viser.GuiHtmlHandle"
     _gui_suggest_text: "viser.GuiHtmlHandle"
     _gui_accept_one: "viser.GuiButtonGroupHandle"  # a button per suggested class ("grass 2924"), hidden when none
+    _gui_strays: "viser.GuiButtonHandle"  # "Clean up strays: 725 (U)", the count from the latest suggestions round
     # -- the candidates shown side by side (``_client``) and the suggestions (``_client``, ``_view``)
     preview_points: list[int]  # point count of each previewed candidate (H J K L), [] when none
     suggested: Optional["Suggested"]  # the frame's suggestions drawn now, None when hidden or not made yet
+    strays_shown: Optional[tuple]  # (session, Strays, mask) while U's strays are the mask shown (``_choices``)
     # -- what the panel says (``_panel``)
     message: str
     busy: str  # what this tab waits for now ("segmenting the click ..."), "" when idle

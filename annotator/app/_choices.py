@@ -11,6 +11,10 @@
   suggested most (its point count on it) that accepts that class's only, the chosen class left as
   it is: each one undoable edit that never touches a labelled point. After every
   edit new suggestions are made in the background and replace the ones shown.
+- Strays (``Session.strays``): **U** shows the stray labels at class edges (slivers and islands
+  of a class that a mask's edge left in another's surface) as the mask, and says which classes
+  they would take; **U** again, or Enter, gives each the class round it (one undoable edit);
+  Esc or a click drops them.
 - The class of a mask: with "Class from suggestions" on (the default), a mask shown after a click,
   a box or a candidate pick makes the suggestions' class of most of its unlabelled points the
   chosen one (``Session.mask_class``), unless the person chose a class since the last accept (of
@@ -34,6 +38,7 @@ from ._keys import CANDIDATE_KEYS
 from ._suggested import Suggested
 
 NO_SUGGESTED_CLASS = "- no suggestions -"
+STRAYS_BUTTON = "Clean up strays (U)"  # its label once the strays are counted: "Clean up strays: 725 (U)"
 CLASS_BUTTONS = 6  # "Accept one class": the classes suggested most, a button each
 
 NO_CANDIDATES = '<div id="ann-candidates" data-count="0" style="font-size:0.8em">a click shows its candidates here</div>'
@@ -174,6 +179,8 @@ class TabChoices(TabState):
 
     def suggestions_ready(self, suggested: Optional[Suggested]) -> None:
         """New suggestions of this tab's frame (on the app's worker thread)."""
+        if suggested is not None:  # the strays counted in the same round, shown or not
+            self._gui_strays.label = f"Clean up strays: {suggested.strays} (U)" if suggested.strays else STRAYS_BUTTON
         with self.lock:  # (G hiding them meanwhile must not be undone here)
             if not self.suggestions_shown() or self._closed.is_set():
                 return
@@ -264,6 +271,61 @@ class TabChoices(TabState):
         by_class = ", ".join(f"{names.get(int(k), int(k))} {int(c)}" for k, c in sorted(zip(ids, n), key=lambda t: -t[1]))
         self.set_message(edit_report(what, "as suggested", int(take.sum()), edit.size, 0)
                          + f" ({by_class}; confidence >= {threshold:.2f}); Z undoes")
+
+    # -- strays -----------------------------------------------------------------------
+    def showing_strays(self) -> bool:
+        """Whether the mask shown is U's strays (a click, a box or Esc since replaced it)."""
+        shown = self.strays_shown
+        return shown is not None and shown[2] is self.mask and shown[0] is self.session
+
+    @reported
+    def clean_strays(self) -> None:
+        """U: show the strays of the labels now as the mask; when they are shown, accept them."""
+        if self.showing_strays():
+            self.accept_strays()
+            return
+        s = self.session
+        strays = s.strays()  # (outside the tab's lock: a second or so on a large scan)
+        if not len(strays):
+            self.set_message("no stray labels at class edges", palette=False)
+            return
+        mask = np.zeros(len(s.scan), bool)
+        mask[strays.indices] = True
+        names = self.app.ontology.labels
+        to = ", ".join(f"{names.get(k, k)} {n}" for k, n in strays.by_class().items())
+        with self.lock:
+            if s is not self.session:
+                return  # the tab moved to another scan meanwhile
+            self.prompt.clear()
+            self.mask, self.strays_shown = mask, (s, strays, mask)
+            self.mask_seq += 1
+            self.clear_previews()
+            self._draw_markers()
+            self._draw_mask()
+            self._draw_image_soon()
+        self.set_message(f"{len(strays)} stray labels at class edges would take the class round them ({to}): "
+                         "U or Enter accepts, Esc drops", palette=False)
+
+    @reported
+    def accept_strays(self) -> None:
+        """The strays shown relabelled as they would be (labels changed since keep theirs), one undoable edit."""
+        with self.lock:
+            if not self.showing_strays():
+                return
+            s, strays, _ = self.strays_shown
+            if self.hidden_classes or self.max_height is not None:
+                strays = strays.only(self._shown_set[strays.indices])  # what the preview shows: hidden points keep their labels
+            self.mask, self.strays_shown = None, None
+            self.mask_seq += 1
+            self.class_by_hand = False  # an accept: the next mask may take the suggestions' class
+        edit = s.accept_strays(strays, author=self.author)
+        if edit.size:
+            self.set_message(f"clean up strays: {edit.size} points given the class round them; Z undoes")
+        else:
+            with self.lock:
+                self._draw_mask()
+                self._draw_image_soon()
+            self.set_message("clean up strays: nothing changed (those points were labelled since)")
 
     def accept_class_suggestions(self) -> None:
         semantic = self.need_class("the suggestions to accept")

@@ -71,6 +71,7 @@ class ClientUI(TabView, TabTools, TabPanel, TabChoices):
         self.box_corner: Optional[tuple[int, int]] = None  # SAM box tool: its first corner, (row, col)
         self.preview_points: list[int] = []  # point count of each candidate previewed (H J K L)
         self.suggested = None  # the suggestions drawn (``_choices``), None when hidden
+        self.strays_shown = None  # (session, Strays, the mask showing them) while U's preview is the mask (``_choices``)
         self.hidden_classes: set[int] = set()
         self.max_height: Optional[float] = None  # the height filter: points above it are hidden
         self._prelabel_job: Optional[threading.Thread] = None
@@ -178,7 +179,11 @@ class ClientUI(TabView, TabTools, TabPanel, TabChoices):
     @reported
     def accept(self) -> None:
         """Label the mask as the chosen class; a thing's mask holding objects apart in 3D gets an
-        instance each (``Session.assign_instances``), unless an instance was chosen (N, a carried object)."""
+        instance each (``Session.assign_instances``), unless an instance was chosen (N, a carried object).
+        The strays U shows are accepted as the classes round them instead."""
+        if self.showing_strays():
+            self.accept_strays()
+            return
         with self.lock:
             if self.mask is None or not self.mask.any():
                 self.set_message("nothing to accept: click an object first")

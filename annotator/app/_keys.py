@@ -47,6 +47,8 @@ KEYS: tuple[Key, ...] = (
     Key("V", "accept_suggestions", "suggestions", "accept every suggestion above the confidence"),
     Key("B", "accept_class_suggestions", "suggestions", "accept the suggestions of the chosen class only"),
     Key("P", "next_proposal", "suggestions", "show the next pre-label proposal to name"),
+    Key("U", "clean_strays", "suggestions", "show the stray labels at class edges as the mask; U again (or Enter) "
+        "gives them the class round them"),
     Key("Z", "undo", "edit", "undo"),
     Key("Y", "redo", "edit", "redo"),
     Key("T", "next_tool", "edit", "next click tool (SAM click, brush, eraser, polygon, SAM box)"),

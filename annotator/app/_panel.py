@@ -22,7 +22,7 @@ from ..core.errors import AnnotatorError
 from ..core.labels import semantic_of
 from . import _colors as colors
 from ._base import TabState, reported
-from ._choices import NO_SUGGESTED_CLASS
+from ._choices import NO_SUGGESTED_CLASS, STRAYS_BUTTON
 from ._keys import CAMERA_KEYS, DIGITS, GROUPS, KEYS, PAGE_KEYS, find_classes
 from ._tools import TOOLS
 from ._view import HEIGHT_OFF
@@ -41,8 +41,9 @@ HELP = (
     "range image: SAM's masks inside it, clicks refine them. Protect keeps labelled points. **G** shows the "
     "suggestions for the unlabelled points (dimmed class colours), **V** accepts them all above the "
     "confidence, **B** those of the chosen class, a class's button under Accept one class that class's; a mask comes with the suggested class of most of its "
-    "points (Class from suggestions), unless you chose one since the last accept. **F** flies to the mask "
-    "or the class. Every edit saves at once and **Z** undoes it. The keys are listed under Keys.")
+    "points (Class from suggestions), unless you chose one since the last accept. **U** shows the "
+    "stray labels a mask's edge left in another class's surface as the mask; **U** again gives them the class "
+    "round them. **F** flies to the mask or the class. Every edit saves at once and **Z** undoes it. The keys are listed under Keys.")
 
 
 class TabPanel(TabState):
@@ -226,6 +227,9 @@ class TabPanel(TabState):
         accept.on_click(self._on(lambda e: self.accept_suggestions() if e.target.value.startswith("All")
                                  else self.accept_class_suggestions()))
         self._gui_accept_one.on_click(self._on(lambda e: self.accept_suggested_class(str(e.target.value))))
+        self._gui_strays = gui.add_button(STRAYS_BUTTON, hint="slivers and islands of a class in another's surface, "
+                                          "counted after each edit: shown as the mask first, U again gives them the class round them")
+        self._gui_strays.on_click(self._on(lambda _: self.clean_strays()))
 
     def _build_show_folder(self) -> None:
         """A checkbox per class (and one for the unlabelled points) that shows or hides its points."""

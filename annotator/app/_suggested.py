@@ -34,11 +34,14 @@ class Suggested:
         inputs: ``Session.suggestion_inputs()`` when they were made (the revision first).
         labels: (N,) uint32 suggested semantic ids, 0 where none (labelled points have none).
         confidence: (N,) float32 in [0, 1].
+        strays: how many stray labels at class edges the labels had (``Session.strays``, found in
+            the same round: U then shows them at once).
     """
 
     inputs: tuple
     labels: npt.NDArray[np.uint32]
     confidence: npt.NDArray[np.float32]
+    strays: int = 0
 
     @property
     def revision(self) -> int:
@@ -87,7 +90,7 @@ class SuggestionJobs:
                 session = self.workspace.session(frame)
                 inputs = session.suggestion_inputs()  # (taken first: a change meanwhile makes one round more)
                 labels, confidence = session.suggest()
-                done = Suggested(inputs, labels, confidence)
+                done = Suggested(inputs, labels, confidence, len(session.strays()))
                 again = session.suggestion_inputs() != inputs  # labels changed meanwhile: one more round
                 with self._lock:  # (the inputs taken outside it: they take the workspace's lock)
                     self._latest[frame] = done
