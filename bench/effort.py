@@ -32,10 +32,13 @@ the budget (120 actions) it repeats:
    it accepts them (one key), else each class of them at its lowest such level (the slider, the
    class's button under "Accept one class": the chosen class stays). As in the app, a mask comes with the class the latest
    suggestions give most of its unlabelled points (``Session.mask_class``): no class action
-   when that is the region's.
+   when that is the region's. After each region, when the app's button counts strays
+   (``Session.strays``: slivers and islands a mask's edge left in another class's surface) of
+   ``MIN_STRAYS`` of the scan or more, and that much more than when it last turned them down, it
+   shows them (U) and accepts them (U again) when ``SUGGEST_PRECISION`` of them would be right.
 
 Costs: click 1, accept 1, undo 1, polygon vertex 1, polygon close 1, class change 1, protection
-toggle 1, candidate pick 1, box 2 (its corners), confidence slider 1, suggestions accept 1, propagate 1.
+toggle 1, candidate pick 1, box 2 (its corners), confidence slider 1, suggestions accept 1, propagate 1, strays shown 1, strays accepted 1.
 
 ``--sequence``: a demo sequence (seed 3, held out; ``--frames`` frames) labelled as a person with
 keyframes every ``--keyframes`` frames would: keyframe 0 from scratch, each later keyframe
@@ -103,6 +106,7 @@ FIX_RIGHT = 0.5  # a region is a fix when its object is this much right already 
 BOX_FILL = 0.7  # ... and a thing when it fills this much of its bounding box: both get a box first (chosen on the fit scans)
 HOPELESS_GAIN = 1 / 3  # a first click whose mask gains less than this share of its region: a box, no refining clicks (fit scans)
 SUGGEST_PRECISION = 0.8
+MIN_STRAYS = 0.01  # ``ours`` looks at the strays (U) when the panel counts this share of the scan (0: never)
 
 
 @dataclass
@@ -136,6 +140,7 @@ class Labeller:
         self.gt_pix = np.where(proj.filled, self.gt[np.where(proj.filled, proj.owner, 0)], 0)
         self.counted_pix = proj.image_of(self.counted, fill=False)
         self.actions, self.current_class, self.protect, self.confidence = 0, None, False, SLIDER_START
+        self.min_strays, self.strays_rejected = MIN_STRAYS, 0  # strays counted when the labeller last turned them down
         self.given_up = np.zeros(proj.shape, bool)  # pixels of regions that gained nothing twice
         self.failures: dict[tuple, int] = {}
         self.run = Run(bs.name, workflow)
@@ -189,6 +194,7 @@ class Labeller:
                 self.clicks(pix, cls, size)
             if self.workflow == "ours":
                 self.maybe_accept_suggestions()
+                self.maybe_clean_strays()
             if int(self.right().sum()) <= before:
                 key = (cls, int(pix.sum()), tuple(np.argwhere(pix)[0]))
                 self.failures[key] = self.failures.get(key, 0) + 1
@@ -409,6 +415,27 @@ class Labeller:
                 self.spend(1, f"class {cls}")
             edit = self.session.accept_suggestions(labels, confidence, min_confidence=level, semantic=int(cls))
             self.spend(1, f"accept {edit.size} suggestions of class {cls} at confidence {level}")
+
+    def maybe_clean_strays(self) -> None:
+        """``ours``: when the panel counts strays of ``min_strays`` of the scan or more (and that much
+        more than when it last turned them down), look at them (U, 1 action) and accept them (U again,
+        1) when ``SUGGEST_PRECISION`` of them would be right; else the next click drops the preview."""
+        if not self.min_strays:
+            return
+        strays = self.session.strays()
+        least = self.min_strays * self.counted.sum()
+        if len(strays) < least or len(strays) < self.strays_rejected + least:
+            return
+        self.spend(1, f"show the strays ({len(strays)} points)")
+        counted = self.counted[strays.indices]
+        right = (semantic_of(strays.after).astype(np.int64) == self.gt[strays.indices])[counted]
+        if not right.size or right.mean() < SUGGEST_PRECISION:
+            self.strays_rejected = len(strays)
+            self.run.steps.append(f"    (strays {right.mean() if right.size else 0:.2f} right: not accepted)")
+            return
+        edit = self.session.accept_strays(strays)
+        self.strays_rejected = 0
+        self.spend(1, f"accept {edit.size} strays ({right.mean():.2f} right)")
 
     def has_button(self, labels: np.ndarray, confidence: np.ndarray, cls: int) -> bool:
         """Whether the app's "Accept one class" has a button for ``cls`` at the slider's level (it
@@ -657,6 +684,8 @@ def main() -> None:
     ap.add_argument("--budget", type=int, default=120)
     ap.add_argument("--target", type=float, default=0.95, help="stop when the accuracy reaches this")
     ap.add_argument("--demo-frames", type=int, default=2)
+    ap.add_argument("--min-strays", type=float, default=MIN_STRAYS,
+                    help="ours: the share of the scan the strays must reach for a look (0: never look)")
     ap.add_argument("--json", help="write every run (curves and steps) here")
     ap.add_argument("--steps", action="store_true", help="print each run's steps")
     ap.add_argument("--sequence", action="store_true", help="a demo sequence with keyframes (see above)")
@@ -666,6 +695,7 @@ def main() -> None:
     ap.add_argument("--chain", action="store_true",
                     help="with --sequence: each frame carried from the one before instead (see above)")
     args = ap.parse_args()
+    globals()["MIN_STRAYS"] = args.min_strays  # what every Labeller starts with
     workflows = args.workflows.split(",")
     unknown = set(workflows) - set(WORKFLOWS)
     if unknown:

@@ -69,6 +69,10 @@ CHOSEN_ON: dict[str, tuple[str, ...]] = {
     "effort.box_rule": ("rellis/000104", "demo/000000", "demo/000001"),
     # ... and when it moves on from a region instead of drawing a polygon round it (``Labeller.move_on``)
     "effort.move_on": ("rellis/000104", "demo/000000", "demo/000001"),
+    # stray labels at class edges (StrayConfig in annotator/strays.py: the 0.4 m band, 2 m reach, 64 neighbours,
+    # 5 points; their states after 30 and 60 of the ours labeller's actions) and when the ours labeller
+    # looks at them (MIN_STRAYS in bench/effort.py)
+    "strays": ("rellis/000104", "demo/000000", "demo/000001", "demo-urban/000000", "demo-urban/000001"),
     # a point file's sensor: the beam fit that keeps a profile and the near-range cut of the beams read off a scan
     # (FIT_SHARE, MIN_RANGE_M in annotator/core/beams.py; bench/unknown_sensors.py)
     "sensor.inference": ("rellis/000104", "demo-vlp16/000000", "demo-pandar64/000000", "demo-os0-128/000000"),
