@@ -8,15 +8,15 @@ class's surface, found and given the class round them.
 
 A labelled point is on an *edge* when one of its ``EDGE_NEIGHBOURS`` nearest labelled points, no
 farther than ``StrayConfig.band_m``, has another class: a couple of point spacings, as a mask's
-edge errs by pixels of the range image, so the band narrows near the sensor. The labelled points on no edge are their classes' *core*. An edge
-point is a *stray* when its class has fewer than ``min_points`` of the ``neighbours`` core points
+edge errs by pixels of the range image, so the band narrows near the sensor. The labelled
+points on no edge are their classes' *core*. An edge point is a *stray* when its class has fewer than ``min_points`` of the ``neighbours`` core points
 nearest it (within ``reach_m``) and another class has at least that many: its class has no
 surface of its own there, only a sliver or an island in the other's. It takes the class most of
 those core points have, with the label (instance too) of the nearest of them. The edge of a
 surface of its own class keeps its label, as does a point with no core round it.
 
-Distances only, in metres: no features and no model, so a stray is found the same way on any
-sensor. A thin object (a pole a hand's width from a wall) is all edge and may be taken by the
+Distances only (metres and neighbour counts): no features and no model, so a stray is found
+the same way on any sensor. A thin object (a pole a hand's width from a wall) is all edge and may be taken by the
 surface round it: the app shows the strays before they are accepted, and accepting them is one
 undoable edit (``Session.accept_strays``).
 """
