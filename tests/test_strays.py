@@ -77,14 +77,13 @@ def test_no_strays_without_two_classes_or_away_from_other_classes():
     far = np.concatenate([pts, _ground(0.1, 0.3) + [40.0, 0.0, 0.0]])
     lab = np.concatenate([labels, np.full(len(far) - len(pts), pack_labels(CONCRETE, 7), np.uint32)])
     assert not (find_strays(far, np.ones(len(far), bool), lab).indices >= len(pts)).any()
-    # invalid points are neither strays nor anybody's core
-    invalid = np.zeros(len(pts), bool)
-    invalid[_scene()[3]] = True
-    assert len(find_strays(pts, ~invalid, labels)) == 0
+    # invalid points are not strays: with the sliver and the island invalid, none are left
+    wrong = _scene()[3]
+    assert len(find_strays(pts, ~wrong, labels)) == 0
 
 
-def test_the_band_and_the_count_are_the_configs():
-    pts, _, labels, wrong, _ = _scene()
+def test_the_band_and_the_reach_are_the_configs():
+    pts, _, labels, _, _ = _scene()
     valid = np.ones(len(pts), bool)
     narrow = find_strays(pts, valid, labels, StrayConfig(band_m=0.05))  # under the point spacing: no edges
     assert len(narrow) == 0
@@ -135,9 +134,9 @@ def demo(tmp_path_factory):
 def test_islands_a_mask_left_on_a_demo_scan_are_put_right(demo):
     """On the demo's scene, labelled right but for 15 islands of 9 points in another class (each the
     class of a point 3-6 m away, as a mask's leak would leave; within 20 m of the sensor, where 9
-    points span less than ``band_m``), the strays put most of the islands
-    right, and change few other points than those they would change on the truth itself (the
-    scene's own small fragments: a preview shows them before an accept)."""
+    points span less than ``band_m``), the strays put most of the islands right, and change few
+    other points than those they would change on the truth itself (the scene's own small
+    fragments: a preview shows them before an accept)."""
     points, valid, truth = demo
     rng = np.random.default_rng(0)
     labels = np.where(valid, truth, 0).astype(np.uint32)
