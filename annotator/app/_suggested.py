@@ -4,10 +4,10 @@ them or take a mask's class from them (``_choices``).
 ``SuggestionJobs.get(frame)`` returns the frame's latest suggestions at once (possibly made for an
 older revision of its labels, or None before the first) and, when they are older than its labels
 or than the other frames' labels they learn from (``Session.suggestion_inputs``), makes new ones
-on a thread of their own: a second or two on two cores, never on a browser event's thread. Each
-result goes to ``ready(frame, suggested)``, which the app passes on to the tabs on that frame.
-One job per frame, whatever the number of tabs; an edit made while it runs starts one more round
-when it ends.
+(and counts the strays, ``Session.strays``) on a thread of their own, never on a browser event's
+thread. Each result goes to ``ready(frame, suggested)``, which the app passes on to the tabs on
+that frame. One job per frame, whatever the number of tabs; an edit made while it runs starts
+one more round when it ends.
 """
 
 from __future__ import annotations
