@@ -605,9 +605,10 @@ class Session:
         from .strays import find_strays
 
         with self._lock:
-            labels, revision, cached = self.labels.copy(), self.revision, self._strays
-        if cached is not None and cached[0] == revision:
-            return cached[1]
+            revision, cached = self.revision, self._strays
+            if cached is not None and cached[0] == revision:
+                return cached[1]
+            labels = self.labels.copy()
         found = find_strays(self.scan.points, self.scan.valid, labels)
         with self._lock:
             self._strays = (revision, found)

@@ -140,7 +140,7 @@ class Labeller:
         self.gt_pix = np.where(proj.filled, self.gt[np.where(proj.filled, proj.owner, 0)], 0)
         self.counted_pix = proj.image_of(self.counted, fill=False)
         self.actions, self.current_class, self.protect, self.confidence = 0, None, False, SLIDER_START
-        self.min_strays, self.strays_rejected = MIN_STRAYS, 0  # strays counted when the labeller last turned them down
+        self.strays_rejected = 0  # strays counted when the labeller last turned them down
         self.given_up = np.zeros(proj.shape, bool)  # pixels of regions that gained nothing twice
         self.failures: dict[tuple, int] = {}
         self.run = Run(bs.name, workflow)
@@ -417,13 +417,13 @@ class Labeller:
             self.spend(1, f"accept {edit.size} suggestions of class {cls} at confidence {level}")
 
     def maybe_clean_strays(self) -> None:
-        """``ours``: when the panel counts strays of ``min_strays`` of the scan or more (and that much
+        """``ours``: when the panel counts strays of ``MIN_STRAYS`` of the scan or more (and that much
         more than when it last turned them down), look at them (U, 1 action) and accept them (U again,
         1) when ``SUGGEST_PRECISION`` of them would be right; else the next click drops the preview."""
-        if not self.min_strays:
+        if not MIN_STRAYS:
             return
         strays = self.session.strays()
-        least = self.min_strays * self.counted.sum()
+        least = MIN_STRAYS * self.counted.sum()
         if len(strays) < least or len(strays) < self.strays_rejected + least:
             return
         self.spend(1, f"show the strays ({len(strays)} points)")

@@ -336,17 +336,17 @@ def _profile_from_beams(path: Path, xyz: np.ndarray, ring: Optional[np.ndarray],
     with np.errstate(invalid="ignore", over="ignore"):
         r = np.linalg.norm(xyz, axis=1)
     valid = np.isfinite(r) & (r > 0.3)
-    packaged = {name: load_profile(name) for name in available_profiles()}
-    fits = {default: beam_fit(xyz, valid, packaged[default])}
-    if fits[default] > FIT_SHARE:
-        fits.update({name: beam_fit(xyz, valid, p) for name, p in packaged.items() if name != default})
-    best = default if fits[default] <= FIT_SHARE else min(fits, key=fits.get)
-    if fits[best] <= FIT_SHARE:
-        return packaged[best]
+    guess = load_profile(default)
+    if beam_fit(xyz, valid, guess) <= FIT_SHARE:
+        return guess  # the usual case: the other profiles are not read
+    others = [load_profile(name) for name in available_profiles() if name != default]
+    fits = [beam_fit(xyz, valid, p) for p in others]
+    if fits and min(fits) <= FIT_SHARE:
+        return others[int(np.argmin(fits))]
     inferred = infer_profile(xyz, valid, ring=ring, intensity=intensity, source=path)
     if inferred is not None and beam_fit(xyz, valid, inferred) <= FIT_SHARE:
         return inferred
-    return packaged[default]
+    return guess
 
 
 def _guess_organised_profile(n: int, rings: int) -> Optional[SensorProfile]:
