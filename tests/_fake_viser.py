@@ -95,9 +95,9 @@ class FakeGui:
     def add_folder(self, label, **kw):
         yield self._add("folder", label)
 
-    def add_command(self, label, hotkey=None) -> Handle:
-        h = Handle("command", label=label, hotkey=hotkey)
-        self.commands[hotkey] = h
+    def add_command(self, label, hotkey=None, modifier=None) -> Handle:
+        h = Handle("command", label=label, hotkey=hotkey, modifier=modifier)
+        self.commands[f"{modifier}+{hotkey}" if modifier else hotkey] = h
         return h
 
 

@@ -214,6 +214,36 @@ def test_click_accept_undo_redo_reload(app, demo):
         ui2.discard()
 
 
+def test_shift_and_a_number_key_accept_the_mask_as_that_class(app, demo):
+    """A real keyboard's Shift + 1 sends "!" (US layout): the page script hands the app Shift + the
+    digit, and the mask is accepted as the class on that key in one keystroke."""
+    from annotator.app import _browser as B
+    from annotator.core.labels import read_labels, semantic_of
+
+    gt = _truth(demo)
+    sem, inst = gt & 0xFFFF, gt >> 16
+    label_file = demo / "labels" / "00" / "000000.label"
+    before = list(app.clients)
+    with B.browser_page(f"http://127.0.0.1:{app.port}") as page:
+        ui = B.newest_tabs(app, before)[0]
+        B.wait_camera(ui, ui.home[0], page=page)
+        open_ = semantic_of(ui.session.labels) == 0
+        things = [k for k in np.unique(inst[np.isin(sem, (PERSON, VEHICLE))]) if k]
+        k = max(things, key=lambda k: int(((inst == k) & open_).sum()))
+        member = inst == k
+        cls = int(np.bincount(sem[member]).argmax())
+        clicks, iou = _label_object(page, ui, member)
+        assert iou >= 0.8, (clicks, iou)
+        digit = app.class_keys.key_of(cls)
+        rev = B.status(page)["revision"]
+        page.mouse.move(5, 400)
+        page.keyboard.press(f"Shift+Digit{digit}")  # the key as a keyboard sends it ("!" for 1), not "Shift+1"
+        B.wait_status(page, lambda st: st["revision"] > rev)
+        assert page.evaluate("() => window.__annPage.state.shiftDigits") >= 1
+        assert ui.chosen_class() == cls and ui.mask is None
+        assert _iou(((read_labels(label_file) & 0xFFFF) == cls) & open_, member & open_) >= 0.8
+
+
 def test_two_tabs_see_each_others_edits_and_undo_their_own(app, demo):
     from annotator.app import _browser as B
 

@@ -746,6 +746,64 @@ def test_no_default_class_an_accept_asks_and_messages_count_what_changed(app, de
     assert "nothing changed" in ui.message and "kept" in ui.message, ui.message
 
 
+def test_shift_and_a_number_key_accept_the_mask_or_polygon_as_that_class_in_one_key(app, demo):
+    """Shift + a class's number key does what its number key and Enter do: one keystroke, one edit.
+    With nothing to accept it only chooses the class; the strays U shows keep the classes round them."""
+    client, ui = connect(app)
+    s = ui.session
+    sem = semantic_of(_truth(demo))
+    vehicle, person = (sem == VEHICLE) & s.scan.valid, (sem == PERSON) & s.scan.valid
+    vkey, pkey = app.class_keys.key_of(VEHICLE), app.class_keys.key_of(PERSON)
+    assert vkey and pkey and ui.chosen_class() is None
+    rev = s.revision
+    client.press(f"shift+{pkey}")  # no mask: the class only
+    assert ui.chosen_class() == PERSON and s.revision == rev and not s.labels.any(), ui.message
+    ui.mask = vehicle.copy()
+    client.press(f"shift+{vkey}")
+    assert ui.chosen_class() == VEHICLE and s.revision == rev + 1 and ui.mask is None
+    np.testing.assert_array_equal(semantic_of(s.labels) == VEHICLE, vehicle)
+    assert f"accept: {int(vehicle.sum())} points labelled vehicle" in ui.message, ui.message
+    client.press("Z")
+    assert not s.labels.any()
+
+    client.press("R")  # the polygon tool on the range image: Shift + the key labels the polygon
+    while ui._gui_tool.value != "polygon":
+        client.press("T")
+    proj = s.projection
+    h, w = proj.shape
+    r0, r1, c0, c1 = h // 3, 2 * h // 3, w // 4, w // 2
+    cam = np.asarray(ui.client.camera.position, float)
+    for r, c in ((r0, c0), (r0, c1), (r1, c1), (r1, c0)):
+        ui.on_click(cam, ui.pixel_world(r - 0.5, c - 0.5) - cam)
+    client.press(f"shift+{pkey}")
+    inside = s.scan.valid & (proj.pixel_row >= r0) & (proj.pixel_row < r1) & (proj.pixel_col >= c0) & (proj.pixel_col < c1)
+    np.testing.assert_array_equal(semantic_of(s.labels) == PERSON, inside)
+    assert ui.status()["polygon"] == 0
+    client.press("Z")
+    while ui._gui_tool.value != "SAM click":
+        client.press("T")
+    client.press("R")
+
+    unbound = next((k for k in ("0", "9", "8") if k not in app.class_keys.keys()), None)
+    if unbound is not None:  # (an ontology with fewer than ten classes)
+        ui.mask = vehicle.copy()
+        client.press(f"shift+{unbound}")
+        assert not s.labels.any() and f"no class on key {unbound}" in ui.message
+
+    s.assign(vehicle, VEHICLE, author=ui.author)
+    s.assign((sem == GRASS) & s.scan.valid, GRASS, author=ui.author)
+    grass = np.flatnonzero((sem == GRASS) & s.scan.valid & (np.linalg.norm(s.scan.points, axis=1) < 15))
+    seed = grass[len(grass) // 2]
+    island = grass[np.argsort(np.linalg.norm(s.scan.points[grass] - s.scan.points[seed], axis=1))[:9]]
+    s.assign(island, VEHICLE, 5, author=ui.author)
+    before = s.labels.copy()
+    client.press("U")
+    assert ui.showing_strays()
+    client.press(f"shift+{pkey}")  # the strays stay shown, nothing is labelled person
+    assert ui.showing_strays() and "U or Enter accepts them" in ui.message, ui.message
+    np.testing.assert_array_equal(s.labels, before)
+
+
 def test_the_number_keys_follow_the_classes_used_and_a_pin_moves_a_class(app, demo, tmp_path):
     from annotator.app._keys import ClassKeys, find_classes
 

@@ -177,6 +177,25 @@ class ClientUI(TabView, TabTools, TabPanel, TabChoices):
 
     # -- edits --------------------------------------------------------------------------
     @reported
+    def accept_as_key(self, key: str) -> None:
+        """Shift + a number key: the class on ``key`` chosen and the mask (polygon tool: the polygon)
+        accepted as it, one keystroke for what the number key and Enter do. With nothing to accept
+        only the class is chosen; the strays U shows keep the classes round them and stay shown."""
+        if self.showing_strays():
+            self.set_message("the strays shown take the class round them: U or Enter accepts them, Esc drops them",
+                             palette=False)
+            return
+        if self.app.class_keys.keys().get(key) is None:
+            self.class_key(key)  # says there is none
+            return
+        with self.lock:
+            pending = bool(self.polygon) if self._gui_tool.value == "polygon" else \
+                self.mask is not None and bool(self.mask.any())
+        self.class_key(key)
+        if pending:
+            self.enter()
+
+    @reported
     def accept(self) -> None:
         """Label the mask as the chosen class; a thing's mask holding objects apart in 3D gets an
         instance each (``Session.assign_instances``), unless an instance was chosen (N, a carried object).

@@ -2,10 +2,10 @@
 
 ``KEYS`` is every hotkey of a tab, grouped as the panel's key table shows them; none is one of
 viser's camera keys (``CAMERA_KEYS``: W A S D Q E and the arrows move the camera while held).
-The number keys pick classes: ``ClassKeys`` gives the ten keys to the classes a dataset uses
-most (its label files counted, the ontology's ``content`` before that), and a person can pin a
-class to a key (kept in ``.annotator-keys.json`` beside the labels). ``find_classes`` is the
-class search box ("bu" -> bush).
+The number keys pick classes (with Shift they accept the mask as that class): ``ClassKeys``
+gives the ten keys to the classes a dataset uses most (its label files counted, the ontology's
+``content`` before that), and a person can pin a class to a key (kept in ``.annotator-keys.json``
+beside the labels). ``find_classes`` is the class search box ("bu" -> bush).
 """
 
 from __future__ import annotations
@@ -59,8 +59,11 @@ KEYS: tuple[Key, ...] = (
     Key("pageup", "previous_scan", "scans", "previous scan"),
 )
 GROUPS = {"mask": "Mask", "suggestions": "Suggestions", "edit": "Edit", "view": "View", "scans": "Scans"}
-# Not hotkeys of the app: what the page itself does with these (the table shows them too).
+ACCEPT_MODIFIER = "shift"  # with a number key: accept as that key's class (the page script maps the physical keys)
+# Listed apart in the key table: the number keys (bound per class) and what the page itself does.
 PAGE_KEYS = (("1-9, 0", "classes", "the class on that key (the class table's key column)"),
+             ("Shift + 1-9, 0", "classes", "accept the mask (polygon tool: label the polygon) as the class on "
+              "that key, one keystroke"),
              ("/", "classes", "find a class: type 2-3 letters, Enter"),
              ("W A S D Q E, arrows", "camera", "move the camera (viser)"),
              ("wheel", "camera", "zoom towards the pointer"),

@@ -23,7 +23,7 @@ from ..core.labels import semantic_of
 from . import _colors as colors
 from ._base import TabState, reported
 from ._choices import NO_SUGGESTED_CLASS, STRAYS_BUTTON
-from ._keys import CAMERA_KEYS, DIGITS, GROUPS, KEYS, PAGE_KEYS, find_classes
+from ._keys import ACCEPT_MODIFIER, CAMERA_KEYS, DIGITS, GROUPS, KEYS, PAGE_KEYS, find_classes
 from ._tools import TOOLS
 from ._view import HEIGHT_OFF
 
@@ -33,7 +33,8 @@ HELP = (
     "Click a point (3D) or a pixel (range image, **R**) to prompt SAM; **X** toggles negative clicks, "
     "**Backspace** takes the last click back. The mask preview blinks in olive; **H J K L** pick one of "
     "the candidates shown under Candidates (**M** cycles them all). Pick a class with its number key "
-    "(the class table), **/** and 2-3 letters, or the Class list; **Enter** accepts the mask as it. "
+    "(the class table), **/** and 2-3 letters, or the Class list; **Enter** accepts the mask as it, and "
+    "**Shift** with a number key accepts it as that key's class in one keystroke. "
     "Shift-drag a box to assign / erase. Click tools (**T**): the brush paints the class within its "
     "radius, the eraser unlabels; with either, **Ctrl**-drag paints a stroke (one undoable edit). The "
     "polygon takes a vertex per click (keep the camera still; on the range image its edges snap to the "
@@ -250,6 +251,8 @@ class TabPanel(TabState):
         for key in DIGITS:
             cmd = gui.add_command(f"Class on key {key} (the class table)", hotkey=key)
             cmd.on_trigger(self._on(lambda _e, k=key: self.class_key(k)))
+            cmd = gui.add_command(f"Accept as the class on key {key}", hotkey=key, modifier=ACCEPT_MODIFIER)
+            cmd.on_trigger(self._on(lambda _e, k=key: self.accept_as_key(k)))
 
     # -- the class choice ---------------------------------------------------------------
     def chosen_class(self) -> Optional[int]:

@@ -18,7 +18,8 @@
 //    (hidden for the draw only, so it still takes the drags): drawn, a screen-filling sphere cost
 //    software WebGL more than the whole scan.
 // 3. The range image: crisp pixels when zoomed in (nearest filter); in its view the left drag pans.
-// 4. "/" puts the cursor in the Find class box; Enter or Escape there gives the keys back.
+// 4. "/" puts the cursor in the Find class box; Enter or Escape there gives the keys back. Shift +
+//    a number key reaches the app as Shift + that digit on any keyboard layout.
 // 5. When the connection to the server is lost, "Connecting..." becomes "Server stopped" with what to do.
 (() => {
   const A = (window.__annPage = window.__annPage || {});
@@ -27,7 +28,7 @@
   const SLOW_MS = 60, TARGET_MS = 40, MIN_POINTS = 3000, IDLE_MS = 350, CLICK_MS = 1500;
   const SAFETY_MS = 4000;
   const S = (A.state = {slow: false, fullMs: null, thinnedMs: null, perPoint: null, budget: null, thinned: 0, full: 0,
-                        skipped: 0, stroke: false, view: "3d", disconnected: false, installed: false, errors: []});
+                        skipped: 0, shiftDigits: 0, stroke: false, view: "3d", disconnected: false, installed: false, errors: []});
   const now = () => performance.now();
   let lastMove = -1e9, lastPointer = -1e9, lastDrawn = 0, idleTimer = null;
   let camKey = "", drawnNow = 0, thinnedNow = false, hidden = [];
@@ -149,11 +150,25 @@
     return null;
   }
 
+  // Shift + a number key: the app binds "shift" + "1", but a keyboard sends the shifted character
+  // ("!" on a US layout, another elsewhere), which viser's hotkeys (Mantine) do not match with "1".
+  // The physical key (e.code) is the same on every layout: the event is sent again with its digit.
+  function shiftDigit(e, typing) {
+    const digit = /^Digit([0-9])$/.exec(e.code || "");
+    if (!digit || !e.shiftKey || e.ctrlKey || e.altKey || e.metaKey || e.key === digit[1] || typing) return false;
+    e.preventDefault(); e.stopImmediatePropagation();
+    (document.activeElement || document.body).dispatchEvent(new KeyboardEvent("keydown",
+      {key: digit[1], code: e.code, shiftKey: true, bubbles: true, cancelable: true}));
+    S.shiftDigits += 1;
+    return true;
+  }
+
   function keys() {
     document.addEventListener("keydown", (e) => {
+      const typing = /^(INPUT|TEXTAREA|SELECT)$/.test((document.activeElement || {}).tagName || "");
+      if (shiftDigit(e, typing)) return;
       const box = findBox();
       if (!box) return;
-      const typing = /^(INPUT|TEXTAREA|SELECT)$/.test((document.activeElement || {}).tagName || "");
       if (e.key === "/" && !typing) { e.preventDefault(); e.stopPropagation(); box.focus(); box.select(); }
       else if (document.activeElement === box && (e.key === "Enter" || e.key === "Escape")) { e.preventDefault(); box.blur(); }
     }, true);
