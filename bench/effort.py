@@ -36,9 +36,13 @@ the budget (120 actions) it repeats:
    (``Session.strays``: slivers and islands a mask's edge left in another class's surface) of
    ``MIN_STRAYS`` of the scan or more, and that much more than when it last turned them down, it
    shows them (U) and accepts them (U again) when ``SUGGEST_PRECISION`` of them would be right.
+   When an accept needs another class and that class is on a number key (the ten keys a fresh
+   dataset of the scan's ontology gets: ``ClassKeys`` by the ontology's ``content``), ``ours``
+   presses Shift and the key: the class and the accept in one action (``--no-shift-keys``: two).
 
 Costs: click 1, accept 1, undo 1, polygon vertex 1, polygon close 1, class change 1, protection
-toggle 1, candidate pick 1, box 2 (its corners), confidence slider 1, suggestions accept 1, propagate 1, strays shown 1, strays accepted 1.
+toggle 1, candidate pick 1, box 2 (its corners), confidence slider 1, suggestions accept 1, propagate 1, strays shown 1, strays accepted 1,
+Shift + a number key (class and accept) 1.
 
 ``--sequence``: a demo sequence (seed 3, held out; ``--frames`` frames) labelled as a person with
 keyframes every ``--keyframes`` frames would: keyframe 0 from scratch, each later keyframe
@@ -84,7 +88,8 @@ os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", str(Path(tempfile.gettempdir(
 from _protocol import BenchScan, farthest_from_boundary, load_scans, next_click, point_iou  # noqa: E402
 from splits import role  # noqa: E402
 
-from annotator.app import CLASS_BUTTONS, Suggested  # noqa: E402
+from annotator.app import CLASS_BUTTONS, ClassKeys, Suggested  # noqa: E402
+from annotator.core.ontology import load_ontology  # noqa: E402
 from annotator.core.geometry import points_in_polygon  # noqa: E402
 from annotator.core.errors import AnnotatorError  # noqa: E402
 from annotator.core.labels import semantic_of  # noqa: E402
@@ -107,6 +112,7 @@ BOX_FILL = 0.7  # ... and a thing when it fills this much of its bounding box: b
 HOPELESS_GAIN = 1 / 3  # a first click whose mask gains less than this share of its region: a box, no refining clicks (fit scans)
 SUGGEST_PRECISION = 0.8
 MIN_STRAYS = 0.01  # ``ours`` looks at the strays (U) when the panel counts this share of the scan (0: never)
+SHIFT_KEYS = True  # ``ours`` accepts as a keyed class with Shift + its number key (one action, not two)
 
 
 @dataclass
@@ -145,6 +151,7 @@ class Labeller:
         self.failures: dict[tuple, int] = {}
         self.run = Run(bs.name, workflow)
         self.run.curve.append((0, self.accuracy()))
+        self.keyed = set(keyed_classes(bs.ontology)) if workflow == "ours" and SHIFT_KEYS else set()
 
     # -- scoring ------------------------------------------------------------------------
     def right(self, labels: Optional[np.ndarray] = None) -> np.ndarray:
@@ -350,14 +357,15 @@ class Labeller:
                 "cost a class action" if self.current_class == cls else "no difference"
             self.run.steps.append(f"    (class {chosen} from the suggestions: {gain})")
             self.current_class = chosen
-        if self.current_class != cls:
-            self.current_class = cls
+        shift_key = self.current_class != cls and cls in self.keyed  # the class and the accept in one key
+        if self.current_class != cls and not shift_key:
             self.spend(1, f"class {cls}")
+        self.current_class = cls
         if protect != self.protect:
             self.protect = protect
             self.spend(1, f"protection {'on' if protect else 'off'}")
         self.session.assign(mask, cls, 0, protect=protect)
-        self.spend(1, f"{what} {int(mask.sum())} points")
+        self.spend(1, f"{'shift + key: class ' + str(cls) + ', ' if shift_key else ''}{what} {int(mask.sum())} points")
 
     def polygons(self, pix: np.ndarray, cls: int, size: int, depth: int = 0) -> None:
         """A polygon round the region; when it gains less than half the region, undone and the
@@ -457,6 +465,14 @@ class Labeller:
         if level != self.confidence:
             self.confidence = level
             self.spend(1, f"confidence slider to {level}")
+
+
+def keyed_classes(ontology: Optional[str]) -> list[int]:
+    """The classes on the app's number keys in a fresh dataset of ``ontology`` (none without one)."""
+    if ontology is None:
+        return []
+    o = load_ontology(ontology)
+    return list(ClassKeys(list(o.labels), {}, o.content).keys().values())
 
 
 def bounding_box(pix: np.ndarray) -> Optional[tuple[int, int, int, int]]:
@@ -686,6 +702,8 @@ def main() -> None:
     ap.add_argument("--demo-frames", type=int, default=2)
     ap.add_argument("--min-strays", type=float, default=MIN_STRAYS,
                     help="ours: the share of the scan the strays must reach for a look (0: never look)")
+    ap.add_argument("--no-shift-keys", action="store_true",
+                    help="ours: a class change and an accept cost two actions (no Shift + number key)")
     ap.add_argument("--json", help="write every run (curves and steps) here")
     ap.add_argument("--steps", action="store_true", help="print each run's steps")
     ap.add_argument("--sequence", action="store_true", help="a demo sequence with keyframes (see above)")
@@ -696,6 +714,7 @@ def main() -> None:
                     help="with --sequence: each frame carried from the one before instead (see above)")
     args = ap.parse_args()
     globals()["MIN_STRAYS"] = args.min_strays  # what every Labeller starts with
+    globals()["SHIFT_KEYS"] = not args.no_shift_keys
     workflows = args.workflows.split(",")
     unknown = set(workflows) - set(WORKFLOWS)
     if unknown:
@@ -706,8 +725,6 @@ def main() -> None:
     if args.dataset:
         return dataset(args, segmenter)
     runs: list[Run] = []
-    from annotator.core.ontology import load_ontology
-
     names: dict[str, dict[int, str]] = {}
     for bs in load_scans(args.demo_frames, only=args.only):
         if bs.name.startswith("kitti"):
