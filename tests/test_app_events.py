@@ -749,10 +749,13 @@ def test_no_default_class_an_accept_asks_and_messages_count_what_changed(app, de
 def test_shift_and_a_number_key_accept_the_mask_or_polygon_as_that_class_in_one_key(app, demo):
     """Shift + a class's number key does what its number key and Enter do: one keystroke, one edit.
     With nothing to accept it only chooses the class; the strays U shows keep the classes round them."""
+    from annotator.app._panel import keys_html
+
+    assert "Shift + 1-9, 0" in keys_html()  # the Keys folder lists them
     client, ui = connect(app)
     s = ui.session
     sem = semantic_of(_truth(demo))
-    vehicle, person = (sem == VEHICLE) & s.scan.valid, (sem == PERSON) & s.scan.valid
+    vehicle = (sem == VEHICLE) & s.scan.valid
     vkey, pkey = app.class_keys.key_of(VEHICLE), app.class_keys.key_of(PERSON)
     assert vkey and pkey and ui.chosen_class() is None
     rev = s.revision

@@ -189,8 +189,8 @@ class ClientUI(TabView, TabTools, TabPanel, TabChoices):
             self.class_key(key)  # says there is none
             return
         with self.lock:
-            pending = bool(self.polygon) if self._gui_tool.value == "polygon" else \
-                self.mask is not None and bool(self.mask.any())
+            pending = (self._gui_tool.value == "polygon" and bool(self.polygon)) or \
+                (self.mask is not None and bool(self.mask.any()))  # what Enter would accept
         self.class_key(key)
         if pending:
             self.enter()
