@@ -216,7 +216,8 @@ def test_click_accept_undo_redo_reload(app, demo):
 
 def test_shift_and_a_number_key_accept_the_mask_as_that_class(app, demo):
     """A real keyboard's Shift + 1 sends "!" (US layout): the page script hands the app Shift + the
-    digit, and the mask is accepted as the class on that key in one keystroke."""
+    digit, and the mask is accepted as the class on that key in one keystroke. The number keys go by
+    their position on other layouts too."""
     from annotator.app import _browser as B
     from annotator.core.labels import read_labels, semantic_of
 
@@ -239,9 +240,16 @@ def test_shift_and_a_number_key_accept_the_mask_as_that_class(app, demo):
         page.mouse.move(5, 400)
         page.keyboard.press(f"Shift+Digit{digit}")  # the key as a keyboard sends it ("!" for 1), not "Shift+1"
         B.wait_status(page, lambda st: st["revision"] > rev)
-        assert page.evaluate("() => window.__annPage.state.shiftDigits") >= 1
+        assert page.evaluate("() => window.__annPage.state.digitsMapped") >= 1
         assert ui.chosen_class() == cls and ui.mask is None
         assert _iou(((read_labels(label_file) & 0xFFFF) == cls) & open_, member & open_) >= 0.8
+        # a French (AZERTY) keyboard sends "&" for the 1 key unshifted: the key by its position still picks the class
+        other = app.class_keys.key_of(GRASS)
+        azerty = dict(zip("1234567890", "&é\"'(-è_çà"))[other]
+        page.evaluate("([key, code]) => document.body.dispatchEvent(new KeyboardEvent('keydown', "
+                      "{key, code, bubbles: true, cancelable: true}))", [azerty, f"Digit{other}"])
+        B.wait_status(page, lambda st: st["message"].startswith(f"class {GRASS} "))
+        assert ui.chosen_class() == GRASS and B.status(page)["revision"] == rev + 1
 
 
 def test_two_tabs_see_each_others_edits_and_undo_their_own(app, demo):

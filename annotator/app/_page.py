@@ -4,8 +4,9 @@ viser has no hook for a page script; an HTML element's ``onerror`` attribute run
 widget sets its content as inner HTML, where ``<script>`` tags do not run), so a hidden image
 that fails to load starts it. What the script does is in its header: zoom towards the pointer,
 thinning the point clouds on slow frames (a browser without a GPU), crisp range image pixels
-and panning in its view, the "/" key for the class search box, Shift + a number key on any
-keyboard layout, and "Server stopped" when the connection is lost. ``window.__annPage.state`` says what it is doing (the browser tests read it).
+and panning in its view, the "/" key for the class search box, the number keys (and Shift
+with them) on any keyboard layout, and "Server stopped" when the connection is lost.
+``window.__annPage.state`` says what it is doing (the browser tests read it).
 """
 
 from __future__ import annotations

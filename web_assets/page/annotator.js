@@ -18,8 +18,8 @@
 //    (hidden for the draw only, so it still takes the drags): drawn, a screen-filling sphere cost
 //    software WebGL more than the whole scan.
 // 3. The range image: crisp pixels when zoomed in (nearest filter); in its view the left drag pans.
-// 4. "/" puts the cursor in the Find class box; Enter or Escape there gives the keys back. Shift +
-//    a number key reaches the app as Shift + that digit on any keyboard layout.
+// 4. "/" puts the cursor in the Find class box; Enter or Escape there gives the keys back. The
+//    number keys (with Shift or not) reach the app as their digits on any keyboard layout.
 // 5. When the connection to the server is lost, "Connecting..." becomes "Server stopped" with what to do.
 (() => {
   const A = (window.__annPage = window.__annPage || {});
@@ -28,7 +28,7 @@
   const SLOW_MS = 60, TARGET_MS = 40, MIN_POINTS = 3000, IDLE_MS = 350, CLICK_MS = 1500;
   const SAFETY_MS = 4000;
   const S = (A.state = {slow: false, fullMs: null, thinnedMs: null, perPoint: null, budget: null, thinned: 0, full: 0,
-                        skipped: 0, shiftDigits: 0, stroke: false, view: "3d", disconnected: false, installed: false, errors: []});
+                        skipped: 0, digitsMapped: 0, stroke: false, view: "3d", disconnected: false, installed: false, errors: []});
   const now = () => performance.now();
   let lastMove = -1e9, lastPointer = -1e9, lastDrawn = 0, idleTimer = null;
   let camKey = "", drawnNow = 0, thinnedNow = false, hidden = [];
@@ -150,23 +150,24 @@
     return null;
   }
 
-  // Shift + a number key: the app binds "shift" + "1", but a keyboard sends the shifted character
-  // ("!" on a US layout, another elsewhere), which viser's hotkeys (Mantine) do not match with "1".
-  // The physical key (e.code) is the same on every layout: the event is sent again with its digit.
-  function shiftDigit(e, typing) {
+  // The number keys by position: the app binds "1" and "shift" + "1", but viser's hotkeys (Mantine)
+  // compare the character the keyboard sends, "!" for Shift + 1 on a US layout, "&" for 1 on a
+  // French one. The physical key (e.code) is the same on every layout: such a keystroke is sent
+  // again with its digit and the same Shift.
+  function digitByPosition(e, typing) {
     const digit = /^Digit([0-9])$/.exec(e.code || "");
-    if (!digit || !e.shiftKey || e.ctrlKey || e.altKey || e.metaKey || e.key === digit[1] || typing) return false;
+    if (!digit || e.ctrlKey || e.altKey || e.metaKey || e.key === digit[1] || typing) return false;
     e.preventDefault(); e.stopImmediatePropagation();
     (document.activeElement || document.body).dispatchEvent(new KeyboardEvent("keydown",
-      {key: digit[1], code: e.code, shiftKey: true, bubbles: true, cancelable: true}));
-    S.shiftDigits += 1;
+      {key: digit[1], code: e.code, shiftKey: e.shiftKey, bubbles: true, cancelable: true}));
+    S.digitsMapped += 1;
     return true;
   }
 
   function keys() {
     document.addEventListener("keydown", (e) => {
       const typing = /^(INPUT|TEXTAREA|SELECT)$/.test((document.activeElement || {}).tagName || "");
-      if (shiftDigit(e, typing)) return;
+      if (digitByPosition(e, typing)) return;
       const box = findBox();
       if (!box) return;
       if (e.key === "/" && !typing) { e.preventDefault(); e.stopPropagation(); box.focus(); box.select(); }
