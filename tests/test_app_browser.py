@@ -250,6 +250,12 @@ def test_shift_and_a_number_key_accept_the_mask_as_that_class(app, demo):
                       "{key, code, bubbles: true, cancelable: true}))", [azerty, f"Digit{other}"])
         B.wait_status(page, lambda st: st["message"].startswith(f"class {GRASS} "))
         assert ui.chosen_class() == GRASS and B.status(page)["revision"] == rev + 1
+        # a German keyboard types "/" with Shift + 7: that stays the class search, not an accept
+        page.evaluate("() => document.body.dispatchEvent(new KeyboardEvent('keydown', "
+                      "{key: '/', code: 'Digit7', shiftKey: true, bubbles: true, cancelable: true}))")
+        assert page.evaluate("() => document.activeElement.tagName") == "INPUT"
+        page.keyboard.press("Escape")  # the keys go back to the page
+        assert B.status(page)["revision"] == rev + 1
 
 
 def test_two_tabs_see_each_others_edits_and_undo_their_own(app, demo):

@@ -153,10 +153,11 @@
   // The number keys by position: the app binds "1" and "shift" + "1", but viser's hotkeys (Mantine)
   // compare the character the keyboard sends, "!" for Shift + 1 on a US layout, "&" for 1 on a
   // French one. The physical key (e.code) is the same on every layout: such a keystroke is sent
-  // again with its digit and the same Shift.
+  // again with its digit and the same Shift. A key that types "/" (Shift + 7 on a German layout)
+  // stays the class search.
   function digitByPosition(e, typing) {
     const digit = /^Digit([0-9])$/.exec(e.code || "");
-    if (!digit || e.ctrlKey || e.altKey || e.metaKey || e.key === digit[1] || typing) return false;
+    if (!digit || e.ctrlKey || e.altKey || e.metaKey || e.key === digit[1] || e.key === "/" || typing) return false;
     e.preventDefault(); e.stopImmediatePropagation();
     (document.activeElement || document.body).dispatchEvent(new KeyboardEvent("keydown",
       {key: digit[1], code: e.code, shiftKey: e.shiftKey, bubbles: true, cancelable: true}));
