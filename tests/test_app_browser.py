@@ -243,7 +243,7 @@ def test_shift_and_a_number_key_accept_the_mask_as_that_class(app, demo):
         assert page.evaluate("() => window.__annPage.state.digitsMapped") >= 1
         assert ui.chosen_class() == cls and ui.mask is None
         assert _iou(((read_labels(label_file) & 0xFFFF) == cls) & open_, member & open_) >= 0.8
-        # a French (AZERTY) keyboard sends "&" for the 1 key unshifted: the key by its position still picks the class
+        # a French (AZERTY) keyboard sends "&", "é", ... for the number keys unshifted: by its position the key picks its class
         other = app.class_keys.key_of(GRASS)
         azerty = dict(zip("1234567890", "&é\"'(-è_çà"))[other]
         page.evaluate("([key, code]) => document.body.dispatchEvent(new KeyboardEvent('keydown', "

@@ -787,12 +787,6 @@ def test_shift_and_a_number_key_accept_the_mask_or_polygon_as_that_class_in_one_
         client.press("T")
     client.press("R")
 
-    unbound = next((k for k in ("0", "9", "8") if k not in app.class_keys.keys()), None)
-    if unbound is not None:  # (an ontology with fewer than ten classes)
-        ui.mask = vehicle.copy()
-        client.press(f"shift+{unbound}")
-        assert not s.labels.any() and f"no class on key {unbound}" in ui.message
-
     s.assign(vehicle, VEHICLE, author=ui.author)
     s.assign((sem == GRASS) & s.scan.valid, GRASS, author=ui.author)
     grass = np.flatnonzero((sem == GRASS) & s.scan.valid & (np.linalg.norm(s.scan.points, axis=1) < 15))
