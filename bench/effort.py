@@ -365,7 +365,8 @@ class Labeller:
             self.protect = protect
             self.spend(1, f"protection {'on' if protect else 'off'}")
         self.session.assign(mask, cls, 0, protect=protect)
-        self.spend(1, f"{'shift + key: class ' + str(cls) + ', ' if shift_key else ''}{what} {int(mask.sum())} points")
+        prefix = f"shift + key: class {cls}, " if shift_key else ""
+        self.spend(1, f"{prefix}{what} {int(mask.sum())} points")
 
     def polygons(self, pix: np.ndarray, cls: int, size: int, depth: int = 0) -> None:
         """A polygon round the region; when it gains less than half the region, undone and the
