@@ -574,12 +574,16 @@ class DemoScene:
         m, x_end, y = b.cfg.ground_margin_m, b.path.at(np.array([0.0, length]))[0], b.path.y
         b.ground(x_end[0] - m, x_end[1] + m, y.min() - m, y.max() + m, blobs)
 
-    def frame(self, index: int) -> DemoFrame:
-        """Ray cast frame ``index`` and apply the intensity model (noise seeded by seed and index)."""
+    def frame(self, index: int, directions: Optional[np.ndarray] = None) -> DemoFrame:
+        """Ray cast frame ``index`` and apply the intensity model (noise seeded by seed and index).
+
+        ``directions``: (R, 3) unit rays in the sensor frame to cast instead of the profile's beams
+        (a sensor without beams); the frame then holds R points in their order, not a grid.
+        """
         import open3d as o3d
 
         cfg, rot, origin = self.cfg, self.poses[index, :3, :3], self.poses[index, :3, 3]
-        d = self.directions
+        d = self.directions if directions is None else np.asarray(directions, np.float64)
         rays = np.concatenate([np.broadcast_to(origin, d.shape), d @ rot.T], 1).astype(np.float32)
         hit = self.raycaster.cast_rays(o3d.core.Tensor(rays))
         t = hit["t_hit"].numpy().astype(np.float64)

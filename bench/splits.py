@@ -41,6 +41,8 @@ SPLITS: dict[str, BenchSplit] = {
     "demo-vlp16/000000": BenchSplit("fit", "synthetic off-road demo, seed 0, frame 0, a VLP-16-like sensor (16 beams, 2 deg apart)"),
     "demo-pandar64/000000": BenchSplit("fit", "the same, a Pandar64-like sensor (64 beams, 48 of them 0.17 deg apart)"),
     "demo-os0-128/000000": BenchSplit("fit", "the same, an OS0-128-like sensor (128 beams over 90 deg)"),
+    "demo-avia/000000": BenchSplit("fit", "the same, a Livox Avia-like sensor without beams (70 x 77 deg ahead)"),
+    "demo-mid360/000000": BenchSplit("report", "the same, a Livox Mid-360-like sensor without beams (360 x 59 deg)"),
 }
 
 # Every fitted default and the scans that chose it (bench that re-measures it in brackets).
@@ -76,6 +78,9 @@ CHOSEN_ON: dict[str, tuple[str, ...]] = {
     # a point file's sensor: the beam fit that keeps a profile and the near-range cut of the beams read off a scan
     # (FIT_SHARE, MIN_RANGE_M in annotator/core/beams.py; bench/unknown_sensors.py)
     "sensor.inference": ("rellis/000104", "demo-vlp16/000000", "demo-pandar64/000000", "demo-os0-128/000000"),
+    # the grid of a scan without beams: its points a pixel (POINTS_PER_PIXEL in annotator/core/beams.py,
+    # 1.5 / 3 / 6 tried; bench/unknown_sensors.py --only avia)
+    "sensor.uniform_grid": ("demo-avia/000000",),
     # propagation gates (bench/autolabel.py runs on demo seed 3 only to report)
     "propagation": ("demo/000000",),
 }

@@ -9,7 +9,8 @@ the scan.
    harder case: the elevation histogram), against the sensor's own beams: the real scans' packaged
    profiles, and three synthetic sensors we ship no profile for (the demo's scene rendered by a
    VLP-16-like 16-beam, a Pandar64-like 64-beam with uneven spacing, an OS0-128-like 90-degree
-   sensor). Columns: beams found / the sensor's, the median and largest distance from a found beam
+   sensor; and two without beams, Livox Avia-like and Mid-360-like: rays strewn over their fields
+   of view, ``STREWN``). Columns: beams found / the sensor's, the median and largest distance from a found beam
    to the nearest true one, the true beams with no found one within 0.1 deg, the azimuth steps
    found / the sensor's, what the loader picks for the PCD, and the beam fit (``beam_fit``: the
    median distance from a point's elevation to the nearest beam, over the beam spacing) of the
@@ -17,7 +18,8 @@ the scan.
 2. Whole-scan effort (``bench/effort.py``'s ``ours`` labeller, and polygons in the same run) on
    those PCDs read as before (hdl-64e), with the beams read off the scan, and (the real scans)
    with the sensor's own profile; RELLIS-3D and SemanticKITTI are read with the inferred profile
-   as if we shipped none for their sensors.
+   as if we shipped none for their sensors, the sensors without beams with the uniform grid
+   (``core.beams.uniform_profile``) the loader gives them.
 
     .venv/bin/python bench/unknown_sensors.py [--only vlp16] [--no-effort] [--budget 120]
 """
@@ -36,7 +38,7 @@ import effort
 from _protocol import _bench_scan, _without_intensity, load_scans
 from splits import role
 
-from annotator.core.beams import beam_fit, infer_profile
+from annotator.core.beams import beam_fit, infer_profile, uniform_profile
 from annotator.core.labels import semantic_of
 from annotator.core.sensors import available_profiles, load_profile
 from annotator.demo import DemoConfig, DemoScene
@@ -64,6 +66,24 @@ SENSORS = {
 }
 
 
+def _strewn(n: int, azimuth_deg: tuple[float, float], elevation_deg: tuple[float, float], seed: int) -> np.ndarray:
+    """(n, 3) unit rays strewn evenly over a field of view: a non-repetitive scanner's pattern
+    integrated over a frame (no beams, no scan order)."""
+    rng = np.random.default_rng(seed)
+    a = np.radians(rng.uniform(*azimuth_deg, n))
+    lo, hi = np.sin(np.radians(elevation_deg))
+    e = np.arcsin(rng.uniform(lo, hi, n))
+    return np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1)
+
+
+# Sensors without beams (their fields of view and points a 0.1 s frame as their vendors publish them,
+# roughly): no profile to compare beams with; the loader reads them with ``core.beams.uniform_profile``.
+STREWN = {
+    "avia": dict(n=48_000, azimuth_deg=(-35.2, 35.2), elevation_deg=(-38.6, 38.6), seed=0),  # Livox Avia-like
+    "mid360": dict(n=40_000, azimuth_deg=(-180.0, 180.0), elevation_deg=(-7.0, 52.0), seed=1),  # Livox Mid-360-like
+}
+
+
 def write_pcd(path: Path, xyz: np.ndarray, intensity: np.ndarray) -> Path:
     """x, y, z, intensity as a binary PCD (no ring field), as a driver without rings writes it."""
     rec = np.zeros(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
@@ -87,6 +107,14 @@ def cases(only):
         keep = frame.range > 0
         pcd = write_pcd(OUT / f"{key}.pcd", frame.points[keep, :3], frame.raw[keep].astype(np.float32))
         yield name, pcd, semantic_of(frame.labels[keep]), load_profile(prof_path), "rellis", None
+    for key, spec in STREWN.items():
+        name = f"demo-{key}/000000"
+        if only and only not in name:
+            continue
+        frame = DemoScene(DemoConfig(frames=1)).frame(0, directions=_strewn(**spec))
+        keep = frame.range > 0
+        pcd = write_pcd(OUT / f"{key}.pcd", frame.points[keep, :3], frame.raw[keep].astype(np.float32))
+        yield name, pcd, semantic_of(frame.labels[keep]), None, "rellis", None
     for bs in load_scans(0, only=only):
         if bs.name.startswith("kitti"):
             continue
@@ -99,6 +127,10 @@ def cases(only):
 
 def beams_row(name: str, pcd: Path, truth) -> str:
     scan = load_scan(pcd, labels=False)
+    if truth is None:  # no beams to find
+        fit = beam_fit(scan.points, scan.valid, load_profile("hdl-64e"))
+        return (f"| {name} | {role(name)} | - (no beams) | - | - | - | {scan.sensor.name} | - / - | "
+                f"{fit:.3f} (hdl-64e) |")
     inferred = infer_profile(scan.points, scan.valid, intensity=scan.intensity, source=pcd)
     found = np.asarray(inferred.beam_altitudes_deg)
     true = np.asarray(truth.beam_altitudes_deg)
@@ -113,10 +145,15 @@ def beams_row(name: str, pcd: Path, truth) -> str:
 
 
 def effort_rows(name, pcd, gt, truth, ontology, bs, segmenter, budget) -> list[str]:
+    """The ``ours`` and polygons labellers on the PCD read as an HDL-64E, with the profile read off
+    it (the beams, or for a sensor without beams, ``truth`` None, the uniform grid) and, for the
+    real scans, with their own profile."""
     plain = load_scan(pcd, labels=False)
     inferred = infer_profile(plain.points, plain.valid, intensity=plain.intensity, source=pcd)
     xyz_only = bs is not None and bs.presets is not None  # SemanticKITTI: x, y, z only
     variants = {}
+    if truth is None:  # a sensor without beams: the grid the loader reads it with
+        inferred = uniform_profile(plain.points, plain.valid, intensity=plain.intensity, source=pcd)
     for what, sensor in (("hdl-64e (before)", "hdl-64e"), ("beams read off the scan", inferred)):
         scan = load_scan(pcd, sensor, labels=False)
         scan = _without_intensity(scan) if xyz_only else scan

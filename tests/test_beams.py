@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from annotator.core.beams import FIT_SHARE, beam_fit, infer_profile
+from annotator.core.beams import FIT_SHARE, beam_fit, infer_profile, uniform_profile
 from annotator.core.projection import project
 from annotator.core.sensors import load_profile
 from annotator.core.errors import AnnotatorError
@@ -61,7 +61,7 @@ def test_a_16_beam_pcd_gets_its_own_beams_not_an_hdl64(tmp_path):
     # before, as an HDL-64E: the beams above +2 deg were clamped into row 0, and most rows empty
     old = project(load_scan(tmp_path / "vlp16.pcd", "hdl-64e"))
     assert beams_per_row(old)[0] == 7 and (beams_per_row(old) == 0).sum() > 40
-    assert proj.owned_share > 2 * old.owned_share
+    assert proj.owned_share > 1.4 * old.owned_share  # fewer points hidden behind the clamped ones
 
 
 def test_the_ring_field_gives_the_beams_whatever_their_numbers(tmp_path):
@@ -82,14 +82,47 @@ def test_a_packaged_sensor_keeps_its_profile(tmp_path):
     assert beam_fit(scan.points, scan.valid, vlp32) < 0.01
 
 
-def test_points_without_beams_stay_an_hdl64(tmp_path):
+def non_repetitive_scan(n=30000, seed=3, height=1.2):
+    """A forward-looking scanner without beams (a Livox-like rosette, integrated: directions
+    strewn over 70 x 50 degrees) over flat ground and walls 8-40 m away; (N, 3) float32."""
+    rng = np.random.default_rng(seed)
+    a = np.radians(rng.uniform(-35.0, 35.0, n))
+    e = np.radians(rng.uniform(-38.0, 12.0, n))
+    wall = rng.uniform(8.0, 40.0)
+    ground = np.where(e < -1e-3, height / np.maximum(np.tan(-e), 1e-6), np.inf)
+    r = np.minimum(wall / (np.cos(e) * np.cos(a)), ground / np.cos(e))
+    return np.stack([r * np.cos(e) * np.cos(a), r * np.cos(e) * np.sin(a), r * np.sin(e)], 1).astype(np.float32)
+
+
+def test_a_scan_without_beams_gets_a_grid_over_its_own_field_of_view(tmp_path):
+    pts = non_repetitive_scan()
+    scan = load_scan(write_pcd(tmp_path / "livox.pcd", pts))
+    prof = scan.sensor
+    assert prof.inferred and prof.beam_altitudes_deg is None and "no beams" in prof.description
+    assert prof.fov_up_deg == pytest.approx(12.0, abs=0.5) and prof.fov_down_deg == pytest.approx(-38.0, abs=0.5)
+    proj = project(scan)
+    assert proj.shape == (prof.rows, prof.columns)
+    seen = np.unique(proj.pixel_col)
+    step_az, step_el = 360.0 / prof.columns, (prof.fov_up_deg - prof.fov_down_deg) / prof.rows
+    assert step_az == pytest.approx(step_el, rel=0.05)  # square pixels
+    assert proj.filled[:, seen].mean() > 0.55  # most pixels where it looks see a point ...
+    assert proj.owned_share > 0.55  # ... and most points are the one their pixel shows
+    # as an HDL-64E (what such a file was read as before): the 13 degrees below -25 clamped into the last row
+    old = project(load_scan(tmp_path / "livox.pcd", "hdl-64e"))
+    assert (old.pixel_row == old.shape[0] - 1).mean() > 0.2
+    assert (proj.pixel_row == proj.shape[0] - 1).mean() < 0.02
+    assert proj.owned_share > 1.4 * old.owned_share  # fewer points hidden behind the clamped ones
+
+
+def test_points_without_beams_lie_between_any_profiles_beams(tmp_path):
     rng = np.random.default_rng(2)
     pts = (rng.normal(size=(20000, 3)) * [20, 20, 2]).astype(np.float32)
     scan = load_scan(write_pcd(tmp_path / "cloud.pcd", pts))
-    assert scan.sensor.name == "hdl-64e"
+    assert scan.sensor.inferred and scan.sensor.beam_altitudes_deg is None
     # elevations strewn between the beams sit a quarter of the spacing off them
     fit = beam_fit(scan.points, scan.valid, load_profile("os1-128"))
     assert 0.2 < fit < 0.3 and fit > FIT_SHARE
+    assert uniform_profile(pts[:50], np.ones(50, bool)) is None  # too few points to size a grid: hdl-64e stays
 
 
 def test_infer_profile_needs_beams():

@@ -11,6 +11,10 @@ scan instead:
   centimetres off the sensor's, shift the apparent elevation);
 - the columns: 360 degrees over the median azimuth step between neighbouring returns of a beam.
 
+A scan without beams (a non-repetitive scanner such as a Livox, a solid-state sensor, a merged
+cloud) gets :func:`uniform_profile` instead: an evenly spaced grid over its own elevations, its
+pixels square and as many as its points fill, rather than a spinning sensor's beams it does not have.
+
 :func:`beam_fit` says how well a profile's beams explain a scan's elevations, so that a packaged
 profile is kept where it fits (its calibration and beam heights are measured): at most
 ``FIT_SHARE`` of its beam spacing off, where elevations strewn between the beams are a quarter.
@@ -18,13 +22,15 @@ profile is kept where it fits (its calibration and beam heights are measured): a
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 import numpy.typing as npt
 
-from .sensors import MAX_COLUMNS, SensorProfile
+from .projection import azimuth_share
+from .sensors import MAX_COLUMNS, MAX_PIXELS, MAX_ROWS, SensorProfile
 
 MIN_RANGE_M = 1.0  # nearer points are left out: the sensor's own vehicle, and beam origins a few cm off the sensor's
 PEAK_BIN_DEG = 0.02  # the elevation histogram's bin
@@ -33,6 +39,7 @@ MIN_PEAK_POINTS = 5.0  # ... and this many a bin (smoothed): a beam, not a few s
 MIN_BEAMS = 4  # fewer rings or peaks than this: no beam structure to read
 FIT_SAMPLE = 50_000  # points the fit looks at
 FIT_SHARE = 0.15  # a profile fits a scan whose elevations lie this share of its beam spacing from its beams
+POINTS_PER_PIXEL = 1.5  # a scan without beams: its grid's pixels that see something hold this many points
 
 
 def elevation_deg(points: npt.NDArray[np.float32]) -> tuple[np.ndarray, np.ndarray]:
@@ -82,6 +89,46 @@ def infer_profile(points: npt.NDArray[np.float32], valid: npt.NDArray[np.bool_],
                     f"{alts_sorted[0]:+.1f} to {alts_sorted[-1]:+.1f} deg, {columns} azimuth steps",
         extra={"inferred_from": str(source)},
     )
+
+
+def uniform_profile(points: npt.NDArray[np.float32], valid: npt.NDArray[np.bool_], *,
+                    intensity: Optional[np.ndarray] = None, source: str | Path = "scan") -> Optional[SensorProfile]:
+    """The grid of a scan without beams: rows evenly spaced over the elevations of its points
+    beyond ``MIN_RANGE_M`` (0.1 to 99.9 percentile; the few beyond take the edge rows), square
+    pixels, as many as make ``POINTS_PER_PIXEL`` points a pixel over the part of the turn the scan
+    covers (``projection.azimuth_share``). None for fewer than 100 such points.
+
+    The profile has no ``beam_altitudes_deg`` (a uniform field of view); its name says the grid
+    (``inferred-150x840``) and ``extra["inferred_from"]`` names ``source``.
+    """
+    idx = np.flatnonzero(valid)
+    el, r = elevation_deg(points[idx])
+    far = r > MIN_RANGE_M
+    if far.sum() < 100:
+        return None
+    lo, hi = (float(v) for v in np.percentile(el[far], [0.1, 99.9]))
+    span = max(hi - lo, 1.0)
+    # rows * columns * share pixels for n / POINTS_PER_PIXEL, each step x step degrees
+    step = math.sqrt(span * 360.0 * azimuth_share(points[idx]) * POINTS_PER_PIXEL / len(idx))
+    for _ in range(2):  # count only the pixels that see something (the sky of a wide view holds none)
+        pixels = np.unique(np.floor((hi - el) / step) * 1e6 + np.floor(_azimuth_deg(points[idx]) / step))
+        step *= math.sqrt(POINTS_PER_PIXEL * len(pixels) / len(idx))
+    step = max(step, 1.01 * math.sqrt(span * 360.0 / MAX_PIXELS))  # a dense cloud: the largest image a profile may have
+    rows = int(np.clip(math.ceil(span / step), MIN_BEAMS, MAX_ROWS))
+    columns = int(np.clip(round(360.0 / step), 256, MAX_COLUMNS))
+    top = float(np.max(intensity[idx])) if intensity is not None and len(idx) else 0.0
+    return SensorProfile(
+        name=f"inferred-{rows}x{columns}", rows=rows, columns=columns, fov_up_deg=hi, fov_down_deg=lo,
+        intensity_max=next((m for m in (1.0, 255.0, 65535.0) if top <= m), top),
+        max_range=250.0,
+        description=f"inferred from {Path(source).name} (no beams in its elevations): a uniform grid "
+                    f"{hi:+.1f} to {lo:+.1f} deg, {rows} rows of {360.0 / columns:.2f} deg",
+        extra={"inferred_from": str(source)},
+    )
+
+
+def _azimuth_deg(points: npt.NDArray[np.float32]) -> np.ndarray:
+    return np.degrees(np.arctan2(points[:, 1].astype(np.float64), points[:, 0].astype(np.float64))) + 180.0
 
 
 def elevation_peaks(el: np.ndarray) -> np.ndarray:

@@ -10,7 +10,7 @@ import tokenize
 
 import numpy as np
 
-from ..core.beams import FIT_SHARE, beam_fit, infer_profile
+from ..core.beams import FIT_SHARE, beam_fit, infer_profile, uniform_profile
 from ..core.errors import AnnotatorError, FileAccessError, file_error, open_regular_file, os_problem
 from ..core.labels import read_labels
 from ..core.sensors import SensorProfile, available_profiles, load_profile
@@ -332,7 +332,9 @@ def _profile_from_beams(path: Path, xyz: np.ndarray, ring: Optional[np.ndarray],
                         default: str) -> SensorProfile:
     """The sensor of an unorganised file that names none: the format's ``default`` profile when
     its beams fit the file's elevations (``core.beams.FIT_SHARE``), else the packaged profile
-    that fits best when one fits, else the beams read off the scan when they fit, else ``default``."""
+    that fits best when one fits, else the beams read off the scan when they fit, else a uniform
+    grid over the scan's elevations (``core.beams.uniform_profile``: a scan without beams), else
+    ``default`` (too few points for either)."""
     with np.errstate(invalid="ignore", over="ignore"):
         r = np.linalg.norm(xyz, axis=1)
     valid = np.isfinite(r) & (r > 0.3)
@@ -346,7 +348,7 @@ def _profile_from_beams(path: Path, xyz: np.ndarray, ring: Optional[np.ndarray],
     inferred = infer_profile(xyz, valid, ring=ring, intensity=intensity, source=path)
     if inferred is not None and beam_fit(xyz, valid, inferred) <= FIT_SHARE:
         return inferred
-    return guess
+    return uniform_profile(xyz, valid, intensity=intensity, source=path) or guess
 
 
 def _guess_organised_profile(n: int, rings: int) -> Optional[SensorProfile]:
