@@ -96,7 +96,7 @@ from annotator.core.labels import semantic_of  # noqa: E402
 from annotator.regions import mask_components  # noqa: E402
 from annotator.segmenter import SamSegmenter, SegmenterConfig  # noqa: E402
 from annotator.prepared import default_preset  # noqa: E402
-from annotator.session import Session  # noqa: E402
+from annotator.session import Edit, Session  # noqa: E402
 
 WORKFLOWS = ("polygons", "clicks", "ours")
 CHOICES = 4  # candidates the app shows side by side
@@ -261,11 +261,12 @@ class Labeller:
                     self.move_on(pix)
                 return
             before = int(self.right().sum())
-            self.assign(mask, cls, "accept")
+            edit = self.assign(mask, cls, "accept")
             gained = int(self.right().sum()) - before
             if gained < 0.5 * size:
-                session.undo()
-                self.spend(1, f"undo (gained {gained} of {size})")
+                if edit.size:  # (an accept that changed nothing leaves nothing to undo)
+                    session.undo()
+                    self.spend(1, f"undo (gained {gained} of {size})")
                 self.polygons(pix, cls, size)
         finally:
             prompt.close()
@@ -347,8 +348,9 @@ class Labeller:
         """Points an accept of ``mask`` as ``cls`` would make right, with the better protection."""
         return max(self.preview_scores(mask, cls).values()) - int(self.right().sum())
 
-    def assign(self, mask: np.ndarray, cls: int, what: str) -> None:
-        """Label ``mask`` as ``cls`` with protection on or off, whichever leaves more points right."""
+    def assign(self, mask: np.ndarray, cls: int, what: str) -> Edit:
+        """Label ``mask`` as ``cls`` with protection on or off, whichever leaves more points right;
+        returns the session's edit (empty when no label changed)."""
         score = self.preview_scores(mask, cls)
         protect = score[True] > score[False] if score[True] != score[False] else self.protect
         chosen = self.session.mask_class(mask) if self.workflow == "ours" else None
@@ -364,33 +366,35 @@ class Labeller:
         if protect != self.protect:
             self.protect = protect
             self.spend(1, f"protection {'on' if protect else 'off'}")
-        self.session.assign(mask, cls, 0, protect=protect)
+        edit = self.session.assign(mask, cls, 0, protect=protect)
         prefix = f"shift + key: class {cls}, " if shift_key else ""
         self.spend(1, f"{prefix}{what} {int(mask.sum())} points")
+        return edit
 
     def polygons(self, pix: np.ndarray, cls: int, size: int, depth: int = 0) -> None:
         """A polygon round the region; when it gains less than half the region, undone and the
         region drawn as two halves (twice at most)."""
         before = int(self.right().sum())
-        self.polygon(pix, cls)
+        edit = self.polygon(pix, cls)
         gained = int(self.right().sum()) - before
         if gained >= 0.5 * size or depth >= 2 or pix.sum() < 8:
             return
-        self.session.undo()
-        self.spend(1, f"undo polygon (gained {gained} of {size})")
+        if edit.size:  # (a polygon that changed nothing leaves nothing to undo)
+            self.session.undo()
+            self.spend(1, f"undo polygon (gained {gained} of {size})")
         for half in split_columns(pix):
             wrong = self.counted & ~self.right() & (self.gt == cls) & self.proj.points_in(half)
             if wrong.any():
                 self.polygons(half, cls, int(wrong.sum()), depth + 1)
 
-    def polygon(self, pix: np.ndarray, cls: int) -> None:
+    def polygon(self, pix: np.ndarray, cls: int) -> Edit:
         """At most 10 vertices round the region on the range image; the points inside get ``cls``."""
         vertices = polygon_around(pix)
         self.spend(len(vertices), f"{len(vertices)} polygon vertices")
         proj = self.proj
         rc = np.stack([proj.pixel_row, proj.pixel_col], axis=1).astype(np.float64) + 0.5
         mask = (proj.pixel_row >= 0) & points_in_polygon(rc, vertices)
-        self.assign(mask, cls, "polygon close,")
+        return self.assign(mask, cls, "polygon close,")
 
     def maybe_accept_suggestions(self) -> None:
         """Accept the suggestions when the preview is mostly right: all of them (one key) at the

@@ -42,7 +42,9 @@ SPLITS: dict[str, BenchSplit] = {
     "demo-pandar64/000000": BenchSplit("fit", "the same, a Pandar64-like sensor (64 beams, 48 of them 0.17 deg apart)"),
     "demo-os0-128/000000": BenchSplit("fit", "the same, an OS0-128-like sensor (128 beams over 90 deg)"),
     "demo-avia/000000": BenchSplit("fit", "the same, a Livox Avia-like sensor without beams (70 x 77 deg ahead)"),
-    "demo-mid360/000000": BenchSplit("report", "the same, a Livox Mid-360-like sensor without beams (360 x 59 deg)"),
+    "demo-mid360/000000": BenchSplit("fit", "the same, a Livox Mid-360-like sensor without beams (360 x 59 deg)"),
+    "demo-seq3-avia/000000": BenchSplit("report", "the seed 3 scene (another), frame 0, the Avia-like sensor"),
+    "demo-seq3-mid360/000000": BenchSplit("report", "the seed 3 scene, frame 0, the Mid-360-like sensor"),
 }
 
 # Every fitted default and the scans that chose it (bench that re-measures it in brackets).
@@ -79,8 +81,8 @@ CHOSEN_ON: dict[str, tuple[str, ...]] = {
     # (FIT_SHARE, MIN_RANGE_M in annotator/core/beams.py; bench/unknown_sensors.py)
     "sensor.inference": ("rellis/000104", "demo-vlp16/000000", "demo-pandar64/000000", "demo-os0-128/000000"),
     # the grid of a scan without beams: its points a pixel (POINTS_PER_PIXEL in annotator/core/beams.py,
-    # 1.5 / 3 / 6 tried; bench/unknown_sensors.py --only avia)
-    "sensor.uniform_grid": ("demo-avia/000000",),
+    # 1-4 tried; bench/unknown_sensors.py --only demo-avia, --only demo-mid360)
+    "sensor.uniform_grid": ("demo-avia/000000", "demo-mid360/000000"),
     # propagation gates (bench/autolabel.py runs on demo seed 3 only to report)
     "propagation": ("demo/000000",),
 }

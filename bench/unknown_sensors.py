@@ -10,7 +10,7 @@ the scan.
    profiles, and three synthetic sensors we ship no profile for (the demo's scene rendered by a
    VLP-16-like 16-beam, a Pandar64-like 64-beam with uneven spacing, an OS0-128-like 90-degree
    sensor; and two without beams, Livox Avia-like and Mid-360-like: rays strewn over their fields
-   of view, ``STREWN``). Columns: beams found / the sensor's, the median and largest distance from a found beam
+   of view, ``STREWN``, in the scene of seed 0 and, to report, of seed 3). Columns: beams found / the sensor's, the median and largest distance from a found beam
    to the nearest true one, the true beams with no found one within 0.1 deg, the azimuth steps
    found / the sensor's, what the loader picks for the PCD, and the beam fit (``beam_fit``: the
    median distance from a point's elevation to the nearest beam, over the beam spacing) of the
@@ -27,6 +27,7 @@ the scan.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import tempfile
@@ -107,13 +108,13 @@ def cases(only):
         keep = frame.range > 0
         pcd = write_pcd(OUT / f"{key}.pcd", frame.points[keep, :3], frame.raw[keep].astype(np.float32))
         yield name, pcd, semantic_of(frame.labels[keep]), load_profile(prof_path), "rellis", None
-    for key, spec in STREWN.items():
-        name = f"demo-{key}/000000"
+    for (key, spec), (group, seed) in itertools.product(STREWN.items(), (("demo", 0), ("demo-seq3", 3))):
+        name = f"{group}-{key}/000000"  # seed 0's scene to choose on, seed 3's to report
         if only and only not in name:
             continue
-        frame = DemoScene(DemoConfig(frames=1)).frame(0, directions=_strewn(**spec))
+        frame = DemoScene(DemoConfig(seed=seed, frames=1)).frame(0, directions=_strewn(**spec))
         keep = frame.range > 0
-        pcd = write_pcd(OUT / f"{key}.pcd", frame.points[keep, :3], frame.raw[keep].astype(np.float32))
+        pcd = write_pcd(OUT / f"{group}-{key}.pcd", frame.points[keep, :3], frame.raw[keep].astype(np.float32))
         yield name, pcd, semantic_of(frame.labels[keep]), None, "rellis", None
     for bs in load_scans(0, only=only):
         if bs.name.startswith("kitti"):

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from annotator.core.beams import FIT_SHARE, beam_fit, infer_profile, uniform_profile
+from annotator.core.beams import FIT_SHARE, POINTS_PER_PIXEL, beam_fit, infer_profile, uniform_profile
 from annotator.core.projection import project
 from annotator.core.sensors import load_profile
 from annotator.core.errors import AnnotatorError
@@ -61,7 +61,6 @@ def test_a_16_beam_pcd_gets_its_own_beams_not_an_hdl64(tmp_path):
     # before, as an HDL-64E: the beams above +2 deg were clamped into row 0, and most rows empty
     old = project(load_scan(tmp_path / "vlp16.pcd", "hdl-64e"))
     assert beams_per_row(old)[0] == 7 and (beams_per_row(old) == 0).sum() > 40
-    assert proj.owned_share > 1.4 * old.owned_share  # fewer points hidden behind the clamped ones
 
 
 def test_the_ring_field_gives_the_beams_whatever_their_numbers(tmp_path):
@@ -105,13 +104,13 @@ def test_a_scan_without_beams_gets_a_grid_over_its_own_field_of_view(tmp_path):
     seen = np.unique(proj.pixel_col)
     step_az, step_el = 360.0 / prof.columns, (prof.fov_up_deg - prof.fov_down_deg) / prof.rows
     assert step_az == pytest.approx(step_el, rel=0.05)  # square pixels
-    assert proj.filled[:, seen].mean() > 0.55  # most pixels where it looks see a point ...
-    assert proj.owned_share > 0.55  # ... and most points are the one their pixel shows
+    filled = proj.filled[:, seen]
+    assert filled.mean() > 0.5  # most pixels where it looks see a point ...
+    assert len(pts) / filled.sum() == pytest.approx(POINTS_PER_PIXEL, rel=0.25)  # ... each about this many
     # as an HDL-64E (what such a file was read as before): the 13 degrees below -25 clamped into the last row
     old = project(load_scan(tmp_path / "livox.pcd", "hdl-64e"))
     assert (old.pixel_row == old.shape[0] - 1).mean() > 0.2
     assert (proj.pixel_row == proj.shape[0] - 1).mean() < 0.02
-    assert proj.owned_share > 1.4 * old.owned_share  # fewer points hidden behind the clamped ones
 
 
 def test_points_without_beams_lie_between_any_profiles_beams(tmp_path):

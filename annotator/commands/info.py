@@ -46,7 +46,7 @@ def scan_info(scan: Scan, *, sensor_given: bool = False) -> dict:
         "has_labels": scan.labels is not None,
         "label_counts": {},
     }
-    if scan.sensor.inferred and not sensor_given:  # no packaged profile fits: the beams read off the scan
+    if scan.sensor.inferred and not sensor_given:  # no packaged profile fits: the beams (or a grid) read off the scan
         info["sensor_inferred"] = scan.sensor.description
     if scan.labels is not None:
         ids, counts = np.unique(semantic_of(scan.labels), return_counts=True)

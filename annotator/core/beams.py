@@ -95,8 +95,9 @@ def uniform_profile(points: npt.NDArray[np.float32], valid: npt.NDArray[np.bool_
                     intensity: Optional[np.ndarray] = None, source: str | Path = "scan") -> Optional[SensorProfile]:
     """The grid of a scan without beams: rows evenly spaced over the elevations of its points
     beyond ``MIN_RANGE_M`` (0.1 to 99.9 percentile; the few beyond take the edge rows), square
-    pixels, as many as make ``POINTS_PER_PIXEL`` points a pixel over the part of the turn the scan
-    covers (``projection.azimuth_share``). None for fewer than 100 such points.
+    pixels sized so that those that see a point hold ``POINTS_PER_PIXEL`` on average (first over
+    the part of the turn the scan covers, ``projection.azimuth_share``, then twice over the pixels
+    that held a point: the sky of a wide view holds none). None for fewer than 100 such points.
 
     The profile has no ``beam_altitudes_deg`` (a uniform field of view); its name says the grid
     (``inferred-150x840``) and ``extra["inferred_from"]`` names ``source``.
@@ -108,7 +109,7 @@ def uniform_profile(points: npt.NDArray[np.float32], valid: npt.NDArray[np.bool_
         return None
     lo, hi = (float(v) for v in np.percentile(el[far], [0.1, 99.9]))
     span = max(hi - lo, 1.0)
-    # rows * columns * share pixels for n / POINTS_PER_PIXEL, each step x step degrees
+    # (span / step) * (360 / step) * share pixels for n / POINTS_PER_PIXEL points
     step = math.sqrt(span * 360.0 * azimuth_share(points[idx]) * POINTS_PER_PIXEL / len(idx))
     for _ in range(2):  # count only the pixels that see something (the sky of a wide view holds none)
         pixels = np.unique(np.floor((hi - el) / step) * 1e6 + np.floor(_azimuth_deg(points[idx]) / step))

@@ -235,7 +235,7 @@ def image_columns(scan: Scan, profile: Optional[SensorProfile] = None, *, min_fi
     sensor's, fills its own columns, not the whole turn's)."""
     profile = profile or scan.sensor
     w = profile.columns
-    if scan.organized:
+    if scan.organized or profile.elevation_grid:  # (a grid read off a scan's points is sized by them already)
         return w
     pixels_per_column = profile.rows * azimuth_share(scan.points[scan.valid])
     while w > 256 and scan.num_valid < min_fill * pixels_per_column * w:
@@ -339,7 +339,7 @@ def project(scan: Scan, profile: Optional[SensorProfile] = None, *, rows: Option
     else:
         idx = np.flatnonzero(valid)
         r, c = spherical_pixels(scan.points[idx], profile, rows=h, columns=w, ranges=rng[idx])
-        if h == profile.rows:
+        if h == profile.rows and not profile.elevation_grid:
             ring = scan.ring if scan.ring is not None else rings_from_order(scan.points, valid, h)
             ring_rows = rows_of_rings(scan.points, ring, valid, h) if ring is not None else None
             if ring_rows is not None:

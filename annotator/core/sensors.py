@@ -199,6 +199,12 @@ class SensorProfile:
         return "inferred_from" in self.extra
 
     @property
+    def elevation_grid(self) -> bool:
+        """True for the grid read off a scan without beams (``core.beams.uniform_profile``): its
+        rows are bands of elevation, not rings, and its size follows that scan's points."""
+        return self.inferred and self.beam_altitudes_deg is None
+
+    @property
     def calibration_fitted(self) -> bool:
         """True when the reflectivity constants were fitted (``calibrate fit``, or a map onto a fitted target)."""
         if self.cross_sensor is not None:

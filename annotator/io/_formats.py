@@ -332,9 +332,10 @@ def _profile_from_beams(path: Path, xyz: np.ndarray, ring: Optional[np.ndarray],
                         default: str) -> SensorProfile:
     """The sensor of an unorganised file that names none: the format's ``default`` profile when
     its beams fit the file's elevations (``core.beams.FIT_SHARE``), else the packaged profile
-    that fits best when one fits, else the beams read off the scan when they fit, else a uniform
-    grid over the scan's elevations (``core.beams.uniform_profile``: a scan without beams), else
-    ``default`` (too few points for either)."""
+    that fits best when one fits, else the beams read off the scan when they fit, else, for a file
+    without a ring field, a uniform grid over the scan's elevations (``core.beams.uniform_profile``:
+    a scan without beams), else ``default`` (a ring field says there are beams: its rings are then
+    checked against the default's rows)."""
     with np.errstate(invalid="ignore", over="ignore"):
         r = np.linalg.norm(xyz, axis=1)
     valid = np.isfinite(r) & (r > 0.3)
@@ -348,7 +349,9 @@ def _profile_from_beams(path: Path, xyz: np.ndarray, ring: Optional[np.ndarray],
     inferred = infer_profile(xyz, valid, ring=ring, intensity=intensity, source=path)
     if inferred is not None and beam_fit(xyz, valid, inferred) <= FIT_SHARE:
         return inferred
-    return uniform_profile(xyz, valid, intensity=intensity, source=path) or guess
+    if ring is None:
+        return uniform_profile(xyz, valid, intensity=intensity, source=path) or guess
+    return guess
 
 
 def _guess_organised_profile(n: int, rings: int) -> Optional[SensorProfile]:
