@@ -202,3 +202,33 @@ def test_a_nuscenes_pcd_bin_reads_its_five_fields_and_ring(tmp_path):
     torn.write_bytes(records.tobytes()[:-4])
     with pytest.raises(AnnotatorError, match=r"torn.pcd.bin.*multiple of 20 B \(float32 x,y,z,intensity,ring records\)"):
         load_scan(torn)
+
+
+def test_a_click_on_a_scan_without_beams_gets_its_object(tmp_path, sam_model):
+    """The demo's scene seen by a forward-looking scanner without beams, as a PCD without rings:
+    one click on the nearest tree gives that tree, with the real SAM model."""
+    import cv2
+
+    from annotator.core.labels import instance_of, semantic_of
+    from annotator.demo import DemoConfig, DemoScene
+    from annotator.segmenter import SamSegmenter
+    from annotator.session import Session
+
+    rng = np.random.default_rng(0)
+    a, e = np.radians(rng.uniform(-35.0, 35.0, 40000)), np.radians(rng.uniform(-38.0, 38.0, 40000))
+    rays = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1)
+    frame = DemoScene(DemoConfig(frames=1)).frame(0, directions=rays)
+    hit = frame.range > 0
+    path = write_pcd(tmp_path / "ahead.pcd", frame.points[hit, :3], intensity=frame.raw[hit])
+    truth = frame.labels[hit]
+    session = Session.open(path, preset="rin", segmenter=SamSegmenter())
+    assert session.scan.sensor.elevation_grid
+    proj = session.prepared.projection
+    trees = (semantic_of(truth) == 4) & (instance_of(truth) > 0)
+    ids, counts = np.unique(instance_of(truth)[trees], return_counts=True)
+    tree = trees & (instance_of(truth) == ids[np.argmax(counts)])  # the tree with the most points
+    pix = proj.image_of(tree, fill=False) & proj.filled
+    depth = cv2.distanceTransform(pix.astype(np.uint8), cv2.DIST_L2, 3)
+    r, c = np.unravel_index(np.argmax(depth), depth.shape)
+    mask = session.prompt().click(int(proj.owner[r, c]))
+    assert (mask & tree).sum() / (mask | tree).sum() > 0.8

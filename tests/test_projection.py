@@ -89,11 +89,6 @@ def test_sparse_unorganised_clouds_get_a_narrower_image(kitti_bin):
     assert image_columns(full) == 2048  # a whole HDL-64E sweep fills the reference 64x2048 image
     sparse = _cloud(full.points[::3])
     assert image_columns(sparse) == 512
-    # cut to a 90-degree view (a camera's, or a forward-looking sensor's): it fills its own columns
-    az = np.degrees(np.arctan2(full.points[:, 1], full.points[:, 0]))
-    view = _cloud(full.points[np.abs(az) < 45])
-    assert image_columns(view) == 2048
-    assert image_columns(_cloud(view.points[::3])) == 512
 
 
 def _ring_ordered_cloud(rows=16, cols=360, bottom_first=False, start_deg=0.0):

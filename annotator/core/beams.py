@@ -29,7 +29,6 @@ from typing import Optional
 import numpy as np
 import numpy.typing as npt
 
-from .projection import azimuth_share
 from .sensors import MAX_COLUMNS, MAX_PIXELS, MAX_ROWS, SensorProfile
 
 MIN_RANGE_M = 1.0  # nearer points are left out: the sensor's own vehicle, and beam origins a few cm off the sensor's
@@ -96,7 +95,7 @@ def uniform_profile(points: npt.NDArray[np.float32], valid: npt.NDArray[np.bool_
     """The grid of a scan without beams: rows evenly spaced over the elevations of its points
     beyond ``MIN_RANGE_M`` (0.1 to 99.9 percentile; the few beyond take the edge rows), square
     pixels sized so that those that see a point hold ``POINTS_PER_PIXEL`` on average (first over
-    the part of the turn the scan covers, ``projection.azimuth_share``, then twice over the pixels
+    the part of the turn the scan covers, ``azimuth_share``, then twice over the pixels
     that held a point: the sky of a wide view holds none). None for fewer than 100 such points.
 
     The profile has no ``beam_altitudes_deg`` (a uniform field of view); its name says the grid
@@ -129,7 +128,18 @@ def uniform_profile(points: npt.NDArray[np.float32], valid: npt.NDArray[np.bool_
 
 
 def _azimuth_deg(points: npt.NDArray[np.float32]) -> np.ndarray:
+    """Azimuth of (N, 3) points in degrees, 0 to 360."""
     return np.degrees(np.arctan2(points[:, 1].astype(np.float64), points[:, 0].astype(np.float64))) + 180.0
+
+
+def azimuth_share(points: npt.NDArray[np.float32], bin_deg: float = 1.0) -> float:
+    """The share of the turn that (N, 3) points cover: their 1-degree azimuth bins holding a
+    point, over all (1.0 for a spinning sensor's sweep, about 0.2 for a 70-degree view)."""
+    if len(points) == 0:
+        return 1.0
+    bins = int(round(360.0 / bin_deg))
+    held = np.bincount(np.clip((_azimuth_deg(points) / bin_deg).astype(np.int64), 0, bins - 1), minlength=bins) > 0
+    return float(held.mean())
 
 
 def elevation_peaks(el: np.ndarray) -> np.ndarray:

@@ -230,28 +230,15 @@ def rows_of_rings(points: npt.NDArray[np.float32], ring: np.ndarray, valid: npt.
 
 def image_columns(scan: Scan, profile: Optional[SensorProfile] = None, *, min_fill: float = 0.85) -> int:
     """Range-image width for a scan: the profile's, halved while a sparse unorganised cloud
-    (e.g. a subsampled one) would fill less than ``min_fill`` of the pixels of the part of the
-    turn it covers (``azimuth_share``: a scan cut to a camera's view, or a forward-looking
-    sensor's, fills its own columns, not the whole turn's)."""
+    (e.g. a subsampled one) would fill less than ``min_fill`` of the pixels. A grid read off the
+    scan's own points (``SensorProfile.elevation_grid``) is sized by them already."""
     profile = profile or scan.sensor
     w = profile.columns
-    if scan.organized or profile.elevation_grid:  # (a grid read off a scan's points is sized by them already)
+    if scan.organized or profile.elevation_grid:
         return w
-    pixels_per_column = profile.rows * azimuth_share(scan.points[scan.valid])
-    while w > 256 and scan.num_valid < min_fill * pixels_per_column * w:
+    while w > 256 and scan.num_valid < min_fill * profile.rows * w:
         w //= 2
     return w
-
-
-def azimuth_share(points: npt.NDArray[np.float32], bin_deg: float = 1.0) -> float:
-    """The share of the turn that (N, 3) points cover: their 1-degree azimuth bins holding a
-    point, over all (1.0 for a spinning sensor's sweep, about 0.2 for a 70-degree view)."""
-    if len(points) == 0:
-        return 1.0
-    az = np.degrees(np.arctan2(points[:, 1], points[:, 0]))
-    bins = int(round(360.0 / bin_deg))
-    held = np.bincount(np.clip(((az + 180.0) / bin_deg).astype(np.int64), 0, bins - 1), minlength=bins) > 0
-    return float(held.mean())
 
 
 # Organised scans in a profile's standard layout share one pixel map per destagger shift set:
