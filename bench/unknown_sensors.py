@@ -155,7 +155,8 @@ def effort_rows(name, pcd, gt, truth, ontology, bs, segmenter, budget) -> list[s
     variants = {}
     if truth is None:  # a sensor without beams: the grid the loader reads it with
         inferred = uniform_profile(plain.points, plain.valid, intensity=plain.intensity, source=pcd)
-    for what, sensor in (("hdl-64e (before)", "hdl-64e"), ("beams read off the scan", inferred)):
+    read_off = "the grid read off the scan" if truth is None else "beams read off the scan"
+    for what, sensor in (("hdl-64e (before)", "hdl-64e"), (read_off, inferred)):
         scan = load_scan(pcd, sensor, labels=False)
         scan = _without_intensity(scan) if xyz_only else scan
         variants[what] = _bench_scan(name, scan, gt, ontology=ontology, presets=bs.presets if bs else None)
