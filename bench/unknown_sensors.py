@@ -10,11 +10,12 @@ the scan.
    profiles, and three synthetic sensors we ship no profile for (the demo's scene rendered by a
    VLP-16-like 16-beam, a Pandar64-like 64-beam with uneven spacing, an OS0-128-like 90-degree
    sensor; and two without beams, Livox Avia-like and Mid-360-like: rays strewn over their fields
-   of view, ``STREWN``, in the scene of seed 0 and, to report, of seed 3). Columns: beams found / the sensor's, the median and largest distance from a found beam
-   to the nearest true one, the true beams with no found one within 0.1 deg, the azimuth steps
-   found / the sensor's, what the loader picks for the PCD, and the beam fit (``beam_fit``: the
-   median distance from a point's elevation to the nearest beam, over the beam spacing) of the
-   sensor's profile, of the inferred one, and of the best-fitting packaged one.
+   of view, ``STREWN``, in the scene of seed 0 and, to report, of seed 3). Columns: beams found /
+   the sensor's, the median and largest distance from a found beam to the nearest true one, the
+   true beams with no found one within 0.1 deg, the azimuth steps found / the sensor's, what the
+   loader picks for the PCD, and the beam fit (``beam_fit``: the median distance from a point's
+   elevation to the nearest beam, over the beam spacing) of the sensor's profile, of the inferred
+   one, and of the best-fitting packaged one.
 2. Whole-scan effort (``bench/effort.py``'s ``ours`` labeller, and polygons in the same run) on
    those PCDs read as before (hdl-64e), with the beams read off the scan, and (the real scans)
    with the sensor's own profile; RELLIS-3D and SemanticKITTI are read with the inferred profile
