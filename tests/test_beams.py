@@ -61,6 +61,7 @@ def test_a_16_beam_pcd_gets_its_own_beams_not_an_hdl64(tmp_path):
     # before, as an HDL-64E: the beams above +2 deg were clamped into row 0, and most rows empty
     old = project(load_scan(tmp_path / "vlp16.pcd", "hdl-64e"))
     assert beams_per_row(old)[0] == 7 and (beams_per_row(old) == 0).sum() > 40
+    assert proj.owned_share > 2 * old.owned_share
 
 
 def test_the_ring_field_gives_the_beams_whatever_their_numbers(tmp_path):
