@@ -108,10 +108,11 @@ def uniform_profile(points: npt.NDArray[np.float32], valid: npt.NDArray[np.bool_
         return None
     lo, hi = (float(v) for v in np.percentile(el[far], [0.1, 99.9]))
     span = max(hi - lo, 1.0)
+    az = _azimuth_deg(points[idx])
     # (span / step) * (360 / step) * share pixels for n / POINTS_PER_PIXEL points
-    step = math.sqrt(span * 360.0 * azimuth_share(points[idx]) * POINTS_PER_PIXEL / len(idx))
+    step = math.sqrt(span * 360.0 * azimuth_share(az) * POINTS_PER_PIXEL / len(idx))
     for _ in range(2):  # count only the pixels that see something (the sky of a wide view holds none)
-        pixels = np.unique(np.floor((hi - el) / step) * 1e6 + np.floor(_azimuth_deg(points[idx]) / step))
+        pixels = np.unique(np.floor((hi - el) / step) * 1e6 + np.floor(az / step))
         step *= math.sqrt(POINTS_PER_PIXEL * len(pixels) / len(idx))
     step = max(step, 1.01 * math.sqrt(span * 360.0 / MAX_PIXELS))  # a dense cloud: the largest image a profile may have
     rows = int(np.clip(math.ceil(span / step), MIN_BEAMS, MAX_ROWS))
@@ -132,13 +133,13 @@ def _azimuth_deg(points: npt.NDArray[np.float32]) -> np.ndarray:
     return np.degrees(np.arctan2(points[:, 1].astype(np.float64), points[:, 0].astype(np.float64))) + 180.0
 
 
-def azimuth_share(points: npt.NDArray[np.float32], bin_deg: float = 1.0) -> float:
-    """The share of the turn that (N, 3) points cover: their 1-degree azimuth bins holding a
-    point, over all (1.0 for a spinning sensor's sweep, about 0.2 for a 70-degree view)."""
-    if len(points) == 0:
+def azimuth_share(azimuth_deg: np.ndarray, bin_deg: float = 1.0) -> float:
+    """The share of the turn that points at these azimuths (degrees, 0 to 360) cover: the 1-degree
+    bins holding one, over all (1.0 for a spinning sensor's sweep, about 0.2 for a 70-degree view)."""
+    if len(azimuth_deg) == 0:
         return 1.0
     bins = int(round(360.0 / bin_deg))
-    held = np.bincount(np.clip((_azimuth_deg(points) / bin_deg).astype(np.int64), 0, bins - 1), minlength=bins) > 0
+    held = np.bincount(np.clip((azimuth_deg / bin_deg).astype(np.int64), 0, bins - 1), minlength=bins) > 0
     return float(held.mean())
 
 
