@@ -77,6 +77,9 @@ def ground_pixels(
     ``|dz| <= tan(max_slope) * dd + tolerance`` of its height: slopes and hills pass, vertical
     faces (cars, trunks, walls: no gain in distance) fail, and ground seen again behind an
     object still passes because it is compared with the ground in front, not with the object.
+    On rows finer than the step (``fine_rows``: a wide vertical field of view near the sensor), a
+    pixel within ``min_step_m`` of the last ground point and within ``tolerance_m`` of its height
+    is that ground too, without moving it, so the rows of a wall never climb it.
     Past such an object (a non-ground return since the last ground pixel) the allowed rise is
     capped at ``max_rise + tan(far_slope) * dd``, so tree crowns and bushes far behind the last
     ground pixel do not pass as a slope. A horizontal majority vote over ``vote_width`` columns
@@ -107,6 +110,7 @@ def ground_pixels(
     d_g = np.zeros(w, np.float32)
     z_g = np.full(w, -height, np.float32)
     blocked = np.zeros(w, bool)  # a non-ground return lies between the pixel and the last ground
+    fine = fine_rows(dist, z, filled, height, min_step_m)
     ground = np.zeros((h, w), bool)
     dd, dz, lim, cap = (np.empty(w, np.float32) for _ in range(4))
     for r in range(h - 1, -1, -1):  # bottom row first; vectorised over the columns
@@ -119,16 +123,34 @@ def ground_pixels(
         lim += np.float32(tolerance_m)
         np.subtract(z[r], z_g, out=dz)
         np.abs(dz, out=dz)
-        ok = ground[r]
-        np.less_equal(dz, lim, out=ok)
-        ok &= dd >= min_step_m  # empty pixels (distance 0) never pass
-        np.copyto(d_g, dist[r], where=ok)
-        np.copyto(z_g, z[r], where=ok)
+        step = (dz <= lim) & (dd >= min_step_m)  # empty pixels (distance 0) never pass
+        np.copyto(ground[r], step)
+        if fine[r]:  # within the step of the last ground point and level with it is that ground
+            ground[r] |= filled[r] & (np.abs(dd) < min_step_m) & (dz <= tolerance_m)
+        np.copyto(d_g, dist[r], where=step)  # only a step out moves the ground point: a wall never climbs
+        np.copyto(z_g, z[r], where=step)
         blocked |= filled[r]
-        blocked &= ~ok
+        blocked &= ~ground[r]
     if vote_width > 1 and w > 1:
         ground = _row_majority(ground, filled, vote_width)
     return ground
+
+
+def fine_rows(dist: np.ndarray, z: np.ndarray, filled: BoolImage, height: float, min_step_m: float
+              ) -> npt.NDArray[np.bool_]:
+    """(H,) bool: rows whose beams step out less than ``min_step_m`` from the row below on flat
+    ground ``height`` under the sensor (``d = height / tan(-elevation)``, so a step of
+    ``spacing * height / sin^2(elevation)``), from each row's median elevation. Spinning sensors'
+    rows below the horizon step out decimetres; an OS0-128's near 45 degrees down, 4 cm."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        elevation = np.where(filled, np.arctan2(z, dist), np.nan)
+        rows = filled.any(axis=1)
+        median = np.full(len(rows), np.nan)
+        median[rows] = np.nanmedian(elevation[rows], axis=1)
+        spacing = np.abs(np.diff(median, append=np.nan))  # to the row below
+        spacing = np.where(np.isnan(spacing), np.abs(np.diff(median, prepend=np.nan)), spacing)
+        step = spacing * height / np.sin(median) ** 2
+        return (median < 0) & (step < min_step_m)
 
 
 def _row_majority(mask: BoolImage, filled: BoolImage, width: int) -> BoolImage:

@@ -34,14 +34,16 @@ def _box_hit(rays: np.ndarray, lo, hi) -> np.ndarray:
     return np.where((far >= near) & (near > 0), near, np.inf)
 
 
-def _scene(boxes, *, max_range: float = 60.0, slope_deg: float = 0.0):
+def _scene(boxes, *, max_range: float = 60.0, slope_deg: float = 0.0, rows: int = H, up_deg: float = 5.0,
+           down_deg: float = -25.0):
     """Ray-cast a ground plane at z = -1.7 m (rising ``slope_deg`` along +x, so a hill ahead and
-    a valley behind) plus boxes; returns (projection, points, box id image).
+    a valley behind) plus boxes, seen by ``rows`` beams from ``up_deg`` to ``down_deg``; returns
+    (projection, points, box id image).
 
     Every pixel with a hit owns one point (an organised, lossless range image); box id 0 is
     the ground, -1 empty, k >= 1 the k-th box.
     """
-    rays = _rays()
+    rays = _rays(rows, W, up_deg, down_deg)
     dz = rays[..., 2] - np.tan(np.radians(slope_deg)) * rays[..., 0]  # z - s x along the ray
     with np.errstate(divide="ignore"):
         t_ground = np.where(dz < 0, -SENSOR_HEIGHT / dz, np.inf)
@@ -51,12 +53,12 @@ def _scene(boxes, *, max_range: float = 60.0, slope_deg: float = 0.0):
     ok = t < max_range
     which = np.where(ok, which, -1)
     points = (rays * np.where(ok, t, 0)[..., None]).reshape(-1, 3).astype(np.float32)
-    owner = np.where(ok.ravel(), np.arange(H * W), -1).reshape(H, W)
-    rr, cc = np.indices((H, W))
+    owner = np.where(ok.ravel(), np.arange(rows * W), -1).reshape(rows, W)
+    rr, cc = np.indices((rows, W))
     proj = RangeProjection(
         range_image=np.where(ok, t, 0).astype(np.float32), owner=owner.astype(np.int64),
         pixel_row=np.where(ok, rr, -1).ravel().astype(np.int32), pixel_col=np.where(ok, cc, -1).ravel().astype(np.int32),
-        lin=np.where(ok.ravel(), np.arange(H * W), -1).astype(np.int64))
+        lin=np.where(ok.ravel(), np.arange(rows * W), -1).astype(np.int64))
     return proj, points, which
 
 
@@ -80,6 +82,19 @@ def test_ground_and_box_separate():
     region = connected_region(proj, points, seed, ground)
     assert _iou(region, box) > 0.9
     assert not (region & (which == 0) & ground).any()  # never spills onto the ground
+
+
+def test_ground_near_a_sensor_whose_rows_are_finer_than_a_step():
+    """128 beams over +45 to -45 deg (an OS0-128's field of view): near the sensor they hit the
+    ground under 5 cm apart (``min_step_m``), and that ground is still ground; a wall there is not."""
+    wall = ((3.0, -1.0, -SENSOR_HEIGHT), (3.2, 1.0, 1.0))
+    proj, points, which = _scene([wall], rows=128, up_deg=45.0, down_deg=-45.0)
+    ground = ground_pixels(proj, points)
+    near = (which == 0) & (proj.range_image < 3.0)
+    assert near.sum() > 1000 and ground[near].mean() > 0.98
+    assert _iou(ground, which == 0) > 0.97
+    box = which == 1
+    assert box.sum() > 1000 and ground[box].mean() < 0.03  # its foot at most
 
 
 def test_segment_extents_tell_a_thing_from_the_ground():
