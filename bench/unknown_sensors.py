@@ -151,11 +151,11 @@ def effort_rows(name, pcd, gt, truth, ontology, bs, segmenter, budget) -> list[s
     it (the beams, or for a sensor without beams, ``truth`` None, the uniform grid) and, for the
     real scans, with their own profile."""
     plain = load_scan(pcd, labels=False)
-    read_off_scan = uniform_profile if truth is None else infer_profile  # no beams: the grid the loader reads it with
+    read_off, read_off_scan = (("the grid read off the scan", uniform_profile) if truth is None  # no beams: the loader's grid
+                               else ("beams read off the scan", infer_profile))
     inferred = read_off_scan(plain.points, plain.valid, intensity=plain.intensity, source=pcd)
     xyz_only = bs is not None and bs.presets is not None  # SemanticKITTI: x, y, z only
     variants = {}
-    read_off = "the grid read off the scan" if truth is None else "beams read off the scan"
     for what, sensor in (("hdl-64e (before)", "hdl-64e"), (read_off, inferred)):
         scan = load_scan(pcd, sensor, labels=False)
         scan = _without_intensity(scan) if xyz_only else scan
