@@ -27,8 +27,8 @@ the budget (120 actions) it repeats:
    gets a box after its clicks (at once, without refining clicks, when the first click's mask
    gains less than a third of the region), and when the box fails too the labeller moves on to the next region
    (no polygon: ten actions for a region SAM could not get), unless the region holds
-   ``POLYGON_WORTH`` (2 %) of the scan: that one gets polygons as above, since one region of a
-   fifth of the scan left for good caps the scan. After every accept, when the suggestions
+   ``POLYGON_WORTH`` (2 %) of the scan: that one first gets one polygon as above (no halves),
+   since one region of a fifth of the scan left for good caps the scan. After every accept, when the suggestions
    preview (``Session.suggest()``) is right on at least 80 % of the points it would fill at the
    lowest confidence slider level of 0.3-0.9 that is (moving the slider from where it is: 1),
    it accepts them (one key), else each class of them at its lowest such level (the slider, the
@@ -113,7 +113,7 @@ FIX_RIGHT = 0.5  # a region is a fix when its object is this much right already 
 BOX_FILL = 0.7  # ... and a thing when it fills this much of its bounding box: both get a box first (chosen on the fit scans)
 HOPELESS_GAIN = 1 / 3  # a first click whose mask gains less than this share of its region: a box, no refining clicks (fit scans)
 SUGGEST_PRECISION = 0.8
-POLYGON_WORTH = 0.02  # ``ours`` draws polygons round a region no click or box gets when it holds this share of the scan
+POLYGON_WORTH = 0.02  # ``ours`` draws a polygon round a region no click or box gets when it holds this share of the scan
 MIN_STRAYS = 0.01  # ``ours`` looks at the strays (U) when the panel counts this share of the scan (0: never)
 SHIFT_KEYS = True  # ``ours`` accepts as a keyed class with Shift + its number key (one action, not two)
 
@@ -277,11 +277,14 @@ class Labeller:
     def move_on(self, pix: np.ndarray, cls: int, size: int) -> None:
         """``ours``: leave a region no click or box gets (a polygon round it costs ten actions for a
         few hundred points; the next region is the better use of them), unless it holds
-        ``POLYGON_WORTH`` of the scan: a person draws that one rather than leave it for good."""
+        ``POLYGON_WORTH`` of the scan: a person draws a polygon round that one first, and leaves
+        it only when the polygon gets less than half of it too (no halves: ten actions each)."""
         if size >= POLYGON_WORTH * self.counted.sum():
-            self.run.steps.append("    (too large to leave: polygons)")
-            self.polygons(pix, cls, size)
-            return
+            self.run.steps.append("    (too large to leave: a polygon)")
+            before = int(self.right().sum())
+            self.polygon(pix, cls)  # kept either way: with the better protection it loses nothing
+            if int(self.right().sum()) - before >= 0.5 * size:
+                return
         self.given_up |= pix
         self.run.steps.append("    (moved on to the next region)")
 
