@@ -166,6 +166,18 @@ def test_a_tiny_model_trains_and_its_loss_falls(trained):
     assert saved["model"]["normalization"]["channels"] == list(INPUT_CONFIGS["rxyzn"])
 
 
+def test_the_same_seed_trains_the_same_weights(frames, tmp_path):
+    """The seed fixes the first weights too (this torch seeds each process at random, so the draw
+    must follow ``torch.manual_seed``): two runs with one seed end with the same network."""
+    cfg = TrainConfig(config="rxyzn", width=4, epochs=1, crop_width=256, threads=1, seed=3)
+    first = train(frames[:1], [], cfg, RELLIS, tmp_path / "a.pt", log=lambda _: None)
+    torch.manual_seed(12345)  # whatever the process drew before
+    second = train(frames[:1], [], cfg, RELLIS, tmp_path / "b.pt", log=lambda _: None)
+    assert first["history"][0]["loss"] == second["history"][0]["loss"]
+    for name, weights in first["state_dict"].items():
+        assert torch.equal(weights, second["state_dict"][name]), name
+
+
 def test_reflectivity_head_config_trains(demo, tmp_path):
     fr = labelled_frames(demo, "rxyzi_gau", RELLIS)
     cfg = TrainConfig(config="rxyzi_gau", width=4, epochs=1, crop_width=256, threads=1)

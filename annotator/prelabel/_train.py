@@ -214,6 +214,44 @@ def evaluate(model: torch.nn.Module, spec: ModelSpec, frames: list[LabelledFrame
     return conf
 
 
+@dataclass
+class _Targets:
+    """What a run learns against, fixed at its start (a resumed run reads it from its checkpoint):
+    the model's spec, the class weights of the loss and, with a reflectivity head, the per-class
+    Gaussians of its target and that target's normalisation."""
+
+    spec: ModelSpec
+    weights: npt.NDArray[np.float32]
+    gauss: Optional[tuple[list[float], list[float]]] = None
+    target_norm: Optional[Normalization] = None
+
+
+def _targets(train_frames: list[LabelledFrame], cfg: TrainConfig, ontology: Ontology, out: Path,
+             ckpt: Optional[dict]) -> _Targets:
+    """The resumed checkpoint's targets (refused when it holds another model), or new ones fitted
+    on ``train_frames``."""
+    channels = INPUT_CONFIGS[cfg.config]
+    num_classes = ontology.num_training_classes
+    if ckpt is not None:
+        spec = ModelSpec.from_dict(ckpt["model"])
+        if (spec.config, spec.width, spec.num_classes) != (cfg.config, cfg.width, num_classes):
+            raise file_error(out, f"holds a {spec.config} model of width {spec.width} with {spec.num_classes} classes; "
+                                  f"asked to resume {cfg.config} width {cfg.width} with {num_classes}: "
+                                  "give the same --config, --width and --ontology, or a new --out")
+        norm = ckpt.get("target_normalization")
+        return _Targets(spec, np.asarray(ckpt["class_weights"], np.float32), ckpt.get("reflectivity_classes"),
+                        Normalization.from_dict(norm) if norm else None)
+    norm = Normalization.fit(channels, [f.images for f in train_frames], log_signal=cfg.log_signal)
+    spec = ModelSpec(cfg.config, cfg.width, num_classes, norm, dict(ontology.learning_map_inv), ontology.name)
+    counts = np.bincount(np.concatenate([f.labels.ravel() for f in train_frames]), minlength=num_classes)
+    targets = _Targets(spec, class_weights(counts[:num_classes], ontology.ignore_training_ids))
+    if spec.reflectivity_head:
+        targets.target_norm = Normalization.fit((REFLECTIVITY_TARGET,), [f.target[None] for f in train_frames],
+                                                log_signal=cfg.log_signal)
+        targets.gauss = _class_gaussians(train_frames, targets.target_norm, num_classes)
+    return targets
+
+
 def train(train_frames: list[LabelledFrame], val_frames: list[LabelledFrame], cfg: TrainConfig, ontology: Ontology,
           out: str | Path, *, resume: bool = False, log: Callable[[str], None] = print) -> dict:
     """Train on ``train_frames``, evaluate on ``val_frames`` after each epoch, checkpoint to ``out``.
@@ -223,37 +261,14 @@ def train(train_frames: list[LabelledFrame], val_frames: list[LabelledFrame], cf
     out = Path(out)
     if cfg.epochs is None and cfg.minutes is None:
         raise AnnotatorError("give --epochs or --minutes (or both)")
-    threads = cfg.threads or max(1, (os.cpu_count() or 2) - 1)
-    torch.set_num_threads(threads)
+    torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 2) - 1))
     device = resolve_device(cfg.device)
-    channels = INPUT_CONFIGS[cfg.config]
-    num_classes = ontology.num_training_classes
     ckpt: Optional[dict] = read_checkpoint(out) if resume and out.exists() else None
-
-    if ckpt is not None:
-        spec = ModelSpec.from_dict(ckpt["model"])
-        if (spec.config, spec.width, spec.num_classes) != (cfg.config, cfg.width, num_classes):
-            raise file_error(out, f"holds a {spec.config} model of width {spec.width} with {spec.num_classes} classes; "
-                                  f"asked to resume {cfg.config} width {cfg.width} with {num_classes}: "
-                                  "give the same --config, --width and --ontology, or a new --out")
-        weights = np.asarray(ckpt["class_weights"], np.float32)
-        gauss = ckpt.get("reflectivity_classes")
-        target_norm = Normalization.from_dict(ckpt["target_normalization"]) if ckpt.get("target_normalization") else None
-    else:
-        norm = Normalization.fit(channels, [f.images for f in train_frames], log_signal=cfg.log_signal)
-        spec = ModelSpec(cfg.config, cfg.width, num_classes, norm, dict(ontology.learning_map_inv), ontology.name)
-        counts = np.bincount(np.concatenate([f.labels.ravel() for f in train_frames]), minlength=num_classes)
-        weights = class_weights(counts[:num_classes], ontology.ignore_training_ids)
-        target_norm, gauss = None, None
-        if spec.reflectivity_head:
-            target_norm = Normalization.fit((REFLECTIVITY_TARGET,), [f.target[None] for f in train_frames],
-                                            log_signal=cfg.log_signal)
-            gauss = _class_gaussians(train_frames, target_norm, num_classes)
-
-    model = spec.build().to(device)
+    targets = _targets(train_frames, cfg, ontology, out, ckpt)
+    torch.manual_seed(cfg.seed)  # before the weights are drawn: this torch seeds each process at random
+    model = targets.spec.build().to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
-    torch.manual_seed(cfg.seed)
     epoch, elapsed, history = 0, 0.0, _History()
     if ckpt is not None:
         load_weights(model, ckpt["state_dict"], source=str(out))
@@ -262,12 +277,7 @@ def train(train_frames: list[LabelledFrame], val_frames: list[LabelledFrame], cf
         rng.bit_generator.state = ckpt["rng"]["numpy"]
         torch.set_rng_state(ckpt["rng"]["torch"])
         log(f"resuming {out} after epoch {epoch} ({elapsed / 60:.1f} min trained)")
-
-    w_t = torch.from_numpy(weights).to(device)
-    g_mean = torch.tensor(gauss[0], device=device) if gauss else None
-    g_std = torch.tensor(gauss[1], device=device) if gauss else None
     budget = cfg.minutes * 60 if cfg.minutes is not None else math.inf
-    width = min(cfg.crop_width, train_frames[0].images.shape[-1] // 16 * 16 or 16)
     last = ckpt
 
     def done() -> bool:
@@ -278,54 +288,77 @@ def train(train_frames: list[LabelledFrame], val_frames: list[LabelledFrame], cf
     while not done():
         epoch += 1
         t0 = time.perf_counter()
-        model.train()
-        jobs = [(fi, int(rng.integers(f.images.shape[-1])))
-                for fi, f in enumerate(train_frames) for _ in range(math.ceil(f.images.shape[-1] / width))]
-        order = rng.permutation(len(jobs))
-        losses = []
-        for b in range(0, len(order), cfg.batch_size):
-            crops = [_crop(train_frames[jobs[j][0]], jobs[j][1], width, rng, cfg.point_dropout, channels)
-                     for j in order[b:b + cfg.batch_size]]
-            x = torch.from_numpy(pad_to_16(spec.normalization.apply(np.stack([c[0] for c in crops])))).to(device)
-            y = torch.from_numpy(pad_to_16(np.stack([c[1] for c in crops]))).to(device)
-            for group in optimizer.param_groups:
-                group["lr"] = _lr(cfg, epoch - 1 + b / max(len(order), 1), elapsed + time.perf_counter() - t0, budget)
-            logits, refl = model(x, return_reflectivity=True)
-            loss = segmentation_loss(logits, y, w_t)
-            if spec.reflectivity_head:
-                loss = loss + cfg.reflectivity_weight * class_gaussian_nll(refl, y, g_mean, g_std)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            losses.append(float(loss.detach()))
-            if elapsed + time.perf_counter() - t0 >= budget:
-                break  # the time budget ends this epoch early
-        miou = evaluate(model, spec, val_frames, ontology, device).miou() if val_frames else float("nan")
+        losses = _epoch(model, optimizer, targets, train_frames, cfg, rng, device, epoch, elapsed, budget)
+        miou = evaluate(model, targets.spec, val_frames, ontology, device).miou() if val_frames else float("nan")
         seconds = time.perf_counter() - t0
         elapsed += seconds
         history.append({"epoch": epoch, "loss": float(np.mean(losses)), "val_miou": miou, "seconds": seconds,
                         "steps": len(losses)})
-        last = {
-            "state_dict": official_state_dict(model),  # ``module.`` keys: the official loader takes it as saved
-            "model": spec.to_dict(),
-            "optimizer": optimizer.state_dict(),
-            "epoch": epoch,
-            "elapsed_s": elapsed,
-            "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()},
-            "history": list(history),
-            "class_weights": weights.tolist(),
-            "reflectivity_classes": gauss,
-            "target_normalization": target_norm.to_dict() if target_norm else None,
-            "train_config": asdict(cfg),
-            "train_frames": [f.name for f in train_frames],
-            "val_frames": [f.name for f in val_frames],
-        }
+        last = _checkpoint(model, optimizer, targets, cfg, rng, epoch, elapsed, history, train_frames, val_frames)
         save_checkpoint(out, last)
         total = f"/{cfg.epochs}" if cfg.epochs is not None else ""
         val = f"{miou:.3f}" if np.isfinite(miou) else "-"
         log(f"epoch {epoch}{total}  loss {history.last('loss'):.4f}  held-out mIoU {val}  "
             f"{seconds:.1f} s  ({elapsed / 60:.1f} min)  saved {out}")
     return last or {}
+
+
+def _epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, targets: _Targets,
+           train_frames: list[LabelledFrame], cfg: TrainConfig, rng: np.random.Generator, device: torch.device,
+           epoch: int, elapsed: float, budget: float) -> list[float]:
+    """One epoch (the ``epoch``-th, ``elapsed`` seconds trained before it): every training frame
+    once, in random crops, batch by batch; stops early when the time ``budget`` ends. Returns
+    each step's loss."""
+    t0 = time.perf_counter()
+    spec, channels = targets.spec, INPUT_CONFIGS[cfg.config]
+    w_t = torch.from_numpy(targets.weights).to(device)
+    g_mean, g_std = ((torch.tensor(targets.gauss[0], device=device), torch.tensor(targets.gauss[1], device=device))
+                     if targets.gauss else (None, None))
+    width = min(cfg.crop_width, train_frames[0].images.shape[-1] // 16 * 16 or 16)
+    model.train()
+    jobs = [(fi, int(rng.integers(f.images.shape[-1])))
+            for fi, f in enumerate(train_frames) for _ in range(math.ceil(f.images.shape[-1] / width))]
+    order = rng.permutation(len(jobs))
+    losses = []
+    for b in range(0, len(order), cfg.batch_size):
+        crops = [_crop(train_frames[jobs[j][0]], jobs[j][1], width, rng, cfg.point_dropout, channels)
+                 for j in order[b:b + cfg.batch_size]]
+        x = torch.from_numpy(pad_to_16(spec.normalization.apply(np.stack([c[0] for c in crops])))).to(device)
+        y = torch.from_numpy(pad_to_16(np.stack([c[1] for c in crops]))).to(device)
+        for group in optimizer.param_groups:
+            group["lr"] = _lr(cfg, epoch - 1 + b / max(len(order), 1), elapsed + time.perf_counter() - t0, budget)
+        logits, refl = model(x, return_reflectivity=True)
+        loss = segmentation_loss(logits, y, w_t)
+        if spec.reflectivity_head:
+            loss = loss + cfg.reflectivity_weight * class_gaussian_nll(refl, y, g_mean, g_std)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+        if elapsed + time.perf_counter() - t0 >= budget:
+            break  # the time budget ends this epoch early
+    return losses
+
+
+def _checkpoint(model: torch.nn.Module, optimizer: torch.optim.Optimizer, targets: _Targets, cfg: TrainConfig,
+                rng: np.random.Generator, epoch: int, elapsed: float, history: "_History",
+                train_frames: list[LabelledFrame], val_frames: list[LabelledFrame]) -> dict:
+    """Everything a resumed run needs to go on as if never stopped."""
+    return {
+        "state_dict": official_state_dict(model),  # ``module.`` keys: the official loader takes it as saved
+        "model": targets.spec.to_dict(),
+        "optimizer": optimizer.state_dict(),
+        "epoch": epoch,
+        "elapsed_s": elapsed,
+        "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()},
+        "history": list(history),
+        "class_weights": targets.weights.tolist(),
+        "reflectivity_classes": targets.gauss,
+        "target_normalization": targets.target_norm.to_dict() if targets.target_norm else None,
+        "train_config": asdict(cfg),
+        "train_frames": [f.name for f in train_frames],
+        "val_frames": [f.name for f in val_frames],
+    }
 
 
 def split_frames(frames: list[LabelledFrame], val_frames: Optional[int],
