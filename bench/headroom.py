@@ -22,6 +22,7 @@ import argparse
 import sys
 import tempfile
 from pathlib import Path
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -30,13 +31,23 @@ import effort
 from _protocol import farthest_from_boundary, point_iou
 from splits import role
 
-from annotator.prepared import default_preset  # noqa: E402
-from annotator.regions import mask_components  # noqa: E402
-from annotator.segmenter import SamSegmenter, SegmenterConfig  # noqa: E402
-from annotator.session import Session  # noqa: E402
+from annotator.prepared import default_preset
+from annotator.regions import mask_components
+from annotator.segmenter import SamSegmenter, SegmenterConfig
+from annotator.session import Session
 
 MASKS = ("none",  # the shipped labeller, the baseline in the same run
          "perfect", "spill:0.05", "spill:0.1", "spill:0.2", "shrink:0.1", "shrink:0.2")
+KINDS = ("none", "perfect", "spill", "shrink")
+
+
+def parse_mask(text: str) -> tuple[str, float]:
+    """``"spill:0.1"`` -> ("spill", 0.1); ValueError for anything but ``KINDS`` with a share in [0, 1]."""
+    kind, _, share = text.partition(":")
+    q = float(share or 0)
+    if kind not in KINDS or not 0 <= q <= 1 or (kind in ("spill", "shrink")) != bool(share):
+        raise ValueError(text)
+    return kind, q
 
 
 class HeadroomLabeller(effort.Labeller):
@@ -44,10 +55,10 @@ class HeadroomLabeller(effort.Labeller):
 
     def __init__(self, *args, mask: str, min_points: int, **kw) -> None:
         super().__init__(*args, **kw)
-        self.kind, _, share = mask.partition(":")
-        self.share = float(share or 0)
+        self.kind, self.share = parse_mask(mask)
         self.min_points = min_points
         self.given = self.kind == "none"
+        self.given_iou: Optional[float] = None  # the given mask's IoU with its object
 
     def clicks(self, pix: np.ndarray, cls: int, size: int) -> None:
         if self.given or size < self.min_points:
@@ -57,9 +68,9 @@ class HeadroomLabeller(effort.Labeller):
         comp = mask_components(self.gt_pix == cls, connectivity=8)
         obj = self.proj.points_in(comp == comp[r, c]) & (self.gt == cls)
         mask = self.banded(obj)
+        self.given_iou = point_iou(mask, obj, self.counted)
         self.spend(1, f"click class {cls} at ({r}, {c})")
-        self.spend(1, f"pick the {self.kind} mask ({int(mask.sum())} points, IoU "
-                      f"{point_iou(mask, obj, self.counted):.2f})")
+        self.spend(1, f"pick the {self.kind} mask ({int(mask.sum())} points, IoU {self.given_iou:.2f})")
         self.assign(mask, cls, "accept")
 
     def banded(self, obj: np.ndarray) -> np.ndarray:
@@ -72,10 +83,8 @@ class HeadroomLabeller(effort.Labeller):
         band = np.full(len(obj), np.inf)  # pixels from the object's edge, on the side that errs
         if self.kind == "spill":
             image, pool = cv2.distanceTransform(1 - inside, cv2.DIST_L2, 3), ~obj & self.counted & seen
-        elif self.kind == "shrink":
+        else:  # shrink
             image, pool = cv2.distanceTransform(inside, cv2.DIST_L2, 3), obj & seen
-        else:
-            raise SystemExit(f"unknown mask {self.kind!r}: choose from {', '.join(MASKS)}")
         band[seen] = image[proj.pixel_row[seen], proj.pixel_col[seen]]
         candidates = np.flatnonzero(pool)
         nearest = candidates[np.argsort(band[candidates], kind="stable")[: int(self.share * obj.sum())]]
@@ -92,6 +101,11 @@ def main() -> None:
     ap.add_argument("--budget", type=int, default=120)
     ap.add_argument("--steps", action="store_true", help="print each run's steps")
     args = ap.parse_args()
+    for mask in args.masks.split(","):
+        try:
+            parse_mask(mask)
+        except ValueError:
+            ap.error(f"--masks: {mask!r} is not none, perfect, spill:Q or shrink:Q with Q from 0 to 1")
     segmenter = SamSegmenter(SegmenterConfig())
     print("| scan | split | first mask | IoU | to 80 % | to 90 % | to 95 % | after 10 | after 30 | after 60 |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -105,8 +119,7 @@ def main() -> None:
             effort.encoded(segmenter, bs.prepared, preset)
             labeller = HeadroomLabeller(bs, session, "ours", args.budget, mask=mask, min_points=args.min_points)
             run = labeller.label(0.95)
-            picked = next((s for s in run.steps if "pick the" in s), "")
-            iou = picked.rsplit("IoU ", 1)[-1].rstrip(")") if picked else "-"
+            iou = "-" if labeller.given_iou is None else f"{labeller.given_iou:.2f}"
             if args.steps:
                 print("\n".join("      " + s for s in run.steps), file=sys.stderr)
             reached = [run.actions_to(t) for t in effort.TARGETS]
