@@ -236,11 +236,16 @@ class Labeller:
         return best
 
     # -- one region -----------------------------------------------------------------------
+    def clicked_object(self, pix: np.ndarray, cls: int) -> tuple[int, int, np.ndarray]:
+        """The region's click pixel (row, col: farthest from its boundary) and the (N,) bool
+        points of the ground-truth object holding it (the class's 8-connected component)."""
+        r, c = farthest_from_boundary(pix)
+        comp = mask_components(self.gt_pix == cls, connectivity=8)
+        return r, c, self.proj.points_in(comp == comp[r, c]) & (self.gt == cls)
+
     def clicks(self, pix: np.ndarray, cls: int, size: int) -> None:
         proj, session = self.proj, self.session
-        r, c = farthest_from_boundary(pix)
-        obj_comp = mask_components(self.gt_pix == cls, connectivity=8)
-        obj = proj.points_in(obj_comp == obj_comp[r, c]) & (self.gt == cls)
+        r, c, obj = self.clicked_object(pix, cls)
         obj_pix = proj.image_of(obj, fill=False)
         prompt = session.prompt()
         try:
@@ -291,9 +296,7 @@ class Labeller:
     def is_fix(self, pix: np.ndarray, cls: int) -> bool:
         """Whether the region is a patch of an object that is ``FIX_RIGHT`` right already (a click's
         masks go for the whole object: a box suits it better)."""
-        r, c = farthest_from_boundary(pix)
-        comp = mask_components(self.gt_pix == cls, connectivity=8)
-        obj = self.proj.points_in(comp == comp[r, c]) & (self.gt == cls)
+        _, _, obj = self.clicked_object(pix, cls)
         return bool(self.right()[obj].mean() >= FIX_RIGHT) if obj.any() else False
 
     @staticmethod

@@ -28,11 +28,10 @@ import cv2
 import numpy as np
 
 import effort
-from _protocol import farthest_from_boundary, point_iou
+from _protocol import point_iou
 from splits import role
 
 from annotator.prepared import default_preset
-from annotator.regions import mask_components
 from annotator.segmenter import SamSegmenter, SegmenterConfig
 from annotator.session import Session
 
@@ -64,9 +63,7 @@ class HeadroomLabeller(effort.Labeller):
         if self.given or size < self.min_points:
             return super().clicks(pix, cls, size)
         self.given = True
-        r, c = farthest_from_boundary(pix)
-        comp = mask_components(self.gt_pix == cls, connectivity=8)
-        obj = self.proj.points_in(comp == comp[r, c]) & (self.gt == cls)
+        r, c, obj = self.clicked_object(pix, cls)
         mask = self.banded(obj)
         self.given_iou = point_iou(mask, obj, self.counted)
         self.spend(1, f"click class {cls} at ({r}, {c})")
