@@ -869,9 +869,10 @@ def test_suggestions_preview_and_the_keys_that_accept_them(app, demo):
     t0 = time.time()  # (those of an older revision, made after the first edit, may come first)
     while (ui.suggested is None or ui.suggested.revision != s.revision) and time.time() - t0 < 120:
         time.sleep(0.2)
-    got = ui.suggested
+    with ui.lock:  # the suggestions with the colours drawn for them (the worker sets both under it)
+        got = ui.suggested
+        shown = ui.point_colors()
     assert got is not None and got.revision == s.revision
-    shown = ui.point_colors()
     take = got.above(ui.threshold(), s.labels)
     assert take.any()
     k = np.flatnonzero(take)[0]

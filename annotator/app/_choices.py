@@ -172,9 +172,10 @@ class TabChoices(TabState):
         if not self.suggestions_shown() or self._closed.is_set():
             return
         got = self.app.suggestions(self.frame)
-        if got is not self.suggested:
-            self.suggested = got
-            self.refresh_colors()
+        with self.lock:  # the suggestions and their colours change together (as in ``suggestions_ready``)
+            if got is not self.suggested:
+                self.suggested = got
+                self.refresh_colors()
         self._suggest_summary()
 
     def suggestions_ready(self, suggested: Optional[Suggested]) -> None:
