@@ -10,9 +10,18 @@ share of the rest suggested and how much of it is right; the median time of ``--
 warms each frame it prepares; the warm-up's time apart.
 
     .venv/bin/python bench/suggest.py [--only rellis] [--seed-regions 1] [--erode 2] [--set steps=600] [--busy]
+    .venv/bin/python bench/suggest.py --boundary [--only rellis]
 
 ``--busy``: the timing with another process keeping one core busy, and the same with 2 BLAS
 threads (``SuggestConfig.blas_threads``) beside it, with their ratio.
+
+``--boundary``: what the class boundaries cost, an upper bound. The boundary points are the
+counted points whose range-image pixel touches a pixel of another counted class (4-connected,
+across the seam). Every other counted point is labelled with its ground truth, and the
+boundary points are then told by the suggestion model (its most probable class, smoothing on
+and off) and by the 3D nearest labelled points (the class of the nearest one, and the vote of
+the 7 nearest). Reported: the boundary points, their share of the scan, and how many of them
+each gets right.
 """
 
 from __future__ import annotations
@@ -25,6 +34,7 @@ import sys
 import time
 
 import numpy as np
+import open3d.core as o3c
 
 from _protocol import boundary_distance, load_scans
 from splits import role
@@ -79,6 +89,52 @@ def busy_core(on: bool):
         spin.wait()
 
 
+def boundary_points(bs) -> np.ndarray:
+    """(N,) bool: the counted points whose pixel touches a pixel of another counted class (4-connected,
+    columns wrapping round the seam, rows not)."""
+    proj = bs.projection
+    gt = np.where(bs.labelled, bs.gt & 0xFFFF, 0).astype(np.int64)
+    g = np.where(proj.filled, gt[np.where(proj.filled, proj.owner, 0)], 0)
+    right = np.roll(g, -1, axis=1)
+    across = (g != right) & (g > 0) & (right > 0)
+    touch = across | np.roll(across, 1, axis=1)
+    below = (g[:-1] != g[1:]) & (g[:-1] > 0) & (g[1:] > 0)
+    touch[:-1] |= below
+    touch[1:] |= below
+    return proj.points_in(touch) & bs.labelled
+
+
+def nearest_votes(points: np.ndarray, known: np.ndarray, classes: np.ndarray, query: np.ndarray, k: int) -> np.ndarray:
+    """The class most of the ``k`` nearest ``known`` points (3D) of each ``query`` point have."""
+    nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(points[known].astype(np.float32)))
+    nns.knn_index()
+    idx, _ = nns.knn_search(o3c.Tensor(points[query].astype(np.float32)), k)
+    near = classes[known][idx.numpy()]
+    ids = np.unique(near)
+    votes = np.stack([(near == c).sum(axis=1) for c in ids], axis=1)
+    return ids[votes.argmax(axis=1)]
+
+
+def boundary(args, config: SuggestConfig) -> None:
+    """``--boundary`` (see the module docstring)."""
+    print("| scan | split | boundary points | share of the scan | model | model, no smoothing | nearest point | 7 nearest |")
+    print("|---|---|---|---|---|---|---|---|")
+    for bs in load_scans(args.demo_frames, only=args.only):
+        if bs.name.startswith("kitti"):
+            continue
+        band = boundary_points(bs)
+        gt = np.where(bs.labelled, bs.gt & 0xFFFF, 0).astype(np.int64)
+        labels = np.where(band, 0, gt).astype(np.uint32)
+        warm_up(bs.prepared)
+        right = [float((suggest(bs.prepared, labels, dataclasses.replace(config, smoothing_steps=steps)).labels[band]
+                        == gt[band]).mean()) for steps in (config.smoothing_steps, 0)]
+        known = bs.labelled & ~band & bs.prepared.scan.valid
+        right += [float((nearest_votes(bs.scan.points, known, gt, band, k) == gt[band]).mean()) for k in (1, 7)]
+        print(f"| {bs.name} | {role(bs.name)} | {int(band.sum()):,} | {band.sum() / bs.labelled.sum():.3f} | "
+              + " | ".join(f"{r:.3f}" for r in right) + " |")
+        sys.stdout.flush()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--only", help="substring of the scan names to run")
@@ -88,6 +144,8 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="suggest calls timed per scan (the median is printed)")
     ap.add_argument("--busy", action="store_true",
                     help="time with another process on one core, and again with 2 BLAS threads (the ratio)")
+    ap.add_argument("--boundary", action="store_true",
+                    help="the class boundaries' points told from every other label (see above)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="a SuggestConfig field")
     args = ap.parse_args()
     config = SuggestConfig()
@@ -97,6 +155,8 @@ def main() -> None:
         if kind not in (int, float):
             ap.error(f"--set {item}: {name!r} is not a number field of SuggestConfig")
         config = dataclasses.replace(config, **{name: kind(text)})
+    if args.boundary:
+        return boundary(args, config)
     print(f"{'scan':<22} {'split':<6} {'labelled':>8} {'rest':>6} {'right':>6} {'@0.5 share':>10} {'right':>6} "
           f"{'@0.8 share':>10} {'right':>6} {'warm-up s':>10} {'suggest s':>9}"
           + (f" {'2 BLAS s':>10} {'ratio':>6}" if args.busy else ""))
