@@ -89,19 +89,17 @@ def busy_core(on: bool):
         spin.wait()
 
 
-def boundary_points(bs) -> np.ndarray:
-    """(N,) bool: the counted points whose pixel touches a pixel of another counted class (4-connected,
-    columns wrapping round the seam, rows not)."""
-    proj = bs.projection
-    gt = np.where(bs.labelled, bs.gt & 0xFFFF, 0).astype(np.int64)
-    g = np.where(proj.filled, gt[np.where(proj.filled, proj.owner, 0)], 0)
+def boundary_points(projection, classes: np.ndarray) -> np.ndarray:
+    """(N,) bool: the points of a class (``classes`` (N,), 0 for points that do not count) whose
+    pixel touches a pixel of another class (4-connected, columns wrapping round the seam, rows not)."""
+    g = projection.image_of(np.asarray(classes, np.int64))
     right = np.roll(g, -1, axis=1)
     across = (g != right) & (g > 0) & (right > 0)
     touch = across | np.roll(across, 1, axis=1)
     below = (g[:-1] != g[1:]) & (g[:-1] > 0) & (g[1:] > 0)
     touch[:-1] |= below
     touch[1:] |= below
-    return proj.points_in(touch) & bs.labelled
+    return projection.points_in(touch) & (np.asarray(classes) > 0)
 
 
 def nearest_votes(points: np.ndarray, known: np.ndarray, classes: np.ndarray, query: np.ndarray, k: int) -> np.ndarray:
@@ -122,8 +120,8 @@ def boundary(args, config: SuggestConfig) -> None:
     for bs in load_scans(args.demo_frames, only=args.only):
         if bs.name.startswith("kitti"):
             continue
-        band = boundary_points(bs)
         gt = np.where(bs.labelled, bs.gt & 0xFFFF, 0).astype(np.int64)
+        band = boundary_points(bs.projection, gt)
         labels = np.where(band, 0, gt).astype(np.uint32)
         warm_up(bs.prepared)
         right = [float((suggest(bs.prepared, labels, dataclasses.replace(config, smoothing_steps=steps)).labels[band]
