@@ -20,8 +20,8 @@ counted points whose range-image pixel touches a pixel of another counted class 
 across the seam). Every other counted point is labelled with its ground truth, and the
 boundary points are then told by the suggestion model (its most probable class, smoothing on
 and off) and by the 3D nearest labelled points (the class of the nearest one, and the vote of
-the 7 nearest). Reported: the boundary points, their share of the scan, and how many of them
-each gets right.
+the 7 nearest). Reported: the boundary points, their share of the counted points, and how many
+of them each gets right.
 """
 
 from __future__ import annotations
@@ -115,7 +115,7 @@ def nearest_votes(points: np.ndarray, known: np.ndarray, classes: np.ndarray, qu
 
 def boundary(args, config: SuggestConfig) -> None:
     """``--boundary`` (see the module docstring)."""
-    print("| scan | split | boundary points | share of the scan | model | model, no smoothing | nearest point | 7 nearest |")
+    print("| scan | split | boundary points | share of the counted points | model | model, no smoothing | nearest point | 7 nearest |")
     print("|---|---|---|---|---|---|---|---|")
     for bs in load_scans(args.demo_frames, only=args.only):
         if bs.name.startswith("kitti"):
