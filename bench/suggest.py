@@ -115,7 +115,8 @@ def nearest_votes(points: np.ndarray, known: np.ndarray, classes: np.ndarray, qu
 
 def boundary(args, config: SuggestConfig) -> None:
     """``--boundary`` (see the module docstring)."""
-    print("| scan | split | boundary points | share of the counted points | model | model, no smoothing | nearest point | 7 nearest |")
+    print("| scan | split | boundary points | share of the counted points | model | model, no smoothing "
+          "| nearest point | 7 nearest |")
     print("|---|---|---|---|---|---|---|---|")
     for bs in load_scans(args.demo_frames, only=args.only):
         if bs.name.startswith("kitti"):
