@@ -127,7 +127,7 @@ def boundary(args, config: SuggestConfig) -> None:
         warm_up(bs.prepared)
         right = [float((suggest(bs.prepared, labels, dataclasses.replace(config, smoothing_steps=steps)).labels[band]
                         == gt[band]).mean()) for steps in (config.smoothing_steps, 0)]
-        known = bs.labelled & ~band & bs.prepared.scan.valid
+        known = bs.labelled & ~band
         right += [float((nearest_votes(bs.scan.points, known, gt, band, k) == gt[band]).mean()) for k in (1, 7)]
         print(f"| {bs.name} | {role(bs.name)} | {int(band.sum()):,} | {band.sum() / bs.labelled.sum():.3f} | "
               + " | ".join(f"{r:.3f}" for r in right) + " |")
