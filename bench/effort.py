@@ -37,7 +37,7 @@ the budget (120 actions) it repeats:
    when that is the region's. After each region, when the app's button counts strays
    (``Session.strays``: slivers and islands a mask's edge left in another class's surface) of
    ``MIN_STRAYS`` of the scan or more, and that much more than when it last turned them down, it
-   shows them (U) and accepts them (U again) when ``SUGGEST_PRECISION`` of them would be right.
+   shows them (U) and accepts them (U again) when ``STRAYS_PRECISION`` of them would be right.
    When an accept needs another class and that class is on a number key (the ten keys a fresh
    dataset of the scan's ontology gets: ``ClassKeys`` by the ontology's ``content``), ``ours``
    presses Shift and the key: the class and the accept in one action (``--no-shift-keys``: two).
@@ -112,7 +112,8 @@ SLIDER_START = 0.6  # the app's
 FIX_RIGHT = 0.5  # a region is a fix when its object is this much right already ...
 BOX_FILL = 0.7  # ... and a thing when it fills this much of its bounding box: both get a box first (chosen on the fit scans)
 HOPELESS_GAIN = 1 / 3  # a first click whose mask gains less than this share of its region: a box, no refining clicks (fit scans)
-SUGGEST_PRECISION = 0.8
+SUGGEST_PRECISION = 0.8  # the share of a suggestions preview that must be right for ``ours`` to accept it
+STRAYS_PRECISION = 0.8  # ... and of the strays preview
 POLYGON_WORTH = 0.02  # ``ours`` draws a polygon round a region no click or box gets when it holds this share of the scan
 MIN_STRAYS = 0.01  # ``ours`` looks at the strays (U) when the panel counts this share of the scan (0: never)
 SHIFT_KEYS = True  # ``ours`` accepts as a keyed class with Shift + its number key (one action, not two)
@@ -446,7 +447,7 @@ class Labeller:
     def maybe_clean_strays(self) -> None:
         """``ours``: when the panel counts strays of ``MIN_STRAYS`` of the scan or more (and that much
         more than when it last turned them down), look at them (U, 1 action) and accept them (U again,
-        1) when ``SUGGEST_PRECISION`` of them would be right; else the next click drops the preview."""
+        1) when ``STRAYS_PRECISION`` of them would be right; else the next click drops the preview."""
         if not MIN_STRAYS:
             return
         strays = self.session.strays()
@@ -456,7 +457,7 @@ class Labeller:
         self.spend(1, f"show the strays ({len(strays)} points)")
         counted = self.counted[strays.indices]
         right = (semantic_of(strays.after).astype(np.int64) == self.gt[strays.indices])[counted]
-        if not right.size or right.mean() < SUGGEST_PRECISION:
+        if not right.size or right.mean() < STRAYS_PRECISION:
             self.strays_rejected = len(strays)
             self.run.steps.append(f"    (strays {right.mean() if right.size else 0:.2f} right: not accepted)")
             return
@@ -723,6 +724,9 @@ def main() -> None:
                     help="ours: the share of the scan the strays must reach for a look (0: never look)")
     ap.add_argument("--no-shift-keys", action="store_true",
                     help="ours: a class change and an accept cost two actions (no Shift + number key)")
+    ap.add_argument("--suggest-precision", type=float, default=SUGGEST_PRECISION,
+                    help="ours: the share of a suggestions preview that must be right for an accept")
+    ap.add_argument("--choices", type=int, default=CHOICES, help="ours: the candidates it looks at side by side")
     ap.add_argument("--json", help="write every run (curves and steps) here")
     ap.add_argument("--steps", action="store_true", help="print each run's steps")
     ap.add_argument("--sequence", action="store_true", help="a demo sequence with keyframes (see above)")
@@ -734,6 +738,8 @@ def main() -> None:
     args = ap.parse_args()
     globals()["MIN_STRAYS"] = args.min_strays  # what every Labeller starts with
     globals()["SHIFT_KEYS"] = not args.no_shift_keys
+    globals()["SUGGEST_PRECISION"] = args.suggest_precision
+    globals()["CHOICES"] = args.choices
     workflows = args.workflows.split(",")
     unknown = set(workflows) - set(WORKFLOWS)
     if unknown:
