@@ -738,6 +738,10 @@ def main() -> None:
     args = ap.parse_args()
     globals()["MIN_STRAYS"] = args.min_strays  # what every Labeller starts with
     globals()["SHIFT_KEYS"] = not args.no_shift_keys
+    if not 0 < args.suggest_precision <= 1:
+        ap.error(f"--suggest-precision {args.suggest_precision}: want a share in (0, 1]")
+    if args.choices < 1:
+        ap.error(f"--choices {args.choices}: want 1 or more")
     globals()["SUGGEST_PRECISION"] = args.suggest_precision
     globals()["CHOICES"] = args.choices
     workflows = args.workflows.split(",")
