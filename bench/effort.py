@@ -53,7 +53,12 @@ by the ``ours`` labeller to 95 %; the frames between take the keyframes' labels 
 propagation does (``annotator.propagation.propagate_scan``, nearer keyframe first, no action) and
 the labeller fixes those still below 95 %. With ``--chain`` every frame instead starts from the
 one before it, labelled to 95 % and carried with the app's "Propagate to next scan" (one action).
-Reported: actions per keyframe and per frame.
+Reported: actions per keyframe and per frame. With ``--model M.pt`` every keyframe instead starts from
+the pre-label model's labels ("Pre-label scan", ``Workspace.prelabel``, one action), and the frames
+between take, where no keyframe's labels reach, the model's (as batch auto-labelling does). A
+missing ``M.pt`` is trained first (``prelabel_model``): SalsaNext on the fit demo seeds' frames
+(``splits.PRELABEL_SEEDS``), never on the sequence's own scene. ``--keyframes 1`` with a model
+pre-labels every frame.
 
 ``--dataset``: scans of a dataset labelled one after another without propagation (other scenes, or
 frames too far apart): the fit demo frames (seed 0, frames 0 and 1), then the held-out seed 3's
@@ -88,7 +93,7 @@ import numpy as np
 os.environ.setdefault("ANNOTATOR_EMBEDDING_CACHE", str(Path(tempfile.gettempdir()) / "bench-embeddings"))
 
 from _protocol import BenchScan, farthest_from_boundary, load_scans, next_click, point_iou  # noqa: E402
-from splits import role  # noqa: E402
+from splits import PRELABEL_SEEDS, role  # noqa: E402
 
 from annotator.app import CLASS_BUTTONS, ClassKeys, Suggested  # noqa: E402
 from annotator.core.ontology import load_ontology  # noqa: E402
@@ -117,6 +122,8 @@ STRAYS_PRECISION = 0.8  # ... and of the strays preview
 POLYGON_WORTH = 0.02  # ``ours`` draws a polygon round a region no click or box gets when it holds this share of the scan
 MIN_STRAYS = 0.01  # ``ours`` looks at the strays (U) when the panel counts this share of the scan (0: never)
 SHIFT_KEYS = True  # ``ours`` accepts as a keyed class with Shift + its number key (one action, not two)
+PRELABEL_FRAMES = 10  # ``--model``: frames of each fit demo seed the missing model trains on ...
+PRELABEL_EPOCHS = 20  # ... and its epochs over them
 
 
 @dataclass
@@ -568,6 +575,27 @@ def encoded(segmenter, prepared, preset: str) -> None:
     segmenter.prepare_geometry(prepared, preset)
 
 
+def prelabel_model(path: Path) -> Path:
+    """The ``--model`` file; when missing, SalsaNext (``annotator train``'s defaults, ``PRELABEL_EPOCHS``
+    epochs, seed 0) trained on every frame of the fit demo seeds (``splits.PRELABEL_SEEDS``) and written there."""
+    if path.exists():
+        return path
+    from annotator.demo import DemoConfig, generate_demo
+    from annotator.prelabel import TrainConfig, labelled_frames, train
+
+    onto = load_ontology("rellis")
+    frames = []
+    for seed in PRELABEL_SEEDS:
+        root = Path(tempfile.gettempdir()) / f"effort_prelabel_seed{seed}"
+        if not (root / "sequences" / "00" / "velodyne" / f"{PRELABEL_FRAMES - 1:06d}.bin").exists():
+            generate_demo(root, DemoConfig(frames=PRELABEL_FRAMES, seed=seed))
+        frames += labelled_frames(root, "rxyzn", onto)
+    print(f"training {path} on {len(frames)} frames of demo seeds {', '.join(map(str, PRELABEL_SEEDS))}", file=sys.stderr)
+    train(frames, [], TrainConfig(epochs=PRELABEL_EPOCHS, seed=0), onto, path,
+          log=lambda line: print("  " + line, file=sys.stderr))
+    return path
+
+
 def sequence(args, segmenter) -> None:
     """The ``--sequence`` mode (see the module docstring)."""
     from annotator.cli import main as cli
@@ -579,7 +607,8 @@ def sequence(args, segmenter) -> None:
     if not (root / "sequences" / "00" / "velodyne" / f"{args.frames - 1:06d}.bin").exists():
         cli(["demo-data", str(root), "--frames", str(args.frames), "--seed", "3"])
     labels_dir = Path(tempfile.mkdtemp(prefix="effort-seq-"))
-    ws = Workspace(root, labels_dir=labels_dir, segmenter=segmenter, autosave=True)
+    model = prelabel_model(Path(args.model)) if args.model else None
+    ws = Workspace(root, labels_dir=labels_dir, segmenter=segmenter, autosave=True, prelabel_model=model)
     keys = list(range(0, len(ws), args.keyframes))
     actions: dict[int, int] = {}
     accuracy: dict[int, float] = {}
@@ -603,11 +632,19 @@ def sequence(args, segmenter) -> None:
     if args.chain:
         return chain(ws, bench_scan, label, actions, accuracy, carried_accuracy)
     for n, k in enumerate(keys):
-        if n:
+        if model is not None:
+            ws.prelabel(k)  # the person's one action: "Pre-label scan"
+        elif n:
             ws.propagate(keys[n - 1], k)  # the person's one action: carry the last keyframe here
+        start = 1 if model is not None or n else 0
+        if start:
             carried_accuracy[k] = Labeller(bench_scan(k), ws.session(k), "ours", 0).accuracy()
-            print(f"  keyframe {k}: carried from {keys[n - 1]}, accuracy {carried_accuracy[k]:.3f}", file=sys.stderr)
-        label(k, 1 if n else 0)
+            print(f"  keyframe {k}: {'pre-labelled' if model else f'carried from {keys[n - 1]}'}, "
+                  f"accuracy {carried_accuracy[k]:.3f}", file=sys.stderr)
+        if carried_accuracy.get(k, 0.0) >= 0.95:
+            actions[k], accuracy[k] = start, carried_accuracy[k]
+        else:
+            label(k, start)
     for i in range(len(ws)):
         if i in keys:
             continue
@@ -616,6 +653,9 @@ def sequence(args, segmenter) -> None:
                                    ws.dataset.pose(k)) for k in nearer]
         s = ws.session(i)
         got, _ = propagate_scan(carried, s.scan.points, s.scan.valid, ws.dataset.pose(i))
+        if model is not None:  # what no keyframe reaches: the model's guess, as batch auto-labelling does
+            guess = ws.prelabeler().predict(s.prepared)
+            got = np.where(got == 0, guess, got)
         s.prelabel(got, description="batch propagation")
         carried_accuracy[i] = Labeller(bench_scan(i), s, "ours", 0).accuracy()
         print(f"  frame {i}: propagated, accuracy {carried_accuracy[i]:.3f}", file=sys.stderr)
@@ -735,7 +775,11 @@ def main() -> None:
     ap.add_argument("--keyframes", type=int, default=5, help="with --sequence: keyframe spacing")
     ap.add_argument("--chain", action="store_true",
                     help="with --sequence: each frame carried from the one before instead (see above)")
+    ap.add_argument("--model", help="with --sequence: keyframes start from this pre-label model's labels "
+                                    "(trained here first when the file is missing; see above)")
     args = ap.parse_args()
+    if args.model and (not args.sequence or args.chain):
+        ap.error("--model goes with --sequence and its keyframes (not --chain)")
     globals()["MIN_STRAYS"] = args.min_strays  # what every Labeller starts with
     globals()["SHIFT_KEYS"] = not args.no_shift_keys
     if not 0 < args.suggest_precision <= 1:

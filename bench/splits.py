@@ -47,6 +47,12 @@ SPLITS: dict[str, BenchSplit] = {
     "demo-seq3-mid360/000000": BenchSplit("report", "the seed 3 scene, frame 0, the Mid-360-like sensor"),
 }
 
+# The demo seeds whose frames (0-9 each) train the pre-label model of ``bench/effort.py --sequence --model``:
+# every generated scene but seed 3's, the sequence it is measured on.
+PRELABEL_SEEDS: tuple[int, ...] = (0, 1, 2, 4, 5, 6, 7, 8)
+SPLITS["demo-train"] = BenchSplit("fit", "synthetic off-road demo, seeds 0-2 and 4-8, frames 0-9 each: the frames "
+                                         "the sequence's pre-label model trains on")
+
 # Every fitted default and the scans that chose it (bench that re-measures it in brackets).
 CHOSEN_ON: dict[str, tuple[str, ...]] = {
     # SegmenterConfig window geometry (bench/clicks.py --window --view-height)

@@ -52,3 +52,12 @@ def test_results_never_call_a_fit_scan_held_out():
             assert splits.role(scan) == split, f"bench/RESULTS.md calls {scan} {split}, bench/splits.py {splits.role(scan)}"
             checked += 1
     assert checked >= 5, "bench/RESULTS.md has no table with a split column"
+
+
+def test_the_sequence_pre_label_model_never_trains_on_the_sequence_it_is_measured_on():
+    splits = _splits()
+    effort = (REPO / "bench" / "effort.py").read_text()
+    assert '"--seed", "3"' in effort, "bench/effort.py --sequence no longer labels the seed 3 sequence: update this test"
+    assert splits.role("demo-seq3") == "report"
+    assert 3 not in splits.PRELABEL_SEEDS and splits.PRELABEL_SEEDS
+    assert splits.role("demo-train") == "fit"
