@@ -50,6 +50,8 @@ SPLITS: dict[str, BenchSplit] = {
 # The demo seeds whose frames (0-9 each) train the pre-label model of ``bench/effort.py --sequence --model``:
 # every generated scene but seed 3's, the sequence it is measured on.
 PRELABEL_SEEDS: tuple[int, ...] = (0, 1, 2, 4, 5, 6, 7, 8)
+SPLITS["demo-seed9"] = BenchSplit("fit", "synthetic off-road demo, seed 9, frames 0-19: chose that batch auto-labelling "
+                                         "carries no model labels between frames")
 SPLITS["demo-train"] = BenchSplit("fit", "synthetic off-road demo, seeds 0-2 and 4-8, frames 0-9 each: the frames "
                                          "the sequence's pre-label model trains on")
 
@@ -91,6 +93,9 @@ CHOSEN_ON: dict[str, tuple[str, ...]] = {
     "sensor.uniform_grid": ("demo-avia/000000", "demo-mid360/000000"),
     # propagation gates (bench/autolabel.py runs on demo seed 3 only to report)
     "propagation": ("demo/000000",),
+    # batch auto-labelling with a model carries no model labels between frames (annotator/batch/_labeler.py,
+    # ``Labeler._keyframe_points``; a scratch run of the model modes of bench/autolabel.py on seed 9, 20 frames)
+    "batch.model_not_carried": ("demo-seed9",),
 }
 
 

@@ -257,6 +257,33 @@ def test_a_model_prelabels_keyframes_and_proposals_take_its_majority(demo, tmp_p
             assert (src[mine] == SOURCE_PERSON).all()
 
 
+def test_between_keyframes_the_model_labels_the_frame_itself_and_only_person_labels_are_carried(demo, tmp_path):
+    import torch
+
+    from annotator.batch import SOURCE_MODEL
+    from annotator.core.ontology import load_ontology
+    from annotator.prelabel import Prelabeler, TrainConfig, labelled_frames, train
+    from annotator.prepared import PreparedScan
+
+    torch.set_num_threads(1)
+    rellis = load_ontology("rellis")
+    model = tmp_path / "model.pt"
+    train(labelled_frames(demo, "rxyzn", rellis)[:2], [], TrainConfig(config="rxyzn", width=4, epochs=1, crop_width=256,
+          threads=1), rellis, model, log=lambda _: None)
+    person = _person(tmp_path, demo, [0], keep=lambda lab: semantic_of(lab) == 17)  # the person labelled one class
+    job = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=False, model=str(model), propagate=5),
+                    labels_dir=person)
+    job.run(progress=False)
+    frame = job.labeler.dataset.frames[2]  # between keyframes 0 and 5, nearer 0
+    label, source, _ = output_paths(tmp_path / "out", frame)
+    got, src = read_labels(label), np.fromfile(source, np.uint8)
+    carried = src == SOURCE_PROPAGATED
+    assert carried.sum() > 100 and set(np.unique(semantic_of(got[carried]))) == {17}, "only the person's class is carried"
+    guess = Prelabeler(model).predict(PreparedScan(job.labeler.dataset.load(2, labels=False)))
+    mine = src == SOURCE_MODEL
+    assert mine.sum() > 10_000 and np.array_equal(got[mine], guess[mine]), "the rest is the model's guess on this frame"
+
+
 def test_the_datasets_ground_truth_is_not_taken_for_person_labels(demo, tmp_path):
     with pytest.raises(AnnotatorError, match="demo's labels beside its scans are its ground truth"):
         Autolabel(demo, tmp_path / "out", AutolabelConfig(sam=False))

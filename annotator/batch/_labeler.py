@@ -234,7 +234,9 @@ class Labeler:
             out.confidence[idx] = p.score
 
     def propagated(self, i: int) -> FrameLabels:
-        """Labels carried from the nearer keyframes of the sequence (person labels win)."""
+        """Labels carried from the nearer keyframes of the sequence (person labels win); with a model,
+        what they do not reach is the model's guess on this frame (``_keyframe_points``: its guesses
+        on the keyframes are not carried)."""
         frame = self.dataset.frames[i]
         scan = self.dataset.load(i, labels=False)
         scan.pose = self.pose(i)
@@ -260,13 +262,20 @@ class Labeler:
 
     def _keyframe_points(self, k: int) -> Optional[tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32]]]:
         """(world points, labels) of keyframe ``k``'s labelled points, None without a pose; the frames
-        between two keyframes all read them, so the last few are kept."""
+        between two keyframes all read them, so the last few are kept.
+
+        The model's labels on the keyframe are left out: the model labels each frame itself, and
+        its guess carried from another frame only adds propagation's errors to the model's
+        (``bench/effort.py --sequence --model``)."""
         if k not in self._key_points:
             scan = self.dataset.load(k, labels=False)
             pose = self.pose(k)
             entry = None
             if pose is not None:
-                labels = read_labels(output_paths(self.out, self.dataset.frames[k])[0], len(scan))
+                label_path, source_path, _ = output_paths(self.out, self.dataset.frames[k])
+                labels = read_labels(label_path, len(scan))
+                if self.config.model:
+                    labels[np.fromfile(source_path, np.uint8) == SOURCE_MODEL] = 0
                 entry = keyframe_points(scan.points, scan.valid, labels, pose)
             self._key_points[k] = entry
             while len(self._key_points) > 3:
