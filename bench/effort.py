@@ -54,8 +54,9 @@ propagation does (``annotator.propagation.propagate_scan``, nearer keyframe firs
 the labeller fixes those still below 95 %. With ``--chain`` every frame instead starts from the
 one before it, labelled to 95 % and carried with the app's "Propagate to next scan" (one action).
 Reported: actions per keyframe and per frame. With ``--model M.pt`` every keyframe instead starts from
-the pre-label model's labels ("Pre-label scan", ``Workspace.prelabel``, one action), and the frames
-between take, where no keyframe's labels reach, the model's (as batch auto-labelling does). A
+the pre-label model's labels ("Pre-label scan", ``Workspace.prelabel``, one action); the frames
+between take the keyframes' labels as the app saved them (the pre-labels in them included), and the
+model's where those do not reach, as batch auto-labelling does with person-labelled keyframes. A
 missing ``M.pt`` is trained first (``prelabel_model``): SalsaNext on the fit demo seeds' frames
 (``splits.PRELABEL_SEEDS``), never on the sequence's own scene. ``--keyframes 1`` with a model
 pre-labels every frame.
