@@ -265,8 +265,8 @@ class Labeler:
         between two keyframes all read them, so the last few are kept.
 
         The model's labels on the keyframe are left out: the model labels each frame itself, and
-        its guess carried from another frame only adds propagation's errors to the model's
-        (``bench/effort.py --sequence --model``)."""
+        its guess carried from another frame adds propagation's errors to its own (bench/RESULTS.md,
+        "A model's labels between keyframes")."""
         if k not in self._key_points:
             scan = self.dataset.load(k, labels=False)
             pose = self.pose(k)
