@@ -226,7 +226,9 @@ def test_the_autolabel_output_opens_as_the_apps_labels_dir(demo, tmp_path):
     np.testing.assert_array_equal(session.labels, read_labels(session.label_path))  # review them in the app
 
 
-def test_a_model_prelabels_keyframes_and_proposals_take_its_majority(demo, tmp_path):
+@pytest.fixture(scope="module")
+def tiny_model(demo, tmp_path_factory):
+    """A width-4 pre-label model trained for one epoch on two demo frames: labels to check paths with."""
     import torch
 
     from annotator.core.ontology import load_ontology
@@ -234,10 +236,14 @@ def test_a_model_prelabels_keyframes_and_proposals_take_its_majority(demo, tmp_p
 
     torch.set_num_threads(1)
     rellis = load_ontology("rellis")
-    frames = labelled_frames(demo, "rxyzn", rellis)
-    model = tmp_path / "model.pt"
-    train(frames[:2], [], TrainConfig(config="rxyzn", width=4, epochs=1, crop_width=256, threads=1), rellis, model,
-          log=lambda _: None)
+    model = tmp_path_factory.mktemp("model") / "model.pt"
+    train(labelled_frames(demo, "rxyzn", rellis)[:2], [], TrainConfig(config="rxyzn", width=4, epochs=1, crop_width=256,
+          threads=1), rellis, model, log=lambda _: None)
+    return model
+
+
+def test_a_model_prelabels_keyframes_and_proposals_take_its_majority(demo, tmp_path, tiny_model):
+    model = tiny_model
     person = _person(tmp_path, demo, [0], keep=lambda lab: semantic_of(lab) == 17)
     job = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=True, sam=False, model=str(model)),
                     labels_dir=person)
@@ -257,19 +263,13 @@ def test_a_model_prelabels_keyframes_and_proposals_take_its_majority(demo, tmp_p
             assert (src[mine] == SOURCE_PERSON).all()
 
 
-def test_between_keyframes_the_model_labels_the_frame_itself_and_only_person_labels_are_carried(demo, tmp_path):
-    import torch
-
+def test_between_keyframes_the_model_labels_the_frame_itself_and_only_person_labels_are_carried(demo, tmp_path,
+                                                                                                 tiny_model):
     from annotator.batch import SOURCE_MODEL
-    from annotator.core.ontology import load_ontology
-    from annotator.prelabel import Prelabeler, TrainConfig, labelled_frames, train
+    from annotator.prelabel import Prelabeler
     from annotator.prepared import PreparedScan
 
-    torch.set_num_threads(1)
-    rellis = load_ontology("rellis")
-    model = tmp_path / "model.pt"
-    train(labelled_frames(demo, "rxyzn", rellis)[:2], [], TrainConfig(config="rxyzn", width=4, epochs=1, crop_width=256,
-          threads=1), rellis, model, log=lambda _: None)
+    model = tiny_model
     person = _person(tmp_path, demo, [0], keep=lambda lab: semantic_of(lab) == 17)  # the person labelled one class
     job = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=False, model=str(model), propagate=5),
                     labels_dir=person)
