@@ -38,7 +38,7 @@ import numpy.typing as npt
 
 from .backprojection import backproject
 from .core.errors import AnnotatorError
-from .core.labels import instance_of, pack_labels
+from .core.labels import instance_of, pack_labels, semantic_of
 from .core.ontology import Ontology
 from .prepared import PreparedScan, check_preset
 from .regions import mask_iou
@@ -349,17 +349,44 @@ def proposal_index(proposals: list[Proposal], num_points: int) -> npt.NDArray[np
     return out
 
 
-def prelabels(proposals: list[Proposal], labels: npt.ArrayLike) -> npt.NDArray[np.uint32]:
+def named_by_model(proposals: list[Proposal], model_labels: npt.ArrayLike) -> list[Proposal]:
+    """The clusters of ``proposals`` (not the ground: it holds several classes, so a model's
+    per-point classes stay there), each named by a pre-label model's labels ``model_labels`` (N,):
+    the class of at least half of the cluster's labelled points (one class per object), else 0
+    (a mixed cluster, where the model's per-point labels should stay)."""
+    semantic = semantic_of(np.asarray(model_labels, np.uint32))
+    out = []
+    for p in proposals:
+        if p.kind == "ground":
+            continue
+        inside = semantic[p.indices]
+        votes = np.bincount(inside[inside != 0])
+        name = int(votes.argmax()) if votes.size and votes.max() >= 0.5 * votes.sum() else 0
+        out.append(Proposal(p.indices, p.kind, name, p.score, p.refined))
+    return out
+
+
+def is_stuff(proposal: Proposal, ontology: Optional[Ontology] = None) -> bool:
+    """Whether ``proposal``, once named, is labelled without an instance id: the ground always;
+    else its class is stuff in ``ontology``, or without one it is a wide cluster (``"stuff"``)."""
+    if proposal.kind == "ground":
+        return True
+    return ontology.is_stuff(proposal.semantic) if ontology is not None else proposal.kind == "stuff"
+
+
+def prelabels(proposals: list[Proposal], labels: npt.ArrayLike,
+              ontology: Optional[Ontology] = None) -> npt.NDArray[np.uint32]:
     """(N,) uint32 packed labels: ``labels`` where accepted (!= 0), else the proposals' pre-labels.
 
-    The ground and stuff with a known class get (class, instance 0); every other proposal,
+    A proposal of known class that ``is_stuff`` gets (class, instance 0); every other proposal,
     the ground of unknown class included, gets its own instance id after the largest one in
     ``labels`` (class 0 while unknown), so each stays visible and selectable until a person
     names it.
 
     Args:
-        proposals: from :func:`propose` (disjoint).
+        proposals: from :func:`propose` or :func:`named_by_model` (disjoint).
         labels: (N,) uint32 packed labels of the scan; non-zero ones are never changed.
+        ontology: decides which classes are stuff (see ``is_stuff``).
     """
     labels = np.asarray(labels, np.uint32)
     if labels.ndim != 1:
@@ -369,7 +396,7 @@ def prelabels(proposals: list[Proposal], labels: npt.ArrayLike) -> npt.NDArray[n
     instance = int(instance_of(labels).max(initial=0))
     for p in proposals:
         idx = p.indices[free[p.indices]]
-        if p.semantic and p.kind in ("ground", "stuff"):
+        if p.semantic and is_stuff(p, ontology):
             out[idx] = pack_labels(np.full(len(idx), p.semantic))
             continue
         instance += 1

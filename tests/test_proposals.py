@@ -17,7 +17,7 @@ from annotator.core.labels import instance_of, pack_labels, semantic_of
 from annotator.core.ontology import Ontology, load_ontology
 from annotator.io import load_scan
 from annotator.prepared import PreparedScan
-from annotator.proposals import (Proposal, ProposalConfig, _column_spans, ground_class_guess, prelabels,
+from annotator.proposals import (Proposal, ProposalConfig, _column_spans, ground_class_guess, named_by_model, prelabels,
                                  proposal_index, propose)
 
 
@@ -132,6 +132,30 @@ def test_proposals_are_named_by_the_suggestions(demo):
         if votes.max() > 0.5 * len(p) and votes.argmax():
             assert p.semantic == votes.argmax()
     assert sum(p.semantic != 0 for p in named) > 0.8 * len(named)
+
+
+def test_a_models_labels_name_each_cluster_by_their_majority_and_leave_the_ground():
+    """``named_by_model``: a cluster takes the class of at least half its model-labelled points;
+    a mixed one gets 0, the ground is left out (its per-point classes stay the model's)."""
+    model = pack_labels(np.array([9, 9, 40, 40, 3, 0, 50, 50, 51, 51, 51, 7, 7], np.uint32))
+    proposals = [Proposal(np.arange(0, 2), "ground", 9),
+                 Proposal(np.arange(2, 6), "thing"),  # 40 40 3 and one unlabelled point: 40, 2 of 3
+                 Proposal(np.arange(6, 11), "stuff"),  # 50 50 51 51 51: 51, 3 of 5
+                 Proposal(np.arange(11, 13), "thing")]
+    named = named_by_model(proposals, model)
+    assert [p.kind for p in named] == ["thing", "stuff", "thing"]
+    assert [p.semantic for p in named] == [40, 51, 7]
+    mixed = named_by_model([Proposal(np.arange(5, 10), "thing")],
+                           pack_labels(np.array([0] * 5 + [50, 51, 52, 53, 53], np.uint32)))
+    assert mixed[0].semantic == 0  # 2 of 5: no class holds half
+    # which named proposals get an instance id: the ontology's things, not its stuff
+    onto = load_ontology("rellis")
+    stuff_id = min(onto.stuff_ids - {0})
+    thing_id = min(i for i in onto.labels if not onto.is_stuff(i))
+    pair = [Proposal(np.array([0, 1]), "thing", stuff_id), Proposal(np.array([2]), "stuff", thing_id)]
+    out = prelabels(pair, np.zeros(3, np.uint32), onto)
+    assert list(instance_of(out)) == [0, 0, 1] and list(semantic_of(out)) == [stuff_id, stuff_id, thing_id]
+    assert list(instance_of(prelabels(pair, np.zeros(3, np.uint32)))) == [1, 1, 0]  # no ontology: by kind
 
 
 def test_bad_input_is_a_one_line_error(demo):

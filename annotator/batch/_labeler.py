@@ -17,7 +17,7 @@ import numpy.typing as npt
 
 from ..core.atomic import atomic_write
 from ..core.errors import AnnotatorError
-from ..core.labels import instance_of, pack_labels, read_labels, semantic_of, write_labels
+from ..core.labels import read_labels, semantic_of, write_labels
 from ..core.ontology import load_ontology
 from ..io import Dataset, Frame, open_dataset, read_poses
 from ..prepared import PreparedScan, check_preset, default_preset
@@ -189,49 +189,39 @@ class Labeler:
                 model_labels, model_conf = self.model.predict_with_confidence(prepared)
                 free = model_labels != 0
                 out.labels[free], out.source[free], out.confidence[free] = model_labels[free], SOURCE_MODEL, model_conf[free]
-            if self.config.proposals:  # instance ids above the person's, so no two objects share one
-                first = int(instance_of(person).max(initial=0)) if person is not None else 0
-                self._add_proposals(prepared, out, model_labels, first, mine)
+            if self.config.proposals:
+                self._add_proposals(prepared, out, model_labels, person, mine)
         if person is not None:
             out.labels[mine], out.source[mine], out.confidence[mine] = person[mine], SOURCE_PERSON, 1.0
         left = scan.valid & (semantic_of(out.labels) == 0)
         out.void["no pre-label"] = int(left.sum()) - sum(out.void.values())
         return out
 
-    def _add_proposals(self, prepared: PreparedScan, out: FrameLabels, model_labels, first_instance: int,
-                       mine: npt.NDArray[np.bool_]) -> None:
-        """Proposals of the points a person left (SAM skips clusters a person labelled), each named
-        by the model's majority, the ground's regions as ``annotator.proposals`` names them (the
-        ontology's smooth and rough ground classes for the smoothest and roughest kinds of
-        surface); what has no class stays void."""
-        from ..proposals import ProposalConfig, propose
+    def _add_proposals(self, prepared: PreparedScan, out: FrameLabels, model_labels,
+                       person: Optional[npt.NDArray[np.uint32]], mine: npt.NDArray[np.bool_]) -> None:
+        """Proposals of the points a person left (SAM skips clusters a person labelled): with a
+        model, its clusters named by the model (``named_by_model``; the ground keeps the model's
+        per-point classes), else as ``annotator.proposals`` names them (the ground's regions by
+        the ontology's smooth and rough ground classes, clusters unknown). Instance ids follow
+        the person's; what has no class stays void."""
+        from ..proposals import ProposalConfig, named_by_model, prelabels, propose
 
         segmenter = self.segmenter if self.config.sam else None
         preset = self.config.preset or default_preset(prepared.scan)
         proposals = propose(prepared, segmenter, ProposalConfig(preset=preset), ontology=self.ontology, exclude=mine)
-        instance = first_instance
+        if model_labels is not None:
+            proposals = named_by_model(proposals, model_labels)
         for p in proposals:
-            if p.kind == "ground" and model_labels is not None:
-                continue  # the ground holds several classes (grass, mud, asphalt): the model's stay
-            if p.kind == "ground":
-                semantic = np.full(len(p), p.semantic, np.uint32)
-            elif model_labels is not None:
-                semantic = np.full(len(p), _majority(model_labels[p.indices]), np.uint32)
-            else:
-                semantic = np.full(len(p), p.semantic, np.uint32)
-            named = semantic != 0
-            if not named.all():
+            if not p.semantic:
                 reason = "ground, class not known" if p.kind == "ground" else "clusters, class not known"
-                out.void[reason] = out.void.get(reason, 0) + int((~named & (out.labels[p.indices] == 0)).sum())
-            idx, semantic = p.indices[named], semantic[named]
-            if not len(idx):
-                continue
-            is_stuff = p.kind == "ground" or self.ontology.is_stuff(int(semantic[0]))
-            if not is_stuff:
-                instance += 1
-            out.labels[idx] = pack_labels(semantic, np.full(len(idx), 0 if is_stuff else instance))
-            out.source[idx] = SOURCE_PROPOSAL
-            out.confidence[idx] = p.score
+                out.void[reason] = out.void.get(reason, 0) + int((out.labels[p.indices] == 0).sum())
+        named = [p for p in proposals if p.semantic]
+        base = np.where(mine, person, 0).astype(np.uint32) if person is not None else np.zeros(len(out.labels), np.uint32)
+        labels = prelabels(named, base, self.ontology)
+        for p in named:
+            out.labels[p.indices] = labels[p.indices]
+            out.source[p.indices] = SOURCE_PROPOSAL
+            out.confidence[p.indices] = p.score
 
     def propagated(self, i: int) -> FrameLabels:
         """Labels carried from the nearer keyframes of the sequence (person labels win); with a model,
@@ -328,13 +318,3 @@ class Labeler:
         atomic_write(confidence, lambda f: f.write(result.confidence.astype("<f2").tobytes()))
         write_labels(label, result.labels)
 
-
-def _majority(model_labels: npt.NDArray[np.uint32]) -> int:
-    """The model's class of a cluster: its majority when it holds over half the cluster's labelled
-    points (one class per object), else 0 (a mixed cluster keeps the model's per-point labels)."""
-    inside = semantic_of(model_labels)
-    inside = inside[inside != 0]
-    if not inside.size:
-        return 0
-    votes = np.bincount(inside)
-    return int(votes.argmax()) if votes.max() >= 0.5 * inside.size else 0
