@@ -1,6 +1,7 @@
 """Labels the machine offers on one scan, for a person to keep or to name.
 
-- ``prelabels``: a trained pre-label model's labels (``annotator.prelabel``), else zero-shot
+- ``prelabels``: a trained pre-label model's labels (``annotator.prelabel``), each geometric
+  cluster given the model's class of most of it (as batch auto-labelling does), else zero-shot
   proposals (``annotator.proposals``): the ground split by kind of surface, the rest as
   clusters (SAM-trimmed when the segmenter is SAM), each named by the suggestions of the
   scan's labels once two classes are labelled (``Session.suggest``), else the ground by the
@@ -16,7 +17,7 @@ Pre-label and Propagate buttons.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple, Optional
+from typing import TYPE_CHECKING, NamedTuple, Optional
 
 import numpy as np
 import numpy.typing as npt
@@ -24,6 +25,9 @@ import numpy.typing as npt
 from .backprojection import backproject
 from .core.ontology import Ontology
 from .session import Session
+
+if TYPE_CHECKING:
+    from .proposals import ProposalConfig
 
 
 @dataclass(frozen=True)
@@ -61,16 +65,36 @@ def prelabels(session: Session, *, ontology: Optional[Ontology] = None, model=No
     The session's labels are not changed (``Session.prelabel`` writes the result into its
     unlabelled points).
     """
-    if model is not None:
-        return Prelabels(model.predict(session.prepared), [], f"model {model_name}")
     from .proposals import ProposalConfig, prelabels as proposal_labels, propose
 
+    config = ProposalConfig(preset=session.preset)
+    if model is not None:
+        return _model_prelabels(session, model, model_name, config, ontology)
     suggested, _ = session.suggest()  # 0 everywhere until two classes are labelled (here or in the frames near it)
-    proposals = propose(session.prepared, _sam_of(session), ProposalConfig(preset=session.preset), ontology=ontology,
+    proposals = propose(session.prepared, _sam_of(session), config, ontology=ontology,
                         suggested=suggested if suggested.any() else None)
     known = [p for p in proposals if p.semantic]
     unknown = [p.indices for p in proposals if not p.semantic]
-    return Prelabels(proposal_labels(known, session.labels_copy()), unknown, "zero-shot proposals")
+    return Prelabels(proposal_labels(known, session.labels_copy(), ontology), unknown, "zero-shot proposals")
+
+
+def _model_prelabels(session: Session, model, model_name: str, config: ProposalConfig,
+                     ontology: Optional[Ontology]) -> Prelabels:
+    """The model's labels with its clusters made whole, as batch auto-labelling makes them
+    (``annotator.batch``, with a model and proposals): each geometric cluster of the points the
+    person left takes the model's class of most of it (``proposals.named_by_model``; one class
+    and one instance id per object), the ground and mixed clusters keep the model's per-point
+    classes. Geometry only, no SAM: batch measured it so (``bench/autolabel.py --model``)."""
+    from .proposals import named_by_model, prelabels as proposal_labels, propose
+
+    accepted = session.labels_copy()
+    model_labels = np.asarray(model.predict(session.prepared), np.uint32)
+    proposals = propose(session.prepared, None, config, ontology=ontology, exclude=accepted != 0)
+    named = [p for p in named_by_model(proposals, model_labels) if p.semantic]
+    labels = proposal_labels(named, accepted, ontology)
+    free = labels == 0
+    labels[free] = model_labels[free]
+    return Prelabels(labels, [], f"model {model_name}")
 
 
 def carried_objects(session: Session, carried: npt.NDArray[np.uint32], *,

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import web_assets
+from annotator.batch import AutolabelConfig, Labeler
 from annotator.core.errors import AnnotatorError
 from annotator.core.labels import read_labels, semantic_of
 from annotator.core.ontology import load_ontology
@@ -79,7 +80,11 @@ def test_prelabel_with_a_model_uses_it_and_reloads_it_when_its_file_changes(demo
     done = ws.prelabel(1)
     assert done.source == "model model.pt" and done.to_name == []
     s = ws.session(1)
-    np.testing.assert_array_equal(s.labels, first.predict(s.prepared))  # frame 1 had no labels
+    guess = first.predict(s.prepared)
+    assert ((s.labels != 0) == (guess != 0)).all()  # frame 1 had no labels: the model's points, all of them
+    batch = Labeler(str(demo), str(tmp_path / "auto"), AutolabelConfig(model=str(model)),  # SAM on: not with a model
+                    labels_dir=str(tmp_path / "labels")).keyframe(1)
+    np.testing.assert_array_equal(s.labels, batch.labels)  # one rule: the app's button = batch with a model
     stat = model.stat()
     os.utime(model, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))  # background training wrote it
     assert ws.prelabeler() is not first

@@ -34,7 +34,8 @@ class AutolabelConfig:
 
     Attributes:
         proposals: pre-label keyframes with zero-shot proposals (ground + clusters).
-        sam: trim the proposals with SAM click + box (slow: about 6 s a scan on 2 cores).
+        sam: trim the proposals with SAM click + box (slow: about 6 s a scan on 2 cores); not with
+            a model, whose labels name the clusters (``bench/RESULTS.md``, "One pre-label rule").
         model: a pre-label model (``annotator train`` / ``export-onnx``), or None.
         propagate: keyframe spacing K; 0 labels every frame on its own.
         propagation: how labels are carried (``annotator.propagation.PropagationConfig``).
@@ -206,7 +207,7 @@ class Labeler:
         the person's; what has no class stays void."""
         from ..proposals import ProposalConfig, named_by_model, prelabels, propose
 
-        segmenter = self.segmenter if self.config.sam else None
+        segmenter = self.segmenter if self.config.sam and model_labels is None else None  # a model names them
         preset = self.config.preset or default_preset(prepared.scan)
         proposals = propose(prepared, segmenter, ProposalConfig(preset=preset), ontology=self.ontology, exclude=mine)
         if model_labels is not None:

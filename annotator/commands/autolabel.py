@@ -21,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--proposals", action=argparse.BooleanOptionalAction, default=True,
                    help="zero-shot proposals on keyframes (default on)")
     p.add_argument("--sam", action=argparse.BooleanOptionalAction, default=True,
-                   help="trim proposals with SAM click + box (default on; about 6 s a scan on 2 cores)")
+                   help="trim proposals with SAM click + box (default on, not with --model; about 6 s a scan on 2 cores)")
     p.add_argument("--propagate", type=int, default=0, metavar="K",
                    help="every K-th frame (and every person-labelled one) is a keyframe; the others take "
                         "labels carried from the nearer keyframes (poses.txt, or KISS-ICP odometry)")
