@@ -136,11 +136,12 @@ def main() -> int:
         print(f"{engine:>6} {workers:>7} {str(sam):>4} {rate:10.1f} {rate / rows[0][3]:6.2f}")
     if args.model:
         print(f"\nmIoU against the truth, every frame (model {args.model}; proposals without SAM)")
-        print(f"{'mode':<28} {'mIoU':>6} {'official':>9} {'accuracy':>9} {'scans/min':>10}")
+        print(f"{'mode':<34} {'mIoU':>6} {'official':>9} {'accuracy':>9} {'scans/min':>10}")
         modes = [("proposals only", dict(proposals=True, sam=False)),
                  ("model only", dict(proposals=False, model=args.model)),
                  ("model + proposals", dict(proposals=True, sam=False, model=args.model)),
-                 ("model, --propagate 5", dict(proposals=False, model=args.model, propagate=5))]
+                 ("model, --propagate 5", dict(proposals=False, model=args.model, propagate=5)),
+                 ("model + proposals, --propagate 5", dict(proposals=True, sam=False, model=args.model, propagate=5))]
         for name, cfg in modes:
             out = root / f"model-{name.replace(' ', '_')}"
             job = Autolabel(data, out, AutolabelConfig(**cfg), labels_dir=root / "nobody")
@@ -150,7 +151,7 @@ def main() -> int:
                 conf.add(read_labels(output_paths(out, f)[0]),
                          read_labels(data / "sequences" / "00" / "labels" / f"{f.name}.label"))
             official = conf.official()
-            print(f"{name:<28} {conf.miou():6.3f} {official['miou']:9.3f} {conf.accuracy():9.3f} "
+            print(f"{name:<34} {conf.miou():6.3f} {official['miou']:9.3f} {conf.accuracy():9.3f} "
                   f"{summary['scans_per_minute']:10.1f}")
     shutil.rmtree(root, ignore_errors=True)
     return 0

@@ -93,8 +93,9 @@ CHOSEN_ON: dict[str, tuple[str, ...]] = {
     "sensor.uniform_grid": ("demo-avia/000000", "demo-mid360/000000"),
     # propagation gates (bench/autolabel.py runs on demo seed 3 only to report)
     "propagation": ("demo/000000",),
-    # batch auto-labelling with a model carries no model labels between frames (annotator/batch/_labeler.py,
-    # ``Labeler._keyframe_points``; a scratch run of the model modes of bench/autolabel.py on seed 9, 20 frames)
+    # batch auto-labelling with a model carries only person labels between frames, and makes a keyframe's
+    # pre-labels on each frame between (annotator/batch/_labeler.py, ``Labeler._keyframe_points``; scratch runs
+    # of the model modes of bench/autolabel.py on seed 9, 20 frames, without and with proposals)
     "batch.model_not_carried": ("demo-seed9",),
 }
 

@@ -263,16 +263,17 @@ def test_a_model_prelabels_keyframes_and_proposals_take_its_majority(demo, tmp_p
             assert (src[mine] == SOURCE_PERSON).all()
 
 
+@pytest.mark.parametrize("proposals", [False, True])
 def test_between_keyframes_the_model_labels_the_frame_itself_and_only_person_labels_are_carried(demo, tmp_path,
-                                                                                                 tiny_model):
+                                                                                                 tiny_model, proposals):
     from annotator.batch import SOURCE_MODEL
     from annotator.prelabel import Prelabeler
     from annotator.prepared import PreparedScan
 
     model = tiny_model
     person = _person(tmp_path, demo, [0], keep=lambda lab: semantic_of(lab) == 17)  # the person labelled one class
-    job = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=False, model=str(model), propagate=5),
-                    labels_dir=person)
+    job = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=proposals, sam=False, model=str(model),
+                    propagate=5), labels_dir=person)
     job.run(progress=False)
     frame = job.labeler.dataset.frames[2]  # between keyframes 0 and 5, nearer 0
     label, source, _ = output_paths(tmp_path / "out", frame)
@@ -282,6 +283,11 @@ def test_between_keyframes_the_model_labels_the_frame_itself_and_only_person_lab
     guess = Prelabeler(model).predict(PreparedScan(job.labeler.dataset.load(2, labels=False)))
     mine = src == SOURCE_MODEL
     assert mine.sum() > 10_000 and np.array_equal(got[mine], guess[mine]), "the rest is the model's guess on this frame"
+    made = src == SOURCE_PROPOSAL  # with proposals: the frame's own clusters, named by the model as on a keyframe
+    assert made.any() == proposals and not (made & carried).any()
+    for k in np.unique(got[made] >> 16):
+        if k:
+            assert len(np.unique(semantic_of(got[(got >> 16) == k]))) == 1 and (src[(got >> 16) == k] == SOURCE_PROPOSAL).all()
 
 
 def test_the_datasets_ground_truth_is_not_taken_for_person_labels(demo, tmp_path):

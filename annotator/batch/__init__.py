@@ -22,8 +22,9 @@ One pipeline, two stages, the same code whoever runs it::
    points by reason.
 2. *Propagated frames* (the others): labels carried from the nearer keyframes, in world
    coordinates (the sequence's poses, or KISS-ICP's, always reported):
-   ``annotator.propagation.propagate``. With a model, a keyframe's model labels are not carried:
-   the model labels each frame itself where the person's and the proposals' labels do not reach.
+   ``annotator.propagation.propagate``. With a model only a keyframe's person labels are carried:
+   where they do not reach, each frame gets the pre-labels a keyframe would (the model's, with
+   proposals its clusters named by the model), made on that frame.
 
 Every frame writes, atomically and in this order, ``NAME.source`` (uint8 per point: 0 none,
 1 person, 2 propagated, 3 model, 4 proposal), ``NAME.confidence`` (float16 in [0, 1]) and

@@ -184,27 +184,34 @@ class Labeler:
         person = self.person_labels(i, n)
         mine = semantic_of(person) != 0 if person is not None else np.zeros(n, bool)
         if (scan.valid & ~mine).any():
-            prepared = PreparedScan(scan)
-            model_labels = None
-            if self.config.model:
-                model_labels, model_conf = self.model.predict_with_confidence(prepared)
-                free = model_labels != 0
-                out.labels[free], out.source[free], out.confidence[free] = model_labels[free], SOURCE_MODEL, model_conf[free]
-            if self.config.proposals:
-                self._add_proposals(prepared, out, model_labels, person, mine)
+            self._prelabel(PreparedScan(scan), out, person, mine)
         if person is not None:
             out.labels[mine], out.source[mine], out.confidence[mine] = person[mine], SOURCE_PERSON, 1.0
         left = scan.valid & (semantic_of(out.labels) == 0)
         out.void["no pre-label"] = int(left.sum()) - sum(out.void.values())
         return out
 
+    def _prelabel(self, prepared: PreparedScan, out: FrameLabels, kept: Optional[npt.NDArray[np.uint32]],
+                  mine: npt.NDArray[np.bool_]) -> None:
+        """Model and/or proposal pre-labels into ``out``: the keyframe's rule, also used for what
+        propagation leaves on a frame between. ``mine``: points the caller overwrites with
+        ``kept`` (person or carried labels); proposals leave them out, and their instance ids
+        follow ``kept``'s."""
+        model_labels = None
+        if self.config.model:
+            model_labels, model_conf = self.model.predict_with_confidence(prepared)
+            free = model_labels != 0
+            out.labels[free], out.source[free], out.confidence[free] = model_labels[free], SOURCE_MODEL, model_conf[free]
+        if self.config.proposals:
+            self._add_proposals(prepared, out, model_labels, kept, mine)
+
     def _add_proposals(self, prepared: PreparedScan, out: FrameLabels, model_labels,
-                       person: Optional[npt.NDArray[np.uint32]], mine: npt.NDArray[np.bool_]) -> None:
-        """Proposals of the points a person left (SAM skips clusters a person labelled): with a
+                       kept: Optional[npt.NDArray[np.uint32]], mine: npt.NDArray[np.bool_]) -> None:
+        """Proposals of the points not in ``mine`` (SAM skips clusters a person labelled): with a
         model, its clusters named by the model (``named_by_model``; the ground keeps the model's
         per-point classes), else as ``annotator.proposals`` names them (the ground's regions by
         the ontology's smooth and rough ground classes, clusters unknown). Instance ids follow
-        the person's; what has no class stays void."""
+        ``kept``'s in ``mine``; what has no class stays void."""
         from ..proposals import ProposalConfig, named_by_model, prelabels, propose
 
         segmenter = self.segmenter if self.config.sam and model_labels is None else None  # a model names them
@@ -217,7 +224,7 @@ class Labeler:
                 reason = "ground, class not known" if p.kind == "ground" else "clusters, class not known"
                 out.void[reason] = out.void.get(reason, 0) + int((out.labels[p.indices] == 0).sum())
         named = [p for p in proposals if p.semantic]
-        base = np.where(mine, person, 0).astype(np.uint32) if person is not None else np.zeros(len(out.labels), np.uint32)
+        base = np.where(mine, kept, 0).astype(np.uint32) if kept is not None else np.zeros(len(out.labels), np.uint32)
         labels = prelabels(named, base, self.ontology)
         for p in named:
             out.labels[p.indices] = labels[p.indices]
@@ -226,8 +233,9 @@ class Labeler:
 
     def propagated(self, i: int) -> FrameLabels:
         """Labels carried from the nearer keyframes of the sequence (person labels win); with a model,
-        what they do not reach is the model's guess on this frame (``_keyframe_points``: its guesses
-        on the keyframes are not carried)."""
+        what they do not reach gets the pre-labels a keyframe gets (``_prelabel``: the model's, and
+        with proposals its clusters named by it), made on this frame (``_keyframe_points``: with a
+        model only a keyframe's person labels are carried)."""
         frame = self.dataset.frames[i]
         scan = self.dataset.load(i, labels=False)
         scan.pose = self.pose(i)
@@ -240,10 +248,11 @@ class Labeler:
         valid = scan.valid
         source = np.where(semantic_of(labels) != 0, SOURCE_PROPAGATED, SOURCE_NONE).astype(np.uint8)
         todo = valid & (labels == 0)
-        if self.config.model and todo.any():  # what no keyframe reaches: the model's guess
-            model_labels, model_conf = self.model.predict_with_confidence(PreparedScan(scan))
-            fill = todo & (model_labels != 0)
-            labels[fill], source[fill], confidence[fill] = model_labels[fill], SOURCE_MODEL, model_conf[fill]
+        if self.config.model and todo.any():  # what no keyframe reaches: the pre-labels a keyframe gets
+            guess = FrameLabels(np.zeros(n, np.uint32), np.zeros(n, np.uint8), np.zeros(n, np.float16))
+            self._prelabel(PreparedScan(scan), guess, labels, ~todo)
+            fill = todo & (guess.labels != 0)
+            labels[fill], source[fill], confidence[fill] = guess.labels[fill], guess.source[fill], guess.confidence[fill]
         person = self.person_labels(i, n)
         if person is not None:
             mine = semantic_of(person) != 0
@@ -255,9 +264,11 @@ class Labeler:
         """(world points, labels) of keyframe ``k``'s labelled points, None without a pose; the frames
         between two keyframes all read them, so the last few are kept.
 
-        The model's labels on the keyframe are left out: the model labels each frame itself, and
-        its guess carried from another frame adds propagation's errors to its own (bench/RESULTS.md,
-        "A model's labels between keyframes")."""
+        With a model, only the person's labels are carried: the machine's pre-labels (the model's,
+        and the proposals it named) are made on each frame itself, since carried from another
+        frame they add propagation's errors to their own (bench/RESULTS.md, "A model's labels
+        between keyframes" and "One pre-label rule"). Without a model the proposals' labels are
+        carried."""
         if k not in self._key_points:
             scan = self.dataset.load(k, labels=False)
             pose = self.pose(k)
@@ -266,7 +277,7 @@ class Labeler:
                 label_path, source_path, _ = output_paths(self.out, self.dataset.frames[k])
                 labels = read_labels(label_path, len(scan))
                 if self.config.model:
-                    labels[np.fromfile(source_path, np.uint8) == SOURCE_MODEL] = 0
+                    labels[np.fromfile(source_path, np.uint8) != SOURCE_PERSON] = 0
                 entry = keyframe_points(scan.points, scan.valid, labels, pose)
             self._key_points[k] = entry
             while len(self._key_points) > 3:
