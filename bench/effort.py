@@ -55,11 +55,15 @@ the labeller fixes those still below 95 %. With ``--chain`` every frame instead 
 one before it, labelled to 95 % and carried with the app's "Propagate to next scan" (one action).
 Reported: actions per keyframe and per frame. With ``--model M.pt`` every keyframe instead starts from
 the pre-label model's labels ("Pre-label scan", ``Workspace.prelabel``, one action); the frames
-between take the keyframes' labels as the app saved them (the pre-labels in them included), and the
-model's where those do not reach, as batch auto-labelling does with person-labelled keyframes. A
-missing ``M.pt`` is trained first (``prelabel_model``): SalsaNext on the fit demo seeds' frames
-(``splits.PRELABEL_SEEDS``), never on the sequence's own scene. ``--keyframes 1`` with a model
-pre-labels every frame.
+between take the keyframes' labels as the app saved them (the pre-labels in them included), and
+where those do not reach the pre-labels a keyframe gets, as batch auto-labelling does with
+person-labelled keyframes. A missing ``M.pt`` is trained first (``prelabel_model``): SalsaNext on
+the fit demo seeds' frames (``splits.PRELABEL_SEEDS``), never on the sequence's own scene.
+``--keyframes 1`` with a model pre-labels every frame. ``--learn EPOCHS`` starts without a model and
+learns one from the sequence itself, as ``serve --learn`` does in the background: after each
+keyframe but the last, SalsaNext trains EPOCHS more epochs on the keyframes labelled so far
+(``learn``); every later keyframe is carried from the one before and then pre-labelled where the
+carry did not reach (two actions), and the frames between are filled as with ``--model``.
 
 ``--dataset``: scans of a dataset labelled one after another without propagation (other scenes, or
 frames too far apart): the fit demo frames (seed 0, frames 0 and 1), then the held-out seed 3's
@@ -597,6 +601,19 @@ def prelabel_model(path: Path) -> Path:
     return path
 
 
+def learn(ws, root: Path, labels_dir: Path, model: Path, epochs: int) -> None:
+    """``--learn``: one round of what ``serve --learn`` runs in the background, ``epochs`` more
+    epochs (``annotator train``'s defaults, seed 0, resumed) over the frames labelled so far."""
+    from annotator.prelabel import TrainConfig, labelled_frames, read_checkpoint, train
+
+    ws.save_all()  # the label files are what the learner reads
+    onto = load_ontology("rellis")
+    frames = labelled_frames(root, "rxyzn", onto, labels_dir=labels_dir)
+    done = int(read_checkpoint(model)["epoch"]) if model.exists() else 0
+    print(f"  learning: {len(frames)} labelled frames, epochs {done + 1}-{done + epochs}", file=sys.stderr)
+    train(frames, [], TrainConfig(epochs=done + epochs, seed=0), onto, model, resume=model.exists(), log=lambda _: None)
+
+
 def sequence(args, segmenter) -> None:
     """The ``--sequence`` mode (see the module docstring)."""
     from annotator.cli import main as cli
@@ -609,7 +626,9 @@ def sequence(args, segmenter) -> None:
         cli(["demo-data", str(root), "--frames", str(args.frames), "--seed", "3"])
     labels_dir = Path(tempfile.mkdtemp(prefix="effort-seq-"))
     model = prelabel_model(Path(args.model)) if args.model else None
-    ws = Workspace(root, labels_dir=labels_dir, segmenter=segmenter, autosave=True, prelabel_model=model)
+    learned = labels_dir.parent / f"{labels_dir.name}-learned.pt"  # --learn: absent until the first round
+    ws = Workspace(root, labels_dir=labels_dir, segmenter=segmenter, autosave=True,
+                   prelabel_model=model or (learned if args.learn else None))
     keys = list(range(0, len(ws), args.keyframes))
     actions: dict[int, int] = {}
     accuracy: dict[int, float] = {}
@@ -633,19 +652,24 @@ def sequence(args, segmenter) -> None:
     if args.chain:
         return chain(ws, bench_scan, label, actions, accuracy, carried_accuracy)
     for n, k in enumerate(keys):
-        if model is not None:
-            ws.prelabel(k)  # the person's one action: "Pre-label scan"
-        elif n:
-            ws.propagate(keys[n - 1], k)  # the person's one action: carry the last keyframe here
-        start = 1 if model is not None or n else 0
+        start = 0
+        if model is None and n:
+            ws.propagate(keys[n - 1], k)  # the person's action: carry the last keyframe here
+            start += 1
+        if ws.prelabeler() is not None:
+            ws.prelabel(k)  # the person's action: "Pre-label scan" (after a carry: what it did not reach)
+            start += 1
         if start:
             carried_accuracy[k] = Labeller(bench_scan(k), ws.session(k), "ours", 0).accuracy()
-            print(f"  keyframe {k}: {'pre-labelled' if model else f'carried from {keys[n - 1]}'}, "
-                  f"accuracy {carried_accuracy[k]:.3f}", file=sys.stderr)
+            how = " + ".join(w for w, on in ((f"carried from {keys[n - 1]}", model is None and n),
+                                             ("pre-labelled", ws.prelabeler() is not None)) if on)
+            print(f"  keyframe {k}: {how}, accuracy {carried_accuracy[k]:.3f}", file=sys.stderr)
         if carried_accuracy.get(k, 0.0) >= 0.95:
             actions[k], accuracy[k] = start, carried_accuracy[k]
         else:
             label(k, start)
+        if args.learn and n + 1 < len(keys):
+            learn(ws, root, labels_dir, learned, args.learn)
     for i in range(len(ws)):
         if i in keys:
             continue
@@ -654,10 +678,9 @@ def sequence(args, segmenter) -> None:
                                    ws.dataset.pose(k)) for k in nearer]
         s = ws.session(i)
         got, _ = propagate_scan(carried, s.scan.points, s.scan.valid, ws.dataset.pose(i))
-        if model is not None:  # what no keyframe reaches: the model's guess, as batch auto-labelling does
-            guess = ws.prelabeler().predict(s.prepared)
-            got = np.where(got == 0, guess, got)
         s.prelabel(got, description="batch propagation")
+        if ws.prelabeler() is not None:  # what no keyframe reaches: the pre-labels a keyframe gets, as batch does
+            ws.prelabel(i)
         carried_accuracy[i] = Labeller(bench_scan(i), s, "ours", 0).accuracy()
         print(f"  frame {i}: propagated, accuracy {carried_accuracy[i]:.3f}", file=sys.stderr)
         if carried_accuracy[i] < 0.95:
@@ -778,9 +801,16 @@ def main() -> None:
                     help="with --sequence: each frame carried from the one before instead (see above)")
     ap.add_argument("--model", help="with --sequence: keyframes start from this pre-label model's labels "
                                     "(trained here first when the file is missing; see above)")
+    ap.add_argument("--learn", type=int, default=0, metavar="EPOCHS",
+                    help="with --sequence: after each keyframe but the last, a pre-label model learns the "
+                         "keyframes labelled so far for EPOCHS more epochs; later frames start from it (see above)")
     args = ap.parse_args()
-    if args.model and (not args.sequence or args.chain):
-        ap.error("--model goes with --sequence and its keyframes (not --chain)")
+    if (args.model or args.learn) and (not args.sequence or args.chain):
+        ap.error("--model and --learn go with --sequence and its keyframes (not --chain)")
+    if args.model and args.learn:
+        ap.error("--model or --learn, not both: --learn trains its own model from the sequence's keyframes")
+    if args.learn < 0:
+        ap.error(f"--learn {args.learn}: want a number of epochs, 1 or more")
     globals()["MIN_STRAYS"] = args.min_strays  # what every Labeller starts with
     globals()["SHIFT_KEYS"] = not args.no_shift_keys
     if not 0 < args.suggest_precision <= 1:
