@@ -84,7 +84,8 @@ def _model_prelabels(session: Session, model, model_name: str, config: ProposalC
     (``annotator.batch``, with a model and proposals): each geometric cluster of the points the
     person left takes the model's class of most of it (``proposals.named_by_model``; one class
     and one instance id per object), the ground and mixed clusters keep the model's per-point
-    classes. Geometry only, no SAM: batch measured it so (``bench/autolabel.py --model``)."""
+    classes. Geometry only: with a model, clusters trimmed by SAM were no better (bench/RESULTS.md,
+    "One pre-label rule")."""
     from .proposals import named_by_model, prelabels as proposal_labels, propose
 
     accepted = session.labels_copy()
