@@ -1,8 +1,8 @@
 """Labels the machine offers on one scan, for a person to keep or to name.
 
 - ``prelabels``: a trained pre-label model's labels (``annotator.prelabel``), each geometric
-  cluster given the model's class of most of it (as batch auto-labelling does), else zero-shot
-  proposals (``annotator.proposals``): the ground split by kind of surface, the rest as
+  cluster given the class the model gives at least half of it (as batch auto-labelling does),
+  else zero-shot proposals (``annotator.proposals``): the ground split by kind of surface, the rest as
   clusters (SAM-trimmed when the segmenter is SAM), each named by the suggestions of the
   scan's labels once two classes are labelled (``Session.suggest``), else the ground by the
   ontology's ground classes and the rest left for a person to name;
@@ -82,9 +82,9 @@ def _model_prelabels(session: Session, model, model_name: str, config: ProposalC
                      ontology: Optional[Ontology]) -> Prelabels:
     """The model's labels with its clusters made whole, as batch auto-labelling makes them
     (``annotator.batch``, with a model and proposals): each geometric cluster of the points the
-    person left takes the model's class of most of it (``proposals.named_by_model``; one class
-    and one instance id per object), the ground and mixed clusters keep the model's per-point
-    classes. Geometry only: with a model, clusters trimmed by SAM were no better (bench/RESULTS.md,
+    person left takes the class the model gives at least half of it (``proposals.named_by_model``;
+    one class and one instance id per object), the ground and mixed clusters keep the model's
+    per-point classes. Geometry only: with a model, clusters trimmed by SAM were no better (bench/RESULTS.md,
     "One pre-label rule")."""
     from .proposals import named_by_model, prelabels as proposal_labels, propose
 

@@ -82,8 +82,9 @@ def test_prelabel_with_a_model_uses_it_and_reloads_it_when_its_file_changes(demo
     s = ws.session(1)
     guess = first.predict(s.prepared)
     assert ((s.labels != 0) == (guess != 0)).all()  # frame 1 had no labels: the model's points, all of them
+    (tmp_path / "nobody").mkdir()  # not the workspace's folder: it holds the pre-labels just saved
     batch = Labeler(str(demo), str(tmp_path / "auto"), AutolabelConfig(model=str(model)),  # SAM on: not with a model
-                    labels_dir=str(tmp_path / "labels")).keyframe(1)
+                    labels_dir=str(tmp_path / "nobody")).keyframe(1)
     np.testing.assert_array_equal(s.labels, batch.labels)  # one rule: the app's button = batch with a model
     stat = model.stat()
     os.utime(model, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))  # background training wrote it

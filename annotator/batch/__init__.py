@@ -12,8 +12,8 @@ One pipeline, two stages, the same code whoever runs it::
    changed), and pre-labels in the valid points they leave: a trained model
    (``annotator.prelabel``) and/or zero-shot proposals (``annotator.proposals``; SAM is not
    asked about clusters a person labelled, and a fully labelled keyframe gets no pre-labels at
-   all). With both, each cluster takes the model's majority class when it holds over half its
-   points (one class per object, an instance id per thing; SAM is not asked) and the ground
+   all). With both, each cluster takes the model's class of at least half the points it labels
+   there (one class per object, an instance id per thing; SAM is not asked) and the ground
    keeps the model's per-point classes (``bench/autolabel.py --model`` measures both): the
    labels the app's "Pre-label scan" gives (``annotator.assist``). Without a model the
    ground's regions are named as ``annotator.proposals`` names them (the ontology's smooth and
