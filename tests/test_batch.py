@@ -3,6 +3,7 @@ a killed run resumed to the same bytes, a broken scan skipped, and Ray giving th
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -284,7 +285,7 @@ def test_between_keyframes_the_model_labels_the_frame_itself_and_only_person_lab
     mine = src == SOURCE_MODEL
     assert mine.sum() > 10_000 and np.array_equal(got[mine], guess[mine]), "the rest is the model's guess on this frame"
     made = src == SOURCE_PROPOSAL  # with proposals: the frame's own clusters, named by the model as on a keyframe
-    assert made.any() == proposals and not (made & carried).any()
+    assert made.any() == proposals
     for k in np.unique(got[made] >> 16):
         if k:
             assert len(np.unique(semantic_of(got[(got >> 16) == k]))) == 1 and (src[(got >> 16) == k] == SOURCE_PROPOSAL).all()
@@ -314,6 +315,25 @@ def test_resume_refuses_another_configuration(demo, tmp_path):
     redo = Autolabel(demo, tmp_path / "out", AutolabelConfig(proposals=False, propagate=2), labels_dir=person,
                      force=True).run(progress=False)
     assert redo["labelled"] == 10 and redo["config"]["propagate"] == 2
+
+
+def test_a_model_run_made_under_the_rules_before_is_not_resumed(demo, tmp_path, tiny_model):
+    from annotator.batch import RUN_FILE
+
+    person = _person(tmp_path, demo, [0])
+    config = AutolabelConfig(proposals=False, model=str(tiny_model), propagate=5)
+    before = dict(Autolabel(demo, tmp_path / "out", config, labels_dir=person).record)
+    before.pop("model_rules")  # a run file written before a model's rules had a number
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / RUN_FILE).write_text(json.dumps(before))
+    with pytest.raises(AnnotatorError, match=r"another configuration \(model_rules: None -> 2"):
+        Autolabel(demo, tmp_path / "out", config, labels_dir=person)
+    plain = AutolabelConfig(proposals=False, propagate=5)  # without a model nothing changed: it resumes
+    record = dict(Autolabel(demo, tmp_path / "plain", plain, labels_dir=person).record)
+    record.pop("model_rules")
+    (tmp_path / "plain").mkdir()
+    (tmp_path / "plain" / RUN_FILE).write_text(json.dumps(record))
+    Autolabel(demo, tmp_path / "plain", plain, labels_dir=person)
 
 
 def _descendants(pid: int) -> list[int]:

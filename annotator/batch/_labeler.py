@@ -24,6 +24,9 @@ from ..prepared import PreparedScan, check_preset, default_preset
 from ..propagation import PropagationConfig, keyframe_points, propagate_scan
 
 SOURCE_NONE, SOURCE_PERSON, SOURCE_PROPAGATED, SOURCE_MODEL, SOURCE_PROPOSAL = 0, 1, 2, 3, 4
+# How a model's labels make a frame's (a keyframe's pre-labels, what is carried between frames): raised when
+# a change makes the same configuration with a model label otherwise, so no run resumes into a mix of both.
+MODEL_RULES = 2
 SOURCE_NAMES = {SOURCE_NONE: "none", SOURCE_PERSON: "person", SOURCE_PROPAGATED: "propagated",
                 SOURCE_MODEL: "model", SOURCE_PROPOSAL: "proposal"}
 

@@ -19,7 +19,7 @@ from ..core.errors import AnnotatorError, FileAccessError, os_problem
 from ..core.labels import read_labels, semantic_of
 from ..io import labels_ontology, open_dataset
 from ._engines import run_stage
-from ._labeler import SOURCE_NAMES, AutolabelConfig, Labeler, keyframes, output_paths
+from ._labeler import MODEL_RULES, SOURCE_NAMES, AutolabelConfig, Labeler, keyframes, output_paths
 from ._poses import ensure_poses
 from ._progress import Progress
 
@@ -59,7 +59,7 @@ class Autolabel:
             _refuse_truth(self.labeler, Path(dataset), labels_dir)
         self.record = {"dataset": str(Path(dataset).resolve()), "labels_dir": str(Path(labels_dir).resolve())
                        if labels_dir else None, "sensor": sensor, "model_sha256": _sha256(config.model),
-                       "config": config.labels_key()}
+                       "model_rules": MODEL_RULES if config.model else None, "config": config.labels_key()}
         if not force:
             self._check_resume()
 
