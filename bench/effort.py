@@ -652,18 +652,17 @@ def sequence(args, segmenter) -> None:
     if args.chain:
         return chain(ws, bench_scan, label, actions, accuracy, carried_accuracy)
     for n, k in enumerate(keys):
-        start = 0
+        done = []  # the person's actions on this keyframe before the labeller's
         if model is None and n:
-            ws.propagate(keys[n - 1], k)  # the person's action: carry the last keyframe here
-            start += 1
+            ws.propagate(keys[n - 1], k)  # carry the last keyframe here
+            done.append(f"carried from {keys[n - 1]}")
         if ws.prelabeler() is not None:
-            ws.prelabel(k)  # the person's action: "Pre-label scan" (after a carry: what it did not reach)
-            start += 1
+            ws.prelabel(k)  # "Pre-label scan" (after a carry: what it did not reach)
+            done.append("pre-labelled")
+        start = len(done)
         if start:
             carried_accuracy[k] = Labeller(bench_scan(k), ws.session(k), "ours", 0).accuracy()
-            how = " + ".join(w for w, on in ((f"carried from {keys[n - 1]}", model is None and n),
-                                             ("pre-labelled", ws.prelabeler() is not None)) if on)
-            print(f"  keyframe {k}: {how}, accuracy {carried_accuracy[k]:.3f}", file=sys.stderr)
+            print(f"  keyframe {k}: {' + '.join(done)}, accuracy {carried_accuracy[k]:.3f}", file=sys.stderr)
         if carried_accuracy.get(k, 0.0) >= 0.95:
             actions[k], accuracy[k] = start, carried_accuracy[k]
         else:

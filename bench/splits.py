@@ -51,7 +51,7 @@ SPLITS: dict[str, BenchSplit] = {
 # every generated scene but seed 3's, the sequence it is measured on.
 PRELABEL_SEEDS: tuple[int, ...] = (0, 1, 2, 4, 5, 6, 7, 8)
 SPLITS["demo-seed9"] = BenchSplit("fit", "synthetic off-road demo, seed 9, frames 0-19: chose that batch auto-labelling "
-                                         "carries no model labels between frames")
+                                         "with a model carries only person labels between frames")
 SPLITS["demo-train"] = BenchSplit("fit", "synthetic off-road demo, seeds 0-2 and 4-8, frames 0-9 each: the frames "
                                          "the sequence's pre-label model trains on")
 
